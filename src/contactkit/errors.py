@@ -1,0 +1,33 @@
+"""Exceptions shared by every part of contactkit."""
+
+
+class ContactkitError(Exception):
+    """Base class. ``str(err)`` is a one-line message a person can act on."""
+
+
+class EpisodeError(ContactkitError):
+    """Bad input for one episode: the runner quarantines it and goes on.
+
+    Raise it with a one-line reason naming the file or stream, e.g.
+    ``EpisodeError("log.mcap: /ft/wrench has non-finite values at t=1.234 s")``.
+    """
+
+
+class SchemaError(ContactkitError):
+    """A sample, config or file does not match its declared schema."""
+
+
+class MissingExtraError(ContactkitError, ImportError):
+    """An optional dependency is missing; the message names the extra."""
+
+
+def require(module: str, extra: str):
+    """Import ``module`` or raise a MissingExtraError naming the pip extra."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise MissingExtraError(
+            f"{module} is not installed: pip install 'contactkit[{extra}]'"
+        ) from exc

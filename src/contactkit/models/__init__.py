@@ -1,0 +1,1 @@
+"""Plain ``nn.Module`` model families and their online algorithms. No Lightning."""

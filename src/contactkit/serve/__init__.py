@@ -1,0 +1,2 @@
+"""Serving: export, registry, inference service and robot-side runtime. Runs
+with the core install plus the ``serve`` extra."""
