@@ -1,0 +1,61 @@
+# contactkit — set-up, tests, demo and benchmarks in one place.
+#   make demo        create .venv, install everything, run the main job
+#   make test        install what the tests need, run the default suite (< 10 min on 2 cores)
+#   make test-slow   the slow tests (1 GB MCAP, reduced training runs)
+#   make bench       the benchmarks; figures go to docs/benchmarks.md
+# Pick another torch build with TORCH, e.g.
+#   make test TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV ?= .venv
+TORCH ?= torch==2.13.0
+EXTRAS ?= all
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMP := $(VENV)/.contactkit-$(EXTRAS)-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
+DEMO_OUT ?= demo-out
+
+.PHONY: install sysdeps test test-slow bench demo clean help
+.DEFAULT_GOAL := help
+
+help:
+	@grep -E '^#   make' Makefile | sed 's/^#   //'
+
+sysdeps:
+	@# open3d needs libusb-1.0 at import time.
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (needed by open3d)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else \
+	    echo "open3d needs libusb-1.0; run: sudo apt-get install -y libusb-1.0-0" >&2; exit 1; \
+	  fi; \
+	fi
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null || { echo "needs $(PYTHON) (drake 1.51 is the last release for 3.11); set PYTHON=…" >&2; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	@# Keep a torch that is already there (a CUDA build, say); else take $(TORCH).
+	@$(PY) -c 'import torch' 2>/dev/null || $(PIP) install -q $(TORCH)
+	$(PIP) install -q -e '.[$(EXTRAS)]'
+	@rm -f $(VENV)/.contactkit-*; touch $@
+
+install: sysdeps $(STAMP)
+
+test: install
+	$(PY) -m pytest -q
+
+test-slow: install
+	$(PY) -m pytest -q -m slow
+
+bench: install
+	$(PY) -m benchmarks.run
+
+demo: install
+	$(PY) -m contactkit.demo --out $(DEMO_OUT)
+
+clean:
+	rm -rf $(DEMO_OUT) bench-out .pytest_cache

@@ -1,0 +1,191 @@
+"""``contactkit <group> <verb>``: one command family for the whole platform.
+
+Each verb is a small function here that imports its implementation lazily, so
+``contactkit --help`` is instant and the robot PC (``serve`` extra only) can
+run ``contactkit registry …`` without the training stack installed. Errors a
+user can act on print one line (``contactkit: error: …``) and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from contactkit.errors import ContactkitError
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+def pipeline_run(args) -> int:
+    """Run a pipeline job: contactkit pipeline run <job> key=value …"""
+    from contactkit.pipeline import jobs
+
+    report = jobs.run(args.job, args.overrides)
+    for s in report.stages:
+        print(f"{s.stage:>10}: {s.succeeded} done, {s.skipped} skipped, {s.failed} failed "
+              f"of {s.total} ({s.seconds:.1f} s)")
+    if report.errors:
+        print(f"{len(report.errors)} quarantined: see {report.out / 'errors.jsonl'}")
+        for e in report.errors[:10]:
+            print(f"  {e['episode']} [{e['stage']}]: {e['reason']}")
+    print(f"outputs in {report.out}")
+    return report.exit_code(report.strict)
+
+
+def pipeline_status(args) -> int:
+    """Done / failed / pending per stage of the last run on OUT."""
+    from contactkit.pipeline.runner import job_status
+
+    rows = job_status(Path(args.out))
+    print(f"{'stage':>10}  {'done':>6}  {'failed':>6}  {'pending':>7}")
+    for r in rows:
+        print(f"{r['stage']:>10}  {r['done']:>6}  {r['failed']:>6}  {r['pending']:>7}")
+    return 0
+
+
+def pipeline_jobs(args) -> int:
+    """List the job configs in configs/pipeline/."""
+    from contactkit.pipeline.jobs import list_jobs
+
+    print("\n".join(list_jobs()))
+    return 0
+
+
+# --------------------------------------------------------------------------- sim
+
+
+def sim_synth_raw(args) -> int:
+    """Write synthetic raw episodes (MCAP, PLY, MP4+CSV) with a truth/ sidecar."""
+    from contactkit.sim.synth_raw import synth_raw
+
+    paths = synth_raw(Path(args.out), episodes=args.episodes, seed=args.seed,
+                      duration_s=args.duration)
+    print(f"wrote {len(paths)} raw episodes to {args.out}")
+    return 0
+
+
+def sim_spatula(args) -> int:
+    """Compliant-spatula contact scene (thesis ch. III) → raw episodes."""
+    from contactkit.sim.spatula import generate_spatula_episodes
+
+    paths = generate_spatula_episodes(Path(args.out), episodes=args.episodes, seed=args.seed,
+                                      steps=args.steps)
+    print(f"wrote {len(paths)} raw spatula episodes to {args.out}")
+    return 0
+
+
+# --------------------------------------------------------------------------- label
+
+
+def label_contact_line(args) -> int:
+    """Label the contact line of one scan; prints one JSON line."""
+    from contactkit.cli_label import contact_line_main
+
+    return contact_line_main(args.rest)
+
+
+# --------------------------------------------------------------------------- train
+
+
+def train_fit(args) -> int:
+    """Train a model family: contactkit train fit model=<family> data=DIR trainer=cpu …"""
+    from contactkit.train.fit import fit_main
+
+    return fit_main(args.overrides)
+
+
+def train_eval(args) -> int:
+    """Evaluate a checkpoint: contactkit train eval ckpt=FILE data=DIR"""
+    from contactkit.train.fit import eval_main
+
+    return eval_main(args.overrides)
+
+
+def train_families(args) -> int:
+    """List registered model families."""
+    from contactkit.train.registry import list_families
+
+    print("\n".join(list_families()))
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def _add(sub, name, fn, help_=None):
+    p = sub.add_parser(name, help=help_ or (fn.__doc__ or "").strip().splitlines()[0],
+                       description=(fn.__doc__ or "").strip())
+    p.set_defaults(fn=fn)
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="contactkit",
+        description="Contact-rich manipulation data pipeline and training platform.")
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    groups = parser.add_subparsers(dest="group", metavar="<group>")
+
+    g = groups.add_parser("pipeline", help="run and inspect pipeline jobs").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "run", pipeline_run)
+    p.add_argument("job", help="job name (configs/pipeline/<job>.yaml)")
+    p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. raw=DIR out=DIR")
+    p = _add(g, "status", pipeline_status)
+    p.add_argument("out", help="the job's output directory")
+    _add(g, "jobs", pipeline_jobs)
+
+    g = groups.add_parser("sim", help="simulated data sources").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "synth-raw", sim_synth_raw)
+    p.add_argument("--out", required=True)
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=3.0, help="seconds per episode")
+    p = _add(g, "spatula", sim_spatula)
+    p.add_argument("--out", required=True)
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=40, help="actions per episode")
+
+    g = groups.add_parser("label", help="run a labeler on one file").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "contact-line", label_contact_line)
+    p.add_argument("rest", nargs=argparse.REMAINDER,
+                   help="SCAN.ply [--units mm|m] [--X-WS FILE] [--X-WE FILE]")
+
+    g = groups.add_parser("train", help="fit and evaluate model families").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "fit", train_fit)
+    p.add_argument("overrides", nargs="*", help="model=<family> data=DIR trainer=cpu …")
+    p = _add(g, "eval", train_eval)
+    p.add_argument("overrides", nargs="*", help="ckpt=FILE data=DIR")
+    _add(g, "families", train_families)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from contactkit import __version__
+
+        print(__version__)
+        return 0
+    if not getattr(args, "fn", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.fn(args) or 0)
+    except ContactkitError as exc:
+        print(f"contactkit: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("contactkit: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

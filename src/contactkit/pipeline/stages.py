@@ -1,0 +1,268 @@
+"""The platform's stages and the registry jobs name them by.
+
+A job config lists stage names in order (``stages: [ingest, samples, pack]``)
+and gives each one its section of the config under the same name. Later
+issues register more stages (labelers, FEM generation) with
+:func:`register_stage`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
+
+EPISODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
+
+STAGES: dict[str, type[Stage]] = {}
+
+
+def register_stage(cls: type[Stage]) -> type[Stage]:
+    STAGES[cls.name] = cls
+    return cls
+
+
+def build_stages(config: dict) -> list[Stage]:
+    """Instantiate the stages a job config lists, each with its own section."""
+    names = config.get("stages") or []
+    if not names:
+        raise ContactkitError("job config lists no stages")
+    out = []
+    for name in names:
+        # Stage names may carry a suffix to run a stage twice: "samples@cd".
+        base = name.split("@")[0]
+        if base not in STAGES:
+            raise ContactkitError(f"unknown stage {base!r}; known: {', '.join(sorted(STAGES))}")
+        stage = STAGES[base](dict(config.get(name) or {}))
+        stage.name = name
+        out.append(stage)
+    return out
+
+
+# --------------------------------------------------------------------------- hashing
+
+
+class HashCache:
+    """sha256 of raw files, cached by (size, mtime_ns) so re-runs don't re-read logs."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            self.data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            self.data = {}
+        self.dirty = False
+
+    def __call__(self, file: Path) -> str:
+        st = file.stat()
+        k = str(file.resolve())
+        sig = [st.st_size, st.st_mtime_ns]
+        hit = self.data.get(k)
+        if hit and hit[0] == sig:
+            return hit[1]
+        digest = sha256_file(file)
+        self.data[k] = [sig, digest]
+        self.dirty = True
+        return digest
+
+    def save(self) -> None:
+        if self.dirty:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.data))
+            os.replace(tmp, self.path)
+
+
+def upstream_units(ctx: RunContext, upstream: str) -> list[tuple[str, str]]:
+    """(unit id, commit key) of the upstream stage's units committed and planned now."""
+    plan_file = ctx.state / "plan" / f"{upstream}.json"
+    planned = set(json.loads(plan_file.read_text())) if plan_file.exists() else None
+    recs = ctx.committed_units(upstream)
+    return sorted((uid, rec["key"]) for uid, rec in recs.items()
+                  if planned is None or uid in planned)
+
+
+# --------------------------------------------------------------------------- ingest
+
+
+@register_stage
+class IngestStage(Stage):
+    """Raw episode directory → one group of ``<out>/episodes.zarr`` (map)."""
+
+    name = "ingest"
+    version = "1"
+    kind = "map"
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        from contactkit.pipeline.ingest import raw_inputs
+
+        if ctx.raw is None:
+            raise ContactkitError("raw=DIR is required: the folder of raw episode directories")
+        if not ctx.raw.is_dir():
+            raise ContactkitError(f"raw={ctx.raw}: no such directory")
+        cache = HashCache(ctx.state / "hash-cache.json")
+        units = []
+        for d in sorted(p for p in ctx.raw.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            try:
+                files = raw_inputs(d)
+                inputs = tuple((str(f.relative_to(ctx.raw)), cache(f)) for f in files)
+            except (OSError, EpisodeError) as exc:
+                # Hashing failed (unreadable file): let execute() report it.
+                inputs = (("unreadable", f"{type(exc).__name__}:{exc}"),)
+            units.append(Unit(id=d.name, inputs=inputs, payload=str(d)))
+        cache.save()
+        self._ensure_root(ctx.out / "episodes.zarr")
+        return units
+
+    @staticmethod
+    def _ensure_root(path: Path) -> None:
+        if not (path / "zarr.json").exists():
+            import zarr
+
+            zarr.open_group(path, mode="a", zarr_format=3, attributes={"schema_version": 1})
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        return ctx.out / "episodes.zarr" / unit.id
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        from contactkit.pipeline.ingest import ingest_episode
+
+        if not EPISODE_ID.match(unit.id):
+            raise EpisodeError(f"{unit.id}: episode directory names must match [A-Za-z0-9_-]+")
+        return ingest_episode(Path(unit.payload), tmp, self.config)
+
+
+@register_stage
+class SyncStage(Stage):
+    """Resample chosen streams onto a reference clock (map, after ingest)."""
+
+    name = "sync"
+    version = "1"
+    kind = "map"
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        up = self.config.get("after", "ingest")
+        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        ref = self.config.get("reference", "ee_command")
+        return ctx.out / "episodes.zarr" / unit.id / f"sync_{ref}"
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        from contactkit.pipeline.sync import sync_episode
+
+        return sync_episode(ctx.out / "episodes.zarr" / unit.id, tmp,
+                            reference=self.config.get("reference", "ee_command"),
+                            streams=list(self.config.get("streams", ["wrench", "ee_pose"])),
+                            tolerance_ns=int(float(self.config.get("tolerance_ms", 20)) * 1e6))
+
+
+# --------------------------------------------------------------------------- shards
+
+
+def _kind_name(config: dict) -> str:
+    kind = config.get("kind")
+    if not kind:
+        raise ContactkitError("the samples/pack stages need kind=<dataset kind>")
+    return str(kind)
+
+
+@register_stage
+class SamplesStage(Stage):
+    """Episode (+ labels) → the episode's samples of one dataset kind, staged (map)."""
+
+    name = "samples"
+    version = "1"
+    kind = "map"
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        from contactkit.datasets.kinds import get_kind
+
+        get_kind(_kind_name(self.config))  # fail early on an unknown kind
+        ups = self.config.get("after", ["ingest"])
+        ups = [ups] if isinstance(ups, str) else list(ups)
+        # An episode is ready when every upstream stage committed it.
+        per_stage = [dict(upstream_units(ctx, u)) for u in ups]
+        ready = set(per_stage[0]).intersection(*per_stage[1:]) if per_stage else set()
+        return [Unit(id=uid, inputs=tuple((u, d[uid]) for u, d in zip(ups, per_stage)))
+                for uid in sorted(ready)]
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        return ctx.state / "staging" / _kind_name(self.config) / unit.id
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        import zarr
+
+        from contactkit.datasets.kinds import get_kind
+        from contactkit.datasets.shards import stage_episode_samples
+
+        kind = get_kind(_kind_name(self.config))
+        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
+        labels_path = ctx.out / "labels.zarr" / unit.id
+        labels = zarr.open_group(labels_path, mode="r") if labels_path.exists() else None
+        by = (self.config.get("split") or {}).get("by", kind.group_key)
+        meta = dict(group.attrs.get("episode", {}))
+        key_value = unit.id if by == "episode_id" else meta.get(by)
+        if key_value is None:
+            raise EpisodeError(f"{unit.id}: episode.yaml has no {by!r} to split by")
+        samples = kind.build(group, labels, self.config)
+        n = stage_episode_samples(kind, unit.id, str(key_value), samples, tmp)
+        return {"samples": n}
+
+
+def provenance_config(config: dict) -> dict:
+    """The job config without execution settings or machine paths.
+
+    Provenance must not depend on where or how a job ran, so the same inputs
+    give the same manifest with ``executor=local`` and ``executor=ray``.
+    """
+    drop = {"executor", "workers", "ray", "strict", "raw", "out", "verbose"}
+    return {k: v for k, v in config.items() if k not in drop}
+
+
+@register_stage
+class PackStage(Stage):
+    """All staged samples → ``<out>/datasets/<kind>`` shards, manifest, stats (reduce)."""
+
+    name = "pack"
+    version = "1"
+    kind = "reduce"
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        up = self.config.get("after", "samples")
+        ups = upstream_units(ctx, up)
+        if not ups:
+            return []
+        self._job_config = provenance_config(ctx.config)
+        return [Unit(id=REDUCE_UNIT, inputs=tuple(ups),
+                     payload={"config": self._job_config})]
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        return ctx.out / "datasets" / _kind_name(self.config)
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        from contactkit import __version__
+        from contactkit.datasets.kinds import get_kind
+        from contactkit.datasets.shards import pack_shards
+
+        kind = get_kind(_kind_name(self.config))
+        up = self.config.get("after", "samples")
+        staged = [ctx.state / "staging" / kind.name / uid for uid, _ in unit.inputs]
+        # Raw-file hashes recorded by ingest, keyed by their path inside raw/.
+        inputs: dict[str, str] = {}
+        for uid, _ in unit.inputs:
+            rec_path = ctx.commit_path("ingest", uid)
+            if rec_path.exists():
+                inputs.update(json.loads(rec_path.read_text()).get("inputs", {}))
+        provenance = {"inputs": dict(sorted(inputs.items())), "contactkit": __version__,
+                      "config": unit.payload["config"], "upstream": up}
+        manifest = pack_shards(kind, staged, tmp,
+                               split_cfg=dict(self.config.get("split") or {}),
+                               max_samples_per_shard=int(self.config.get("max_samples_per_shard", 1000)),
+                               max_shard_bytes=int(self.config.get("max_shard_bytes", 256 << 20)),
+                               provenance=provenance)
+        return {"splits": {k: v.get("samples") for k, v in manifest.get("splits", {}).items()}}

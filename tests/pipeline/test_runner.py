@@ -1,0 +1,121 @@
+"""The runner's commit protocol, quarantine and executors, on a small stage
+defined here (the real stages are exercised in test_jobs.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from contactkit.errors import EpisodeError
+from contactkit.pipeline.runner import (LocalExecutor, RunContext, Stage, Unit, job_status,
+                                        run_job)
+
+
+class WriteStage(Stage):
+    """Writes <out>/items/<id>.txt; ids containing 'bad' are bad input, 'boom' crash."""
+
+    name = "write"
+    kind = "map"
+
+    def units(self, ctx):
+        return [Unit(id=i, inputs=(("id", i),)) for i in self.config["ids"]]
+
+    def dest(self, ctx, unit):
+        return ctx.out / "items" / f"{unit.id}.txt"
+
+    def execute(self, ctx, unit, tmp):
+        if "bad" in unit.id:
+            raise EpisodeError(f"{unit.id}: wrench has non-finite values")
+        if "boom" in unit.id:
+            raise RuntimeError("division by zero somewhere")
+        log = ctx.out / "calls.log"
+        with open(log, "a") as f:
+            f.write(unit.id + "\n")
+        tmp.write_text(f"{unit.id}:{self.config.get('salt', '')}")
+        return {"n": 1}
+
+
+class CountStage(Stage):
+    name = "count"
+    kind = "reduce"
+
+    def units(self, ctx):
+        recs = ctx.committed_units("write")
+        return [Unit(id="_all", inputs=tuple(sorted((k, v["key"]) for k, v in recs.items())))]
+
+    def dest(self, ctx, unit):
+        return ctx.out / "count.json"
+
+    def execute(self, ctx, unit, tmp):
+        tmp.write_text(json.dumps(sorted(k for k, _ in unit.inputs)))
+        return {}
+
+
+def _ctx(tmp_path: Path) -> RunContext:
+    return RunContext(out=tmp_path / "out", raw=None, config={})
+
+
+def test_commit_skip_and_rerun_on_config_change(tmp_path):
+    ctx = _ctx(tmp_path)
+    ids = ["a", "b", "c"]
+    rep = run_job([WriteStage({"ids": ids}), CountStage()], ctx, LocalExecutor(0))
+    assert [s.succeeded for s in rep.stages] == [3, 1]
+    assert json.loads((ctx.out / "count.json").read_text()) == ids
+    # Same config: nothing runs again.
+    rep = run_job([WriteStage({"ids": ids}), CountStage()], ctx, LocalExecutor(0))
+    assert [s.skipped for s in rep.stages] == [3, 1]
+    assert (ctx.out / "calls.log").read_text().split() == ids
+    # A config change re-keys every unit: all redone, each output once.
+    rep = run_job([WriteStage({"ids": ids, "salt": "x"})], ctx, LocalExecutor(0))
+    assert rep.stages[0].succeeded == 3
+    assert sorted(p.name for p in (ctx.out / "items").iterdir()) == ["a.txt", "b.txt", "c.txt"]
+    assert (ctx.out / "items" / "a.txt").read_text() == "a:x"
+
+
+def test_quarantine_keeps_others_and_errors_jsonl_has_no_duplicates(tmp_path):
+    ctx = _ctx(tmp_path)
+    ids = ["ok1", "bad1", "boom1", "ok2"]
+    for _ in range(2):
+        rep = run_job([WriteStage({"ids": ids})], ctx, LocalExecutor(2))
+    lines = [json.loads(l) for l in (ctx.out / "errors.jsonl").read_text().splitlines()]
+    assert [(l["episode"], l["stage"]) for l in lines] == [("bad1", "write"), ("boom1", "write")]
+    assert lines[0]["reason"] == "bad1: wrench has non-finite values"
+    assert "RuntimeError" in lines[1]["reason"] and "\n" not in lines[1]["reason"]
+    assert sorted(p.name for p in (ctx.out / "items").iterdir()) == ["ok1.txt", "ok2.txt"]
+    assert rep.exit_code(strict=False) == 0 and rep.exit_code(strict=True) == 1
+    status = job_status(ctx.out)
+    assert status == [{"stage": "write", "done": 2, "failed": 2, "pending": 0}]
+    # Fixing the input (here: dropping the bad ids) clears their error lines.
+    run_job([WriteStage({"ids": ["ok1", "ok2"]})], ctx, LocalExecutor(0))
+    assert (ctx.out / "errors.jsonl").read_text() == ""
+
+
+def test_everything_failing_exits_nonzero(tmp_path):
+    rep = run_job([WriteStage({"ids": ["bad1", "bad2"]})], _ctx(tmp_path), LocalExecutor(0))
+    assert rep.exit_code(strict=False) == 1
+
+
+def test_output_without_record_is_redone_once(tmp_path):
+    """A run killed between the rename and the commit record leaves an output
+    without a record: the next run replaces it, it never duplicates it."""
+    ctx = _ctx(tmp_path)
+    run_job([WriteStage({"ids": ["a", "b"]})], ctx, LocalExecutor(0))
+    (ctx.state / "commits" / "write" / "a.json").unlink()
+    (ctx.state / "tmp").mkdir(parents=True, exist_ok=True)
+    (ctx.state / "tmp" / "write-a-deadbeef.txt").write_text("half")  # a dead run's staging
+    rep = run_job([WriteStage({"ids": ["a", "b"]})], ctx, LocalExecutor(0))
+    assert (rep.stages[0].succeeded, rep.stages[0].skipped) == (1, 1)
+    assert sorted(p.name for p in (ctx.out / "items").iterdir()) == ["a.txt", "b.txt"]
+    assert not (ctx.state / "tmp").exists() or not any((ctx.state / "tmp").iterdir())
+
+
+def test_second_concurrent_run_is_refused(tmp_path):
+    from contactkit.errors import ContactkitError
+    from contactkit.pipeline.runner import _Lock
+
+    ctx = _ctx(tmp_path)
+    with _Lock(ctx.state):
+        with pytest.raises(ContactkitError, match="another pipeline run"):
+            run_job([WriteStage({"ids": ["a"]})], ctx, LocalExecutor(0))
