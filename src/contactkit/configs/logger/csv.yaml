@@ -1,0 +1,2 @@
+# CSV only (no W&B run directory).
+wandb: false

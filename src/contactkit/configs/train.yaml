@@ -1,0 +1,20 @@
+# contactkit train fit model=<family> data=DIR trainer=<preset> [experiment=<name>] [key=value …]
+defaults:
+  - model: contact_dynamics
+  - trainer: cpu
+  - logger: default
+  - _self_
+  - optional experiment: null
+
+data: ???              # a shard dataset directory: <out>/datasets/<kind>
+run_dir: null          # default runs/<family>/<experiment_name or variant>
+experiment_name: null
+seed: 0
+batch_size: 64
+num_workers: 0
+resume: null           # a Lightning checkpoint (run_dir/lightning/last.ckpt) to resume from
+eval_after_fit: true
+eval_split: test
+optim:
+  lr: 1.0e-3
+  weight_decay: 0.0

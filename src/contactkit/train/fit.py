@@ -1,0 +1,195 @@
+"""``contactkit train fit`` and ``contactkit train eval``: thin Hydra entry
+points over plain :func:`fit` and :func:`evaluate` functions that tests call.
+
+Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
+
+    checkpoint.pt        the contactkit checkpoint (contactkit.train.checkpoint)
+    config.yaml          the resolved config
+    csv/                 CSV logs (always)
+    wandb/               Weights & Biases run (offline unless WANDB_API_KEY is set)
+    lightning/           Lightning checkpoints for resuming (resume=PATH)
+    eval/metrics.json    written by eval (and by fit with eval_after_fit=true)
+    eval/*.png           plots
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from contactkit.errors import ContactkitError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def compose(config_name: str, overrides: list[str] | None = None) -> dict:
+    """Resolve a Hydra config from ``configs/`` into a plain dict."""
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3", job_name=config_name):
+            cfg = hcompose(config_name=config_name, overrides=list(overrides or []))
+        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    except MissingMandatoryValue as exc:
+        key = getattr(exc, "full_key", None) or "a value"
+        raise ContactkitError(f"{key}=… is required") from exc
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ContactkitError(f"bad override: {str(exc).splitlines()[0]}") from exc
+
+
+def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
+    """(manifest, stats, manifest hash) of a shard dataset directory."""
+    from contactkit.datasets.shards import manifest_hash
+
+    data_dir = Path(data_dir)
+    man_path = data_dir / "manifest.json"
+    if not man_path.is_file():
+        raise ContactkitError(f"data={data_dir}: no manifest.json (expected <out>/datasets/<kind>)")
+    manifest = json.loads(man_path.read_text())
+    stats_path = data_dir / "stats.json"
+    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    return manifest, stats, manifest_hash(data_dir)
+
+
+def _loggers(cfg: dict, run_dir: Path):
+    from lightning.pytorch.loggers import CSVLogger
+
+    loggers = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
+    lcfg = cfg.get("logger") or {}
+    if lcfg.get("wandb", True):
+        try:
+            from lightning.pytorch.loggers import WandbLogger
+
+            # Offline unless a key is configured: runs sync later with `wandb sync`.
+            mode = lcfg.get("wandb_mode") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
+            loggers.append(WandbLogger(project=lcfg.get("project", "contactkit"),
+                                       save_dir=str(run_dir), offline=(mode == "offline"),
+                                       name=cfg.get("experiment_name") or None))
+        except ImportError:
+            pass
+    return loggers
+
+
+def default_run_dir(cfg: dict) -> Path:
+    fam = cfg["model"]["family"]
+    exp = cfg.get("experiment_name") or cfg["model"].get("variant") or "default"
+    return Path("runs") / fam / str(exp)
+
+
+def fit(cfg: dict) -> dict[str, Any]:
+    """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
+
+    Returns ``{"run_dir", "checkpoint", "metrics"}``; writes the run directory
+    described in the module docstring (only rank 0 writes in DDP).
+    """
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from omegaconf import OmegaConf
+
+    from contactkit.train.checkpoint import save_checkpoint
+    from contactkit.train.datamodule import ShardDataModule
+    from contactkit.train.registry import get_family
+
+    family = get_family(cfg["model"]["family"])
+    data_dir = Path(cfg["data"]).expanduser()
+    manifest, stats, mhash = read_dataset(data_dir)
+    if manifest.get("kind") != family.kind:
+        raise ContactkitError(f"model={family.name} trains on dataset kind {family.kind!r}, "
+                              f"but data={data_dir} holds {manifest.get('kind')!r}")
+    run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
+
+    module = family.build(cfg, stats)
+    dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
+                         num_workers=int(cfg.get("num_workers", 0)),
+                         seed=int(cfg.get("seed", 0)))
+    tcfg = dict(cfg.get("trainer") or {})
+    tcfg.pop("name", None)
+    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor="val/loss",
+                              mode="min", save_last=True, save_top_k=1,
+                              filename="best-{epoch}")
+    trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
+                        callbacks=[ckpt_cb], enable_model_summary=False, **tcfg)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("resume"))
+    seconds = time.perf_counter() - t0
+
+    result: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": None, "metrics": None}
+    if not trainer.is_global_zero:
+        return result
+    # Keep the best validation weights, not merely the last epoch's.
+    best = ckpt_cb.best_model_path
+    if best and Path(best).is_file():
+        import torch
+
+        state = torch.load(best, map_location="cpu", weights_only=True)["state_dict"]
+        module.load_state_dict(state)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+    ckpt = save_checkpoint(
+        run_dir / "checkpoint.pt", family=family.name, family_version=family.version,
+        state_dict=module.model.state_dict(), model_config=module.model_config_dict(),
+        config=cfg, data={"kind": manifest["kind"], "manifest_hash": mhash, "dir": str(data_dir)},
+        stats=stats,
+        train={"epochs": int(trainer.current_epoch), "steps": int(trainer.global_step),
+               "seconds": seconds,
+               "best_val": float(ckpt_cb.best_model_score) if ckpt_cb.best_model_score is not None else None})
+    result["checkpoint"] = str(ckpt)
+    if cfg.get("eval_after_fit", True):
+        result["metrics"] = evaluate(ckpt, data_dir, split=cfg.get("eval_split", "test"))
+    return result
+
+
+def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None) -> dict:
+    """Evaluate a checkpoint on one split; writes ``eval/metrics.json`` and plots."""
+    from contactkit.train.checkpoint import load_model
+    from contactkit.train.registry import get_family
+
+    ckpt_path = Path(ckpt_path)
+    model, ckpt = load_model(ckpt_path)
+    manifest, _, mhash = read_dataset(Path(data_dir))
+    if manifest.get("kind") != ckpt["data"]["kind"]:
+        raise ContactkitError(f"checkpoint trained on kind {ckpt['data']['kind']!r}, data holds {manifest.get('kind')!r}")
+    if split not in manifest.get("splits", {}):
+        raise ContactkitError(f"data={data_dir} has no split {split!r}; splits: {', '.join(manifest.get('splits', {}))}")
+    out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    family = get_family(ckpt["family"])
+    metrics = family.evaluate(model, Path(data_dir), out_dir, {"split": split, "checkpoint": ckpt})
+    metrics = {"family": ckpt["family"], "split": split, "checkpoint": str(ckpt_path),
+               "data_manifest_hash": mhash,
+               "trained_on_manifest_hash": ckpt["data"]["manifest_hash"], **metrics}
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def fit_main(overrides: list[str]) -> int:
+    cfg = compose("train", overrides)
+    res = fit(cfg)
+    if res["checkpoint"]:
+        print(f"checkpoint: {res['checkpoint']}")
+        if res["metrics"]:
+            print(f"metrics: {Path(res['checkpoint']).parent / 'eval' / 'metrics.json'}")
+    return 0
+
+
+def eval_main(overrides: list[str]) -> int:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))
+    if "ckpt" not in cfg or "data" not in cfg:
+        raise ContactkitError("usage: contactkit train eval ckpt=FILE data=DIR [split=test] [out=DIR]")
+    metrics = evaluate(Path(cfg["ckpt"]), Path(cfg["data"]), split=cfg.get("split", "test"),
+                       out_dir=cfg.get("out"))
+    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}, indent=1))
+    return 0
