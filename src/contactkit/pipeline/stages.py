@@ -266,3 +266,61 @@ class PackStage(Stage):
                                max_shard_bytes=int(self.config.get("max_shard_bytes", 256 << 20)),
                                provenance=provenance)
         return {"splits": {k: v.get("samples") for k, v in manifest.get("splits", {}).items()}}
+
+
+# --------------------------------------------------------------------------- labels
+
+#: labeler name -> "module:function(episode_group, dest, config) -> dict"
+LABELERS: dict[str, str] = {
+    "contact_line": "contactkit.pipeline.labelers.contact_line:label_episode_contact_lines",
+}
+
+
+def _import(ref: str):
+    import importlib
+
+    mod, fn = ref.split(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def _ensure_group(path: Path, attributes: dict | None = None) -> None:
+    if not (path / "zarr.json").exists():
+        import zarr
+
+        zarr.open_group(path, mode="a", zarr_format=3, attributes=attributes or {})
+
+
+@register_stage
+class LabelStage(Stage):
+    """Run one labeler per episode → ``<out>/labels.zarr/<episode>/<label>`` (map).
+
+    Config: ``labeler`` (a name in :data:`LABELERS`), ``label`` (the group name,
+    default the labeler's name), ``after`` (default ingest), and the labeler's
+    own settings under ``params``.
+    """
+
+    name = "label"
+    version = "1"
+    kind = "map"
+
+    def _label(self) -> str:
+        return str(self.config.get("label") or self.config.get("labeler"))
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        labeler = self.config.get("labeler")
+        if labeler not in LABELERS:
+            raise ContactkitError(f"label stage: labeler={labeler!r} unknown; known: {', '.join(LABELERS)}")
+        _ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
+        up = self.config.get("after", "ingest")
+        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        return ctx.out / "labels.zarr" / unit.id / self._label()
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        import zarr
+
+        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
+        _ensure_group(ctx.out / "labels.zarr" / unit.id)
+        fn = _import(LABELERS[self.config["labeler"]])
+        return fn(group, tmp, dict(self.config.get("params") or {}))

@@ -1,3 +1,4 @@
+# @package _global_
 # The platform's first job: raw episodes → episode store → demo shards.
 #   contactkit pipeline run ingest raw=DIR out=DIR [executor=ray ray.address=auto] [key=value …]
 job: ingest

@@ -1,0 +1,49 @@
+# @package _global_
+# Thesis ch. III: spatula episodes → episode store → contact-line labels → contact_dynamics shards.
+#   contactkit sim spatula --out RAW --episodes 40 --seed 0
+#   contactkit pipeline run contact_dynamics raw=RAW out=OUT
+job: contact_dynamics
+raw: ???
+out: ???
+executor: local
+workers: null
+strict: false
+ray:
+  address: auto
+  num_cpus_per_task: 1
+  max_retries: 2
+
+stages: [ingest, label, samples, pack]
+
+ingest:
+  image_batch_mb: 64
+
+label:
+  labeler: contact_line
+  after: ingest
+  params: {}           # ContactLineConfig fields (docs/labelers.md)
+
+samples:
+  kind: contact_dynamics
+  after: [ingest, label]
+  horizon: 3
+  n_points: 512
+  n_wrench_hist: 4
+  camera: scene
+  box_center_E: [0.0, 0.0, 0.12]
+  box_extents: [0.5, 0.5, 0.4]
+  occlusion: false     # 3.4.4 augmentation: ellipsoids + hidden point removal
+  occlusion_copies: 1
+  seed: 0
+  split:
+    by: tool           # whole tools go to one split …
+    fractions: {train: 0.8, val: 0.1, test: 0.1}
+    holdout: {test_unseen: [spatula_d]}   # … and the unseen tool to its own
+    seed: 0
+
+pack:
+  kind: ${samples.kind}
+  after: samples
+  split: ${samples.split}
+  max_samples_per_shard: 1000
+  max_shard_bytes: 268435456

@@ -1,0 +1,633 @@
+"""Contact-feature dynamics models of thesis chapter III (3.3.1, 3.4.2, A.1).
+
+The contact feature of a deforming tool pressed on a table is a binary contact
+``c_b``, a contact line ``c_l`` (2 endpoints x 3, metres) and the end-effector
+wrench ``c_w`` (6, N and N·m). A model encodes the current observation
+(tool point cloud and the last four wrenches, both in the *current*
+end-effector frame E) into a latent ``z``, unrolls commanded actions in latent
+space, and decodes the contact feature at every step in that step's own
+end-effector frame E_t. It also predicts the action offset ``Δa_{t+1}``
+between commanded and realised motion, so the frames can be propagated:
+
+    X_WE(t+1) = X_WE(t) · T(a_t) · T(Δa_{t+1})            (3.3.1)
+
+with ``T`` from :mod:`contactkit.geometry.so3_torch` (a = [translation m,
+axis-angle rad], in the frame E_t). A line predicted at step t is therefore
+only as good in the world as the propagated pose it is expressed in: the
+"No Offset" ablation predicts lines in E_t fine but places E_t wrongly, which
+is what measuring line error in W (:func:`line_error_world`) exposes.
+
+Contents:
+
+- :class:`ContactDynamicsConfig`, :class:`ContactDynamicsModel`: the learned
+  family, variants ``full``, ``no_offset`` and ``vision_only`` (3.4.3).
+- :func:`contact_dynamics_loss`: Eq. 3.2.
+- :class:`RigidBaseline`: the rigid-body baseline of 3.4.2 behind the same
+  ``encode`` / ``unroll`` planning interface the MPPI controller uses.
+- helpers: :func:`propagate_poses`, :func:`line_to_world`,
+  :func:`line_distance`, :func:`line_error_world`,
+  :func:`realised_action_offset`.
+
+Units: inputs and outputs of every public method are SI (metres, N, N·m,
+radians). Normalisation by dataset statistics happens inside the module
+(buffers set by :meth:`ContactDynamicsModel.set_normalization`), so an exported
+module takes SI inputs. ``decode`` returns the contact as a *logit*; use
+:meth:`ContactDynamicsModel.contact_prob` or ``torch.sigmoid`` for the
+likelihood the thesis thresholds (psi = 0.45 in MPPI).
+
+Planning interface (what :class:`contactkit.models.mppi.MPPIController`
+needs; both the learned model and the rigid baseline implement it):
+
+- ``encode(points (B,P,3), wrench_hist (B,H,6)) -> state (B, ...)``
+- ``unroll(state, actions (B,T,6), X_WE0 (B,4,4) | None) -> dict`` with at
+  least ``contact_prob`` (B,T+1), ``line_W`` (B,T+1,2,3) and ``X_WE``
+  (B,T+1,4,4) when ``X_WE0`` is given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from contactkit.errors import ContactkitError, SchemaError
+from contactkit.geometry.so3_torch import action_to_pose, invert_pose, pose_to_action, transform_points
+from contactkit.models.pointnet import PointNetEncoder, mlp
+
+VARIANTS = ("full", "no_offset", "vision_only")
+
+# Keys of a training batch for :func:`contact_dynamics_loss`; T is the rollout
+# horizon, so there are T+1 observations and T actions per example.
+BATCH_FIELDS: dict[str, str] = {
+    "points": "(B, T+1, P, 3) float32 m, tool cloud in E_t (clipped box around E)",
+    "wrench_hist": "(B, T+1, H, 6) float32 N, N·m in E_t, last H wrenches after the previous action",
+    "action": "(B, T, 6) float32 commanded a_t = [m, rad] in E_t (X_WE(t) · T(a_t) is the command)",
+    "delta_a": "(B, T, 6) float32 realised offset Δa_{t+1}, see realised_action_offset",
+    "contact": "(B, T+1) bool/float c_b",
+    "line": "(B, T+1, 2, 3) float32 m contact line in E_t (endpoints in canonical order by y)",
+    "wrench": "(B, T+1, 6) float32 N, N·m in E_t, the contact-state wrench c_w",
+    "X_WE": "(B, T+1, 4, 4) float64 realised poses (optional; metrics only)",
+}
+
+
+@dataclass
+class ContactDynamicsConfig:
+    """Architecture, loss weights and variant of the chapter III model (defaults: thesis A.1, 3.4.3)."""
+
+    variant: str = "full"
+    """full | no_offset (no Δa head, frames propagate by commands only) | vision_only (no wrench input MLP)."""
+    n_points: int = 512
+    """Points per input cloud the data is resampled to (the encoder itself accepts any P >= 1)."""
+    n_wrench_hist: int = 4
+    """Number H of past wrenches in the tactile input h_0 (H x 6)."""
+    latent: int = 128
+    """Size of the latent state z."""
+    wrench_embed: int = 64
+    """Part of z from the wrench MLP in full/no_offset; the PointNet gives the other latent - wrench_embed."""
+    action_embed: int = 64
+    """Size of the action embedding z^a (one linear layer + ReLU from the 6-vector action)."""
+    pointnet_widths: tuple[int, ...] = (64, 128, 256)
+    """Per-point MLP widths of the PointNet before max-pooling (3 -> 64 -> 128 -> 256)."""
+    pointnet_head: tuple[int, ...] = (128,)
+    """Hidden widths of the MLP after pooling, to the PointNet embedding size."""
+    wrench_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the wrench MLP (H*6 -> 64 -> 64 -> wrench_embed)."""
+    dynamics_hidden: tuple[int, ...] = (256, 128)
+    """Hidden widths of the latent dynamics MLP ([z, z^a] -> 256 -> 128 -> latent)."""
+    offset_hidden: tuple[int, ...] = (128, 64)
+    """Hidden widths of the action-offset MLP ([z, z^a] -> 128 -> 64 -> 6)."""
+    contact_hidden: tuple[int, ...] = (64,)
+    """Hidden widths of the binary-contact head (latent -> 64 -> 1 logit)."""
+    line_hidden: tuple[int, ...] = (128, 64)
+    """Hidden widths of the contact-line head (latent -> 128 -> 64 -> 6 = 2 x 3)."""
+    wrench_head_hidden: tuple[int, ...] = (128, 64)
+    """Hidden widths of the wrench head (latent -> 128 -> 64 -> 6)."""
+    horizon: int = 3
+    """Training rollout horizon T (transitions per example)."""
+    alpha: float = 100.0
+    """Eq. 3.2 weight of the contact-masked line MSE."""
+    beta: float = 0.1
+    """Eq. 3.2 weight of the wrench MSE."""
+    gamma: float = 0.1
+    """Eq. 3.2 weight of the latent-consistency MSE."""
+    rho: float = 0.1
+    """Eq. 3.2 weight of the action-offset MSE."""
+    line_order: str = "min"
+    """Line loss endpoint matching: min (better of both endpoint orders) | canonical (as labelled)."""
+    loss_space: str = "si"
+    """Regression MSEs in si units (metres, N; what the thesis weights balance) | normalized (by the stats)."""
+    latent_stop_grad: bool = False
+    """Detach the encoded target in the latent-consistency term (the thesis does not: gradient flows to both)."""
+
+    def __post_init__(self) -> None:
+        for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
+                     "offset_hidden", "contact_hidden", "line_hidden", "wrench_head_hidden"):
+            value = getattr(self, name)
+            if isinstance(value, int) or not all(isinstance(w, int) and w > 0 for w in value):
+                raise SchemaError(f"ContactDynamicsConfig.{name}: need a sequence of positive ints, got {value!r}")
+            setattr(self, name, tuple(value))
+        if not self.pointnet_widths:
+            raise SchemaError("ContactDynamicsConfig.pointnet_widths: need at least one per-point layer")
+        if self.variant not in VARIANTS:
+            raise SchemaError(f"ContactDynamicsConfig.variant: {self.variant!r} is not one of {VARIANTS}")
+        for name in ("n_points", "n_wrench_hist", "latent", "wrench_embed", "action_embed", "horizon"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise SchemaError(f"ContactDynamicsConfig.{name}: need a positive int, got {value!r}")
+        if self.variant != "vision_only" and self.wrench_embed >= self.latent:
+            raise SchemaError(
+                f"ContactDynamicsConfig: wrench_embed ({self.wrench_embed}) must be < latent ({self.latent}) "
+                "so the PointNet keeps part of z"
+            )
+        for name in ("alpha", "beta", "gamma", "rho"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value >= 0):
+                raise SchemaError(f"ContactDynamicsConfig.{name}: need a weight >= 0, got {value!r}")
+        if self.line_order not in ("min", "canonical"):
+            raise SchemaError(f"ContactDynamicsConfig.line_order: {self.line_order!r} is not min | canonical")
+        if self.loss_space not in ("si", "normalized"):
+            raise SchemaError(f"ContactDynamicsConfig.loss_space: {self.loss_space!r} is not si | normalized")
+
+    @property
+    def has_offset(self) -> bool:
+        """Whether the model predicts Δa (every variant but no_offset)."""
+        return self.variant != "no_offset"
+
+    @property
+    def uses_wrench(self) -> bool:
+        """Whether the encoder reads the wrench history (every variant but vision_only)."""
+        return self.variant != "vision_only"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (lists for tuples) for checkpoints and ``config.json``."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ContactDynamicsConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise SchemaError."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SchemaError(f"ContactDynamicsConfig: unknown keys {unknown}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def propagate_poses(
+    X_WE0: torch.Tensor, actions: torch.Tensor, delta_a: torch.Tensor | None = None
+) -> torch.Tensor:
+    """End-effector poses along a rollout: X_WE(t+1) = X_WE(t) · T(a_t) · T(Δa_{t+1}).
+
+    X_WE0: (B, 4, 4) pose at t = 0 (float64 recommended; the result keeps its dtype).
+    actions: (B, T, 6) commanded [m, rad] in E_t. delta_a: (B, T, 6) predicted
+    offsets, ``delta_a[:, t]`` = Δa_{t+1}; None means no offset.
+    Returns (B, T+1, 4, 4) with ``[:, 0] == X_WE0``.
+    """
+    if X_WE0.shape[-2:] != (4, 4) or actions.ndim != 3 or actions.shape[-1] != 6:
+        raise SchemaError(
+            f"propagate_poses: need X_WE0 (B,4,4) and actions (B,T,6), got {tuple(X_WE0.shape)}, "
+            f"{tuple(actions.shape)}"
+        )
+    step = action_to_pose(actions.to(X_WE0.dtype))
+    if delta_a is not None:
+        step = step @ action_to_pose(delta_a.to(X_WE0.dtype))
+    poses = [X_WE0]
+    for t in range(actions.shape[1]):
+        poses.append(poses[-1] @ step[:, t])
+    return torch.stack(poses, dim=1)
+
+
+def line_to_world(X_WE: torch.Tensor, line_E: torch.Tensor) -> torch.Tensor:
+    """Contact line in E expressed in W: (..., 4, 4), (..., 2, 3) -> (..., 2, 3) in X_WE's dtype."""
+    return transform_points(X_WE, line_E)
+
+
+def line_distance(line_a: torch.Tensor, line_b: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean endpoint distance of two lines, under the better endpoint order.
+
+    line_a, line_b: (..., 2, 3) metres, same frame, broadcastable -> (...) metres.
+    This is the d of Eq. 3.1 / 3.3 made independent of how endpoints are listed.
+    """
+    same = (line_a - line_b).norm(dim=-1).mean(-1)
+    swapped = (line_a - line_b.flip(-2)).norm(dim=-1).mean(-1)
+    return torch.minimum(same, swapped)
+
+
+def line_error_world(
+    line_E_pred: torch.Tensor, X_WE_pred: torch.Tensor, line_E_true: torch.Tensor, X_WE_true: torch.Tensor
+) -> torch.Tensor:
+    """Line error in W after pose propagation (the 3.4.3 line metric), metres.
+
+    Each line is taken to W through its own poses: the prediction through the
+    model's propagated X_WE, the label through the realised one. Shapes
+    (..., 2, 3) and (..., 4, 4) -> (...).
+    """
+    return line_distance(line_to_world(X_WE_pred, line_E_pred), line_to_world(X_WE_true, line_E_true))
+
+
+def realised_action_offset(X_WE_t: torch.Tensor, X_WE_next: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """Label Δa_{t+1} with X_WE(t+1) = X_WE(t) · T(a_t) · T(Δa_{t+1}).
+
+    X_WE_t, X_WE_next: (..., 4, 4) realised poses; action: (..., 6) commanded.
+    Returns (..., 6) [m, rad] in the commanded frame, dtype of the poses.
+    """
+    X_EcEn = invert_pose(X_WE_t @ action_to_pose(action.to(X_WE_t.dtype))) @ X_WE_next
+    return pose_to_action(X_EcEn)
+
+
+# --------------------------------------------------------------------------- learned model
+
+_NORM_KEYS = {"wrench": 6, "line": 3, "action": 6, "delta_a": 6}
+
+
+class ContactDynamicsModel(nn.Module):
+    """Encoder e, latent dynamics f and decoder d of thesis Fig. 3.2 / A.1.
+
+    All methods take and return SI quantities; ``B`` may be any batch size
+    and samples never interact (no batch norm), so a batch equals a loop.
+    """
+
+    def __init__(self, cfg: ContactDynamicsConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or ContactDynamicsConfig()
+        vision_dim = cfg.latent - cfg.wrench_embed if cfg.uses_wrench else cfg.latent
+        self.pointnet = PointNetEncoder(vision_dim, cfg.pointnet_widths, cfg.pointnet_head)
+        self.wrench_mlp = (
+            mlp(cfg.n_wrench_hist * 6, cfg.wrench_hidden, cfg.wrench_embed) if cfg.uses_wrench else None
+        )
+        self.action_mlp = mlp(6, (), cfg.action_embed, final_activation=True)
+        zq = cfg.latent + cfg.action_embed
+        self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
+        self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
+        self.contact_head = mlp(cfg.latent, cfg.contact_hidden, 1)
+        self.line_head = mlp(cfg.latent, cfg.line_hidden, 6)
+        self.wrench_head = mlp(cfg.latent, cfg.wrench_head_hidden, 6)
+        for key, n in _NORM_KEYS.items():
+            self.register_buffer(f"{key}_mean", torch.zeros(n))
+            self.register_buffer(f"{key}_std", torch.ones(n))
+
+    # -- normalisation -------------------------------------------------------
+
+    def set_normalization(
+        self, stats: Mapping[str, Mapping[str, Sequence[float]]], names: Mapping[str, str] | None = None
+    ) -> None:
+        """Load per-channel mean/std from a ``stats.json``-style mapping.
+
+        stats: {field: {"mean": [...], "std": [...], ...}} (extra keys ignored),
+        or a whole ``stats.json`` document (its ``fields`` entry is used).
+        names: our key -> field name in ``stats``, for the keys ``wrench`` (6,
+        used for the wrench history input and the wrench head), ``line`` (3,
+        shared by both endpoints so the endpoint order stays symmetric),
+        ``action`` (6) and ``delta_a`` (6). All four must be present.
+        A std of 0 (a constant field) is stored as 1.
+        """
+        names = dict(names or {})
+        if isinstance(stats.get("fields"), Mapping) and "mean" not in stats["fields"]:
+            stats = stats["fields"]
+        for key, n in _NORM_KEYS.items():
+            field_name = names.get(key, key)
+            if field_name not in stats:
+                raise SchemaError(
+                    f"set_normalization: no stats for {key!r} (looked for field {field_name!r}); "
+                    f"pass names={{'{key}': '<field>'}}"
+                )
+            entry = stats[field_name]
+            if any(v is None for v in (*entry["mean"], *entry["std"])):
+                raise SchemaError(f"set_normalization: stats of {field_name!r} are empty (was the train split empty?)")
+            mean = torch.as_tensor(entry["mean"], dtype=torch.float32).reshape(-1)
+            std = torch.as_tensor(entry["std"], dtype=torch.float32).reshape(-1)
+            if mean.numel() != n or std.numel() != n:
+                raise SchemaError(
+                    f"set_normalization: {field_name!r} needs {n} channels of mean/std, got "
+                    f"{mean.numel()}/{std.numel()}"
+                )
+            if not (torch.isfinite(mean).all() and torch.isfinite(std).all() and (std >= 0).all()):
+                raise SchemaError(f"set_normalization: {field_name!r} has non-finite or negative stats")
+            std = torch.where(std > 0, std, torch.ones_like(std))
+            getattr(self, f"{key}_mean").copy_(mean)
+            getattr(self, f"{key}_std").copy_(std)
+
+    def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        """SI -> normalised for ``key`` in wrench | line | action | delta_a (last axis = channels)."""
+        return (x - getattr(self, f"{key}_mean")) / getattr(self, f"{key}_std")
+
+    def denormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        """Normalised -> SI; inverse of :meth:`normalize`."""
+        return x * getattr(self, f"{key}_std") + getattr(self, f"{key}_mean")
+
+    # -- e, f, d ---------------------------------------------------------------
+
+    def encode(self, points: torch.Tensor, wrench_hist: torch.Tensor | None = None) -> torch.Tensor:
+        """z_0 = e(v_0, h_0).
+
+        points: (B, P, 3) metres in the current E frame (clipped around E).
+        wrench_hist: (B, H, 6) N, N·m in E, H = cfg.n_wrench_hist, oldest first;
+        ignored (may be None) by the vision_only variant.
+        Returns z: (B, latent).
+        """
+        z_v = self.pointnet(points)
+        if self.wrench_mlp is None:
+            return z_v
+        H = self.cfg.n_wrench_hist
+        if wrench_hist is None or wrench_hist.shape[-2:] != (H, 6) or wrench_hist.shape[0] != points.shape[0]:
+            got = None if wrench_hist is None else tuple(wrench_hist.shape)
+            raise SchemaError(f"encode: wrench_hist must be (B={points.shape[0]}, {H}, 6), got {got}")
+        z_w = self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2))
+        return torch.cat([z_v, z_w], dim=-1)
+
+    def step(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """z_{t+1}, Δa_{t+1} = f(z_t, a_t).
+
+        z: (B, latent); a: (B, 6) commanded [m, rad] in E_t.
+        Returns z_next (B, latent) and delta_a (B, 6) [m, rad] (zeros for no_offset).
+        """
+        if a.shape[-1] != 6 or a.shape[:-1] != z.shape[:-1]:
+            raise SchemaError(
+                f"step: need z (B, {self.cfg.latent}) and a (B, 6), got {tuple(z.shape)}, {tuple(a.shape)}"
+            )
+        zq = torch.cat([z, self.action_mlp(self.normalize("action", a))], dim=-1)
+        z_next = self.dynamics_mlp(zq)
+        if self.offset_mlp is None:
+            return z_next, torch.zeros_like(a)
+        return z_next, self.denormalize("delta_a", self.offset_mlp(zq))
+
+    def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """c_b, c_l, c_w = d(z).
+
+        z: (..., latent). Returns contact_logit (...) (a logit, not a
+        probability: see :meth:`contact_prob`), line (..., 2, 3) metres in the
+        E frame of z's step, wrench (..., 6) N, N·m in that frame.
+        """
+        logit = self.contact_head(z).squeeze(-1)
+        line = self.denormalize("line", self.line_head(z).unflatten(-1, (2, 3)))
+        wrench = self.denormalize("wrench", self.wrench_head(z))
+        return logit, line, wrench
+
+    @staticmethod
+    def contact_prob(contact_logit: torch.Tensor) -> torch.Tensor:
+        """Likelihood of c_b = 1 from a :meth:`decode` logit (the thesis' sigmoid output)."""
+        return torch.sigmoid(contact_logit)
+
+    # -- rollouts --------------------------------------------------------------
+
+    def unroll(
+        self, z0: torch.Tensor, actions: torch.Tensor, X_WE0: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Unroll f from z0 over actions and decode every step (t = 0..T).
+
+        z0: (B, latent); actions: (B, T, 6); X_WE0: optional (B, 4, 4).
+        Returns ``z`` (B,T+1,latent), ``contact_logit`` and ``contact_prob``
+        (B,T+1), ``line`` (B,T+1,2,3) m in each step's own E_t, ``wrench``
+        (B,T+1,6), ``delta_a`` (B,T,6) with ``delta_a[:, t]`` = Δa_{t+1}; with
+        X_WE0 also ``X_WE`` (B,T+1,4,4) propagated poses and ``line_W``
+        (B,T+1,2,3) in X_WE0's dtype.
+        """
+        if actions.ndim != 3 or actions.shape[-1] != 6 or actions.shape[0] != z0.shape[0]:
+            raise SchemaError(f"unroll: actions must be (B={z0.shape[0]}, T, 6), got {tuple(actions.shape)}")
+        zs, deltas = [z0], []
+        for t in range(actions.shape[1]):
+            z_next, delta = self.step(zs[-1], actions[:, t])
+            zs.append(z_next)
+            deltas.append(delta)
+        z = torch.stack(zs, dim=1)
+        delta_a = torch.stack(deltas, dim=1) if deltas else actions.new_zeros(actions.shape)
+        logit, line, wrench = self.decode(z)
+        out = {
+            "z": z,
+            "contact_logit": logit,
+            "contact_prob": self.contact_prob(logit),
+            "line": line,
+            "wrench": wrench,
+            "delta_a": delta_a,
+        }
+        if X_WE0 is not None:
+            X_WE = propagate_poses(X_WE0, actions, delta_a if self.cfg.has_offset else None)
+            out["X_WE"] = X_WE
+            out["line_W"] = line_to_world(X_WE, line)
+        return out
+
+    def rollout(
+        self,
+        points: torch.Tensor,
+        wrench_hist: torch.Tensor | None,
+        actions: torch.Tensor,
+        X_WE0: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """``unroll(encode(points, wrench_hist), actions, X_WE0)``; shapes as there.
+
+        Without X_WE0 the poses are propagated from the identity (float64), so
+        ``X_WE`` is then the pose of each E_t in E_0 and ``line_W`` is in E_0.
+        """
+        if X_WE0 is None:
+            X_WE0 = torch.eye(4, dtype=torch.float64, device=points.device).expand(points.shape[0], 4, 4)
+        return self.unroll(self.encode(points, wrench_hist), actions, X_WE0)
+
+    forward = rollout
+
+
+# --------------------------------------------------------------------------- loss (Eq. 3.2)
+
+
+def _line_mse(pred: torch.Tensor, target: torch.Tensor, order: str) -> torch.Tensor:
+    """Per-sample MSE over the 6 line coordinates: (..., 2, 3) -> (...)."""
+    mse = ((pred - target) ** 2).mean(dim=(-1, -2))
+    if order == "canonical":
+        return mse
+    return torch.minimum(mse, ((pred - target.flip(-2)) ** 2).mean(dim=(-1, -2)))
+
+
+def contact_dynamics_loss(
+    model: ContactDynamicsModel, batch: Mapping[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
+    """Eq. 3.2 over one batch of rollouts (fields: :data:`BATCH_FIELDS`).
+
+    L = sum_{t=0..T} [BCE(c_b) + alpha·c_b·MSE(line) + beta·MSE(wrench)]
+      + sum_{t=1..T} [rho·MSE(Δa) + gamma·MSE(z_t, e(v_t, h_t))]
+
+    Conventions (the thesis leaves these open):
+
+    - Each term is averaged over the batch and summed over t, as written.
+      The line MSE of a non-contact sample is multiplied by c_b = 0, so the
+      line term is a batch mean that counts non-contact samples as zeros.
+    - Lines compare the prediction in the model's E_t frame with the label in
+      the realised E_t frame (both "the current end-effector frame"); placing
+      E_t is the offset term's job, and :func:`line_error_world` measures the
+      two together. Endpoint order: ``cfg.line_order`` (default min over the
+      two orders, so a label's canonical-by-y order never flips the target
+      discontinuously when a line turns through the y axis).
+    - ``cfg.loss_space`` "si": line/wrench/Δa MSEs in metres, N and N·m, rad
+      (the alpha = 100, beta = 0.1 of 3.4.3 balance those scales);
+      "normalized": both sides normalised by the model's stats first.
+    - Latent consistency compares z_t from ``step`` with ``encode`` of the
+      true observation at t, gradients through both unless
+      ``cfg.latent_stop_grad``.
+    - No Offset has no Δa parameters: its ``offset`` term is reported (the
+      offset it cannot explain) but left out of ``loss``.
+
+    Returns unweighted ``contact``, ``line``, ``wrench``, ``offset``,
+    ``latent`` (scalars) and the weighted total ``loss``.
+    """
+    cfg = model.cfg
+    missing = [k for k in ("points", "action", "delta_a", "contact", "line", "wrench") if k not in batch]
+    if cfg.uses_wrench and "wrench_hist" not in batch:
+        missing.append("wrench_hist")
+    if missing:
+        raise SchemaError(f"contact_dynamics_loss: batch lacks {missing}")
+    points, actions = batch["points"], batch["action"]
+    B, T1 = points.shape[:2]
+    if actions.shape[:2] != (B, T1 - 1):
+        raise SchemaError(
+            f"contact_dynamics_loss: action must be (B={B}, T={T1 - 1}, 6), got {tuple(actions.shape)}"
+        )
+
+    # Encode all T+1 observations at once: z_0 starts the rollout, the rest are
+    # the latent-consistency targets.
+    wrench_hist = batch.get("wrench_hist")
+    z_enc = model.encode(
+        points.flatten(0, 1), None if wrench_hist is None or not cfg.uses_wrench else wrench_hist.flatten(0, 1)
+    ).unflatten(0, (B, T1))
+    out = model.unroll(z_enc[:, 0], actions)
+
+    contact = batch["contact"].to(out["contact_logit"].dtype)
+    line_t, wrench_t, delta_t = batch["line"], batch["wrench"], batch["delta_a"]
+    line_p, wrench_p, delta_p = out["line"], out["wrench"], out["delta_a"]
+    if cfg.loss_space == "normalized":
+        line_p, line_t = model.normalize("line", line_p), model.normalize("line", line_t)
+        wrench_p, wrench_t = model.normalize("wrench", wrench_p), model.normalize("wrench", wrench_t)
+        delta_p, delta_t = model.normalize("delta_a", delta_p), model.normalize("delta_a", delta_t)
+
+    bce = F.binary_cross_entropy_with_logits(out["contact_logit"], contact, reduction="none")
+    terms = {
+        "contact": bce.mean(0).sum(),
+        "line": (contact * _line_mse(line_p, line_t, cfg.line_order)).mean(0).sum(),
+        "wrench": ((wrench_p - wrench_t) ** 2).mean(-1).mean(0).sum(),
+        "offset": ((delta_p - delta_t) ** 2).mean(-1).mean(0).sum(),
+    }
+    target = z_enc[:, 1:].detach() if cfg.latent_stop_grad else z_enc[:, 1:]
+    terms["latent"] = ((out["z"][:, 1:] - target) ** 2).mean(-1).mean(0).sum()
+    loss = terms["contact"] + cfg.alpha * terms["line"] + cfg.beta * terms["wrench"] + cfg.gamma * terms["latent"]
+    if cfg.has_offset:
+        loss = loss + cfg.rho * terms["offset"]
+    terms["loss"] = loss
+    return terms
+
+
+# --------------------------------------------------------------------------- rigid baseline (3.4.2)
+
+
+@dataclass
+class RigidBaselineConfig:
+    """Knowledge the rigid-body baseline assumes (thesis 3.4.2) and how it reads contact off it."""
+
+    table_point_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """A point on the table plane in W, metres."""
+    table_normal_W: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """Table normal in W pointing into free space (normalised on use)."""
+    penetration_tol: float = 0.0
+    """A tool point is in the table when its height above the plane is below this, metres."""
+    free_band: float = 0.002
+    """Out of contact, the line is read from points within this height of the lowest one, metres."""
+    max_points: int = 256
+    """The tool cloud is subsampled (fixed stride) to at most this many points."""
+    chunk: int = 256
+    """Poses per chunk in the furthest-pair search (bounds memory at chunk x N x N)."""
+
+    def __post_init__(self) -> None:
+        if len(self.table_point_W) != 3 or len(self.table_normal_W) != 3:
+            raise SchemaError("RigidBaselineConfig: table_point_W and table_normal_W need 3 values each")
+        if sum(v * v for v in self.table_normal_W) <= 0:
+            raise SchemaError("RigidBaselineConfig.table_normal_W: must be non-zero")
+        if self.free_band < 0 or self.max_points < 2 or self.chunk < 1:
+            raise SchemaError("RigidBaselineConfig: need free_band >= 0, max_points >= 2, chunk >= 1")
+
+
+class RigidBaseline(nn.Module):
+    """The tool treated as rigid, commands executed exactly (thesis 3.4.2).
+
+    Given the undeformed tool cloud in E and the table plane in W, poses are
+    propagated with the commanded actions only, the cloud is moved rigidly with
+    them, ``c_b = 1`` when any point penetrates the table, and the contact line
+    is the furthest pair of the penetrating points. Out of contact (the thesis
+    leaves the line undefined there) the line is the furthest pair of the
+    points within ``free_band`` of the lowest point, i.e. where contact would
+    start, which gives the planner a distance to reduce. No wrench is
+    predicted (no ``wrench`` key). It ignores the observation: it has the tool
+    model instead, so ``encode`` returns an empty state and it needs X_WE0.
+
+    tool_points_E: (N, 3) metres, the undeformed tool surface in E.
+    """
+
+    def __init__(self, tool_points_E: torch.Tensor, cfg: RigidBaselineConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or RigidBaselineConfig()
+        tool = torch.as_tensor(tool_points_E, dtype=torch.float64)
+        if tool.ndim != 2 or tool.shape[1] != 3 or tool.shape[0] < 2 or not torch.isfinite(tool).all():
+            raise SchemaError(f"RigidBaseline: tool_points_E must be finite (N>=2, 3), got {tuple(tool.shape)}")
+        stride = -(-tool.shape[0] // cfg.max_points)
+        normal = torch.tensor(cfg.table_normal_W, dtype=torch.float64)
+        self.register_buffer("tool_points_E", tool[::stride].contiguous())
+        self.register_buffer("table_point_W", torch.tensor(cfg.table_point_W, dtype=torch.float64))
+        self.register_buffer("table_normal_W", normal / normal.norm())
+
+    def encode(self, points: torch.Tensor, wrench_hist: torch.Tensor | None = None) -> torch.Tensor:
+        """Planning-interface encode: the baseline ignores observations; returns (B, 0)."""
+        return points.new_zeros(points.shape[0], 0)
+
+    def unroll(
+        self, state: torch.Tensor, actions: torch.Tensor, X_WE0: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Planning-interface unroll; ``state`` is unused. See :meth:`predict`."""
+        if X_WE0 is None:
+            raise ContactkitError("RigidBaseline needs X_WE0: it finds contact against the table in W")
+        return self.predict(X_WE0, actions)
+
+    def predict(self, X_WE0: torch.Tensor, actions: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Rigid contact features along commanded actions.
+
+        X_WE0: (B, 4, 4); actions: (B, T, 6). Returns ``X_WE`` (B,T+1,4,4)
+        commanded poses, ``contact_prob`` (B,T+1) in {0, 1}, ``line_W`` and
+        ``line`` (in each E_t) (B,T+1,2,3) metres, float64 on X_WE0's device.
+        """
+        X_WE = propagate_poses(X_WE0.to(torch.float64), actions.to(torch.float64))
+        B, T1 = X_WE.shape[:2]
+        flat = X_WE.flatten(0, 1)
+        lines_W, contact = [], []
+        for X in flat.split(self.cfg.chunk):
+            p_W = transform_points(X, self.tool_points_E)  # (C, N, 3)
+            height = (p_W - self.table_point_W) @ self.table_normal_W  # (C, N)
+            in_table = height < self.cfg.penetration_tol
+            touching = in_table.any(-1)
+            near_lowest = height <= height.amin(-1, keepdim=True) + self.cfg.free_band
+            chosen = torch.where(touching[:, None], in_table, near_lowest)
+            lines_W.append(_furthest_pair(p_W, chosen))
+            contact.append(touching)
+        line_W = torch.cat(lines_W).unflatten(0, (B, T1))
+        return {
+            "X_WE": X_WE,
+            "contact_prob": torch.cat(contact).unflatten(0, (B, T1)).to(torch.float64),
+            "line_W": line_W,
+            "line": transform_points(invert_pose(X_WE), line_W),
+        }
+
+
+def _furthest_pair(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The two furthest masked points per row: (C, N, 3), (C, N) bool -> (C, 2, 3).
+
+    Every row must have at least one masked point (a single point gives a
+    degenerate line at that point).
+    """
+    d = torch.cdist(points, points)
+    pair = mask[:, :, None] & mask[:, None, :]
+    d = torch.where(pair, d, torch.full_like(d, -1.0))
+    N = points.shape[1]
+    best = d.flatten(1).argmax(-1)
+    i, j = best // N, best % N
+    rows = torch.arange(points.shape[0], device=points.device)
+    return torch.stack([points[rows, i], points[rows, j]], dim=1)

@@ -1,0 +1,68 @@
+"""PointNet-style point-cloud encoder (Qi et al. 2017; thesis ref. [93]).
+
+A shared per-point MLP lifts each point to a feature, a max-pool over points
+makes the result independent of point order and count, and a small MLP head
+maps the pooled feature to the embedding size. Used by the chapter III
+contact-feature dynamics encoder (thesis A.1) and reusable by other families.
+
+No batch normalisation: the original PointNet has it, but here a sample's
+embedding must not depend on the rest of the batch, so that one observation
+encoded on the robot equals the same observation inside an MPPI batch of 512
+and train and eval modes compute the same function.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from contactkit.errors import SchemaError
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> nn.Sequential:
+    """Linear layers ``in_dim -> hidden... -> out_dim`` with ReLU between them."""
+    layers: list[nn.Module] = []
+    dims = [in_dim, *hidden, out_dim]
+    for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:])):
+        layers.append(nn.Linear(d_in, d_out))
+        if i < len(dims) - 2 or final_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PointNetEncoder(nn.Module):
+    """points (B, P, 3) -> global feature (B, out_dim).
+
+    Args:
+        out_dim: size of the returned embedding.
+        widths: per-point MLP widths, e.g. (64, 128, 256) for 3->64->128->256,
+            each followed by ReLU, then max-pooled over the P points.
+        head: hidden widths of the MLP applied after pooling (may be empty:
+            one linear layer).
+        in_dim: per-point input channels (3 for xyz).
+    """
+
+    def __init__(
+        self,
+        out_dim: int,
+        widths: Sequence[int] = (64, 128, 256),
+        head: Sequence[int] = (128,),
+        in_dim: int = 3,
+    ):
+        super().__init__()
+        if not widths:
+            raise SchemaError("PointNetEncoder: widths must name at least one per-point layer")
+        self.in_dim = in_dim
+        self.point_mlp = mlp(in_dim, widths[:-1], widths[-1], final_activation=True)
+        self.head = mlp(widths[-1], head, out_dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """points: (B, P, in_dim), P >= 1 -> (B, out_dim)."""
+        if points.ndim != 3 or points.shape[-1] != self.in_dim or points.shape[1] == 0:
+            raise SchemaError(
+                f"PointNetEncoder: points must be (B, P>=1, {self.in_dim}), got {tuple(points.shape)}"
+            )
+        per_point = self.point_mlp(points)  # (B, P, widths[-1])
+        return self.head(per_point.amax(dim=1))

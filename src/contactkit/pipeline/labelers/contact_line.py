@@ -1,0 +1,543 @@
+"""Contact-line labels from high-resolution scans (thesis 3.3.3).
+
+The chapter III model is supervised with a binary contact flag ``c_b`` and a
+contact line ``c_l`` (two 3D endpoints) per step. They come from Photoneo
+scans of the interaction: fit the table plane, keep the points in a thin
+band just above it and inside a box around the end effector, cluster them
+to drop noise, and take the largest cluster's extent as the line. The flag
+comes from "a line was found" and/or the F/T force magnitude.
+
+Two things go beyond the thesis' one-sentence recipe, both for label
+accuracy (docs/labelers.md has the numbers):
+
+- The endpoints are put on the table plane (the contact lies on the table;
+  band points sit 1.5-4 mm above it).
+- ``refine="edge"`` (default) snaps the line to the cluster's outer, lowest
+  boundary. A tilted blade's band points form a strip several millimetres
+  wide *behind* the contact edge; the two furthest points of that strip are
+  its diagonal corners, up to a strip width away from the edge. ``"none"``
+  keeps the thesis' two furthest points.
+
+Endpoints are stored in a canonical order (ascending y in the end-effector
+frame E, or in W without a pose) so that equal contacts give equal labels;
+:func:`line_error` compares lines in either order anyway.
+
+Also here: the pipeline stage function that labels every scan of one
+episode store group and writes ``labels.zarr/<episode>/contact_line``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.geometry.planes import fit_plane_ransac, orient_plane, plane_basis, signed_distance
+from contactkit.geometry.pointcloud import furthest_pair, in_box, radius_clusters
+from contactkit.geometry.transforms import interpolate_poses, is_rigid_transform, make_pose, pose_inverse, transform_points
+
+__all__ = [
+    "LABELER_NAME",
+    "LABELER_VERSION",
+    "ContactLineConfig",
+    "ContactLineLabel",
+    "label_contact_line",
+    "line_error",
+    "label_episode_contact_lines",
+]
+
+LABELER_NAME = "contact_line"
+LABELER_VERSION = "1"
+
+_CONTACT_FROM = ("line", "ft", "both", "either")
+_REFINE = ("edge", "none")
+
+
+@dataclass(frozen=True)
+class ContactLineConfig:
+    """Parameters of the contact-line labeler (SI units: metres, newtons, seconds)."""
+
+    band_min: float = 1.5e-3
+    """Lowest height above the table plane kept, m: ~3σ of 0.5 mm scan noise, so the table drops out."""
+    band_max: float = 4.0e-3
+    """Highest height kept, m: under the lowest point of a tool hovering 5 mm up, with 2σ of noise to spare."""
+    box_size: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    """Full side lengths of the clip box along its x, y, z axes, m (thesis: a 0.5 m box around E)."""
+    box_center_E: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Box centre in the end-effector frame E, m; the box axes are E's axes."""
+    cluster_radius: float = 3.0e-3
+    """Single-linkage radius, m: points closer than this join one cluster (> 2x the scan spacing)."""
+    min_cluster_points: int = 20
+    """Clusters with fewer points are noise; no line is found when none is this big."""
+    force_threshold: float = 2.0
+    """|f| above which F/T says "contact", N (bias-removed force, any frame: its norm is frame-free)."""
+    contact_from: str = "line"
+    """Binary contact from: "line" (a line was found), "ft" (force), "both" (and) or "either" (or)."""
+    refine: str = "edge"
+    """"edge": snap the line to the cluster's lowest outer boundary; "none": the two furthest points."""
+    edge_bin: float = 2.0e-3
+    """Bin width along the line for the "edge" boundary, m."""
+    edge_depth: float = 1.5e-3
+    """Points within this distance behind the edge give the edge's height per bin, m."""
+    lift_tol: float = 1.0e-3
+    """An edge stretch this much higher than the edge's flat part has lifted off the table, m."""
+    min_edge_slope: float = 0.05
+    """Below this height-per-metre slope across the cluster there is no "outer" side: keep the furthest pair."""
+    project_to_table: bool = True
+    """Put the endpoints on the table plane (the contact lies on it)."""
+    plane_threshold: float = 1.0e-3
+    """RANSAC inlier distance for the table plane, m (~2σ of the scan noise)."""
+    plane_iterations: int = 200
+    """RANSAC hypotheses for the table plane."""
+    seed: int = 0
+    """Seed of the plane fit's RANSAC (the only randomness)."""
+    table_plane: tuple[float, float, float, float] | None = None
+    """Known table plane [nx, ny, nz, d] in W, normal up; skips the fit."""
+    wrench_window_s: float = 0.05
+    """Stage only: the wrench label is the mean of the samples within ±this of the scan time, s."""
+    max_time_gap_s: float = 0.1
+    """Stage only: a scan with no pose (or needed wrench) sample within this time is bad data, s."""
+
+    def __post_init__(self) -> None:
+        def bad(msg: str) -> ContactkitError:
+            return ContactkitError(f"contact_line config: {msg}")
+
+        if not 0 <= self.band_min < self.band_max:
+            raise bad(f"need 0 <= band_min < band_max, got {self.band_min} and {self.band_max}")
+        if len(self.box_size) != 3 or any(not s > 0 for s in self.box_size):
+            raise bad(f"box_size must be three positive lengths, got {self.box_size}")
+        if len(self.box_center_E) != 3:
+            raise bad(f"box_center_E must have three entries, got {self.box_center_E}")
+        for name in ("cluster_radius", "edge_bin", "edge_depth", "lift_tol", "plane_threshold", "wrench_window_s", "max_time_gap_s"):
+            if not getattr(self, name) > 0:
+                raise bad(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.min_cluster_points < 2:
+            raise bad(f"min_cluster_points must be >= 2, got {self.min_cluster_points}")
+        if self.contact_from not in _CONTACT_FROM:
+            raise bad(f"contact_from must be one of {', '.join(_CONTACT_FROM)}, got {self.contact_from!r}")
+        if self.refine not in _REFINE:
+            raise bad(f"refine must be one of {', '.join(_REFINE)}, got {self.refine!r}")
+        if self.table_plane is not None:
+            p = np.asarray(self.table_plane, dtype=np.float64)
+            if p.shape != (4,) or not np.all(np.isfinite(p)) or abs(np.linalg.norm(p[:3]) - 1) > 1e-6:
+                raise bad("table_plane must be [nx, ny, nz, d] with a unit normal")
+
+    @classmethod
+    def from_dict(cls, cfg: Mapping[str, Any] | None) -> ContactLineConfig:
+        """Build from a plain or OmegaConf mapping; unknown keys are an error."""
+        cfg = dict(cfg or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(cfg) - known)
+        if unknown:
+            raise ContactkitError(
+                f"contact_line config: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+            )
+        for key in ("box_size", "box_center_E", "table_plane"):
+            if cfg.get(key) is not None:
+                cfg[key] = tuple(float(v) for v in cfg[key])
+        return cls(**cfg)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (tuples as lists), as stored in the label attrs."""
+        out = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+@dataclass(frozen=True)
+class ContactLineLabel:
+    """One scan's contact label.
+
+    contact: the binary contact flag c_b.
+    line_W: (2, 3) float64 endpoints in W, metres, canonical order; None when
+        no line was found (independent of ``contact``: with ``contact_from``
+        "ft" a contact may have no line, and the other way round).
+    line_E: (2, 3) the same endpoints in E; None without a line or without X_WE.
+    n_points: points in the cluster the line came from (0 without a line).
+    plane: (4,) the table plane [n, d] in W, normal pointing up (away from the table).
+    """
+
+    contact: bool
+    line_W: np.ndarray | None
+    line_E: np.ndarray | None
+    n_points: int
+    plane: np.ndarray = field(repr=False)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def line_error(pred: np.ndarray, true: np.ndarray) -> float | np.ndarray:
+    """Mean endpoint distance between two lines, the better of both orders, metres.
+
+    pred, true: (2, 3) or batched (..., 2, 3). The thesis' line metric
+    (3.2: "the average Euclidean distance between the line endpoints"),
+    made order-free because a line's two ends carry no identity. Returns a
+    float for (2, 3) inputs, else (...,) float64.
+    """
+    p = np.asarray(pred, dtype=np.float64)
+    t = np.asarray(true, dtype=np.float64)
+    if p.shape[-2:] != (2, 3) or t.shape[-2:] != (2, 3):
+        raise ContactkitError(f"lines must be (..., 2, 3), got {p.shape} and {t.shape}")
+    same = 0.5 * np.linalg.norm(p - t, axis=-1).sum(axis=-1)
+    swap = 0.5 * np.linalg.norm(p - t[..., ::-1, :], axis=-1).sum(axis=-1)
+    err = np.minimum(same, swap)
+    return float(err) if err.ndim == 0 else err
+
+
+def _table_plane(points_W: np.ndarray, X_WE: np.ndarray | None, cfg: ContactLineConfig) -> np.ndarray:
+    """The table plane in W with its normal pointing up (toward the tool)."""
+    if cfg.table_plane is not None:
+        return np.asarray(cfg.table_plane, dtype=np.float64)
+    fit = fit_plane_ransac(points_W, threshold=cfg.plane_threshold, iterations=cfg.plane_iterations, seed=cfg.seed)
+    plane = fit.plane
+    if X_WE is not None:
+        # The end effector is always above the table it touches.
+        return orient_plane(plane, X_WE[:3, 3])
+    # No pose: a scanner sees the table from above, so what is not table
+    # (objects, the tool, the arm) lies on the up side.
+    d = signed_distance(plane, points_W[~fit.inliers])
+    far = d[np.abs(d) > 3 * cfg.plane_threshold]
+    return -plane if np.sum(far < 0) > np.sum(far > 0) else plane
+
+
+def _edge_line(
+    C: np.ndarray, hC: np.ndarray, Q: np.ndarray, hQ: np.ndarray, plane: np.ndarray, cfg: ContactLineConfig
+) -> np.ndarray | None:
+    """The contact edge of a cluster, (2, 3) on the table plane, or None to fall back.
+
+    C: (K, 3) cluster points in W, hC: (K,) their heights above the plane;
+    Q: (M, 3) every scan point in the clip box, hQ: (M,) their heights.
+
+    Within the cluster, heights rise from the contact edge toward the tool
+    (the blade leaves the table there), so the edge is the boundary on the
+    low side: per bin along the cluster's main axis, the outermost point; a
+    line through those (outlier bins rejected) is the edge, cut where the
+    contact ends along it (:func:`_lift_off_ends`).
+    """
+    B = plane_basis(plane)
+    o = C.mean(axis=0)
+    xy = (C - o) @ B[:, :2]
+    # Main axis of the cluster in the table plane (PCA); the furthest pair's
+    # direction would be skewed by the strip's width.
+    _, V = np.linalg.eigh(np.cov(xy.T))
+    e = V[:, 1]
+    n2 = np.array([-e[1], e[0]])
+    s, r = xy @ e, xy @ n2
+    slope = np.linalg.lstsq(np.stack([np.ones_like(r), r], axis=1), hC, rcond=None)[0][1]
+    if abs(slope) < cfg.min_edge_slope:
+        return None
+    out = -np.sign(slope)  # the outer side is where the cluster is lowest
+    ro = out * r
+    bins = np.floor((s - s.min()) / cfg.edge_bin).astype(np.int64)
+    order = np.lexsort((-ro, bins))  # per bin, outermost first
+    first = order[np.r_[True, bins[order][1:] != bins[order][:-1]]]
+    sb, rb = s[first], ro[first]
+    if len(sb) < 2:
+        return None
+    keep = np.ones(len(sb), dtype=bool)
+    for _ in range(3):
+        c1, c0 = np.polyfit(sb[keep], rb[keep], 1)
+        res = rb - (c0 + c1 * sb)
+        mad = np.median(np.abs(res[keep] - np.median(res[keep])))
+        # Stray table points clustered onto the strip stick out by up to a
+        # cluster radius; a scan's lateral noise is well under a millimetre.
+        new = np.abs(res) <= max(3.0 * 1.4826 * mad, 0.5e-3)
+        if new.sum() < 2 or np.array_equal(new, keep):
+            break
+        keep = new
+
+    # Every in-box point just behind the edge, in the edge's coordinates.
+    xyQ = (Q - o) @ B[:, :2]
+    sQ = xyQ @ e
+    dQ = out * (xyQ @ n2) - (c0 + c1 * sQ)  # <= 0 behind the edge
+    s_lo, s_hi = _lift_off_ends(sQ, dQ, hQ, float(sb[keep].min()), float(sb[keep].max()), cfg)
+    ends_s = np.array([s_lo, s_hi])
+    ends_r = out * (c0 + c1 * ends_s)
+    ends = o + (ends_s[:, None] * e + ends_r[:, None] * n2) @ B[:, :2].T
+    # o is not on the plane: drop the height so the ends lie on it.
+    return ends - signed_distance(plane, ends)[:, None] * plane[:3]
+
+
+def _lift_off_ends(
+    s: np.ndarray, depth: np.ndarray, h: np.ndarray, s0: float, s1: float, cfg: ContactLineConfig
+) -> tuple[float, float]:
+    """Where along the edge the contact ends: (s_lo, s_hi) within [s0, s1], metres.
+
+    s: (M,) coordinate along the edge; depth: (M,) signed distance from the
+    edge (<= 0 behind it); h: (M,) heights; [s0, s1]: the cluster's extent.
+
+    A tool tilted about its length touches with part of its edge; beyond the
+    contact the edge rises off the table but stays in the band for a few
+    millimetres, so the cluster runs past the contact. The edge's height
+    profile (per bin, the median height of *all* scan points within
+    ``edge_depth`` behind the edge, so the band does not clip it) is flat
+    along the contact. A run of bins at either end standing ``lift_tol``
+    above the flat part has lifted off; a line through that run's heights
+    (continued a few bins past the cluster while it keeps rising) meets the
+    flat height at the lift-off point, which becomes the end.
+    """
+    w = cfg.edge_bin
+    ext = 3 * w
+    sel = (depth >= -cfg.edge_depth) & (depth <= 0.5e-3) & (s >= s0 - ext) & (s <= s1 + ext)
+    s, h = s[sel], h[sel]
+    if len(s) == 0:
+        return s0, s1
+    bins = np.floor((s - (s0 - ext)) / w).astype(np.int64)
+    order = np.argsort(bins, kind="stable")
+    bins, s, h = bins[order], s[order], h[order]
+    ub, starts = np.unique(bins, return_index=True)
+    hb = np.array([np.median(x) for x in np.split(h, starts[1:])])
+    sb = np.array([np.median(x) for x in np.split(s, starts[1:])])
+    inside = (sb >= s0) & (sb <= s1)
+    if inside.sum() < 3:
+        return s0, s1
+    flat_h = float(np.percentile(hb[inside], 25))
+    lifted = hb > flat_h + cfg.lift_tol
+    ends = [s0, s1]
+    idx_in = np.flatnonzero(inside)
+    for side in (0, 1):
+        walk = idx_in if side == 0 else idx_in[::-1]
+        run = 0
+        while run < len(walk) - 2 and lifted[walk[run]]:
+            run += 1
+        if run == 0:
+            continue
+        # Extend the run outward past the cluster while the edge keeps rising.
+        outward = np.arange(walk[0] - 1, -1, -1) if side == 0 else np.arange(walk[0] + 1, len(sb))
+        run_idx = list(walk[:run][::-1])  # outermost first
+        prev = hb[run_idx[0]]
+        for j in outward:
+            if hb[j] < prev:
+                break
+            run_idx.insert(0, j)
+            prev = hb[j]
+        run_idx = np.array(run_idx)
+        first_flat = walk[run]
+        cross = 0.5 * (sb[walk[run - 1]] + sb[first_flat])
+        if len(run_idx) >= 2:
+            k, c = np.polyfit(sb[run_idx], hb[run_idx], 1)
+            rising = k < 0 if side == 0 else k > 0
+            if rising:
+                cross = (flat_h - c) / k
+        lo, hi = sorted((float(sb[first_flat]), float(sb[walk[run - 1]])))
+        ends[side] = float(np.clip(cross, lo, hi))
+    return ends[0], ends[1]
+
+
+def label_contact_line(
+    points_W: np.ndarray,
+    X_WE: np.ndarray | None = None,
+    wrench_F: np.ndarray | None = None,
+    cfg: ContactLineConfig | None = None,
+) -> ContactLineLabel:
+    """Label one scan with binary contact and a contact line (thesis 3.3.3).
+
+    points_W: (N, 3) float metres, world frame (the whole scan: the table
+        plane is fitted on it); non-finite rows are ignored.
+    X_WE: (4, 4) end-effector pose in W. It places the clip box
+        (``cfg.box_center_E``, ``cfg.box_size``) and orders the endpoints by
+        y in E. Without it the box is centred on the median of the points
+        above the table, axes along the table, and endpoints order by y in W.
+    wrench_F: (6,) bias-removed wrench [f, τ] (N, N·m) in the F/T frame; only
+        its force norm is used. Needed when ``cfg.contact_from`` is not "line".
+    cfg: :class:`ContactLineConfig` (defaults when None).
+
+    Raises ContactkitError for malformed inputs (wrong shapes, a non-rigid
+    pose, fewer than 3 finite points, a missing wrench the config needs).
+    """
+    cfg = cfg or ContactLineConfig()
+    points_W = np.asarray(points_W, dtype=np.float64)
+    if points_W.ndim != 2 or points_W.shape[1] != 3:
+        raise ContactkitError(f"scan points must be (N, 3), got {points_W.shape}")
+    points_W = points_W[np.all(np.isfinite(points_W), axis=1)]
+    if len(points_W) < 3:
+        raise ContactkitError(f"scan has {len(points_W)} finite points; need at least 3 to find the table")
+    if X_WE is not None:
+        X_WE = np.asarray(X_WE, dtype=np.float64)
+        if not is_rigid_transform(X_WE, atol=1e-5):
+            raise ContactkitError("X_WE must be a finite 4x4 rigid transform")
+    force = None
+    if cfg.contact_from != "line":
+        if wrench_F is None:
+            raise ContactkitError(f"contact_from={cfg.contact_from!r} needs a wrench; got none")
+        wrench_F = np.asarray(wrench_F, dtype=np.float64).reshape(-1)
+        if wrench_F.shape != (6,) or not np.all(np.isfinite(wrench_F)):
+            raise ContactkitError("wrench must be 6 finite numbers [fx, fy, fz, tx, ty, tz]")
+        force = float(np.linalg.norm(wrench_F[:3]))
+
+    plane = _table_plane(points_W, X_WE, cfg)
+    h = signed_distance(plane, points_W)
+
+    if X_WE is not None:
+        X_WB = X_WE @ make_pose(p=np.asarray(cfg.box_center_E, dtype=np.float64))
+    else:
+        above = points_W[h > cfg.band_min]
+        centre = np.median(above, axis=0) if len(above) else points_W.mean(axis=0)
+        X_WB = make_pose(plane_basis(plane), centre)
+    boxed = in_box(points_W, X_WB, cfg.box_size)
+    cand = (h >= cfg.band_min) & (h <= cfg.band_max) & boxed
+    P, hP = points_W[cand], h[cand]
+
+    line_W = None
+    n_points = 0
+    if len(P) >= cfg.min_cluster_points:
+        labels = radius_clusters(P, cfg.cluster_radius)
+        members = labels == 0  # labels are ranked by size: 0 is the largest
+        if members.sum() >= cfg.min_cluster_points:
+            C, hC = P[members], hP[members]
+            n_points = int(len(C))
+            line_W = _edge_line(C, hC, points_W[boxed], h[boxed], plane, cfg) if cfg.refine == "edge" else None
+            if line_W is None:
+                i, j = furthest_pair(C)
+                line_W = C[[i, j]]
+                if cfg.project_to_table:
+                    line_W = line_W - signed_distance(plane, line_W)[:, None] * plane[:3]
+
+    line_E = None
+    if line_W is not None:
+        if X_WE is not None:
+            line_E = transform_points(pose_inverse(X_WE), line_W)
+            key = line_E[:, 1]
+        else:
+            key = line_W[:, 1]
+        if key[1] < key[0]:
+            line_W = line_W[::-1].copy()
+            line_E = None if line_E is None else line_E[::-1].copy()
+
+    found = line_W is not None
+    if cfg.contact_from == "line":
+        contact = found
+    else:
+        ft = force > cfg.force_threshold
+        contact = {"ft": ft, "both": found and ft, "either": found or ft}[cfg.contact_from]
+    return ContactLineLabel(contact=bool(contact), line_W=line_W, line_E=line_E, n_points=n_points, plane=plane)
+
+
+# --------------------------------------------------------------------------- stage
+
+
+def _stream(group, name: str, episode: str):
+    try:
+        return group[name]
+    except KeyError:
+        raise EpisodeError(f"{episode}: stream {name!r} is missing from the episode store") from None
+
+
+def _nearest(t_src: np.ndarray, t: int) -> int:
+    i = int(np.searchsorted(t_src, t))
+    if i == 0:
+        return 0
+    if i == len(t_src):
+        return len(t_src) - 1
+    return i if t_src[i] - t < t - t_src[i - 1] else i - 1
+
+
+def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any] | None) -> dict:
+    """Label every scan of one episode; write a fresh zarr v3 group at ``dest``.
+
+    episode_group: the episode's zarr group in ``episodes.zarr`` with
+        ``scans`` (``t`` [K] int64 ns, ``points`` float32 [M, 3] m in W,
+        ``offsets`` int64 [K+1]), ``ee_pose`` (``t``, ``data`` [N, 4, 4]) and,
+        when ``contact_from`` needs it, ``wrench`` (``t``, ``data`` [N, 6], F).
+    dest: path of the group to create (must not exist); the runner renames it
+        to ``<out>/labels.zarr/<episode_id>/contact_line``.
+    cfg: the stage's config section, keys of :class:`ContactLineConfig`.
+
+    Writes ``t`` int64 [K], ``data`` float64 [K, 2, 3] (line in W, NaN when
+    none), ``contact`` bool [K], ``line_E`` float64 [K, 2, 3] (NaN when none),
+    ``n_points`` int64 [K]; attrs ``units``, ``frame``, ``labeler``. The pose
+    at each scan is interpolated (linear + slerp); the wrench is the mean of
+    the samples within ``wrench_window_s``. Returns a summary dict.
+
+    Raises EpisodeError (the runner quarantines the episode) for a missing
+    stream, no scans, an empty or malformed scan, or a scan with no pose or
+    wrench within ``max_time_gap_s``.
+    """
+    import zarr
+
+    config = ContactLineConfig.from_dict(cfg)
+    episode = Path(str(episode_group.path or episode_group.name)).name or "episode"
+    scans = _stream(episode_group, "scans", episode)
+    try:
+        t_scan = np.asarray(scans["t"][:], dtype=np.int64)
+        offsets = np.asarray(scans["offsets"][:], dtype=np.int64)
+        points = scans["points"]
+    except KeyError as exc:
+        raise EpisodeError(f"{episode}: scans group lacks array {exc.args[0]!r}") from None
+    K = len(t_scan)
+    if K == 0:
+        raise EpisodeError(f"{episode}: scans stream holds no scans")
+    if offsets.shape != (K + 1,) or offsets[0] != 0 or np.any(np.diff(offsets) < 0) or offsets[-1] != points.shape[0]:
+        raise EpisodeError(f"{episode}: scans/offsets is not a valid [K+1] index into scans/points")
+
+    pose = _stream(episode_group, "ee_pose", episode)
+    t_pose = np.asarray(pose["t"][:], dtype=np.int64)
+    X_pose = np.asarray(pose["data"][:], dtype=np.float64)
+    if len(t_pose) == 0:
+        raise EpisodeError(f"{episode}: ee_pose stream is empty")
+    gap_ns = int(config.max_time_gap_s * 1e9)
+    X_WE_all = interpolate_poses(t_pose, X_pose, t_scan)
+
+    wrench_t = wrench_d = None
+    if config.contact_from != "line":
+        wrench = _stream(episode_group, "wrench", episode)
+        wrench_t = np.asarray(wrench["t"][:], dtype=np.int64)
+        wrench_d = np.asarray(wrench["data"][:], dtype=np.float64)
+        if len(wrench_t) == 0:
+            raise EpisodeError(f"{episode}: wrench stream is empty")
+    win_ns = int(config.wrench_window_s * 1e9)
+
+    data = np.full((K, 2, 3), np.nan)
+    line_E = np.full((K, 2, 3), np.nan)
+    contact = np.zeros(K, dtype=bool)
+    n_points = np.zeros(K, dtype=np.int64)
+    for k in range(K):
+        t = int(t_scan[k])
+        if abs(int(t_pose[_nearest(t_pose, t)]) - t) > gap_ns:
+            raise EpisodeError(f"{episode}: scan at t={t} ns has no ee_pose within {config.max_time_gap_s} s")
+        w = None
+        if wrench_t is not None:
+            lo = np.searchsorted(wrench_t, t - win_ns, side="left")
+            hi = np.searchsorted(wrench_t, t + win_ns, side="right")
+            if hi > lo:
+                w = wrench_d[lo:hi].mean(axis=0)
+            else:
+                j = _nearest(wrench_t, t)
+                if abs(int(wrench_t[j]) - t) > gap_ns:
+                    raise EpisodeError(f"{episode}: scan at t={t} ns has no wrench within {config.max_time_gap_s} s")
+                w = wrench_d[j]
+        pts = np.asarray(points[offsets[k]:offsets[k + 1]], dtype=np.float64)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) < 3:
+            raise EpisodeError(f"{episode}: scan {k} at t={t} ns is empty ({len(pts)} finite points)")
+        try:
+            lab = label_contact_line(pts, X_WE_all[k], w, config)
+        except ContactkitError as exc:
+            raise EpisodeError(f"{episode}: scan {k} at t={t} ns: {exc}") from None
+        contact[k] = lab.contact
+        n_points[k] = lab.n_points
+        if lab.line_W is not None:
+            data[k] = lab.line_W
+            line_E[k] = lab.line_E
+
+    dest = Path(dest)
+    out = zarr.open_group(str(dest), mode="w-", zarr_format=3)
+    labeler = {"name": LABELER_NAME, "version": LABELER_VERSION, "config": config.to_dict()}
+    out.attrs.update({"units": "m", "frame": "W", "labeler": labeler, "schema_version": 1})
+    out.create_array("t", data=t_scan, attributes={"units": "ns"})
+    out.create_array("data", data=data, attributes={"units": "m", "frame": "W", "doc": "contact line endpoints, NaN when none"})
+    out.create_array("contact", data=contact, attributes={"doc": "binary contact c_b"})
+    out.create_array("line_E", data=line_E, attributes={"units": "m", "frame": "E", "doc": "endpoints in E at the scan"})
+    out.create_array("n_points", data=n_points, attributes={"doc": "points in the line's cluster"})
+    return {
+        "scans": K,
+        "contact": int(contact.sum()),
+        "lines": int(np.isfinite(data[:, 0, 0]).sum()),
+        "mean_cluster_points": float(n_points[n_points > 0].mean()) if np.any(n_points > 0) else 0.0,
+    }
+

@@ -1,0 +1,202 @@
+"""Training and evaluation of the ``contact_dynamics`` family (thesis ch. III).
+
+The network is :class:`contactkit.models.contact_dynamics.ContactDynamicsModel`;
+this module wraps it in a LightningModule (loss Eq. 3.2), registers the family
+and implements its evaluation: per horizon step, balanced binary contact
+accuracy, contact-line error in mm measured in the world after the model's
+*own* propagated ``X_WE`` (so a variant without action offsets pays for the
+poses it gets wrong), and force / torque errors; as JSON and a plot like
+Fig. 3.3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import lightning as L
+import numpy as np
+import torch
+
+from contactkit.models.contact_dynamics import (ContactDynamicsConfig, ContactDynamicsModel,
+                                                contact_dynamics_loss, line_distance,
+                                                line_to_world, propagate_poses)
+from contactkit.train.registry import Family, register_family
+
+FAMILY = "contact_dynamics"
+VERSION = "1"
+
+
+def model_config_from(cfg: Mapping[str, Any]) -> ContactDynamicsConfig:
+    """The typed model config from the ``model`` section of a training config."""
+    names = {f.name for f in dataclasses.fields(ContactDynamicsConfig)}
+    kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(cfg).items() if k in names}
+    return ContactDynamicsConfig(**kwargs)
+
+
+class ContactDynamicsModule(L.LightningModule):
+    """Eq. 3.2 on windows of the ``contact_dynamics`` dataset kind."""
+
+    def __init__(self, model_cfg: ContactDynamicsConfig, stats: Mapping[str, Any] | None,
+                 lr: float = 1e-3, weight_decay: float = 0.0):
+        super().__init__()
+        self.model = ContactDynamicsModel(model_cfg)
+        if stats:
+            self.model.set_normalization(stats)
+        self.lr, self.weight_decay = lr, weight_decay
+
+    def model_config_dict(self) -> dict:
+        return self.model.cfg.to_dict()
+
+    def _step(self, batch, stage: str):
+        terms = contact_dynamics_loss(self.model, batch)
+        bs = batch["points"].shape[0]
+        for k, v in terms.items():
+            self.log(f"{stage}/{k}", v, batch_size=bs, prog_bar=(k == "loss"),
+                     on_step=False, on_epoch=True, sync_dist=(stage != "train"))
+        return terms["loss"]
+
+    def training_step(self, batch, batch_idx):
+        return self._step(batch, "train")
+
+    def validation_step(self, batch, batch_idx):
+        self._step(batch, "val")
+
+    def test_step(self, batch, batch_idx):
+        self._step(batch, "test")
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+
+
+def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> ContactDynamicsModule:
+    optim = dict(cfg.get("optim") or {})
+    return ContactDynamicsModule(model_config_from(cfg["model"]), stats,
+                                 lr=float(optim.get("lr", 1e-3)),
+                                 weight_decay=float(optim.get("weight_decay", 0.0)))
+
+
+def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
+               stats: Mapping[str, Any]) -> ContactDynamicsModel:
+    model = ContactDynamicsModel(ContactDynamicsConfig.from_dict(model_cfg))
+    model.load_state_dict(state_dict)
+    return model.eval()
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def balanced_accuracy(pred: np.ndarray, true: np.ndarray) -> float:
+    """Mean of the true-positive and true-negative rates (a class absent counts as 1)."""
+    pred, true = np.asarray(pred, bool), np.asarray(true, bool)
+    rates = []
+    for cls in (True, False):
+        m = true == cls
+        rates.append(float((pred[m] == cls).mean()) if m.any() else 1.0)
+    return float(np.mean(rates))
+
+
+@torch.no_grad()
+def predict_split(model, data_dir: Path, split: str, batch_size: int = 64) -> dict[str, np.ndarray]:
+    """Run ``model`` (learned, or anything with the rollout interface) over a split.
+
+    Returns per-window arrays: predicted/true contact (N,T+1), world-frame line
+    error (N,T+1) metres, force / torque error (N,T+1), true contact.
+    """
+    from contactkit.datasets.loader import ShardDataset
+
+    ds = ShardDataset(data_dir, split, shuffle=False)
+    out: dict[str, list] = {k: [] for k in ("contact_pred", "contact_true", "line_err", "force_err",
+                                            "torque_err", "line_err_E")}
+    batch: list[dict] = []
+
+    def flush():
+        if not batch:
+            return
+        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in
+             ("points", "wrench_hist", "action", "contact", "line", "line_W", "wrench", "X_WE")}
+        pred = model.rollout(b["points"], b["wrench_hist"], b["action"], b["X_WE"][:, 0])
+        X_pred = pred.get("X_WE")
+        if X_pred is None:
+            X_pred = propagate_poses(b["X_WE"][:, 0], b["action"], None)
+        line_W_pred = line_to_world(X_pred, pred["line"].to(X_pred.dtype))
+        out["line_err"].append(line_distance(line_W_pred, b["line_W"].to(X_pred.dtype)).numpy())
+        out["line_err_E"].append(line_distance(pred["line"], b["line"]).numpy())
+        out["contact_pred"].append((pred["contact_prob"] > 0.5).numpy())
+        out["contact_true"].append(b["contact"].numpy().astype(bool))
+        if "wrench" in pred:
+            d = (pred["wrench"] - b["wrench"]).numpy()
+            out["force_err"].append(np.linalg.norm(d[..., :3], axis=-1))
+            out["torque_err"].append(np.linalg.norm(d[..., 3:], axis=-1))
+        batch.clear()
+
+    for s in ds:
+        batch.append(s)
+        if len(batch) == batch_size:
+            flush()
+    flush()
+    return {k: np.concatenate(v) for k, v in out.items() if v}
+
+
+def metrics_from_predictions(p: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Per horizon step: balanced accuracy, line error (mm, W, in-contact windows), F/T errors."""
+    T1 = p["contact_true"].shape[1]
+    steps = []
+    for t in range(T1):
+        c = p["contact_true"][:, t]
+        row = {"step": t,
+               "balanced_accuracy": balanced_accuracy(p["contact_pred"][:, t], c),
+               "accuracy": float((p["contact_pred"][:, t] == c).mean()),
+               "contact_rate": float(c.mean()),
+               "line_error_mm": float(p["line_err"][c, t].mean() * 1e3) if c.any() else None,
+               "line_error_E_mm": float(p["line_err_E"][c, t].mean() * 1e3) if c.any() else None}
+        if "force_err" in p:
+            row["force_error_N"] = float(p["force_err"][:, t].mean())
+            row["torque_error_Nm"] = float(p["torque_err"][:, t].mean())
+        steps.append(row)
+    return {"windows": int(p["contact_true"].shape[0]), "per_step": steps}
+
+
+def plot_metrics(results: dict[str, dict], path: Path) -> Path:
+    """Fig. 3.3-style plot: one panel per metric, one line per model, x = horizon step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("balanced_accuracy", "balanced contact accuracy"), ("line_error_mm", "line error (mm, W)"),
+              ("force_error_N", "force error (N)"), ("torque_error_Nm", "torque error (N·m)")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
+    for ax, (key, title) in zip(axes, panels):
+        for name, m in results.items():
+            xs = [r["step"] for r in m["per_step"] if r.get(key) is not None]
+            ys = [r[key] for r in m["per_step"] if r.get(key) is not None]
+            if xs:
+                ax.plot(xs, ys, marker="o", label=name)
+        ax.set_title(title)
+        ax.set_xlabel("horizon step")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> dict:
+    split = opts.get("split", "test")
+    preds = predict_split(model, data_dir, split)
+    metrics = metrics_from_predictions(preds)
+    variant = getattr(getattr(model, "cfg", None), "variant", "model")
+    plot_metrics({variant: metrics}, Path(out_dir) / "contact_dynamics.png")
+    metrics["variant"] = variant
+    metrics["plots"] = ["contact_dynamics.png"]
+    return metrics
+
+
+register_family(Family(name=FAMILY, kind="contact_dynamics", version=VERSION, build=build,
+                       evaluate=evaluate, load_model=load_model,
+                       doc="Contact-feature dynamics (thesis ch. III) with MPPI contact servoing."))

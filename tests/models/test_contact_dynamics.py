@@ -1,0 +1,448 @@
+"""Chapter III contact-feature dynamics: variants, pose propagation, Eq. 3.2 loss, rigid baseline."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from contactkit.errors import ContactkitError, SchemaError
+from contactkit.geometry.so3_torch import action_to_pose
+from contactkit.models.contact_dynamics import (
+    VARIANTS,
+    ContactDynamicsConfig,
+    ContactDynamicsModel,
+    RigidBaseline,
+    RigidBaselineConfig,
+    contact_dynamics_loss,
+    line_distance,
+    line_error_world,
+    line_to_world,
+    propagate_poses,
+    realised_action_offset,
+)
+
+B, T, P = 3, 3, 64
+
+
+def small_cfg(**kw) -> ContactDynamicsConfig:
+    """An 8/16-wide model: same structure as the thesis sizes, fast to run."""
+    base = dict(
+        latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(8, 16), pointnet_head=(),
+        wrench_hidden=(8,), dynamics_hidden=(16,), offset_hidden=(8,), contact_hidden=(8,),
+        line_hidden=(8,), wrench_head_hidden=(8,),
+    )
+    base.update(kw)
+    return ContactDynamicsConfig(**base)
+
+
+def random_poses(n: int, seed: int) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    X = np.tile(np.eye(4), (n, 1, 1))
+    X[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    X[:, :3, 3] = rng.normal(size=(n, 3))
+    return torch.from_numpy(X)
+
+
+def make_batch(seed: int = 0, b: int = B, t: int = T, p: int = P) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "points": torch.randn(b, t + 1, p, 3, generator=g) * 0.1,
+        "wrench_hist": torch.randn(b, t + 1, 4, 6, generator=g),
+        "action": torch.randn(b, t, 6, generator=g) * 0.01,
+        "delta_a": torch.randn(b, t, 6, generator=g) * 0.002,
+        "contact": torch.tensor([[1, 1, 0, 1], [0, 1, 1, 1], [1, 0, 0, 0]], dtype=torch.bool)[:b, : t + 1],
+        "line": torch.randn(b, t + 1, 2, 3, generator=g) * 0.05,
+        "wrench": torch.randn(b, t + 1, 6, generator=g),
+    }
+
+
+# --------------------------------------------------------------------------- config
+
+
+def test_config_defaults_follow_appendix_a1():
+    cfg = ContactDynamicsConfig()
+    assert (cfg.latent, cfg.wrench_embed, cfg.action_embed, cfg.n_wrench_hist, cfg.horizon) == (128, 64, 64, 4, 3)
+    assert (cfg.alpha, cfg.beta, cfg.gamma, cfg.rho) == (100.0, 0.1, 0.1, 0.1)
+    model = ContactDynamicsModel(cfg)
+    assert model.dynamics_mlp[0].in_features == 192  # [z (128), z^a (64)]
+    assert [m.out_features for m in model.dynamics_mlp if isinstance(m, torch.nn.Linear)] == [256, 128, 128]
+    assert [m.out_features for m in model.offset_mlp if isinstance(m, torch.nn.Linear)] == [128, 64, 6]
+    assert [m.out_features for m in model.wrench_mlp if isinstance(m, torch.nn.Linear)] == [64, 64, 64]
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [dict(variant="rigid"), dict(wrench_embed=128), dict(alpha=-1.0), dict(latent=0), dict(line_order="x"),
+     dict(loss_space="raw"), dict(dynamics_hidden=(256, 0)), dict(pointnet_widths=())],
+)
+def test_config_rejects_bad_values(kw):
+    with pytest.raises(SchemaError):
+        ContactDynamicsConfig(**kw)
+
+
+def test_config_dict_round_trip():
+    cfg = small_cfg(variant="no_offset", alpha=3.0)
+    d = cfg.to_dict()
+    assert isinstance(d["pointnet_widths"], list)
+    assert ContactDynamicsConfig.from_dict(d) == cfg
+    with pytest.raises(SchemaError):
+        ContactDynamicsConfig.from_dict({**d, "colour": 1})
+
+
+# --------------------------------------------------------------------------- model
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_rollout_shapes(variant):
+    model = ContactDynamicsModel(ContactDynamicsConfig(variant=variant))
+    X_WE0 = random_poses(B, 0)
+    out = model.rollout(torch.randn(B, P, 3) * 0.1, torch.randn(B, 4, 6), torch.randn(B, T, 6) * 0.01, X_WE0)
+    shapes = {k: tuple(v.shape) for k, v in out.items()}
+    assert shapes == {
+        "z": (B, T + 1, 128), "contact_logit": (B, T + 1), "contact_prob": (B, T + 1), "line": (B, T + 1, 2, 3),
+        "wrench": (B, T + 1, 6), "delta_a": (B, T, 6), "X_WE": (B, T + 1, 4, 4), "line_W": (B, T + 1, 2, 3),
+    }
+    assert out["X_WE"].dtype == torch.float64
+    assert torch.equal(out["X_WE"][:, 0], X_WE0)
+    assert torch.allclose(out["contact_prob"], torch.sigmoid(out["contact_logit"]))
+    assert all(torch.isfinite(v).all() for v in out.values())
+
+
+def test_no_offset_predicts_zero_offsets_and_propagates_commands():
+    model = ContactDynamicsModel(small_cfg(variant="no_offset"))
+    assert model.offset_mlp is None
+    assert not any("offset" in name for name, _ in model.named_parameters())
+    actions = torch.randn(B, T, 6) * 0.05
+    X_WE0 = random_poses(B, 1)
+    out = model.rollout(torch.randn(B, P, 3), torch.randn(B, 4, 6), actions, X_WE0)
+    assert torch.equal(out["delta_a"], torch.zeros(B, T, 6))
+    assert torch.allclose(out["X_WE"], propagate_poses(X_WE0, actions))
+
+
+def test_full_model_offsets_move_the_frames():
+    model = ContactDynamicsModel(small_cfg())
+    actions = torch.randn(B, T, 6) * 0.05
+    out = model.rollout(torch.randn(B, P, 3), torch.randn(B, 4, 6), actions, random_poses(B, 2))
+    assert out["delta_a"].abs().sum() > 0
+    in_E0 = model.rollout(torch.randn(B, P, 3), torch.randn(B, 4, 6), actions)  # no X_WE0: poses in E_0
+    assert torch.equal(in_E0["X_WE"][:, 0], torch.eye(4, dtype=torch.float64).expand(B, 4, 4))
+    assert not torch.allclose(out["X_WE"][:, 1:], propagate_poses(out["X_WE"][:, 0], actions)[:, 1:])
+
+
+def test_vision_only_has_no_wrench_parameters_and_ignores_wrench():
+    model = ContactDynamicsModel(small_cfg(variant="vision_only"))
+    assert model.wrench_mlp is None
+    assert not any("wrench_mlp" in name for name, _ in model.named_parameters())
+    points = torch.randn(B, P, 3)
+    z = model.encode(points, torch.randn(B, 4, 6))
+    assert z.shape == (B, 16)
+    assert torch.equal(z, model.encode(points, torch.randn(B, 4, 6) * 100))
+    assert torch.equal(z, model.encode(points, None))
+    full = ContactDynamicsModel(small_cfg())
+    assert not torch.allclose(full.encode(points, torch.randn(B, 4, 6)), full.encode(points, torch.randn(B, 4, 6)))
+    with pytest.raises(SchemaError):
+        full.encode(points, None)
+
+
+def test_encoder_is_point_order_invariant():
+    model = ContactDynamicsModel(small_cfg())
+    points, wrench = torch.randn(B, P, 3), torch.randn(B, 4, 6)
+    perm = torch.randperm(P)
+    assert torch.allclose(model.encode(points, wrench), model.encode(points[:, perm], wrench), atol=1e-6)
+
+
+def test_batched_rollout_equals_per_sample_loop():
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(ContactDynamicsConfig()).eval()
+    points, wrench, actions = torch.randn(5, 512, 3) * 0.1, torch.randn(5, 4, 6), torch.randn(5, T, 6) * 0.01
+    X_WE0 = random_poses(5, 3)
+    batched = model.rollout(points, wrench, actions, X_WE0)
+    for i in range(5):
+        single = model.rollout(points[i : i + 1], wrench[i : i + 1], actions[i : i + 1], X_WE0[i : i + 1])
+        for key, value in single.items():
+            torch.testing.assert_close(batched[key][i : i + 1], value, atol=1e-5, rtol=1e-5, msg=key)
+
+
+def test_normalization_gives_si_outputs_and_is_saved():
+    model = ContactDynamicsModel(small_cfg())
+    stats = {
+        "wrench_hist": {"mean": [1.0] * 6, "std": [2.0] * 6, "q50": [0] * 6},
+        "line": {"mean": [0.1, 0.2, -0.3], "std": [0.01, 0.02, 0.0]},
+        "action": {"mean": [0.0] * 6, "std": [0.01] * 6},
+        "delta_a": {"mean": [0.0] * 6, "std": [0.001] * 6},
+    }
+    with pytest.raises(SchemaError, match="wrench"):
+        model.set_normalization(stats)
+    model.set_normalization(stats, names={"wrench": "wrench_hist"})
+    assert torch.equal(model.line_std, torch.tensor([0.01, 0.02, 1.0]))  # a zero std becomes 1
+    # Zero the last layer of the line head: the SI output is then exactly the mean.
+    torch.nn.init.zeros_(model.line_head[-1].weight)
+    torch.nn.init.zeros_(model.line_head[-1].bias)
+    _, line, _ = model.decode(torch.randn(4, 16))
+    assert torch.allclose(line, torch.tensor([0.1, 0.2, -0.3]).expand(4, 2, 3))
+    # Wrench input: a history at the mean with std 2 is the normalised zero input.
+    z_mean = model.encode(torch.ones(1, P, 3), torch.ones(1, 4, 6))
+    plain = ContactDynamicsModel(small_cfg())
+    plain.load_state_dict(model.state_dict())  # buffers travel with the weights
+    assert torch.equal(plain.wrench_std, torch.full((6,), 2.0))
+    assert torch.allclose(plain.encode(torch.ones(1, P, 3), torch.ones(1, 4, 6)), z_mean)
+    # A whole stats.json document works too.
+    doc = {"schema_version": 1, "kind": "contact_dynamics", "fields": {**stats, "wrench": stats["wrench_hist"]}}
+    plain.set_normalization(doc)
+    assert torch.equal(plain.wrench_mean, torch.ones(6))
+    with pytest.raises(SchemaError, match="empty"):
+        plain.set_normalization({**doc["fields"], "action": {"mean": [None] * 6, "std": [None] * 6}})
+    with pytest.raises(SchemaError, match="channels"):
+        model.set_normalization({**stats, "action": {"mean": [0.0] * 3, "std": [1.0] * 3}}, {"wrench": "wrench_hist"})
+
+
+# --------------------------------------------------------------------------- geometry helpers
+
+
+def test_propagate_poses_matches_numpy_scipy_loop():
+    rng = np.random.default_rng(5)
+    X0 = random_poses(4, 5)
+    actions = rng.normal(size=(4, 5, 6)) * [0.02, 0.02, 0.02, 0.3, 0.3, 0.3]
+    offsets = rng.normal(size=(4, 5, 6)) * [0.005, 0.005, 0.005, 0.05, 0.05, 0.05]
+    out = propagate_poses(X0, torch.from_numpy(actions), torch.from_numpy(offsets)).numpy()
+
+    def T_np(a):
+        X = np.eye(4)
+        X[:3, :3] = Rotation.from_rotvec(a[3:]).as_matrix()
+        X[:3, 3] = a[:3]
+        return X
+
+    for b in range(4):
+        X = X0[b].numpy()
+        np.testing.assert_allclose(out[b, 0], X)
+        for t in range(5):
+            X = X @ T_np(actions[b, t]) @ T_np(offsets[b, t])
+            np.testing.assert_allclose(out[b, t + 1], X, atol=1e-12)
+
+
+def test_realised_action_offset_inverts_propagation():
+    X_t = random_poses(6, 6)
+    a = torch.randn(6, 6, dtype=torch.float64) * 0.1
+    delta = torch.randn(6, 6, dtype=torch.float64) * 0.01
+    X_next = X_t @ action_to_pose(a) @ action_to_pose(delta)
+    assert torch.allclose(realised_action_offset(X_t, X_next, a), delta, atol=1e-10)
+
+
+def test_line_distance_uses_better_endpoint_order():
+    a = torch.tensor([[0.0, 0, 0], [0.1, 0, 0]])
+    assert float(line_distance(a, a.flip(0))) == 0.0
+    shifted = a + torch.tensor([0.0, 0.003, 0.004])
+    assert abs(float(line_distance(a, shifted.flip(0))) - 0.005) < 1e-7
+
+
+def test_line_error_world_sees_a_wrong_frame():
+    """The same E-frame line in a frame 1 cm off is 1 cm off in W: the No Offset failure mode."""
+    line_E = torch.tensor([[[-0.05, 0.0, -0.1], [0.05, 0.0, -0.1]]], dtype=torch.float64)
+    X_true = random_poses(1, 7)
+    X_pred = X_true @ action_to_pose(torch.tensor([[0.0, 0.01, 0.0, 0, 0, 0]], dtype=torch.float64))
+    assert float(line_error_world(line_E, X_true, line_E, X_true)) == 0.0
+    assert abs(float(line_error_world(line_E, X_pred, line_E, X_true)) - 0.01) < 1e-12
+    assert line_to_world(X_true, line_E).shape == (1, 2, 3)
+
+
+# --------------------------------------------------------------------------- loss
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_loss_terms_finite_and_differentiable(variant):
+    model = ContactDynamicsModel(small_cfg(variant=variant))
+    terms = contact_dynamics_loss(model, make_batch())
+    assert set(terms) == {"contact", "line", "wrench", "offset", "latent", "loss"}
+    assert all(torch.isfinite(v) and v.ndim == 0 for v in terms.values())
+    assert all(float(terms[k].detach()) > 0 for k in ("contact", "line", "wrench", "offset", "latent"))
+    terms["loss"].backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    cfg = model.cfg
+    expected = terms["contact"] + cfg.alpha * terms["line"] + cfg.beta * terms["wrench"] + cfg.gamma * terms["latent"]
+    if variant != "no_offset":
+        expected = expected + cfg.rho * terms["offset"]
+    assert torch.allclose(terms["loss"], expected)
+
+
+@torch.no_grad()
+def test_each_loss_term_responds_to_its_target():
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg())
+    batch = make_batch()
+    base = {k: float(v) for k, v in contact_dynamics_loss(model, batch).items()}
+
+    def changed(field, value):
+        terms = contact_dynamics_loss(model, {**batch, field: value})
+        return {k: not np.isclose(float(v), base[k], rtol=1e-6, atol=0) for k, v in terms.items()}
+
+    line = batch["line"].clone()
+    line[0, 0] += 0.02  # sample 0, t=0 is in contact
+    assert changed("line", line) == dict(contact=False, line=True, wrench=False, offset=False, latent=False, loss=True)
+    line = batch["line"].clone()
+    line[0, 2] += 0.02  # sample 0, t=2 is not in contact: masked
+    assert not any(changed("line", line).values())
+    assert changed("wrench", batch["wrench"] + 1)["wrench"]
+    assert changed("delta_a", batch["delta_a"] + 0.01)["offset"]
+    assert changed("contact", ~batch["contact"])["contact"]
+    points = batch["points"].clone()
+    points[:, 2] += 0.05  # an observation at t=2 only feeds the latent-consistency target
+    only_latent = dict(contact=False, line=False, wrench=False, offset=False, latent=True, loss=True)
+    assert changed("points", points) == only_latent
+
+
+@torch.no_grad()
+def test_line_term_zero_without_contact():
+    model = ContactDynamicsModel(small_cfg())
+    batch = make_batch()
+    batch["contact"] = torch.zeros_like(batch["contact"])
+    assert float(contact_dynamics_loss(model, batch)["line"]) == 0.0
+
+
+@torch.no_grad()
+def test_line_order_min_vs_canonical():
+    batch = make_batch()
+    swapped = {**batch, "line": batch["line"].flip(-2)}
+    for order, same in (("min", True), ("canonical", False)):
+        torch.manual_seed(1)
+        model = ContactDynamicsModel(small_cfg(line_order=order))
+        a = float(contact_dynamics_loss(model, batch)["line"])
+        b = float(contact_dynamics_loss(model, swapped)["line"])
+        assert np.isclose(a, b) == same, order
+
+
+@torch.no_grad()
+def test_no_offset_total_ignores_offset_labels():
+    model = ContactDynamicsModel(small_cfg(variant="no_offset"))
+    batch = make_batch()
+    a = contact_dynamics_loss(model, batch)
+    b = contact_dynamics_loss(model, {**batch, "delta_a": batch["delta_a"] * 10})
+    assert torch.allclose(a["loss"], b["loss"]) and not torch.allclose(a["offset"], b["offset"])
+
+
+@pytest.mark.parametrize("stop_grad", [False, True])
+def test_latent_consistency_gradient_to_target(stop_grad):
+    model = ContactDynamicsModel(small_cfg(latent_stop_grad=stop_grad))
+    batch = make_batch()
+    batch["points"].requires_grad_()
+    contact_dynamics_loss(model, batch)["latent"].backward()
+    target_grad = batch["points"].grad[:, 1:].abs().sum()
+    assert (float(target_grad) == 0.0) == stop_grad
+    assert float(batch["points"].grad[:, 0].abs().sum()) > 0  # z_0 always gets the gradient
+
+
+@torch.no_grad()
+def test_normalized_loss_space_rescales_regression_terms():
+    model = ContactDynamicsModel(small_cfg(loss_space="normalized"))
+    si = ContactDynamicsModel(small_cfg())
+    si.load_state_dict(model.state_dict())
+    stats = {k: {"mean": [0.0] * n, "std": [s] * n} for k, n, s in
+             (("wrench", 6, 2.0), ("line", 3, 0.1), ("action", 6, 1.0), ("delta_a", 6, 1.0))}
+    model.set_normalization(stats)
+    si.set_normalization(stats)
+    batch = make_batch()
+    a, b = contact_dynamics_loss(model, batch), contact_dynamics_loss(si, batch)
+    assert torch.allclose(a["line"], b["line"] / 0.01, rtol=1e-4)
+    assert torch.allclose(a["wrench"], b["wrench"] / 4.0, rtol=1e-4)
+    assert torch.allclose(a["contact"], b["contact"])
+
+
+def test_loss_rejects_missing_fields():
+    model = ContactDynamicsModel(small_cfg())
+    batch = make_batch()
+    del batch["delta_a"]
+    with pytest.raises(SchemaError, match="delta_a"):
+        contact_dynamics_loss(model, batch)
+
+
+def test_a_few_adam_steps_reduce_the_loss():
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg())
+    batch = make_batch()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        loss = contact_dynamics_loss(model, batch)["loss"]
+        first = float(loss.detach()) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(contact_dynamics_loss(model, batch)["loss"].detach()) < 0.5 * first
+
+
+# --------------------------------------------------------------------------- rigid baseline
+
+
+def blade_E(n_x: int = 21, n_z: int = 6) -> torch.Tensor:
+    """A flat 10 cm wide spatula blade hanging below E: x in [-5, 5] cm, z in [-10, -5] cm, y = 0."""
+    x, z = torch.meshgrid(
+        torch.linspace(-0.05, 0.05, n_x, dtype=torch.float64),
+        torch.linspace(-0.10, -0.05, n_z, dtype=torch.float64),
+        indexing="ij",
+    )
+    return torch.stack([x.flatten(), torch.zeros_like(x.flatten()), z.flatten()], -1)
+
+
+def pose(z: float, tilt_y: float = 0.0) -> torch.Tensor:
+    X = torch.eye(4, dtype=torch.float64)
+    X[:3, :3] = torch.from_numpy(Rotation.from_rotvec([0, tilt_y, 0]).as_matrix())
+    X[2, 3] = z
+    return X
+
+
+def test_rigid_baseline_contact_and_line_by_hand():
+    rigid = RigidBaseline(blade_E())
+    # E at 10.5 cm: the blade's edge is 5 mm above the table. Step 1 goes 1 cm down.
+    actions = torch.tensor([[[0, 0, -0.01, 0, 0, 0], [0.02, 0, 0, 0, 0, 0]]], dtype=torch.float64)
+    out = rigid.predict(pose(0.105)[None], actions)
+    assert out["contact_prob"].tolist() == [[0.0, 1.0, 1.0]]
+    line_W = out["line_W"][0]
+    expected_1 = torch.tensor([[-0.05, 0, -0.005], [0.05, 0, -0.005]], dtype=torch.float64)
+    assert float(line_distance(line_W[1], expected_1)) < 1e-12
+    assert float(line_distance(line_W[2], expected_1 + torch.tensor([0.02, 0, 0], dtype=torch.float64))) < 1e-12
+    # Out of contact the line is where contact would start: the lowest edge.
+    assert float(line_distance(line_W[0], expected_1 + torch.tensor([0, 0, 0.01], dtype=torch.float64))) < 1e-12
+    # Lines in E_t are the blade's edge, wherever the frame went.
+    edge_E = torch.tensor([[-0.05, 0, -0.1], [0.05, 0, -0.1]], dtype=torch.float64)
+    assert float(line_distance(out["line"][0, 1], edge_E)) < 1e-12
+    assert "wrench" not in out
+
+
+def test_rigid_baseline_tilted_blade_touches_with_one_corner():
+    rigid = RigidBaseline(blade_E(n_x=101), RigidBaselineConfig(max_points=1000))
+    # Tilted by 0.2 rad about y the +x corner of the edge is the lowest point, at
+    # z_E - 0.1 cos(tilt) - 0.05 sin(tilt): put it 4 mm into the table.
+    tilt = 0.2
+    z = 0.1 * np.cos(tilt) + 0.05 * np.sin(tilt) - 0.004
+    out = rigid.predict(pose(z, tilt)[None], torch.zeros(1, 1, 6, dtype=torch.float64))
+    assert out["contact_prob"][0, 0] == 1.0
+    assert float(out["line_W"][0, 0, :, 0].max()) == pytest.approx(0.05 * np.cos(tilt) - 0.1 * np.sin(tilt))
+    length = float((out["line_W"][0, 0, 0] - out["line_W"][0, 0, 1]).norm())
+    # Points within 4 mm of the tipped corner: 4 mm / sin(0.2) of blade along x (1 mm grid).
+    assert abs(length - 0.004 / np.sin(tilt)) < 0.0015
+
+
+def test_rigid_baseline_planning_interface():
+    rigid = RigidBaseline(blade_E())
+    state = rigid.encode(torch.randn(2, P, 3), None)
+    assert state.shape == (2, 0)
+    with pytest.raises(ContactkitError, match="X_WE0"):
+        rigid.unroll(state, torch.zeros(2, T, 6), None)
+    out = rigid.unroll(state, torch.zeros(2, T, 6), torch.stack([pose(0.09), pose(0.2)]))
+    assert out["contact_prob"].tolist() == [[1.0] * (T + 1), [0.0] * (T + 1)]
+    with pytest.raises(SchemaError):
+        RigidBaseline(torch.zeros(5, 2))
+
+
+def test_dataclass_fields_have_docs():
+    """Each config field carries a one-line doc (the attribute docstring under it in the source)."""
+    import inspect
+
+    from contactkit.models import contact_dynamics
+
+    source = inspect.getsource(contact_dynamics.ContactDynamicsConfig)
+    for f in dataclasses.fields(ContactDynamicsConfig):
+        after = source.split(f"    {f.name}:", 1)[1].splitlines()[1].strip()
+        assert after.startswith('"""'), f.name
