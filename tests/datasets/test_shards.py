@@ -83,7 +83,7 @@ def test_manifest_contents(make_dataset, tmp_path):
     assert m["fields"]["cloud"] == {
         "dtype": "float32", "shape": [None, 3], "units": "m", "frame": "W", "doc": "a ragged cloud", "encoding": "npy",
     }
-    assert m["split"] == {"by": "episode_id", "fractions": {"train": 0.8, "val": 0.1, "test": 0.1}, "holdout": {}, "seed": 0}
+    assert m["split"] == {"by": "episode_id", "holdout_by": "episode_id", "fractions": {"train": 0.8, "val": 0.1, "test": 0.1}, "holdout": {}, "seed": 0}
     assert m["provenance"]["inputs"] == {"raw/a.mcap": "0" * 64}
     assert m["provenance"]["contactkit"]
     expected = {s: [e for e in range(12) if assign_split(f"ep_{e:03d}") == s] for s in ("train", "val", "test")}

@@ -69,6 +69,7 @@ def test_resolve_split_config():
     cfg = resolve_split_config({"holdout": {"test_unseen": ["b", "a"]}, "seed": 2}, default_by="tool")
     assert cfg == {
         "by": "tool",
+        "holdout_by": "tool",
         "fractions": {"train": 0.8, "val": 0.1, "test": 0.1},
         "holdout": {"test_unseen": ["a", "b"]},
         "seed": 2,
@@ -77,3 +78,12 @@ def test_resolve_split_config():
         resolve_split_config({"fraction": {}})
     with pytest.raises(ContactkitError, match="split name"):
         resolve_split_config({"holdout": {"../x": ["a"]}})
+
+
+def test_holdout_by_another_key():
+    """Hash episodes into train/val/test but keep a whole tool apart."""
+    hold = {"test_unseen": ["spatula_d"]}
+    for i in range(50):
+        ep = f"ep_{i:06d}"
+        assert assign_split(ep, holdout=hold, holdout_key="spatula_d") == "test_unseen"
+        assert assign_split(ep, holdout=hold, holdout_key="spatula_a") == assign_split(ep)

@@ -115,10 +115,13 @@ def test_surface_points_are_uniform_by_area():
     rng = np.random.default_rng(4)
     ell = Ellipsoid(center=np.zeros(3), R=np.eye(3), radii=np.array([0.08, 0.01, 0.01]))
     pts = ellipsoid_surface_points(ell, spacing=0.001, rng=rng)
-    # A needle-like ellipsoid: the tips (|x| > 0.07) hold little area; uniform
-    # direction sampling would put ~6 % of the points there.
-    tip_fraction = np.mean(np.abs(pts[:, 0]) > 0.07)
-    assert tip_fraction < 0.03
+    # A needle-like spheroid: its tips (|x| > 7/8 a) hold 5.6 % of the area
+    # (numerical integral below); uniform directions would put 12.5 % there.
+    x = np.linspace(-0.08, 0.08, 200001)
+    y = 0.01 * np.sqrt(np.clip(1 - (x / 0.08) ** 2, 0, None))
+    dA = y * np.sqrt(1 + np.gradient(y, x) ** 2)
+    true_fraction = dA[np.abs(x) > 0.07].sum() / dA.sum()
+    assert np.mean(np.abs(pts[:, 0]) > 0.07) == pytest.approx(true_fraction, abs=0.005)
     assert len(pts) == pytest.approx(ell.area() / 0.001**2, rel=0.01)
 
 

@@ -117,6 +117,7 @@ def stage_episode_samples(
     group_key_value: str,
     samples: Iterable[Mapping[str, Any]],
     dest: str | Path,
+    holdout_key_value: str | None = None,
 ) -> int:
     """Validate and stage one episode's samples for ``pack_shards``.
 
@@ -127,6 +128,8 @@ def stage_episode_samples(
         group_key_value: the value of ``kind.group_key`` for this episode
             (the episode id itself, or e.g. its tool id); splits hash it.
         samples: field name -> numpy array per step; consumed once, streaming.
+        holdout_key_value: the episode's value of ``split.holdout_by`` when
+            that differs from the group key (e.g. its tool); None: the group key.
         dest: staging directory. Created if missing, must be empty otherwise;
             nothing is written outside it (the runner renames it into place).
 
@@ -184,6 +187,7 @@ def stage_episode_samples(
         "kind_version": kind.version,
         "episode_id": episode_id,
         "group_key": group_key_value,
+        "holdout_key": group_key_value if holdout_key_value is None else str(holdout_key_value),
         "samples": count,
         "fields": {f.name: f.encoding for f in kind.fields},
     }
@@ -215,6 +219,7 @@ class _StagedEpisode:
         self.kind = kind
         self.episode_id: str = meta["episode_id"]
         self.group_key: str = meta["group_key"]
+        self.holdout_key: str = meta.get("holdout_key", self.group_key)
         self.samples: int = int(meta["samples"])
 
     def iter_members(self) -> Iterator[tuple[int, dict[str, bytes]]]:
@@ -384,7 +389,8 @@ def pack_shards(
     split_names = list(split["fractions"]) + [s for s in split["holdout"] if s not in split["fractions"]]
     by_split: dict[str, list[_StagedEpisode]] = {s: [] for s in split_names}
     for ep in episodes:
-        name = assign_split(ep.group_key, split["fractions"], split["seed"], split["holdout"])
+        name = assign_split(ep.group_key, split["fractions"], split["seed"], split["holdout"],
+                            holdout_key=ep.holdout_key)
         by_split[name].append(ep)
 
     stats = DatasetStats(kind, "train")

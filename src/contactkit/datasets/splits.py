@@ -64,6 +64,7 @@ def assign_split(
     fractions: Mapping[str, float] = DEFAULT_FRACTIONS,
     seed: int = 0,
     holdout: Mapping[str, list[str]] | None = None,
+    holdout_key: str | None = None,
 ) -> str:
     """The split a group belongs to.
 
@@ -72,6 +73,9 @@ def assign_split(
         fractions: split name -> fraction, summing to 1; cut in this order.
         seed: changes the assignment; recorded in the manifest.
         holdout: split name -> group keys sent there whatever their hash.
+        holdout_key: the key ``holdout`` is matched against when it differs
+            from ``group_key`` (``split.holdout_by``: e.g. hash episodes into
+            train/val/test but hold out a whole tool).
 
     Returns:
         the split name.
@@ -81,8 +85,9 @@ def assign_split(
             out in two splits.
     """
     lookup = _holdout_lookup(holdout)
-    if str(group_key) in lookup:
-        return lookup[str(group_key)]
+    match = str(group_key if holdout_key is None else holdout_key)
+    if match in lookup:
+        return lookup[match]
     _check_fractions(fractions)
     u = hash_unit(str(group_key), seed)
     cumulative = 0.0
@@ -101,13 +106,13 @@ def assign_split(
 def resolve_split_config(split_cfg: Mapping[str, Any] | None, default_by: str = "episode_id") -> dict:
     """Fill defaults into a split config and check it.
 
-    Returns ``{"by", "fractions", "holdout", "seed"}`` exactly as the manifest
+    Returns ``{"by", "holdout_by", "fractions", "holdout", "seed"}`` exactly as the manifest
     records it (holdout lists sorted, so that equal configs give equal bytes).
     """
     cfg = dict(split_cfg or {})
-    unknown = sorted(set(cfg) - {"by", "fractions", "holdout", "seed"})
+    unknown = sorted(set(cfg) - {"by", "holdout_by", "fractions", "holdout", "seed"})
     if unknown:
-        raise ContactkitError(f"unknown split config keys {unknown}; allowed: by, fractions, holdout, seed")
+        raise ContactkitError(f"unknown split config keys {unknown}; allowed: by, holdout_by, fractions, holdout, seed")
     fractions = {str(k): float(v) for k, v in dict(cfg.get("fractions") or DEFAULT_FRACTIONS).items()}
     _check_fractions(fractions)
     _holdout_lookup(cfg.get("holdout"))
@@ -119,4 +124,6 @@ def resolve_split_config(split_cfg: Mapping[str, Any] | None, default_by: str = 
     seed = cfg.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ContactkitError(f"split seed must be an int, got {seed!r}")
-    return {"by": str(cfg.get("by") or default_by), "fractions": fractions, "holdout": holdout, "seed": seed}
+    by = str(cfg.get("by") or default_by)
+    return {"by": by, "holdout_by": str(cfg.get("holdout_by") or by), "fractions": fractions,
+            "holdout": holdout, "seed": seed}

@@ -7,11 +7,12 @@ scrape, obstacles, the arm). The shard stage applies :func:`augment_cloud`
 per sample when its ``occlusion`` option is set; :func:`occlude` is the
 operation itself.
 
-What is removed: an original point goes only if HPR finds it hidden with the
+What is removed: an original point goes if HPR finds it hidden with the
 ellipsoids present *and* visible without them. A cloud from a depth sensor
 at the viewpoint was all visible to begin with; HPR's own misses on noisy
-surfaces (it calls a few points in small dents hidden) therefore never
-remove points, only the inserted occluders do. Of each ellipsoid, the part
+surfaces (it calls a few points in small dents hidden even with no occluder)
+therefore never remove points by themselves: for those few, an exact
+segment-ellipsoid test decides. Of each ellipsoid, the part
 HPR finds visible is kept (the side facing the camera), as a sensor would
 see it.
 
@@ -41,6 +42,7 @@ __all__ = [
     "sample_ellipsoids",
     "ellipsoid_surface_points",
     "apply_occluders",
+    "occludes",
     "occlude",
     "augment_cloud",
 ]
@@ -82,6 +84,8 @@ class OcclusionConfig:
     """Cap on one ellipsoid's surface samples (a big ellipsoid near a dense cloud)."""
     hpr_radius_factor: float = 1.0e4
     """HPR flipping radius over the furthest point's distance: larger keeps more points on smooth surfaces."""
+    visibility: str = "hpr"
+    """"hpr": hidden point removal decides what is hidden (thesis); "exact": a segment-ellipsoid test."""
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> ContactkitError:
@@ -98,6 +102,8 @@ class OcclusionConfig:
             raise bad(f"standoff must be a range 0 <= lo <= hi in m, got {self.standoff}")
         if self.spacing is not None and not self.spacing > 0:
             raise bad(f"spacing must be > 0 m or null, got {self.spacing}")
+        if self.visibility not in ("hpr", "exact"):
+            raise bad(f"visibility must be 'hpr' or 'exact', got {self.visibility!r}")
         if self.hpr_radius_factor <= 1:
             raise bad(f"hpr_radius_factor must be > 1, got {self.hpr_radius_factor}")
 
@@ -154,6 +160,27 @@ def median_spacing(points: np.ndarray, max_queries: int = 4000) -> float:
     stride = max(1, len(pts) // max_queries)
     d, _ = cKDTree(pts).query(pts[::stride], k=2)
     return float(np.median(d[:, 1]))
+
+
+def occludes(ell: Ellipsoid, viewpoint, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: the segment from the viewpoint to each point crosses the ellipsoid.
+
+    Exact: in the ellipsoid's unit-sphere coordinates the segment is a
+    straight line, and the test is a quadratic's root in (0, 1).
+    """
+    V = np.asarray(viewpoint, dtype=np.float64)
+    inv = 1.0 / np.asarray(ell.radii, dtype=np.float64)
+    o = ((V - ell.center) @ ell.R) * inv
+    d = ((np.asarray(points, dtype=np.float64) - V) @ ell.R) * inv
+    a = np.einsum("ij,ij->i", d, d)
+    b = 2.0 * d @ o
+    c = o @ o - 1.0
+    disc = b * b - 4.0 * a * c
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    a = np.where(a > 0, a, 1.0)
+    t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
+    # A crossing: the sphere's entry or exit lies strictly between eye and point.
+    return (disc >= 0) & (((t0 > 0) & (t0 < 1)) | ((t1 > 0) & (t1 < 1)))
 
 
 def sample_ellipsoids(
@@ -215,29 +242,60 @@ def apply_occluders(
     spacing: float | None = None,
     hpr_radius_factor: float = 1.0e4,
     max_points_per_ellipsoid: int = 20000,
+    visibility: str = "hpr",
 ) -> Occlusion:
     """Insert the ellipsoids' surfaces and remove what they hide from the viewpoint.
 
     points: (N, 3) finite, m. viewpoint: (3,) camera position, same frame.
     spacing: ellipsoid surface sampling, m (default: the cloud's median
     neighbour spacing, so occluders look as dense as the scene).
+    visibility: "hpr" (thesis): hidden point removal on the union decides
+    which original points are hidden (see the module docstring); "exact":
+    the segment-ellipsoid test alone, which also resolves shadows closer
+    than HPR's depth resolution (about ``R * (spacing / distance)**2 / 4``
+    for flipping radius R: ~3 cm for the default factor at 0.8 m and 2 mm
+    spacing). Either way an inserted point is kept only if it faces the
+    camera and no other ellipsoid hides it ("hpr": and HPR calls it visible).
     """
     points, V = _check(points, viewpoint)
+    if visibility not in ("hpr", "exact"):
+        raise ContactkitError(f"visibility must be 'hpr' or 'exact', got {visibility!r}")
     if not ellipsoids:
         return Occlusion(points=points.copy(), kept=np.ones(len(points), bool), n_inserted=0, ellipsoids=[])
     spacing = spacing if spacing is not None else median_spacing(points)
-    surf = np.concatenate(
-        [ellipsoid_surface_points(e, spacing, rng, max_points_per_ellipsoid) for e in ellipsoids]
-    )
-    # One flipping radius for both HPR runs, so "visible" means the same in each.
-    both = np.concatenate([points.astype(np.float64), surf])
-    radius = hpr_radius_factor * float(np.linalg.norm(both - V, axis=1).max())
-    vis_both = np.zeros(len(both), dtype=bool)
-    vis_both[hidden_point_removal(both, V, radius=radius)] = True
-    vis_alone = np.zeros(len(points), dtype=bool)
-    vis_alone[hidden_point_removal(points, V, radius=radius)] = True
-    kept = vis_both[: len(points)] | ~vis_alone
-    shown = surf[vis_both[len(points):]]
+    surfs = [ellipsoid_surface_points(e, spacing, rng, max_points_per_ellipsoid) for e in ellipsoids]
+    # Inserted points a camera could see: on the camera-facing side (outward
+    # normal R diag(1/r^2) R^T (x - c) toward the eye), not behind another occluder.
+    shown_masks = []
+    for i, (e, x) in enumerate(zip(ellipsoids, surfs)):
+        normal = (((x - e.center) @ e.R) / e.radii**2) @ e.R.T
+        ok = np.einsum("ij,ij->i", normal, V - x) > 0
+        for j, other in enumerate(ellipsoids):
+            if j != i:
+                ok &= ~occludes(other, V, x)
+        shown_masks.append(ok)
+    surf, surf_ok = np.concatenate(surfs), np.concatenate(shown_masks)
+
+    if visibility == "exact":
+        blocked = np.any([occludes(e, V, points) for e in ellipsoids], axis=0)
+        kept = ~blocked
+    else:
+        # One flipping radius for both HPR runs, so "visible" means the same in each.
+        both = np.concatenate([points.astype(np.float64), surf])
+        radius = hpr_radius_factor * float(np.linalg.norm(both - V, axis=1).max())
+        vis_both = np.zeros(len(both), dtype=bool)
+        vis_both[hidden_point_removal(both, V, radius=radius)] = True
+        vis_alone = np.zeros(len(points), dtype=bool)
+        vis_alone[hidden_point_removal(points, V, radius=radius)] = True
+        # HPR cannot judge the points it hides with no occluder present (its
+        # misses in small dents of a noisy surface); the exact test does.
+        unsure = np.flatnonzero(~vis_alone)
+        blocked = np.zeros(len(points), dtype=bool)
+        if len(unsure):
+            blocked[unsure] = np.any([occludes(e, V, points[unsure]) for e in ellipsoids], axis=0)
+        kept = vis_both[: len(points)] | (~vis_alone & ~blocked)
+        surf_ok &= vis_both[len(points):]
+    shown = surf[surf_ok]
     out = np.concatenate([points[kept], shown.astype(points.dtype, copy=False)])
     return Occlusion(points=out, kept=kept, n_inserted=len(shown), ellipsoids=list(ellipsoids))
 
@@ -252,6 +310,7 @@ def occlude(
     standoff: tuple[float, float] = (0.0, 0.05),
     spacing: float | None = None,
     hpr_radius_factor: float = 1.0e4,
+    visibility: str = "hpr",
 ) -> np.ndarray:
     """Occlusion augmentation of one cloud (thesis 3.4.4): (N, 3) -> (M, 3).
 
@@ -260,16 +319,15 @@ def occlude(
     the number of occluders; radii: range of their semi-axes, m; standoff:
     their gap in front of the cloud, m; spacing: their surface sampling, m
     (None: match the cloud); hpr_radius_factor: see
-    :func:`contactkit.geometry.pointcloud.hidden_point_removal`.
+    :func:`contactkit.geometry.pointcloud.hidden_point_removal`;
+    visibility: "hpr" (thesis) or "exact" (see :func:`apply_occluders`).
     Returns the kept original points followed by the visible occluder
     points, in the input's float dtype. See :func:`apply_occluders` for the
     details (:class:`Occlusion` with masks).
     """
     cfg = OcclusionConfig(n_ellipsoids=n_ellipsoids, radii=radii, standoff=standoff, spacing=spacing,
-                          hpr_radius_factor=hpr_radius_factor)
-    ells = sample_ellipsoids(points, rng, viewpoint, cfg)
-    return apply_occluders(points, ells, viewpoint, rng, cfg.spacing, cfg.hpr_radius_factor,
-                           cfg.max_points_per_ellipsoid).points
+                          hpr_radius_factor=hpr_radius_factor, visibility=visibility)
+    return augment_cloud(points, rng, viewpoint, cfg)
 
 
 def augment_cloud(points: np.ndarray, rng: np.random.Generator, viewpoint, cfg: OcclusionConfig) -> np.ndarray:
@@ -278,8 +336,9 @@ def augment_cloud(points: np.ndarray, rng: np.random.Generator, viewpoint, cfg: 
     Give each sample its own Generator (seeded from the job seed, episode and
     step) so that shards come out the same whatever order samples run in.
     """
-    if rng.random() >= cfg.probability:
+    # probability 1 draws no coin, so occlude() and augment_cloud() agree.
+    if cfg.probability < 1.0 and rng.random() >= cfg.probability:
         return np.asarray(points)
     ells = sample_ellipsoids(points, rng, viewpoint, cfg)
     return apply_occluders(points, ells, viewpoint, rng, cfg.spacing, cfg.hpr_radius_factor,
-                           cfg.max_points_per_ellipsoid).points
+                           cfg.max_points_per_ellipsoid, cfg.visibility).points

@@ -204,13 +204,19 @@ class SamplesStage(Stage):
         group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
         labels_path = ctx.out / "labels.zarr" / unit.id
         labels = zarr.open_group(labels_path, mode="r") if labels_path.exists() else None
-        by = (self.config.get("split") or {}).get("by", kind.group_key)
+        split = self.config.get("split") or {}
+        by = split.get("by", kind.group_key)
         meta = dict(group.attrs.get("episode", {}))
-        key_value = unit.id if by == "episode_id" else meta.get(by)
-        if key_value is None:
-            raise EpisodeError(f"{unit.id}: episode.yaml has no {by!r} to split by")
+
+        def value(key: str) -> str:
+            v = unit.id if key == "episode_id" else meta.get(key)
+            if v is None:
+                raise EpisodeError(f"{unit.id}: episode.yaml has no {key!r} to split by")
+            return str(v)
+
         samples = kind.build(group, labels, self.config)
-        n = stage_episode_samples(kind, unit.id, str(key_value), samples, tmp)
+        n = stage_episode_samples(kind, unit.id, value(by), samples, tmp,
+                                  holdout_key_value=value(split.get("holdout_by") or by))
         return {"samples": n}
 
 

@@ -239,10 +239,12 @@ class SpatulaScene:
         return self._obs
 
     def _friction_direction(self, prev: Observation, X_cmd: np.ndarray) -> np.ndarray:
-        # Sliding friction opposes the tip's horizontal motion over the step;
-        # the rigid motion of the command stands in for the (unknown) realised one.
+        # Sliding friction opposes the tip's horizontal motion over the step.
+        # The commanded motion stands in for the realised one: consecutive
+        # offsets are alike, whereas realised-vs-commanded differs by the whole
+        # offset (centimetres) and would swamp small moves.
         tip_E = self.tip_center_E()
-        before = transform_points(prev.X_WE, tip_E)
+        before = transform_points(prev.X_WE_cmd, tip_E)
         after = transform_points(X_cmd, tip_E)
         d = (after - before) * np.array([1.0, 1.0, 0.0])
         n = np.linalg.norm(d)
@@ -603,7 +605,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="contactkit sim spatula",
         description="Write raw episodes of the compliant-spatula contact scene (thesis chapter III).",
     )
-    parser.add_argument("--out", type=Path, required=True, help="directory to write <episode_id>/ folders into")
+    parser.add_argument("--out", type=Path, help="directory to write <episode_id>/ folders into (required unless --figures)")
     parser.add_argument("--episodes", type=int, default=4, help="number of episodes")
     parser.add_argument("--seed", type=int, default=0, help="base seed; episode i uses (seed, i)")
     parser.add_argument("--steps", type=int, default=40, help="actions per episode")
@@ -618,6 +620,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         print(json.dumps(fig, indent=1))
         return 0
+    if args.out is None:
+        parser.error("--out is required")
     generate_spatula_episodes(args.out, args.episodes, args.seed, tools=tools, steps=args.steps,
                               scans=not args.no_scans, progress=True)
     return 0

@@ -206,7 +206,7 @@ class SceneParams:
     # Diagonal Cartesian impedance K in E: translational N/m, rotational N·m/rad
     # (the range Franka impedance controllers run at).
     impedance_stiffness: tuple[float, ...] = (800.0, 800.0, 800.0, 40.0, 40.0, 40.0)
-    table_stiffness: float = 2.0e6  # k_line: penalty line stiffness, N/m per m of edge
+    table_stiffness: float = 1.0e7  # k_line: penalty line stiffness, N/m per m of edge
     friction: float = 0.25  # μ: sliding Coulomb coefficient blade/table
     X_EF: np.ndarray = field(default_factory=_default_X_EF)  # F/T sensor in E
     tolerance: float = 1e-6  # convergence of the load, N (and 1e-2 of it in N·m for Q1)
@@ -481,8 +481,11 @@ def solve_equilibrium(
                 f"spatula equilibrium did not converge for tool {tool.name} "
                 f"(residual {residual}); lower the commanded penetration"
             )
-    q0, q1, _, _, interval = line_load(u[0], u[1], half_w, k)
-    if q0 <= 1e-9:
+    # Report the load the geometry was solved with, so that the blade balance
+    # (k_b·δ = n·Q0) and the offset (ξ = K⁻¹w_E) hold exactly; the penalty law
+    # Q = load(edge) holds to the solver tolerance.
+    interval = line_load(u[0], u[1], half_w, k)[4]
+    if Q[0] <= 1e-9:
         interval = None
     X_WE = make_pose(kin.R_WE, kin.p_WE)
     X_WM = X_WE @ tool.X_EM
@@ -494,8 +497,8 @@ def solve_equilibrium(
         offset=kin.xi.copy() if interval is not None else np.zeros(6),
         wrench_E=wrench_E,
         wrench_F=transform_wrench(X_FE, wrench_E),
-        force_W=q0 * d_W if interval is not None else np.zeros(3),
-        load=np.array([q0, q1]) if interval is not None else np.zeros(2),
+        force_W=Q[0] * d_W if interval is not None else np.zeros(3),
+        load=Q.copy() if interval is not None else np.zeros(2),
         deflection=float(kin.delta) if interval is not None else 0.0,
         twist=float(kin.phi) if interval is not None else 0.0,
         interval=interval,

@@ -36,9 +36,10 @@ samples:
   occlusion_copies: 1
   seed: 0
   split:
-    by: tool           # whole tools go to one split …
+    by: episode_id     # episodes of the training tools hashed 80/10/10 …
     fractions: {train: 0.8, val: 0.1, test: 0.1}
-    holdout: {test_unseen: [spatula_d]}   # … and the unseen tool to its own
+    holdout_by: tool
+    holdout: {test_unseen: [spatula_d]}   # … and the unseen tool kept apart
     seed: 0
 
 pack:

@@ -12,6 +12,7 @@ The ``*_from_msg`` helpers turn decoded messages into SI numpy arrays.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -111,8 +112,13 @@ class McapLog:
         for path in self.files:
             rel = self.rel(path)
             try:
-                with open(path, "rb") as f:
-                    reader = make_reader(f, decoder_factories=[DecoderFactory()])
+                with open(path, "rb", buffering=0) as raw:
+                    # A forward-only stream makes make_reader return its NonSeekingReader,
+                    # which decodes chunk by chunk. The SeekingReader (mcap 1.6) queues
+                    # every chunk's messages before yielding the first when
+                    # log_time_order=False, and by time otherwise: neither is bounded.
+                    stream = io.BufferedReader(_ForwardOnly(raw), buffer_size=1 << 20)
+                    reader = make_reader(stream, validate_crcs=True, decoder_factories=[DecoderFactory()])
                     it = reader.iter_decoded_messages(
                         topics=None if topics is None else sorted(topics), log_time_order=False
                     )
@@ -122,6 +128,22 @@ class McapLog:
                 raise
             except Exception as exc:
                 raise EpisodeError(f"{rel}: unreadable or truncated MCAP ({_why(exc)})") from exc
+
+
+class _ForwardOnly(io.RawIOBase):
+    """A read-only, non-seekable view of a binary file."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return False
+
+    def readinto(self, b) -> int:
+        return self._f.readinto(b)
 
 
 def _why(exc: Exception) -> str:
