@@ -50,12 +50,13 @@ def _occluded(points: np.ndarray, ell: Ellipsoid, view: np.ndarray, grow: float)
     return hit & (t0 > 0) & (t0 < 1)
 
 
-def test_points_behind_an_ellipsoid_are_removed_and_the_rest_stay():
+@pytest.mark.parametrize("visibility", ["hpr", "exact"])
+def test_points_behind_an_ellipsoid_are_removed_and_the_rest_stay(visibility):
     rng = np.random.default_rng(0)
     pts = _table_and_box(rng)
     R = np.array([[np.cos(0.6), -np.sin(0.6), 0], [np.sin(0.6), np.cos(0.6), 0], [0, 0, 1]])
     ell = Ellipsoid(center=np.array([0.0, 0.0, 0.25]), R=R, radii=np.array([0.04, 0.02, 0.03]))
-    res = apply_occluders(pts, [ell], VIEW, rng)
+    res = apply_occluders(pts, [ell], VIEW, rng, visibility=visibility)
 
     behind = _occluded(pts, ell, VIEW, grow=-0.002)
     clear = ~_occluded(pts, ell, VIEW, grow=+0.003)
@@ -66,19 +67,20 @@ def test_points_behind_an_ellipsoid_are_removed_and_the_rest_stay():
     ins = res.points[len(res.points) - res.n_inserted:]
     assert res.n_inserted > 100
     normal_out = ((ins - ell.center) @ R) / ell.radii**2 @ R.T
-    assert np.mean(np.sum(normal_out * (VIEW - ins), axis=1) > 0) > 0.97
+    assert np.all(np.sum(normal_out * (VIEW - ins), axis=1) > 0)
     np.testing.assert_allclose(np.linalg.norm(((ins - ell.center) @ R) / ell.radii, axis=1), 1.0, atol=1e-9)
     assert np.all(np.isfinite(res.points))
     np.testing.assert_array_equal(res.points[: res.kept.sum()], pts[res.kept])
 
 
-def test_random_occluders_agree_with_the_ray_test():
+@pytest.mark.parametrize("visibility", ["hpr", "exact"])
+def test_random_occluders_agree_with_the_ray_test(visibility):
     rng = np.random.default_rng(1)
     pts = _table_and_box(rng)
     cfg = OcclusionConfig(n_ellipsoids=(3, 3))
     ells = sample_ellipsoids(pts, rng, VIEW, cfg)
     assert len(ells) == 3
-    res = apply_occluders(pts, ells, VIEW, rng)
+    res = apply_occluders(pts, ells, VIEW, rng, visibility=visibility)
     behind = np.any([_occluded(pts, e, VIEW, -0.002) for e in ells], axis=0)
     clear = ~np.any([_occluded(pts, e, VIEW, 0.003) for e in ells], axis=0)
     assert behind.any()

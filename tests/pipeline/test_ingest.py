@@ -7,13 +7,12 @@ test per rejection rule of docs/raw-format.md ("What ingest rejects").
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
-from helpers_raw import BIAS, T0, basic_episode, basic_meta, edit_yaml, pose_at, wrench_at, write_basic
+from helpers_raw import T0, basic_episode, basic_meta, edit_yaml, pose_at, wrench_at, write_basic
 
 import contactkit
 from contactkit.errors import ContactkitError, EpisodeError
@@ -176,7 +175,8 @@ def test_time_offsets_and_topic_overrides(tmp_path):
     w = RawEpisodeWriter(tmp_path, "ep_000000", meta)
     write_basic(w, 5)
     ep = w.close()
-    g = zarr.open_group(ingest_episode(ep, tmp_path / "o", {}) and tmp_path / "o", mode="r")
+    ingest_episode(ep, tmp_path / "o", {})
+    g = zarr.open_group(tmp_path / "o", mode="r")
     np.testing.assert_array_equal(g["wrench/t"][:], T0 + 500 + np.arange(5) * 10_000_000)
     np.testing.assert_array_equal(g["ee_pose/t"][:], T0 - 100 + np.arange(5) * 10_000_000)
     np.testing.assert_allclose(g["wrench/data"][:], np.stack([wrench_at(k) for k in range(5)]))
@@ -229,6 +229,15 @@ def test_rejects_truncated_mcap(tmp_path):
     ep = basic_episode(tmp_path, n=300)
     data = (ep / "log.mcap").read_bytes()
     (ep / "log.mcap").write_bytes(data[: len(data) * 2 // 3])
+    _expect(ep, tmp_path / "o", "log.mcap: unreadable or truncated MCAP")
+
+
+def test_rejects_corrupt_chunk_with_intact_footer(tmp_path):
+    ep = basic_episode(tmp_path, n=300)
+    data = bytearray((ep / "log.mcap").read_bytes())
+    mid = len(data) // 3
+    data[mid : mid + 64] = bytes(64)  # zero a run inside the compressed chunk data
+    (ep / "log.mcap").write_bytes(bytes(data))
     _expect(ep, tmp_path / "o", "log.mcap: unreadable or truncated MCAP")
 
 
@@ -319,9 +328,37 @@ def test_config_and_dest_errors(tmp_path):
 def test_raw_inputs_lists_contract_files_only(tmp_path):
     ep = _gelsight_episode(tmp_path)
     (ep / "notes.txt").write_text("ignored")
-    w_truth = ep / "truth"
-    w_truth.mkdir()
-    (w_truth / "x.npz").write_bytes(b"")
+    (ep / "truth").mkdir()
+    (ep / "truth" / "x.npz").write_bytes(b"")
     names = [p.relative_to(ep).as_posix() for p in raw_inputs(ep)]
     assert names == ["episode.yaml", "gelsight/left.csv", "gelsight/left.mp4", "log.mcap"]
-    json.dumps(names)
+
+
+@pytest.mark.slow
+def test_streaming_memory_is_bounded(tmp_path):
+    """A ~300 MB log of images and clouds ingests with peak RSS far below its size."""
+    import subprocess
+    import sys
+    import textwrap
+
+    w = RawEpisodeWriter(tmp_path, "ep_000000", basic_meta())
+    write_basic(w, 50)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)  # incompressible
+    cloud = rng.normal(size=(100_000, 3)).astype(np.float32)
+    for k in range(160):
+        w.camera_image("scene", T0 + k * 1000, np.roll(img, k, axis=1))
+        w.camera_points("scene", T0 + k * 1000, cloud + k)
+    ep = w.close()
+    assert (ep / "log.mcap").stat().st_size > 250e6
+    code = textwrap.dedent(f"""
+        import resource
+        from pathlib import Path
+        from contactkit.pipeline.ingest import ingest_episode
+        s = ingest_episode(Path({str(ep)!r}), Path({str(tmp_path / "out")!r}), {{"image_batch_mb": 32}})
+        assert s["streams"]["camera_scene_image"] == 160
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    peak_mb = int(out.stdout.strip().splitlines()[-1])
+    assert peak_mb < 300, peak_mb

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import yaml
 from helpers_raw import BIAS, T0, X_WS, basic_episode, basic_meta, edit_yaml, pose_at, wrench_at, write_basic
 
 from contactkit.errors import EpisodeError
-from contactkit.geometry.transforms import pose_inverse, transform_points
 from contactkit.pipeline.sources import McapLog, iter_video_frames, load_episode_meta, read_frame_times, read_scan
 from contactkit.pipeline.sources.mcap_log import points_from_msg, pose_from_msg, stamp_ns, wrench_from_msg
 from contactkit.sim.raw_writer import RawEpisodeWriter
@@ -237,8 +234,3 @@ def test_gelsight_truncated_and_bad_csv(tmp_path):
     with pytest.raises(EpisodeError, match="header must be"):
         read_frame_times(csv_path)
 
-
-def test_scan_world_transform_helper_consistency():
-    # X_WS used by the helpers is a proper pose (a sanity check for the fixtures themselves).
-    p = np.array([[0.1, 0.2, 0.3]])
-    np.testing.assert_allclose(transform_points(pose_inverse(X_WS), transform_points(X_WS, p)), p, atol=1e-12)

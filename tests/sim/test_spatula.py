@@ -364,6 +364,8 @@ def test_mcap_decodes_and_matches_truth(episodes):
     assert len(stamps["/ft/wrench"]) == duration // 2_000_000 + 1  # 500 Hz
     assert len(stamps["/robot/ee_pose"]) == duration // 10_000_000 + 1  # 100 Hz
     assert stamps["/camera/scene/points"] == list(truth["t"])
+    # one command per action, issued at the observation that precedes it
+    assert stamps["/robot/ee_command"] == list(truth["action_t"])
     # At rest, the bias-removed reading is the true wrench up to sensor noise.
     for k, t in enumerate(truth["t"]):
         assert np.all(np.abs(wrench[int(t)] - bias - truth["wrench_F"][k]) < 0.3)

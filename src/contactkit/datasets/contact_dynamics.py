@@ -47,9 +47,9 @@ class ContactDynamicsDataConfig:
     """H: F/T samples before each command in ``wrench_hist``."""
     camera: str = "scene"
     """Name of the depth camera whose ``/camera/<name>/points`` cloud is the input."""
-    box_center_E: tuple[float, float, float] = (0.0, 0.0, 0.12)
+    box_center_E: tuple[float, float, float] = (0.0, 0.0, 0.2)
     """Centre of the clipping box in E, metres (thesis: a 0.5 m^3 box around E)."""
-    box_extents: tuple[float, float, float] = (0.5, 0.5, 0.4)
+    box_extents: tuple[float, float, float] = (0.35, 0.35, 0.3)
     """Full side lengths of the clipping box along E's axes, metres."""
     cloud_tolerance_ms: float = 60.0
     """Largest gap between a command and the cloud used for it."""

@@ -396,8 +396,12 @@ class _RobotIngest:
         self.cal = ctx.meta["calibration"]
         self.budget = _Budget(int(ctx.config["image_batch_mb"] * (1 << 20)))
         self.log = McapLog(ctx.raw_dir)
-        self.sinks: dict[str, Any] = {}
-        self.handlers: dict[str, Callable[[LogMessage], None]] = {}
+        self.sinks: dict[str, Any] = {}  # store group -> sink, for streams from the log
+        self.handlers: dict[str, Callable[[LogMessage], None]] = {}  # topic -> handler
+        self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
+        self.cameras: dict[str, dict[str, str]] = {}  # camera -> {points|image|image/compressed|depth: topic}
+        self.pose_t = np.zeros(0, dtype=np.int64)  # ee_pose, kept for wrist cameras
+        self.pose_X = np.zeros((0, 4, 4))
 
     # -- planning ------------------------------------------------------------------
 
@@ -413,8 +417,6 @@ class _RobotIngest:
             if topic in channels and channels[topic] != dtype:
                 raise EpisodeError(f"{L}: {topic} has type {channels[topic]}, expected {dtype}")
 
-        self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
-        self.cameras: dict[str, dict] = {}
         for topic, dtype in sorted(channels.items()):
             m = _CAMERA_TOPIC.match(topic)
             g = _GELSIGHT_TOPIC.match(topic)

@@ -304,16 +304,21 @@ class ContactSeekingPolicy:
         tip_W = transform_points(X, scene.tip_center_E())
         if self._roll_target is None:
             # Half the episodes hold the edge level (full-width contacts), the
-            # others tilt it so that only a corner touches (the "tilting"
-            # contacts of 3.4.4).
+            # others roll it so that only a corner touches (the "tilting"
+            # contacts of 3.4.4). The target is the edge's slope (rise per metre).
             tilted = rng.random() < self.corner_probability
-            self._roll_target = float(rng.choice([-1, 1]) * rng.uniform(0.05, 0.15)) if tilted else 0.0
-        # The edge runs along y_W at the nominal pose, so roll about x_W tilts it.
-        roll = matrix_to_axis_angle(X[:3, :3] @ R_WE_NOMINAL.T)[0]
-        roll_fix = 0.3 * (self._roll_target - roll)
+            self._roll_target = float(rng.choice([-1, 1]) * rng.uniform(0.04, 0.15)) if tilted else 0.0
+        # Rotation axes attached to the blade: about the (horizontal) edge
+        # direction the blade angle changes; about the horizontal axis across
+        # it the edge rolls; about z_W it yaws.
+        edge = (X @ scene.tool.X_EM)[:3, 1]
+        along = edge * np.array([1.0, 1.0, 0.0])
+        along /= np.linalg.norm(along)
+        across = np.cross(along, [0.0, 0.0, 1.0])  # rotating about it raises the edge's +y end
+        roll_fix = 0.4 * (self._roll_target - edge[2]) / max(np.linalg.norm(edge[:2]), 0.5)
         if not obs.contact:
             dp = np.array([rng.normal(0, 0.004), rng.normal(0, 0.004), -rng.uniform(0.004, 0.012)])
-            w = rng.normal(0, 0.02, 3) * np.array([0.3, 1.0, 1.0]) + np.array([roll_fix, 0.0, 0.0])
+            sigma = (0.02, 0.004, 0.02)  # pitch, roll, yaw noise, rad
         else:
             if rng.random() < 0.25 or not np.any(self._scrape):
                 ang = rng.uniform(0, 2 * math.pi)
@@ -328,7 +333,9 @@ class ContactSeekingPolicy:
             else:
                 dz = rng.normal(-0.001, 0.003)
             dp = np.array([self._scrape[0] + rng.normal(0, 0.002), self._scrape[1] + rng.normal(0, 0.002), dz])
-            w = rng.normal(0, 1.0, 3) * np.array([0.01, 0.035, 0.05]) + np.array([roll_fix, 0.0, 0.0])
+            sigma = (0.035, 0.006, 0.05)
+        n = rng.normal(0.0, 1.0, 3) * np.asarray(sigma)
+        w = n[0] * along + (roll_fix + n[1]) * across + n[2] * np.array([0.0, 0.0, 1.0])
         dp, w = self._keep_inside(scene, X, dp, w, tip_W)
         # Rotate about the tip (as one tilts a spatula on the table), not the flange.
         R_new = axis_angle_to_matrix(w) @ X[:3, :3]
@@ -374,7 +381,7 @@ class EpisodeTiming:
     move_ns: int = 120_000_000  # the command moves for 0.12 s, then holds
     substeps: int = 6  # equilibria solved during a move (every 20 ms)
     wrench_period_ns: int = 2_000_000  # F/T at 500 Hz
-    pose_period_ns: int = 10_000_000  # ee_pose / ee_command at 100 Hz
+    pose_period_ns: int = 10_000_000  # ee_pose at 100 Hz
     start_ns: int = 1_700_000_000 * 1_000_000_000  # episode i starts at start_ns + i·100 s
 
     def __post_init__(self) -> None:
@@ -416,8 +423,8 @@ def write_spatula_episode(
     """Simulate one episode with the contact-seeking policy and write it as a raw episode.
 
     Writes ``<out>/<episode_id>/``: episode.yaml, log.mcap (/ft/wrench at
-    500 Hz with bias and noise, /robot/ee_pose and /robot/ee_command at
-    100 Hz, /camera/scene/points once per step), scans/<t_ns>.ply (mm) once
+    500 Hz with bias and noise, /robot/ee_pose at 100 Hz, /robot/ee_command
+    once per action at the time it is issued, /camera/scene/points once per step), scans/<t_ns>.ply (mm) once
     per step unless ``scans`` is False, and truth/{contact.npz, tool.json,
     scene.json}. Returns the episode directory.
     """
@@ -475,10 +482,8 @@ def write_spatula_episode(
             t_p = np.arange(next_pose, until_ns + 1, timing.pose_period_ns, dtype=np.int64)
             if len(t_p):
                 X_real = interpolate_poses(t_k, np.stack([k[1].X_WE for k in keys]), t_p)
-                X_cmd = interpolate_poses(t_k, np.stack([k[1].X_WE_cmd for k in keys]), t_p)
-                for ti, Xr, Xc in zip(t_p, X_real, X_cmd):
+                for ti, Xr in zip(t_p, X_real):
                     writer.ee_pose(int(ti), Xr)
-                    writer.ee_command(int(ti), Xc)
                 next_pose = int(t_p[-1]) + timing.pose_period_ns
 
         obs = scene.reset()
@@ -489,6 +494,9 @@ def write_spatula_episode(
             a = policy(scene, obs)
             prev = obs
             obs = scene.step(a, substeps=timing.substeps)
+            # One /robot/ee_command per action, stamped when it is issued: the
+            # target the impedance controller tracks during this step.
+            writer.ee_command(int(tau[k]), obs.X_WE_cmd)
             dt = timing.move_ns // timing.substeps
             keys = [(tau[k], prev.state)] + [(tau[k] + (j + 1) * dt, s) for j, s in enumerate(obs.path)]
             keys.append((tau[k + 1], obs.state))

@@ -28,7 +28,7 @@ numbers: ``Q0 = ∫q dy`` (N) and ``Q1 = ∫q·y dy`` (N·m). The solver iterate
 on (Q0, Q1): the geometry is nearly affine in them, so each outer iteration
 solves the exact piecewise-quadratic penalty problem of an affine model (a
 convex 2-D minimisation, Newton with backtracking) and re-linearises; it
-converges in two or three iterations and cannot diverge for stiff tables.
+converges in three to six iterations and cannot diverge for stiff tables.
 
 Frames: W world (table z = 0, z up), E flange, F F/T sensor, M blade root
 (x_M along the blade towards the tip, z_M the blade normal). Wrenches are
@@ -77,11 +77,6 @@ def _rodrigues(v: np.ndarray) -> np.ndarray:
     if th < 1e-8:
         return np.eye(3) + Kx + 0.5 * (Kx @ Kx)
     return np.eye(3) + (math.sin(th) / th) * Kx + ((1.0 - math.cos(th)) / th**2) * (Kx @ Kx)
-
-
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    # np.cross costs ~20 µs of axis handling per call; this is the hot loop.
-    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
 def action_transform(a: np.ndarray) -> np.ndarray:

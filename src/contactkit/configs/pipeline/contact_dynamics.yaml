@@ -30,8 +30,8 @@ samples:
   n_points: 512
   n_wrench_hist: 4
   camera: scene
-  box_center_E: [0.0, 0.0, 0.12]
-  box_extents: [0.5, 0.5, 0.4]
+  box_center_E: [0.0, 0.0, 0.2]
+  box_extents: [0.35, 0.35, 0.3]
   occlusion: false     # 3.4.4 augmentation: ellipsoids + hidden point removal
   occlusion_copies: 1
   seed: 0

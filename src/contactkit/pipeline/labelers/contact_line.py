@@ -62,14 +62,18 @@ _REFINE = ("edge", "none")
 class ContactLineConfig:
     """Parameters of the contact-line labeler (SI units: metres, newtons, seconds)."""
 
-    band_min: float = 1.5e-3
-    """Lowest height above the table plane kept, m: ~3σ of 0.5 mm scan noise, so the table drops out."""
+    band_min: float | None = None
+    """Lowest height above the table kept, m; None: band_min_sigmas x the table's measured noise (so the table drops out)."""
+    band_min_sigmas: float = 3.5
+    """With band_min None: the band starts this many noise σ above the plane (σ from the table inliers' MAD)."""
+    band_min_floor: float = 0.3e-3
+    """With band_min None: never start the band lower than this, m."""
     band_max: float = 4.0e-3
     """Highest height kept, m: under the lowest point of a tool hovering 5 mm up, with 2σ of noise to spare."""
     box_size: tuple[float, float, float] = (0.5, 0.5, 0.5)
     """Full side lengths of the clip box along its x, y, z axes, m (thesis: a 0.5 m box around E)."""
-    box_center_E: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Box centre in the end-effector frame E, m; the box axes are E's axes."""
+    box_center_E: tuple[float, float, float] = (0.0, 0.0, 0.2)
+    """Box centre in the end-effector frame E, m (20 cm out along the flange's z, toward the tool tip)."""
     cluster_radius: float = 3.0e-3
     """Single-linkage radius, m: points closer than this join one cluster (> 2x the scan spacing)."""
     min_cluster_points: int = 20
@@ -107,8 +111,10 @@ class ContactLineConfig:
         def bad(msg: str) -> ContactkitError:
             return ContactkitError(f"contact_line config: {msg}")
 
-        if not 0 <= self.band_min < self.band_max:
+        if self.band_min is not None and not 0 <= self.band_min < self.band_max:
             raise bad(f"need 0 <= band_min < band_max, got {self.band_min} and {self.band_max}")
+        if not 0 <= self.band_min_floor < self.band_max or not self.band_min_sigmas > 0:
+            raise bad("need band_min_sigmas > 0 and 0 <= band_min_floor < band_max")
         if len(self.box_size) != 3 or any(not s > 0 for s in self.box_size):
             raise bad(f"box_size must be three positive lengths, got {self.box_size}")
         if len(self.box_center_E) != 3:
@@ -189,20 +195,34 @@ def line_error(pred: np.ndarray, true: np.ndarray) -> float | np.ndarray:
     return float(err) if err.ndim == 0 else err
 
 
-def _table_plane(points_W: np.ndarray, X_WE: np.ndarray | None, cfg: ContactLineConfig) -> np.ndarray:
-    """The table plane in W with its normal pointing up (toward the tool)."""
+def _table_plane(
+    points_W: np.ndarray, X_WE: np.ndarray | None, cfg: ContactLineConfig
+) -> tuple[np.ndarray, float]:
+    """The table plane in W with its normal pointing up (toward the tool), and the scan's noise σ, m.
+
+    σ is the robust spread (1.4826 x MAD) of the distances of the points
+    within ``plane_threshold`` of the plane: the table's own scatter.
+    """
     if cfg.table_plane is not None:
-        return np.asarray(cfg.table_plane, dtype=np.float64)
-    fit = fit_plane_ransac(points_W, threshold=cfg.plane_threshold, iterations=cfg.plane_iterations, seed=cfg.seed)
-    plane = fit.plane
-    if X_WE is not None:
-        # The end effector is always above the table it touches.
-        return orient_plane(plane, X_WE[:3, 3])
-    # No pose: a scanner sees the table from above, so what is not table
-    # (objects, the tool, the arm) lies on the up side.
-    d = signed_distance(plane, points_W[~fit.inliers])
-    far = d[np.abs(d) > 3 * cfg.plane_threshold]
-    return -plane if np.sum(far < 0) > np.sum(far > 0) else plane
+        plane = np.asarray(cfg.table_plane, dtype=np.float64)
+        d = signed_distance(plane, points_W)
+        near = d[np.abs(d) < cfg.plane_threshold]
+    else:
+        fit = fit_plane_ransac(points_W, threshold=cfg.plane_threshold, iterations=cfg.plane_iterations, seed=cfg.seed)
+        plane = fit.plane
+        near = signed_distance(plane, points_W[fit.inliers])
+        if X_WE is not None:
+            # The end effector is always above the table it touches.
+            plane = orient_plane(plane, X_WE[:3, 3])
+        else:
+            # No pose: a scanner sees the table from above, so what is not
+            # table (objects, the tool, the arm) lies on the up side.
+            d = signed_distance(plane, points_W[~fit.inliers])
+            far = d[np.abs(d) > 3 * cfg.plane_threshold]
+            if np.sum(far < 0) > np.sum(far > 0):
+                plane = -plane
+    sigma = 1.4826 * float(np.median(np.abs(near - np.median(near)))) if len(near) else cfg.plane_threshold
+    return plane, sigma
 
 
 def _edge_line(
@@ -271,61 +291,52 @@ def _lift_off_ends(
     s: (M,) coordinate along the edge; depth: (M,) signed distance from the
     edge (<= 0 behind it); h: (M,) heights; [s0, s1]: the cluster's extent.
 
-    A tool tilted about its length touches with part of its edge; beyond the
-    contact the edge rises off the table but stays in the band for a few
-    millimetres, so the cluster runs past the contact. The edge's height
-    profile (per bin, the median height of *all* scan points within
-    ``edge_depth`` behind the edge, so the band does not clip it) is flat
-    along the contact. A run of bins at either end standing ``lift_tol``
-    above the flat part has lifted off; a line through that run's heights
-    (continued a few bins past the cluster while it keeps rising) meets the
-    flat height at the lift-off point, which becomes the end.
+    A tool rolled about its length touches with part of its edge (a corner
+    contact); beyond the contact the edge rises off the table but stays in
+    the band for a while (40 mm at a 5 degree roll), so the cluster runs
+    past the contact. The edge's height profile (per bin, the median height
+    of *all* scan points within ``edge_depth`` behind the edge, so the band
+    does not clip it) is flat along the contact and rises linearly past it.
+    A hinge ``h0 + k_hi max(0, s - s_hi) + k_lo max(0, s_lo - s)`` with
+    k >= 0 is fitted by least squares over all knot pairs on the bin
+    centres; a side is cut at its knot only when the edge stands more than
+    ``lift_tol`` above h0 at the cluster's end over at least two bins, so
+    noise on a flat profile never shortens a full-width contact.
     """
     w = cfg.edge_bin
-    ext = 3 * w
-    sel = (depth >= -cfg.edge_depth) & (depth <= 0.5e-3) & (s >= s0 - ext) & (s <= s1 + ext)
+    sel = (depth >= -cfg.edge_depth) & (depth <= 0.5e-3) & (s >= s0) & (s <= s1)
     s, h = s[sel], h[sel]
     if len(s) == 0:
         return s0, s1
-    bins = np.floor((s - (s0 - ext)) / w).astype(np.int64)
+    bins = np.floor((s - s0) / w).astype(np.int64)
     order = np.argsort(bins, kind="stable")
-    bins, s, h = bins[order], s[order], h[order]
-    ub, starts = np.unique(bins, return_index=True)
+    s, h, bins = s[order], h[order], bins[order]
+    _, starts = np.unique(bins, return_index=True)
     hb = np.array([np.median(x) for x in np.split(h, starts[1:])])
     sb = np.array([np.median(x) for x in np.split(s, starts[1:])])
-    inside = (sb >= s0) & (sb <= s1)
-    if inside.sum() < 3:
+    n = len(sb)
+    if n < 4:
         return s0, s1
-    flat_h = float(np.percentile(hb[inside], 25))
-    lifted = hb > flat_h + cfg.lift_tol
+    # All knot pairs (i <= j): columns [1, max(0, s - s_j), max(0, s_i - s)].
+    i, j = np.triu_indices(n)
+    A = np.stack([
+        np.ones((len(i), n)),
+        np.maximum(0.0, sb[None, :] - sb[j, None]),
+        np.maximum(0.0, sb[i, None] - sb[None, :]),
+    ], axis=-1)  # (pairs, n, 3)
+    AtA = np.einsum("pnk,pnl->pkl", A, A) + 1e-12 * np.eye(3)
+    Atb = np.einsum("pnk,n->pk", A, hb)
+    coef = np.linalg.solve(AtA, Atb[..., None])[..., 0]
+    sse = np.sum((np.einsum("pnk,pk->pn", A, coef) - hb) ** 2, axis=1)
+    sse[(coef[:, 1] < 0) | (coef[:, 2] < 0)] = np.inf
+    best = int(np.argmin(sse))
+    h0, k_hi, k_lo = coef[best]
+    lo_knot, hi_knot = sb[i[best]], sb[j[best]]
     ends = [s0, s1]
-    idx_in = np.flatnonzero(inside)
-    for side in (0, 1):
-        walk = idx_in if side == 0 else idx_in[::-1]
-        run = 0
-        while run < len(walk) - 2 and lifted[walk[run]]:
-            run += 1
-        if run == 0:
-            continue
-        # Extend the run outward past the cluster while the edge keeps rising.
-        outward = np.arange(walk[0] - 1, -1, -1) if side == 0 else np.arange(walk[0] + 1, len(sb))
-        run_idx = list(walk[:run][::-1])  # outermost first
-        prev = hb[run_idx[0]]
-        for j in outward:
-            if hb[j] < prev:
-                break
-            run_idx.insert(0, j)
-            prev = hb[j]
-        run_idx = np.array(run_idx)
-        first_flat = walk[run]
-        cross = 0.5 * (sb[walk[run - 1]] + sb[first_flat])
-        if len(run_idx) >= 2:
-            k, c = np.polyfit(sb[run_idx], hb[run_idx], 1)
-            rising = k < 0 if side == 0 else k > 0
-            if rising:
-                cross = (flat_h - c) / k
-        lo, hi = sorted((float(sb[first_flat]), float(sb[walk[run - 1]])))
-        ends[side] = float(np.clip(cross, lo, hi))
+    if k_lo * (lo_knot - sb[0]) > cfg.lift_tol and i[best] >= 2:
+        ends[0] = float(lo_knot)
+    if k_hi * (sb[-1] - hi_knot) > cfg.lift_tol and (n - 1 - j[best]) >= 2:
+        ends[1] = float(hi_knot)
     return ends[0], ends[1]
 
 
@@ -370,17 +381,20 @@ def label_contact_line(
             raise ContactkitError("wrench must be 6 finite numbers [fx, fy, fz, tx, ty, tz]")
         force = float(np.linalg.norm(wrench_F[:3]))
 
-    plane = _table_plane(points_W, X_WE, cfg)
+    plane, sigma = _table_plane(points_W, X_WE, cfg)
     h = signed_distance(plane, points_W)
+    band_min = cfg.band_min
+    if band_min is None:
+        band_min = min(max(cfg.band_min_sigmas * sigma, cfg.band_min_floor), 0.5 * cfg.band_max)
 
     if X_WE is not None:
         X_WB = X_WE @ make_pose(p=np.asarray(cfg.box_center_E, dtype=np.float64))
     else:
-        above = points_W[h > cfg.band_min]
+        above = points_W[h > band_min]
         centre = np.median(above, axis=0) if len(above) else points_W.mean(axis=0)
         X_WB = make_pose(plane_basis(plane), centre)
     boxed = in_box(points_W, X_WB, cfg.box_size)
-    cand = (h >= cfg.band_min) & (h <= cfg.band_max) & boxed
+    cand = (h >= band_min) & (h <= cfg.band_max) & boxed
     P, hP = points_W[cand], h[cand]
 
     line_W = None
