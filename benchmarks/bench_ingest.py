@@ -29,7 +29,7 @@ import os
 import shutil
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +113,9 @@ def _scene_image(rng: np.random.Generator, base: np.ndarray, k: int) -> np.ndarr
 def write_episode(root: Path, episode_id: str, spec: DataSpec, seed: int) -> dict[str, int]:
     """Write one raw episode with RawEpisodeWriter; returns {store group: messages}.
 
-    Messages are generated and written one at a time in stamp order (as a
-    recorder would), so memory stays bounded whatever ``duration_s`` is.
+    Messages are written in stamp order, as a recorder would, each frame or
+    cloud made just before it is written: only the schedule of stamps (a few
+    bytes a message) grows with ``duration_s``.
     """
     from contactkit.geometry.transforms import axis_angle_to_matrix, make_pose
     from contactkit.sim.raw_writer import RawEpisodeWriter
@@ -131,8 +132,8 @@ def write_episode(root: Path, episode_id: str, spec: DataSpec, seed: int) -> dic
     }
     events = []
     for order, (group, hz) in enumerate(streams.items()):
-        period = int(round(1e9 / hz))
-        events += [(int(t), order, group) for t in range(T0_NS, T0_NS + duration_ns, period)]
+        # round(duration * rate) samples, each stamp rounded on its own (no drift)
+        events += [(T0_NS + int(round(k * 1e9 / hz)), order, group) for k in range(int(round(spec.duration_s * hz)))]
     events.sort()
     counts = dict.fromkeys(streams, 0)
     depth = rng.uniform(0.3, 0.6, size=spec.cloud_points).astype(np.float32)
@@ -248,11 +249,58 @@ def _zarr_codecs(out: Path, episode: str) -> str:
     return ", ".join(repr(c) for c in codecs) + f"; chunks {list(arr.chunks)}"
 
 
-def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -> dict:
-    """Write ``spec``'s dataset under ``workdir`` and measure the three rows (see module doc).
+def _row(what: str, includes: str, seconds: list[float], nbytes: int, per: str, n: int) -> dict:
+    s = statistics.median(seconds)
+    r = {"run": what, "includes": includes, "s": round(s, 3), "MB/s": round(nbytes / 1e6 / s, 1),
+         "msg/s": None, "episodes/s": None, "vs decode": None}
+    r[per] = round(n / s, 2 if n / s < 10 else 1)
+    return r
 
-    Returns the benchmark result dict of :func:`run`. Each timed figure is the
-    median of ``repeats`` runs (a fresh output directory each).
+
+_DECODE_INCLUDES = "read, zstd-decompress chunks, CDR-decode"
+_INGEST_INCLUDES = "hash inputs, decode, to SI and world frame, zarr writes (zstd), commit"
+
+
+def _ray_rows(raw: Path, workdir: Path, written: dict, in_bytes: int, repeats: int) -> tuple[dict, dict] | None:
+    """The executor=ray row and its start-up timings, or None without Ray.
+
+    Ray is started here, in-process (what ``ray.address=local`` does), so that
+    its start-up can be timed apart; the job's RayExecutor then uses this
+    instance and leaves it running. A first job on two tiny episodes spawns
+    the worker processes and their imports; it is timed apart too.
+    """
+    try:
+        import ray
+    except ImportError:
+        return None
+    _ray_env()
+    if ray.is_initialized():
+        raise ContactkitError("Ray is already initialised in this process; the benchmark starts its own")
+    t0 = time.perf_counter()
+    ray.init(num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
+    init_s = time.perf_counter() - t0
+    overrides = ["executor=ray", "ray.address=local", "ray.num_cpus_per_task=1"]
+    try:
+        warm_written = write_dataset(workdir / "raw_warmup", WARMUP, seed=10_000)
+        warm_s = ingest_once(workdir / "raw_warmup", workdir / "out_ray_warmup", overrides, warm_written)["wall_s"]
+        shutil.rmtree(workdir / "out_ray_warmup")
+        times = []
+        for i in range(repeats):
+            times.append(ingest_once(raw, workdir / f"out_ray_{i}", overrides, written)["wall_s"])
+            shutil.rmtree(workdir / f"out_ray_{i}")
+    finally:
+        ray.shutdown()
+    row = _row(f"ingest, executor=ray ({WORKERS} CPUs, embedded)", _INGEST_INCLUDES, times, in_bytes,
+               "episodes/s", len(written))
+    return row, {"init_s": init_s, "first_job_s": warm_s}
+
+
+def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -> dict:
+    """Write ``spec``'s dataset under ``workdir`` and measure the rows (see the module doc).
+
+    Returns the result dict of :func:`run`; each timed figure is the median of
+    ``repeats`` runs. Rows run in order decode, local, Ray: the local pool
+    forks, which must happen before Ray's threads exist in this process.
     """
     from contactkit.pipeline.ingest import raw_inputs
 
@@ -268,19 +316,9 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
     in_bytes = sum(p.stat().st_size for ep in episodes for p in raw_inputs(raw / ep))
     log_bytes = sum(p.stat().st_size for p in logs)
     n_written = sum(sum(c.values()) for c in written.values())
-    MB = 1e6
 
-    rows, figures = [], {}
-
-    def row(what: str, includes: str, seconds: list[float], nbytes: int, per: str, n: int) -> dict:
-        s = statistics.median(seconds)
-        r = {"run": what, "includes": includes, "s": round(s, 3), "MB/s": round(nbytes / MB / s, 1),
-             per: round(n / s, 1)}
-        rows.append(r)
-        return r
-
-    # 1. bare decode (the baseline), 1 process and WORKERS processes
-    dec = {}
+    # 1. bare decode, the baseline: 1 process, and as many as ingest has workers
+    rows = []
     for procs in sorted({1, WORKERS}):
         times = []
         for _ in range(repeats):
@@ -288,80 +326,68 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
             if n != n_written:
                 raise ContactkitError(f"bare decode read {n} messages, {n_written} were written")
             times.append(sec)
-        dec[procs] = row(f"bare decode, {procs} process{'es' * (procs > 1)}",
-                         "read + decompress chunks + CDR-decode every message", times, log_bytes, "msg/s", n_written)
-    base = dec[WORKERS]["MB/s"]
-    figures.update({"decode_1p_MBps": dec[1]["MB/s"], f"decode_{WORKERS}p_MBps": base,
-                    "decode_1p_msgps": dec[1]["msg/s"]})
-    ingest_includes = ("hash inputs (driver + worker), decode, SI conversion, clouds to world, "
-                       "zarr writes (compressed), commit")
+        rows.append(_row(f"bare decode, {procs} process{'es' * (procs > 1)}", _DECODE_INCLUDES, times,
+                         log_bytes, "msg/s", n_written))
+    decode_1p, decode_np = rows[0], rows[-1]
 
     # 2. executor=local
-    times, last = [], None
+    times = []
     for i in range(repeats):
-        last = ingest_once(raw, workdir / f"out_local_{i}", ["executor=local", f"workers={WORKERS}"], written)
-        times.append(last["wall_s"])
-        codecs = _zarr_codecs(workdir / f"out_local_{i}", episodes[0])
-        shutil.rmtree(workdir / f"out_local_{i}")
-    r = row(f"ingest, executor=local workers={WORKERS}", ingest_includes, times, in_bytes, "episodes/s", len(episodes))
-    r["vs decode"] = round(r["MB/s"] / base, 2)
-    figures.update({"local_MBps": r["MB/s"], "local_eps": r["episodes/s"], "local_vs_decode": r["vs decode"]})
-    out_bytes = last["out_bytes"]
+        out = workdir / f"out_local_{i}"
+        res = ingest_once(raw, out, ["executor=local", f"workers={WORKERS}"], written)
+        times.append(res["wall_s"])
+        codecs, out_bytes = _zarr_codecs(out, episodes[0]), res["out_bytes"]
+        shutil.rmtree(out)
+    local = _row(f"ingest, executor=local workers={WORKERS}", _INGEST_INCLUDES, times, in_bytes,
+                 "episodes/s", len(episodes))
+    rows.append(local)
 
-    # 3. executor=ray on an embedded Ray, start-up excluded
-    ray_notes = "Ray rows skipped (ray not installed or ray=False)."
-    if ray:
-        try:
-            import ray as ray_mod
-        except ImportError:
-            ray_mod = None
-        if ray_mod is not None:
-            _ray_env()
-            if ray_mod.is_initialized():
-                raise ContactkitError("Ray is already initialised in this process; the benchmark starts its own")
-            t0 = time.perf_counter()
-            ray_mod.init(num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
-            init_s = time.perf_counter() - t0
-            try:
-                warm_raw = workdir / "raw_warmup"
-                warm_written = write_dataset(warm_raw, WARMUP, seed=10_000)
-                # executor=ray with Ray already initialised uses this instance
-                # (ray.address is then not consulted) and leaves it running.
-                ray_over = ["executor=ray", "ray.address=local", "ray.num_cpus_per_task=1"]
-                warm = ingest_once(warm_raw, workdir / "out_ray_warmup", ray_over, warm_written)
-                shutil.rmtree(workdir / "out_ray_warmup")
-                times = []
-                for i in range(repeats):
-                    res = ingest_once(raw, workdir / f"out_ray_{i}", ray_over, written)
-                    times.append(res["wall_s"])
-                    shutil.rmtree(workdir / f"out_ray_{i}")
-            finally:
-                ray_mod.shutdown()
-            r = row(f"ingest, executor=ray ({WORKERS} CPUs, embedded)", ingest_includes, times, in_bytes,
-                    "episodes/s", len(episodes))
-            r["vs decode"] = round(r["MB/s"] / base, 2)
-            figures.update({"ray_MBps": r["MB/s"], "ray_eps": r["episodes/s"], "ray_vs_decode": r["vs decode"],
-                            "ray_init_s": round(init_s, 2), "ray_first_job_s": round(warm["wall_s"], 2)})
-            ray_notes = (f"Ray start-up, excluded from its row: `ray.init(num_cpus={WORKERS})` "
-                         f"{init_s:.1f} s, then a first job on {WARMUP.episodes} tiny episodes (worker "
-                         f"processes spawn and import contactkit) {warm['wall_s']:.1f} s.")
+    # 3. executor=ray
+    ray_res = _ray_rows(raw, workdir, written, in_bytes, repeats) if ray else None
+    if ray_res is not None:
+        rows.append(ray_res[0])
+
+    base = decode_np["MB/s"]
     for r in rows:
-        r.setdefault("vs decode", round(r["MB/s"] / base, 2))
-
-    notes = f"""\
-Protocol: one dataset written once ({spec.episodes} episodes × {spec.duration_s:g} s,
-{in_bytes / MB:.0f} MB of raw inputs, {n_written} messages: F/T wrench {spec.wrench_hz:g} Hz,
-`ee_pose` {spec.pose_hz:g} Hz, scene camera `rgb8` {spec.image_size[0]}×{spec.image_size[1]}
-at {spec.image_hz:g} Hz, wrist `PointCloud2` of {spec.cloud_points} points at {spec.cloud_hz:g} Hz;
-written by `RawEpisodeWriter` with the `mcap_ros2` writer's default zstd chunks, in {gen_s:.1f} s).
-MCAP message payload {msg_bytes / MB:.0f} MB in {log_bytes / MB:.0f} MB of logs; the episode store
-came to {out_bytes / MB:.0f} MB (image arrays: {codecs}). Every figure is the median of {repeats}
-run(s) on files in the page cache; each ingest run writes a fresh output directory, runs
-`stages=[ingest]` through `contactkit.pipeline.jobs.run` (wall time includes job config
-composition and the driver's input hashing) and is checked complete, message counts included,
-before it counts. MB = 10^6 bytes of raw input on disk. `vs decode` divides by the
-{WORKERS}-process bare decode, the baseline with the same parallelism. {ray_notes}"""
-    return {"table": rows, "notes": notes, "figures": figures, "spec": asdict(spec)}
+        r["vs decode"] = round(r["MB/s"] / base, 2)
+    figures = {
+        "decode_1p_MBps": decode_1p["MB/s"], f"decode_{WORKERS}p_MBps": base, "decode_1p_msgps": decode_1p["msg/s"],
+        "local_MBps": local["MB/s"], "local_eps": local["episodes/s"], "local_vs_decode": local["vs decode"],
+    }
+    if ray_res is not None:
+        ray_row, start = ray_res
+        figures.update({"ray_MBps": ray_row["MB/s"], "ray_eps": ray_row["episodes/s"],
+                        "ray_vs_decode": ray_row["vs decode"], "ray_init_s": round(start["init_s"], 2),
+                        "ray_first_job_s": round(start["first_job_s"], 2)})
+        ray_note = (f"Ray start-up, excluded from its row: `ray.init(num_cpus={WORKERS})` took "
+                    f"{start['init_s']:.1f} s, then a first job on {WARMUP.episodes} tiny episodes "
+                    f"(worker processes spawn and import contactkit) {start['first_job_s']:.1f} s.")
+    else:
+        ray_note = "No Ray row: Ray is not installed or was not asked for."
+    MB = 1e6
+    data = (
+        f"**Data.** One dataset, written once: {spec.episodes} episodes × {spec.duration_s:g} s, "
+        f"{in_bytes / MB:.0f} MB of raw inputs, {n_written} messages (F/T wrench {spec.wrench_hz:g} Hz, "
+        f"`ee_pose` {spec.pose_hz:g} Hz, scene camera `rgb8` {spec.image_size[0]}×{spec.image_size[1]} "
+        f"at {spec.image_hz:g} Hz, wrist `PointCloud2` of {spec.cloud_points} points at {spec.cloud_hz:g} Hz), "
+        f"written by `RawEpisodeWriter` (the `mcap_ros2` writer, default zstd chunks) in {gen_s:.1f} s; "
+        f"{msg_bytes / MB:.0f} MB of message payload in {log_bytes / MB:.0f} MB of logs."
+    )
+    protocol = (
+        f"**Protocol.** Rows run in the order shown, each the median of {repeats} run(s), on files in "
+        "the page cache. Each ingest run writes a fresh output directory, runs `stages=[ingest]` through "
+        "`contactkit.pipeline.jobs.run` (its wall time includes composing the job config and the driver "
+        "hashing the inputs; the worker hashes them again for provenance), and is checked complete, "
+        f"message counts included, before its time counts. The store came to {out_bytes / MB:.0f} MB "
+        f"(image arrays: {codecs}). MB = 10^6 bytes of raw input on disk."
+    )
+    baseline = (
+        f"**Baseline.** `vs decode` divides by the {WORKERS}-process bare decode (the parallelism of "
+        "ingest): the official MCAP reader and ROS 2 decoder doing nothing with the messages, the "
+        f"fastest a Python MCAP ingest could go. {ray_note}"
+    )
+    notes = "\n\n".join([data, protocol, baseline])
+    return {"table": rows, "notes": notes, "figures": figures}
 
 
 def run(quick: bool, workdir: Path) -> dict:

@@ -83,7 +83,8 @@ def label_contact_line(args) -> int:
     """Label the contact line of one scan; prints one JSON line."""
     from contactkit.cli_label import contact_line_main
 
-    return contact_line_main(args.rest)
+    rest = args.rest[1:] if args.rest[:1] == ["--"] else args.rest
+    return contact_line_main(rest)
 
 
 # --------------------------------------------------------------------------- train
@@ -163,12 +164,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add(g, "eval", train_eval)
     p.add_argument("overrides", nargs="*", help="ckpt=FILE data=DIR")
     _add(g, "families", train_families)
+
+    from contactkit.cli_tactile import add_tactile_parsers
+
+    add_tactile_parsers(groups)
     return parser
 
 
+# Verbs that parse their own arguments (their options may come before positionals).
+_PASSTHROUGH = {("label", "contact-line")}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    if tuple(argv[:2]) in _PASSTHROUGH:
+        args = parser.parse_args(argv[:2] + ["--"] + argv[2:]) if len(argv) > 2 else parser.parse_args(argv)
+    else:
+        args = parser.parse_args(argv)
     if args.version:
         from contactkit import __version__
 

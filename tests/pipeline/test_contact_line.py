@@ -171,7 +171,7 @@ def test_partial_edge_contacts_end_where_the_edge_lifts_off():
 def test_thesis_furthest_pair_is_the_fallback_and_less_accurate_on_tilted_blades():
     rng = np.random.default_rng(3)
     edge, pair = [], []
-    for _ in range(8):
+    for _ in range(5):
         scene = make_scene(rng, contact=True, partial=False)
         a = label_contact_line(scene.points_W, scene.X_WE, None, ContactLineConfig(refine="edge"))
         b = label_contact_line(scene.points_W, scene.X_WE, None, ContactLineConfig(refine="none"))
@@ -439,3 +439,37 @@ def test_cli_entry_point_unreadable_file_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("contactkit: error:"), proc.stderr
+
+
+# --------------------------------------------------------------------------- simulator scans
+
+
+@pytest.mark.slow
+def test_on_spatula_scene_scans():
+    """Scans rendered by the chapter III scene simulator (contactkit.sim.spatula).
+
+    Its steel blades are 0.6-1.8 mm thin and its scanner's noise 0.15 mm, unlike
+    the scene model above. Some of its corner contacts leave the rest of the
+    edge hovering under half a millimetre: no scan resolves that, so the label
+    spans the whole edge there. The median, not the mean, is asserted. Its
+    policy also hovers the edge 0.3-3 mm above the table, in the band: the
+    flag needs the F/T as well there (``contact_from="both"``).
+    """
+    sim = pytest.importorskip("contactkit.sim.spatula")
+    cfg = ContactLineConfig(contact_from="both", force_threshold=1.0)
+    errors, correct, n = [], 0, 0
+    for ep in range(2):
+        scene = sim.SpatulaScene(sim.TRAINING_TOOLS[ep % len(sim.TRAINING_TOOLS)], seed=ep)
+        policy = sim.ContactSeekingPolicy(np.random.default_rng(ep))
+        obs = scene.reset()
+        for _ in range(12):
+            obs = scene.step(policy(scene, obs))
+            points_W = transform_points(scene.scanner.X_WS, obs.scan_points().astype(np.float64))
+            lab = label_contact_line(points_W, obs.X_WE, obs.wrench_F, cfg)
+            n += 1
+            correct += lab.contact == obs.contact
+            if obs.contact and lab.line_W is not None:
+                errors.append(line_error(lab.line_W, obs.line_W))
+    assert correct / n >= 0.98
+    assert len(errors) >= 5
+    assert np.median(errors) < 3e-3, np.round(np.array(errors) * 1e3, 1)

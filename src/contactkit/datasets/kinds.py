@@ -184,6 +184,7 @@ _REGISTRY: dict[str, DatasetKind] = {}
 KIND_MODULES: dict[str, str] = {
     "ft_pose": "contactkit.datasets.kinds_builtin",
     "contact_dynamics": "contactkit.datasets.contact_dynamics",
+    "shear": "contactkit.datasets.shear",
 }
 
 

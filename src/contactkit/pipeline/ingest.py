@@ -232,11 +232,16 @@ class _Sink:
     strictly increase and items whose shape changes.
     """
 
-    def __init__(self, group, name: str, arrays: dict, attrs: dict, budget: _Budget, label: str) -> None:
+    def __init__(
+        self, group, name: str, arrays: dict, attrs: dict, budget: _Budget, label: str,
+        empty_shapes: dict[str, tuple] | None = None,
+    ) -> None:
         self.g = group.create_group(name)
         self.g.attrs.update(attrs)
         self.name, self.label, self.budget = name, label, budget
         self.spec = arrays
+        # item shapes to use when a stream ends without any item to take them from
+        self.empty_shapes = empty_shapes or {}
         self.shapes: dict[str, tuple | None] = {k: v[1] for k, v in arrays.items()}
         self.arrays: dict[str, Any] = {}
         self.t: list[int] = []
@@ -280,7 +285,7 @@ class _Sink:
             return
         self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t, dtype=np.int64), axis=0)
         for k, (dtype, _, rows) in self.spec.items():
-            shape = self.shapes[k] if self.shapes[k] is not None else (0, 0, 3)
+            shape = self.shapes[k] if self.shapes[k] is not None else self.empty_shapes.get(k, ())
             arr = self._array(k, dtype, shape, rows)
             if self.buf[k]:
                 arr.append(np.stack(self.buf[k]), axis=0)
@@ -563,7 +568,7 @@ class _RobotIngest:
         sink = _Sink(self.ctx.group, "joint_states",
                      {k: (np.float64, None, None) for k in ("position", "velocity", "effort")},
                      {"units": "rad, rad/s, N·m", "frame": "", "source": self._src(topic), "interpolation": "linear"},
-                     self.budget, label)
+                     self.budget, label, empty_shapes={k: (0,) for k in ("position", "velocity", "effort")})
         state: dict[str, Any] = {}
 
         def on_joints(m):
@@ -611,8 +616,10 @@ class _RobotIngest:
     def _images(self, group: str, topic: str, off: int, decode, dtype, attrs: dict) -> None:
         label = f"{self.log.label}: {topic}"
         chunk = self.ctx.config["image_chunk"]
+        empty = (0, 0) if dtype == np.float32 else (0, 0, 3)  # depth (H, W) or RGB (H, W, 3)
         sink = _Sink(self.ctx.group, group, {"data": (dtype, None, chunk)},
-                     {**attrs, "source": self._src(topic), "interpolation": "nearest"}, self.budget, label)
+                     {**attrs, "source": self._src(topic), "interpolation": "nearest"}, self.budget, label,
+                     empty_shapes={"data": empty})
 
         def on_image(m):
             ts = stamp_ns(m.msg) + off
@@ -671,7 +678,7 @@ class _RobotIngest:
             label = f"gelsight/{video.name}"
             sink = _Sink(self.ctx.group, f"gelsight_{side}", {"data": (np.uint8, None, chunk)},
                          {"units": "", "frame": f"gelsight_{side}", "source": label, "interpolation": "nearest"},
-                         self.budget, f"gelsight/{side}.csv")
+                         self.budget, f"gelsight/{side}.csv", empty_shapes={"data": (0, 0, 3)})
             n = 0
             for frame in iter_video_frames(video, label=label):
                 if n >= len(t):

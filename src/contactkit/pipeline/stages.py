@@ -28,6 +28,12 @@ def register_stage(cls: type[Stage]) -> type[Stage]:
 
 def build_stages(config: dict) -> list[Stage]:
     """Instantiate the stages a job config lists, each with its own section."""
+    import importlib
+
+    # Stages registered outside this module (e.g. the tactile stages) are
+    # named by the job's ``stage_modules`` list and registered on import.
+    for module in config.get("stage_modules") or []:
+        importlib.import_module(module)
     names = config.get("stages") or []
     if not names:
         raise ContactkitError("job config lists no stages")

@@ -57,6 +57,8 @@ class ServeFamily:
 
     name: str = ""
     """Registered family name; the same string as the training family's."""
+    intended_use: str = ""
+    """Markdown paragraph for card.md: what the model is for and where it is not to be trusted."""
 
     def build(self, model_config: Mapping[str, Any], state_dict: Mapping[str, Any]):
         """Plain nn.Module in eval mode from config.json's ``model_config`` and the weights."""
@@ -70,8 +72,17 @@ class ServeFamily:
         """{"inputs": [...], "outputs": [...]} of the service's default predict call."""
         raise NotImplementedError
 
-    def predictor(self, model, config: Mapping[str, Any]):
-        """The robot-side runtime object (see :func:`contactkit.serve.load`)."""
+    def predictor(self, model, config: Mapping[str, Any], name: str | None = None, version: int | None = None):
+        """The robot-side runtime object (see :func:`contactkit.serve.load`) over the torch module."""
+        raise NotImplementedError
+
+    def onnx_runner(self, model_dir, config: Mapping[str, Any], name: str | None = None,
+                    version: int | None = None):
+        """Optional: an object with ``config`` and ``run(module, inputs)`` over the ONNX graphs.
+
+        The service prefers it when the export has ONNX files (faster per request); families
+        without one are served by :meth:`predictor`'s ``run``.
+        """
         raise NotImplementedError
 
 

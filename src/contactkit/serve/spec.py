@@ -147,17 +147,17 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any) -> dict[st
         if name not in payload or payload[name] is None:
             if spec.get("optional"):
                 continue
-            raise SchemaError(f"{name}: missing input (shape {_fmt_shape(spec['shape'])}, {spec['dtype']})")
+            raise SchemaError(f"{name}: missing input (shape {fmt_shape(spec['shape'])}, {spec['dtype']})")
         arr = _decode_value(spec, payload[name])
         want = spec["shape"]
         if arr.ndim != len(want):
             raise SchemaError(f"{name}: shape {list(arr.shape)} has rank {arr.ndim}, expected "
-                              f"{_fmt_shape(want)}")
+                              f"{fmt_shape(want)}")
         for axis, (got, dim) in enumerate(zip(arr.shape, want)):
             if isinstance(dim, int):
                 if got != dim:
                     raise SchemaError(f"{name}: dim {axis} is {got}, expected {dim} "
-                                      f"(shape {_fmt_shape(want)})")
+                                      f"(shape {fmt_shape(want)})")
             elif dim in bound and bound[dim][0] != got:
                 raise SchemaError(f"{name}: dim {axis} ({dim}) is {got} but {bound[dim][1]} has "
                                   f"{dim}={bound[dim][0]}")
@@ -171,7 +171,7 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any) -> dict[st
     return out
 
 
-def _fmt_shape(shape: Sequence[int | str]) -> str:
+def fmt_shape(shape: Sequence[int | str]) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
 

@@ -67,7 +67,7 @@ class FieldParams:
     r_i: float = 25.0
 
     def as_array(self) -> np.ndarray:
-        """(11,) float64: t(2), theta, c(2), s(2), sigma_s, a, c_i(2), r_i — see :meth:`from_array`."""
+        """(12,) float64 ``[t_u, t_v, theta, c_u, c_v, s_u, s_v, sigma_s, a, ci_u, ci_v, r_i]``."""
         return np.array([*self.t, self.theta, *self.c, *self.s, self.sigma_s, self.a, *self.c_i, self.r_i],
                         dtype=np.float64)
 
@@ -80,42 +80,59 @@ class FieldParams:
                    a=v[8], c_i=(v[9], v[10]), r_i=v[11])
 
 
-# as_array has 12 entries (t: 2, theta, c: 2, s: 2, sigma_s, a, c_i: 2, r_i).
-FieldParams.as_array.__doc__ = "(12,) float64 [t_u, t_v, theta, c_u, c_v, s_u, s_v, sigma_s, a, ci_u, ci_v, r_i]."
+
+def _is_identity(params: FieldParams) -> bool:
+    return params.t == (0.0, 0.0) and params.theta == 0.0 and params.s == (0.0, 0.0) and params.a == 0.0
 
 
 def displacement(params: FieldParams, p: np.ndarray) -> np.ndarray:
     """``d(p)``: displacement (..., 2) float64 px of markers at rest positions ``p`` (..., 2) px (u, v)."""
     p = np.asarray(p, dtype=np.float64)
-    c = np.asarray(params.c)
-    q = p - c
+    if _is_identity(params):
+        return np.zeros_like(p)
+    q = p - np.asarray(params.c)
     ct, st = np.cos(params.theta), np.sin(params.theta)
-    rot = np.stack([ct * q[..., 0] - st * q[..., 1], st * q[..., 0] + ct * q[..., 1]], axis=-1) - q
-    g = np.exp(-(q[..., 0] ** 2 + q[..., 1] ** 2) / (2.0 * params.sigma_s ** 2))[..., None]
-    out = np.asarray(params.t) + rot + g * np.asarray(params.s)
+    r2 = q[..., 0] ** 2 + q[..., 1] ** 2
+    g = np.exp(r2 * (-0.5 / params.sigma_s ** 2))
+    out = np.empty_like(p)
+    out[..., 0] = params.t[0] + (ct - 1.0) * q[..., 0] - st * q[..., 1] + g * params.s[0]
+    out[..., 1] = params.t[1] + st * q[..., 0] + (ct - 1.0) * q[..., 1] + g * params.s[1]
     if params.a != 0.0:
         qi = p - np.asarray(params.c_i)
-        gi = np.exp(-(qi[..., 0] ** 2 + qi[..., 1] ** 2) / (2.0 * params.r_i ** 2))[..., None]
-        out = out + params.a * gi * qi / params.r_i
+        gi = np.exp((qi[..., 0] ** 2 + qi[..., 1] ** 2) * (-0.5 / params.r_i ** 2)) * (params.a / params.r_i)
+        out += gi[..., None] * qi
     return out
 
 
-def inverse_rest_positions(params: FieldParams, q: np.ndarray, iterations: int = 12) -> np.ndarray:
+def inverse_rest_positions(params: FieldParams, q: np.ndarray, tol_px: float = 1e-5,
+                           max_iterations: int = 30) -> np.ndarray:
     """Rest positions ``p`` (..., 2) with ``p + d(p) = q``, by fixed-point iteration ``p <- q - d(p)``.
 
-    Contracts when ``|grad d| < 1``; 12 iterations bring the residual of the
-    fields the sampler draws below 1e-6 px.
+    The iteration contracts when ``|grad d| < 1`` (the sampler keeps it
+    below 0.2), so it stops after a few steps once no point moves by more
+    than ``tol_px``.
     """
     q = np.asarray(q, dtype=np.float64)
-    p = q.copy()
-    for _ in range(iterations):
-        p = q - displacement(params, p)
+    if _is_identity(params):
+        return q.copy()
+    p = q - displacement(params, q)
+    for _ in range(max_iterations):
+        p_next = q - displacement(params, p)
+        step = np.abs(p_next - p).max()
+        p = p_next
+        if step < tol_px:
+            break
     return p
 
 
-def relative_displacement(base: FieldParams, cur: FieldParams, q: np.ndarray) -> np.ndarray:
-    """True optical flow base -> current at base-image pixels ``q`` (..., 2): ``d_cur(p) - d_base(p)``."""
-    p = inverse_rest_positions(base, q)
+def relative_displacement(base: FieldParams, cur: FieldParams, q: np.ndarray,
+                          p_base: np.ndarray | None = None) -> np.ndarray:
+    """True optical flow base -> current at base-image pixels ``q`` (..., 2): ``d_cur(p) - d_base(p)``.
+
+    ``p = d_base^-1(q)`` are the rest positions seen at ``q`` in the base
+    frame; pass them as ``p_base`` when several frames share one base.
+    """
+    p = inverse_rest_positions(base, q) if p_base is None else p_base
     return displacement(cur, p) - displacement(base, p)
 
 

@@ -117,7 +117,9 @@ def predict_split(model, data_dir: Path, split: str, batch_size: int = 64) -> di
             return
         b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in
              ("points", "wrench_hist", "action", "contact", "line", "line_W", "wrench", "X_WE")}
-        pred = model.rollout(b["points"], b["wrench_hist"], b["action"], b["X_WE"][:, 0])
+        # encode + unroll: the planning interface, which the rigid baseline has too
+        state = model.encode(b["points"][:, 0], b["wrench_hist"][:, 0])
+        pred = model.unroll(state, b["action"], b["X_WE"][:, 0])
         X_pred = pred.get("X_WE")
         if X_pred is None:
             X_pred = propagate_poses(b["X_WE"][:, 0], b["action"], None)

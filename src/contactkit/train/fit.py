@@ -113,7 +113,10 @@ def fit(cfg: dict) -> dict[str, Any]:
                          seed=int(cfg.get("seed", 0)))
     tcfg = dict(cfg.get("trainer") or {})
     tcfg.pop("name", None)
-    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor="val/loss",
+    # Select on validation loss; a dataset without a val split falls back to train loss.
+    has_val = manifest.get("splits", {}).get("val", {}).get("samples", 0) > 0
+    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"),
+                              monitor="val/loss" if has_val else "train/loss",
                               mode="min", save_last=True, save_top_k=1,
                               filename="best-{epoch}")
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),

@@ -21,7 +21,9 @@ ingest:
 label:
   labeler: contact_line
   after: ingest
-  params: {}           # ContactLineConfig fields (docs/labelers.md)
+  params:              # ContactLineConfig fields (docs/labelers.md)
+    contact_from: both # a line in the scan and |F| over the threshold: a hovering blade reads no contact
+    force_threshold: 1.0
 
 samples:
   kind: contact_dynamics

@@ -226,12 +226,14 @@ def _table_plane(
 
 
 def _edge_line(
-    C: np.ndarray, hC: np.ndarray, Q: np.ndarray, hQ: np.ndarray, plane: np.ndarray, cfg: ContactLineConfig
+    C: np.ndarray, hC: np.ndarray, Q: np.ndarray, hQ: np.ndarray, plane: np.ndarray, band_min: float,
+    cfg: ContactLineConfig,
 ) -> np.ndarray | None:
     """The contact edge of a cluster, (2, 3) on the table plane, or None to fall back.
 
     C: (K, 3) cluster points in W, hC: (K,) their heights above the plane;
-    Q: (M, 3) every scan point in the clip box, hQ: (M,) their heights.
+    Q: (M, 3) every scan point in the clip box, hQ: (M,) their heights;
+    band_min: the band's lower end in use, m.
 
     Within the cluster, heights rise from the contact edge toward the tool
     (the blade leaves the table there), so the edge is the boundary on the
@@ -275,7 +277,8 @@ def _edge_line(
     xyQ = (Q - o) @ B[:, :2]
     sQ = xyQ @ e
     dQ = out * (xyQ @ n2) - (c0 + c1 * sQ)  # <= 0 behind the edge
-    s_lo, s_hi = _lift_off_ends(sQ, dQ, hQ, float(sb[keep].min()), float(sb[keep].max()), cfg)
+    s_lo, s_hi = _lift_off_ends(sQ, dQ, hQ, float(sb[keep].min()), float(sb[keep].max()),
+                                (band_min, cfg.band_max + cfg.lift_tol), cfg)
     ends_s = np.array([s_lo, s_hi])
     ends_r = out * (c0 + c1 * ends_s)
     ends = o + (ends_s[:, None] * e + ends_r[:, None] * n2) @ B[:, :2].T
@@ -284,12 +287,15 @@ def _edge_line(
 
 
 def _lift_off_ends(
-    s: np.ndarray, depth: np.ndarray, h: np.ndarray, s0: float, s1: float, cfg: ContactLineConfig
+    s: np.ndarray, depth: np.ndarray, h: np.ndarray, s0: float, s1: float, h_lim: tuple[float, float],
+    cfg: ContactLineConfig,
 ) -> tuple[float, float]:
     """Where along the edge the contact ends: (s_lo, s_hi) within [s0, s1], metres.
 
     s: (M,) coordinate along the edge; depth: (M,) signed distance from the
-    edge (<= 0 behind it); h: (M,) heights; [s0, s1]: the cluster's extent.
+    edge (<= 0 behind it); h: (M,) heights; [s0, s1]: the cluster's extent;
+    h_lim: (lo, hi) heights outside which a point is not the edge, m: the
+    table below, the handle seen over the edge above.
 
     A tool rolled about its length touches with part of its edge (a corner
     contact); beyond the contact the edge rises off the table but stays in
@@ -304,7 +310,7 @@ def _lift_off_ends(
     noise on a flat profile never shortens a full-width contact.
     """
     w = cfg.edge_bin
-    sel = (depth >= -cfg.edge_depth) & (depth <= 0.5e-3) & (s >= s0) & (s <= s1)
+    sel = (depth >= -cfg.edge_depth) & (depth <= 0.5e-3) & (s >= s0) & (s <= s1) & (h >= h_lim[0]) & (h <= h_lim[1])
     s, h = s[sel], h[sel]
     if len(s) == 0:
         return s0, s1
@@ -318,7 +324,7 @@ def _lift_off_ends(
     if n < 4:
         return s0, s1
     # All knot pairs (i <= j): columns [1, max(0, s - s_j), max(0, s_i - s)].
-    i, j = np.triu_indices(n)
+    i, j = np.triu_indices(n, k=1)  # the flat part spans at least two bins
     A = np.stack([
         np.ones((len(i), n)),
         np.maximum(0.0, sb[None, :] - sb[j, None]),
@@ -405,7 +411,7 @@ def label_contact_line(
         if members.sum() >= cfg.min_cluster_points:
             C, hC = P[members], hP[members]
             n_points = int(len(C))
-            line_W = _edge_line(C, hC, points_W[boxed], h[boxed], plane, cfg) if cfg.refine == "edge" else None
+            line_W = _edge_line(C, hC, points_W[boxed], h[boxed], plane, band_min, cfg) if cfg.refine == "edge" else None
             if line_W is None:
                 i, j = furthest_pair(C)
                 line_W = C[[i, j]]

@@ -1,0 +1,231 @@
+"""Inference-service load test: contact-dynamics predict with 16 concurrent clients on loopback.
+
+Protocol (all in one run, same model, same machine):
+
+- The model is the thesis-size contact-dynamics model (``ContactDynamicsConfig()``:
+  PointNet 64-128-256 on P = 512 points, latent 128; untrained weights cost the
+  same as trained ones), exported, pushed to a local registry and aliased
+  ``@production``.
+- ``contactkit serve run`` runs in its own process **pinned to one core**
+  (``os.sched_setaffinity``), one torch thread. The clients run in this
+  process on the remaining cores: 16 asyncio tasks over one ``httpx`` pool of
+  16 connections to 127.0.0.1 (loopback only), each in a closed loop (send,
+  wait for the answer, send again) until its share of the request count is
+  done or the time cap is reached.
+- Requests: ``POST /v1/models/bench@production/predict`` with the default
+  ``rollout`` module, B = 1, T = 3 actions, tensors as base64 (the compact
+  format a robot client uses) and, for comparison, as JSON lists. Every
+  answer is checked (HTTP 200, the expected output shapes); any other answer
+  counts as a failure.
+- Baselines: ``GET /healthz`` under the same 16 clients (the HTTP stack alone)
+  and the same rollout called in-process through the loaded predictor, one
+  call at a time on one core (the model alone). With 16 closed-loop clients
+  on one server core, latency is about 16 service times: the p99 reported is
+  what a 16th client in the queue waits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+NAME = "serve"
+TITLE = "Inference service: contact-dynamics predict, 16 concurrent clients, server on one core"
+
+CLIENTS = 16
+P99_TARGET_MS = 50.0
+
+SERVER = r"""
+import os, sys
+os.sched_setaffinity(0, {int(sys.argv[1])})
+from contactkit.serve.service import serve
+serve(sys.argv[2], host="127.0.0.1", port=int(sys.argv[3]), cache_dir=sys.argv[4])
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _make_model(workdir: Path) -> Path:
+    """Export a thesis-size contact-dynamics model and push it as bench@production; returns the store."""
+    import torch
+
+    from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
+    from contactkit.serve.export import export_model
+    from contactkit.serve.registry import Registry
+    from contactkit.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(ContactDynamicsConfig())
+    ckpt = save_checkpoint(workdir / "checkpoint.pt", family="contact_dynamics", family_version="1",
+                           state_dict=model.state_dict(), model_config=model.cfg.to_dict(), config={},
+                           data={"kind": "contact_dynamics", "manifest_hash": "bench"}, stats={},
+                           train={})
+    exported = export_model(ckpt, workdir / "export", onnx=False, overwrite=True)
+    reg = Registry(workdir / "store", cache_dir=workdir / "cache")
+    reg.push(exported, "bench")
+    reg.alias("bench", 1, "production")
+    return workdir / "store"
+
+
+def _bodies(fmt: str) -> bytes:
+    from contactkit.serve.spec import tensor_to_b64
+
+    rng = np.random.default_rng(0)
+    arrays = {"points": (rng.normal(size=(1, 512, 3)) * 0.05).astype(np.float32),
+              "wrench_hist": rng.normal(size=(1, 4, 6)).astype(np.float32),
+              "actions": (rng.normal(size=(1, 3, 6)) * 0.01).astype(np.float32)}
+    enc = tensor_to_b64 if fmt == "b64" else (lambda a: a.tolist())
+    return json.dumps({"inputs": {k: enc(v) for k, v in arrays.items()}, "format": fmt}).encode()
+
+
+async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: float) -> dict:
+    """16 closed-loop clients; returns req/s, latency quantiles (ms) and failures."""
+    import httpx
+
+    latencies: list[float] = []
+    failures = 0
+    remaining = n_total
+    deadline = time.perf_counter() + cap_s
+    headers = {"Content-Type": "application/json"}
+    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
+
+    async with httpx.AsyncClient(limits=limits, timeout=30) as client:
+        async def worker():
+            nonlocal remaining, failures
+            while remaining > 0 and time.perf_counter() < deadline:
+                remaining -= 1
+                t0 = time.perf_counter()
+                try:
+                    resp = await client.request(method, url, content=body, headers=headers)
+                    ok = resp.status_code == 200 and (body is None or "line_W" in resp.json()["outputs"])
+                except httpx.HTTPError:
+                    ok = False
+                latencies.append(time.perf_counter() - t0)
+                failures += not ok
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+        wall = time.perf_counter() - t0
+    ms = np.array(latencies) * 1e3
+    return {"requests": len(ms), "failed": failures, "req_per_s": len(ms) / wall,
+            "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max())}
+
+
+def _in_process(store: Path, workdir: Path, n: int) -> dict:
+    """The model alone: the same rollout through the loaded predictor, one call at a time, one thread."""
+    import torch
+
+    from contactkit.serve.registry import Registry
+    from contactkit.serve.runtime import load_dir
+    from contactkit.serve.spec import validate_inputs
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        pred = load_dir(Registry(store, cache_dir=workdir / "cache").pull("bench@production"))
+        req = json.loads(_bodies("b64"))
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            pred.run("rollout", validate_inputs(pred.config["predict"]["inputs"], req["inputs"]))
+            times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    ms = np.array(times[max(1, n // 10):]) * 1e3  # first calls warm caches
+    return {"requests": n, "failed": 0, "req_per_s": 1e3 / float(ms.mean()),
+            "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max())}
+
+
+def run(quick: bool, workdir: Path) -> dict:
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    n, cap = (400, 15.0) if quick else (4000, 60.0)
+    cores = sorted(os.sched_getaffinity(0))
+    server_core = cores[0]
+    store = _make_model(workdir)
+    port = _free_port()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    server = subprocess.Popen([sys.executable, "-c", SERVER, str(server_core), str(store), str(port),
+                               str(workdir / "service-cache")], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    base = f"http://127.0.0.1:{port}"
+    client_affinity = set(cores[1:]) or {server_core}
+    saved_affinity = os.sched_getaffinity(0)
+    rows = []
+    try:
+        import httpx
+
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"service did not start: {server.stderr.read().decode()[-2000:]}")
+            time.sleep(0.1)
+        os.sched_setaffinity(0, client_affinity)
+        predict = f"{base}/v1/models/bench@production/predict"
+        for _ in range(20):  # loads the model and warms the connection pool
+            httpx.post(predict, content=_bodies("b64"), headers={"Content-Type": "application/json"}, timeout=60)
+
+        scenarios = [
+            ("GET /healthz (HTTP stack baseline)", "GET", f"{base}/healthz", None),
+            ("predict rollout, base64 tensors", "POST", predict, _bodies("b64")),
+            ("predict rollout, JSON lists", "POST", predict, _bodies("json")),
+        ]
+        for label, method, url, body in scenarios:
+            r = asyncio.run(_load(url, method, body, n, cap))
+            rows.append({"scenario": label, "clients": CLIENTS, **r})
+    finally:
+        os.sched_setaffinity(0, saved_affinity)
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    rows.append({"scenario": "in-process rollout (model alone, no HTTP)", "clients": 1,
+                 **_in_process(store, workdir, 200 if quick else 1000)})
+
+    for r in rows:
+        for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms"):
+            r[k] = round(r[k], 2)
+    b64, health, alone = rows[1], rows[0], rows[3]
+    figures = {"predict_req_per_s": b64["req_per_s"], "predict_p50_ms": b64["p50_ms"],
+               "predict_p99_ms": b64["p99_ms"], "predict_failed": b64["failed"] + rows[2]["failed"],
+               "p99_under_50ms": float(b64["p99_ms"] < P99_TARGET_MS),
+               "predict_vs_healthz_throughput": round(b64["req_per_s"] / health["req_per_s"], 3),
+               "http_overhead_ms": round(1e3 / b64["req_per_s"] - alone["p50_ms"], 2)}
+    notes = (__doc__.split("Protocol", 1)[1].split("\n", 1)[1].strip() + "\n\n"
+             f"Server on core {server_core}, clients on cores {sorted(client_affinity)}; "
+             f"{'quick' if quick else 'full'} mode: up to {n} requests or {cap:.0f} s per scenario. "
+             f"Target: no failed requests and predict p99 under {P99_TARGET_MS:.0f} ms "
+             f"({'met' if figures['p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'} here). "
+             "`http_overhead_ms` is the server time per request beyond the model itself "
+             "(1 / throughput minus the in-process p50).")
+    return {"table": rows, "notes": notes, "figures": figures}
+
+
+if __name__ == "__main__":  # pragma: no cover - python benchmarks/bench_serve.py [--quick]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run("--quick" in sys.argv, Path(tmp))
+    for row in res["table"]:
+        print(row)
+    print(res["figures"])

@@ -1,0 +1,148 @@
+"""``contactkit serve export|run`` and ``contactkit registry push|list|show|alias|pull``.
+
+Wired into :mod:`contactkit.cli` by :func:`add_serve_parsers`. Every verb
+imports its implementation lazily, and none imports the training stack except
+``serve export`` (which reads a checkpoint, torch only), so the robot PC runs
+``contactkit registry pull`` with the ``serve`` extra alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+
+def serve_export(args) -> int:
+    """Export a checkpoint for serving: contactkit serve export CKPT OUT_DIR"""
+    from contactkit.serve.export import export_model
+
+    out = export_model(Path(args.checkpoint), Path(args.out_dir), metrics=args.metrics,
+                       onnx=not args.no_onnx, overwrite=args.overwrite)
+    cfg = json.loads((out / "config.json").read_text())
+    for name, mod in cfg["modules"].items():
+        err = mod.get("parity_max_abs_err")
+        print(f"{name:>10}: {mod.get('onnx', '(no onnx)')}" + ("" if err is None else f"  parity {err:.1e}"))
+    print(f"exported {cfg['family']} to {out}")
+    return 0
+
+
+def serve_run(args) -> int:
+    """Run the inference service: contactkit serve run --registry URL [--host --port --token]"""
+    from contactkit.serve.service import serve
+
+    serve(args.registry or _default_registry(), host=args.host, port=args.port, token=args.token,
+          cache_dir=args.cache, max_body=args.max_body)
+    return 0
+
+
+def _default_registry() -> str:
+    from contactkit.serve.registry import default_registry_url
+
+    return default_registry_url()
+
+
+def _registry(args):
+    from contactkit.serve.registry import Registry
+
+    return Registry(args.registry, token=args.token, cache_dir=args.cache)
+
+
+def registry_push(args) -> int:
+    """Push an exported model directory as a new version: contactkit registry push DIR NAME"""
+    m = _registry(args).push(Path(args.dir), args.name)
+    print(f"pushed {m['name']}:{m['version']} ({len(m['files'])} files, family {m['family']})")
+    return 0
+
+
+def registry_list(args) -> int:
+    """List the models in the registry with their versions and aliases."""
+    rows = _registry(args).list()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    for r in rows:
+        aliases = ", ".join(f"@{a}={v}" for a, v in sorted(r["aliases"].items()))
+        print(f"{r['name']}: versions {r['versions'][0]}..{r['versions'][-1]} ({len(r['versions'])})"
+              + (f"  {aliases}" if aliases else ""))
+    if not rows:
+        print("(no models)")
+    return 0
+
+
+def registry_show(args) -> int:
+    """Show a model (NAME) or one version's manifest (NAME:VERSION or NAME@ALIAS) as JSON."""
+    print(json.dumps(_registry(args).show(args.ref), indent=1, sort_keys=True))
+    return 0
+
+
+def registry_alias(args) -> int:
+    """Point an alias at a version: contactkit registry alias NAME VERSION ALIAS"""
+    rec = _registry(args).alias(args.name, args.version, args.alias)
+    print(f"{rec['name']}@{rec['alias']} -> {rec['version']}")
+    return 0
+
+
+def registry_pull(args) -> int:
+    """Pull a verified copy: contactkit registry pull NAME@ALIAS [--to DIR]"""
+    path = _registry(args).pull(args.ref, to=args.to)
+    print(path)
+    return 0
+
+
+def _add(sub, name, fn):
+    doc = (fn.__doc__ or "").strip()
+    p = sub.add_parser(name, help=doc.splitlines()[0], description=doc)
+    p.set_defaults(fn=fn)
+    return p
+
+
+def _store_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--registry", default=None,
+                   help="store URL: a path, an fsspec URL or http(s)://service (default $CONTACTKIT_REGISTRY)")
+    p.add_argument("--token", default=os.environ.get("CONTACTKIT_TOKEN"),
+                   help="bearer token for an http(s) registry (default $CONTACTKIT_TOKEN)")
+    p.add_argument("--cache", default=None, help="pull cache directory (default $CONTACTKIT_CACHE)")
+
+
+def add_serve_parsers(groups) -> None:
+    """Add the ``serve`` and ``registry`` groups to the ``contactkit`` subparsers object."""
+    g = groups.add_parser("serve", help="export models and run the inference service").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "export", serve_export)
+    p.add_argument("checkpoint", help="checkpoint.pt written by contactkit train fit")
+    p.add_argument("out_dir", help="directory to create")
+    p.add_argument("--metrics", default=None, help="eval metrics.json (default: eval/ beside the checkpoint)")
+    p.add_argument("--no-onnx", action="store_true", help="skip the ONNX graphs")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists")
+    p = _add(g, "run", serve_run)
+    p.add_argument("--registry", default=None, help="store to serve: a path or fsspec URL")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0 for the robot network)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--token", default=os.environ.get("CONTACTKIT_TOKEN"),
+                   help="require this bearer token (default $CONTACTKIT_TOKEN)")
+    p.add_argument("--cache", default=None, help="the service's model cache directory")
+    p.add_argument("--max-body", type=int, default=4 << 20, help="largest predict body, bytes")
+
+    g = groups.add_parser("registry", help="push, list, show, alias and pull models").add_subparsers(
+        dest="verb", metavar="<verb>", required=True)
+    p = _add(g, "push", registry_push)
+    p.add_argument("dir", help="exported model directory")
+    p.add_argument("name", help="model name, [a-z0-9][a-z0-9_-]*")
+    _store_args(p)
+    p = _add(g, "list", registry_list)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    _store_args(p)
+    p = _add(g, "show", registry_show)
+    p.add_argument("ref", help="NAME, NAME:VERSION or NAME@ALIAS")
+    _store_args(p)
+    p = _add(g, "alias", registry_alias)
+    p.add_argument("name")
+    p.add_argument("version", type=int)
+    p.add_argument("alias", help="e.g. production, staging")
+    _store_args(p)
+    p = _add(g, "pull", registry_pull)
+    p.add_argument("ref", help="NAME@ALIAS or NAME:VERSION")
+    p.add_argument("--to", default=None, help="copy the verified version here (default: cache only)")
+    _store_args(p)

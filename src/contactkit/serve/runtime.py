@@ -1,0 +1,87 @@
+"""Robot-side runtime: load an exported model (a directory or ``name@alias``) into its predictor.
+
+Needs only the core install plus the ``serve`` extra (torch, safetensors,
+httpx, fsspec): no Lightning, Hydra, zarr, webdataset, open3d, Ray or Drake.
+Weights come from ``model.safetensors`` (no unpickling); a directory that was
+pulled from a registry is re-verified against its ``MANIFEST.json`` first.
+
+    from contactkit.serve import load
+    from contactkit.models.mppi import MPPIController
+
+    model = load("spatula@production", registry="http://lab-server:8080")
+    controller = MPPIController(model)
+    action = controller.command(points_E, wrench_hist_E, goal_lines_W, X_WE)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from contactkit.errors import ContactkitError
+from contactkit.serve import spec as S
+from contactkit.serve.families import get_serve_family
+
+
+def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
+             name: str | None = None, version: int | None = None, backend: str = "torch") -> Any:
+    """The family's predictor for an exported model directory.
+
+    verify: when the directory holds a registry ``MANIFEST.json`` (a pull),
+    check every file's sha256 before loading. name/version default to the
+    manifest's. backend: ``torch`` (the full predictor, what controllers use)
+    or ``onnx`` (the family's onnxruntime runner: ``run(module, inputs)`` only,
+    what the service uses; it still checks that the weights load).
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from contactkit.serve.registry import read_manifest, verify_tree
+
+    model_dir = Path(model_dir)
+    config = S.read_config(model_dir)
+    manifest = read_manifest(model_dir)
+    if manifest is not None:
+        if verify:
+            verify_tree(model_dir, manifest)
+        name = name or manifest.get("name")
+        version = version if version is not None else manifest.get("version")
+    weights = model_dir / S.WEIGHTS_FILE
+    if not weights.is_file():
+        raise ContactkitError(f"{model_dir}: no {S.WEIGHTS_FILE}")
+    try:
+        state = load_file(str(weights), device="cpu")
+    except (SafetensorError, OSError) as exc:
+        raise ContactkitError(f"{weights}: not a readable safetensors file ({exc})") from exc
+    family = get_serve_family(config["family"])
+    model = family.build(config["model_config"], state).to(device)
+    if backend == "onnx":
+        return family.onnx_runner(model_dir, config, name=name, version=version)
+    if backend != "torch":
+        raise ContactkitError(f"backend {backend!r} is not torch | onnx")
+    return family.predictor(model, config, name=name, version=version)
+
+
+def load(ref_or_dir: str | Path, *, registry: str | None = None, token: str | None = None,
+         cache_dir: str | Path | None = None, device: str = "cpu") -> Any:
+    """Predictor from a directory or a registry reference (``name@production``, ``name:3``).
+
+    A reference is pulled (sha256-verified) into the local cache first; a
+    cached version loads without the network, and an alias falls back to its
+    last cached resolution when the registry is unreachable. registry:
+    store URL (default ``$CONTACTKIT_REGISTRY``); token: for an http(s)
+    registry (default ``$CONTACTKIT_TOKEN``).
+    """
+    from contactkit.serve.registry import Registry, parse_ref
+
+    path = Path(ref_or_dir)
+    if path.is_dir():
+        return load_dir(path, device=device)
+    if isinstance(ref_or_dir, Path) or "/" in str(ref_or_dir):
+        raise ContactkitError(f"{ref_or_dir}: no such model directory")
+    ref = parse_ref(str(ref_or_dir))
+    reg = Registry(registry, token=token, cache_dir=cache_dir)
+    version = reg.resolve(ref)
+    # pull() hands back a directory it has just verified, so loading does not hash it again.
+    return load_dir(reg.pull(f"{ref.name}:{version}"), device=device, verify=False, name=ref.name,
+                    version=version)

@@ -1,0 +1,114 @@
+"""Export: the directory format, ONNX parity against torch, loading from safetensors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+from safetensors.torch import load_file
+from serve_fixtures import make_checkpoint, observation, small_model
+
+from contactkit.errors import ContactkitError, SchemaError
+from contactkit.serve.export import export_model
+from contactkit.serve.runtime import load_dir
+
+
+def test_layout_and_config_fields(exported):
+    names = sorted(p.relative_to(exported).as_posix() for p in exported.rglob("*") if p.is_file())
+    assert names == ["card.md", "config.json", "model.safetensors", "onnx/decoder.onnx",
+                     "onnx/dynamics.onnx", "onnx/encoder.onnx", "stats.json"]
+    cfg = json.loads((exported / "config.json").read_text())
+    assert (cfg["format"], cfg["family"], cfg["family_version"]) == ("contactkit.model", "contact_dynamics", "1")
+    assert cfg["data"] == {"kind": "contact_dynamics", "manifest_hash": "sha256:test0"}
+    assert cfg["config"]["seed"] == 0 and cfg["model_config"]["latent"] == 16
+    enc = cfg["modules"]["encoder"]
+    assert [(s["name"], s["shape"], s["dtype"], s["units"], s["frame"]) for s in enc["inputs"]] == [
+        ("points", ["B", "P", 3], "float32", "m", "E"), ("wrench_hist", ["B", 4, 6], "float32", "N, N·m", "E")]
+    assert [s["name"] for s in cfg["modules"]["dynamics"]["outputs"]] == ["z_next", "delta_a"]
+    assert [s["name"] for s in cfg["predict"]["inputs"]] == ["points", "wrench_hist", "actions", "X_WE0"]
+    assert cfg["metrics"]["line_error_mm"] == 3.25
+    card = (exported / "card.md").read_text()
+    assert "sha256:test0" in card and "| line_error_mm | 3.25 |" in card and "Intended use" in card
+    # Weights are the model's own tensors, normalisation buffers included.
+    state = load_file(str(exported / "model.safetensors"))
+    ref = small_model().state_dict()
+    assert state.keys() == ref.keys() and all(torch.equal(state[k], ref[k]) for k in ref)
+
+
+@pytest.mark.parametrize("module", ["encoder", "dynamics", "decoder"])
+def test_onnx_matches_torch_on_new_random_inputs(exported, module):
+    # Independent of the export's own check: other sizes, other seed, the original torch model.
+    model = small_model()
+    sess = ort.InferenceSession(str(exported / "onnx" / f"{module}.onnx"), providers=["CPUExecutionProvider"])
+    points, wrench, actions, _ = observation(B=7, P=33, seed=5)
+    z = torch.randn(7, 16)
+    with torch.no_grad():
+        if module == "encoder":
+            feed, ref = {"points": points, "wrench_hist": wrench}, (model.encode(points, wrench),)
+        elif module == "dynamics":
+            feed, ref = {"z": z, "a": actions[:, 0]}, model.step(z, actions[:, 0])
+        else:
+            feed, ref = {"z": z}, model.decode(z)
+    got = sess.run(None, {k: v.numpy() for k, v in feed.items()})
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref):
+        assert g.shape == tuple(r.shape)
+        np.testing.assert_allclose(g, r.numpy(), atol=1e-4, rtol=0)
+    if module == "dynamics":
+        assert np.abs(got[1]).max() > 0  # the offset head is in the graph, not zeros
+
+
+def test_vision_only_exports_points_only(tmp_path):
+    out = export_model(make_checkpoint(tmp_path / "c.pt", variant="vision_only"), tmp_path / "m")
+    cfg = json.loads((out / "config.json").read_text())
+    assert [s["name"] for s in cfg["modules"]["encoder"]["inputs"]] == ["points"]
+    sess = ort.InferenceSession(str(out / "onnx/encoder.onnx"), providers=["CPUExecutionProvider"])
+    points = observation(B=3, P=20)[0]
+    ref = small_model("vision_only").encode(points).detach().numpy()
+    np.testing.assert_allclose(sess.run(None, {"points": points.numpy()})[0], ref, atol=1e-4, rtol=0)
+
+
+def test_loaded_predictor_equals_original_model(exported):
+    model, pred = small_model(), load_dir(exported)
+    points, wrench, actions, X = observation(B=3, P=40, seed=2)
+    with torch.no_grad():
+        ref = model.rollout(points, wrench, actions, X)
+    got = pred.rollout(points, wrench, actions, X)
+    for key in ("contact_prob", "line", "wrench", "delta_a", "X_WE", "line_W"):
+        assert torch.equal(got[key], ref[key]), key
+    z = pred.encode(points.numpy(), wrench.numpy())  # numpy in works too
+    assert torch.equal(z, model.encode(points, wrench))
+
+
+def test_export_refusals(checkpoint, exported, tmp_path):
+    with pytest.raises(ContactkitError, match="exists"):
+        export_model(checkpoint, exported)
+    with pytest.raises(ContactkitError, match="cannot be served yet"):
+        export_model(make_checkpoint(tmp_path / "n.pt", family="ndcf"), tmp_path / "ndcf")
+    assert not (tmp_path / "ndcf").exists()
+    assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]  # no staging left behind
+    with pytest.raises(SchemaError, match="not an exported contactkit model"):
+        load_dir(tmp_path)
+
+
+@pytest.mark.parametrize("with_pose", [True, False])
+def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
+    # What the service answers with (onnxruntime + numpy poses) against the torch predictor.
+    runner, pred = load_dir(exported, backend="onnx"), load_dir(exported)
+    points, wrench, actions, X = observation(B=3, P=40, seed=7)
+    actions[:, :, 3:] *= 20  # rotations large enough to exercise the pose propagation
+    inputs = {"points": points.numpy(), "wrench_hist": wrench.numpy(), "actions": actions.numpy()}
+    if with_pose:
+        inputs["X_WE0"] = X.numpy()
+    got = runner.run("rollout", inputs)
+    ref = pred.run("rollout", inputs)
+    assert got.keys() == ref.keys() == {"contact_prob", "contact_logit", "line", "wrench", "delta_a", "X_WE",
+                                        "line_W"}
+    for key in ref:
+        assert got[key].shape == ref[key].shape, key
+        np.testing.assert_allclose(got[key], ref[key], rtol=1e-5, atol=1e-6, err_msg=key)
+    z = runner.run("encoder", inputs)["z"]
+    np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
