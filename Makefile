@@ -3,6 +3,7 @@
 #   make test        install what the tests need, run the default suite (< 10 min on 2 cores)
 #   make test-slow   the slow tests (1 GB MCAP, reduced training runs)
 #   make bench       the benchmarks; figures go to docs/benchmarks.md
+#   make verify-lerobot  load a LeRobot export back with lerobot itself (separate venv, large download)
 # Pick another torch build with TORCH, e.g.
 #   make test TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
 SHELL := /bin/bash
@@ -15,7 +16,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.contactkit-$(EXTRAS)-$(shell cat pyproject.toml | sha256sum | cut -c1-12)
 DEMO_OUT ?= demo-out
 
-.PHONY: install sysdeps test test-slow bench demo clean help
+.PHONY: install sysdeps test test-slow bench demo verify-lerobot clean help
 .DEFAULT_GOAL := help
 
 help:
@@ -56,6 +57,9 @@ bench: install
 
 demo: install
 	$(PY) -m contactkit.demo --out $(DEMO_OUT)
+
+verify-lerobot: install
+	bash scripts/verify_lerobot.sh
 
 clean:
 	rm -rf $(DEMO_OUT) bench-out .pytest_cache

@@ -277,7 +277,9 @@ def _ray_rows(raw: Path, workdir: Path, written: dict, in_bytes: int, repeats: i
     if ray.is_initialized():
         raise ContactkitError("Ray is already initialised in this process; the benchmark starts its own")
     t0 = time.perf_counter()
-    ray.init(num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
+    # address="local": a new instance even when another Ray runs on this machine
+    # (with no address, ray.init joins the latest cluster started here).
+    ray.init(address="local", num_cpus=WORKERS, include_dashboard=False, log_to_driver=False)
     init_s = time.perf_counter() - t0
     overrides = ["executor=ray", "ray.address=local", "ray.num_cpus_per_task=1"]
     try:
@@ -359,7 +361,7 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
         figures.update({"ray_MBps": ray_row["MB/s"], "ray_eps": ray_row["episodes/s"],
                         "ray_vs_decode": ray_row["vs decode"], "ray_init_s": round(start["init_s"], 2),
                         "ray_first_job_s": round(start["first_job_s"], 2)})
-        ray_note = (f"Ray start-up, excluded from its row: `ray.init(num_cpus={WORKERS})` took "
+        ray_note = (f"Ray start-up, excluded from its row: `ray.init(address=\"local\", num_cpus={WORKERS})` took "
                     f"{start['init_s']:.1f} s, then a first job on {WARMUP.episodes} tiny episodes "
                     f"(worker processes spawn and import contactkit) {start['first_job_s']:.1f} s.")
     else:
@@ -379,7 +381,9 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
         "`contactkit.pipeline.jobs.run` (its wall time includes composing the job config and the driver "
         "hashing the inputs; the worker hashes them again for provenance), and is checked complete, "
         f"message counts included, before its time counts. The store came to {out_bytes / MB:.0f} MB "
-        f"(image arrays: {codecs}). MB = 10^6 bytes of raw input on disk."
+        f"(image arrays: {codecs}). MB = 10^6 bytes of raw input on disk. OMP_NUM_THREADS is "
+        f"{os.environ.get('OMP_NUM_THREADS', 'unset')} in the driver and local workers; Ray sets it "
+        "to 1 in its workers."
     )
     baseline = (
         f"**Baseline.** `vs decode` divides by the {WORKERS}-process bare decode (the parallelism of "

@@ -446,9 +446,9 @@ step time. `torch.set_num_threads` in turn {', '.join(map(str, threads_list))}. 
 
 **Baseline.** pytorch_mppi {_peer_version()} `MPPI` driving the same model object in the same run: state = [z, X_WE
 rows 1-3] (float32), dynamics = `ContactDynamicsModel.step` + the 3.3.1 pose propagation, step-dependent
-running cost = Eq. 3.3 on the decoded line and contact likelihood at each step (so it decodes H steps;
-ours also decodes t = 0 and the 6-d wrench head, and runs one extra 1-sample rollout to report its
-plan), same sigma (as covariance sigma^2), lambda = {base.temperature:g}, bounds, zero initial sequence.
+running cost = Eq. 3.3 on the decoded line and contact likelihood at each step (both call `decode`, wrench
+head included; ours also decodes t = 0 for all K samples, propagates poses in float64 and runs one extra
+1-sample rollout to report its plan), same sigma (as covariance sigma^2), lambda = {base.temperature:g}, bounds, zero initial sequence.
 pytorch_mppi makes **one** MPPI update per `command()`; the like-for-like row is ours with
 `n_iterations=1`. Ours by default makes {base.n_iterations} (steadier plans, see `MPPIConfig.n_iterations`).
 pytorch_mppi also adds its information-theoretic action-perturbation cost and does not evaluate the

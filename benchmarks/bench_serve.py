@@ -72,7 +72,7 @@ def _make_model(workdir: Path) -> Path:
                            state_dict=model.state_dict(), model_config=model.cfg.to_dict(), config={},
                            data={"kind": "contact_dynamics", "manifest_hash": "bench"}, stats={},
                            train={})
-    exported = export_model(ckpt, workdir / "export", onnx=False, overwrite=True)
+    exported = export_model(ckpt, workdir / "export", overwrite=True)
     reg = Registry(workdir / "store", cache_dir=workdir / "cache")
     reg.push(exported, "bench")
     reg.alias("bench", 1, "production")
@@ -90,8 +90,13 @@ def _bodies(fmt: str) -> bytes:
     return json.dumps({"inputs": {k: enc(v) for k, v in arrays.items()}, "format": fmt}).encode()
 
 
-async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: float) -> dict:
-    """16 closed-loop clients; returns req/s, latency quantiles (ms) and failures."""
+async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: float,
+                rate_per_client: float | None = None) -> dict:
+    """16 clients, closed loop (rate None) or each sending at a fixed rate (Hz, staggered over one period).
+
+    Returns req/s, latency quantiles (ms) and failures. A paced client that falls behind sends at
+    once but does not burst to catch up.
+    """
     import httpx
 
     latencies: list[float] = []
@@ -102,9 +107,16 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
     limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
 
     async with httpx.AsyncClient(limits=limits, timeout=30) as client:
-        async def worker():
+        async def worker(i: int):
             nonlocal remaining, failures
+            period = 1.0 / rate_per_client if rate_per_client else 0.0
+            next_t = time.perf_counter() + period * i / CLIENTS
             while remaining > 0 and time.perf_counter() < deadline:
+                if period:
+                    await asyncio.sleep(max(0.0, next_t - time.perf_counter()))
+                    next_t = max(next_t + period, time.perf_counter())
+                if remaining <= 0:  # another client took the last request while this one slept
+                    break
                 remaining -= 1
                 t0 = time.perf_counter()
                 try:
@@ -116,7 +128,7 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
                 failures += not ok
 
         t0 = time.perf_counter()
-        await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+        await asyncio.gather(*(worker(i) for i in range(CLIENTS)))
         wall = time.perf_counter() - t0
     ms = np.array(latencies) * 1e3
     return {"requests": len(ms), "failed": failures, "req_per_s": len(ms) / wall,
@@ -135,7 +147,8 @@ def _in_process(store: Path, workdir: Path, n: int) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        pred = load_dir(Registry(store, cache_dir=workdir / "cache").pull("bench@production"))
+        # The runner the service answers with (onnxruntime), so the difference is the HTTP path.
+        pred = load_dir(Registry(store, cache_dir=workdir / "cache").pull("bench@production"), backend="onnx")
         req = json.loads(_bodies("b64"))
         times = []
         for _ in range(n):
@@ -191,7 +204,12 @@ def run(quick: bool, workdir: Path) -> dict:
         ]
         for label, method, url, body in scenarios:
             r = asyncio.run(_load(url, method, body, n, cap))
-            rows.append({"scenario": label, "clients": CLIENTS, **r})
+            rows.append({"scenario": label, "clients": CLIENTS, "offered_req_per_s": "max", **r})
+        # Robot-like load: every client at a fixed control rate, together half of the capacity just measured.
+        rate = 0.5 * rows[1]["req_per_s"] / CLIENTS
+        r = asyncio.run(_load(predict, "POST", _bodies("b64"), n, cap, rate_per_client=rate))
+        rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
+                     "offered_req_per_s": round(rate * CLIENTS, 1), **r})
     finally:
         os.sched_setaffinity(0, saved_affinity)
         server.terminate()
@@ -199,23 +217,29 @@ def run(quick: bool, workdir: Path) -> dict:
             server.wait(timeout=10)
         except subprocess.TimeoutExpired:
             server.kill()
-    rows.append({"scenario": "in-process rollout (model alone, no HTTP)", "clients": 1,
+    rows.append({"scenario": "in-process rollout (model alone, no HTTP)", "clients": 1, "offered_req_per_s": "max",
                  **_in_process(store, workdir, 200 if quick else 1000)})
 
     for r in rows:
         for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms"):
             r[k] = round(r[k], 2)
-    b64, health, alone = rows[1], rows[0], rows[3]
+    health, b64, paced, alone = rows[0], rows[1], rows[3], rows[4]
     figures = {"predict_req_per_s": b64["req_per_s"], "predict_p50_ms": b64["p50_ms"],
-               "predict_p99_ms": b64["p99_ms"], "predict_failed": b64["failed"] + rows[2]["failed"],
+               "predict_p99_ms": b64["p99_ms"], "paced_p50_ms": paced["p50_ms"], "paced_p99_ms": paced["p99_ms"],
+               "predict_failed": sum(r["failed"] for r in rows),
                "p99_under_50ms": float(b64["p99_ms"] < P99_TARGET_MS),
+               "paced_p99_under_50ms": float(paced["p99_ms"] < P99_TARGET_MS),
                "predict_vs_healthz_throughput": round(b64["req_per_s"] / health["req_per_s"], 3),
                "http_overhead_ms": round(1e3 / b64["req_per_s"] - alone["p50_ms"], 2)}
     notes = (__doc__.split("Protocol", 1)[1].split("\n", 1)[1].strip() + "\n\n"
              f"Server on core {server_core}, clients on cores {sorted(client_affinity)}; "
              f"{'quick' if quick else 'full'} mode: up to {n} requests or {cap:.0f} s per scenario. "
-             f"Target: no failed requests and predict p99 under {P99_TARGET_MS:.0f} ms "
-             f"({'met' if figures['p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'} here). "
+             f"Target: no failed requests and predict p99 under {P99_TARGET_MS:.0f} ms: "
+             f"closed loop {'met' if figures['p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'}, "
+             f"paced {'met' if figures['paced_p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'} "
+             "here. Closed-loop latency is about 16 service times by construction (every client waits in one "
+             "queue on one core), so it meets 50 ms only while a request costs under about 3 ms; the paced row "
+             "is the robot-like load (controllers at a fixed rate). "
              "`http_overhead_ms` is the server time per request beyond the model itself "
              "(1 / throughput minus the in-process p50).")
     return {"table": rows, "notes": notes, "figures": figures}

@@ -125,6 +125,13 @@ def check_result(name: str, result: Any) -> dict:
     return result
 
 
+def _fmt(v: Any) -> str:
+    """A value for a table cell: floats to 4 significant digits, no exponent below 10^15."""
+    if isinstance(v, float) and v == v and abs(v) < 1e15:
+        return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
+    return str(v)
+
+
 def format_table(rows: list[dict]) -> str:
     """Rows as a markdown table; columns in first-seen order, empty cells where a row lacks one."""
     if not rows:
@@ -134,11 +141,7 @@ def format_table(rows: list[dict]) -> str:
         cols += [c for c in r if c not in cols]
 
     def cell(v: Any) -> str:
-        if v is None:
-            return ""
-        if isinstance(v, float):
-            v = f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
-        return str(v).replace("|", "\\|").replace("\n", " ")
+        return "" if v is None else _fmt(v).replace("|", "\\|").replace("\n", " ")
 
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     lines += ["| " + " | ".join(cell(r.get(c)) for c in cols) + " |" for r in rows]
@@ -156,8 +159,7 @@ def render_section(name: str, title: str, result: dict, *, quick: bool, command:
     timing: ``{"seconds", "load_before", "load_after"}`` from :func:`run_one`.
     """
     start, end = markers(name)
-    figures = ", ".join(f"`{k}` = {v:.4g}" if isinstance(v, float) else f"`{k}` = {v}"
-                        for k, v in result["figures"].items())
+    figures = ", ".join(f"`{k}` = {_fmt(v)}" for k, v in result["figures"].items())
     return "\n".join([
         start,
         f"## {title}",

@@ -168,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     from contactkit.cli_tactile import add_tactile_parsers
 
     add_tactile_parsers(groups)
+    __import__("contactkit.cli_serve", fromlist=["add_serve_parsers"]).add_serve_parsers(groups)
     return parser
 
 

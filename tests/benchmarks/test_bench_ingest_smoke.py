@@ -13,11 +13,17 @@ from pathlib import Path
 
 import pytest
 
-# `benchmarks` is a top-level package of the repo, not of the installed
-# contactkit: make the checkout importable however pytest was started.
+# `benchmarks` is a top-level package of the checkout, not of the installed
+# contactkit, and dash (a dependency of open3d) installs an unrelated top-level
+# `benchmarks` package in site-packages: put the checkout first and drop any
+# other `benchmarks` already imported.
 REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+_other = sys.modules.get("benchmarks")
+if _other is not None and Path(getattr(_other, "__file__", "") or "").parent != REPO / "benchmarks":
+    for _name in [n for n in sys.modules if n == "benchmarks" or n.startswith("benchmarks.")]:
+        del sys.modules[_name]
 
 from benchmarks import bench_ingest, run as bench_run  # noqa: E402
 from contactkit.errors import ContactkitError  # noqa: E402
@@ -45,12 +51,15 @@ def test_write_dataset_counts_match_the_logs(tmp_path):
     assert img.shape == (6, 48, 64, 3) and int(img[:].max()) > 0
 
 
-def test_measure_tiny_gives_consistent_rows(tmp_path):
-    res = bench_ingest.measure(tmp_path, TINY, repeats=1, ray=True)
+@pytest.mark.parametrize("ray", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_measure_tiny_gives_consistent_rows(tmp_path, ray):
+    # With Ray it takes 15-40 s here (ray.init alone 8-20 s on 2 loaded cores): slow.
+    res = bench_ingest.measure(tmp_path, TINY, repeats=1, ray=ray)
     bench_run.check_result("ingest", res)
     runs = [r["run"] for r in res["table"]]
     assert runs[0].startswith("bare decode, 1") and runs[1].startswith("bare decode, 2")
-    assert any("executor=local" in r for r in runs) and any("executor=ray" in r for r in runs)
+    assert any("executor=local" in r for r in runs)
+    assert any("executor=ray" in r for r in runs) == ray
     for r in res["table"]:
         assert r["s"] > 0 and r["MB/s"] > 0
         assert (r["msg/s"] is None) != (r["episodes/s"] is None)
@@ -58,9 +67,10 @@ def test_measure_tiny_gives_consistent_rows(tmp_path):
     local = next(r for r in res["table"] if "executor=local" in r["run"])
     assert local["vs decode"] == pytest.approx(local["MB/s"] / base, abs=0.01)
     f = res["figures"]
-    assert f["ray_init_s"] > 0 and f["ray_first_job_s"] > 0
     assert f["local_eps"] == local["episodes/s"]
-    assert "Baseline" in res["notes"] and "ray.init" in res["notes"]
+    assert "Baseline" in res["notes"]
+    if ray:
+        assert f["ray_init_s"] > 0 and f["ray_first_job_s"] > 0 and "ray.init" in res["notes"]
 
 
 def test_update_doc_rewrites_only_its_section(tmp_path):

@@ -14,6 +14,7 @@ import pytest
 import torch
 from serve_fixtures import observation, small_model
 
+from contactkit.errors import SchemaError
 from contactkit.serve.registry import (IntegrityError, Registry, RegistryError, StoreUnavailable, parse_ref,
                                        validate_name)
 from contactkit.serve.runtime import load
@@ -70,7 +71,7 @@ def test_refs_and_refusals(reg, exported, tmp_path):
     assert validate_name("a0_-z") == "a0_-z"
     with pytest.raises(RegistryError, match="positive integer"):
         parse_ref("a:0")
-    with pytest.raises(Exception, match="not an exported contactkit model"):
+    with pytest.raises(SchemaError, match="not an exported contactkit model"):
         reg.push(tmp_path, "empty")
     reg.push(exported, "m")
     with pytest.raises(RegistryError, match="no such version"):

@@ -106,5 +106,5 @@ def test_regrasp_resets_the_base(episode):
 
 def test_length_mismatch_is_an_episode_error(episode):
     t = read_frame_times(episode / "gelsight" / "left.csv")
-    with pytest.raises(EpisodeError, match="frames but"):
+    with pytest.raises(EpisodeError, match="more frames than frame times"):
         compute_shear(iter_video_frames(episode / "gelsight" / "left.mp4"), t[:-1], None, None)

@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, require
 from contactkit.serve import spec as S
 from contactkit.serve.families import ExportModule, get_serve_family
 
@@ -113,6 +113,9 @@ def _jsonable(obj: Any) -> Any:
 
 def _export_onnx(m: ExportModule, path: Path) -> None:
     import torch
+
+    require("onnx", "serve")  # torch.onnx writes the graph with it; say which extra, not torch's message
+    require("onnxruntime", "serve")
 
     inputs = m.example(TRACE_SIZES)
     in_names = [s["name"] for s in m.inputs]

@@ -489,15 +489,24 @@ class HttpStore(Store):
         src = Path(src)
         files = model_files(src)
         local = {rel: S.sha256_file(src / rel) for rel in files}
-        with tempfile.SpooledTemporaryFile(max_size=64 << 20) as buf:
+        with tempfile.TemporaryFile() as buf:
             with tarfile.open(fileobj=buf, mode="w") as tar:
                 for rel in files:
                     tar.add(src / rel, arcname=rel, recursive=False)
+            size, h = buf.tell(), hashlib.sha256()
             buf.seek(0)
-            body = buf.read()
-        headers = {"Content-Type": "application/x-tar", "X-Content-SHA256": hashlib.sha256(body).hexdigest()}
-        manifest = self._request("POST", f"/v1/registry/models/{name}/versions", content=body,
-                                 headers=headers).json()
+            while block := buf.read(_CHUNK):
+                h.update(block)
+            buf.seek(0)
+
+            def body() -> Iterator[bytes]:  # streamed: a model of several GB never sits in memory
+                while block := buf.read(_CHUNK):
+                    yield block
+
+            headers = {"Content-Type": "application/x-tar", "Content-Length": str(size),
+                       "X-Content-SHA256": h.hexdigest()}
+            manifest = self._request("POST", f"/v1/registry/models/{name}/versions", content=body(),
+                                     headers=headers).json()
         stored = {rel: meta["sha256"] for rel, meta in manifest["files"].items()}
         if stored != local:
             raise IntegrityError(f"push {name}:{manifest['version']}: the server stored different bytes "

@@ -222,7 +222,8 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
         elif module in config.get("modules", {}):
             specs = config["modules"][module]["inputs"]
         else:
-            raise HTTPException(422, f"module: {module!r} is not one of rollout, {', '.join(config.get('modules', {}))}")
+            known = ", ".join(["rollout", *config.get("modules", {})])
+            raise HTTPException(422, f"module: {module!r} is not one of {known}")
         fmt = req.get("format", "json")
         if fmt not in ("json", "b64"):
             raise HTTPException(422, f"format: {fmt!r} is not json | b64")

@@ -291,7 +291,7 @@ class ContactSeekingPolicy:
     rng: np.random.Generator
     force_low: float = 3.0
     force_high: float = 14.0
-    lift_probability: float = 0.08
+    lift_probability: float = 0.2
     max_tilt: float = 0.35
     max_depth: float = 0.035
     corner_probability: float = 0.5
@@ -317,7 +317,7 @@ class ContactSeekingPolicy:
         across = np.cross(along, [0.0, 0.0, 1.0])  # rotating about it raises the edge's +y end
         roll_fix = 0.4 * (self._roll_target - edge[2]) / max(np.linalg.norm(edge[:2]), 0.5)
         if not obs.contact:
-            dp = np.array([rng.normal(0, 0.004), rng.normal(0, 0.004), -rng.uniform(0.004, 0.012)])
+            dp = np.array([rng.normal(0, 0.004), rng.normal(0, 0.004), -rng.uniform(0.002, 0.008)])
             sigma = (0.02, 0.004, 0.02)  # pitch, roll, yaw noise, rad
         else:
             if rng.random() < 0.25 or not np.any(self._scrape):

@@ -23,6 +23,7 @@ import torch
 from contactkit.models.contact_dynamics import (ContactDynamicsConfig, ContactDynamicsModel,
                                                 contact_dynamics_loss, line_distance,
                                                 line_to_world, propagate_poses)
+from contactkit.errors import ContactkitError
 from contactkit.train.registry import Family, register_family
 
 FAMILY = "contact_dynamics"
@@ -44,7 +45,8 @@ class ContactDynamicsModule(L.LightningModule):
         super().__init__()
         self.model = ContactDynamicsModel(model_cfg)
         if stats:
-            self.model.set_normalization(stats)
+            # stats.json keeps per-field statistics under "fields"
+            self.model.set_normalization(stats.get("fields", stats))
         self.lr, self.weight_decay = lr, weight_decay
 
     def model_config_dict(self) -> dict:
@@ -99,15 +101,19 @@ def balanced_accuracy(pred: np.ndarray, true: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def predict_split(model, data_dir: Path, split: str, batch_size: int = 64) -> dict[str, np.ndarray]:
+def predict_split(model, data_dir: Path, split: str, batch_size: int = 64,
+                  episodes: set[str] | None = None) -> dict[str, np.ndarray]:
     """Run ``model`` (learned, or anything with the rollout interface) over a split.
+
+    episodes: only windows of these episode ids (None: all).
 
     Returns per-window arrays: predicted/true contact (N,T+1), world-frame line
     error (N,T+1) metres, force / torque error (N,T+1), true contact.
     """
     from contactkit.datasets.loader import ShardDataset
 
-    ds = ShardDataset(data_dir, split, shuffle=False)
+    # The whole split in this process, even inside a DDP job (rank 0 evaluates).
+    ds = ShardDataset(data_dir, split, shuffle=False, rank=0, world_size=1)
     out: dict[str, list] = {k: [] for k in ("contact_pred", "contact_true", "line_err", "force_err",
                                             "torque_err", "line_err_E")}
     batch: list[dict] = []
@@ -135,10 +141,14 @@ def predict_split(model, data_dir: Path, split: str, batch_size: int = 64) -> di
         batch.clear()
 
     for s in ds:
+        if episodes is not None and s["__key__"].split("__")[0] not in episodes:
+            continue
         batch.append(s)
         if len(batch) == batch_size:
             flush()
     flush()
+    if not out["contact_true"]:
+        raise ContactkitError(f"{data_dir}: split {split!r} holds no windows to evaluate")
     return {k: np.concatenate(v) for k, v in out.items() if v}
 
 

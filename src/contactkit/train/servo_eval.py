@@ -132,7 +132,10 @@ def rigid_baseline_for(scene):
     from contactkit.sim.spatula_physics import blade_points_M
 
     t = scene.tool
-    x, y, z = np.meshgrid(np.linspace(0, t.length, 40), np.linspace(-t.width / 2, t.width / 2, 12),
+    # The tip edge is the lowest part of the blade in every reachable pose
+    # (docs/sim-spatula.md), so the last centimetre of the blade's underside is
+    # all the baseline needs to find contact; fewer points keep MPPI fast.
+    x, y, z = np.meshgrid(np.linspace(t.length - 0.01, t.length, 3), np.linspace(-t.width / 2, t.width / 2, 32),
                           [-t.thickness / 2], indexing="ij")
     pts_M = blade_points_M(t, 0.0, 0.0, x, y, z).reshape(-1, 3)
     return RigidBaseline(torch.as_tensor(transform_points(t.X_EM, pts_M)))

@@ -1,15 +1,25 @@
-# Contact-feature dynamics (thesis ch. III, sizes of A.1). Fields: ContactDynamicsConfig.
+# Contact-feature dynamics (thesis ch. III; sizes of A.1). Every field of
+# contactkit.models.contact_dynamics.ContactDynamicsConfig, so each can be overridden.
 family: contact_dynamics
 variant: full            # full | no_offset | vision_only
-n_points: 512
-n_wrench_hist: 4
-latent: 128
-wrench_embed: 64
+n_points: 512            # P, points per cloud (documentation; the PointNet takes any P)
+n_wrench_hist: 4         # H, F/T samples in the wrench input
+latent: 128              # z
+wrench_embed: 64         # wrench part of z (the PointNet gives latent - wrench_embed)
 action_embed: 64
 pointnet_widths: [64, 128, 256]
-horizon: 3
-alpha: 100.0
-beta: 0.1
-gamma: 0.1
-rho: 0.1
-loss_space: normalized   # MSEs on dataset-normalised values (si: metres, N)
+pointnet_head: [128]
+wrench_hidden: [64, 64]
+dynamics_hidden: [256, 128]
+offset_hidden: [128, 64]
+contact_hidden: [64]
+line_hidden: [128, 64]
+wrench_head_hidden: [128, 64]
+horizon: 3               # T
+alpha: 100.0             # line weight (Eq. 3.2)
+beta: 0.1                # wrench
+gamma: 0.1               # latent consistency
+rho: 0.1                 # action offset
+line_order: min          # min over both endpoint orders | canonical
+loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
+latent_stop_grad: false

@@ -1,0 +1,165 @@
+"""The chapter III family end to end on tiny data: scene → pipeline → shards →
+fit → checkpoint → eval, every config preset, DDP on 2 CPU processes, and the
+quarantine of bad scans in the job."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from contactkit.cli import main as cli
+from contactkit.pipeline import jobs
+from contactkit.sim.spatula import generate_spatula_episodes
+from contactkit.train.fit import CONFIG_DIR, compose, evaluate, fit
+
+TINY = ["model.pointnet_widths=[8,16]", "model.latent=16", "model.wrench_embed=8", "model.action_embed=8",
+        "model.dynamics_hidden=[16]", "model.offset_hidden=[16]", "model.contact_hidden=[8]",
+        "model.line_hidden=[16]", "model.wrench_head_hidden=[16]", "batch_size=8", "logger=csv",
+        "trainer.max_epochs=1", "trainer.enable_progress_bar=false"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("cd")
+    raw = root / "raw"
+    generate_spatula_episodes(raw, episodes=5, seed=0, steps=10, tools=["spatula_a", "spatula_b", "spatula_d"])
+    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={root / 'out'}", "samples.n_points=64",
+                                        "samples.split.fractions={train: 0.6, val: 0.2, test: 0.2}"])
+    assert rep.exit_code(False) == 0, rep.errors
+    return root / "out" / "datasets" / "contact_dynamics"
+
+
+def test_shards_hold_windows_in_the_kind_schema(dataset):
+    from contactkit.datasets.loader import ShardDataset
+
+    man = json.loads((dataset / "manifest.json").read_text())
+    assert man["kind"] == "contact_dynamics"
+    assert man["splits"]["test_unseen"]["samples"] > 0  # spatula_d held out by tool
+    s = next(iter(ShardDataset(dataset, "test_unseen")))
+    assert s["points"].shape == (4, 64, 3) and s["action"].shape == (3, 6)
+    # the offsets close the pose propagation of 3.3.1 exactly on the data
+    from contactkit.geometry.transforms import axis_angle_to_matrix, make_pose
+
+    T = lambda a: make_pose(axis_angle_to_matrix(a[3:].astype(np.float64)), a[:3].astype(np.float64))  # noqa: E731
+    X = s["X_WE"]
+    for t in range(3):
+        np.testing.assert_allclose(X[t] @ T(s["action"][t]) @ T(s["delta_a"][t]), X[t + 1], atol=2e-5)
+    # canonical endpoint order: ascending y in E_t
+    c = s["contact"]
+    assert np.all(s["line"][c][:, 0, 1] <= s["line"][c][:, 1, 1])
+
+
+def test_fit_checkpoint_and_eval(dataset, tmp_path):
+    cfg = compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'run'}", "eval_split=test_unseen", *TINY])
+    res = fit(cfg)
+    ckpt = torch.load(res["checkpoint"], weights_only=True)  # no pickled code
+    from contactkit.datasets.shards import manifest_hash
+
+    assert ckpt["family"] == "contact_dynamics" and ckpt["data"]["manifest_hash"] == manifest_hash(dataset)
+    assert ckpt["config"]["model"]["variant"] == "full" and "wrench" in ckpt["stats"]["fields"]
+    # normalisation came from the dataset's stats, not the identity
+    assert not torch.allclose(ckpt["state_dict"]["wrench_std"], torch.ones(6))
+    assert (tmp_path / "run" / "csv" / "metrics.csv").is_file()
+    m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
+    assert [r["step"] for r in m["per_step"]] == [0, 1, 2, 3]
+    assert all(0.0 <= r["balanced_accuracy"] <= 1.0 for r in m["per_step"])
+    assert (tmp_path / "run" / "eval" / "contact_dynamics.png").stat().st_size > 1000
+    # the CLI verb writes the same file elsewhere
+    assert cli(["train", "eval", f"ckpt={res['checkpoint']}", f"data={dataset}", "split=test_unseen",
+                f"out={tmp_path / 'eval2'}"]) == 0
+    m2 = json.loads((tmp_path / "eval2" / "metrics.json").read_text())
+    assert m2["per_step"] == m["per_step"]
+
+
+def test_no_offset_loses_in_world_frame(dataset):
+    """Measured in W after its own propagation, a model whose offsets are zero
+    cannot place E_t: with perfect E-frame lines its world error is the offset."""
+    from contactkit.train.contact_dynamics import metrics_from_predictions, predict_split
+
+    class Oracle(torch.nn.Module):
+        """Returns the true labels; ``offsets`` toggles the true Δa."""
+
+        def __init__(self, ds, offsets):
+            super().__init__()
+            from contactkit.datasets.loader import ShardDataset
+
+            # predict_split reads the split in order and encodes each window once,
+            # so a running index identifies the window.
+            self.samples = dict(enumerate(ShardDataset(ds, "test_unseen")))
+            self.offsets, self.i = offsets, 0
+
+        def encode(self, points, wrench_hist):
+            n = points.shape[0]
+            idx = torch.arange(self.i, self.i + n)
+            self.i += n
+            return idx[:, None].float()
+
+        def unroll(self, state, actions, X_WE0):
+            from contactkit.models.contact_dynamics import propagate_poses
+
+            ss = [self.samples[int(i)] for i in state[:, 0]]
+            line = torch.as_tensor(np.stack([s["line"] for s in ss]))
+            contact = torch.as_tensor(np.stack([s["contact"] for s in ss])).float()
+            wrench = torch.as_tensor(np.stack([s["wrench"] for s in ss]))
+            da = torch.as_tensor(np.stack([s["delta_a"] for s in ss])) if self.offsets else None
+            return {"line": line, "contact_prob": contact, "wrench": wrench,
+                    "X_WE": propagate_poses(X_WE0, actions, da)}
+
+    with_off = metrics_from_predictions(predict_split(Oracle(dataset, True), dataset, "test_unseen"))
+    without = metrics_from_predictions(predict_split(Oracle(dataset, False), dataset, "test_unseen"))
+    assert with_off["per_step"][3]["line_error_mm"] < 1e-2
+    assert without["per_step"][3]["line_error_mm"] > 1.0
+    assert with_off["per_step"][0]["balanced_accuracy"] == 1.0
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml")))
+def test_every_experiment_preset_trains_one_step(experiment, dataset, tmp_path):
+    cfg = compose("train", [f"data={dataset}", f"experiment={experiment}", f"run_dir={tmp_path}",
+                            *TINY, "+trainer.limit_train_batches=1", "+trainer.limit_val_batches=1",
+                            "eval_after_fit=false"])
+    res = fit(cfg)
+    assert Path(res["checkpoint"]).is_file()
+
+
+@pytest.mark.parametrize("trainer", ["cpu", "gpu", "ddp"])
+def test_trainer_presets_compose(trainer, dataset):
+    cfg = compose("train", [f"data={dataset}", f"trainer={trainer}"])
+    assert cfg["trainer"]["name"] == trainer and cfg["model"]["family"] == "contact_dynamics"
+
+
+def test_ddp_two_cpu_processes_with_gloo(dataset, tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "contactkit.cli", "train", "fit", f"data={dataset}", f"run_dir={tmp_path / 'ddp'}",
+           "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", *TINY]  # gloo: Lightning's CPU default
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)
+    assert ckpt["train"]["steps"] >= 1
+    assert "world_size=2" in run.stderr or "distributed_backend=gloo" in run.stderr
+
+
+def test_bad_scans_are_quarantined_in_the_job(tmp_path):
+    raw = tmp_path / "raw"
+    eps = generate_spatula_episodes(raw, episodes=3, seed=5, steps=6, tools=["spatula_a"])
+    scans = sorted((eps[1] / "scans").glob("*.ply"))
+    scans[2].write_bytes(scans[2].read_bytes()[:300])  # corrupt: truncated binary PLY
+    from plyfile import PlyData, PlyElement
+
+    empty = PlyElement.describe(np.zeros(0, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")]), "vertex")
+    PlyData([empty]).write(str(sorted((eps[2] / "scans").glob("*.ply"))[1]))
+    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={tmp_path / 'out'}", "samples.n_points=64"])
+    errors = {e["episode"]: e for e in rep.errors}
+    assert set(errors) == {eps[1].name, eps[2].name}
+    assert ".ply" in errors[eps[1].name]["reason"]
+    assert "empty" in errors[eps[2].name]["reason"].lower()
+    # the good episode went all the way to shards
+    man = json.loads((tmp_path / "out" / "datasets" / "contact_dynamics" / "manifest.json").read_text())
+    assert sum(s["episodes"] for s in man["splits"].values()) == 1
