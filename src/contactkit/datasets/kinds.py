@@ -185,6 +185,7 @@ KIND_MODULES: dict[str, str] = {
     "ft_pose": "contactkit.datasets.kinds_builtin",
     "contact_dynamics": "contactkit.datasets.contact_dynamics",
     "shear": "contactkit.datasets.shear",
+    "ndcf": "contactkit.datasets.ndcf",
 }
 
 

@@ -708,3 +708,7 @@ class _RobotIngest:
 def ingest_robot(ctx: IngestContext) -> None:
     """Ingest a ``kind: robot`` episode (docs/raw-format.md)."""
     _RobotIngest(ctx).run()
+
+
+# kind: fem_press (FEM presses, docs/ndcf.md) registers itself on import.
+import contactkit.pipeline.ingest_fem  # noqa: E402,F401

@@ -272,8 +272,9 @@ class RayExecutor:
         self._started = False
         if not self.ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
-            if address not in (None, "", "local"):
-                kwargs["address"] = address
+            # "local" must start an embedded Ray: with no address, ray.init joins
+            # whatever cluster was started last on this machine.
+            kwargs["address"] = "local" if address in (None, "", "local") else address
             try:
                 self.ray.init(**kwargs)
             except ConnectionError as exc:

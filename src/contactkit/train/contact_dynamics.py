@@ -73,9 +73,35 @@ class ContactDynamicsModule(L.LightningModule):
         return torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
 
 
+def contact_line_stats(data_dir: Path, split: str = "train") -> dict[str, list[float]]:
+    """Per-coordinate mean/std of contact-line endpoints over in-contact steps only.
+
+    ``stats.json`` averages the line over every step, and out of contact the
+    line is stored as zeros, so its mean and std mix two populations; the
+    line head is normalised with the in-contact statistics instead.
+    """
+    from contactkit.datasets.loader import ShardDataset
+
+    total, sq, n = np.zeros(3), np.zeros(3), 0
+    for s in ShardDataset(data_dir, split, fields=["line", "contact"], rank=0, world_size=1):
+        pts = s["line"][s["contact"]].reshape(-1, 3).astype(np.float64)
+        total += pts.sum(0)
+        sq += (pts ** 2).sum(0)
+        n += len(pts)
+    if n < 2:
+        return {}
+    mean = total / n
+    std = np.sqrt(np.maximum(sq / n - mean ** 2, 0.0))
+    return {"mean": mean.tolist(), "std": std.tolist()}
+
+
 def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> ContactDynamicsModule:
     optim = dict(cfg.get("optim") or {})
-    return ContactDynamicsModule(model_config_from(cfg["model"]), stats,
+    fields = dict(stats.get("fields", stats))
+    line = contact_line_stats(Path(cfg["data"]))
+    if line:
+        fields["line"] = {**fields.get("line", {}), **line}
+    return ContactDynamicsModule(model_config_from(cfg["model"]), fields,
                                  lr=float(optim.get("lr", 1e-3)),
                                  weight_decay=float(optim.get("weight_decay", 0.0)))
 

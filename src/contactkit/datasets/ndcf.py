@@ -1,0 +1,120 @@
+"""Dataset kind ``ndcf``: one sample per trial of Neural Deforming Contact Fields (thesis 4.3.2, 4.4.3.1).
+
+A trial is a press (a ``kind: fem_press`` episode with its ``ndcf`` labels,
+docs/ndcf.md), possibly rotated about the tool's z axis: the sponge is a
+cube, so a rotation by a multiple of 90° maps its nominal geometry onto
+itself and gives a new, equally valid press (4.4.3.1's augmentation). Each
+rotated copy is its own sample (``step`` = rotation index) and so its own
+trial code; ``pack_ndcf`` lists the trials with their indices in the
+manifest. Presses whose contact area is under ``min_contact_area`` (1e-5 m²,
+4.4.3.1) yield no samples (pruned).
+
+Everything is in E (rotated E for copies), metres; SDF negative inside.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from contactkit.datasets.kinds import DatasetKind, Field, register_kind
+from contactkit.errors import ContactkitError, EpisodeError
+
+KIND_NAME = "ndcf"
+TERRAIN_CODES = {"box": 0, "curves": 1, "ridges": 2}
+
+
+@dataclasses.dataclass(frozen=True)
+class NdcfDataConfig:
+    """How ``ndcf`` samples are cut from a labeled press (the ``samples`` stage config)."""
+
+    rotations: int = 1
+    """Copies per press rotated by k·360°/rotations about E's z (1, 2 or 4: the cube's symmetries)."""
+    min_contact_area: float = 1e-5
+    """Presses with less contact area (m², Drake's contact surfaces) are pruned (4.4.3.1)."""
+    label: str = "ndcf"
+    """Label group in labels.zarr."""
+
+    @classmethod
+    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfDataConfig":
+        cfg = dict(cfg or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        out = cls(**{k: v for k, v in cfg.items() if k in names})
+        if out.rotations not in (1, 2, 4):
+            raise ContactkitError(f"ndcf: rotations must be 1, 2 or 4 (the cube's z symmetries), got {out.rotations}")
+        return out
+
+
+def make_kind() -> DatasetKind:
+    N = S = K = P = V = F = None  # sizes are set by the label config; the manifest records it
+    fields = (
+        Field("query_points", "float32", (N, 3), "m", "E", "off-surface query points q"),
+        Field("query_sdf", "float32", (N,), "m", "", "SDF s* of the deformed sponge at q, negative inside"),
+        Field("surface_points", "float32", (S, 3), "m", "E", "points on the deformed surface (SDF 0)"),
+        Field("surface_normals", "float32", (S, 3), "", "E", "outward unit normals n* at the surface points"),
+        Field("surface_contact", "bool", (S,), "", "", "contact label c*: within the threshold of the terrain"),
+        Field("nominal_points", "float32", (K, 3), "m", "E", "samples around the nominal (undeformed) sponge"),
+        Field("nominal_sdf", "float32", (K,), "m", "", "nominal SDF at nominal_points, negative inside"),
+        Field("nominal_normals", "float32", (K, 3), "", "E", "nominal SDF gradient (outward normal on the surface)"),
+        Field("nominal_surface", "bool", (K,), "", "", "nominal_points that lie on the nominal surface"),
+        Field("partial_points", "float32", (P, 3), "m", "E", "partial cloud from the virtual depth cameras"),
+        Field("partial_camera", "int8", (P,), "", "", "index of the camera that saw each partial point"),
+        Field("wrench", "float32", (6,), "N, N*m", "E", "wrist wrench [f, tau] the terrain exerts on the sponge"),
+        Field("mesh_vertices", "float32", (V, 3), "m", "E", "deformed surface mesh vertices (ground truth)"),
+        Field("mesh_triangles", "int32", (F, 3), "", "", "deformed surface mesh triangles, outward"),
+        Field("X_WE", "float64", (4, 4), "m", "W", "pose of the (rotated) E in the world"),
+        Field("rotation", "int64", (), "", "", "rotation copy k (angle k*360/rotations deg about z_E)"),
+        Field("rotation_angle", "float32", (), "rad", "", "angle of the rotation copy"),
+        Field("terrain", "int64", (), "", "", "terrain: 0 box, 1 curves, 2 ridges"),
+        Field("contact_area", "float32", (), "m^2", "", "total contact area Drake reports"),
+    )
+    return DatasetKind(KIND_NAME, 1, fields, build=build_samples,
+                       doc="NDCF trials: SDF/contact supervision, partial clouds and wrench per press (thesis 4.4.3.1).")
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
+    """The trials of one press: ``rotations`` copies, none when pruned (see module doc)."""
+    cfg = NdcfDataConfig.from_mapping(config)
+    meta = dict(group.attrs.get("episode", {}))
+    eid = str(meta.get("episode_id", "?"))
+    if labels is None or cfg.label not in labels:
+        raise EpisodeError(f"{eid}: no {cfg.label!r} label (run the ndcf_label stage first)")
+    lab = labels[cfg.label]
+    area = float(lab.attrs.get("contact_area_m2", 0.0))
+    if area < cfg.min_contact_area:
+        return
+    X_WE = np.asarray(group["ee_pose/data"][0], np.float64)
+    w = np.asarray(group["wrench/data"][0], np.float64)
+    base = {k: lab[k][:] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
+                                   "surface_contact", "nominal_points", "nominal_sdf", "nominal_normals",
+                                   "nominal_surface", "partial_points", "partial_camera",
+                                   "mesh_vertices", "mesh_triangles")}
+    terrain = TERRAIN_CODES.get(str(lab.attrs.get("terrain", "")), -1)
+    for k in range(cfg.rotations):
+        a = 2 * math.pi * k / cfg.rotations
+        # Copy k is the press seen from E' = E·Rz(a): a vector v_E reads v_E' = Rz(a)ᵀ v_E.
+        R = _rz(a).T
+        s = dict(base)
+        for name in ("query_points", "surface_points", "surface_normals", "nominal_points",
+                     "nominal_normals", "partial_points", "mesh_vertices"):
+            s[name] = (base[name].astype(np.float64) @ R.T).astype(np.float32)
+        s["wrench"] = np.r_[R @ w[:3], R @ w[3:]].astype(np.float32)
+        X = X_WE.copy()
+        X[:3, :3] = X_WE[:3, :3] @ _rz(a)
+        s["X_WE"] = X
+        s["rotation"] = np.asarray(k, np.int64)
+        s["rotation_angle"] = np.asarray(a, np.float32)
+        s["terrain"] = np.asarray(terrain, np.int64)
+        s["contact_area"] = np.asarray(area, np.float32)
+        yield s
+
+
+KIND = register_kind(make_kind())

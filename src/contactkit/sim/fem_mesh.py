@@ -1,0 +1,352 @@
+"""Meshes of the FEM press scene (thesis 4.4.3.1): the sponge's tet mesh, the
+terrains, and the legacy-VTK files they travel in.
+
+Drake meshes a deformable body only from a tetrahedral VTK file (a ``Box``
+cannot be meshed, see ``shared/LIBRARIES.md``), and no VTK writer ships in
+our environment, so this module writes and reads the legacy ASCII VTK format
+itself (``# vtk DataFile Version 3.0``; ``UNSTRUCTURED_GRID`` with tetrahedra
+for volumes, ``POLYDATA`` with polygons for surfaces). The ``fem/`` folder of
+a ``kind: fem_press`` raw episode (docs/ndcf.md) holds these files.
+
+Geometry:
+
+- :func:`cube_tet_mesh`: an axis-aligned cube split into a regular grid of
+  hexahedra, six tetrahedra each (Kuhn split, consistent across faces, so
+  the mesh is conforming); :func:`boundary_triangles` is its outer surface
+  with outward winding.
+- :func:`terrain_heightfield` / :func:`heightfield_solid`: the three terrains
+  of Fig. 4.4 (box, random curves, random ridges) as height functions on a
+  square patch and as closed triangle solids (top = the heightfield) that
+  Drake can collide with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from contactkit.errors import EpisodeError
+
+__all__ = [
+    "cube_tet_mesh",
+    "boundary_triangles",
+    "write_vtk_tets",
+    "write_vtk_polydata",
+    "read_vtk",
+    "VtkMesh",
+    "Terrain",
+    "sample_terrain",
+    "heightfield_solid",
+    "TERRAINS",
+]
+
+TERRAINS = ("box", "curves", "ridges")
+
+# The six tetrahedra of the Kuhn split of a unit cube whose corners are
+# numbered by bits (x + 2y + 4z): every tet contains the 0-7 diagonal, so the
+# split of a shared face matches in both neighbours.
+_KUHN = np.array([
+    [0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7],
+])
+
+
+def cube_tet_mesh(size: float, n: int, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A cube of side ``size`` (m) as a conforming tet mesh.
+
+    n: grid cells per edge ((n+1)^3 vertices, 6 n^3 tets).
+    Returns ``vertices`` (V, 3) float64 m and ``tets`` (T, 4) int64, every tet
+    positively oriented (positive signed volume).
+    """
+    g = np.linspace(-size / 2, size / 2, n + 1)
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    vertices = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1) + np.asarray(center, np.float64)
+
+    def vid(i, j, k):
+        return (k * (n + 1) + j) * (n + 1) + i
+
+    tets = []
+    for k in range(n):
+        for j in range(n):
+            for i in range(n):
+                corner = [vid(i + (b & 1), j + ((b >> 1) & 1), k + ((b >> 2) & 1)) for b in range(8)]
+                tets.extend([[corner[c] for c in t] for t in _KUHN])
+    tets = np.asarray(tets, np.int64)
+    vol = _signed_volumes(vertices, tets)
+    flip = vol < 0
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    return vertices, tets
+
+
+def _signed_volumes(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    a, b, c, d = (vertices[tets[:, i]] for i in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
+
+
+def boundary_triangles(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """The outer surface of a tet mesh: (F, 3) int64 triangles wound outwards.
+
+    A face is on the boundary when exactly one tet has it. Works for the
+    deformed mesh too (connectivity does not change), as long as no tet
+    inverts.
+    """
+    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
+    key = np.sort(faces, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    tri = faces[counts[inv.ravel()] == 1]
+    # Each face above is wound with the tet's 4th vertex on its negative side
+    # for a positive tet; check and fix orientation against the opposite vertex.
+    opp = np.concatenate([tets[:, 0], tets[:, 1], tets[:, 2], tets[:, 3]])[counts[inv.ravel()] == 1]
+    n = np.cross(vertices[tri[:, 1]] - vertices[tri[:, 0]], vertices[tri[:, 2]] - vertices[tri[:, 0]])
+    inward = np.einsum("ij,ij->i", n, vertices[opp] - vertices[tri[:, 0]]) > 0
+    tri[inward] = tri[inward][:, [0, 2, 1]]
+    return tri.astype(np.int64)
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+@dataclass
+class VtkMesh:
+    """A mesh read from a legacy VTK file.
+
+    points: (V, 3) float64; cells: (C, k) int64 (k = 4 for tets, 3 for
+    triangles, ragged polygons as a list when k varies); cell_type: "tet" or
+    "polygon"; cell_data / point_data: named arrays.
+    """
+
+    points: np.ndarray
+    cells: np.ndarray | list
+    cell_type: str
+    point_data: dict
+    cell_data: dict
+
+
+def _fmt(a: np.ndarray) -> str:
+    return "\n".join(" ".join(repr(float(v)) for v in row) for row in np.atleast_2d(a))
+
+
+def write_vtk_tets(path: Path, vertices: np.ndarray, tets: np.ndarray, title: str = "contactkit tet mesh") -> Path:
+    """Legacy ASCII VTK UNSTRUCTURED_GRID of tetrahedra (VTK cell type 10), readable by Drake."""
+    vertices = np.asarray(vertices, np.float64)
+    tets = np.asarray(tets, np.int64)
+    lines = ["# vtk DataFile Version 3.0", title[:250], "ASCII", "DATASET UNSTRUCTURED_GRID",
+             f"POINTS {len(vertices)} double", _fmt(vertices),
+             f"CELLS {len(tets)} {5 * len(tets)}",
+             "\n".join("4 " + " ".join(str(int(i)) for i in t) for t in tets),
+             f"CELL_TYPES {len(tets)}", "\n".join(["10"] * len(tets)), ""]
+    path = Path(path)
+    path.write_text("\n".join(lines))
+    return path
+
+
+def write_vtk_polydata(path: Path, vertices: np.ndarray, polygons, cell_data: dict | None = None,
+                       title: str = "contactkit surface") -> Path:
+    """Legacy ASCII VTK POLYDATA; ``polygons`` a (F, k) array or a list of index lists.
+
+    cell_data: name -> (F,) or (F, 3) float arrays written as SCALARS / VECTORS.
+    """
+    vertices = np.asarray(vertices, np.float64).reshape(-1, 3)
+    polys = [list(map(int, p)) for p in polygons]
+    size = sum(len(p) + 1 for p in polys)
+    lines = ["# vtk DataFile Version 3.0", title[:250], "ASCII", "DATASET POLYDATA",
+             f"POINTS {len(vertices)} double", _fmt(vertices) if len(vertices) else "",
+             f"POLYGONS {len(polys)} {size}",
+             "\n".join(f"{len(p)} " + " ".join(map(str, p)) for p in polys)]
+    if cell_data:
+        lines.append(f"CELL_DATA {len(polys)}")
+        for name, arr in cell_data.items():
+            arr = np.asarray(arr, np.float64)
+            if arr.ndim == 2 and arr.shape[1] == 3:
+                lines += [f"VECTORS {name} double", _fmt(arr)]
+            else:
+                lines += [f"SCALARS {name} double 1", "LOOKUP_TABLE default",
+                          "\n".join(repr(float(v)) for v in arr.ravel())]
+    lines.append("")
+    Path(path).write_text("\n".join(line for line in lines if line != "" or True))
+    return Path(path)
+
+
+def read_vtk(path: Path) -> VtkMesh:
+    """Read a legacy ASCII VTK file written by :func:`write_vtk_tets` / :func:`write_vtk_polydata`.
+
+    Raises EpisodeError naming the file when it is truncated or not this format.
+    """
+    path = Path(path)
+    name = path.name
+    try:
+        tokens = path.read_text().split("\n")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EpisodeError(f"fem/{name}: unreadable ({exc})") from exc
+    if len(tokens) < 4 or not tokens[0].startswith("# vtk DataFile") or tokens[2].strip() != "ASCII":
+        raise EpisodeError(f"fem/{name}: not a legacy ASCII VTK file")
+    words = " ".join(tokens[3:]).split()
+    pos = 0
+
+    def take(k: int) -> list[str]:
+        nonlocal pos
+        if pos + k > len(words):
+            raise EpisodeError(f"fem/{name}: truncated VTK file")
+        out = words[pos:pos + k]
+        pos += k
+        return out
+
+    try:
+        kw = take(2)
+        if kw[0] != "DATASET" or kw[1] not in ("UNSTRUCTURED_GRID", "POLYDATA"):
+            raise EpisodeError(f"fem/{name}: unsupported VTK dataset {' '.join(kw)}")
+        dataset = kw[1]
+        points = cells = None
+        cell_type = "tet" if dataset == "UNSTRUCTURED_GRID" else "polygon"
+        point_data: dict = {}
+        cell_data: dict = {}
+        section = None
+        while pos < len(words):
+            key = take(1)[0]
+            if key == "POINTS":
+                n, _ = take(2)
+                points = np.asarray(take(3 * int(n)), np.float64).reshape(-1, 3)
+            elif key in ("CELLS", "POLYGONS"):
+                n, size = (int(v) for v in take(2))
+                flat = np.asarray(take(size), np.int64)
+                polys, i = [], 0
+                for _ in range(n):
+                    k = int(flat[i])
+                    polys.append(flat[i + 1:i + 1 + k])
+                    i += k + 1
+                sizes = {len(p) for p in polys}
+                cells = np.stack(polys) if len(sizes) == 1 else [p for p in polys]
+                if n == 0:
+                    cells = np.zeros((0, 3), np.int64)
+            elif key == "CELL_TYPES":
+                n = int(take(1)[0])
+                types = set(take(n))
+                if types - {"10"}:
+                    raise EpisodeError(f"fem/{name}: only tetrahedra (VTK type 10) are supported, got {sorted(types)}")
+            elif key in ("CELL_DATA", "POINT_DATA"):
+                take(1)
+                section = cell_data if key == "CELL_DATA" else point_data
+            elif key == "SCALARS":
+                arr_name, _, _ = take(3)
+                if words[pos] == "LOOKUP_TABLE":
+                    take(2)
+                n = len(cells) if section is cell_data else len(points)
+                section[arr_name] = np.asarray(take(n), np.float64)
+            elif key == "VECTORS":
+                arr_name, _ = take(2)
+                n = len(cells) if section is cell_data else len(points)
+                section[arr_name] = np.asarray(take(3 * n), np.float64).reshape(-1, 3)
+            else:
+                raise EpisodeError(f"fem/{name}: unexpected VTK keyword {key!r}")
+    except ValueError as exc:
+        raise EpisodeError(f"fem/{name}: malformed number in VTK file ({exc})") from exc
+    if points is None or cells is None:
+        raise EpisodeError(f"fem/{name}: VTK file has no POINTS or cells")
+    if not np.all(np.isfinite(points)):
+        raise EpisodeError(f"fem/{name}: non-finite vertex positions")
+    if len(cells) and isinstance(cells, np.ndarray) and (cells.min() < 0 or cells.max() >= len(points)):
+        raise EpisodeError(f"fem/{name}: cell indices out of range")
+    return VtkMesh(points, cells, cell_type, point_data, cell_data)
+
+
+# --------------------------------------------------------------------------- terrains
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """A terrain of Fig. 4.4 as a height function over a square patch in W.
+
+    kind: box | curves | ridges; half_extent: half side of the patch (m);
+    base: z of the solid's bottom (m); params: what drew it (JSON-safe).
+    """
+
+    kind: str
+    half_extent: float
+    base: float
+    params: dict
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """z (m, world) of the terrain's top at (x, y); outside the patch it falls to ``base``."""
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        p = self.params
+        if self.kind == "box":
+            # A box whose top (z = 0) ends at an edge the sponge can hang over.
+            inside = (np.abs(x - p["cx"]) <= p["hx"]) & (np.abs(y - p["cy"]) <= p["hy"])
+            return np.where(inside, 0.0, self.base)
+        if self.kind == "curves":
+            z = np.zeros_like(x)
+            for a, kx, ky, ph in zip(p["amp"], p["kx"], p["ky"], p["phase"]):
+                z = z + a * np.sin(kx * x + ky * y + ph)
+            return z
+        if self.kind == "ridges":
+            z = np.full_like(x, -p["depth"])
+            for c, ang, w, h in zip(p["offset"], p["angle"], p["width"], p["height"]):
+                d = np.abs(np.cos(ang) * x + np.sin(ang) * y - c)
+                z = np.maximum(z, -p["depth"] + h * np.clip(1.0 - d / w, 0.0, None))
+            return z
+        raise EpisodeError(f"unknown terrain kind {self.kind!r} (known: {', '.join(TERRAINS)})")
+
+
+def sample_terrain(kind: str, rng: np.random.Generator, half_extent: float = 0.06) -> Terrain:
+    """A random terrain of ``kind`` (4.4.3.1): its top lies near z = 0 under the sponge."""
+    base = -0.03
+    if kind == "box":
+        # Offset the box so that about a third of the presses land near an edge.
+        params = {"cx": float(rng.uniform(-0.03, 0.03)), "cy": float(rng.uniform(-0.03, 0.03)),
+                  "hx": 0.04, "hy": 0.04}
+    elif kind == "curves":
+        k = 3
+        params = {"amp": rng.uniform(0.001, 0.004, k).tolist(),
+                  "kx": rng.uniform(-120, 120, k).tolist(), "ky": rng.uniform(-120, 120, k).tolist(),
+                  "phase": rng.uniform(0, 2 * np.pi, k).tolist()}
+    elif kind == "ridges":
+        k = int(rng.integers(1, 4))
+        params = {"depth": 0.006, "offset": rng.uniform(-0.02, 0.02, k).tolist(),
+                  "angle": rng.uniform(0, np.pi, k).tolist(), "width": rng.uniform(0.004, 0.01, k).tolist(),
+                  "height": rng.uniform(0.003, 0.006, k).tolist()}
+    else:
+        raise EpisodeError(f"unknown terrain kind {kind!r} (known: {', '.join(TERRAINS)})")
+    return Terrain(kind, half_extent, base, params)
+
+
+def heightfield_solid(terrain: Terrain, n: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """The terrain as a closed, outward-wound triangle solid: top = heightfield on an
+    (n+1)^2 grid, flat bottom at ``base``, four side walls. Returns (V, 3) float64, (F, 3) int64.
+
+    The box terrain is a plain box (its top is flat; a sampled heightfield
+    would bevel the edge the sponge should hang over).
+    """
+    h = terrain.half_extent
+    if terrain.kind == "box":
+        p = terrain.params
+        lo = np.array([p["cx"] - p["hx"], p["cy"] - p["hy"], terrain.base])
+        hi = np.array([p["cx"] + p["hx"], p["cy"] + p["hy"], 0.0])
+        corners = np.array([[lo[0] if b & 1 == 0 else hi[0], lo[1] if b & 2 == 0 else hi[1],
+                             lo[2] if b & 4 == 0 else hi[2]] for b in range(8)])
+        quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]]
+        tris = [[q[0], q[1], q[2]] for q in quads] + [[q[0], q[2], q[3]] for q in quads]
+        return corners, np.asarray(tris, np.int64)
+    g = np.linspace(-h, h, n + 1)
+    X, Y = np.meshgrid(g, g, indexing="xy")
+    Z = terrain.height(X, Y)
+    top = np.stack([X.ravel(), Y.ravel(), Z.ravel()], 1)
+    bottom = np.stack([X.ravel(), Y.ravel(), np.full(X.size, terrain.base)], 1)
+    V = np.concatenate([top, bottom])
+    nb = len(top)
+
+    def idx(i, j):  # i along x, j along y
+        return j * (n + 1) + i
+
+    tris = []
+    for j in range(n):
+        for i in range(n):
+            a, b, c, d = idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)
+            tris += [[a, b, c], [a, c, d]]  # top, +z normal
+            tris += [[nb + a, nb + c, nb + b], [nb + a, nb + d, nb + c]]  # bottom, -z
+    ring = ([idx(i, 0) for i in range(n)] + [idx(n, j) for j in range(n)]
+            + [idx(i, n) for i in range(n, 0, -1)] + [idx(0, j) for j in range(n, 0, -1)])
+    for k in range(len(ring)):
+        a, b = ring[k], ring[(k + 1) % len(ring)]
+        tris += [[a, nb + a, nb + b], [a, nb + b, b]]
+    return V, np.asarray(tris, np.int64)
