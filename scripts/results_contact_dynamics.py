@@ -77,7 +77,8 @@ def main(argv=None) -> int:
     from contactkit.train.fit import compose, fit
     from contactkit.train.checkpoint import load_model
 
-    evals: dict[str, dict[str, dict]] = {"test": {}, "test_unseen": {}}
+    evals: dict[str, dict[str, dict]] = {s: {} for s in ("test", "test_unseen")
+                                         if manifest["splits"].get(s, {}).get("samples", 0) > 0}
     models = {}
     for v in VARIANTS:
         t = time.perf_counter()
@@ -122,6 +123,7 @@ def _rigid_eval(data: Path, split: str, manifest: dict) -> dict | None:
     """Rigid baseline per horizon step; windows are grouped by their episode's tool."""
     import numpy as np
 
+    from contactkit.errors import ContactkitError
     from contactkit.sim.spatula import SpatulaScene
     from contactkit.train.contact_dynamics import metrics_from_predictions, predict_split
     from contactkit.train.servo_eval import rigid_baseline_for
@@ -136,9 +138,10 @@ def _rigid_eval(data: Path, split: str, manifest: dict) -> dict | None:
     parts = []
     for tool in sorted(set(tools.values())):
         model = rigid_baseline_for(SpatulaScene(tool))
-        pred = predict_split(model, data, split, episodes={e for e, t in tools.items() if t == tool})
-        if pred:
-            parts.append(pred)
+        try:
+            parts.append(predict_split(model, data, split, episodes={e for e, t in tools.items() if t == tool}))
+        except ContactkitError:
+            continue  # no windows of this tool in the split
     if not parts:
         return None
     merged = {k: np.concatenate([pp[k] for pp in parts if k in pp]) for k in parts[0]}

@@ -247,7 +247,7 @@ def test_bad_calls_raise():
 
 
 def test_nonrigidity_figures_on_a_small_sample():
-    fig = nonrigidity_figures(episodes=4, steps=30, seed=0)
+    fig = nonrigidity_figures(episodes=24, steps=40, seed=0)  # seeded: the same 960 steps every run
     assert fig["in_contact_steps"] > 50
     assert fig["median_deflection_mm"] >= 5.0
     assert fig["median_pose_error_mm"] >= 2.0

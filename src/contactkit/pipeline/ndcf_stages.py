@@ -276,27 +276,37 @@ class GenerateStage(Stage):
     version = "1"
     kind = "map"
 
+    #: Keys that say which presses to run, not how: kept out of ``config`` (which
+    #: the runner hashes into every unit's key), so extending a generation, or
+    #: redoing one press with ``per_press``, leaves the other presses committed.
+    PLAN_KEYS = ("episodes", "start", "per_press", "timeout_s")
+
+    def __init__(self, config: dict | None = None):
+        config = dict(config or {})
+        self.plan = {k: config.pop(k) for k in self.PLAN_KEYS if k in config}
+        super().__init__(config)
+
     def _press_cfg(self, index: int, per_press: bool = True):
         from contactkit.sim.fem_press import PressConfig
 
         over = {}
         if per_press:
-            table = self.config.get("per_press") or {}
+            table = self.plan.get("per_press") or {}
             over = dict(table.get(index) or table.get(str(index)) or {})
         return PressConfig.from_mapping({**dict(self.config.get("press") or {}), **over})
 
     def units(self, ctx: RunContext) -> list[Unit]:
         from contactkit.sim.fem_press import press_episode_id, terrain_of
 
-        n = int(self.config.get("episodes", 0))
+        n = int(self.plan.get("episodes", 0))
         if n < 1:
             raise ContactkitError("generate: episodes must be >= 1")
-        start = int(self.config.get("start", 0))
+        start = int(self.plan.get("start", 0))
         seed = int(self.config.get("seed", 0))
         terrain = str(self.config.get("terrain", "all"))
         units = []
         self._press_cfg(start, per_press=False)  # a bad shared config fails the job early
-        table = self.config.get("per_press") or {}
+        table = self.plan.get("per_press") or {}
         for i in range(start, start + n):
             over = table.get(i) or table.get(str(i)) or {}
             units.append(Unit(id=press_episode_id(i),
@@ -322,7 +332,7 @@ class GenerateStage(Stage):
             # A per-press override Drake would reject: this press fails, the others go on.
             raise EpisodeError(f"{unit.id}: {exc}") from exc
         spec = sample_press(cfg, unit.payload["terrain"], unit.payload["seed"], i)
-        timeout = self.config.get("timeout_s")
+        timeout = self.plan.get("timeout_s")
         with tempfile.TemporaryDirectory(prefix="ck-press-") as work:
             res = simulate_press_isolated(cfg, spec, Path(work), None if timeout is None else float(timeout))
             # The runner renames tmp into place: write the episode under a

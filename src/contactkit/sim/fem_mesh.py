@@ -164,7 +164,7 @@ def write_vtk_polydata(path: Path, vertices: np.ndarray, polygons, cell_data: di
                 lines += [f"SCALARS {name} double 1", "LOOKUP_TABLE default",
                           "\n".join(repr(float(v)) for v in arr.ravel())]
     lines.append("")
-    Path(path).write_text("\n".join(line for line in lines if line != "" or True))
+    Path(path).write_text("\n".join(lines))
     return Path(path)
 
 
@@ -350,3 +350,39 @@ def heightfield_solid(terrain: Terrain, n: int = 48) -> tuple[np.ndarray, np.nda
         a, b = ring[k], ring[(k + 1) % len(ring)]
         tris += [[a, nb + a, nb + b], [a, nb + b, b]]
     return V, np.asarray(tris, np.int64)
+
+
+def heightfield_prisms(terrain: Terrain, lo_xy, hi_xy, cell: float = 0.0025) -> list[np.ndarray]:
+    """The terrain under the rectangle ``[lo_xy, hi_xy]`` (m, W) as convex triangular prisms.
+
+    Drake's deformable contact collides with the *convex hull* of a rigid
+    ``Mesh`` (checked with drake 1.51: a curved terrain acts as its hull), so
+    a non-convex terrain has to be given as convex pieces. Each heightfield
+    triangle of a ``cell``-spaced grid becomes a prism from its three top
+    corners down to ``base``. Returns a list of (6, 3) float64 vertex arrays.
+    """
+    lo_xy, hi_xy = np.asarray(lo_xy, np.float64), np.asarray(hi_xy, np.float64)
+    nx = max(1, int(np.ceil((hi_xy[0] - lo_xy[0]) / cell)))
+    ny = max(1, int(np.ceil((hi_xy[1] - lo_xy[1]) / cell)))
+    gx = np.linspace(lo_xy[0], lo_xy[0] + nx * cell, nx + 1)
+    gy = np.linspace(lo_xy[1], lo_xy[1] + ny * cell, ny + 1)
+    X, Y = np.meshgrid(gx, gy, indexing="xy")
+    Z = terrain.height(X, Y)
+    out = []
+    for j in range(ny):
+        for i in range(nx):
+            c = [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)]
+            for tri in ((c[0], c[1], c[2]), (c[0], c[2], c[3])):
+                top = np.array([[X[b, a], Y[b, a], Z[b, a]] for a, b in tri])
+                bottom = top.copy()
+                bottom[:, 2] = terrain.base
+                out.append(np.concatenate([top, bottom]))
+    return out
+
+
+def prism_obj(vertices: np.ndarray) -> str:
+    """OBJ text of a triangular prism given as 3 top + 3 bottom vertices (for Drake's ``Convex``)."""
+    faces = [(1, 2, 3), (4, 6, 5), (1, 4, 5), (1, 5, 2), (2, 5, 6), (2, 6, 3), (3, 6, 4), (3, 4, 1)]
+    lines = [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in vertices]
+    lines += [f"f {a} {b} {c}" for a, b, c in faces]
+    return "\n".join(lines) + "\n"

@@ -51,7 +51,9 @@ from contactkit.sim.fem_mesh import (
     TERRAINS,
     Terrain,
     cube_tet_mesh,
+    heightfield_prisms,
     heightfield_solid,
+    prism_obj,
     sample_terrain,
     write_vtk_polydata,
     write_vtk_tets,
@@ -121,7 +123,9 @@ class PressConfig:
     gains_rotation: tuple[float, float] = (200.0, 5.0)
     """Implicit PD gains (N·m/rad, N·m·s/rad) of the revolute wrist joints."""
     terrain_grid: int = 48
-    """Cells per side of the curves/ridges heightfield mesh."""
+    """Cells per side of the curves/ridges heightfield mesh written to fem/terrain.vtk."""
+    terrain_cell: float = 0.0025
+    """Grid spacing (m) of the convex prisms Drake collides with (curves/ridges)."""
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "PressConfig":
@@ -281,10 +285,11 @@ def sample_press(cfg: PressConfig, terrain_kind: str, seed: int, index: int) -> 
     return PressSpec(press_episode_id(index), terrain, X, depth, gap, seed, index)
 
 
-def _terrain_obj(path: Path, V: np.ndarray, F: np.ndarray) -> Path:
-    lines = [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in V] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in F]
-    path.write_text("\n".join(lines) + "\n")
-    return path
+def _reach_xy(spec: PressSpec, size: float, margin: float = 0.008) -> tuple[np.ndarray, np.ndarray]:
+    """x/y rectangle (m, W) the sponge can touch during the press: its footprint plus a bulge margin."""
+    corners = np.array([[x, y, z] for x in (-size / 2, size / 2) for y in (-size / 2, size / 2) for z in (0, size)])
+    c_W = corners @ spec.X_WE0[:3, :3].T + spec.X_WE0[:3, 3]
+    return c_W[:, :2].min(axis=0) - margin, c_W[:, :2].max(axis=0) + margin
 
 
 def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressResult:
@@ -296,7 +301,9 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
     """
     import time
 
-    from pydrake.geometry import Box, GeometryInstance, IllustrationProperties, Mesh, ProximityProperties, AddContactMaterial
+    from pydrake.common import MemoryFile
+    from pydrake.geometry import (AddContactMaterial, Box, Convex, GeometryInstance, IllustrationProperties,
+                                  InMemoryMesh, Mesh, ProximityProperties)
     from pydrake.math import RigidTransform
     from pydrake.multibody.fem import DeformableBodyConfig
     from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
@@ -324,9 +331,11 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
             plant.world_body(), RigidTransform([p["cx"], p["cy"], terrain.base / 2]),
             Box(2 * p["hx"], 2 * p["hy"], -terrain.base), "terrain", tprops)
     else:
-        V, F = heightfield_solid(terrain, cfg.terrain_grid)
-        obj = _terrain_obj(workdir / "terrain.obj", V, F)
-        plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(), Mesh(str(obj)), "terrain", tprops)
+        # Convex pieces under the sponge's reach: Drake would collide with a Mesh's convex hull.
+        lo_xy, hi_xy = _reach_xy(spec, s)
+        for k, prism in enumerate(heightfield_prisms(terrain, lo_xy, hi_xy, cfg.terrain_cell)):
+            shape = Convex(InMemoryMesh(mesh_file=MemoryFile(prism_obj(prism), ".obj", f"terrain_{k}.obj")))
+            plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(), shape, f"terrain_{k}", tprops)
 
     parent = plant.world_body()
     for i, name in enumerate(_JOINTS):
@@ -392,6 +401,7 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
         J = plant.CalcJacobianSpatialVelocity(pc, JacobianWrtVariable.kV, wrist.body_frame(), np.zeros(3),
                                               plant.world_frame(), plant.world_frame())
         results = plant.get_contact_results_output_port().Eval(pc)
+        sponge_gid = dm.GetGeometryId(body_id)
     except RuntimeError as exc:
         raise EpisodeError(f"{spec.episode_id}: Drake simulation failed: {str(exc).splitlines()[0]}") from exc
 
@@ -413,20 +423,17 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
         info = results.deformable_contact_info(i)
         mesh = info.contact_mesh()
         Fc = info.F_Ac_W()
+        # F_Ac_W acts on body A; report it as the force on the sponge.
+        sign = 1.0 if info.id_A() == sponge_gid else -1.0
         polys = [[int(mesh.element(e).vertex(j)) for j in range(mesh.element(e).num_vertices())]
                  for e in range(mesh.num_elements())]
         contacts.append({
             "vertices": np.array([mesh.vertex(j) for j in range(mesh.num_vertices())], np.float64).reshape(-1, 3),
             "polygons": polys,
-            "F_Ac_W": np.r_[Fc.translational(), Fc.rotational()],
+            "F_Ac_W": sign * np.r_[Fc.translational(), Fc.rotational()],
             "p_WC": np.asarray(mesh.centroid(), np.float64) if mesh.num_elements() else np.zeros(3),
             "area": float(mesh.total_area()) if mesh.num_elements() else 0.0,
         })
-    # Which body the contact force acts on is Drake's convention: make it the sponge
-    # (the terrain pushes the sponge up, against the press).
-    for c in contacts:
-        if c["F_Ac_W"][2] < 0 and abs(c["F_Ac_W"][2]) > 1e-9:
-            c["F_Ac_W"] = -c["F_Ac_W"]
     q_err = float(abs(q[2] - (q0[2] - travel)))
     res = PressResult(verts, speed, X_WE, w_E, contacts, n_steps * cfg.time_step,
                       time.perf_counter() - t_wall, n_steps, q_err)

@@ -289,8 +289,8 @@ class ContactSeekingPolicy:
     """
 
     rng: np.random.Generator
-    force_low: float = 3.0
-    force_high: float = 14.0
+    force_low: float = 6.0
+    force_high: float = 18.0
     lift_probability: float = 0.2
     max_tilt: float = 0.35
     max_depth: float = 0.035

@@ -145,8 +145,12 @@ def fit(cfg: dict) -> dict[str, Any]:
                "seconds": seconds,
                "best_val": float(ckpt_cb.best_model_score) if ckpt_cb.best_model_score is not None else None})
     result["checkpoint"] = str(ckpt)
+    split = cfg.get("eval_split", "test")
     if cfg.get("eval_after_fit", True):
-        result["metrics"] = evaluate(ckpt, data_dir, split=cfg.get("eval_split", "test"))
+        if manifest.get("splits", {}).get(split, {}).get("samples", 0) > 0:
+            result["metrics"] = evaluate(ckpt, data_dir, split=split)
+        else:
+            print(f"[contactkit] no eval after fit: split {split!r} is empty (eval_split=… picks another)")
     return result
 
 

@@ -1,0 +1,387 @@
+"""Neural Deforming Contact Fields (thesis chapter IV, 4.3–4.4): networks, losses, inference, meshing.
+
+Fields of a query point ``q`` (E frame, metres) given a trial code φ and a
+wrench w (4.3.1):
+
+    s = O(q + D(q | H_D(φ, ψ)))      signed distance, negative inside
+    c = σ(T(q | H_T(φ, ψ)))          contact probability
+    ψ = E(w)
+
+- O (:class:`ObjectSDF`): the nominal SDF, an MLP with 2 hidden layers of 256.
+- E (:class:`WrenchEncoder`): MLP with one hidden layer of 16, ψ ∈ R^L, L = 16.
+- D, T: MLPs whose weights a hypernetwork predicts from (φ, ψ)
+  (:class:`HyperMLP`): D has one hidden layer of 256 (3 → 3), T two of 256 (3 → 1).
+- φ: one code per trial, auto-decoded (:class:`NdcfModel.codes`, an
+  ``nn.Embedding`` initialised from N(0, 0.1²), 4.4.2).
+
+Losses (:func:`pretrain_loss`, :func:`train_loss`) are those of 4.3.2 and
+4.4.1 with the weights of 4.4.2 (:class:`NdcfConfig`). Inference
+(:func:`infer_latent`) is Eq. 4.6, batched over interactions; meshing
+(:func:`extract_mesh`) is marching cubes on a coarse-to-fine grid; the
+contact patch (:func:`contact_patch`) samples the mesh surface and keeps the
+points with contact probability over ε (Eq. 4.2).
+
+Coordinates enter the networks normalised (``(q - center) / scale``) so the
+MLPs see O(1) inputs; SDF values and deformations stay in metres outside.
+Plain PyTorch: no Lightning here (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from contactkit.errors import ContactkitError
+
+__all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfModel", "pretrain_loss",
+           "train_loss", "chamfer_torch", "infer_latent", "extract_mesh", "contact_patch", "sdf_gradient"]
+
+
+@dataclasses.dataclass(frozen=True)
+class NdcfConfig:
+    """Sizes and loss weights of NDCF; defaults are the thesis's (4.4.1, 4.4.2, 4.5.3)."""
+
+    latent_dim: int = 16
+    """L: size of the trial code φ and of the wrench code ψ."""
+    wrench_hidden: int = 16
+    """E's hidden layer."""
+    object_hidden: tuple[int, ...] = (256, 256)
+    """O's hidden layers."""
+    deform_hidden: tuple[int, ...] = (256,)
+    """Hidden layers of the predicted deformation MLP D."""
+    contact_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layers of the predicted contact MLP T."""
+    hyper_hidden: tuple[int, ...] = (64,)
+    """Hidden layers of the hypernetworks H_D, H_T (not given in the thesis)."""
+    center: tuple[float, float, float] = (0.0, 0.0, 0.023)
+    """Centre (m, E) subtracted from query points before the networks: the sponge's centre."""
+    scale: float = 0.03
+    """Length (m) query points are divided by before the networks."""
+    xi: float = 0.01
+    """ξ: weight of the normal loss (pretraining and training)."""
+    alpha: float = 1e-3
+    """α: weight of the embedding loss ‖φ‖²."""
+    beta: float = 1.0
+    """β: weight of the deformation loss mean ‖D‖²."""
+    omega: float = 0.01
+    """ω: weight of the Chamfer loss between the undeformed surface points and the nominal surface."""
+    gamma: float = 0.1
+    """γ: weight of the contact BCE on surface points."""
+    zeta: float = 1e-6
+    """ζ: weight of the hypernetwork output regulariser."""
+    code_init_std: float = 0.1
+    """Std of the initial trial codes (training and inference)."""
+    eta: float = 1e-3
+    """η: latent regulariser of inference (Eq. 4.6; 1e-3 sim, 0.1 real)."""
+    infer_lr: float = 2e-3
+    """Adam learning rate of inference."""
+    infer_steps: int = 100
+    """Adam steps of inference."""
+    contact_threshold: float = 0.2
+    """ε: contact probability threshold of the patch (Eq. 4.2)."""
+
+    @classmethod
+    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfConfig":
+        cfg = dict(cfg or {})
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(cfg) - names)
+        if unknown:
+            raise ContactkitError(f"ndcf model config: unknown keys {unknown} (known: {sorted(names)})")
+        out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+        if out.latent_dim < 1 or out.scale <= 0:
+            raise ContactkitError("ndcf model config: latent_dim >= 1 and scale > 0 are required")
+        return out
+
+
+class MLP(nn.Sequential):
+    """Linear layers with Softplus(β=100) between them (smooth, so SDF gradients are well defined)."""
+
+    def __init__(self, sizes: Sequence[int]):
+        layers: list[nn.Module] = []
+        for i in range(len(sizes) - 1):
+            layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+            if i < len(sizes) - 2:
+                layers.append(nn.Softplus(beta=100))
+        super().__init__(*layers)
+
+
+class ObjectSDF(nn.Module):
+    """O: nominal SDF. ``forward(x)``: x (..., 3) normalised coordinates -> (...,) SDF in units of ``scale``."""
+
+    def __init__(self, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.net = MLP([3, *hidden, 1])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)
+
+
+class WrenchEncoder(nn.Module):
+    """E: wrench (B, 6) [N, N·m] in E -> ψ (B, L)."""
+
+    def __init__(self, latent_dim: int = 16, hidden: int = 16):
+        super().__init__()
+        self.net = MLP([6, hidden, latent_dim])
+
+    def forward(self, wrench: torch.Tensor) -> torch.Tensor:
+        return self.net(wrench)
+
+
+class HyperMLP(nn.Module):
+    """An MLP ``sizes[0] -> … -> sizes[-1]`` whose weights a hypernetwork predicts from a code.
+
+    ``forward(x, code)``: x (B, N, sizes[0]), code (B, C) -> (B, N, sizes[-1])
+    and the flat predicted parameters (B, P) (for the ζ regulariser, 4.4.1).
+    """
+
+    def __init__(self, code_dim: int, sizes: Sequence[int], hyper_hidden: Sequence[int] = (64,)):
+        super().__init__()
+        self.sizes = list(sizes)
+        self.shapes = [(self.sizes[i + 1], self.sizes[i]) for i in range(len(self.sizes) - 1)]
+        self.n_params = sum(o * i + o for o, i in self.shapes)
+        self.hyper = MLP([code_dim, *hyper_hidden, self.n_params])
+        # Start near a small random MLP (as nn.Linear's init would give) so the
+        # first steps see a usable field: the hypernetwork's output bias holds
+        # such an MLP and its weights start small.
+        with torch.no_grad():
+            last = self.hyper[-1]
+            last.weight.mul_(0.01)
+            chunks = []
+            for o, i in self.shapes:
+                bound = 1 / math.sqrt(i)
+                chunks += [torch.empty(o * i).uniform_(-bound, bound), torch.zeros(o)]
+            last.bias.copy_(torch.cat(chunks))
+
+    def forward(self, x: torch.Tensor, code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        params = self.hyper(code)
+        h, k = x, 0
+        for j, (o, i) in enumerate(self.shapes):
+            W = params[:, k:k + o * i].view(-1, o, i)
+            k += o * i
+            b = params[:, k:k + o]
+            k += o
+            h = torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))
+            if j < len(self.shapes) - 1:
+                h = F.softplus(h, beta=100)
+        return h, params
+
+
+class NdcfModel(nn.Module):
+    """NDCF: O, E, hypernetwork D and T, and the auto-decoded trial codes.
+
+    n_trials: rows of the trial-code embedding (the train split's trials);
+    0 for a model that only infers codes.
+    """
+
+    def __init__(self, cfg: NdcfConfig | None = None, n_trials: int = 0):
+        super().__init__()
+        self.cfg = cfg = cfg or NdcfConfig()
+        L = cfg.latent_dim
+        self.object = ObjectSDF(cfg.object_hidden)
+        self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
+        self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
+        self.contact = HyperMLP(2 * L, [3, *cfg.contact_hidden, 1], cfg.hyper_hidden)
+        self.codes = nn.Embedding(max(n_trials, 1), L)
+        nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
+        self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
+
+    # -- coordinates
+    def normalise(self, q: torch.Tensor) -> torch.Tensor:
+        return (q - self.center) / self.cfg.scale
+
+    def nominal_sdf(self, q: torch.Tensor) -> torch.Tensor:
+        """O at points q (..., 3) m in E -> SDF (...,) m."""
+        return self.object(self.normalise(q)) * self.cfg.scale
+
+    def forward(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Fields at q (B, N, 3) m in E for codes φ (B, L) and wrenches (B, 6) N, N·m in E.
+
+        Returns ``sdf`` (B, N) m, ``delta`` (B, N, 3) m (D: from the deformed to the
+        nominal geometry), ``contact_logit`` (B, N), ``hyper_D`` / ``hyper_T``
+        (B, P) predicted weights.
+        """
+        psi = self.wrench_encoder(wrench)
+        code = torch.cat([phi, psi], dim=-1)
+        x = self.normalise(q)
+        dx, hD = self.deform(x, code)
+        delta = dx * self.cfg.scale
+        sdf = self.object(x + dx) * self.cfg.scale
+        logit, hT = self.contact(x, code)
+        return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
+
+
+def sdf_gradient(sdf: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """∂sdf/∂q (same shape as q), keeping the graph so losses on it train the networks."""
+    (g,) = torch.autograd.grad(sdf.sum(), q, create_graph=True)
+    return g
+
+
+def pretrain_loss(model: NdcfModel, points: torch.Tensor, sdf: torch.Tensor, normals: torch.Tensor,
+                  surface: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Pretraining of O (4.3.2, 1): L1 on SDF + ξ·(1 − ⟨∇O, n*⟩) on surface points.
+
+    points (B, K, 3) m, sdf (B, K) m, normals (B, K, 3), surface (B, K) bool.
+    """
+    q = points.detach().requires_grad_(True)
+    pred = model.nominal_sdf(q)
+    l1 = (pred - sdf).abs().mean()
+    g = sdf_gradient(pred, q)
+    cos = F.cosine_similarity(g, normals, dim=-1)
+    normal = (1 - cos)[surface].mean() if surface.any() else pred.new_zeros(())
+    loss = l1 + model.cfg.xi * normal
+    return {"loss": loss, "sdf_l1": l1.detach(), "normal": normal.detach()}
+
+
+def chamfer_torch(a: torch.Tensor, b: torch.Tensor, mask_a: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 4.3 per batch element, mean over the batch: a (B, N, 3), b (B, M, 3); mask_a (B, N) bool."""
+    d = torch.cdist(a, b).pow(2)  # (B, N, M)
+    if mask_a is None:
+        return (d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)).mean()
+    big = torch.finfo(d.dtype).max / 4
+    ab = (d.min(dim=2).values * mask_a).sum(1) / mask_a.sum(1).clamp(min=1)
+    ba = d.masked_fill(~mask_a.unsqueeze(2), big).min(dim=1).values.mean(dim=1)
+    return (ab + ba).mean()
+
+
+def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.Tensor) -> dict[str, torch.Tensor]:
+    """L_train of 4.3.2 + L_hyper of 4.4.1 for a batch of trials.
+
+    batch: ``query_points`` (B, N, 3), ``query_sdf`` (B, N), ``surface_points``
+    (B, S, 3), ``surface_normals`` (B, S, 3), ``surface_contact`` (B, S) bool,
+    ``nominal_points`` (B, K, 3) with ``nominal_surface`` (B, K) (the nominal
+    surface cloud P*), ``wrench`` (B, 6). phi: (B, L) trial codes.
+    """
+    cfg = model.cfg
+    qo = batch["query_points"]
+    qs = batch["surface_points"].detach().requires_grad_(True)
+    B, N = qo.shape[:2]
+    out = model(torch.cat([qo, qs], dim=1), phi, batch["wrench"])
+    sdf_o, sdf_s = out["sdf"][:, :N], out["sdf"][:, N:]
+    target = torch.cat([batch["query_sdf"], torch.zeros_like(sdf_s)], dim=1)
+    l_sdf = (out["sdf"] - target).abs().mean()
+    g = sdf_gradient(sdf_s, qs)
+    l_normal = (1 - F.cosine_similarity(g, batch["surface_normals"], dim=-1)).mean()
+    l_embed = phi.pow(2).sum(dim=-1).mean()
+    l_deform = out["delta"].pow(2).sum(dim=-1).mean()
+    undeformed = qs + out["delta"][:, N:]  # P: surface points moved back to the nominal geometry
+    nominal = batch["nominal_points"]
+    mask = batch["nominal_surface"]
+    l_chamfer = chamfer_torch(nominal, undeformed, mask_a=mask)
+    logit_s = out["contact_logit"][:, N:]
+    l_contact = F.binary_cross_entropy_with_logits(logit_s, batch["surface_contact"].float())
+    l_hyper = out["hyper_D"].pow(2).mean() + out["hyper_T"].pow(2).mean()
+    loss = (l_sdf + cfg.xi * l_normal + cfg.alpha * l_embed + cfg.beta * l_deform
+            + cfg.omega * l_chamfer + cfg.gamma * l_contact + cfg.zeta * l_hyper)
+    # Chamfer and deformation are in m²; logged in mm² so they read like Table 4.1.
+    return {"loss": loss, "sdf_l1": l_sdf.detach(), "normal": l_normal.detach(), "embedding": l_embed.detach(),
+            "deform_mm2": l_deform.detach() * 1e6, "chamfer_mm2": l_chamfer.detach() * 1e6,
+            "contact_bce": l_contact.detach(), "hyper": l_hyper.detach(), "sdf_o_l1": (sdf_o - batch["query_sdf"]).abs().mean().detach()}
+
+
+def infer_latent(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, mask: torch.Tensor | None = None,
+                 steps: int | None = None, lr: float | None = None, eta: float | None = None,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """Eq. 4.6, batched: the codes φ (B, L) that put the partial points on the zero level set.
+
+    partial: (B, P, 3) m in E (pad ragged clouds and pass ``mask`` (B, P) bool);
+    wrench: (B, 6). Minimises mean |s| over the points + η‖φ‖² with Adam
+    (Eq. 4.6 writes O(·); its intent, points *on* the surface, needs |O(·)|).
+    Network weights are not changed.
+    """
+    cfg = model.cfg
+    steps = cfg.infer_steps if steps is None else steps
+    lr = cfg.infer_lr if lr is None else lr
+    eta = cfg.eta if eta is None else eta
+    B = partial.shape[0]
+    phi = (torch.randn(B, cfg.latent_dim, generator=generator, device=partial.device) * cfg.code_init_std)
+    phi.requires_grad_(True)
+    opt = torch.optim.Adam([phi], lr=lr)
+    w = mask.float() if mask is not None else torch.ones(partial.shape[:2], device=partial.device)
+    req = [p.requires_grad for p in model.parameters()]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    try:
+        for _ in range(steps):
+            opt.zero_grad(set_to_none=True)
+            out = model(partial, phi, wrench)
+            per = (out["sdf"].abs() * w).sum(1) / w.sum(1).clamp(min=1)
+            loss = (per + eta * phi.pow(2).sum(-1)).sum()  # sum: each trial's code has its own gradient
+            loss.backward()
+            opt.step()
+    finally:
+        for p, r in zip(model.parameters(), req):
+            p.requires_grad_(r)
+    return phi.detach()
+
+
+@torch.no_grad()
+def _eval_sdf(model: NdcfModel, pts: np.ndarray, phi: torch.Tensor, wrench: torch.Tensor, chunk: int = 65536) -> np.ndarray:
+    out = []
+    for s in range(0, len(pts), chunk):
+        q = torch.as_tensor(pts[s:s + chunk], dtype=torch.float32).unsqueeze(0)
+        out.append(model(q, phi[None], wrench[None])["sdf"][0].numpy())
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, hi, resolution: int = 64,
+                 coarse: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Zero level set of one trial's SDF by marching cubes on a ``resolution``³ grid over [lo, hi] (m, E).
+
+    Coarse to fine: the SDF is evaluated on a grid ``coarse`` times sparser
+    first, and on the fine grid only where the upsampled coarse SDF is within
+    two coarse voxels of zero (elsewhere its sign is all marching cubes needs).
+    phi: (L,), wrench: (6,). Returns vertices (V, 3) float64 m and faces (F, 3) int64,
+    outward (empty arrays when the field has no zero crossing).
+    """
+    from skimage.measure import marching_cubes
+
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
+    step = (hi - lo) / (resolution - 1)
+    if coarse > 1 and resolution >= 4 * coarse:
+        nc = (resolution - 1) // coarse + 1
+        caxes = [np.linspace(lo[i], hi[i], nc) for i in range(3)]
+        cg = np.stack(np.meshgrid(*caxes, indexing="ij"), -1).reshape(-1, 3)
+        cs = _eval_sdf(model, cg, phi, wrench).reshape(nc, nc, nc)
+        up = F.interpolate(torch.as_tensor(cs)[None, None], size=(resolution,) * 3, mode="trilinear",
+                           align_corners=True)[0, 0].numpy()
+        band = np.abs(up) < 2 * coarse * step.max()
+        vol = up.copy()
+        idx = np.argwhere(band)
+        pts = lo + idx * step
+        vol[band] = _eval_sdf(model, pts, phi, wrench)
+    else:
+        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        vol = _eval_sdf(model, g, phi, wrench).reshape((resolution,) * 3)
+    if not (vol.min() < 0 < vol.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=tuple(step))
+    # With the grid indexed (x, y, z), skimage's faces already wind right-handed
+    # outwards (towards increasing SDF): the test checks the mesh volume is positive.
+    return verts + lo, faces.astype(np.int64)
+
+
+@torch.no_grad()
+def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, vertices: np.ndarray,
+                  faces: np.ndarray, n_samples: int = 20_000, eps: float | None = None,
+                  rng: np.random.Generator | int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 4.2: points sampled on the predicted surface whose contact probability exceeds ε.
+
+    Returns the patch (M, 3) float64 m in E and the probabilities of all
+    ``n_samples`` surface samples (n,).
+    """
+    from contactkit.geometry.sdf import sample_surface
+
+    eps = model.cfg.contact_threshold if eps is None else eps
+    if len(faces) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    pts, _ = sample_surface(vertices, faces, n_samples, rng)
+    q = torch.as_tensor(pts, dtype=torch.float32)[None]
+    prob = torch.sigmoid(model(q, phi[None], wrench[None])["contact_logit"][0]).numpy()
+    return pts[prob > eps], prob

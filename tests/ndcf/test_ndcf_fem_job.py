@@ -1,0 +1,154 @@
+"""The Done-when test of the FEM press source and NDCF labeling (thesis 4.4.3.1).
+
+Three real Drake presses (box, curves, ridges) go through ``fem_generate`` and
+the ``ndcf`` job; a fourth press with a material Drake rejects and a fifth that
+is stopped before it comes to rest are quarantined with their reasons while
+the others complete. Checks: the contact patch lies on the deformed surface
+(and on Drake's own contact surface), the wrist wrench from the actuation
+balances the total contact force at rest (5 % + 0.05 N), and the SDF signs
+agree with an inside test on the tet mesh (volume, not ray parity).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+
+pytest.importorskip("pydrake")
+
+from contactkit.pipeline import jobs  # noqa: E402
+
+COARSE = ["+generate.press.terrain_cell=0.004"]  # fewer convex terrain pieces: faster presses
+
+
+@pytest.fixture(scope="module")
+def press_job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ndcf")
+    raw, out = root / "raw", root / "out"
+    gen = jobs.run("fem_generate", [f"out={raw}", "generate.episodes=5", "generate.terrain=all", "workers=0",
+                                    "+generate.per_press.3.poissons_ratio=0.5",
+                                    "+generate.per_press.4.hold=0.0", *COARSE])
+    lab = jobs.run("ndcf", [f"raw={raw}", f"out={out}", "workers=0", "samples.rotations=4",
+                            "ndcf_label.params.n_query=8000", "ndcf_label.params.n_surface=6000",
+                            "ndcf_label.params.n_nominal=4000"])
+    return raw, out, gen, lab
+
+
+def test_failed_and_diverged_presses_are_quarantined(press_job):
+    raw, _, gen, _ = press_job
+    errors = {e["episode"]: e["reason"] for e in gen.errors}
+    assert set(errors) == {"press_00003", "press_00004"}
+    assert "poissons_ratio" in errors["press_00003"]
+    assert "not at rest" in errors["press_00004"]
+    lines = [json.loads(x) for x in (raw / "errors.jsonl").read_text().splitlines()]
+    assert {x["episode"] for x in lines} == set(errors)
+    assert sorted(p.name for p in raw.iterdir() if p.is_dir() and not p.name.startswith(".")) == \
+        ["press_00000", "press_00001", "press_00002"]
+    # A re-run resumes: nothing is simulated again.
+    again = jobs.run("fem_generate", [f"out={raw}", "generate.episodes=3", "workers=0", *COARSE])
+    assert again.stages[0].skipped == 3 and again.stages[0].succeeded == 0
+
+
+def test_raw_episode_contract(press_job):
+    raw, out, _, lab = press_job
+    assert not lab.errors
+    terrains = set()
+    for d in sorted(p for p in raw.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        import yaml
+
+        meta = yaml.safe_load((d / "episode.yaml").read_text())
+        assert meta["kind"] == "fem_press" and meta["material"]["youngs_modulus"] == 1.1e4
+        assert 0.003 <= meta["press"]["depth"] <= 0.010
+        terrains.add(meta["terrain"]["kind"])
+        g = zarr.open_group(out / "episodes.zarr" / d.name, mode="r")
+        assert set(g.group_keys()) >= {"ee_pose", "wrench", "fem_nominal", "fem_deformed", "terrain", "contact"}
+        assert "fem/sponge_deformed.vtk" in g.attrs["provenance"]["inputs"]
+    assert terrains == {"box", "curves", "ridges"}
+
+
+def test_wrench_from_actuation_balances_contact_force(press_job):
+    _, out, _, _ = press_job
+    for ep in ("press_00000", "press_00001", "press_00002"):
+        g = zarr.open_group(out / "episodes.zarr" / ep, mode="r")
+        X_WE = g["ee_pose/data"][0]
+        f_W = X_WE[:3, :3] @ g["wrench/data"][0][:3]
+        total = g["contact/F_Ac_W"][:][:, :3].sum(axis=0)
+        assert np.linalg.norm(total) > 0.05, ep  # the press made real contact
+        assert np.linalg.norm(f_W - total) <= 0.05 * np.linalg.norm(total) + 0.05, (ep, f_W, total)
+        # The terrain pushes the sponge back up, against the press.
+        assert total[2] > 0
+
+
+def test_contact_patch_on_deformed_surface_and_drake_contact(press_job):
+    from contactkit.geometry.sdf import MeshSDF
+    from contactkit.geometry.transforms import pose_inverse, transform_points
+
+    _, out, _, _ = press_job
+    for ep in ("press_00000", "press_00001", "press_00002"):
+        lab = zarr.open_group(out / "labels.zarr" / ep / "ndcf", mode="r")
+        g = zarr.open_group(out / "episodes.zarr" / ep, mode="r")
+        patch = lab["data"][:]
+        assert len(patch) > 0, ep
+        surf = MeshSDF(lab["mesh_vertices"][:], lab["mesh_triangles"][:])
+        assert np.abs(surf.signed_distance(patch)).max() < 1e-5
+        # Drake's contact surfaces lie where the labels say contact is.
+        X_EW = pose_inverse(g["ee_pose/data"][0])
+        drake_E = transform_points(X_EW, g["contact/vertices"][:])
+        d = np.linalg.norm(drake_E[:, None] - patch[None], axis=2).min(axis=1)
+        assert np.median(d) < 0.003, (ep, np.median(d))
+        # Every contact point sits within the threshold of the terrain, in E.
+        terrain = MeshSDF(transform_points(X_EW, g["terrain/vertices"][:]), g["terrain/triangles"][:])
+        assert terrain.signed_distance(patch).max() <= 5e-4 + 1e-6
+
+
+def test_sdf_signs_agree_with_tet_inside_test(press_job):
+    from contactkit.geometry.sdf import points_in_tets
+    from contactkit.geometry.transforms import pose_inverse, transform_points
+
+    _, out, _, _ = press_job
+    for ep in ("press_00000", "press_00001", "press_00002"):
+        lab = zarr.open_group(out / "labels.zarr" / ep / "ndcf", mode="r")
+        g = zarr.open_group(out / "episodes.zarr" / ep, mode="r")
+        q, s = lab["query_points"][:], lab["query_sdf"][:]
+        v_E = transform_points(pose_inverse(g["ee_pose/data"][0]), g["fem_deformed/vertices"][0])
+        inside = points_in_tets(q, v_E, g["fem_deformed/tets"][:])
+        clear = np.abs(s) > 2e-5  # the surface itself is float-noise territory
+        assert inside[clear].sum() > 100 and (~inside[clear]).sum() > 100
+        assert np.mean(inside[clear] == (s[clear] < 0)) > 0.999, ep
+
+
+def test_ndcf_shards_rotation_copies_and_trials(press_job):
+    from contactkit.datasets.loader import ShardDataset
+
+    _, out, _, _ = press_job
+    ds = out / "datasets" / "ndcf"
+    manifest = json.loads((ds / "manifest.json").read_text())
+    trials = [t for rows in manifest["ndcf"]["trials"].values() for t in rows]
+    assert sum(v["samples"] for v in manifest["splits"].values()) == len(trials) == 12 - 4 * len(manifest["ndcf"]["pruned"])
+    split = next(s for s, rows in manifest["ndcf"]["trials"].items() if rows)
+    samples = {s["__key__"]: s for s in ShardDataset(ds, split)}
+    first = manifest["ndcf"]["trials"][split][0]["episode"]
+    s0, s1 = samples[f"{first}__000000"], samples[f"{first}__000001"]
+    # Copy 1 is copy 0 seen from E rotated by 90° about z: x' = y, y' = -x.
+    np.testing.assert_allclose(s1["surface_points"][:, 0], s0["surface_points"][:, 1], atol=1e-6)
+    np.testing.assert_allclose(s1["surface_points"][:, 1], -s0["surface_points"][:, 0], atol=1e-6)
+    np.testing.assert_allclose(s1["wrench"][2], s0["wrench"][2], atol=1e-6)
+    np.testing.assert_array_equal(s1["query_sdf"], s0["query_sdf"])
+    assert set(np.unique(s0["partial_camera"])) <= set(range(8)) and len(np.unique(s0["partial_camera"])) >= 6
+
+
+def test_press_cli_and_parser(tmp_path):
+    import argparse
+
+    from contactkit.sim.fem_press import add_press_parser, press_main
+
+    assert press_main(["--out", str(tmp_path / "raw"), "--episodes", "1", "--terrain", "box",
+                       "--workers", "0"]) == 0
+    assert (tmp_path / "raw" / "press_00000" / "fem" / "wrench.json").is_file()
+    parser = argparse.ArgumentParser()
+    add_press_parser(parser.add_subparsers(dest="verb"))
+    args = parser.parse_args(["press", "--out", "X", "--episodes", "7", "--terrain", "ridges", "--seed", "3"])
+    assert (args.episodes, args.terrain, args.seed) == (7, "ridges", 3) and callable(args.fn)

@@ -1,0 +1,185 @@
+"""NDCF networks, losses, latent inference and meshing (thesis 4.3–4.4), on small widths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.nn import functional as F
+
+from contactkit.geometry.sdf import box_sdf
+from contactkit.models.ndcf import (HyperMLP, NdcfConfig, NdcfModel, chamfer_torch, contact_patch, extract_mesh,
+                                    infer_latent, pretrain_loss, sdf_gradient, train_loss)
+
+SMALL = dict(object_hidden=(64, 64), deform_hidden=(16,), contact_hidden=(16, 16), hyper_hidden=(16,))
+
+
+def test_thesis_defaults():
+    c = NdcfConfig()
+    assert (c.latent_dim, c.wrench_hidden, c.object_hidden, c.deform_hidden, c.contact_hidden) == \
+        (16, 16, (256, 256), (256,), (256, 256))
+    assert (c.xi, c.alpha, c.beta, c.omega, c.gamma, c.zeta) == (0.01, 1e-3, 1.0, 0.01, 0.1, 1e-6)
+    assert (c.eta, c.infer_lr, c.infer_steps, c.contact_threshold) == (1e-3, 2e-3, 100, 0.2)
+    with pytest.raises(Exception, match="unknown keys"):
+        NdcfConfig.from_mapping({"latent": 3})
+
+
+def test_hypernetwork_batched_matches_per_trial_loop():
+    torch.manual_seed(0)
+    h = HyperMLP(8, [3, 5, 4, 2], hyper_hidden=(7,))
+    x, code = torch.randn(3, 11, 3), torch.randn(3, 8)
+    y, params = h(x, code)
+    assert params.shape == (3, h.n_params) and h.n_params == 5 * 3 + 5 + 4 * 5 + 4 + 2 * 4 + 2
+    for b in range(3):
+        p, k, z = params[b], 0, x[b]
+        for j, (o, i) in enumerate(h.shapes):
+            W = p[k:k + o * i].view(o, i)
+            k += o * i
+            z = F.linear(z, W, p[k:k + o])
+            k += o
+            if j < len(h.shapes) - 1:
+                z = F.softplus(z, beta=100)
+        torch.testing.assert_close(y[b], z)
+
+
+def test_fields_compose_nominal_sdf_and_deformation():
+    torch.manual_seed(1)
+    m = NdcfModel(NdcfConfig(**SMALL), n_trials=4)
+    q, phi, w = torch.randn(2, 50, 3) * 0.02, m.codes.weight[:2], torch.randn(2, 6)
+    out = m(q, phi, w)
+    assert out["sdf"].shape == (2, 50) and out["delta"].shape == (2, 50, 3) and out["contact_logit"].shape == (2, 50)
+    torch.testing.assert_close(out["sdf"], m.nominal_sdf(q + out["delta"]))
+    # The SDF gradient is the autograd one: check against central differences.
+    qd = q.double().requires_grad_(True)
+    md = m.double()
+    g = sdf_gradient(md(qd, phi.double(), w.double())["sdf"], qd)
+    e = 1e-6
+    for axis in range(3):
+        dq = torch.zeros_like(qd)
+        dq[..., axis] = e
+        fd = (md(qd + dq, phi.double(), w.double())["sdf"] - md(qd - dq, phi.double(), w.double())["sdf"]) / (2 * e)
+        torch.testing.assert_close(g[..., axis], fd.detach(), atol=1e-6, rtol=1e-5)
+
+
+def _box_batch(n=2048, seed=0):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([-0.023, -0.023, 0.0]), np.array([0.023, 0.023, 0.046])
+    pts = rng.uniform(lo - 0.01, hi + 0.01, size=(n, 3))
+    on = n // 2
+    face = rng.integers(0, 6, on)
+    surf = rng.uniform(lo, hi, size=(on, 3))
+    axis = face // 2
+    surf[np.arange(on), axis] = np.where(face % 2 == 0, lo[axis], hi[axis])
+    pts[:on] = surf
+    sdf, nrm = box_sdf(pts, lo, hi)
+    sdf[:on] = 0.0
+    mask = np.zeros(n, bool)
+    mask[:on] = True
+    t = lambda a, dt=torch.float32: torch.as_tensor(a, dtype=dt)[None]  # noqa: E731
+    return t(pts), t(sdf), t(nrm), t(mask, torch.bool)
+
+
+@pytest.fixture(scope="module")
+def pretrained():
+    torch.manual_seed(0)
+    m = NdcfModel(NdcfConfig(**SMALL), n_trials=2)
+    opt = torch.optim.Adam(m.object.parameters(), lr=3e-3)
+    first = None
+    for it in range(300):
+        batch = _box_batch(seed=it)
+        out = pretrain_loss(m, *batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        first = first if first is not None else float(out["sdf_l1"])
+    return m, first, float(out["sdf_l1"])
+
+
+def test_pretraining_fits_the_nominal_box(pretrained):
+    m, first, last = pretrained
+    assert last < 0.25 * first and last < 1.5e-3  # mean |SDF error| under 1.5 mm
+    v, f = extract_mesh(m, m.codes.weight[0].detach() * 0, torch.zeros(6), [-0.04, -0.04, -0.02], [0.04, 0.04, 0.07],
+                        resolution=40)
+    # The mesh of a field whose D is ~0 is the pretrained box: volume close, winding outward.
+    import trimesh
+
+    vol = trimesh.Trimesh(v, f, process=False).volume
+    assert vol == pytest.approx(0.046 ** 3, rel=0.2)
+
+
+def test_coarse_to_fine_mesh_equals_full_grid(pretrained):
+    m, _, _ = pretrained
+    phi, w = m.codes.weight[0].detach(), torch.zeros(6)
+    lo, hi = [-0.04, -0.04, -0.02], [0.04, 0.04, 0.07]
+    v1, f1 = extract_mesh(m, phi, w, lo, hi, resolution=33, coarse=4)
+    v2, f2 = extract_mesh(m, phi, w, lo, hi, resolution=33, coarse=1)
+    np.testing.assert_allclose(v1, v2, atol=1e-7)
+    np.testing.assert_array_equal(f1, f2)
+
+
+def test_train_loss_terms_and_gradients(pretrained):
+    m, _, _ = pretrained
+    pts, sdf, nrm, mask = _box_batch(512, seed=5)
+    batch = {"query_points": pts.repeat(2, 1, 1), "query_sdf": sdf.repeat(2, 1),
+             "surface_points": pts[:, :256].repeat(2, 1, 1), "surface_normals": nrm[:, :256].repeat(2, 1, 1),
+             "surface_contact": (pts[:, :256, 2] > 0.04).repeat(2, 1),
+             "nominal_points": pts.repeat(2, 1, 1), "nominal_surface": mask.repeat(2, 1),
+             "wrench": torch.randn(2, 6)}
+    m.zero_grad(set_to_none=True)
+    for p in m.object.parameters():
+        p.requires_grad_(False)  # O frozen after pretraining (4.3.2)
+    phi = m.codes(torch.tensor([0, 1]))
+    out = train_loss(m, batch, phi)
+    assert all(torch.isfinite(v) for v in out.values())
+    out["loss"].backward()
+    assert m.codes.weight.grad is not None and m.codes.weight.grad.abs().sum() > 0
+    assert m.deform.hyper[0].weight.grad.abs().sum() > 0 and m.contact.hyper[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in m.object.parameters())
+    # Chamfer against an independent computation.
+    a, b = torch.randn(2, 30, 3), torch.randn(2, 20, 3)
+    ref = np.mean([((a[i, :, None] - b[i, None]) ** 2).sum(-1).min(1).values.mean()
+                   + ((a[i, :, None] - b[i, None]) ** 2).sum(-1).min(0).values.mean() for i in range(2)])
+    assert float(chamfer_torch(a, b)) == pytest.approx(float(ref), rel=1e-5)
+    for p in m.object.parameters():
+        p.requires_grad_(True)
+
+
+def test_latent_inference_recovers_a_code_batched(pretrained):
+    import copy
+
+    m, _, _ = pretrained
+    m = copy.deepcopy(m)
+    with torch.no_grad():  # an untrained D barely depends on the code: make it, so codes differ in shape
+        m.deform.hyper[-1].weight.mul_(30.0)
+    torch.manual_seed(3)
+    # Teacher codes φ*: points on their zero level sets are the "partial clouds".
+    target = torch.randn(2, m.cfg.latent_dim) * 0.5
+    w = torch.randn(2, 6)
+    clouds = []
+    for b in range(2):
+        v, f = extract_mesh(m, target[b], w[b], [-0.05, -0.05, -0.03], [0.05, 0.05, 0.08], resolution=32)
+        clouds.append(torch.as_tensor(v[np.random.default_rng(b).choice(len(v), 400)], dtype=torch.float32))
+    partial = torch.stack(clouds)
+    mask = torch.ones(2, 400, dtype=torch.bool)
+    mask[1, 300:] = False
+    before = m(partial, torch.zeros(2, m.cfg.latent_dim), w)["sdf"].abs().mean(1)
+    phi = infer_latent(m, partial, w, mask=mask, steps=100, lr=2e-2, generator=torch.Generator().manual_seed(0))
+    after = m(partial, phi, w)["sdf"].abs().mean(1)
+    assert phi.shape == (2, m.cfg.latent_dim)
+    assert torch.all(after < 0.7 * before), (before, after)
+    # Batched inference equals per-trial inference (same start, independent gradients).
+    one = infer_latent(m, partial[:1], w[:1], mask=mask[:1], steps=5, lr=2e-2, generator=torch.Generator().manual_seed(0))
+    two = infer_latent(m, partial, w, mask=mask, steps=5, lr=2e-2, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(one[0], two[0], atol=1e-6, rtol=1e-5)
+    assert all(p.requires_grad for p in m.parameters())
+
+
+def test_contact_patch_keeps_points_over_threshold(pretrained):
+    m, _, _ = pretrained
+    phi, w = m.codes.weight[0].detach(), torch.zeros(6)
+    v, f = extract_mesh(m, phi, w, [-0.04, -0.04, -0.02], [0.04, 0.04, 0.07], resolution=24)
+    patch, prob = contact_patch(m, phi, w, v, f, n_samples=2000, eps=0.2)
+    assert prob.shape == (2000,)
+    assert len(patch) == int((prob > 0.2).sum())
+    patch_all, _ = contact_patch(m, phi, w, v, f, n_samples=2000, eps=-1.0)
+    assert len(patch_all) == 2000
