@@ -150,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=40, help="actions per episode")
+    from contactkit.sim.fem_press import add_press_parser  # light: pydrake loads when a press runs
+
+    add_press_parser(g)
 
     g = groups.add_parser("label", help="run a labeler on one file").add_subparsers(
         dest="verb", metavar="<verb>", required=True)

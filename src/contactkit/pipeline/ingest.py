@@ -122,7 +122,7 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
     """The raw files that define an episode (their sha256s key the ingest unit).
 
     ``episode.yaml``, ``log.mcap``, every file of ``log/``, ``scans/*.ply``,
-    ``gelsight/*.mp4`` and ``gelsight/*.csv``; sorted; ``truth/`` and other
+    ``gelsight/*.mp4``, ``gelsight/*.csv`` and every file of ``fem/``; sorted; ``truth/`` and other
     files are not inputs. Never raises for a broken episode: ingest reports that.
     """
     raw_dir = Path(raw_dir)
@@ -131,6 +131,9 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
         out += [p for p in (raw_dir / "log").iterdir() if p.is_file()]
     out += [p for p in (raw_dir / "scans").glob("*.ply") if p.is_file()]
     out += [p for p in (raw_dir / "gelsight").glob("*") if p.is_file() and p.suffix in (".mp4", ".csv")]
+    # FEM outputs of simulated presses (kind fem_press, docs/ndcf.md)
+    if (raw_dir / "fem").is_dir():
+        out += [p for p in (raw_dir / "fem").rglob("*") if p.is_file()]
     return sorted(out, key=lambda p: p.relative_to(raw_dir).as_posix())
 
 
