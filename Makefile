@@ -47,7 +47,7 @@ $(STAMP): pyproject.toml | $(PY)
 install: sysdeps $(STAMP)
 
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 test-slow: install
 	$(PY) -m pytest -q -m slow
