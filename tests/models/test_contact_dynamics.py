@@ -446,3 +446,18 @@ def test_dataclass_fields_have_docs():
     for f in dataclasses.fields(ContactDynamicsConfig):
         after = source.split(f"    {f.name}:", 1)[1].splitlines()[1].strip()
         assert after.startswith('"""'), f.name
+
+
+def test_broadcast_state_and_no_wrench_unroll_match_the_plain_unroll():
+    """MPPI's fast path (one state expanded to K samples, wrench head skipped)
+    gives the same lines and contacts as decoding every sample."""
+    torch.manual_seed(0)
+    m = ContactDynamicsModel().eval()
+    z = torch.randn(1, m.cfg.latent)
+    a = torch.randn(64, 3, 6) * 0.01
+    with torch.no_grad():
+        fast = m.unroll(z.expand(64, -1), a, wrench=False)
+        full = m.unroll(z.repeat(64, 1), a)
+    assert "wrench" not in fast and "wrench" in full
+    for k in ("contact_logit", "line", "delta_a", "z"):
+        torch.testing.assert_close(fast[k], full[k])

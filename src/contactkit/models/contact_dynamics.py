@@ -365,10 +365,7 @@ class ContactDynamicsModel(nn.Module):
         probability: see :meth:`contact_prob`), line (..., 2, 3) metres in the
         E frame of z's step, wrench (..., 6) N, N·m in that frame.
         """
-        logit = self.contact_head(z).squeeze(-1)
-        line = self.denormalize("line", self.line_head(z).unflatten(-1, (2, 3)))
-        wrench = self.denormalize("wrench", self.wrench_head(z))
-        return logit, line, wrench
+        return self._heads(z, wrench=True)
 
     @staticmethod
     def contact_prob(contact_logit: torch.Tensor) -> torch.Tensor:
@@ -377,12 +374,21 @@ class ContactDynamicsModel(nn.Module):
 
     # -- rollouts --------------------------------------------------------------
 
+    def _heads(self, z: torch.Tensor, wrench: bool):
+        logit = self.contact_head(z).squeeze(-1)
+        line = self.denormalize("line", self.line_head(z).unflatten(-1, (2, 3)))
+        w = self.denormalize("wrench", self.wrench_head(z)) if wrench else None
+        return logit, line, w
+
     def unroll(
-        self, z0: torch.Tensor, actions: torch.Tensor, X_WE0: torch.Tensor | None = None
+        self, z0: torch.Tensor, actions: torch.Tensor, X_WE0: torch.Tensor | None = None,
+        wrench: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Unroll f from z0 over actions and decode every step (t = 0..T).
 
         z0: (B, latent); actions: (B, T, 6); X_WE0: optional (B, 4, 4).
+        wrench: decode the wrench head too (planners that do not use it pass
+        False; ``wrench`` is then absent from the result).
         Returns ``z`` (B,T+1,latent), ``contact_logit`` and ``contact_prob``
         (B,T+1), ``line`` (B,T+1,2,3) m in each step's own E_t, ``wrench``
         (B,T+1,6), ``delta_a`` (B,T,6) with ``delta_a[:, t]`` = Δa_{t+1}; with
@@ -398,15 +404,25 @@ class ContactDynamicsModel(nn.Module):
             deltas.append(delta)
         z = torch.stack(zs, dim=1)
         delta_a = torch.stack(deltas, dim=1) if deltas else actions.new_zeros(actions.shape)
-        logit, line, wrench = self.decode(z)
+        if z0.shape[0] > 1 and z0.stride(0) == 0:
+            # One state broadcast to many samples (MPPI): decode t = 0 once.
+            first = self._heads(z0[:1], wrench)
+            rest = self._heads(z[:, 1:], wrench)
+            B = z0.shape[0]
+            heads = [None if r is None else torch.cat([f.unsqueeze(1).expand(B, 1, *f.shape[1:]), r], dim=1)
+                     for f, r in zip(first, rest)]
+        else:
+            heads = self._heads(z, wrench)
+        logit, line, w = heads
         out = {
             "z": z,
             "contact_logit": logit,
             "contact_prob": self.contact_prob(logit),
             "line": line,
-            "wrench": wrench,
             "delta_a": delta_a,
         }
+        if w is not None:
+            out["wrench"] = w
         if X_WE0 is not None:
             X_WE = propagate_poses(X_WE0, actions, delta_a if self.cfg.has_offset else None)
             out["X_WE"] = X_WE

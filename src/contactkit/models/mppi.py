@@ -139,6 +139,10 @@ class MPPIController:
         as_t = lambda v: torch.tensor(v, dtype=torch.float32, device=self.device)  # noqa: E731
         self.sigma, self.low, self.high = as_t(cfg.noise_sigma), as_t(cfg.action_low), as_t(cfg.action_high)
         self.mean = torch.zeros(cfg.horizon, 6, device=self.device)
+        # Eq. 3.3 needs lines and contact only: skip the wrench head when the model allows.
+        import inspect
+
+        self._unroll_kw = {"wrench": False} if "wrench" in inspect.signature(model.unroll).parameters else {}
 
     def reset(self) -> None:
         """Forget the warm-start mean (call at the start of a new task)."""
@@ -201,7 +205,7 @@ class MPPIController:
             if cfg.include_mean:
                 noise[0] = 0.0
             actions = torch.minimum(torch.maximum(self.mean + noise, self.low), self.high)
-            costs = self.cost(self.model.unroll(state_K, actions, X_K), g)
+            costs = self.cost(self.model.unroll(state_K, actions, X_K, **self._unroll_kw), g)
             costs = torch.nan_to_num(costs.float(), nan=float("inf"))
             if not torch.isfinite(costs).any():
                 raise ContactkitError("MPPI: every sampled rollout has a non-finite cost; check the model inputs")
