@@ -33,13 +33,16 @@ CLOUD_POINTS = 20_000  # 240 KB a cloud
 T0 = 1_700_000_000_000_000_000
 
 # In the subprocess: run the job, then report its own peak RSS (the kernel's
-# high-water mark, exact, unlike sampling) and its children's.
+# high-water mark, exact, unlike sampling) and its children's. VmHWM belongs to
+# the process's own address space; ru_maxrss (RUSAGE_SELF) is not used for
+# the process itself because Linux carries the parent's high-water mark across
+# fork + exec, so a child of a big pytest process would report the parent's peak.
 _CHILD = """
 import json, resource, sys
 from contactkit.cli import main
 code = main(sys.argv[1:])
-print(json.dumps({"code": code,
-                  "self_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+print(json.dumps({"code": code, "self_kb": hwm,
                   "children_kb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))
 """
 

@@ -456,9 +456,9 @@ def test_on_spatula_scene_scans():
     flag needs the F/T as well there (``contact_from="both"``).
     """
     sim = pytest.importorskip("contactkit.sim.spatula")
-    cfg = ContactLineConfig(contact_from="both", force_threshold=1.0)
+    cfg = ContactLineConfig(contact_from="both", force_threshold=0.25)  # 5 sigma of the F/T noise
     errors, correct, n = [], 0, 0
-    for ep in range(2):
+    for ep in range(6):  # 72 scans: 98 % allows one miss
         scene = sim.SpatulaScene(sim.TRAINING_TOOLS[ep % len(sim.TRAINING_TOOLS)], seed=ep)
         policy = sim.ContactSeekingPolicy(np.random.default_rng(ep))
         obs = scene.reset()

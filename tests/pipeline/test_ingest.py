@@ -357,7 +357,8 @@ def test_streaming_memory_is_bounded(tmp_path):
         from contactkit.pipeline.ingest import ingest_episode
         s = ingest_episode(Path({str(ep)!r}), Path({str(tmp_path / "out")!r}), {{"image_batch_mb": 32}})
         assert s["streams"]["camera_scene_image"] == 160
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+        # VmHWM, not ru_maxrss: Linux carries the parent's peak across fork + exec
+        print(next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) // 1024)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     peak_mb = int(out.stdout.strip().splitlines()[-1])

@@ -23,7 +23,7 @@ label:
   after: ingest
   params:              # ContactLineConfig fields (docs/labelers.md)
     contact_from: both # a line in the scan and |F| over the threshold: a hovering blade reads no contact
-    force_threshold: 1.0
+    force_threshold: 0.25   # N: 5 sigma of the F/T noise; light grazes (0.3-1 N) count as contact
 
 samples:
   kind: contact_dynamics
