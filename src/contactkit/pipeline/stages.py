@@ -249,9 +249,8 @@ class PackStage(Stage):
         ups = upstream_units(ctx, up)
         if not ups:
             return []
-        self._job_config = provenance_config(ctx.config)
         return [Unit(id=REDUCE_UNIT, inputs=tuple(ups),
-                     payload={"config": self._job_config})]
+                     payload={"config": provenance_config(ctx.config)})]
 
     def dest(self, ctx: RunContext, unit: Unit) -> Path:
         return ctx.out / "datasets" / _kind_name(self.config)
