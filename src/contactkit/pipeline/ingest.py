@@ -161,7 +161,8 @@ def resolve_config(config: dict | None) -> dict:
     return out
 
 
-def ingest_episode(raw_dir: Path, dest: Path, config: dict) -> dict:
+def ingest_episode(raw_dir: Path, dest: Path, config: dict,
+                   input_sha256: dict[str, str] | None = None) -> dict:
     """Write one raw episode as a fresh zarr v3 group at ``dest``.
 
     raw_dir: the raw episode directory (docs/raw-format.md).
@@ -169,6 +170,9 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict) -> dict:
     it to ``<out>/episodes.zarr/<episode_id>`` afterwards. Nothing else is
     written. On failure ``dest`` is removed.
     config: see DEFAULT_CONFIG.
+    input_sha256: sha256 of the raw inputs by their path inside ``raw_dir``,
+    when the caller has already hashed them (the runner does, to key the
+    unit); files missing from it are hashed here.
 
     Returns ``{"episode_id", "kind", "streams": {group: samples},
     "dropped_nonfinite": {group: points}, "bytes_read"}``.
@@ -184,7 +188,8 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict) -> dict:
         raise EpisodeError(f"episode.yaml: kind {meta['kind']!r} has no ingester (known: {ingesters()})")
     inputs = raw_inputs(raw_dir)
     provenance = {
-        "inputs": {p.relative_to(raw_dir).as_posix(): _sha256(p) for p in inputs},
+        "inputs": {rel: (input_sha256 or {}).get(rel) or _sha256(p)
+                   for p, rel in ((p, p.relative_to(raw_dir).as_posix()) for p in inputs)},
         "contactkit": contactkit.__version__,
         "config": cfg,
     }

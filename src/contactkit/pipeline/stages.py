@@ -139,7 +139,10 @@ class IngestStage(Stage):
 
         if not EPISODE_ID.match(unit.id):
             raise EpisodeError(f"{unit.id}: episode directory names must match [A-Za-z0-9_-]+")
-        return ingest_episode(Path(unit.payload), tmp, self.config)
+        # The unit's inputs are the raw files' sha256s, hashed once in the driver.
+        prefix = f"{unit.id}/"
+        hashes = {k[len(prefix):]: v for k, v in unit.inputs if k.startswith(prefix)}
+        return ingest_episode(Path(unit.payload), tmp, self.config, input_sha256=hashes)
 
 
 @register_stage

@@ -46,16 +46,11 @@ def compose(config_name: str, overrides: list[str] | None = None) -> dict:
 
 def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
     """(manifest, stats, manifest hash) of a shard dataset directory."""
-    from contactkit.datasets.shards import manifest_hash
+    from contactkit.datasets.shards import manifest_hash, read_manifest
+    from contactkit.datasets.stats import load_stats
 
     data_dir = Path(data_dir)
-    man_path = data_dir / "manifest.json"
-    if not man_path.is_file():
-        raise ContactkitError(f"data={data_dir}: no manifest.json (expected <out>/datasets/<kind>)")
-    manifest = json.loads(man_path.read_text())
-    stats_path = data_dir / "stats.json"
-    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
-    return manifest, stats, manifest_hash(data_dir)
+    return read_manifest(data_dir), load_stats(data_dir), manifest_hash(data_dir)
 
 
 def _loggers(cfg: dict, run_dir: Path):
