@@ -7,21 +7,27 @@ Protocol (all in one run, same model, same machine):
   same as trained ones), exported, pushed to a local registry and aliased
   ``@production``.
 - ``contactkit serve run`` runs in its own process **pinned to one core**
-  (``os.sched_setaffinity``), one torch thread. The clients run in this
-  process on the remaining cores: 16 asyncio tasks over one ``httpx`` pool of
-  16 connections to 127.0.0.1 (loopback only), each in a closed loop (send,
-  wait for the answer, send again) until its share of the request count is
-  done or the time cap is reached.
+  (``os.sched_setaffinity``), one torch thread, micro-batching on (the
+  default: concurrent requests for one model run as one batched call,
+  ``contactkit.serve.batching``). The clients run in this process on the
+  remaining cores: 16 asyncio tasks over one ``aiohttp`` pool of 16
+  connections to 127.0.0.1 (loopback only), each in a closed loop (send, wait
+  for the answer, send again) until its share of the request count is done or
+  the time cap is reached. (The load generator must not be the bottleneck: an
+  ``httpx.AsyncClient`` pool saturates its one core at about 600 requests/s,
+  a tenth of what ``aiohttp`` reaches on ``/healthz`` here.)
 - Requests: ``POST /v1/models/bench@production/predict`` with the default
   ``rollout`` module, B = 1, T = 3 actions, tensors as base64 (the compact
   format a robot client uses) and, for comparison, as JSON lists. Every
   answer is checked (HTTP 200, the expected output shapes); any other answer
   counts as a failure.
-- Baselines: ``GET /healthz`` under the same 16 clients (the HTTP stack alone)
-  and the same rollout called in-process through the loaded predictor, one
-  call at a time on one core (the model alone). With 16 closed-loop clients
-  on one server core, latency is about 16 service times: the p99 reported is
-  what a 16th client in the queue waits.
+- Baselines: ``GET /healthz`` under the same 16 clients (the HTTP stack
+  alone); the same service restarted with ``--max-batch 1`` (every request its
+  own model call); and the same rollout called in-process through the loaded
+  predictor, one call at a time on one core (the model alone). With 16
+  closed-loop clients on one server core, latency is about 16 service times
+  divided by the batch that forms: the p99 reported is what a 16th client in
+  the queue waits.
 """
 
 from __future__ import annotations
@@ -37,17 +43,20 @@ from pathlib import Path
 
 import numpy as np
 
+from contactkit.serve.batching import MAX_BATCH
+
 NAME = "serve"
 TITLE = "Inference service: contact-dynamics predict, 16 concurrent clients, server on one core"
 
 CLIENTS = 16
+PREDICT = "/v1/models/bench@production/predict"
 P99_TARGET_MS = 50.0
 
 SERVER = r"""
 import os, sys
 os.sched_setaffinity(0, {int(sys.argv[1])})
 from contactkit.serve.service import serve
-serve(sys.argv[2], host="127.0.0.1", port=int(sys.argv[3]), cache_dir=sys.argv[4])
+serve(sys.argv[2], host="127.0.0.1", port=int(sys.argv[3]), cache_dir=sys.argv[4], max_batch=int(sys.argv[5]))
 """
 
 
@@ -97,16 +106,16 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
     Returns req/s, latency quantiles (ms) and failures. A paced client that falls behind sends at
     once but does not burst to catch up.
     """
-    import httpx
+    import aiohttp
 
     latencies: list[float] = []
     failures = 0
     remaining = n_total
     deadline = time.perf_counter() + cap_s
     headers = {"Content-Type": "application/json"}
-    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
+    connector = aiohttp.TCPConnector(limit=CLIENTS)
 
-    async with httpx.AsyncClient(limits=limits, timeout=30) as client:
+    async with aiohttp.ClientSession(connector=connector, timeout=aiohttp.ClientTimeout(total=30)) as client:
         async def worker(i: int):
             nonlocal remaining, failures
             period = 1.0 / rate_per_client if rate_per_client else 0.0
@@ -120,9 +129,10 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
                 remaining -= 1
                 t0 = time.perf_counter()
                 try:
-                    resp = await client.request(method, url, content=body, headers=headers)
-                    ok = resp.status_code == 200 and (body is None or "line_W" in resp.json()["outputs"])
-                except httpx.HTTPError:
+                    async with client.request(method, url, data=body, headers=headers) as resp:
+                        raw = await resp.read()
+                    ok = resp.status == 200 and (body is None or b'"line_W"' in raw)
+                except (aiohttp.ClientError, asyncio.TimeoutError):
                     ok = False
                 latencies.append(time.perf_counter() - t0)
                 failures += not ok
@@ -163,72 +173,111 @@ def _in_process(store: Path, workdir: Path, n: int) -> dict:
             "max_ms": float(ms.max())}
 
 
+def _start_server(server_core: int, store: Path, cache: Path, max_batch: int):
+    """``contactkit serve run`` in its own process pinned to ``server_core``; returns (process, base URL)."""
+    import httpx
+
+    port = _free_port()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    server = subprocess.Popen([sys.executable, "-c", SERVER, str(server_core), str(store), str(port),
+                               str(cache), str(max_batch)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if server.poll() is not None or time.monotonic() > deadline:
+            server.kill()
+            raise RuntimeError(f"service did not start: {server.stderr.read().decode()[-2000:]}")
+        time.sleep(0.1)
+    for _ in range(20):  # loads the model
+        httpx.post(f"{base}{PREDICT}", content=_bodies("b64"), headers={"Content-Type": "application/json"},
+                   timeout=60)
+    return server, base
+
+
+def _stop(server) -> None:
+    server.terminate()
+    try:
+        server.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        server.kill()
+
+
 def run(quick: bool, workdir: Path) -> dict:
+    import httpx
+
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n, cap = (400, 15.0) if quick else (4000, 60.0)
     cores = sorted(os.sched_getaffinity(0))
     server_core = cores[0]
     store = _make_model(workdir)
-    port = _free_port()
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    server = subprocess.Popen([sys.executable, "-c", SERVER, str(server_core), str(store), str(port),
-                               str(workdir / "service-cache")], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    base = f"http://127.0.0.1:{port}"
     client_affinity = set(cores[1:]) or {server_core}
     saved_affinity = os.sched_getaffinity(0)
     rows = []
+    body_b64 = _bodies("b64")
     try:
-        import httpx
-
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"service did not start: {server.stderr.read().decode()[-2000:]}")
-            time.sleep(0.1)
-        os.sched_setaffinity(0, client_affinity)
-        predict = f"{base}/v1/models/bench@production/predict"
-        for _ in range(20):  # loads the model and warms the connection pool
-            httpx.post(predict, content=_bodies("b64"), headers={"Content-Type": "application/json"}, timeout=60)
-
-        scenarios = [
-            ("GET /healthz (HTTP stack baseline)", "GET", f"{base}/healthz", None),
-            ("predict rollout, base64 tensors", "POST", predict, _bodies("b64")),
-            ("predict rollout, JSON lists", "POST", predict, _bodies("json")),
-        ]
-        for label, method, url, body in scenarios:
-            r = asyncio.run(_load(url, method, body, n, cap))
-            rows.append({"scenario": label, "clients": CLIENTS, "offered_req_per_s": "max", **r})
-        # Robot-like load: every client at a fixed control rate, together half of the capacity just measured.
-        rate = 0.5 * rows[1]["req_per_s"] / CLIENTS
-        r = asyncio.run(_load(predict, "POST", _bodies("b64"), n, cap, rate_per_client=rate))
-        rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
-                     "offered_req_per_s": round(rate * CLIENTS, 1), **r})
+        server, base = _start_server(server_core, store, workdir / "service-cache", MAX_BATCH)
+        try:
+            os.sched_setaffinity(0, client_affinity)
+            scenarios = [
+                ("GET /healthz (HTTP stack baseline)", "GET", f"{base}/healthz", None),
+                ("predict rollout, base64 tensors", "POST", base + PREDICT, body_b64),
+                ("predict rollout, JSON lists", "POST", base + PREDICT, _bodies("json")),
+            ]
+            for label, method, url, body in scenarios:
+                before = httpx.get(f"{base}/healthz").json()
+                r = asyncio.run(_load(url, method, body, n, cap))
+                after = httpx.get(f"{base}/healthz").json()
+                calls = after["predict_calls"] - before["predict_calls"]
+                r["mean_batch"] = (after["predict_samples"] - before["predict_samples"]) / calls if calls else ""
+                rows.append({"scenario": label, "clients": CLIENTS, "offered_req_per_s": "max", **r})
+            # Robot-like load: every client at a fixed control rate, together half of the capacity just measured.
+            rate = 0.5 * rows[1]["req_per_s"] / CLIENTS
+            before = httpx.get(f"{base}/healthz").json()
+            r = asyncio.run(_load(base + PREDICT, "POST", body_b64, n, cap, rate_per_client=rate))
+            after = httpx.get(f"{base}/healthz").json()
+            r["mean_batch"] = ((after["predict_samples"] - before["predict_samples"])
+                               / max(1, after["predict_calls"] - before["predict_calls"]))
+            rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
+                         "offered_req_per_s": round(rate * CLIENTS, 1), **r})
+        finally:
+            os.sched_setaffinity(0, saved_affinity)
+            _stop(server)
+        # Baseline in the same run: the same service with batching off (every request its own model call).
+        server, base = _start_server(server_core, store, workdir / "service-cache", 1)
+        try:
+            os.sched_setaffinity(0, client_affinity)
+            r = asyncio.run(_load(base + PREDICT, "POST", body_b64, n, cap))
+            r["mean_batch"] = 1.0
+            rows.append({"scenario": "predict rollout, base64, batching off (--max-batch 1)", "clients": CLIENTS,
+                         "offered_req_per_s": "max", **r})
+        finally:
+            os.sched_setaffinity(0, saved_affinity)
+            _stop(server)
     finally:
         os.sched_setaffinity(0, saved_affinity)
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()
     rows.append({"scenario": "in-process rollout (model alone, no HTTP)", "clients": 1, "offered_req_per_s": "max",
-                 **_in_process(store, workdir, 200 if quick else 1000)})
+                 **_in_process(store, workdir, 200 if quick else 1000), "mean_batch": 1.0})
 
     for r in rows:
-        for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms"):
-            r[k] = round(r[k], 2)
-    health, b64, paced, alone = rows[0], rows[1], rows[3], rows[4]
+        for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms", "mean_batch"):
+            if isinstance(r[k], float):
+                r[k] = round(r[k], 2)
+    health, b64, _json_lists, paced, unbatched, alone = rows
     figures = {"predict_req_per_s": b64["req_per_s"], "predict_p50_ms": b64["p50_ms"],
                "predict_p99_ms": b64["p99_ms"], "paced_p50_ms": paced["p50_ms"], "paced_p99_ms": paced["p99_ms"],
                "predict_failed": sum(r["failed"] for r in rows),
                "p99_under_50ms": float(b64["p99_ms"] < P99_TARGET_MS),
                "paced_p99_under_50ms": float(paced["p99_ms"] < P99_TARGET_MS),
+               "unbatched_req_per_s": unbatched["req_per_s"], "unbatched_p99_ms": unbatched["p99_ms"],
+               "mean_batch": b64["mean_batch"],
+               "batching_throughput_gain": round(b64["req_per_s"] / unbatched["req_per_s"], 3),
                "predict_vs_healthz_throughput": round(b64["req_per_s"] / health["req_per_s"], 3),
                "http_overhead_ms": round(1e3 / b64["req_per_s"] - alone["p50_ms"], 2)}
     notes = (__doc__.split("Protocol", 1)[1].split("\n", 1)[1].strip() + "\n\n"
@@ -238,7 +287,9 @@ def run(quick: bool, workdir: Path) -> dict:
              f"closed loop {'met' if figures['p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'}, "
              f"paced {'met' if figures['paced_p99_under_50ms'] and not figures['predict_failed'] else 'NOT met'} "
              "here. Closed-loop latency is about 16 service times by construction (every client waits in one "
-             "queue on one core), so it meets 50 ms only while a request costs under about 3 ms; the paced row "
+             "queue on one core), so it meets 50 ms only while a request costs under about 3 ms of server time; "
+             "batching cuts that cost because one model call answers the requests that queued up meanwhile "
+             "(`batching_throughput_gain`: batched over --max-batch 1 throughput). The paced row "
              "is the robot-like load (controllers at a fixed rate). "
              "`http_overhead_ms` is the server time per request beyond the model itself "
              "(1 / throughput minus the in-process p50).")

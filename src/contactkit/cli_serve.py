@@ -33,6 +33,7 @@ def serve_run(args) -> int:
     from contactkit.serve.service import serve
 
     serve(args.registry or _default_registry(), host=args.host, port=args.port, token=args.token,
+          max_batch=args.max_batch,
           cache_dir=args.cache, max_body=args.max_body)
     return 0
 
@@ -124,6 +125,8 @@ def add_serve_parsers(groups) -> None:
                    help="require this bearer token (default $CONTACTKIT_TOKEN)")
     p.add_argument("--cache", default=None, help="the service's model cache directory")
     p.add_argument("--max-body", type=int, default=4 << 20, help="largest predict body, bytes")
+    p.add_argument("--max-batch", type=int, default=64,
+                   help="most samples run as one batch from concurrent predict requests (1: no batching)")
 
     g = groups.add_parser("registry", help="push, list, show, alias and pull models").add_subparsers(
         dest="verb", metavar="<verb>", required=True)

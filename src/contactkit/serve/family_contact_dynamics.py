@@ -78,6 +78,8 @@ class ContactDynamicsPredictor:
     """
 
     family = FAMILY
+    batchable = True
+    """Samples are independent along the batch axis: the service may run concurrent requests as one batch."""
 
     def __init__(self, model: ContactDynamicsModel, config: Mapping[str, Any],
                  name: str | None = None, version: int | None = None):
@@ -185,6 +187,8 @@ class OnnxContactDynamicsRunner:
     """
 
     family = FAMILY
+    batchable = True
+    """Samples are independent along the batch axis: the service may run concurrent requests as one batch."""
 
     def __init__(self, model_dir, config: Mapping[str, Any], name: str | None = None,
                  version: int | None = None, threads: int = 1):

@@ -26,6 +26,7 @@ name get distinct versions on every store the service fronts.
 """
 
 # No `from __future__ import annotations`: FastAPI reads the handlers' annotations at runtime.
+import gc
 import hashlib
 import hmac
 import json
@@ -40,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from contactkit.errors import ContactkitError, SchemaError
+from contactkit.serve.batching import MAX_BATCH
 from contactkit.serve import spec as S
 from contactkit.serve.registry import (HttpStore, IntegrityError, Registry, RegistryError, StoreUnavailable,
                                        extract_push_tar, parse_ref, validate_name)
@@ -112,10 +114,16 @@ class ModelCache:
 
 
 def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str | Path | None = None,
-               max_body: int = MAX_PREDICT_BODY, max_push: int = MAX_PUSH_BODY):
-    """The FastAPI application serving the store at ``registry`` (a path or fsspec URL)."""
+               max_body: int = MAX_PREDICT_BODY, max_push: int = MAX_PUSH_BODY, max_batch: int = MAX_BATCH):
+    """The FastAPI application serving the store at ``registry`` (a path or fsspec URL).
+
+    ``max_batch``: most samples that concurrent predict requests for one model are run with as one
+    batch (:mod:`contactkit.serve.batching`); 1 runs every request alone.
+    """
     from fastapi import Depends, FastAPI, HTTPException, Request
-    from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+    from fastapi.responses import FileResponse, Response, StreamingResponse
+
+    from contactkit.serve.batching import MicroBatcher
 
     from contactkit import __version__
 
@@ -126,12 +134,15 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     if hasattr(store, "ensure"):
         store.ensure()
     models = ModelCache(reg)
+    if max_batch < 1:
+        raise ContactkitError(f"max_batch must be >= 1, got {max_batch}")
+    batcher = MicroBatcher(max_batch=max_batch)
     push_lock = threading.Lock()
     token = token or None
 
     app = FastAPI(title="contactkit inference service", version=__version__)
 
-    def check_token(request: Request) -> None:
+    async def check_token(request: Request) -> None:  # async: no thread-pool hop per request
         if token is None:
             return
         header = request.headers.get("authorization", "")
@@ -186,8 +197,9 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     # -- health and predictions ---------------------------------------------------
 
     @app.get("/healthz")
-    def healthz():
-        return {"status": "ok", "contactkit": __version__, "registry": reg.url, "models_loaded": len(models)}
+    async def healthz():
+        return {"status": "ok", "contactkit": __version__, "registry": reg.url, "models_loaded": len(models),
+                "predict_calls": batcher.calls, "predict_samples": batcher.samples}
 
     @app.get("/v1/models/{ref}", dependencies=auth)
     def model_info(ref: str):
@@ -201,12 +213,20 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     @app.post("/v1/models/{ref}/predict", dependencies=auth)
     async def predict(ref: str, request: Request):
-        # Async and computed inline: one small model call is cheaper than a hop to the thread pool,
-        # and the service is pinned to few cores anyway.
+        # Async and computed inline on the event loop (a hop to the thread pool costs more than a
+        # small model call, and the service is pinned to few cores anyway); concurrent requests
+        # for one model are run as one batch (contactkit.serve.batching).
+        batcher.started()
+        try:
+            return await _predict(ref, request)
+        finally:
+            batcher.abandoned()  # no-op once the request has joined a batch
+
+    async def _predict(ref: str, request: Request):
         body = await read_limited(request, max_body)
         try:
-            req = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            req = _loads(body)
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError and orjson's error are ValueErrors
             raise HTTPException(400, f"body is not JSON ({exc.__class__.__name__}: {exc})") from exc
         if not isinstance(req, dict) or "inputs" not in req:
             raise HTTPException(422, "inputs: missing; send {\"inputs\": {name: value}, \"module\": ...}")
@@ -229,12 +249,12 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             raise HTTPException(422, f"format: {fmt!r} is not json | b64")
         try:
             inputs = S.validate_inputs(specs, req["inputs"])
-            outputs = predictor.run(module, inputs)
+            outputs = await batcher.run(predictor, module, inputs)
         except SchemaError as exc:
             raise HTTPException(422, str(exc)) from exc
-        return JSONResponse({"model": name, "version": version, "module": module,
-                             "outputs": S.encode_outputs(outputs, fmt)},
-                            headers={"X-Contactkit-Version": str(version)})
+        return Response(_dumps({"model": name, "version": version, "module": module,
+                                "outputs": S.encode_outputs(outputs, fmt)}),
+                        media_type="application/json", headers={"X-Contactkit-Version": str(version)})
 
     # -- registry ---------------------------------------------------------------
 
@@ -335,7 +355,26 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     app.state.registry = reg
     app.state.models = models
+    app.state.batcher = batcher
     return app
+
+
+try:  # orjson (the serve extra) parses and writes the tensor payloads several times faster
+    import orjson
+
+    def _loads(body: bytes):
+        try:
+            return orjson.loads(body)
+        except orjson.JSONDecodeError:  # NaN / Infinity literals (Python's json writes them): the stdlib
+            return json.loads(body)  # reads them, so the field check can name the non-finite input
+
+    def _dumps(obj) -> bytes:
+        return orjson.dumps(obj)
+except ImportError:  # pragma: no cover - the standard library does the same, slower
+    _loads = json.loads
+
+    def _dumps(obj) -> bytes:
+        return json.dumps(obj).encode()
 
 
 # --------------------------------------------------------------------------- running it
@@ -352,7 +391,7 @@ def _set_threads() -> None:
 
 
 def serve(registry: str | Path, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
-          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY) -> None:
+          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY, max_batch: int = MAX_BATCH) -> None:
     """Run the service in the foreground until interrupted."""
     import uvicorn
 
@@ -360,7 +399,9 @@ def serve(registry: str | Path, host: str = "127.0.0.1", port: int = 8080, token
     if token is None and host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("serving on %s without a token: anyone on the network can push and move aliases", host)
     _set_threads()
-    app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body)
+    app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body, max_batch=max_batch)
+    gc.collect()
+    gc.freeze()  # the imports' objects out of the collector's sight: shorter gen-2 pauses under load
     uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
 
 
