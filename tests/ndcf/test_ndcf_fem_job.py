@@ -21,21 +21,7 @@ pytest.importorskip("pydrake")
 
 from contactkit.pipeline import jobs  # noqa: E402
 
-COARSE = ["+generate.press.terrain_cell=0.004"]  # fewer convex terrain pieces: faster presses
-
-
-@pytest.fixture(scope="module")
-def press_job(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ndcf")
-    raw, out = root / "raw", root / "out"
-    gen = jobs.run("fem_generate", [f"out={raw}", "generate.episodes=5", "generate.terrain=all", "workers=0",
-                                    "+generate.per_press.3.poissons_ratio=0.5",
-                                    "+generate.per_press.4.hold=0.0", *COARSE])
-    lab = jobs.run("ndcf", [f"raw={raw}", f"out={out}", "workers=0", "samples.rotations=4",
-                            "ndcf_label.params.n_query=8000", "ndcf_label.params.n_surface=6000",
-                            "ndcf_label.params.n_nominal=4000"])
-    return raw, out, gen, lab
-
+COARSE = ["+generate.press.terrain_cell=0.004"]  # as in conftest.py: fewer convex terrain pieces
 
 def test_failed_and_diverged_presses_are_quarantined(press_job):
     raw, _, gen, _ = press_job

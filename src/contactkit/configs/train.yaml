@@ -15,6 +15,7 @@ num_workers: 0
 resume: null           # a Lightning checkpoint (run_dir/lightning/last.ckpt) to resume from
 eval_after_fit: true
 eval_split: test
+stage: train           # families trained in stages read it (ndcf: pretrain | train); others ignore it
 optim:
   lr: 1.0e-3
   weight_decay: 0.0

@@ -72,10 +72,12 @@ def _loggers(cfg: dict, run_dir: Path):
     return loggers
 
 
-def default_run_dir(cfg: dict) -> Path:
+def default_run_dir(cfg: dict, stage: str | None = None) -> Path:
+    """``runs/<family>/<experiment_name or variant>``, with ``_<stage>`` for families trained in stages."""
     fam = cfg["model"]["family"]
-    exp = cfg.get("experiment_name") or cfg["model"].get("variant") or "default"
-    return Path("runs") / fam / str(exp)
+    exp = str(cfg.get("experiment_name") or cfg["model"].get("variant") or "default")
+    stage = stage or cfg["model"].get("stage")
+    return Path("runs") / fam / (f"{exp}_{stage}" if stage else exp)
 
 
 def fit(cfg: dict) -> dict[str, Any]:
@@ -103,15 +105,18 @@ def fit(cfg: dict) -> dict[str, Any]:
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
 
     module = family.build(cfg, stats)
-    dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
-                         num_workers=int(cfg.get("num_workers", 0)),
-                         seed=int(cfg.get("seed", 0)))
+    if family.make_datamodule is not None:
+        dm = family.make_datamodule(cfg, module)
+    else:
+        dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
+                             num_workers=int(cfg.get("num_workers", 0)),
+                             seed=int(cfg.get("seed", 0)))
     tcfg = dict(cfg.get("trainer") or {})
     tcfg.pop("name", None)
     # Select on validation loss; a dataset without a val split falls back to train loss.
     has_val = manifest.get("splits", {}).get("val", {}).get("samples", 0) > 0
-    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"),
-                              monitor="val/loss" if has_val else "train/loss",
+    monitor = family.monitor or ("val/loss" if has_val else "train/loss")
+    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=monitor,
                               mode="min", save_last=True, save_top_k=1,
                               filename="best-{epoch}")
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),

@@ -21,6 +21,8 @@ class Family:
     build(model_cfg, stats) -> LightningModule with ``.model`` (the plain nn.Module)
     evaluate(module_or_model, data_dir, out_dir, cfg) -> metrics dict (writes JSON + PNG)
     load_model(model_cfg, state_dict, stats) -> the plain nn.Module, in eval mode
+    make_datamodule(cfg, module) -> a LightningDataModule (default: ShardDataModule over the shards)
+    monitor: the logged metric that selects the kept checkpoint (default: val/loss, else train/loss)
     """
 
     name: str
@@ -30,6 +32,8 @@ class Family:
     evaluate: Callable[..., dict]
     load_model: Callable[..., Any]
     doc: str = ""
+    make_datamodule: Callable[..., Any] | None = None
+    monitor: str | None = None
 
 
 _FAMILIES: dict[str, Family] = {}
@@ -37,6 +41,8 @@ _FAMILIES: dict[str, Family] = {}
 # name -> module that registers it on import (heavy imports stay lazy)
 _LAZY: dict[str, str] = {
     "contact_dynamics": "contactkit.train.contact_dynamics",
+    "ndcf": "contactkit.train.ndcf",
+    "ndcf_baseline": "contactkit.train.ndcf_baseline",
 }
 
 

@@ -1,0 +1,13 @@
+# @package _global_
+# The 4.5.1 baseline on the CPU preset's data, for the same wall-clock budget as
+# the NDCF training run (trainer.max_time), camera-subset augmentation on:
+#   contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=DIR
+experiment_name: ndcf_baseline_cpu
+model:
+  family: ndcf_baseline
+batch_size: 8
+optim:
+  lr: 1.0e-3
+trainer:
+  max_epochs: 1000
+  max_time: "00:00:25:00"

@@ -1,0 +1,23 @@
+# @package _global_
+# The CPU preset of docs/results/ndcf.md (thesis ch. IV on a 2-core machine):
+# at most 200 presses, 4 trials x (1000 off-surface + 500 surface) = 6k query
+# points per step; the thesis architecture and loss weights, a larger learning
+# rate than the thesis's 1e-4 (fewer steps here). Pretrain first:
+#   contactkit train fit model=ndcf experiment=ndcf_cpu stage=pretrain data=DIR
+#   contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=DIR
+experiment_name: ndcf_cpu
+model:
+  family: ndcf
+  n_query: 1000
+  n_surface: 500
+  n_nominal: 1000
+batch_size: 4
+optim:
+  lr: 5.0e-4
+trainer:
+  max_epochs: 40
+  log_every_n_steps: 20
+eval:                  # contactkit.train.ndcf.InferenceConfig + evaluation picks
+  n_partial: 1024
+  resolution: 64
+  all_rotations: false

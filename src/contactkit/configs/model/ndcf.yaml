@@ -1,0 +1,31 @@
+# Neural Deforming Contact Fields (thesis ch. IV; sizes and weights of 4.4.1-4.4.2).
+# Trained in two stages on an `ndcf` dataset (docs/ndcf.md):
+#   contactkit train fit model=ndcf stage=pretrain data=DIR     # O on the nominal SDF samples
+#   contactkit train fit model=ndcf stage=train data=DIR        # O frozen; E, H_D, H_T, codes
+# Every field of contactkit.models.ndcf.NdcfConfig can be overridden (model.latent_dim=…).
+family: ndcf
+stage: ${stage}          # pretrain | train (the top-level `stage=`)
+pretrained: null         # stage=train: checkpoint of the pretrain run (default runs/ndcf/<exp>_pretrain/checkpoint.pt)
+n_query: 4000            # off-surface query points per trial per step
+n_surface: 2000          # surface points per trial per step
+n_nominal: 2000          # nominal samples (pretrain) / nominal surface points (Chamfer target) per trial per step
+code_lr: null            # learning rate of the trial codes (default optim.lr)
+latent_dim: 16           # L: trial code phi and wrench code psi
+wrench_hidden: 16        # E: one hidden layer
+object_hidden: [256, 256]
+deform_hidden: [256]
+contact_hidden: [256, 256]
+hyper_hidden: [64]
+center: [0.0, 0.0, 0.023]
+scale: 0.03
+xi: 0.01                 # normal loss
+alpha: 1.0e-3            # embedding
+beta: 1.0                # deformation
+omega: 0.01              # Chamfer
+gamma: 0.1               # contact BCE
+zeta: 1.0e-6             # hypernetwork outputs
+code_init_std: 0.1
+eta: 1.0e-3              # inference latent regulariser (Eq. 4.6; 0.1 on real data)
+infer_lr: 2.0e-3
+infer_steps: 100
+contact_threshold: 0.2   # epsilon of Eq. 4.2

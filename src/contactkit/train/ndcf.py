@@ -1,0 +1,285 @@
+"""Training and evaluation of the ``ndcf`` family (thesis ch. IV, 4.3–4.4).
+
+Two stages, one family (``model.stage``):
+
+- ``stage=pretrain``: the nominal SDF O alone on the nominal samples of the
+  dataset (L1 + ξ·normal loss, 4.3.2 (1)); the checkpoint holds the whole
+  model (untrained D, T, E, codes) so ``stage=train`` can start from it.
+- ``stage=train``: O loaded from ``model.pretrained`` and frozen; E, H_D,
+  H_T and the trial codes trained end to end with every term and weight of
+  4.3.2 / 4.4.1–4.4.2 (:func:`contactkit.models.ndcf.train_loss`).
+
+Each step draws, per trial of the batch, ``n_query`` off-surface query
+points, ``n_surface`` surface points and ``n_nominal`` nominal-surface points
+afresh from the trial's labels (:class:`contactkit.train.ndcf_data.NdcfDataModule`),
+so an epoch is one pass over the train trials with new points each time.
+
+Evaluation (:func:`evaluate`, via :mod:`contactkit.train.ndcf_eval`): per
+held-out trial, infer the code from the partial cloud and the wrench
+(Eq. 4.6), mesh the SDF by marching cubes and sample the contact patch
+(Eq. 4.2); Table 4.1 / 4.2 metrics and pictures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import lightning as L
+import numpy as np
+import torch
+
+from contactkit.errors import ContactkitError
+from contactkit.models.ndcf import (NdcfConfig, NdcfModel, contact_patch, extract_mesh, infer_latent,
+                                    pretrain_loss, train_loss)
+from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud, trial_keys
+from contactkit.train.registry import Family, register_family
+
+FAMILY = "ndcf"
+VERSION = "1"
+STAGES = ("pretrain", "train")
+
+# Keys of the ``model`` config section that are not NdcfConfig fields.
+_RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr")
+
+
+@dataclasses.dataclass(frozen=True)
+class NdcfRunConfig:
+    """How one ``ndcf`` fit runs (the non-architecture keys of the ``model`` section)."""
+
+    stage: str = "train"
+    """pretrain | train."""
+    pretrained: str | None = None
+    """stage=train: checkpoint of a stage=pretrain run; its O is loaded and frozen."""
+    n_query: int = 4000
+    """Off-surface query points per trial per step."""
+    n_surface: int = 2000
+    """Surface points (SDF 0, normals, contact labels) per trial per step."""
+    n_nominal: int = 2000
+    """Nominal samples per trial per step (pretraining), or nominal surface points (Chamfer target P*)."""
+    code_lr: float | None = None
+    """Learning rate of the trial codes (default: optim.lr)."""
+
+    @classmethod
+    def from_model_section(cls, section: Mapping[str, Any]) -> "NdcfRunConfig":
+        kwargs = {k: section[k] for k in ("stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr")
+                  if k in section}
+        out = cls(**kwargs)
+        if out.stage not in STAGES:
+            raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
+        if min(out.n_query, out.n_surface, out.n_nominal) < 1:
+            raise ContactkitError("model.n_query, n_surface and n_nominal must be >= 1")
+        return out
+
+
+def model_config_from(section: Mapping[str, Any]) -> NdcfConfig:
+    return NdcfConfig.from_mapping({k: v for k, v in dict(section).items() if k not in _RUN_KEYS})
+
+
+def _pick(rng: np.random.Generator, n_have: int, n: int) -> np.ndarray:
+    return rng.choice(n_have, n, replace=n_have < n)
+
+
+class NdcfModule(L.LightningModule):
+    """NDCF pretraining (O) or end-to-end training (E, H_D, H_T, codes; O frozen)."""
+
+    def __init__(self, model_cfg: NdcfConfig, run: NdcfRunConfig, n_trials: int, lr: float = 1e-4,
+                 pretrained_state: Mapping[str, torch.Tensor] | None = None):
+        super().__init__()
+        self.model = NdcfModel(model_cfg, n_trials=n_trials)
+        self.run, self.lr, self.n_trials = run, float(lr), int(n_trials)
+        if run.stage == "train":
+            if pretrained_state is None:
+                raise ContactkitError("stage=train needs model.pretrained=<checkpoint of a stage=pretrain run>")
+            obj = {k[len("object."):]: v for k, v in pretrained_state.items() if k.startswith("object.")}
+            if not obj:
+                raise ContactkitError("model.pretrained: the checkpoint has no nominal SDF (object.*) weights")
+            self.model.object.load_state_dict(obj)
+            self.model.object.requires_grad_(False)
+
+    def model_config_dict(self) -> dict:
+        d = dataclasses.asdict(self.model.cfg)
+        return {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()},
+                "n_trials": self.n_trials, "stage": self.run.stage}
+
+    # -- data: drawn per step from the in-memory trials (NdcfDataModule)
+    def make_batch(self, trials: list[dict], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        r = self.run
+        if r.stage == "pretrain":
+            idx = [_pick(rng, len(t["nominal_points"]), r.n_nominal) for t in trials]
+            return {"nominal_points": torch.as_tensor(np.stack([t["nominal_points"][i] for t, i in zip(trials, idx)])),
+                    "nominal_sdf": torch.as_tensor(np.stack([t["nominal_sdf"][i] for t, i in zip(trials, idx)])),
+                    "nominal_normals": torch.as_tensor(np.stack([t["nominal_normals"][i] for t, i in zip(trials, idx)])),
+                    "nominal_surface": torch.as_tensor(np.stack([t["nominal_surface"][i] for t, i in zip(trials, idx)]))}
+        out: dict[str, list] = {k: [] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
+                                                "surface_contact", "nominal_points", "nominal_surface", "wrench")}
+        for t in trials:
+            iq = _pick(rng, len(t["query_points"]), r.n_query)
+            js = _pick(rng, len(t["surface_points"]), r.n_surface)
+            on = np.flatnonzero(t["nominal_surface"])
+            kn = on[_pick(rng, len(on), r.n_nominal)]
+            out["query_points"].append(t["query_points"][iq])
+            out["query_sdf"].append(t["query_sdf"][iq])
+            out["surface_points"].append(t["surface_points"][js])
+            out["surface_normals"].append(t["surface_normals"][js])
+            out["surface_contact"].append(t["surface_contact"][js])
+            out["nominal_points"].append(t["nominal_points"][kn])
+            out["nominal_surface"].append(np.ones(len(kn), bool))
+            out["wrench"].append(t["wrench"])
+        return {k: torch.as_tensor(np.stack(v)) for k, v in out.items()}
+
+    def training_step(self, batch, batch_idx):
+        if self.run.stage == "pretrain":
+            terms = pretrain_loss(self.model, batch["nominal_points"], batch["nominal_sdf"],
+                                  batch["nominal_normals"], batch["nominal_surface"])
+        else:
+            phi = self.model.codes(batch["trial"])
+            terms = train_loss(self.model, batch, phi)
+        bs = len(batch["trial"])
+        for k, v in terms.items():
+            self.log(f"train/{k}", v, batch_size=bs, prog_bar=(k in ("loss", "sdf_l1")), on_step=False,
+                     on_epoch=True)
+        return terms["loss"]
+
+    def configure_optimizers(self):
+        if self.run.stage == "pretrain":
+            return torch.optim.Adam(self.model.object.parameters(), lr=self.lr)
+        nets = [p for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith("codes.")]
+        return torch.optim.Adam([{"params": nets, "lr": self.lr},
+                                 {"params": self.model.codes.parameters(), "lr": self.run.code_lr or self.lr}])
+
+
+def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
+    from contactkit.datasets.shards import read_manifest
+    from contactkit.train.checkpoint import load_checkpoint
+
+    section = dict(cfg["model"])
+    run = NdcfRunConfig.from_model_section(section)
+    n_trials = len(trial_keys(read_manifest(Path(cfg["data"])), "train"))
+    if n_trials == 0:
+        raise ContactkitError(f"data={cfg['data']}: the train split has no trials")
+    pretrained = None
+    if run.stage == "train":
+        from contactkit.train.fit import default_run_dir
+
+        path = Path(run.pretrained).expanduser() if run.pretrained else default_run_dir(cfg, "pretrain") / "checkpoint.pt"
+        if not path.is_file():
+            raise ContactkitError(f"stage=train needs the O of a stage=pretrain run: {path} does not exist "
+                                  "(run stage=pretrain first, or set model.pretrained=CHECKPOINT)")
+        ck = load_checkpoint(path)
+        if ck["family"] != FAMILY:
+            raise ContactkitError(f"model.pretrained={path} is a {ck['family']!r} checkpoint, not ndcf")
+        pretrained = ck["state_dict"]
+    lr = float((cfg.get("optim") or {}).get("lr", 1e-4))
+    return NdcfModule(model_config_from(section), run, n_trials, lr=lr, pretrained_state=pretrained)
+
+
+def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
+               stats: Mapping[str, Any]) -> NdcfModel:
+    cfg = dict(model_cfg)
+    n_trials = int(cfg.pop("n_trials", 0))
+    cfg.pop("stage", None)
+    model = NdcfModel(NdcfConfig.from_mapping(cfg), n_trials=n_trials)
+    model.load_state_dict(dict(state_dict))
+    return model.eval()
+
+
+def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule):
+    fields = (["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"]
+              if module.run.stage == "pretrain" else
+              ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
+               "nominal_points", "nominal_surface", "wrench"])
+    return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
+                          seed=int(cfg.get("seed", 0)), fields=fields)
+
+
+# --------------------------------------------------------------------------- inference
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceConfig:
+    """The inference protocol of evaluation and the benchmark (4.5.3; defaults: the thesis's)."""
+
+    n_partial: int = 1024
+    """Partial points the code is inferred from (all 8 cameras, resampled)."""
+    steps: int | None = None
+    """Latent optimisation steps (default: the model's infer_steps, 100)."""
+    resolution: int = 64
+    """Marching-cubes grid (64³-equivalent, coarse to fine)."""
+    coarse: int = 4
+    """Coarse-to-fine factor of the meshing grid (1: dense)."""
+    patch_samples: int = 20_000
+    """Surface samples the contact patch is drawn from (Eq. 4.2)."""
+    pad: float = 0.006
+    """Margin (m) of the meshing box around the nominal sponge's box."""
+
+    @classmethod
+    def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "InferenceConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in dict(cfg or {}).items() if k in names})
+
+
+def mesh_box(model: NdcfModel, pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Meshing bounds (m, E): the sponge's nominal box (centre ± 0.023 m) padded."""
+    c = np.asarray(model.cfg.center, np.float64)
+    half = 0.023 + pad
+    return c - half, c + half
+
+
+def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | None = None,
+            rng: int = 0) -> dict[str, Any]:
+    """One held-out trial: code by Eq. 4.6 from the partial cloud and wrench, mesh, contact patch.
+
+    Returns ``mesh`` (vertices (V,3) m, faces (F,3)), ``patch`` (M,3) m, ``phi``,
+    ``infer_s`` (latent optimisation) and ``mesh_s`` (marching cubes + patch
+    sampling), all in E.
+    """
+    icfg = icfg or InferenceConfig()
+    partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, rng=rng))[None]
+    wrench = torch.as_tensor(np.asarray(trial["wrench"], np.float32))[None]
+    t0 = time.perf_counter()
+    phi = infer_latent(model, partial, wrench, steps=icfg.steps, generator=torch.Generator().manual_seed(rng))
+    t1 = time.perf_counter()
+    lo, hi = mesh_box(model, icfg.pad)
+    verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
+    patch, _ = contact_patch(model, phi[0], wrench[0], verts, faces, n_samples=icfg.patch_samples, rng=rng)
+    t2 = time.perf_counter()
+    return {"mesh": (verts, faces) if len(faces) else None, "patch": patch, "phi": phi[0].numpy(),
+            "infer_s": t1 - t0, "mesh_s": t2 - t1}
+
+
+def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> dict:
+    from contactkit.train.ndcf_eval import evaluate_family
+
+    ckpt = opts.get("checkpoint") or {}
+    if (ckpt.get("model_config") or {}).get("stage") == "pretrain":
+        return evaluate_nominal(model, data_dir, opts.get("split", "test"))
+    ecfg = dict((ckpt.get("config") or {}).get("eval") or {})
+    icfg = InferenceConfig.from_mapping(ecfg)
+    torch.set_grad_enabled(True)  # inference optimises the code
+    picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
+    return evaluate_family(lambda m, t: predict(m, t, icfg, rng=int(t["trial"])), model, data_dir, out_dir,
+                           {**dict(opts), **picks, "inference": dataclasses.asdict(icfg)}, label="NDCF")
+
+
+def evaluate_nominal(model: NdcfModel, data_dir: Path, split: str) -> dict:
+    """A pretrain checkpoint: O's error on the nominal samples of one trial of the split (mm)."""
+    from contactkit.train.ndcf_data import load_split
+
+    trials = load_split(data_dir, split, ["nominal_points", "nominal_sdf", "nominal_surface"], limit=1)
+    if not trials:
+        raise ContactkitError(f"data={data_dir}: split {split} has no trials")
+    t = trials[0]
+    with torch.no_grad():
+        pred = model.nominal_sdf(torch.as_tensor(t["nominal_points"])).numpy()
+    err = np.abs(pred - t["nominal_sdf"]) * 1e3
+    return {"stage": "pretrain", "nominal_sdf_mae_mm": float(err.mean()),
+            "nominal_surface_mae_mm": float(err[t["nominal_surface"]].mean())}
+
+
+register_family(Family(name=FAMILY, kind="ndcf", version=VERSION, build=build, evaluate=evaluate,
+                       load_model=load_model, make_datamodule=make_datamodule, monitor="train/loss",
+                       doc="Neural Deforming Contact Fields (thesis ch. IV): implicit deformed geometry and "
+                           "contact patch from a partial cloud and the wrench."))

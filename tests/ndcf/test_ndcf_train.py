@@ -1,0 +1,83 @@
+"""The ndcf family through the training scaffold: stage=pretrain, then stage=train, then eval (thesis 4.3–4.5).
+
+Runs on the three real Drake presses of the shared fixture (12 trials with the
+rotation copies), a few steps each: it checks the plumbing (the pretrained O
+is loaded and frozen, the codes are one per train trial, the checkpoint loads
+with weights_only, eval writes Table 4.1/4.2 and pictures), not accuracy,
+which docs/results/ndcf.md measures.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pydrake")
+
+from contactkit.errors import ContactkitError  # noqa: E402
+from contactkit.train.checkpoint import load_checkpoint, load_model  # noqa: E402
+from contactkit.train.fit import compose, evaluate, fit  # noqa: E402
+
+TINY = ["model=ndcf", "trainer.max_epochs=2", "batch_size=2", "model.n_query=256", "model.n_surface=128",
+        "model.n_nominal=256", "logger=csv", "trainer.enable_progress_bar=false", "eval_split=train",
+        "+eval.limit=1", "+eval.resolution=24", "+eval.steps=5", "+eval.patch_samples=2000"]
+
+
+@pytest.fixture(scope="module")
+def trained(press_job, tmp_path_factory):
+    _, out, _, _ = press_job
+    data = out / "datasets" / "ndcf"
+    root = tmp_path_factory.mktemp("ndcf-runs")
+    pre = fit(compose("train", [*TINY, f"data={data}", "stage=pretrain", f"run_dir={root / 'pre'}"]))
+    train = fit(compose("train", [*TINY, f"data={data}", "stage=train", f"run_dir={root / 'train'}",
+                                  f"model.pretrained={pre['checkpoint']}"]))
+    return data, pre, train
+
+
+def test_pretrain_then_train_keeps_o_frozen_and_one_code_per_train_trial(trained):
+    data, pre, train = trained
+    pre_ck, ck = load_checkpoint(Path(pre["checkpoint"])), load_checkpoint(Path(train["checkpoint"]))
+    assert pre_ck["model_config"]["stage"] == "pretrain" and ck["model_config"]["stage"] == "train"
+    for k, v in pre_ck["state_dict"].items():
+        if k.startswith("object."):
+            assert torch.equal(ck["state_dict"][k], v), f"{k} changed in stage=train (O must stay frozen)"
+    changed = [k for k, v in pre_ck["state_dict"].items()
+               if k.startswith(("deform.", "contact.", "wrench_encoder.")) and not torch.equal(ck["state_dict"][k], v)]
+    assert changed, "stage=train did not train D, T or E"
+    manifest = json.loads((data / "manifest.json").read_text())
+    n_train = len(manifest["ndcf"]["trials"]["train"])
+    assert ck["state_dict"]["codes.weight"].shape == (n_train, 16) and ck["model_config"]["n_trials"] == n_train
+    model, _ = load_model(Path(train["checkpoint"]))
+    assert not model.training
+
+
+def test_eval_writes_tables_and_pictures(trained):
+    _, _, train = trained
+    m = train["metrics"]
+    run = Path(train["run_dir"])
+    assert m["family"] == "ndcf" and m["trials"] == 1
+    assert 0.0 <= m["iou"] <= 1.0 and m["geometry_cd_mm2"] > 0 and np.isfinite(m["infer_s"])
+    table = (run / "eval" / "table.md").read_text()
+    assert "deformed CD mm²" in table and "inference s" in table and "NDCF (all)" in table
+    assert m["plots"] and all((run / "eval" / p).stat().st_size > 5000 for p in m["plots"])
+    rows = json.loads((run / "eval" / "trials.json").read_text())
+    assert len(rows) == 1 and rows[0]["key"].endswith("__000000")
+
+
+def test_pretrain_checkpoint_evaluates_the_nominal_sdf(trained):
+    data, pre, _ = trained
+    m = evaluate(Path(pre["checkpoint"]), data, split="train")
+    assert m["stage"] == "pretrain" and 0 < m["nominal_sdf_mae_mm"] < 50
+
+
+def test_stage_train_without_a_pretrained_o_is_refused(trained, tmp_path):
+    data, _, _ = trained
+    with pytest.raises(ContactkitError, match="stage=pretrain"):
+        fit(compose("train", [*TINY, f"data={data}", "stage=train", f"run_dir={tmp_path / 'x'}",
+                              "experiment_name=never_pretrained"]))
+    with pytest.raises(ContactkitError, match="model.stage"):
+        fit(compose("train", [*TINY, f"data={data}", "stage=finetune", f"run_dir={tmp_path / 'y'}"]))
