@@ -215,6 +215,22 @@ class NdcfModel(nn.Module):
         logit, hT = self.contact(x, code)
         return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
 
+    def sdf(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
+        """The SDF alone (B, N) m at q (B, N, 3): :meth:`forward` without the contact network T.
+
+        What latent inference (Eq. 4.6) and meshing need; about half the cost of the full forward.
+        """
+        code = torch.cat([phi, self.wrench_encoder(wrench)], dim=-1)
+        x = self.normalise(q)
+        dx, _ = self.deform(x, code)
+        return self.object(x + dx) * self.cfg.scale
+
+    def contact_logit(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
+        """The contact logit alone (B, N) at q (B, N, 3): T without D and O."""
+        code = torch.cat([phi, self.wrench_encoder(wrench)], dim=-1)
+        logit, _ = self.contact(self.normalise(q), code)
+        return logit.squeeze(-1)
+
 
 def sdf_gradient(sdf: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """∂sdf/∂q (same shape as q), keeping the graph so losses on it train the networks."""
@@ -260,22 +276,30 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     cfg = model.cfg
     qo = batch["query_points"]
     qs = batch["surface_points"].detach().requires_grad_(True)
-    B, N = qo.shape[:2]
-    out = model(torch.cat([qo, qs], dim=1), phi, batch["wrench"])
-    sdf_o, sdf_s = out["sdf"][:, :N], out["sdf"][:, N:]
-    target = torch.cat([batch["query_sdf"], torch.zeros_like(sdf_s)], dim=1)
-    l_sdf = (out["sdf"] - target).abs().mean()
+    N, S = qo.shape[1], qs.shape[1]
+    # Two passes: the off-surface queries need the SDF and D only; the surface points also need T
+    # (the contact BCE is on surface points only) and the input gradient (normal loss), whose
+    # double-backward graph is then built over S points instead of N + S.
+    code = torch.cat([phi, model.wrench_encoder(batch["wrench"])], dim=-1)
+    xo, xs = model.normalise(qo), model.normalise(qs)
+    dxo, hD = model.deform(xo, code)
+    dxs, _ = model.deform(xs, code)
+    sdf_o = model.object(xo + dxo) * cfg.scale
+    sdf_s = model.object(xs + dxs) * cfg.scale
+    logit_s, hT = model.contact(xs, code)
+    logit_s = logit_s.squeeze(-1)
+    delta_s = dxs * cfg.scale
+    l_sdf = ((sdf_o - batch["query_sdf"]).abs().sum(1) + sdf_s.abs().sum(1)).mean() / (N + S)
     g = sdf_gradient(sdf_s, qs)
     l_normal = (1 - F.cosine_similarity(g, batch["surface_normals"], dim=-1)).mean()
     l_embed = phi.pow(2).sum(dim=-1).mean()
-    l_deform = out["delta"].pow(2).sum(dim=-1).mean()
-    undeformed = qs + out["delta"][:, N:]  # P: surface points moved back to the nominal geometry
+    l_deform = (dxo.pow(2).sum(dim=-1).sum(1) + dxs.pow(2).sum(dim=-1).sum(1)).mean() / (N + S) * cfg.scale ** 2
+    undeformed = qs + delta_s  # P: surface points moved back to the nominal geometry
     nominal = batch["nominal_points"]
     mask = batch["nominal_surface"]
     l_chamfer = chamfer_torch(nominal, undeformed, mask_a=mask)
-    logit_s = out["contact_logit"][:, N:]
     l_contact = F.binary_cross_entropy_with_logits(logit_s, batch["surface_contact"].float())
-    l_hyper = out["hyper_D"].pow(2).mean() + out["hyper_T"].pow(2).mean()
+    l_hyper = hD.pow(2).mean() + hT.pow(2).mean()
     loss = (l_sdf + cfg.xi * l_normal + cfg.alpha * l_embed + cfg.beta * l_deform
             + cfg.omega * l_chamfer + cfg.gamma * l_contact + cfg.zeta * l_hyper)
     # Chamfer and deformation are in m²; logged in mm² so they read like Table 4.1.
@@ -309,8 +333,8 @@ def infer_latent(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, 
     try:
         for _ in range(steps):
             opt.zero_grad(set_to_none=True)
-            out = model(partial, phi, wrench)
-            per = (out["sdf"].abs() * w).sum(1) / w.sum(1).clamp(min=1)
+            sdf = model.sdf(partial, phi, wrench)
+            per = (sdf.abs() * w).sum(1) / w.sum(1).clamp(min=1)
             loss = (per + eta * phi.pow(2).sum(-1)).sum()  # sum: each trial's code has its own gradient
             loss.backward()
             opt.step()
@@ -325,40 +349,58 @@ def _eval_sdf(model: NdcfModel, pts: np.ndarray, phi: torch.Tensor, wrench: torc
     out = []
     for s in range(0, len(pts), chunk):
         q = torch.as_tensor(pts[s:s + chunk], dtype=torch.float32).unsqueeze(0)
-        out.append(model(q, phi[None], wrench[None])["sdf"][0].numpy())
+        out.append(model.sdf(q, phi[None], wrench[None])[0].numpy())
     return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+def _level_sizes(resolution: int, coarse: int) -> list[int]:
+    """Grid sizes from fine to coarse: ``resolution``, then halved until ``coarse`` times sparser."""
+    sizes = [resolution]
+    while coarse > 1:
+        nxt = (sizes[-1] - 1) // 2 + 1
+        if nxt < max(4.0, resolution / coarse):
+            break
+        sizes.append(nxt)
+    return sizes
 
 
 def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, hi, resolution: int = 64,
                  coarse: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Zero level set of one trial's SDF by marching cubes on a ``resolution``³ grid over [lo, hi] (m, E).
 
-    Coarse to fine: the SDF is evaluated on a grid ``coarse`` times sparser
-    first, and on the fine grid only where the upsampled coarse SDF is within
-    two coarse voxels of zero (elsewhere its sign is all marching cubes needs).
+    Coarse to fine: the SDF is evaluated on a grid ``coarse`` times sparser,
+    then the grid is doubled level by level (16³ → 32³ → 64³ for the
+    defaults); at each level the values are interpolated (trilinear) from the
+    level below and the SDF is evaluated only where the interpolated value is
+    within ``√3·h + h_prev/2`` of zero (h the level's spacing): only there can
+    a cell hold the surface or the interpolation have the wrong sign, so
+    marching cubes sees the same zero crossings as on the dense grid at a
+    fraction of the evaluations (the SDF is 1-Lipschitz up to the learning
+    error). ``coarse=1`` evaluates the dense grid.
     phi: (L,), wrench: (6,). Returns vertices (V, 3) float64 m and faces (F, 3) int64,
     outward (empty arrays when the field has no zero crossing).
     """
     from skimage.measure import marching_cubes
 
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
-    step = (hi - lo) / (resolution - 1)
-    if coarse > 1 and resolution >= 4 * coarse:
-        nc = (resolution - 1) // coarse + 1
-        caxes = [np.linspace(lo[i], hi[i], nc) for i in range(3)]
-        cg = np.stack(np.meshgrid(*caxes, indexing="ij"), -1).reshape(-1, 3)
-        cs = _eval_sdf(model, cg, phi, wrench).reshape(nc, nc, nc)
-        up = F.interpolate(torch.as_tensor(cs)[None, None], size=(resolution,) * 3, mode="trilinear",
+    sizes = _level_sizes(resolution, coarse)
+
+    def grid(n):
+        axes = [np.linspace(lo[i], hi[i], n) for i in range(3)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    n = sizes[-1]
+    vol = _eval_sdf(model, grid(n), phi, wrench).reshape(n, n, n)
+    for n_fine in reversed(sizes[:-1]):
+        h_prev = float(((hi - lo) / (n - 1)).max())
+        step = (hi - lo) / (n_fine - 1)
+        up = F.interpolate(torch.as_tensor(vol)[None, None], size=(n_fine,) * 3, mode="trilinear",
                            align_corners=True)[0, 0].numpy()
-        band = np.abs(up) < 2 * coarse * step.max()
-        vol = up.copy()
+        band = np.abs(up) < math.sqrt(3) * float(step.max()) + 0.5 * h_prev
         idx = np.argwhere(band)
-        pts = lo + idx * step
-        vol[band] = _eval_sdf(model, pts, phi, wrench)
-    else:
-        g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        vol = _eval_sdf(model, g, phi, wrench).reshape((resolution,) * 3)
+        up[band] = _eval_sdf(model, lo + idx * step, phi, wrench)
+        vol, n = up, n_fine
+    step = (hi - lo) / (resolution - 1)
     if not (vol.min() < 0 < vol.max()):
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
     verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=tuple(step))
@@ -383,5 +425,5 @@ def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, ver
         return np.zeros((0, 3)), np.zeros(0)
     pts, _ = sample_surface(vertices, faces, n_samples, rng)
     q = torch.as_tensor(pts, dtype=torch.float32)[None]
-    prob = torch.sigmoid(model(q, phi[None], wrench[None])["contact_logit"][0]).numpy()
+    prob = torch.sigmoid(model.contact_logit(q, phi[None], wrench[None])[0]).numpy()
     return pts[prob > eps], prob

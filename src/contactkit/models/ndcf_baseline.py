@@ -38,7 +38,10 @@ Coordinates enter the encoder normalised, ``(p - center) / scale``, as in
 :class:`contactkit.models.ndcf.NdcfConfig`; everything outside is in frame E,
 metres. Loss (:func:`baseline_loss`) is 4.5.1's
 ``ξ1·CD(P, P*) + ξ2·CD(C, C*) + ξ3·CD_uni(C, P)`` with ξ1 = ξ2 = ξ3 = 1e4 and
-Chamfer distances in m². Plain PyTorch: no Lightning here (DESIGN.md).
+Chamfer distances in m², computed by nearest-neighbour indices found without
+autograd and gradients through the gathered pairs (:func:`nearest_sq_torch`:
+the values and gradients of ``contactkit.models.ndcf.chamfer_torch``, about 3x
+faster on CPU at 2048 points). Plain PyTorch: no Lightning here (DESIGN.md).
 """
 
 from __future__ import annotations
@@ -52,10 +55,10 @@ import torch
 from torch import nn
 
 from contactkit.errors import ContactkitError
-from contactkit.models.ndcf import chamfer_torch
 from contactkit.models.pointnet import PointNetEncoder, mlp
 
-__all__ = ["NdcfBaselineConfig", "NdcfBaselineModel", "baseline_loss", "chamfer_uni_torch",
+__all__ = ["NdcfBaselineConfig", "NdcfBaselineModel", "baseline_loss", "chamfer_sym_torch", "chamfer_uni_torch",
+           "nearest_sq_torch",
            "cube_surface_template", "cube_face_template"]
 
 # Wrench standardisation before the wrench MLP until dataset statistics are
@@ -265,12 +268,49 @@ class NdcfBaselineModel(nn.Module):
                 "patch": self.patch_template + s * self.patch_decoder(z)}
 
 
+@torch.no_grad()
+def _sq_dist_matrix(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, N, M) squared distances without autograd: one batched matmul on coordinates centred on b's
+    mean (so float32 resolves ~1e-4 mm² at the sponge's scale)."""
+    c = b.mean(dim=1, keepdim=True)
+    ac, bc = a - c, b - c
+    d = torch.baddbmm(bc.pow(2).sum(-1).unsqueeze(1), ac, bc.transpose(1, 2), alpha=-2.0)
+    return d.add_(ac.pow(2).sum(-1, keepdim=True))
+
+
+def _gathered_sq(a: torch.Tensor, b: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, N): |a_i - b_idx(i)|², differentiable in a and b."""
+    return (a - torch.gather(b, 1, idx.unsqueeze(-1).expand(-1, -1, 3))).pow(2).sum(-1)
+
+
+def nearest_sq_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, N): squared distance of each point of a (B, N, 3) to its nearest point of b (B, M, 3).
+
+    The same values and gradients as ``cdist(a, b).pow(2).min(2)`` (the gradient
+    of a min flows to its argmin), but the distance matrix is built without
+    autograd and the gradient goes through the N gathered pairs only: several
+    times faster than ``cdist``'s backward on CPU.
+    """
+    return _gathered_sq(a, b, _sq_dist_matrix(a, b).argmin(dim=2))
+
+
+def chamfer_sym_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Eq. 4.3 (symmetric squared Chamfer), mean over the batch; equals
+    :func:`contactkit.models.ndcf.chamfer_torch` without a mask. a (B, N, 3), b (B, M, 3).
+
+    One distance matrix serves both directions (see :func:`nearest_sq_torch`)."""
+    d = _sq_dist_matrix(a, b)
+    ab = _gathered_sq(a, b, d.argmin(dim=2))
+    ba = _gathered_sq(b, a, d.argmin(dim=1))
+    return (ab.mean(dim=1) + ba.mean(dim=1)).mean()
+
+
 def chamfer_uni_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """One-directional squared Chamfer of 4.5.1, mean over the batch: mean over a of min over b |a-b|².
 
     a (B, N, 3), b (B, M, 3), in any length unit; the result is in that unit squared.
     """
-    return torch.cdist(a, b).pow(2).min(dim=2).values.mean(dim=1).mean()
+    return nearest_sq_torch(a, b).mean(dim=1).mean()
 
 
 def baseline_loss(model_out: Mapping[str, torch.Tensor], surface_target: torch.Tensor, patch_target: torch.Tensor,
@@ -289,8 +329,8 @@ def baseline_loss(model_out: Mapping[str, torch.Tensor], surface_target: torch.T
             or patch_target.shape[0] != C.shape[0]:
         raise ContactkitError(f"ndcf_baseline loss: targets must be (B, M, 3) with B = {P.shape[0]}, got "
                               f"{tuple(surface_target.shape)} and {tuple(patch_target.shape)}")
-    cd_surface = chamfer_torch(P, surface_target)
-    cd_patch = chamfer_torch(C, patch_target)
+    cd_surface = chamfer_sym_torch(P, surface_target)
+    cd_patch = chamfer_sym_torch(C, patch_target)
     cd_uni = chamfer_uni_torch(C, P)
     loss = cfg.xi1 * cd_surface + cfg.xi2 * cd_patch + cfg.xi3 * cd_uni
     return {"loss": loss, "cd_surface_mm2": cd_surface.detach() * 1e6, "cd_patch_mm2": cd_patch.detach() * 1e6,

@@ -145,7 +145,13 @@ class NdcfModule(L.LightningModule):
 
     def configure_optimizers(self):
         if self.run.stage == "pretrain":
-            return torch.optim.Adam(self.model.object.parameters(), lr=self.lr)
+            # A fixed number of epochs: cosine decay to lr/100 settles O's surface to a fraction of a mm.
+            opt = torch.optim.Adam(self.model.object.parameters(), lr=self.lr)
+            epochs = int(getattr(self.trainer, "max_epochs", 0) or 0) if self._trainer is not None else 0
+            if epochs <= 0 or epochs > 10_000:
+                return opt
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr / 100)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
         nets = [p for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith("codes.")]
         return torch.optim.Adam([{"params": nets, "lr": self.lr},
                                  {"params": self.model.codes.parameters(), "lr": self.run.code_lr or self.lr}])

@@ -5,6 +5,8 @@
 experiment_name: ndcf_baseline_cpu
 model:
   family: ndcf_baseline
+  n_surface_out: 1024      # surface points decoded (2048 costs ~3x per step on this CPU)
+  n_surface_target: 1024   # true surface points per trial per step
 batch_size: 8
 optim:
   lr: 1.0e-3

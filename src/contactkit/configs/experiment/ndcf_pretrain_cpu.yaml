@@ -6,10 +6,10 @@ experiment_name: ndcf_cpu
 stage: pretrain
 model:
   family: ndcf
-  n_nominal: 8000
+  n_nominal: 2000
 batch_size: 4
 optim:
   lr: 1.0e-3
 trainer:
-  max_epochs: 10
+  max_epochs: 30
 eval_after_fit: false

@@ -1,0 +1,229 @@
+#!/usr/bin/env python
+"""Reproduce docs/results/ndcf.md (thesis ch. IV on a CPU).
+
+    python scripts/results_ndcf.py --preset cpu      # the documented run (about 90 min on 2 cores)
+    python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
+
+Steps (each timed; a step whose output exists is reused, so a killed run
+resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
+ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
+``stage=train`` (NDCF) → the 4.5.1 baseline for the same wall-clock time →
+evaluation of both on the held-out test presses (Table 4.1 / 4.2, pictures)
+→ the markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+PRESETS = {
+    # at most 200 presses, about 6k query points per step, training within 60 min on 2 cores
+    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 25.0, "limit": None},
+    "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.0, "limit": 3},
+}
+
+
+def _git_rev() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return out + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _hms(minutes: float) -> str:
+    s = int(round(minutes * 60))
+    return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _fit(overrides: list[str]) -> dict:
+    from contactkit.train.fit import compose, fit
+
+    return fit(compose("train", overrides))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    ap.add_argument("--work", default="results-work/ndcf", help="scratch folder (raw, out, runs)")
+    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf.md"))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    p = PRESETS[args.preset]
+    work = Path(args.work).resolve()
+    raw, out, runs = work / "raw", work / "out", work / "runs"
+    data = out / "datasets" / "ndcf"
+    times: dict[str, float] = {}
+
+    import torch
+
+    torch.set_num_threads(2)
+    from contactkit.pipeline import jobs
+
+    t = time.perf_counter()
+    jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={p['presses']}", "generate.terrain=all",
+                              f"generate.seed={args.seed}"])
+    times["generate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    jobs.run("ndcf", [f"raw={raw}", f"out={out}", f"samples.rotations={p['rotations']}"])
+    times["label"] = time.perf_counter() - t
+    manifest = json.loads((data / "manifest.json").read_text())
+
+    common = [f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={args.seed}"]
+    evals = ["+eval.limit=" + str(p["limit"])] if p["limit"] else []
+    pre_ckpt = runs / "ndcf_cpu_pretrain" / "checkpoint.pt"
+    if not pre_ckpt.is_file():
+        t = time.perf_counter()
+        _fit(["model=ndcf", "experiment=ndcf_pretrain_cpu", *common, f"run_dir={pre_ckpt.parent}",
+              f"trainer.max_epochs={p['pretrain_epochs']}"])
+        times["pretrain"] = time.perf_counter() - t
+    budget = _hms(p["train_minutes"])
+    results = {}
+    for name, over in (("ndcf", ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
+                                 "trainer.max_epochs=100000", f"+trainer.max_time={budget}"]),
+                       ("baseline", ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
+                                     f"trainer.max_time={budget}"])):
+        run_dir = runs / ("ndcf_cpu_train" if name == "ndcf" else "ndcf_baseline_cpu")
+        metrics_file = run_dir / "eval" / "metrics.json"
+        if not metrics_file.is_file():
+            t = time.perf_counter()
+            _fit([*over, *common, *evals, f"run_dir={run_dir}"])
+            times[f"train+eval {name}"] = time.perf_counter() - t
+        results[name] = json.loads(metrics_file.read_text())
+        from contactkit.train.checkpoint import load_checkpoint
+
+        results[name]["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
+    figs = Path(args.doc).with_suffix("")
+    figs.mkdir(parents=True, exist_ok=True)
+    for name, run_dir in (("ndcf", runs / "ndcf_cpu_train"), ("baseline", runs / "ndcf_baseline_cpu")):
+        for png in results[name].get("plots", []):
+            shutil.copy(run_dir / "eval" / png, figs / png)
+    _write_doc(Path(args.doc), args, p, manifest, results, times, figs)
+    print(f"wrote {args.doc}")
+    return 0
+
+
+def _fmt(m, nd=3):
+    return "–" if not m else f"{m['mean']:.{nd}f} ({m['std']:.{nd}f})"
+
+
+def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> None:
+    nd, bl = results["ndcf"], results["baseline"]
+    s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
+    splits = {k: v["samples"] for k, v in manifest["splits"].items()}
+    presses = {k: len({t["episode"] for t in rows}) for k, rows in manifest["ndcf"]["trials"].items()}
+    bars = {"IoU >= 0.95": nd["iou"] >= 0.95, "deformed CD < 2 mm²": nd["geometry_cd_mm2"] < 2.0,
+            "beats baseline on deformed CD": nd["geometry_cd_mm2"] < bl["geometry_cd_mm2"],
+            "beats baseline on IoU": nd["iou"] > bl["iou"],
+            "beats baseline on patch CD": (nd["patch_cd_mm2"] or 1e9) < (bl["patch_cd_mm2"] or 1e9)}
+    lines = [
+        "# NDCF on FEM presses (thesis ch. IV), CPU preset",
+        "",
+        f"_Written by `python scripts/results_ndcf.py --preset {args.preset}` at git revision `{_git_rev()}`, "
+        f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
+        "",
+        "## Result",
+        "",
+        "Held-out test presses (never seen in training; rotation copy 0 of each), thesis 4.5.2 metrics: deformed "
+        "geometry Chamfer distance (mm², 10k points), volumetric IoU (100k samples), contact patch Chamfer (mm², "
+        "300 points after 1 mm voxel downsampling); mean (std).",
+        "",
+        "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
+        "|---|---|---|---|---|---|",
+        f"| NDCF (ours) | {s_nd['trials']} | {_fmt(s_nd['geometry_cd_mm2'])} | {_fmt(s_nd['iou'])} | "
+        f"{_fmt(s_nd['patch_cd_mm2'], 2)} | {s_nd['no_patch']} |",
+        f"| point-cloud baseline (4.5.1) | {s_bl['trials']} | {_fmt(s_bl['geometry_cd_mm2'])} | {_fmt(s_bl['iou'])} | "
+        f"{_fmt(s_bl['patch_cd_mm2'], 2)} | {s_bl['no_patch']} |",
+        "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
+        "| thesis Table 4.1, baseline | 298 | 5.746 (1.091) | 0.817 (0.058) | 36.537 (19.046) | – |",
+        "",
+        "Per terrain:",
+        "",
+        "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
+        "|---|---|---|---|---|",
+    ]
+    for label, res in (("NDCF", nd), ("baseline", bl)):
+        for terrain, b in res["summary"].items():
+            if terrain != "all":
+                lines.append(f"| {label} ({terrain}) | {b['trials']} | {_fmt(b['geometry_cd_mm2'])} | {_fmt(b['iou'])} | "
+                             f"{_fmt(b['patch_cd_mm2'], 2)} |")
+    lines += [
+        "",
+        "Timing per press on this CPU (Table 4.2; evaluation settings, `torch` with 2 threads):",
+        "",
+        "| method | inference s | meshing s |",
+        "|---|---|---|",
+        f"| NDCF | {_fmt(s_nd['infer_s'])} | {_fmt(s_nd['mesh_s'])} |",
+        f"| baseline | {_fmt(s_bl['infer_s'])} | {_fmt(s_bl['mesh_s'])} |",
+        "| thesis Table 4.2 NDCF (GPU) | 0.173 (0.006) | 1.906 (0.378) |",
+        "",
+        "The fixed-protocol timing (1024 points, 100 latent steps, 64³ mesh, 2 threads) is in "
+        "[docs/benchmarks.md](../benchmarks.md#ndcf).",
+        "",
+        "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
+        "",
+        "## Pictures",
+        "",
+        "Predicted vs true deformed geometry and contact patch, the first test press of each terrain "
+        "(like Fig. 4.6 / 4.7):",
+        "",
+    ]
+    for name, res in (("NDCF", nd), ("baseline", bl)):
+        for png in res.get("plots", []):
+            lines.append(f"![{name} {png}]({figs.name}/{png})")
+            lines.append("")
+    tr_nd, tr_bl = nd["train"], bl["train"]
+    lines += [
+        "## Data and training",
+        "",
+        f"- Presses: {p['presses']} generated with Drake's FEM (`contactkit sim press --terrain all`, seed "
+        f"{args.seed}), {len(manifest['ndcf']['pruned'])} pruned for contact area under 1e-5 m² (4.4.3.1); quarantined "
+        "presses (not at rest, failed) are listed in the raw folder's errors.jsonl.",
+        f"- Trials (×{p['rotations']} rotation copies about z_E): {splits}; presses per split: {presses} (split by "
+        "press, so the copies of a press share a split).",
+        f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples), then `stage=train` "
+        f"for {tr_nd['seconds'] / 60:.1f} min ({tr_nd['epochs']} epochs, {tr_nd['steps']} steps; 4 trials × "
+        "(1000 off-surface + 500 surface) points per step).",
+        f"- Baseline: the same trials, {tr_bl['seconds'] / 60:.1f} min ({tr_bl['epochs']} epochs, {tr_bl['steps']} "
+        "steps), camera-subset augmentation; its surface cloud is meshed by Poisson reconstruction for the IoU.",
+        "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
+        + " (steps reused from an earlier run are not listed).",
+        "",
+        "## Reproduce",
+        "",
+        "```",
+        f"python scripts/results_ndcf.py --preset {args.preset}",
+        "```",
+        "",
+        "which runs:",
+        "",
+        "```",
+        f"contactkit sim press --out RAW --episodes {p['presses']} --terrain all --seed {args.seed}",
+        f"contactkit pipeline run ndcf raw=RAW out=OUT samples.rotations={p['rotations']}",
+        "contactkit train fit model=ndcf experiment=ndcf_pretrain_cpu data=OUT/datasets/ndcf",
+        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
+        f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'])}",
+        f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=OUT/datasets/ndcf "
+        f"trainer.max_time={_hms(p['train_minutes'])}",
+        "```",
+        "",
+    ]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+    (path.parent / f"{path.stem}.json").write_text(json.dumps({"results": results, "times": times}, indent=1,
+                                                              default=str))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
