@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -48,6 +49,7 @@ def _hms(minutes: float) -> str:
 
 
 def _fit(overrides: list[str]) -> dict:
+    """One fit in this process."""
     from contactkit.train.fit import compose, fit
 
     return fit(compose("train", overrides))
@@ -89,26 +91,39 @@ def main(argv=None) -> int:
               f"trainer.max_epochs={p['pretrain_epochs']}"])
         times["pretrain"] = time.perf_counter() - t
     budget = _hms(p["train_minutes"])
+    # NDCF and the baseline train at the same time, one core and one thread each, for the same
+    # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget").
+    jobs_ = {"ndcf": (runs / "ndcf_cpu_train",
+                      ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
+                       "trainer.max_epochs=100000", f"+trainer.max_time={budget}"]),
+             "baseline": (runs / "ndcf_baseline_cpu",
+                          ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}"])}
+    procs, t = {}, time.perf_counter()
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    for name, (run_dir, over) in jobs_.items():
+        if not (run_dir / "eval" / "metrics.json").is_file():
+            run_dir.mkdir(parents=True, exist_ok=True)
+            log = open(run_dir / "fit.log", "w")
+            procs[name] = subprocess.Popen([sys.executable, "-m", "contactkit", "train", "fit", *over, *common,
+                                            *evals, f"run_dir={run_dir}"], env=env, stdout=log,
+                                           stderr=subprocess.STDOUT, cwd=ROOT)
+    for name, proc in procs.items():
+        if proc.wait() != 0:
+            raise SystemExit(f"{name} training failed: see {jobs_[name][0] / 'fit.log'}")
+    if procs:
+        times["train+eval (ndcf and baseline in parallel)"] = time.perf_counter() - t
     results = {}
-    for name, over in (("ndcf", ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
-                                 "trainer.max_epochs=100000", f"+trainer.max_time={budget}"]),
-                       ("baseline", ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
-                                     f"trainer.max_time={budget}"])):
-        run_dir = runs / ("ndcf_cpu_train" if name == "ndcf" else "ndcf_baseline_cpu")
-        metrics_file = run_dir / "eval" / "metrics.json"
-        if not metrics_file.is_file():
-            t = time.perf_counter()
-            _fit([*over, *common, *evals, f"run_dir={run_dir}"])
-            times[f"train+eval {name}"] = time.perf_counter() - t
-        results[name] = json.loads(metrics_file.read_text())
-        from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.train.checkpoint import load_checkpoint
 
+    for name, (run_dir, _) in jobs_.items():
+        results[name] = json.loads((run_dir / "eval" / "metrics.json").read_text())
         results[name]["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
     figs = Path(args.doc).with_suffix("")
     figs.mkdir(parents=True, exist_ok=True)
-    for name, run_dir in (("ndcf", runs / "ndcf_cpu_train"), ("baseline", runs / "ndcf_baseline_cpu")):
+    for name, (run_dir, _) in jobs_.items():
         for png in results[name].get("plots", []):
             shutil.copy(run_dir / "eval" / png, figs / png)
+    results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
     _write_doc(Path(args.doc), args, p, manifest, results, times, figs)
     print(f"wrote {args.doc}")
     return 0
@@ -192,7 +207,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "presses (not at rest, failed) are listed in the raw folder's errors.jsonl.",
         f"- Trials (×{p['rotations']} rotation copies about z_E): {splits}; presses per split: {presses} (split by "
         "press, so the copies of a press share a split).",
-        f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples), then `stage=train` "
+        f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples, "
+        f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
         f"for {tr_nd['seconds'] / 60:.1f} min ({tr_nd['epochs']} epochs, {tr_nd['steps']} steps; 4 trials × "
         "(1000 off-surface + 500 surface) points per step).",
         f"- Baseline: the same trials, {tr_bl['seconds'] / 60:.1f} min ({tr_bl['epochs']} epochs, {tr_bl['steps']} "

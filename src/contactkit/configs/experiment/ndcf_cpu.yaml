@@ -11,6 +11,7 @@ model:
   n_query: 1000
   n_surface: 500
   n_nominal: 1000
+  code_lr: 5.0e-3       # few epochs here: the codes need larger steps than the networks
 batch_size: 4
 optim:
   lr: 5.0e-4
