@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # at most 200 presses, about 6k query points per step, training within 60 min on 2 cores
-    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 25.0, "limit": None},
+    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 45.0, "limit": None},
     "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.0, "limit": 3},
 }
 
@@ -100,10 +100,23 @@ def main(argv=None) -> int:
                           ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}"])}
     procs, t = {}, time.perf_counter()
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    from contactkit.train.checkpoint import load_checkpoint
+
     for name, (run_dir, over) in jobs_.items():
-        if not (run_dir / "eval" / "metrics.json").is_file():
+        done = (run_dir / "eval" / "metrics.json").is_file()
+        last = run_dir / "lightning" / "last.ckpt"
+        trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
+        if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (p["train_minutes"] - 1):
+            # A run of a smaller budget (or one killed part-way) is continued to the budget:
+            # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
+            over = [*over, f"resume={last}"]
+            (run_dir / "eval" / "metrics.json").unlink()
+            done = False
+        elif not done and last.is_file():
+            over = [*over, f"resume={last}"]
+        if not done:
             run_dir.mkdir(parents=True, exist_ok=True)
-            log = open(run_dir / "fit.log", "w")
+            log = open(run_dir / "fit.log", "a")
             procs[name] = subprocess.Popen([sys.executable, "-m", "contactkit", "train", "fit", *over, *common,
                                             *evals, f"run_dir={run_dir}"], env=env, stdout=log,
                                            stderr=subprocess.STDOUT, cwd=ROOT)
@@ -113,8 +126,6 @@ def main(argv=None) -> int:
     if procs:
         times["train+eval (ndcf and baseline in parallel)"] = time.perf_counter() - t
     results = {}
-    from contactkit.train.checkpoint import load_checkpoint
-
     for name, (run_dir, _) in jobs_.items():
         results[name] = json.loads((run_dir / "eval" / "metrics.json").read_text())
         results[name]["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
@@ -175,7 +186,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
                              f"{_fmt(b['patch_cd_mm2'], 2)} |")
     lines += [
         "",
-        "Timing per press on this CPU (Table 4.2; evaluation settings, `torch` with 2 threads):",
+        "Timing per press on this CPU (Table 4.2; the evaluation run inside each training process, one "
+        "thread each, both processes at once):",
         "",
         "| method | inference s | meshing s |",
         "|---|---|---|",
@@ -209,9 +221,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "press, so the copies of a press share a split).",
         f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples, "
         f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
-        f"for {tr_nd['seconds'] / 60:.1f} min ({tr_nd['epochs']} epochs, {tr_nd['steps']} steps; 4 trials × "
+        f"for {tr_nd.get('train_seconds_total', tr_nd['seconds']) / 60:.1f} min ({tr_nd['epochs']} epochs, {tr_nd['steps']} steps; 4 trials × "
         "(1000 off-surface + 500 surface) points per step).",
-        f"- Baseline: the same trials, {tr_bl['seconds'] / 60:.1f} min ({tr_bl['epochs']} epochs, {tr_bl['steps']} "
+        f"- Baseline: the same trials, {tr_bl.get('train_seconds_total', tr_bl['seconds']) / 60:.1f} min ({tr_bl['epochs']} epochs, {tr_bl['steps']} "
         "steps), camera-subset augmentation; its surface cloud is meshed by Poisson reconstruction for the IoU.",
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",

@@ -142,7 +142,7 @@ def fit(cfg: dict) -> dict[str, Any]:
         config=cfg, data={"kind": manifest["kind"], "manifest_hash": mhash, "dir": str(data_dir)},
         stats=stats,
         train={"epochs": int(trainer.current_epoch), "steps": int(trainer.global_step),
-               "seconds": seconds,
+               "seconds": seconds, "train_seconds_total": _train_seconds_total(trainer, seconds),
                "best_val": float(ckpt_cb.best_model_score) if ckpt_cb.best_model_score is not None else None})
     result["checkpoint"] = str(ckpt)
     split = cfg.get("eval_split", "test")
@@ -152,6 +152,17 @@ def fit(cfg: dict) -> dict[str, Any]:
         else:
             print(f"[contactkit] no eval after fit: split {split!r} is empty (eval_split=… picks another)")
     return result
+
+
+def _train_seconds_total(trainer, seconds: float) -> float:
+    """Training-loop seconds over every run of a resumed fit (Lightning's Timer keeps them with
+    ``max_time``); this process's fit time otherwise."""
+    from lightning.pytorch.callbacks import Timer
+
+    for cb in trainer.callbacks:
+        if isinstance(cb, Timer):
+            return float(cb.time_elapsed("train"))
+    return float(seconds)
 
 
 def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None) -> dict:

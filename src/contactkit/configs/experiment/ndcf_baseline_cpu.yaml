@@ -12,4 +12,4 @@ optim:
   lr: 1.0e-3
 trainer:
   max_epochs: 1000
-  max_time: "00:00:25:00"
+  max_time: "00:00:45:00"

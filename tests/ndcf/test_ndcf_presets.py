@@ -1,0 +1,36 @@
+"""Every ch. IV preset composes into configs the ndcf families accept (no data needed)."""
+
+from __future__ import annotations
+
+import pytest
+
+from contactkit.train.fit import compose, default_run_dir
+from contactkit.train.ndcf import InferenceConfig, NdcfRunConfig, model_config_from
+
+
+@pytest.mark.parametrize("experiment, stage", [("ndcf_pretrain_cpu", "pretrain"), ("ndcf_cpu", "train"),
+                                               ("ndcf_thesis", "train")])
+def test_ndcf_presets_compose(experiment, stage):
+    cfg = compose("train", ["model=ndcf", f"experiment={experiment}", "data=/nowhere"])
+    run = NdcfRunConfig.from_model_section(cfg["model"])
+    assert run.stage == stage and cfg["model"]["stage"] == stage
+    model_config_from(cfg["model"])  # raises on a key NdcfConfig does not know
+    InferenceConfig.from_mapping(cfg.get("eval"))
+    # The two stages of one experiment get their own run directories; train finds pretrain's.
+    assert default_run_dir(cfg).name == f"{cfg['experiment_name']}_{stage}"
+    assert default_run_dir(cfg, "pretrain").name == f"{cfg['experiment_name']}_pretrain"
+
+
+def test_cpu_preset_sizes_match_the_issue():
+    cfg = compose("train", ["model=ndcf", "experiment=ndcf_cpu", "data=/nowhere"])
+    per_step = cfg["batch_size"] * (cfg["model"]["n_query"] + cfg["model"]["n_surface"])
+    assert 5000 <= per_step <= 7000  # "about 6k query points per step"
+    assert cfg["eval"]["n_partial"] == 1024 and cfg["eval"]["resolution"] == 64
+
+
+def test_baseline_preset_composes():
+    from contactkit.train.ndcf_baseline import model_config_from as baseline_config
+
+    cfg = compose("train", ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", "data=/nowhere"])
+    assert cfg["model"]["family"] == "ndcf_baseline" and cfg["trainer"]["max_time"]
+    assert baseline_config(cfg["model"]).n_surface_out == 1024
