@@ -125,6 +125,15 @@ def main(argv=None) -> int:
             raise SystemExit(f"{name} training failed: see {jobs_[name][0] / 'fit.log'}")
     if procs:
         times["train+eval (ndcf and baseline in parallel)"] = time.perf_counter() - t
+    nd_metrics = jobs_["ndcf"][0] / "eval" / "metrics.json"
+    if "eps_selection" not in json.loads(nd_metrics.read_text()):
+        # Evaluated before the preset selected ε on the val presses: evaluate again with the selection.
+        from contactkit.train.fit import compose, evaluate
+
+        want = compose("train", ["model=ndcf", "experiment=ndcf_cpu", f"data={data}"])["eval"]
+        t = time.perf_counter()
+        evaluate(jobs_["ndcf"][0] / "checkpoint.pt", data, eval_overrides=want)
+        times["eval ndcf (eps selected on val)"] = time.perf_counter() - t
     results = {}
     for name, (run_dir, _) in jobs_.items():
         results[name] = json.loads((run_dir / "eval" / "metrics.json").read_text())
@@ -142,6 +151,11 @@ def main(argv=None) -> int:
 
 def _fmt(m, nd=3):
     return "–" if not m else f"{m['mean']:.{nd}f} ({m['std']:.{nd}f})"
+
+
+def _eps02(nd: dict) -> str:
+    v = nd.get("eps_selection", {}).get("test_patch_cd_mm2_at_0.2")
+    return "see trials.json" if v is None else f"{v:.2f} mm²"
 
 
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> None:
@@ -173,6 +187,11 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         f"{_fmt(s_bl['patch_cd_mm2'], 2)} | {s_bl['no_patch']} |",
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
         "| thesis Table 4.1, baseline | 298 | 5.746 (1.091) | 0.817 (0.058) | 36.537 (19.046) | – |",
+        "",
+        (f"NDCF's contact threshold ε = {nd['eps_selection']['eps']} was picked on the {nd['eps_selection']['val_presses']} "
+         "val presses from " + ", ".join(f"{e} ({m:.1f} mm²)" for e, m in nd["eps_selection"]["val_patch_cd_mm2"].items())
+         + " (mean val patch CD), as 4.5.3 selects its inference settings on validation presses; the thesis's "
+         "ε = 0.2 on the test presses: " + _eps02(nd) + ".") if nd.get("eps_selection") else "",
         "",
         "Per terrain:",
         "",

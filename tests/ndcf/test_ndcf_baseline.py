@@ -229,7 +229,7 @@ def test_build_load_model_and_registration():
     fam = get_family("ndcf_baseline")
     assert fam.kind == "ndcf" and fam.build is nb.build and fam.load_model is nb.load_model
     if "monitor" in {f.name for f in dataclasses.fields(Family)}:
-        assert fam.monitor == "train/loss" and fam.make_datamodule is nb.make_datamodule
+        assert fam.monitor == "last" and fam.make_datamodule is nb.make_datamodule
 
 
 def test_evaluate_through_evaluate_family(tmp_path, monkeypatch):

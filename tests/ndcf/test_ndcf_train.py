@@ -81,3 +81,13 @@ def test_stage_train_without_a_pretrained_o_is_refused(trained, tmp_path):
                               "experiment_name=never_pretrained"]))
     with pytest.raises(ContactkitError, match="model.stage"):
         fit(compose("train", [*TINY, f"data={data}", "stage=finetune", f"run_dir={tmp_path / 'y'}"]))
+
+
+def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(trained, tmp_path):
+    data, _, train = trained
+    m = evaluate(Path(train["checkpoint"]), data, split="train", out_dir=tmp_path / "eval",
+                 eval_overrides={"select_eps": [0.05, 0.95], "select_split": "train", "limit": 1})
+    sel = m["eps_selection"]
+    assert sel["eps"] in (0.05, 0.95) and set(sel["val_patch_cd_mm2"]) == {"0.05", "0.95"}
+    assert m["inference"]["eps"] == sel["eps"] and "test_patch_cd_mm2_at_0.2" in sel
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["eps_selection"]["eps"] == sel["eps"]

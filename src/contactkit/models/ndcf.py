@@ -364,6 +364,25 @@ def _level_sizes(resolution: int, coarse: int) -> list[int]:
     return sizes
 
 
+def _cells_to_fix(vol: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """Grid points that are corners of a sign-changing cell with at least one non-exact corner, not yet exact."""
+    neg = vol < 0
+    corners = [(slice(a, vol.shape[0] - 1 + a), slice(b, vol.shape[1] - 1 + b), slice(c, vol.shape[2] - 1 + c))
+               for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    any_neg = np.zeros(tuple(d - 1 for d in vol.shape), bool)
+    all_neg = np.ones_like(any_neg)
+    all_exact = np.ones_like(any_neg)
+    for sl in corners:
+        any_neg |= neg[sl]
+        all_neg &= neg[sl]
+        all_exact &= exact[sl]
+    bad = any_neg & ~all_neg & ~all_exact
+    out = np.zeros(vol.shape, bool)
+    for sl in corners:
+        out[sl] |= bad
+    return out & ~exact
+
+
 def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, hi, resolution: int = 64,
                  coarse: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Zero level set of one trial's SDF by marching cubes on a ``resolution``³ grid over [lo, hi] (m, E).
@@ -371,12 +390,16 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
     Coarse to fine: the SDF is evaluated on a grid ``coarse`` times sparser,
     then the grid is doubled level by level (16³ → 32³ → 64³ for the
     defaults); at each level the values are interpolated (trilinear) from the
-    level below and the SDF is evaluated only where the interpolated value is
-    within ``√3·h + h_prev/2`` of zero (h the level's spacing): only there can
-    a cell hold the surface or the interpolation have the wrong sign, so
-    marching cubes sees the same zero crossings as on the dense grid at a
-    fraction of the evaluations (the SDF is 1-Lipschitz up to the learning
-    error). ``coarse=1`` evaluates the dense grid.
+    level below and the SDF is evaluated exactly where the interpolated value
+    is within ``h + e`` of zero (h the level's spacing; e the interpolation
+    error allowance: ``h_prev/2`` at the first refinement, then 3/4 of the
+    largest error the previous level measured between its interpolated and
+    exact values), then at every corner of a cell whose corners change sign
+    but are not all exact yet, until none is left. Marching cubes thus places
+    every vertex from exact values, and an interpolated value keeps its sign
+    wherever it is more than the allowance from zero, so the mesh is the
+    dense grid's at a fraction of the evaluations. ``coarse=1`` evaluates the
+    dense grid.
     phi: (L,), wrench: (6,). Returns vertices (V, 3) float64 m and faces (F, 3) int64,
     outward (empty arrays when the field has no zero crossing).
     """
@@ -391,14 +414,32 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
 
     n = sizes[-1]
     vol = _eval_sdf(model, grid(n), phi, wrench).reshape(n, n, n)
+    err = None  # largest interpolation error seen at the last level, m
     for n_fine in reversed(sizes[:-1]):
         h_prev = float(((hi - lo) / (n - 1)).max())
         step = (hi - lo) / (n_fine - 1)
         up = F.interpolate(torch.as_tensor(vol)[None, None], size=(n_fine,) * 3, mode="trilinear",
                            align_corners=True)[0, 0].numpy()
-        band = np.abs(up) < math.sqrt(3) * float(step.max()) + 0.5 * h_prev
+        # Interpolation error allowance: h_prev/2 a priori; once a level has measured its error, the
+        # next (half the spacing) gets 3/4 of it (the error shrinks at least linearly with h).
+        allow = 0.5 * h_prev if err is None else min(0.5 * h_prev, 0.75 * err)
+        h = float(step.max())
+        # Exact values where the surface may pass (|s| < h + allowance) ...
+        band = np.abs(up) < h + allow
+        exact_mask = band.copy()
         idx = np.argwhere(band)
-        up[band] = _eval_sdf(model, lo + idx * step, phi, wrench)
+        guess = up[band]
+        up[band] = exact = _eval_sdf(model, lo + idx * step, phi, wrench)
+        err = float(np.abs(exact - guess).max()) if len(exact) else 0.0
+        # ... then at every corner of a cell whose corners change sign and are not all exact yet
+        # (what marching cubes interpolates the vertices from), until there is none left.
+        for _ in range(8):
+            fix = _cells_to_fix(up, exact_mask)
+            if not fix.any():
+                break
+            idx = np.argwhere(fix)
+            up[fix] = _eval_sdf(model, lo + idx * step, phi, wrench)
+            exact_mask |= fix
         vol, n = up, n_fine
     step = (hi - lo) / (resolution - 1)
     if not (vol.min() < 0 < vol.max()):
@@ -412,18 +453,18 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
 @torch.no_grad()
 def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, vertices: np.ndarray,
                   faces: np.ndarray, n_samples: int = 20_000, eps: float | None = None,
-                  rng: np.random.Generator | int = 0) -> tuple[np.ndarray, np.ndarray]:
+                  rng: np.random.Generator | int = 0, return_samples: bool = False) -> tuple[np.ndarray, ...]:
     """Eq. 4.2: points sampled on the predicted surface whose contact probability exceeds ε.
 
     Returns the patch (M, 3) float64 m in E and the probabilities of all
-    ``n_samples`` surface samples (n,).
+    ``n_samples`` surface samples (n,); with ``return_samples`` also the samples (n, 3).
     """
     from contactkit.geometry.sdf import sample_surface
 
     eps = model.cfg.contact_threshold if eps is None else eps
     if len(faces) == 0:
-        return np.zeros((0, 3)), np.zeros(0)
+        return (np.zeros((0, 3)), np.zeros(0)) + ((np.zeros((0, 3)),) if return_samples else ())
     pts, _ = sample_surface(vertices, faces, n_samples, rng)
     q = torch.as_tensor(pts, dtype=torch.float32)[None]
     prob = torch.sigmoid(model.contact_logit(q, phi[None], wrench[None])[0]).numpy()
-    return pts[prob > eps], prob
+    return (pts[prob > eps], prob) + ((pts,) if return_samples else ())

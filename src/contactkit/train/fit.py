@@ -115,10 +115,16 @@ def fit(cfg: dict) -> dict[str, Any]:
     tcfg.pop("name", None)
     # Select on validation loss; a dataset without a val split falls back to train loss.
     has_val = manifest.get("splits", {}).get("val", {}).get("samples", 0) > 0
+    # A family that validates nothing (monitor "last", e.g. auto-decoded codes of train trials only)
+    # keeps its last weights: a "best train loss" would favour a short final epoch cut by max_time.
     monitor = family.monitor or ("val/loss" if has_val else "train/loss")
-    ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=monitor,
-                              mode="min", save_last=True, save_top_k=1,
-                              filename="best-{epoch}")
+    if monitor == "last":
+        ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=None, save_last=True,
+                                  save_top_k=0)
+    else:
+        ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=monitor,
+                                  mode="min", save_last=True, save_top_k=1,
+                                  filename="best-{epoch}")
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
                         callbacks=[ckpt_cb], enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
@@ -128,8 +134,8 @@ def fit(cfg: dict) -> dict[str, Any]:
     result: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": None, "metrics": None}
     if not trainer.is_global_zero:
         return result
-    # Keep the best validation weights, not merely the last epoch's.
-    best = ckpt_cb.best_model_path
+    # Keep the best validation weights, not merely the last epoch's (monitor "last": the last ones).
+    best = ckpt_cb.best_model_path if monitor != "last" else None
     if best and Path(best).is_file():
         import torch
 
@@ -143,7 +149,8 @@ def fit(cfg: dict) -> dict[str, Any]:
         stats=stats,
         train={"epochs": int(trainer.current_epoch), "steps": int(trainer.global_step),
                "seconds": seconds, "train_seconds_total": _train_seconds_total(trainer, seconds),
-               "best_val": float(ckpt_cb.best_model_score) if ckpt_cb.best_model_score is not None else None})
+               "best_val": (float(ckpt_cb.best_model_score)
+                            if monitor != "last" and ckpt_cb.best_model_score is not None else None)})
     result["checkpoint"] = str(ckpt)
     split = cfg.get("eval_split", "test")
     if cfg.get("eval_after_fit", True):
@@ -165,8 +172,13 @@ def _train_seconds_total(trainer, seconds: float) -> float:
     return float(seconds)
 
 
-def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None) -> dict:
-    """Evaluate a checkpoint on one split; writes ``eval/metrics.json`` and plots."""
+def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None,
+             eval_overrides: dict | None = None) -> dict:
+    """Evaluate a checkpoint on one split; writes ``eval/metrics.json`` and plots.
+
+    ``eval_overrides``: family evaluation settings over the checkpoint config's ``eval`` section
+    (``contactkit train eval … eval.KEY=VALUE``).
+    """
     from contactkit.train.checkpoint import load_model
     from contactkit.train.registry import get_family
 
@@ -180,7 +192,8 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
     out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     family = get_family(ckpt["family"])
-    metrics = family.evaluate(model, Path(data_dir), out_dir, {"split": split, "checkpoint": ckpt})
+    metrics = family.evaluate(model, Path(data_dir), out_dir, {"split": split, "checkpoint": ckpt,
+                                                              "eval_overrides": dict(eval_overrides or {})})
     metrics = {"family": ckpt["family"], "split": split, "checkpoint": str(ckpt_path),
                "data_manifest_hash": mhash,
                "trained_on_manifest_hash": ckpt["data"]["manifest_hash"], **metrics}
@@ -206,8 +219,9 @@ def eval_main(overrides: list[str]) -> int:
 
     cfg = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))
     if "ckpt" not in cfg or "data" not in cfg:
-        raise ContactkitError("usage: contactkit train eval ckpt=FILE data=DIR [split=test] [out=DIR]")
+        raise ContactkitError("usage: contactkit train eval ckpt=FILE data=DIR [split=test] [out=DIR] "
+                              "[eval.KEY=VALUE …]")
     metrics = evaluate(Path(cfg["ckpt"]), Path(cfg["data"]), split=cfg.get("split", "test"),
-                       out_dir=cfg.get("out"))
+                       out_dir=cfg.get("out"), eval_overrides=cfg.get("eval"))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}, indent=1))
     return 0

@@ -220,11 +220,21 @@ class InferenceConfig:
     """Surface samples the contact patch is drawn from (Eq. 4.2)."""
     pad: float = 0.006
     """Margin (m) of the meshing box around the nominal sponge's box."""
+    eps: float | None = None
+    """ε of the contact patch (Eq. 4.2; default: the model's contact_threshold, 0.2)."""
+    select_eps: tuple[float, ...] = ()
+    """Candidates for ε: when given, evaluation picks the one with the lowest mean patch Chamfer on the
+    ``val`` split first (4.5.3 selects its inference settings on validation presses), then uses it."""
+    select_split: str = "val"
+    """The split ε is selected on."""
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "InferenceConfig":
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in dict(cfg or {}).items() if k in names})
+        kwargs = {k: v for k, v in dict(cfg or {}).items() if k in names}
+        if "select_eps" in kwargs:
+            kwargs["select_eps"] = tuple(float(e) for e in kwargs["select_eps"] or ())
+        return cls(**kwargs)
 
 
 def mesh_box(model: NdcfModel, pad: float) -> tuple[np.ndarray, np.ndarray]:
@@ -250,10 +260,11 @@ def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | 
     t1 = time.perf_counter()
     lo, hi = mesh_box(model, icfg.pad)
     verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
-    patch, _ = contact_patch(model, phi[0], wrench[0], verts, faces, n_samples=icfg.patch_samples, rng=rng)
+    patch, prob, samples = contact_patch(model, phi[0], wrench[0], verts, faces, n_samples=icfg.patch_samples,
+                                         eps=icfg.eps, rng=rng, return_samples=True)
     t2 = time.perf_counter()
     return {"mesh": (verts, faces) if len(faces) else None, "patch": patch, "phi": phi[0].numpy(),
-            "infer_s": t1 - t0, "mesh_s": t2 - t1}
+            "surface_samples": samples, "surface_prob": prob, "infer_s": t1 - t0, "mesh_s": t2 - t1}
 
 
 def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> dict:
@@ -262,12 +273,63 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     ckpt = opts.get("checkpoint") or {}
     if (ckpt.get("model_config") or {}).get("stage") == "pretrain":
         return evaluate_nominal(model, data_dir, opts.get("split", "test"))
-    ecfg = dict((ckpt.get("config") or {}).get("eval") or {})
+    ecfg = {**dict((ckpt.get("config") or {}).get("eval") or {}), **dict(opts.get("eval_overrides") or {})}
     icfg = InferenceConfig.from_mapping(ecfg)
     torch.set_grad_enabled(True)  # inference optimises the code
     picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
-    return evaluate_family(lambda m, t: predict(m, t, icfg, rng=int(t["trial"])), model, data_dir, out_dir,
-                           {**dict(opts), **picks, "inference": dataclasses.asdict(icfg)}, label="NDCF")
+    selection = None
+    if icfg.select_eps:
+        selection = select_eps(model, data_dir, icfg, limit=ecfg.get("limit"))
+        icfg = dataclasses.replace(icfg, eps=selection["eps"])
+    at_default: list[float] = []  # with a selected ε, the patch Chamfer at the model's own ε too (transparency)
+
+    def _predict(m, t):
+        out = predict(m, t, icfg, rng=int(t["trial"]))
+        if selection is not None:
+            from contactkit.geometry.metrics import chamfer_mm2
+            from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
+
+            true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
+            patch = out["surface_samples"][out["surface_prob"] > m.cfg.contact_threshold]
+            if len(patch) and len(true):
+                at_default.append(chamfer_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=len(at_default)))
+        return out
+
+    metrics = evaluate_family(_predict, model, data_dir, out_dir,
+                              {**dict(opts), **picks, "inference": dataclasses.asdict(icfg)}, label="NDCF")
+    if selection is not None:
+        selection[f"test_patch_cd_mm2_at_{model.cfg.contact_threshold}"] = (
+            float(np.mean(at_default)) if at_default else None)
+        metrics["eps_selection"] = selection
+    return metrics
+
+
+def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: int | None = None) -> dict:
+    """The ε of ``icfg.select_eps`` with the lowest mean contact-patch Chamfer on the val presses."""
+    from contactkit.geometry.metrics import chamfer_mm2
+    from contactkit.train.ndcf_data import load_split
+    from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
+
+    trials = [t for t in load_split(data_dir, icfg.select_split) if int(t.get("rotation", 0)) == 0][: limit or None]
+    if not trials:
+        raise ContactkitError(f"data={data_dir}: eval.select_eps needs presses in split {icfg.select_split!r}; "
+                              "it is empty")
+    scores: dict[float, list[float]] = {e: [] for e in icfg.select_eps}
+    for i, t in enumerate(trials):
+        pred = predict(model, t, icfg, rng=int(t["trial"]))
+        true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
+        for e in icfg.select_eps:
+            patch = pred["surface_samples"][pred["surface_prob"] > e]
+            if len(patch) and len(true):
+                scores[e].append(chamfer_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=i))
+    # A candidate that leaves presses without a patch is judged on the presses it covers, as the
+    # metric is; one that covers none cannot win.
+    mean = {e: (float(np.mean(v)) if v else float("inf")) for e, v in scores.items()}
+    best = min(mean, key=mean.get)
+    print(f"[contactkit] eval NDCF: eps selected on {len(trials)} {icfg.select_split} presses: {best} "
+          f"(mean patch CD by eps: {', '.join(f'{e}: {m:.2f}' for e, m in mean.items())})", flush=True)
+    return {"eps": best, "val_presses": len(trials), "val_patch_cd_mm2": {str(e): m for e, m in mean.items()},
+            "val_without_patch": {str(e): len(trials) - len(v) for e, v in scores.items()}}
 
 
 def evaluate_nominal(model: NdcfModel, data_dir: Path, split: str) -> dict:
@@ -286,6 +348,6 @@ def evaluate_nominal(model: NdcfModel, data_dir: Path, split: str) -> dict:
 
 
 register_family(Family(name=FAMILY, kind="ndcf", version=VERSION, build=build, evaluate=evaluate,
-                       load_model=load_model, make_datamodule=make_datamodule, monitor="train/loss",
+                       load_model=load_model, make_datamodule=make_datamodule, monitor="last",
                        doc="Neural Deforming Contact Fields (thesis ch. IV): implicit deformed geometry and "
                            "contact patch from a partial cloud and the wrench."))

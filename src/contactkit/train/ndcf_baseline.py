@@ -276,6 +276,6 @@ def evaluate(model: NdcfBaselineModel, data_dir: Path, out_dir: Path, opts: Mapp
 
 
 register_family(Family(name=FAMILY, kind="ndcf", version=VERSION, build=build, evaluate=evaluate,
-                       load_model=load_model, make_datamodule=make_datamodule, monitor="train/loss",
+                       load_model=load_model, make_datamodule=make_datamodule, monitor="last",
                        doc="Point-cloud encoder-decoder baseline of NDCF (thesis 4.5.1): the deformed surface "
                            "and the contact patch as point clouds from a partial cloud and the wrench."))

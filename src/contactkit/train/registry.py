@@ -22,7 +22,8 @@ class Family:
     evaluate(module_or_model, data_dir, out_dir, cfg) -> metrics dict (writes JSON + PNG)
     load_model(model_cfg, state_dict, stats) -> the plain nn.Module, in eval mode
     make_datamodule(cfg, module) -> a LightningDataModule (default: ShardDataModule over the shards)
-    monitor: the logged metric that selects the kept checkpoint (default: val/loss, else train/loss)
+    monitor: the logged metric that selects the kept checkpoint (default: val/loss, else train/loss;
+             "last": keep the last weights)
     """
 
     name: str

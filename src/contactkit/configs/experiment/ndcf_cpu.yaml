@@ -22,3 +22,4 @@ eval:                  # contactkit.train.ndcf.InferenceConfig + evaluation pick
   n_partial: 1024
   resolution: 64
   all_rotations: false
+  select_eps: [0.1, 0.2, 0.3, 0.5]   # epsilon of Eq. 4.2 picked on the val presses (4.5.3)
