@@ -219,6 +219,16 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "",
         "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
         "",
+        "## Reading the numbers",
+        "",
+        f"- The baseline is 4.5.1's encoder-decoder with one change for CPU training: its decoders output offsets "
+        f"from points on the nominal cube instead of absolute points (`contactkit.models.ndcf_baseline`). It is much "
+        f"stronger on geometry than the thesis's baseline ({_fmt(s_bl['geometry_cd_mm2'])} vs 5.746 mm² deformed CD), "
+        "so it is a harder bar for NDCF than Table 4.1's.",
+        "- Where NDCF's patch Chamfer is large, the predicted patch covers the main contact but misses a second, "
+        "smaller one (for example a second ridge: see the ridges picture): the contact field T follows "
+        "the code inferred from the partial cloud, and a contact the cameras barely see moves the geometry little.",
+        "",
         "## Pictures",
         "",
         "Predicted vs true deformed geometry and contact patch, the first test press of each terrain "
