@@ -91,3 +91,20 @@ def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(train
     assert sel["eps"] in (0.05, 0.95) and set(sel["val_patch_cd_mm2"]) == {"0.05", "0.95"}
     assert m["inference"]["eps"] == sel["eps"] and "test_patch_cd_mm2_at_0.2" in sel
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["eps_selection"]["eps"] == sel["eps"]
+
+
+@pytest.mark.parametrize("experiment, extra", [
+    ("ndcf_pretrain_cpu", []),
+    ("ndcf_cpu", ["stage=train"]),
+    ("ndcf_baseline_cpu", ["model=ndcf_baseline"]),
+])
+def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_path):
+    data, pre, _ = trained
+    over = [f"data={data}", "model=ndcf", f"experiment={experiment}", *extra, f"run_dir={tmp_path / 'run'}",
+            "logger=csv", "trainer.enable_progress_bar=false", "+trainer.limit_train_batches=1",
+            "trainer.max_epochs=1", "eval_after_fit=false", "batch_size=2"]
+    if "stage=train" in extra:
+        over.append(f"model.pretrained={pre['checkpoint']}")
+    res = fit(compose("train", over))
+    ck = load_checkpoint(Path(res["checkpoint"]))
+    assert ck["train"]["steps"] == 1 and ck["config"]["experiment_name"] == experiment.replace("_pretrain", "")

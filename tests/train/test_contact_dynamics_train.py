@@ -120,7 +120,7 @@ def test_no_offset_loses_in_world_frame(dataset):
     assert with_off["per_step"][0]["balanced_accuracy"] == 1.0
 
 
-@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml")))
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("cd_*.yaml")))
 def test_every_experiment_preset_trains_one_step(experiment, dataset, tmp_path):
     cfg = compose("train", [f"data={dataset}", f"experiment={experiment}", f"run_dir={tmp_path}",
                             *TINY, "+trainer.limit_train_batches=1", "+trainer.limit_val_batches=1",
