@@ -34,3 +34,27 @@ def test_baseline_preset_composes():
     cfg = compose("train", ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", "data=/nowhere"])
     assert cfg["model"]["family"] == "ndcf_baseline" and cfg["trainer"]["max_time"]
     assert baseline_config(cfg["model"]).n_surface_out == 1024
+
+
+def test_wrench_standardisation_lives_in_the_config_and_survives_a_checkpoint():
+    import dataclasses
+
+    import torch
+
+    from contactkit.errors import ContactkitError
+    from contactkit.models.ndcf import NdcfConfig, NdcfModel
+    from contactkit.train.ndcf import load_model
+
+    cfg = NdcfConfig(wrench_mean=(0.0, 0.0, -1.0, 0.0, 0.0, 0.0), wrench_std=(0.3, 0.3, 0.7, 0.002, 0.002, 0.001))
+    model = NdcfModel(cfg, n_trials=2)
+    w = torch.tensor([[0.3, 0.0, -1.0, 0.002, 0.0, 0.0]])
+    standard = torch.tensor([[1.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
+    assert torch.allclose(model.encode_wrench(w), model.wrench_encoder(standard))
+    saved = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
+             "n_trials": 2, "stage": "train"}
+    again = load_model(saved, model.state_dict(), {})
+    assert torch.allclose(again.encode_wrench(w), model.encode_wrench(w))
+    assert "wrench_std" not in model.state_dict()  # older checkpoints without it still load
+    assert torch.equal(NdcfModel(NdcfConfig()).wrench_std, torch.ones(6))
+    with pytest.raises(ContactkitError, match="wrench_std"):
+        NdcfModel(NdcfConfig(wrench_mean=(0.0,) * 6, wrench_std=(0.0,) * 6))

@@ -96,6 +96,7 @@ def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(train
 @pytest.mark.parametrize("experiment, extra", [
     ("ndcf_pretrain_cpu", []),
     ("ndcf_cpu", ["stage=train"]),
+    ("ndcf_cpu", ["stage=train", "model.normalize_wrench=true"]),
     ("ndcf_baseline_cpu", ["model=ndcf_baseline"]),
 ])
 def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_path):
@@ -108,3 +109,7 @@ def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_p
     res = fit(compose("train", over))
     ck = load_checkpoint(Path(res["checkpoint"]))
     assert ck["train"]["steps"] == 1 and ck["config"]["experiment_name"] == experiment.replace("_pretrain", "")
+    if "model.normalize_wrench=true" in extra:  # E's input standardised with the dataset's wrench statistics
+        stats = json.loads((data / "stats.json").read_text())["fields"]["wrench"]
+        assert ck["model_config"]["wrench_mean"] == pytest.approx(stats["mean"])
+        assert len(ck["model_config"]["wrench_std"]) == 6 and min(ck["model_config"]["wrench_std"]) > 0

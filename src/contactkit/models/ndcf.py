@@ -85,6 +85,10 @@ class NdcfConfig:
     """Adam steps of inference."""
     contact_threshold: float = 0.2
     """ε: contact probability threshold of the patch (Eq. 4.2)."""
+    wrench_mean: tuple[float, ...] | None = None
+    """Per-channel wrench mean (N, N·m) subtracted before E; None: the raw wrench enters E."""
+    wrench_std: tuple[float, ...] | None = None
+    """Per-channel wrench std E's input is divided by (torques are ~100x smaller than forces)."""
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfConfig":
@@ -190,6 +194,17 @@ class NdcfModel(nn.Module):
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
         self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
+        # From the config (not the state dict), so checkpoints without normalisation load unchanged.
+        mean = torch.tensor(cfg.wrench_mean if cfg.wrench_mean is not None else [0.0] * 6, dtype=torch.float32)
+        std = torch.tensor(cfg.wrench_std if cfg.wrench_std is not None else [1.0] * 6, dtype=torch.float32)
+        if mean.shape != (6,) or std.shape != (6,) or not bool((std > 0).all()):
+            raise ContactkitError("ndcf model config: wrench_mean and wrench_std need 6 values, std > 0")
+        self.register_buffer("wrench_mean", mean, persistent=False)
+        self.register_buffer("wrench_std", std, persistent=False)
+
+    def encode_wrench(self, wrench: torch.Tensor) -> torch.Tensor:
+        """ψ = E(w) for wrenches (B, 6) N, N·m in E (standardised first when the config says so)."""
+        return self.wrench_encoder((wrench - self.wrench_mean) / self.wrench_std)
 
     # -- coordinates
     def normalise(self, q: torch.Tensor) -> torch.Tensor:
@@ -206,7 +221,7 @@ class NdcfModel(nn.Module):
         nominal geometry), ``contact_logit`` (B, N), ``hyper_D`` / ``hyper_T``
         (B, P) predicted weights.
         """
-        psi = self.wrench_encoder(wrench)
+        psi = self.encode_wrench(wrench)
         code = torch.cat([phi, psi], dim=-1)
         x = self.normalise(q)
         dx, hD = self.deform(x, code)
@@ -220,14 +235,14 @@ class NdcfModel(nn.Module):
 
         What latent inference (Eq. 4.6) and meshing need; about half the cost of the full forward.
         """
-        code = torch.cat([phi, self.wrench_encoder(wrench)], dim=-1)
+        code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
         x = self.normalise(q)
         dx, _ = self.deform(x, code)
         return self.object(x + dx) * self.cfg.scale
 
     def contact_logit(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
         """The contact logit alone (B, N) at q (B, N, 3): T without D and O."""
-        code = torch.cat([phi, self.wrench_encoder(wrench)], dim=-1)
+        code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
         logit, _ = self.contact(self.normalise(q), code)
         return logit.squeeze(-1)
 
@@ -280,7 +295,7 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     # Two passes: the off-surface queries need the SDF and D only; the surface points also need T
     # (the contact BCE is on surface points only) and the input gradient (normal loss), whose
     # double-backward graph is then built over S points instead of N + S.
-    code = torch.cat([phi, model.wrench_encoder(batch["wrench"])], dim=-1)
+    code = torch.cat([phi, model.encode_wrench(batch["wrench"])], dim=-1)
     xo, xs = model.normalise(qo), model.normalise(qs)
     dxo, hD = model.deform(xo, code)
     dxs, _ = model.deform(xs, code)

@@ -42,7 +42,7 @@ VERSION = "1"
 STAGES = ("pretrain", "train")
 
 # Keys of the ``model`` config section that are not NdcfConfig fields.
-_RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr")
+_RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,7 +179,15 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
             raise ContactkitError(f"model.pretrained={path} is a {ck['family']!r} checkpoint, not ndcf")
         pretrained = ck["state_dict"]
     lr = float((cfg.get("optim") or {}).get("lr", 1e-4))
-    return NdcfModule(model_config_from(section), run, n_trials, lr=lr, pretrained_state=pretrained)
+    mcfg = model_config_from(section)
+    if section.get("normalize_wrench"):
+        # E's input standardised per channel with the dataset's statistics (kept in the model config).
+        w = dict(stats.get("fields", stats)).get("wrench") or {}
+        if "mean" not in w or "std" not in w:
+            raise ContactkitError(f"model.normalize_wrench: data={cfg['data']} has no wrench statistics in stats.json")
+        mcfg = dataclasses.replace(mcfg, wrench_mean=tuple(float(x) for x in w["mean"]),
+                                   wrench_std=tuple(max(float(x), 1e-6) for x in w["std"]))
+    return NdcfModule(mcfg, run, n_trials, lr=lr, pretrained_state=pretrained)
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],

@@ -10,6 +10,7 @@ n_query: 4000            # off-surface query points per trial per step
 n_surface: 2000          # surface points per trial per step
 n_nominal: 2000          # nominal samples (pretrain) / nominal surface points (Chamfer target) per trial per step
 code_lr: null            # learning rate of the trial codes (default optim.lr)
+normalize_wrench: false  # standardise E's wrench input with stats.json (torques are ~100x smaller than forces)
 latent_dim: 16           # L: trial code phi and wrench code psi
 wrench_hidden: 16        # E: one hidden layer
 object_hidden: [256, 256]
