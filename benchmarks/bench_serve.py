@@ -200,6 +200,19 @@ def _start_server(server_core: int, store: Path, cache: Path, max_batch: int):
     return server, base
 
 
+def _measure(base: str, load) -> dict:
+    """Run one load coroutine; its figures plus ``mean_batch`` from the service's /healthz counters
+    ("" when no predict ran)."""
+    import httpx
+
+    before = httpx.get(f"{base}/healthz").json()
+    r = asyncio.run(load)
+    after = httpx.get(f"{base}/healthz").json()
+    calls = after["predict_calls"] - before["predict_calls"]
+    r["mean_batch"] = (after["predict_samples"] - before["predict_samples"]) / calls if calls else ""
+    return r
+
+
 def _stop(server) -> None:
     server.terminate()
     try:
@@ -209,8 +222,6 @@ def _stop(server) -> None:
 
 
 def run(quick: bool, workdir: Path) -> dict:
-    import httpx
-
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     n, cap = (400, 15.0) if quick else (4000, 60.0)
@@ -231,19 +242,11 @@ def run(quick: bool, workdir: Path) -> dict:
                 ("predict rollout, JSON lists", "POST", base + PREDICT, _bodies("json")),
             ]
             for label, method, url, body in scenarios:
-                before = httpx.get(f"{base}/healthz").json()
-                r = asyncio.run(_load(url, method, body, n, cap))
-                after = httpx.get(f"{base}/healthz").json()
-                calls = after["predict_calls"] - before["predict_calls"]
-                r["mean_batch"] = (after["predict_samples"] - before["predict_samples"]) / calls if calls else ""
+                r = _measure(base, _load(url, method, body, n, cap))
                 rows.append({"scenario": label, "clients": CLIENTS, "offered_req_per_s": "max", **r})
             # Robot-like load: every client at a fixed control rate, together half of the capacity just measured.
             rate = 0.5 * rows[1]["req_per_s"] / CLIENTS
-            before = httpx.get(f"{base}/healthz").json()
-            r = asyncio.run(_load(base + PREDICT, "POST", body_b64, n, cap, rate_per_client=rate))
-            after = httpx.get(f"{base}/healthz").json()
-            r["mean_batch"] = ((after["predict_samples"] - before["predict_samples"])
-                               / max(1, after["predict_calls"] - before["predict_calls"]))
+            r = _measure(base, _load(base + PREDICT, "POST", body_b64, n, cap, rate_per_client=rate))
             rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
                          "offered_req_per_s": round(rate * CLIENTS, 1), **r})
         finally:

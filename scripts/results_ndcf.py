@@ -278,8 +278,19 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
-    (path.parent / f"{path.stem}.json").write_text(json.dumps({"results": results, "times": times}, indent=1,
-                                                              default=str))
+    (path.parent / f"{path.stem}.json").write_text(json.dumps(_relative({"results": results, "times": times}),
+                                                              indent=1, default=str))
+
+
+def _relative(obj):
+    """Paths under the checkout written relative to it (the JSON is committed; this machine's paths are not)."""
+    if isinstance(obj, dict):
+        return {k: _relative(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_relative(v) for v in obj]
+    if isinstance(obj, str) and obj.startswith(f"{ROOT}/"):
+        return obj[len(str(ROOT)) + 1:]
+    return obj
 
 
 if __name__ == "__main__":

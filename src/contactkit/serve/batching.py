@@ -45,6 +45,11 @@ class _Queue:
     items: list[tuple[dict[str, np.ndarray], asyncio.Future]] = field(default_factory=list)
 
 
+def _batch_size(inputs: Mapping[str, np.ndarray]) -> int:
+    """Samples in one request (every input shares the first axis)."""
+    return len(next(iter(inputs.values())))
+
+
 def _signature(inputs: Mapping[str, np.ndarray]) -> tuple:
     return tuple(sorted((k, v.dtype.str, v.shape[1:]) for k, v in inputs.items()))
 
@@ -95,13 +100,15 @@ class MicroBatcher:
         self._flush_scheduled = False
         queues, self._queues = self._queues, {}
         for queue in queues.values():
-            items = queue.items
-            while items:
-                chunk, n = [], 0
-                while items and (not chunk or n + len(next(iter(items[0][0].values()))) <= self.max_batch):
-                    inputs, fut = items.pop(0)
-                    chunk.append((inputs, fut))
-                    n += len(next(iter(inputs.values())))
+            chunk, n = [], 0
+            for item in queue.items:  # consecutive chunks of at most max_batch samples (a larger request alone)
+                size = _batch_size(item[0])
+                if chunk and n + size > self.max_batch:
+                    self._run_chunk(queue.predictor, queue.module, chunk)
+                    chunk, n = [], 0
+                chunk.append(item)
+                n += size
+            if chunk:
                 self._run_chunk(queue.predictor, queue.module, chunk)
 
     def _run_chunk(self, predictor: Any, module: str, chunk: list) -> None:
@@ -109,7 +116,7 @@ class MicroBatcher:
         if not live:
             return
         if len(live) > 1:
-            sizes = [len(next(iter(i.values()))) for i, _ in live]
+            sizes = [_batch_size(i) for i, _ in live]
             names = live[0][0].keys()
             try:
                 out = predictor.run(module, {k: np.concatenate([i[k] for i, _ in live]) for k in names})

@@ -34,7 +34,7 @@ import torch
 from contactkit.errors import ContactkitError
 from contactkit.models.ndcf import (NdcfConfig, NdcfModel, contact_patch, extract_mesh, infer_latent,
                                     pretrain_loss, train_loss)
-from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud, trial_keys
+from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud, pick_indices, trial_keys
 from contactkit.train.registry import Family, register_family
 
 FAMILY = "ndcf"
@@ -78,10 +78,6 @@ def model_config_from(section: Mapping[str, Any]) -> NdcfConfig:
     return NdcfConfig.from_mapping({k: v for k, v in dict(section).items() if k not in _RUN_KEYS})
 
 
-def _pick(rng: np.random.Generator, n_have: int, n: int) -> np.ndarray:
-    return rng.choice(n_have, n, replace=n_have < n)
-
-
 class NdcfModule(L.LightningModule):
     """NDCF pretraining (O) or end-to-end training (E, H_D, H_T, codes; O frozen)."""
 
@@ -108,7 +104,7 @@ class NdcfModule(L.LightningModule):
     def make_batch(self, trials: list[dict], rng: np.random.Generator) -> dict[str, torch.Tensor]:
         r = self.run
         if r.stage == "pretrain":
-            idx = [_pick(rng, len(t["nominal_points"]), r.n_nominal) for t in trials]
+            idx = [pick_indices(rng, len(t["nominal_points"]), r.n_nominal) for t in trials]
             return {"nominal_points": torch.as_tensor(np.stack([t["nominal_points"][i] for t, i in zip(trials, idx)])),
                     "nominal_sdf": torch.as_tensor(np.stack([t["nominal_sdf"][i] for t, i in zip(trials, idx)])),
                     "nominal_normals": torch.as_tensor(np.stack([t["nominal_normals"][i] for t, i in zip(trials, idx)])),
@@ -116,10 +112,10 @@ class NdcfModule(L.LightningModule):
         out: dict[str, list] = {k: [] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
                                                 "surface_contact", "nominal_points", "nominal_surface", "wrench")}
         for t in trials:
-            iq = _pick(rng, len(t["query_points"]), r.n_query)
-            js = _pick(rng, len(t["surface_points"]), r.n_surface)
+            iq = pick_indices(rng, len(t["query_points"]), r.n_query)
+            js = pick_indices(rng, len(t["surface_points"]), r.n_surface)
             on = np.flatnonzero(t["nominal_surface"])
-            kn = on[_pick(rng, len(on), r.n_nominal)]
+            kn = on[pick_indices(rng, len(on), r.n_nominal)]
             out["query_points"].append(t["query_points"][iq])
             out["query_sdf"].append(t["query_sdf"][iq])
             out["surface_points"].append(t["surface_points"][js])
@@ -276,7 +272,7 @@ def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | 
 
 
 def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> dict:
-    from contactkit.train.ndcf_eval import evaluate_family
+    from contactkit.train.ndcf_eval import evaluate_family, patch_chamfer
 
     ckpt = opts.get("checkpoint") or {}
     if (ckpt.get("model_config") or {}).get("stage") == "pretrain":
@@ -294,13 +290,10 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     def _predict(m, t):
         out = predict(m, t, icfg, rng=int(t["trial"]))
         if selection is not None:
-            from contactkit.geometry.metrics import chamfer_mm2
-            from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
-
-            true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
-            patch = out["surface_samples"][out["surface_prob"] > m.cfg.contact_threshold]
-            if len(patch) and len(true):
-                at_default.append(chamfer_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=len(at_default)))
+            cd = patch_chamfer(out["surface_samples"][out["surface_prob"] > m.cfg.contact_threshold], t,
+                               rng=len(at_default))
+            if cd is not None:
+                at_default.append(cd)
         return out
 
     metrics = evaluate_family(_predict, model, data_dir, out_dir,
@@ -314,9 +307,8 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
 
 def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: int | None = None) -> dict:
     """The ε of ``icfg.select_eps`` with the lowest mean contact-patch Chamfer on the val presses."""
-    from contactkit.geometry.metrics import chamfer_mm2
     from contactkit.train.ndcf_data import load_split
-    from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
+    from contactkit.train.ndcf_eval import patch_chamfer
 
     trials = [t for t in load_split(data_dir, icfg.select_split) if int(t.get("rotation", 0)) == 0][: limit or None]
     if not trials:
@@ -325,11 +317,10 @@ def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: i
     scores: dict[float, list[float]] = {e: [] for e in icfg.select_eps}
     for i, t in enumerate(trials):
         pred = predict(model, t, icfg, rng=int(t["trial"]))
-        true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
         for e in icfg.select_eps:
-            patch = pred["surface_samples"][pred["surface_prob"] > e]
-            if len(patch) and len(true):
-                scores[e].append(chamfer_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=i))
+            cd = patch_chamfer(pred["surface_samples"][pred["surface_prob"] > e], t, rng=i)
+            if cd is not None:
+                scores[e].append(cd)
     # A candidate that leaves presses without a patch is judged on the presses it covers, as the
     # metric is; one that covers none cannot win.
     mean = {e: (float(np.mean(v)) if v else float("inf")) for e, v in scores.items()}

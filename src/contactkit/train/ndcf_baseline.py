@@ -39,7 +39,7 @@ import torch
 
 from contactkit.errors import ContactkitError
 from contactkit.models.ndcf_baseline import NdcfBaselineConfig, NdcfBaselineModel, baseline_loss
-from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud
+from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud, pick_indices
 from contactkit.train.registry import Family, register_family
 
 __all__ = ["NdcfBaselineModule", "build", "load_model", "make_datamodule", "predict", "mesh_from_points",
@@ -66,10 +66,6 @@ def camera_subset(rng: np.random.Generator, n_cameras: int = N_CAMERAS) -> np.nd
     """A random non-empty subset of ``range(n_cameras)``, sorted: its size uniform in 1..n, then the members."""
     k = int(rng.integers(1, n_cameras + 1))
     return np.sort(rng.choice(n_cameras, k, replace=False))
-
-
-def _pick(rng: np.random.Generator, n_have: int, n: int) -> np.ndarray:
-    return rng.choice(n_have, n, replace=n_have < n)
 
 
 def patch_points(trial: Mapping[str, Any], n_fallback: int = 64) -> np.ndarray:
@@ -123,7 +119,7 @@ class NdcfBaselineModule(L.LightningModule):
             surf = np.asarray(t["surface_points"], np.float32)
             if len(surf) == 0:
                 raise ContactkitError(f"{t.get('__key__', '?')}: no surface points")
-            out["surface"].append(surf[_pick(rng, len(surf), cfg.n_surface_target)])
+            out["surface"].append(surf[pick_indices(rng, len(surf), cfg.n_surface_target)])
             patch = patch_points(t)
             out["patch"].append(patch[rng.choice(len(patch), cfg.n_patch_target, replace=True)])
         return {k: torch.as_tensor(np.stack(v).astype(np.float32)) for k, v in out.items()}

@@ -23,12 +23,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import lightning as L
 import numpy as np
 import torch
 
 from contactkit.errors import ContactkitError
 
-__all__ = ["load_split", "trial_keys", "NdcfDataModule", "partial_cloud", "GEOMETRY_FIELDS"]
+__all__ = ["load_split", "trial_keys", "NdcfDataModule", "partial_cloud", "pick_indices", "GEOMETRY_FIELDS"]
 
 GEOMETRY_FIELDS = ("query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
                    "nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface", "partial_points",
@@ -85,41 +86,39 @@ def partial_cloud(trial: dict[str, Any], n_points: int | None = 1024, cameras: S
         raise ContactkitError(f"{trial.get('__key__', '?')}: no partial points from cameras {cameras}")
     if n_points is None:
         return pts
-    idx = rng.choice(len(pts), n_points, replace=len(pts) < n_points)
-    return pts[idx]
+    return pts[pick_indices(rng, len(pts), n_points)]
 
 
-class NdcfDataModule:
-    """Batches of train trials for a chapter IV LightningModule; built lazily as a LightningDataModule.
+def pick_indices(rng: np.random.Generator, n_have: int, n: int) -> np.ndarray:
+    """``n`` indices into ``n_have`` items: without replacement when there are enough, with otherwise."""
+    return rng.choice(n_have, n, replace=n_have < n)
 
-    ``module.make_batch(trials, rng) -> dict of tensors`` makes each batch;
-    one epoch is every train trial once, in an order reshuffled per epoch
-    (seeded by ``seed`` and the epoch). A trial's ``trial`` index travels in
-    the batch as ``trial`` (int64), for the auto-decoded codes.
+
+class NdcfDataModule(L.LightningDataModule):
+    """Batches of train trials for a chapter IV LightningModule.
+
+    ``make_batch(trials, rng) -> dict of tensors`` (the module's) makes each
+    batch; one epoch is every train trial once, in an order reshuffled per
+    epoch (seeded by ``seed`` and the epoch). A trial's ``trial`` index travels
+    in the batch as ``trial`` (int64), for the auto-decoded codes.
     """
 
-    def __new__(cls, *args, **kwargs):  # a LightningDataModule without importing lightning at module import
-        import lightning as L
+    def __init__(self, data_dir, batch_size: int, make_batch: Callable, seed: int = 0,
+                 fields: Sequence[str] | None = None, limit: int | None = None):
+        super().__init__()
+        self.data_dir, self.batch_size, self.make_batch = Path(data_dir), int(batch_size), make_batch
+        self.seed, self.fields, self.limit = int(seed), fields, limit
+        self.trials: list[dict] | None = None
 
-        class _DM(L.LightningDataModule):
-            def __init__(self, data_dir, batch_size: int, make_batch: Callable, seed: int = 0,
-                         fields: Sequence[str] | None = None, limit: int | None = None):
-                super().__init__()
-                self.data_dir, self.batch_size, self.make_batch = Path(data_dir), int(batch_size), make_batch
-                self.seed, self.fields, self.limit = int(seed), fields, limit
-                self.trials: list[dict] | None = None
+    def setup(self, stage: str | None = None) -> None:
+        if self.trials is None:
+            self.trials = load_split(self.data_dir, "train", self.fields, self.limit)
+            if not self.trials:
+                raise ContactkitError(f"{self.data_dir}: the train split has no trials")
 
-            def setup(self, stage: str | None = None) -> None:
-                if self.trials is None:
-                    self.trials = load_split(self.data_dir, "train", self.fields, self.limit)
-                    if not self.trials:
-                        raise ContactkitError(f"{self.data_dir}: the train split has no trials")
-
-            def train_dataloader(self):
-                epoch = 0 if self.trainer is None else int(self.trainer.current_epoch)
-                return _EpochBatches(self.trials, self.batch_size, self.make_batch, self.seed, epoch)
-
-        return _DM(*args, **kwargs)
+    def train_dataloader(self):
+        epoch = 0 if self.trainer is None else int(self.trainer.current_epoch)
+        return _EpochBatches(self.trials, self.batch_size, self.make_batch, self.seed, epoch)
 
 
 class _EpochBatches:

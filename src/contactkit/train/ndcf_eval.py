@@ -39,7 +39,7 @@ import numpy as np
 
 from contactkit.errors import ContactkitError
 
-__all__ = ["evaluate_family", "score_trial", "summarise", "TERRAINS"]
+__all__ = ["evaluate_family", "score_trial", "patch_chamfer", "summarise", "TERRAINS"]
 
 TERRAINS = {0: "box", 1: "curves", 2: "ridges"}
 N_GEOMETRY = 10_000
@@ -75,14 +75,21 @@ def score_trial(pred: Mapping[str, Any], trial: Mapping[str, Any], rng: int = 0,
         row["iou"] = volumetric_iou(mesh_inside_fn(pv, pf), mesh_inside_fn(tv, tf), lo, hi, n=N_IOU, rng=rng)
     else:
         row["iou"] = 0.0
-    true_patch = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial["surface_contact"], bool)]
     patch = np.asarray(pred.get("patch", np.zeros((0, 3))), np.float64)
     row["patch_points"] = int(len(patch))
-    if len(patch) and len(true_patch):
-        row["patch_cd_mm2"] = chamfer_mm2(patch, true_patch, n=N_PATCH, voxel=patch_voxel, rng=rng)
-    else:
-        row["patch_cd_mm2"] = None
+    row["patch_cd_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel)
     return row
+
+
+def patch_chamfer(patch: np.ndarray, trial: Mapping[str, Any], rng: int = 0,
+                  voxel: float = PATCH_VOXEL) -> float | None:
+    """Contact-patch Chamfer (mm²) of predicted points against the trial's true patch; None if either is empty."""
+    from contactkit.geometry.metrics import chamfer_mm2
+
+    true = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial["surface_contact"], bool)]
+    if len(patch) == 0 or len(true) == 0:
+        return None
+    return chamfer_mm2(patch, true, n=N_PATCH, voxel=voxel, rng=rng)
 
 
 def _ms(values: list[float]) -> dict[str, float] | None:
