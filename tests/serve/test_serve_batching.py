@@ -32,9 +32,8 @@ def test_concurrent_calls_run_as_one_batch_with_per_request_answers(exported, ba
     batcher = MicroBatcher()
 
     async def main():
-        for _ in requests:
-            batcher.started()  # as the service does when each request arrives
-        return await asyncio.gather(*(batcher.run(predictor, "rollout", r) for r in requests))
+        tickets = [batcher.started() for _ in requests]  # as the service does when each request arrives
+        return await asyncio.gather(*(batcher.run(predictor, "rollout", r, t) for r, t in zip(requests, tickets)))
 
     answers = asyncio.run(main())
     assert (batcher.calls, batcher.samples) == (1, 6)
@@ -58,9 +57,8 @@ def test_requests_of_other_signatures_are_batched_apart_and_errors_stay_with_the
     calls = [*with_pose, *without_pose, longer, broken]
 
     async def main():
-        for _ in calls:
-            batcher.started()
-        return await asyncio.gather(*(batcher.run(predictor, "rollout", r) for r in calls),
+        tickets = [batcher.started() for _ in calls]
+        return await asyncio.gather(*(batcher.run(predictor, "rollout", r, t) for r, t in zip(calls, tickets)),
                                     return_exceptions=True)
 
     answers = asyncio.run(main())

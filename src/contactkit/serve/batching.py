@@ -54,30 +54,45 @@ def _signature(inputs: Mapping[str, np.ndarray]) -> tuple:
     return tuple(sorted((k, v.dtype.str, v.shape[1:]) for k, v in inputs.items()))
 
 
+class Ticket:
+    """One predict request between :meth:`MicroBatcher.started` and joining a batch (or leaving)."""
+
+    __slots__ = ("left",)
+
+    def __init__(self) -> None:
+        self.left = False
+
+
 class MicroBatcher:
     """Gathers concurrent predict calls per (predictor, module, signature) into one call.
 
-    ``started()`` when a predict request begins (before its body is read),
-    ``abandoned()`` if it ends without calling :meth:`run`, ``await run(...)``
-    for the outputs.
+    ``ticket = started()`` when a predict request begins (before its body is
+    read), ``await run(..., ticket)`` for the outputs, and ``leave(ticket)``
+    when the request ends (a no-op once it has joined a batch), so a request
+    that fails before joining does not hold up the next flush.
     """
 
     def __init__(self, max_batch: int = MAX_BATCH, max_turns: int = MAX_TURNS):
         self.max_batch, self.max_turns = max_batch, max_turns
         self._queues: dict[tuple, _Queue] = {}
-        self._starting = 0  # requests begun that have neither joined a queue nor given up
+        self._starting = 0  # tickets handed out that have neither joined a queue nor left
         self._flush_scheduled = False
         self.calls = 0  # batched model calls made (for tests and the benchmark)
         self.samples = 0  # requests answered through them
 
-    def started(self) -> None:
+    def started(self) -> "Ticket":
         self._starting += 1
+        return Ticket()
 
-    def abandoned(self) -> None:
-        self._starting = max(0, self._starting - 1)
+    def leave(self, ticket: "Ticket") -> None:
+        if not ticket.left:
+            ticket.left = True
+            self._starting -= 1
 
-    async def run(self, predictor: Any, module: str, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        self.abandoned()  # it has joined: no longer "starting"
+    async def run(self, predictor: Any, module: str, inputs: dict[str, np.ndarray],
+                  ticket: "Ticket | None" = None) -> dict[str, np.ndarray]:
+        if ticket is not None:
+            self.leave(ticket)  # it has joined: no longer "starting"
         if not getattr(predictor, "batchable", False):
             return predictor.run(module, inputs)
         loop = asyncio.get_running_loop()

@@ -216,13 +216,13 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
         # Async and computed inline on the event loop (a hop to the thread pool costs more than a
         # small model call, and the service is pinned to few cores anyway); concurrent requests
         # for one model are run as one batch (contactkit.serve.batching).
-        batcher.started()
+        ticket = batcher.started()
         try:
-            return await _predict(ref, request)
+            return await _predict(ref, request, ticket)
         finally:
-            batcher.abandoned()  # no-op once the request has joined a batch
+            batcher.leave(ticket)  # no-op once the request has joined a batch
 
-    async def _predict(ref: str, request: Request):
+    async def _predict(ref: str, request: Request, ticket):
         body = await read_limited(request, max_body)
         try:
             req = _loads(body)
@@ -249,7 +249,7 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             raise HTTPException(422, f"format: {fmt!r} is not json | b64")
         try:
             inputs = S.validate_inputs(specs, req["inputs"])
-            outputs = await batcher.run(predictor, module, inputs)
+            outputs = await batcher.run(predictor, module, inputs, ticket)
         except SchemaError as exc:
             raise HTTPException(422, str(exc)) from exc
         return Response(_dumps({"model": name, "version": version, "module": module,
