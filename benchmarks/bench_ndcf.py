@@ -7,7 +7,12 @@ Protocol (fixed, as in the issue and 4.5.3):
   η = 1e-3), then marching cubes on a 64³-equivalent grid over the sponge's
   padded box (coarse to fine: a 16³ pass, then the fine grid only near the
   surface) and the contact patch from 20k surface samples (Eq. 4.2, ε = 0.2);
-  ``torch.set_num_threads(2)``, one press at a time.
+  ``torch.set_num_threads(2)``, one press at a time. Field evaluations
+  without gradients run in cache-sized calls of 4096 points
+  (``contactkit.models.ndcf.EVAL_CHUNK``; 65536-point calls were about 1.8x
+  slower here, memory-bound), and the fine grid is evaluated exactly only
+  where the interpolated sign could be wrong, plus the corners of the cells
+  that change sign (the mesh stays the dense grid's: a test checks it).
 - The model is the CPU-preset NDCF checkpoint of ``docs/results/ndcf.md``
   and the presses its held-out test presses (``CONTACTKIT_NDCF_CKPT`` and
   ``CONTACTKIT_NDCF_DATA`` override the paths the results script writes).

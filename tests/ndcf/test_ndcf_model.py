@@ -107,14 +107,29 @@ def test_pretraining_fits_the_nominal_box(pretrained):
     assert vol == pytest.approx(0.046 ** 3, rel=0.2)
 
 
-def test_coarse_to_fine_mesh_equals_full_grid(pretrained):
+@pytest.mark.parametrize("code_scale", [0.0, 3.0])
+def test_coarse_to_fine_mesh_equals_full_grid(pretrained, code_scale):
     m, _, _ = pretrained
-    phi, w = m.codes.weight[0].detach(), torch.zeros(6)
+    g = torch.Generator().manual_seed(3)
+    # code_scale 3: a code far from the trained ones, so the untrained D bends the box
+    phi, w = torch.randn(m.cfg.latent_dim, generator=g) * code_scale, torch.tensor([0.0, 0.0, -4.0, 0.0, 0.0, 0.0])
     lo, hi = [-0.04, -0.04, -0.02], [0.04, 0.04, 0.07]
-    v1, f1 = extract_mesh(m, phi, w, lo, hi, resolution=33, coarse=4)
-    v2, f2 = extract_mesh(m, phi, w, lo, hi, resolution=33, coarse=1)
+    v1, f1 = extract_mesh(m, phi, w, lo, hi, resolution=49, coarse=4)
+    v2, f2 = extract_mesh(m, phi, w, lo, hi, resolution=49, coarse=1)
+    assert len(f2) > 100
     np.testing.assert_allclose(v1, v2, atol=1e-7)
     np.testing.assert_array_equal(f1, f2)
+
+
+def test_chunked_field_evaluation_matches_one_call(pretrained):
+    from contactkit.models.ndcf import _eval_sdf
+
+    m, _, _ = pretrained
+    phi, w = m.codes.weight[0].detach(), torch.zeros(6)
+    pts = np.random.default_rng(0).uniform(-0.04, 0.06, (1000, 3))
+    whole = _eval_sdf(m, pts, phi, w, chunk=10_000)
+    np.testing.assert_allclose(_eval_sdf(m, pts, phi, w, chunk=37), whole, atol=1e-7)
+    assert _eval_sdf(m, pts[:0], phi, w).shape == (0,)
 
 
 def test_train_loss_terms_and_gradients(pretrained):

@@ -359,13 +359,25 @@ def infer_latent(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, 
     return phi.detach()
 
 
+# Points per network call when evaluating a field without gradients. The activations of a chunk
+# (chunk x 256 floats per layer, 4 MB here) stay in cache; on this 2-core machine 4096 points per
+# call evaluate about 1.8x faster than 65536 (benchmarks/bench_ndcf.py), with identical values.
+EVAL_CHUNK = 4096
+
+
 @torch.no_grad()
-def _eval_sdf(model: NdcfModel, pts: np.ndarray, phi: torch.Tensor, wrench: torch.Tensor, chunk: int = 65536) -> np.ndarray:
+def _eval_field(fn, pts: np.ndarray, chunk: int = EVAL_CHUNK) -> np.ndarray:
+    """``fn(q (1, n, 3) float32 tensor) -> (1, n)`` over ``pts`` (N, 3) in chunks; float32 (N,)."""
     out = []
     for s in range(0, len(pts), chunk):
         q = torch.as_tensor(pts[s:s + chunk], dtype=torch.float32).unsqueeze(0)
-        out.append(model.sdf(q, phi[None], wrench[None])[0].numpy())
+        out.append(fn(q)[0].numpy())
     return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+def _eval_sdf(model: NdcfModel, pts: np.ndarray, phi: torch.Tensor, wrench: torch.Tensor,
+              chunk: int = EVAL_CHUNK) -> np.ndarray:
+    return _eval_field(lambda q: model.sdf(q, phi[None], wrench[None]), pts, chunk)
 
 
 def _level_sizes(resolution: int, coarse: int) -> list[int]:
@@ -406,7 +418,7 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
     then the grid is doubled level by level (16³ → 32³ → 64³ for the
     defaults); at each level the values are interpolated (trilinear) from the
     level below and the SDF is evaluated exactly where the interpolated value
-    is within ``h + e`` of zero (h the level's spacing; e the interpolation
+    is within ``e`` of zero, where its sign may be wrong (e the interpolation
     error allowance: ``h_prev/2`` at the first refinement, then 3/4 of the
     largest error the previous level measured between its interpolated and
     exact values), then at every corner of a cell whose corners change sign
@@ -438,9 +450,8 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
         # Interpolation error allowance: h_prev/2 a priori; once a level has measured its error, the
         # next (half the spacing) gets 3/4 of it (the error shrinks at least linearly with h).
         allow = 0.5 * h_prev if err is None else min(0.5 * h_prev, 0.75 * err)
-        h = float(step.max())
-        # Exact values where the surface may pass (|s| < h + allowance) ...
-        band = np.abs(up) < h + allow
+        # Exact values where the interpolated sign may be wrong (|s| < allowance) ...
+        band = np.abs(up) < allow
         exact_mask = band.copy()
         idx = np.argwhere(band)
         guess = up[band]
@@ -480,6 +491,5 @@ def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, ver
     if len(faces) == 0:
         return (np.zeros((0, 3)), np.zeros(0)) + ((np.zeros((0, 3)),) if return_samples else ())
     pts, _ = sample_surface(vertices, faces, n_samples, rng)
-    q = torch.as_tensor(pts, dtype=torch.float32)[None]
-    prob = torch.sigmoid(model.contact_logit(q, phi[None], wrench[None])[0]).numpy()
+    prob = _eval_field(lambda q: torch.sigmoid(model.contact_logit(q, phi[None], wrench[None])), pts)
     return (pts[prob > eps], prob) + ((pts,) if return_samples else ())
