@@ -14,6 +14,7 @@ batch_size: 64
 num_workers: 0
 resume: null           # a Lightning checkpoint (run_dir/lightning/last.ckpt) to resume from
 eval_after_fit: true
+snapshot_minutes: null  # keep the weights every N minutes of training in run_dir/snapshots/ (all of them)
 eval_split: test
 stage: train           # families trained in stages read it (ndcf: pretrain | train); others ignore it
 optim:

@@ -125,8 +125,17 @@ def fit(cfg: dict) -> dict[str, Any]:
         ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=monitor,
                                   mode="min", save_last=True, save_top_k=1,
                                   filename="best-{epoch}")
+    callbacks = [ckpt_cb]
+    if cfg.get("snapshot_minutes"):
+        # Weights every N minutes of training, all kept (run_dir/snapshots/), for selecting a
+        # training length on a validation metric the family computes outside the loop (ndcf).
+        from datetime import timedelta
+
+        callbacks.append(ModelCheckpoint(dirpath=str(run_dir / "snapshots"), monitor=None, save_top_k=-1,
+                                         train_time_interval=timedelta(minutes=float(cfg["snapshot_minutes"])),
+                                         filename="snap-{epoch}-{step}", save_weights_only=True))
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
-                        callbacks=[ckpt_cb], enable_model_summary=False, **tcfg)
+                        callbacks=callbacks, enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("resume"))
     seconds = time.perf_counter() - t0
