@@ -14,7 +14,8 @@ Protocol (fixed, as in the issue and 4.5.3):
   where the interpolated sign could be wrong, plus the corners of the cells
   that change sign (the mesh stays the dense grid's: a test checks it).
 - The model is the CPU-preset NDCF checkpoint of ``docs/results/ndcf.md``
-  and the presses its held-out test presses (``CONTACTKIT_NDCF_CKPT`` and
+  (its val-selected weights, ``selected/checkpoint.pt``, when the run has
+  them) and the presses its held-out test presses (``CONTACTKIT_NDCF_CKPT`` and
   ``CONTACTKIT_NDCF_DATA`` override the paths the results script writes).
   Without them, an untrained thesis-size model on a synthetic partial cloud
   of the nominal cube gives the timing alone (the network cost does not
@@ -63,7 +64,9 @@ def _load(quick: bool):
     """(model, trials, source text): the trained model on its test presses, else an untrained one."""
     from contactkit.models.ndcf import NdcfConfig, NdcfModel
 
-    ckpt = Path(os.environ.get("CONTACTKIT_NDCF_CKPT", DEFAULT_CKPT))
+    # The weights docs/results/ndcf.md reports: the run's val-selected ones when it has them.
+    selected = DEFAULT_CKPT.parent / "selected" / "checkpoint.pt"
+    ckpt = Path(os.environ.get("CONTACTKIT_NDCF_CKPT", selected if selected.is_file() else DEFAULT_CKPT))
     data = Path(os.environ.get("CONTACTKIT_NDCF_DATA", DEFAULT_DATA))
     n = 3 if quick else 10
     if ckpt.is_file() and (data / "manifest.json").is_file():

@@ -27,8 +27,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # at most 200 presses, about 6k query points per step, training within 60 min on 2 cores
-    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 45.0, "limit": None},
-    "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.0, "limit": 3},
+    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 45.0, "snapshot_minutes": 5,
+            "limit": None},
+    "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.0, "snapshot_minutes": 0.3,
+              "limit": 3},
 }
 
 
@@ -91,58 +93,81 @@ def main(argv=None) -> int:
               f"trainer.max_epochs={p['pretrain_epochs']}"])
         times["pretrain"] = time.perf_counter() - t
     budget = _hms(p["train_minutes"])
-    # NDCF and the baseline train at the same time, one core and one thread each, for the same
-    # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget").
+    # NDCF and the baselines train two at a time, one core and one thread each, for the same
+    # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget"), keeping
+    # their weights every few minutes; each run's training length is then picked on the val presses.
+    snap = f"snapshot_minutes={p['snapshot_minutes']}"
     jobs_ = {"ndcf": (runs / "ndcf_cpu_train",
                       ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
-                       "trainer.max_epochs=100000", f"+trainer.max_time={budget}"]),
+                       "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap]),
              "baseline": (runs / "ndcf_baseline_cpu",
-                          ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}"])}
-    procs, t = {}, time.perf_counter()
+                          ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}", snap]),
+             "baseline_template": (runs / "ndcf_baseline_template_cpu",
+                                   ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu",
+                                    f"trainer.max_time={budget}", snap])}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
-    for name, (run_dir, over) in jobs_.items():
-        done = (run_dir / "eval" / "metrics.json").is_file()
-        last = run_dir / "lightning" / "last.ckpt"
-        trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
-        if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (p["train_minutes"] - 1):
-            # A run of a smaller budget (or one killed part-way) is continued to the budget:
-            # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
-            over = [*over, f"resume={last}"]
-            (run_dir / "eval" / "metrics.json").unlink()
-            done = False
-        elif not done and last.is_file():
-            over = [*over, f"resume={last}"]
-        if not done:
-            run_dir.mkdir(parents=True, exist_ok=True)
-            log = open(run_dir / "fit.log", "a")
-            procs[name] = subprocess.Popen([sys.executable, "-m", "contactkit", "train", "fit", *over, *common,
-                                            *evals, f"run_dir={run_dir}"], env=env, stdout=log,
-                                           stderr=subprocess.STDOUT, cwd=ROOT)
-    for name, proc in procs.items():
-        if proc.wait() != 0:
-            raise SystemExit(f"{name} training failed: see {jobs_[name][0] / 'fit.log'}")
-    if procs:
-        times["train+eval (ndcf and baseline in parallel)"] = time.perf_counter() - t
-    nd_metrics = jobs_["ndcf"][0] / "eval" / "metrics.json"
-    if "eps_selection" not in json.loads(nd_metrics.read_text()):
-        # Evaluated before the preset selected ε on the val presses: evaluate again with the selection.
-        from contactkit.train.fit import compose, evaluate
+    t = time.perf_counter()
+    for wave in (("ndcf", "baseline"), ("baseline_template",)):
+        procs = {}
+        for name in wave:
+            run_dir, over = jobs_[name]
+            done = (run_dir / "eval" / "metrics.json").is_file()
+            last = run_dir / "lightning" / "last.ckpt"
+            trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
+            if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (p["train_minutes"] - 1):
+                # A run of a smaller budget (or one killed part-way) is continued to the budget:
+                # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
+                over = [*over, f"resume={last}"]
+                (run_dir / "eval" / "metrics.json").unlink()
+                done = False
+            elif not done and last.is_file():
+                over = [*over, f"resume={last}"]
+            if not done:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                log = open(run_dir / "fit.log", "a")
+                procs[name] = subprocess.Popen([sys.executable, "-m", "contactkit", "train", "fit", *over, *common,
+                                                *evals, f"run_dir={run_dir}"], env=env, stdout=log,
+                                               stderr=subprocess.STDOUT, cwd=ROOT)
+        for name, proc in procs.items():
+            if proc.wait() != 0:
+                raise SystemExit(f"{name} training failed: see {jobs_[name][0] / 'fit.log'}")
+    if time.perf_counter() - t > 60:
+        times["train (two runs at a time) + eval of the final weights"] = time.perf_counter() - t
 
-        want = compose("train", ["model=ndcf", "experiment=ndcf_cpu", f"data={data}"])["eval"]
-        t = time.perf_counter()
-        evaluate(jobs_["ndcf"][0] / "checkpoint.pt", data, eval_overrides=want)
-        times["eval ndcf (eps selected on val)"] = time.perf_counter() - t
+    from contactkit.train.fit import evaluate
+    from contactkit.train.select import select_snapshot
+
     results = {}
     for name, (run_dir, _) in jobs_.items():
-        results[name] = json.loads((run_dir / "eval" / "metrics.json").read_text())
-        results[name]["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
+        final = json.loads((run_dir / "eval" / "metrics.json").read_text())
+        final["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
+        if not list((run_dir / "snapshots").glob("snap-*.ckpt")):
+            results[name] = {**final, "selection": None}  # trained before snapshots were kept: final weights
+            continue
+        t = time.perf_counter()
+        sel_file = run_dir / "selected" / "eval" / "metrics.json"
+        if not sel_file.is_file():
+            select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
+                            eval_overrides={"limit": p["limit"]} if p["limit"] else None)
+            evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test")
+            times[f"select on val + test eval ({name})"] = time.perf_counter() - t
+        res = json.loads(sel_file.read_text())
+        res["train"] = load_checkpoint(run_dir / "selected" / "checkpoint.pt")["train"]
+        res["selection"] = json.loads((run_dir / "selected" / "selection.json").read_text())
+        res["final_weights"] = {k: final.get(k) for k in ("geometry_cd_mm2", "iou", "patch_cd_mm2")}
+        res["final_train"] = final["train"]
+        res["eval_dir"] = str(run_dir / "selected" / "eval")
+        results[name] = res
     figs = Path(args.doc).with_suffix("")
     figs.mkdir(parents=True, exist_ok=True)
     for name, (run_dir, _) in jobs_.items():
+        results[name]["doc_plots"] = []
         for png in results[name].get("plots", []):
-            shutil.copy(run_dir / "eval" / png, figs / png)
+            dest = png if name != "baseline_template" else f"template_{png}"  # same label, other variant
+            shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
+            results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
     _write_doc(Path(args.doc), args, p, manifest, results, times, figs)
     print(f"wrote {args.doc}")
@@ -158,15 +183,40 @@ def _eps02(nd: dict) -> str:
     return "see trials.json" if v is None else f"{v:.2f} mm²"
 
 
+def _row(label: str, res: dict) -> str:
+    a = res["summary"]["all"]
+    return (f"| {label} | {a['trials']} | {_fmt(a['geometry_cd_mm2'])} | {_fmt(a['iou'])} | "
+            f"{_fmt(a['patch_cd_mm2'], 2)} | {a['no_patch']} |")
+
+
+def _beats(nd: dict, other: dict) -> dict[str, bool]:
+    return {"deformed CD": nd["geometry_cd_mm2"] < other["geometry_cd_mm2"], "IoU": nd["iou"] > other["iou"],
+            "patch CD": (nd["patch_cd_mm2"] or 1e9) < (other["patch_cd_mm2"] or 1e9)}
+
+
+def _selection_lines(label: str, res: dict) -> list[str]:
+    sel = res.get("selection")
+    if not sel:
+        return [f"- {label}: the final weights (this run kept no snapshots)."]
+    parts = []
+    for c in sel["candidates"]:
+        minutes = "end" if c["name"] == "final" else f"{(c['train_seconds_total'] or 0) / 60:.0f} min"
+        mark = "**" if c["name"] == sel["selected"] else ""
+        parts.append(f"{mark}{minutes}: {c[sel['metric']]:.1f}{mark}")
+    fw = res.get("final_weights") or {}
+    return [f"- {label}: val patch CD (mm²) by training time: " + ", ".join(parts) + ". "
+            f"The final weights on the test presses: deformed CD {fw.get('geometry_cd_mm2', float('nan')):.3f} mm², "
+            f"IoU {fw.get('iou', float('nan')):.3f}, patch CD {fw.get('patch_cd_mm2') or float('nan'):.2f} mm²."]
+
+
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> None:
-    nd, bl = results["ndcf"], results["baseline"]
+    nd, bl, bt = results["ndcf"], results["baseline"], results["baseline_template"]
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
     presses = {k: len({t["episode"] for t in rows}) for k, rows in manifest["ndcf"]["trials"].items()}
     bars = {"IoU >= 0.95": nd["iou"] >= 0.95, "deformed CD < 2 mm²": nd["geometry_cd_mm2"] < 2.0,
-            "beats baseline on deformed CD": nd["geometry_cd_mm2"] < bl["geometry_cd_mm2"],
-            "beats baseline on IoU": nd["iou"] > bl["iou"],
-            "beats baseline on patch CD": (nd["patch_cd_mm2"] or 1e9) < (bl["patch_cd_mm2"] or 1e9)}
+            **{f"beats the 4.5.1 baseline on {k}": v for k, v in _beats(nd, bl).items()}}
+    vs_template = _beats(nd, bt)
     lines = [
         "# NDCF on FEM presses (thesis ch. IV), CPU preset",
         "",
@@ -177,14 +227,14 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "",
         "Held-out test presses (never seen in training; rotation copy 0 of each), thesis 4.5.2 metrics: deformed "
         "geometry Chamfer distance (mm², 10k points), volumetric IoU (100k samples), contact patch Chamfer (mm², "
-        "300 points after 1 mm voxel downsampling); mean (std).",
+        "300 points after 1 mm voxel downsampling); mean (std). Each model's training length was picked on the "
+        "val presses (below).",
         "",
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
-        f"| NDCF (ours) | {s_nd['trials']} | {_fmt(s_nd['geometry_cd_mm2'])} | {_fmt(s_nd['iou'])} | "
-        f"{_fmt(s_nd['patch_cd_mm2'], 2)} | {s_nd['no_patch']} |",
-        f"| point-cloud baseline (4.5.1) | {s_bl['trials']} | {_fmt(s_bl['geometry_cd_mm2'])} | {_fmt(s_bl['iou'])} | "
-        f"{_fmt(s_bl['patch_cd_mm2'], 2)} | {s_bl['no_patch']} |",
+        _row("NDCF (ours)", nd),
+        _row("point-cloud baseline (4.5.1: decoders output points)", bl),
+        _row("baseline with a nominal-cube template (ours, not in the thesis)", bt),
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
         "| thesis Table 4.1, baseline | 298 | 5.746 (1.091) | 0.817 (0.058) | 36.537 (19.046) | – |",
         "",
@@ -193,41 +243,61 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
          + " (mean val patch CD), as 4.5.3 selects its inference settings on validation presses; the thesis's "
          "ε = 0.2 on the test presses: " + _eps02(nd) + ".") if nd.get("eps_selection") else "",
         "",
+        "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
+        "",
+        "Against the stronger template variant, NDCF is better on "
+        + (", ".join(k for k, v in vs_template.items() if v) or "none of the three")
+        + (" and worse on " + ", ".join(k for k, v in vs_template.items() if not v) if not all(vs_template.values())
+           else "") + ".",
+        "",
+        "Training length, picked on the val presses (`contactkit train select metric=patch_cd_mm2`: each run kept "
+        f"its weights every {p['snapshot_minutes']} min; bold: the one kept):",
+        "",
+        *_selection_lines("NDCF", nd),
+        *_selection_lines("4.5.1 baseline", bl),
+        *_selection_lines("template baseline", bt),
+        "",
         "Per terrain:",
         "",
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
         "|---|---|---|---|---|",
     ]
-    for label, res in (("NDCF", nd), ("baseline", bl)):
+    for label, res in (("NDCF", nd), ("4.5.1 baseline", bl), ("template baseline", bt)):
         for terrain, b in res["summary"].items():
             if terrain != "all":
                 lines.append(f"| {label} ({terrain}) | {b['trials']} | {_fmt(b['geometry_cd_mm2'])} | {_fmt(b['iou'])} | "
                              f"{_fmt(b['patch_cd_mm2'], 2)} |")
     lines += [
         "",
-        "Timing per press on this CPU (Table 4.2; the evaluation run inside each training process, one "
-        "thread each, both processes at once):",
+        "Timing per press on this CPU (Table 4.2; the evaluation of the kept weights, one process at a time, "
+        "two threads):",
         "",
         "| method | inference s | meshing s |",
         "|---|---|---|",
         f"| NDCF | {_fmt(s_nd['infer_s'])} | {_fmt(s_nd['mesh_s'])} |",
-        f"| baseline | {_fmt(s_bl['infer_s'])} | {_fmt(s_bl['mesh_s'])} |",
+        f"| 4.5.1 baseline | {_fmt(s_bl['infer_s'])} | {_fmt(s_bl['mesh_s'])} |",
+        f"| template baseline | {_fmt(bt['summary']['all']['infer_s'])} | {_fmt(bt['summary']['all']['mesh_s'])} |",
         "| thesis Table 4.2 NDCF (GPU) | 0.173 (0.006) | 1.906 (0.378) |",
         "",
         "The fixed-protocol timing (1024 points, 100 latent steps, 64³ mesh, 2 threads) is in "
         "[docs/benchmarks.md](../benchmarks.md#ndcf).",
         "",
-        "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
-        "",
         "## Reading the numbers",
         "",
-        f"- The baseline is 4.5.1's encoder-decoder with one change for CPU training: its decoders output offsets "
-        f"from points on the nominal cube instead of absolute points (`contactkit.models.ndcf_baseline`). It is much "
-        f"stronger on geometry than the thesis's baseline ({_fmt(s_bl['geometry_cd_mm2'])} vs 5.746 mm² deformed CD), "
-        "so it is a harder bar for NDCF than Table 4.1's.",
+        "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
+        "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the deformed "
+        "surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`). Its deformed "
+        f"CD here, {_fmt(s_bl['geometry_cd_mm2'])} mm², compares with the thesis's 5.746 mm².",
+        "- The template baseline changes one thing: its decoders output offsets from points on the nominal cube "
+        "and on its contact face (`template=true`), so an untrained model already outputs the undeformed sponge "
+        "and training only has to learn millimetres of deformation. On this CPU budget that makes it much "
+        f"stronger on geometry ({_fmt(bt['summary']['all']['geometry_cd_mm2'])} mm²). It is reported as an extra, "
+        "harder comparison; the issue's bars are against 4.5.1's baseline.",
         "- Where NDCF's patch Chamfer is large, the predicted patch covers the main contact but misses a second, "
-        "smaller one (for example a second ridge: see the ridges picture): the contact field T follows "
-        "the code inferred from the partial cloud, and a contact the cameras barely see moves the geometry little.",
+        "smaller one or is shifted along the face: the contact field T follows the code inferred from the partial "
+        "cloud (Eq. 4.6 fits geometry only), and a contact the cameras barely see moves the geometry little.",
+        "- 12 test presses: the patch CD's standard deviation is about its mean, so differences of a few mm² "
+        "between methods are within the noise of this test set.",
         "",
         "## Pictures",
         "",
@@ -235,11 +305,20 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "(like Fig. 4.6 / 4.7):",
         "",
     ]
-    for name, res in (("NDCF", nd), ("baseline", bl)):
-        for png in res.get("plots", []):
+    for name, res in (("NDCF", nd), ("4.5.1 baseline", bl), ("template baseline", bt)):
+        for png in res.get("doc_plots", []):
             lines.append(f"![{name} {png}]({figs.name}/{png})")
             lines.append("")
-    tr_nd, tr_bl = nd["train"], bl["train"]
+
+    def minutes(tr):
+        return tr.get("train_seconds_total") or tr.get("seconds") or 0.0
+
+    def trained(label, res):
+        tr, fin = res["train"], res.get("final_train") or res["train"]
+        kept = (f"; weights kept from {minutes(tr) / 60:.1f} min ({tr['epochs']} epochs, {tr['steps']} steps)"
+                if res.get("selection") else "")
+        return f"{label}: {minutes(fin) / 60:.1f} min ({fin['epochs']} epochs, {fin['steps']} steps){kept}"
+
     lines += [
         "## Data and training",
         "",
@@ -249,11 +328,11 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         f"- Trials (×{p['rotations']} rotation copies about z_E): {splits}; presses per split: {presses} (split by "
         "press, so the copies of a press share a split).",
         f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples, "
-        f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
-        f"for {tr_nd.get('train_seconds_total', tr_nd['seconds']) / 60:.1f} min ({tr_nd['epochs']} epochs, {tr_nd['steps']} steps; 4 trials × "
-        "(1000 off-surface + 500 surface) points per step).",
-        f"- Baseline: the same trials, {tr_bl.get('train_seconds_total', tr_bl['seconds']) / 60:.1f} min ({tr_bl['epochs']} epochs, {tr_bl['steps']} "
-        "steps), camera-subset augmentation; its surface cloud is meshed by Poisson reconstruction for the IoU.",
+        f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train`, "
+        + trained("trained for", nd) + "; 4 trials × (1000 off-surface + 500 surface) points per step.",
+        "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
+        "reconstruction for the IoU): " + trained("4.5.1", bl) + "; " + trained("template", bt) + ".",
+        "- NDCF and the 4.5.1 baseline trained at the same time, one core each; the template baseline after them.",
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",
         "",
@@ -270,9 +349,14 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         f"contactkit pipeline run ndcf raw=RAW out=OUT samples.rotations={p['rotations']}",
         "contactkit train fit model=ndcf experiment=ndcf_pretrain_cpu data=OUT/datasets/ndcf",
         f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
-        f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'])}",
+        f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_cpu_train",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=OUT/datasets/ndcf "
-        f"trainer.max_time={_hms(p['train_minutes'])}",
+        f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_cpu",
+        f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
+        f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu",
+        "# for each of the three runs: training length on the val presses, then the test presses",
+        "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
+        "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
         "```",
         "",
     ]

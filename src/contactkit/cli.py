@@ -104,6 +104,13 @@ def train_eval(args) -> int:
     return eval_main(args.overrides)
 
 
+def train_select(args) -> int:
+    """Pick a run's training length on a validation metric: contactkit train select run=DIR data=DIR metric=NAME"""
+    from contactkit.train.select import select_main
+
+    return select_main(args.overrides)
+
+
 def train_families(args) -> int:
     """List registered model families."""
     from contactkit.train.registry import list_families
@@ -166,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="model=<family> data=DIR trainer=cpu …")
     p = _add(g, "eval", train_eval)
     p.add_argument("overrides", nargs="*", help="ckpt=FILE data=DIR")
+    p = _add(g, "select", train_select)
+    p.add_argument("overrides", nargs="*", help="run=RUN_DIR data=DIR metric=NAME [mode=min|max] [split=val]")
     _add(g, "families", train_families)
 
     from contactkit.cli_tactile import add_tactile_parsers

@@ -98,6 +98,7 @@ def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(train
     ("ndcf_cpu", ["stage=train"]),
     ("ndcf_cpu", ["stage=train", "model.normalize_wrench=true"]),
     ("ndcf_baseline_cpu", ["model=ndcf_baseline"]),
+    ("ndcf_baseline_template_cpu", ["model=ndcf_baseline"]),
 ])
 def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_path):
     data, pre, _ = trained
@@ -113,3 +114,36 @@ def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_p
         stats = json.loads((data / "stats.json").read_text())["fields"]["wrench"]
         assert ck["model_config"]["wrench_mean"] == pytest.approx(stats["mean"])
         assert len(ck["model_config"]["wrench_std"]) == 6 and min(ck["model_config"]["wrench_std"]) > 0
+
+
+def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_path):
+    from contactkit.train.select import select_snapshot
+
+    data, _, _ = trained
+    run = tmp_path / "run"
+    fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
+                          f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
+                          "trainer.max_epochs=3", "trainer.max_time=null", "eval_after_fit=false",
+                          "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
+    snaps = sorted((run / "snapshots").glob("snap-*.ckpt"))
+    assert len(snaps) >= 2, "a 30 ms snapshot interval over 3 epochs gives several snapshots"
+    with pytest.raises(ContactkitError, match="not a number"):
+        select_snapshot(run, data, metric="no_such_metric", split="train")
+    rec = select_snapshot(run, data, metric="patch_cd_mm2", split="train")
+    cands = rec["candidates"]
+    assert [c["name"] for c in cands] == [p.stem for p in snaps] + ["final"]
+    assert rec["selected"] == min(cands, key=lambda c: c["patch_cd_mm2"])["name"]
+    steps = [c["step"] for c in cands]
+    assert steps == sorted(steps) and all(0 <= c["train_seconds_total"] for c in cands[:-1])
+    chosen = load_checkpoint(run / "selected" / "checkpoint.pt")
+    source = load_checkpoint(Path(next(c["checkpoint"] for c in cands if c["name"] == rec["selected"])))
+    assert chosen["train"]["selected_from"] == rec["selected"]
+    assert all(torch.equal(chosen["state_dict"][k], v) for k, v in source["state_dict"].items())
+    # Snapshots are different weights (training moved between them).
+    first = load_checkpoint(Path(cands[0]["checkpoint"]))["state_dict"]
+    last = load_checkpoint(run / "checkpoint.pt")["state_dict"]
+    assert any(not torch.equal(first[k], last[k]) for k in last)
+    # A second selection reuses the candidates' metrics instead of evaluating again.
+    m0 = (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns
+    assert select_snapshot(run, data, metric="patch_cd_mm2", split="train")["selected"] == rec["selected"]
+    assert (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns == m0

@@ -10,6 +10,8 @@ Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
     lightning/           Lightning checkpoints for resuming (resume=PATH)
     eval/metrics.json    written by eval (and by fit with eval_after_fit=true)
     eval/*.png           plots
+    snapshots/           weights every ``snapshot_minutes`` of training (optional; all kept)
+    selected/            written by ``contactkit train select`` (contactkit.train.select)
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@
 # rate than the thesis's 1e-4 (fewer steps here). Pretrain first:
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=pretrain data=DIR
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=DIR
+#   contactkit train select run=RUN_DIR data=DIR metric=patch_cd_mm2   # training length on val
 experiment_name: ndcf_cpu
 model:
   family: ndcf
@@ -23,3 +24,4 @@ eval:                  # contactkit.train.ndcf.InferenceConfig + evaluation pick
   resolution: 64
   all_rotations: false
   select_eps: [0.1, 0.2, 0.3, 0.5]   # epsilon of Eq. 4.2 picked on the val presses (4.5.3)
+snapshot_minutes: 5    # weights every 5 min, for `contactkit train select` on the val presses
