@@ -123,10 +123,10 @@ def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_
     run = tmp_path / "run"
     fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
                           f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
-                          "trainer.max_epochs=3", "trainer.max_time=null", "eval_after_fit=false",
+                          "trainer.max_epochs=2", "trainer.max_time=null", "eval_after_fit=false",
                           "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
-    snaps = sorted((run / "snapshots").glob("snap-*.ckpt"))
-    assert len(snaps) >= 2, "a 30 ms snapshot interval over 3 epochs gives several snapshots"
+    snaps = sorted((run / "snapshots").glob("snap-*.ckpt"), key=lambda p: int(p.stem.rsplit("=", 1)[1]))
+    assert len(snaps) >= 2, "a 30 ms snapshot interval over 2 epochs gives several snapshots"
     with pytest.raises(ContactkitError, match="not a number"):
         select_snapshot(run, data, metric="no_such_metric", split="train")
     rec = select_snapshot(run, data, metric="patch_cd_mm2", split="train")
