@@ -23,6 +23,9 @@ Protocol (fixed, as in the issue and 4.5.3):
 - Baselines in the same run: the same protocol with dense 64³ meshing (no
   coarse-to-fine), and the thesis's figures (0.173 s inference + 1.906 s
   meshing, a desktop GPU machine) for reference.
+- Noise: on this 2-core VM the median total of the same code and model
+  moves by about 20 % between runs (0.72 to 1.0 s in five runs on
+  2026-12-12, most near 0.8 s); compare rows of one run.
 - Accuracy (same trials, same protocol): deformed-geometry Chamfer (mm², 10k
   points), volumetric IoU (100k samples), contact-patch Chamfer (mm², 300
   points, 1 mm voxels); ``contactkit.train.ndcf_eval.score_trial``.

@@ -50,6 +50,13 @@ def _hms(minutes: float) -> str:
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _preset_normalizes() -> bool:
+    """Whether the CPU preset standardises E's wrench input (experiment=ndcf_cpu)."""
+    from contactkit.train.fit import compose
+
+    return bool(compose("train", ["model=ndcf", "experiment=ndcf_cpu", "data=unused"])["model"]["normalize_wrench"])
+
+
 def _fit(overrides: list[str]) -> dict:
     """One fit in this process."""
     from contactkit.train.fit import compose, fit
@@ -104,12 +111,17 @@ def main(argv=None) -> int:
                           ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}", snap]),
              "baseline_template": (runs / "ndcf_baseline_template_cpu",
                                    ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu",
-                                    f"trainer.max_time={budget}", snap])}
+                                    f"trainer.max_time={budget}", snap]),
+             # NDCF with the other wrench input of E (standardised or raw): the ablation row.
+             "ndcf_ablation": (runs / "ndcf_cpu_train_ablation",
+                               ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
+                                f"model.normalize_wrench={str(not _preset_normalizes()).lower()}",
+                                "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap])}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
     t = time.perf_counter()
-    for wave in (("ndcf", "baseline"), ("baseline_template",)):
+    for wave in (("ndcf", "baseline"), ("baseline_template", "ndcf_ablation")):
         procs = {}
         for name in wave:
             run_dir, over = jobs_[name]
@@ -165,7 +177,7 @@ def main(argv=None) -> int:
     for name, (run_dir, _) in jobs_.items():
         results[name]["doc_plots"] = []
         for png in results[name].get("plots", []):
-            dest = png if name != "baseline_template" else f"template_{png}"  # same label, other variant
+            dest = png if name in ("ndcf", "baseline") else f"{name}_{png}"  # same label, other variant
             shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
@@ -209,8 +221,17 @@ def _selection_lines(label: str, res: dict) -> list[str]:
             f"IoU {fw.get('iou', float('nan')):.3f}, patch CD {fw.get('patch_cd_mm2') or float('nan'):.2f} mm²."]
 
 
+def _val_best(res: dict) -> str:
+    sel = res.get("selection")
+    if not sel:
+        return "–"
+    return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
+
+
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> None:
-    nd, bl, bt = results["ndcf"], results["baseline"], results["baseline_template"]
+    nd, bl, bt, na = results["ndcf"], results["baseline"], results["baseline_template"], results["ndcf_ablation"]
+    norm = _preset_normalizes()
+    wrench_in = {True: "wrench standardised before E", False: "raw wrench into E"}
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
     presses = {k: len({t["episode"] for t in rows}) for k, rows in manifest["ndcf"]["trials"].items()}
@@ -232,7 +253,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "",
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
-        _row("NDCF (ours)", nd),
+        _row(f"NDCF (ours; {wrench_in[norm]})", nd),
+        _row(f"NDCF ablation: {wrench_in[not norm]}", na),
         _row("point-cloud baseline (4.5.1: decoders output points)", bl),
         _row("baseline with a nominal-cube template (ours, not in the thesis)", bt),
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
@@ -254,6 +276,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         f"its weights every {p['snapshot_minutes']} min; bold: the one kept):",
         "",
         *_selection_lines("NDCF", nd),
+        *_selection_lines("NDCF ablation", na),
         *_selection_lines("4.5.1 baseline", bl),
         *_selection_lines("template baseline", bt),
         "",
@@ -262,7 +285,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
         "|---|---|---|---|---|",
     ]
-    for label, res in (("NDCF", nd), ("4.5.1 baseline", bl), ("template baseline", bt)):
+    for label, res in (("NDCF", nd), ("NDCF ablation", na), ("4.5.1 baseline", bl), ("template baseline", bt)):
         for terrain, b in res["summary"].items():
             if terrain != "all":
                 lines.append(f"| {label} ({terrain}) | {b['trials']} | {_fmt(b['geometry_cd_mm2'])} | {_fmt(b['iou'])} | "
@@ -293,11 +316,22 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         "and training only has to learn millimetres of deformation. On this CPU budget that makes it much "
         f"stronger on geometry ({_fmt(bt['summary']['all']['geometry_cd_mm2'])} mm²). It is reported as an extra, "
         "harder comparison; the issue's bars are against 4.5.1's baseline.",
+        f"- E's wrench input: the torques of these presses are about 1e-3 N·m next to forces of about 1 N, so an "
+        f"unscaled E barely sees them, while the torque is what places the centre of pressure. The preset "
+        f"({wrench_in[norm]}) has patch CD {_fmt(s_nd['patch_cd_mm2'], 2)} mm² on the test presses; the ablation "
+        f"({wrench_in[not norm]}) {_fmt(na['summary']['all']['patch_cd_mm2'], 2)} mm². The baselines standardise "
+        "their wrench input.",
         "- Where NDCF's patch Chamfer is large, the predicted patch covers the main contact but misses a second, "
         "smaller one or is shifted along the face: the contact field T follows the code inferred from the partial "
         "cloud (Eq. 4.6 fits geometry only), and a contact the cameras barely see moves the geometry little.",
-        "- 12 test presses: the patch CD's standard deviation is about its mean, so differences of a few mm² "
-        "between methods are within the noise of this test set.",
+        "- 12 test presses: the patch CD's standard deviation is close to its mean, so a difference of a few mm² "
+        "is within the noise of this test set. The patch gap to the baselines is not only that: on the "
+        f"{nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses the kept weights "
+        f"score {_val_best(nd)} mm² (NDCF) against {_val_best(bl)} (4.5.1 baseline) and {_val_best(bt)} (template).",
+        "- Training length: the baselines' val patch CD is best after about 5 minutes and grows after that (their "
+        "patch decoders fit the train presses), while NDCF's moves between about 29 and 39 mm² without a trend; "
+        "picking the length on val is what makes the baselines' test patch CD drop from their final weights' "
+        "values (listed above).",
         "",
         "## Pictures",
         "",
@@ -332,7 +366,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         + trained("trained for", nd) + "; 4 trials × (1000 off-surface + 500 surface) points per step.",
         "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
         "reconstruction for the IoU): " + trained("4.5.1", bl) + "; " + trained("template", bt) + ".",
-        "- NDCF and the 4.5.1 baseline trained at the same time, one core each; the template baseline after them.",
+        "- NDCF ablation (" + wrench_in[not norm] + "): " + trained("trained for", na) + ".",
+        "- NDCF and the 4.5.1 baseline trained at the same time, one core each; then the template baseline and "
+        "the NDCF ablation, the same way.",
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",
         "",
@@ -354,7 +390,10 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> Non
         f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_cpu",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
         f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu",
-        "# for each of the three runs: training length on the val presses, then the test presses",
+        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
+        f"model.normalize_wrench={str(not norm).lower()} trainer.max_epochs=100000 "
+        f"+trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_cpu_train_ablation",
+        "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
         "```",

@@ -13,6 +13,8 @@ model:
   n_surface: 500
   n_nominal: 1000
   code_lr: 5.0e-3       # few epochs here: the codes need larger steps than the networks
+  normalize_wrench: true  # E reads the wrench standardised by stats.json (torques ~1e-3 N·m beside ~1 N);
+                          # picked on the val presses over the raw wrench (docs/results/ndcf.md)
 batch_size: 4
 optim:
   lr: 5.0e-4
