@@ -212,7 +212,8 @@ def _selection_lines(label: str, res: dict) -> list[str]:
         return [f"- {label}: the final weights (this run kept no snapshots)."]
     parts = []
     for c in sel["candidates"]:
-        minutes = "end" if c["name"] == "final" else f"{(c['train_seconds_total'] or 0) / 60:.0f} min"
+        m = (c["train_seconds_total"] or 0) / 60
+        minutes = "end" if c["name"] == "final" else (f"{m:.0f} min" if m >= 5 else f"{m:.1f} min")
         mark = "**" if c["name"] == sel["selected"] else ""
         parts.append(f"{mark}{minutes}: {c[sel['metric']]:.1f}{mark}")
     fw = res.get("final_weights") or {}
