@@ -282,13 +282,20 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     torch.set_grad_enabled(True)  # inference optimises the code
     picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
     selection = None
+    # Evaluating the split ε is selected on: the selection's predictions are the evaluation's
+    # (same trials, same seeds; only the patch threshold differs), so they are not computed twice.
+    reuse: dict[str, dict] | None = {} if opts.get("split", "test") == icfg.select_split else None
     if icfg.select_eps:
-        selection = select_eps(model, data_dir, icfg, limit=ecfg.get("limit"))
+        selection = select_eps(model, data_dir, icfg, limit=ecfg.get("limit"), predictions=reuse)
         icfg = dataclasses.replace(icfg, eps=selection["eps"])
     at_default: list[float] = []  # with a selected ε, the patch Chamfer at the model's own ε too (transparency)
 
     def _predict(m, t):
-        out = predict(m, t, icfg, rng=int(t["trial"]))
+        out = (reuse or {}).pop(t["__key__"], None)
+        if out is not None:
+            out = {**out, "patch": out["surface_samples"][out["surface_prob"] > icfg.eps]}
+        else:
+            out = predict(m, t, icfg, rng=int(t["trial"]))
         if selection is not None:
             cd = patch_chamfer(out["surface_samples"][out["surface_prob"] > m.cfg.contact_threshold], t,
                                rng=len(at_default))
@@ -305,8 +312,12 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     return metrics
 
 
-def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: int | None = None) -> dict:
-    """The ε of ``icfg.select_eps`` with the lowest mean contact-patch Chamfer on the val presses."""
+def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: int | None = None,
+               predictions: dict[str, dict] | None = None) -> dict:
+    """The ε of ``icfg.select_eps`` with the lowest mean contact-patch Chamfer on the val presses.
+
+    predictions: when given, each press's :func:`predict` output is stored in it by trial key.
+    """
     from contactkit.train.ndcf_data import load_split
     from contactkit.train.ndcf_eval import patch_chamfer
 
@@ -317,6 +328,8 @@ def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: i
     scores: dict[float, list[float]] = {e: [] for e in icfg.select_eps}
     for i, t in enumerate(trials):
         pred = predict(model, t, icfg, rng=int(t["trial"]))
+        if predictions is not None:
+            predictions[t["__key__"]] = pred
         for e in icfg.select_eps:
             cd = patch_chamfer(pred["surface_samples"][pred["surface_prob"] > e], t, rng=i)
             if cd is not None:
