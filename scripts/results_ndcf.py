@@ -104,6 +104,7 @@ def main(argv=None) -> int:
     # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget"), keeping
     # their weights every few minutes; each run's training length is then picked on the val presses.
     snap = f"snapshot_minutes={p['snapshot_minutes']}"
+    norm = _preset_normalizes()
     jobs_ = {"ndcf": (runs / "ndcf_cpu_train",
                       ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
                        "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap]),
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
              # NDCF with the other wrench input of E (standardised or raw): the ablation row.
              "ndcf_ablation": (runs / "ndcf_cpu_train_ablation",
                                ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
-                                f"model.normalize_wrench={str(not _preset_normalizes()).lower()}",
+                                f"model.normalize_wrench={str(not norm).lower()}",
                                 "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap])}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
@@ -181,7 +182,7 @@ def main(argv=None) -> int:
             shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
-    _write_doc(Path(args.doc), args, p, manifest, results, times, figs)
+    _write_doc(Path(args.doc), args, p, manifest, results, times, figs, norm)
     print(f"wrote {args.doc}")
     return 0
 
@@ -229,9 +230,9 @@ def _val_best(res: dict) -> str:
     return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
 
 
-def _write_doc(path: Path, args, p, manifest, results, times, figs: Path) -> None:
+def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: bool) -> None:
+    """norm: whether the preset standardises E's wrench input (the ablation has the other setting)."""
     nd, bl, bt, na = results["ndcf"], results["baseline"], results["baseline_template"], results["ndcf_ablation"]
-    norm = _preset_normalizes()
     wrench_in = {True: "wrench standardised before E", False: "raw wrench into E"}
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}

@@ -33,10 +33,13 @@ from pathlib import Path
 from typing import Any
 
 from contactkit.errors import ContactkitError
+from contactkit.train.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["select_snapshot", "select_main"]
 
 _SNAP = re.compile(r"snap-epoch=(\d+)-step=(\d+)\.ckpt$")
+# What save_checkpoint takes besides the path and the train section.
+_CHECKPOINT_FIELDS = ("family", "family_version", "state_dict", "model_config", "config", "data", "stats")
 
 
 def _candidates(run_dir: Path) -> list[tuple[str, Path]]:
@@ -52,8 +55,6 @@ def _as_checkpoint(final: dict, snap_path: Path, out: Path) -> Path:
     """The final checkpoint with a snapshot's weights (Lightning's ``model.`` prefix stripped)."""
     import torch
 
-    from contactkit.train.checkpoint import save_checkpoint
-
     snap = torch.load(snap_path, map_location="cpu", weights_only=True)
     state = {k[len("model."):]: v for k, v in snap["state_dict"].items() if k.startswith("model.")}
     missing = set(final["state_dict"]) - set(state)
@@ -66,9 +67,8 @@ def _as_checkpoint(final: dict, snap_path: Path, out: Path) -> Path:
     total_s = train.get("train_seconds_total", train.get("seconds"))
     train.update({"epochs": int(snap.get("epoch", 0)), "steps": step, "snapshot": snap_path.name,
                   "train_seconds_total": (float(total_s) * step / steps_total) if total_s else None})
-    return save_checkpoint(out, family=final["family"], family_version=final["family_version"],
-                           state_dict=state, model_config=final["model_config"], config=final["config"],
-                           data=final["data"], stats=final["stats"], train=train)
+    fields = {k: final[k] for k in _CHECKPOINT_FIELDS if k != "state_dict"}
+    return save_checkpoint(out, **fields, state_dict=state, train=train)
 
 
 def select_snapshot(run_dir: Path, data_dir: Path, metric: str, mode: str = "min", split: str = "val",
@@ -81,7 +81,6 @@ def select_snapshot(run_dir: Path, data_dir: Path, metric: str, mode: str = "min
     again, so an interrupted selection resumes. Returns the selection record
     (also written to ``run_dir/selected/selection.json``).
     """
-    from contactkit.train.checkpoint import load_checkpoint
     from contactkit.train.fit import evaluate
 
     run_dir, data_dir = Path(run_dir), Path(data_dir)
@@ -118,16 +117,11 @@ def select_snapshot(run_dir: Path, data_dir: Path, metric: str, mode: str = "min
                         and k != metric}})
     best = (min if mode == "min" else max)(rows, key=lambda r: r[metric])
     out = run_dir / "selected"
-    out.mkdir(parents=True, exist_ok=True)
     # A copy, with the choice recorded in its train section.
-    import torch
-
     obj = load_checkpoint(Path(best["checkpoint"]))
-    obj["train"] = {**obj["train"], "selected_from": best["name"],
-                    "selection": {"metric": metric, "mode": mode, "split": split}}
-    tmp = out / "checkpoint.tmp"
-    torch.save(obj, tmp)
-    tmp.replace(out / "checkpoint.pt")
+    save_checkpoint(out / "checkpoint.pt", **{k: obj[k] for k in _CHECKPOINT_FIELDS},
+                    train={**obj["train"], "selected_from": best["name"],
+                           "selection": {"metric": metric, "mode": mode, "split": split}})
     record = {"metric": metric, "mode": mode, "split": split, "data": str(data_dir), "selected": best["name"],
               "checkpoint": str(out / "checkpoint.pt"), "candidates": rows}
     (out / "selection.json").write_text(json.dumps(record, indent=1))
