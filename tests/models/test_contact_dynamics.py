@@ -461,3 +461,16 @@ def test_broadcast_state_and_no_wrench_unroll_match_the_plain_unroll():
     assert "wrench" not in fast and "wrench" in full
     for k in ("contact_logit", "line", "delta_a", "z"):
         torch.testing.assert_close(fast[k], full[k])
+
+
+def test_residual_dynamics_adds_the_mlp_output_to_z():
+    torch.manual_seed(0)
+    plain = ContactDynamicsModel(small_cfg())
+    residual = ContactDynamicsModel(small_cfg(dynamics_residual=True))
+    residual.load_state_dict(plain.state_dict())  # same parameters: only the output differs
+    z, a = torch.randn(B, 16), torch.randn(B, 6) * 0.01
+    z_plain, d_plain = plain.step(z, a)
+    z_res, d_res = residual.step(z, a)
+    torch.testing.assert_close(z_res, z + z_plain)
+    torch.testing.assert_close(d_res, d_plain)
+    assert not torch.allclose(z_res, z_plain)

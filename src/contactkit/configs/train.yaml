@@ -20,3 +20,4 @@ stage: train           # families trained in stages read it (ndcf: pretrain | tr
 optim:
   lr: 1.0e-3
   weight_decay: 0.0
+  schedule: none       # none | cosine (to 1 % of lr over trainer.max_epochs; families that read it)

@@ -123,6 +123,9 @@ class ContactDynamicsConfig:
     """Regression MSEs in si units (metres, N; what the thesis weights balance) | normalized (by the stats)."""
     latent_stop_grad: bool = False
     """Detach the encoded target in the latent-consistency term (the thesis does not: gradient flows to both)."""
+    dynamics_residual: bool = False
+    """f predicts the change of z, z_{t+1} = z_t + MLP(z^q), instead of z_{t+1} itself (A.1: the latter).
+    Same layers and sizes; only the output is added to z_t."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
@@ -354,6 +357,8 @@ class ContactDynamicsModel(nn.Module):
             )
         zq = torch.cat([z, self.action_mlp(self.normalize("action", a))], dim=-1)
         z_next = self.dynamics_mlp(zq)
+        if self.cfg.dynamics_residual:
+            z_next = z + z_next
         if self.offset_mlp is None:
             return z_next, torch.zeros_like(a)
         return z_next, self.denormalize("delta_a", self.offset_mlp(zq))

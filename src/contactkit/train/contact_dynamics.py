@@ -41,13 +41,15 @@ class ContactDynamicsModule(L.LightningModule):
     """Eq. 3.2 on windows of the ``contact_dynamics`` dataset kind."""
 
     def __init__(self, model_cfg: ContactDynamicsConfig, stats: Mapping[str, Any] | None,
-                 lr: float = 1e-3, weight_decay: float = 0.0):
+                 lr: float = 1e-3, weight_decay: float = 0.0, schedule: str = "none"):
         super().__init__()
+        if schedule not in ("none", "cosine"):
+            raise ContactkitError(f"optim.schedule: {schedule!r} is not none | cosine")
         self.model = ContactDynamicsModel(model_cfg)
         if stats:
             # stats.json keeps per-field statistics under "fields"
             self.model.set_normalization(stats.get("fields", stats))
-        self.lr, self.weight_decay = lr, weight_decay
+        self.lr, self.weight_decay, self.schedule = lr, weight_decay, schedule
 
     def model_config_dict(self) -> dict:
         return self.model.cfg.to_dict()
@@ -70,7 +72,13 @@ class ContactDynamicsModule(L.LightningModule):
         self._step(batch, "test")
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        opt = torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        if self.schedule == "none":
+            return opt
+        # cosine: lr decays from optim.lr to 1 % of it over trainer.max_epochs, stepped per epoch
+        epochs = max(int(self.trainer.max_epochs or 1), 1)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr * 0.01)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
 
 def contact_line_stats(data_dir: Path, split: str = "train") -> dict[str, list[float]]:
@@ -103,7 +111,8 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> ContactDynamicsMo
         fields["line"] = {**fields.get("line", {}), **line}
     return ContactDynamicsModule(model_config_from(cfg["model"]), fields,
                                  lr=float(optim.get("lr", 1e-3)),
-                                 weight_decay=float(optim.get("weight_decay", 0.0)))
+                                 weight_decay=float(optim.get("weight_decay", 0.0)),
+                                 schedule=str(optim.get("schedule", "none")))
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],

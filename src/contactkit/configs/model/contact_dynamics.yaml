@@ -23,3 +23,4 @@ rho: 0.1                 # action offset
 line_order: min          # min over both endpoint orders | canonical
 loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
+dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
