@@ -474,3 +474,26 @@ def test_residual_dynamics_adds_the_mlp_output_to_z():
     torch.testing.assert_close(z_res, z + z_plain)
     torch.testing.assert_close(d_res, d_plain)
     assert not torch.allclose(z_res, z_plain)
+
+
+def test_normalize_points_standardises_the_cloud_before_the_pointnet():
+    stats = {
+        "wrench": {"mean": [0.0] * 6, "std": [1.0] * 6},
+        "line": {"mean": [0.0] * 3, "std": [1.0] * 3},
+        "action": {"mean": [0.0] * 6, "std": [1.0] * 6},
+        "delta_a": {"mean": [0.0] * 6, "std": [1.0] * 6},
+        "points": {"mean": [0.0, 0.0, 0.3], "std": [0.1, 0.1, 0.05]},
+    }
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg(normalize_points=True))
+    model.set_normalization(stats)
+    points, wrench = torch.randn(2, P, 3) * 0.1 + torch.tensor([0.0, 0.0, 0.3]), torch.randn(2, 4, 6)
+    expected = model.pointnet((points - torch.tensor([0.0, 0.0, 0.3])) / torch.tensor([0.1, 0.1, 0.05]))
+    torch.testing.assert_close(model.encode(points, wrench)[:, : expected.shape[1]], expected)
+    with pytest.raises(SchemaError, match="points"):
+        ContactDynamicsModel(small_cfg(normalize_points=True)).set_normalization(
+            {k: v for k, v in stats.items() if k != "points"})
+    # Without the option there is no points buffer, so older checkpoints load unchanged.
+    plain = ContactDynamicsModel(small_cfg())
+    assert "points_mean" not in plain.state_dict()
+    plain.set_normalization({k: v for k, v in stats.items() if k != "points"})

@@ -32,3 +32,19 @@ def test_no_schedule_is_a_plain_adam_and_unknown_schedule_is_refused():
     assert isinstance(module.configure_optimizers(), torch.optim.Adam)
     with pytest.raises(ContactkitError, match="optim.schedule"):
         ContactDynamicsModule(ContactDynamicsConfig(), None, schedule="step")
+
+
+def test_metrics_split_transitions_into_make_and_break():
+    import numpy as np
+
+    from contactkit.train.contact_dynamics import metrics_from_predictions
+
+    true = np.array([[0, 1], [0, 1], [1, 0], [1, 1], [0, 0]], bool)
+    pred = np.array([[0, 1], [0, 0], [1, 0], [1, 1], [0, 0]], bool)
+    zeros = np.zeros(true.shape)
+    m = metrics_from_predictions({"contact_true": true, "contact_pred": pred, "line_err": zeros,
+                                  "line_err_E": zeros})
+    step1 = m["per_step"][1]
+    assert (step1["make_windows"], step1["make_accuracy"]) == (2, 0.5)
+    assert (step1["break_windows"], step1["break_accuracy"]) == (1, 1.0)
+    assert "make_windows" not in m["per_step"][0]

@@ -123,6 +123,9 @@ class ContactDynamicsConfig:
     """Regression MSEs in si units (metres, N; what the thesis weights balance) | normalized (by the stats)."""
     latent_stop_grad: bool = False
     """Detach the encoded target in the latent-consistency term (the thesis does not: gradient flows to both)."""
+    normalize_points: bool = False
+    """Standardise cloud coordinates per axis by the dataset's ``points`` stats before the PointNet
+    (A.1 does not say; raw metres leave the first layer to resolve millimetre gaps in a ~0.3 m box)."""
     dynamics_residual: bool = False
     """f predicts the change of z, z_{t+1} = z_t + MLP(z^q), instead of z_{t+1} itself (A.1: the latter).
     Same layers and sizes; only the output is added to z_t."""
@@ -272,9 +275,13 @@ class ContactDynamicsModel(nn.Module):
         self.contact_head = mlp(cfg.latent, cfg.contact_hidden, 1)
         self.line_head = mlp(cfg.latent, cfg.line_hidden, 6)
         self.wrench_head = mlp(cfg.latent, cfg.wrench_head_hidden, 6)
-        for key, n in _NORM_KEYS.items():
+        for key, n in self._norm_keys().items():
             self.register_buffer(f"{key}_mean", torch.zeros(n))
             self.register_buffer(f"{key}_std", torch.ones(n))
+
+    def _norm_keys(self) -> dict[str, int]:
+        # "points" only when enabled, so checkpoints of models without it load unchanged
+        return {**_NORM_KEYS, "points": 3} if self.cfg.normalize_points else dict(_NORM_KEYS)
 
     # -- normalisation -------------------------------------------------------
 
@@ -288,13 +295,14 @@ class ContactDynamicsModel(nn.Module):
         names: our key -> field name in ``stats``, for the keys ``wrench`` (6,
         used for the wrench history input and the wrench head), ``line`` (3,
         shared by both endpoints so the endpoint order stays symmetric),
-        ``action`` (6) and ``delta_a`` (6). All four must be present.
+        ``action`` (6) and ``delta_a`` (6), all required, and ``points`` (3) when
+        ``cfg.normalize_points``.
         A std of 0 (a constant field) is stored as 1.
         """
         names = dict(names or {})
         if isinstance(stats.get("fields"), Mapping) and "mean" not in stats["fields"]:
             stats = stats["fields"]
-        for key, n in _NORM_KEYS.items():
+        for key, n in self._norm_keys().items():
             field_name = names.get(key, key)
             if field_name not in stats:
                 raise SchemaError(
@@ -318,7 +326,7 @@ class ContactDynamicsModel(nn.Module):
             getattr(self, f"{key}_std").copy_(std)
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
-        """SI -> normalised for ``key`` in wrench | line | action | delta_a (last axis = channels)."""
+        """SI -> normalised for ``key`` in wrench | line | action | delta_a | points (last axis = channels)."""
         return (x - getattr(self, f"{key}_mean")) / getattr(self, f"{key}_std")
 
     def denormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -335,7 +343,7 @@ class ContactDynamicsModel(nn.Module):
         ignored (may be None) by the vision_only variant.
         Returns z: (B, latent).
         """
-        z_v = self.pointnet(points)
+        z_v = self.pointnet(self.normalize("points", points) if self.cfg.normalize_points else points)
         if self.wrench_mlp is None:
             return z_v
         H = self.cfg.n_wrench_hist

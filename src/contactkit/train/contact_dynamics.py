@@ -199,6 +199,14 @@ def metrics_from_predictions(p: dict[str, np.ndarray]) -> dict[str, Any]:
                "contact_rate": float(c.mean()),
                "line_error_mm": float(p["line_err"][c, t].mean() * 1e3) if c.any() else None,
                "line_error_E_mm": float(p["line_err_E"][c, t].mean() * 1e3) if c.any() else None}
+        if t > 0:
+            # Transitions are what a dynamics model is for: accuracy on the windows whose
+            # contact at t differs from t = 0, split into making and breaking contact.
+            c0 = p["contact_true"][:, 0]
+            right = p["contact_pred"][:, t] == c
+            for name, m in (("make", ~c0 & c), ("break", c0 & ~c)):
+                row[f"{name}_windows"] = int(m.sum())
+                row[f"{name}_accuracy"] = float(right[m].mean()) if m.any() else None
         if "force_err" in p:
             row["force_error_N"] = float(p["force_err"][:, t].mean())
             row["torque_error_Nm"] = float(p["torque_err"][:, t].mean())

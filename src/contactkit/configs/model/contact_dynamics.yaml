@@ -23,4 +23,5 @@ rho: 0.1                 # action offset
 line_order: min          # min over both endpoint orders | canonical
 loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
+normalize_points: false  # standardise cloud xyz by the dataset's points stats
 dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
