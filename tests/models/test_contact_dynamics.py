@@ -497,3 +497,37 @@ def test_normalize_points_standardises_the_cloud_before_the_pointnet():
     plain = ContactDynamicsModel(small_cfg())
     assert "points_mean" not in plain.state_dict()
     plain.set_normalization({k: v for k, v in stats.items() if k != "points"})
+
+
+def test_dominant_plane_finds_the_table_under_a_tool_and_ignores_point_order():
+    from contactkit.models.contact_dynamics import dominant_plane
+
+    g = torch.Generator().manual_seed(0)
+    # A tilted table 0.28 m from the origin (85 % of points, 2 mm noise) and a blade above it.
+    normal = torch.tensor([0.1, -0.2, -1.0])
+    normal = normal / normal.norm()
+    u = torch.linalg.svd(normal[None])[2][1:]  # two in-plane axes
+    table = (torch.rand(220, 2, generator=g) - 0.5) @ u * 0.35 - 0.28 * normal
+    table = table + normal * torch.randn(220, 1, generator=g) * 0.002
+    blade = torch.rand(40, 3, generator=g) * torch.tensor([0.05, 0.04, 0.2]) + torch.tensor([0.0, 0.0, 0.05])
+    cloud = torch.cat([table, blade])[None]
+    n, d = dominant_plane(cloud)
+    assert float(n[0] @ normal) > 0.9999  # table point + 0.28 * normal is the origin: n points to it
+    assert abs(float(d[0]) - 0.28) < 0.001
+    n2, d2 = dominant_plane(cloud[:, torch.randperm(cloud.shape[1], generator=g)])
+    torch.testing.assert_close((n2, d2), (n, d), atol=1e-5, rtol=0)
+    # Degenerate clouds stay finite.
+    n0, d0 = dominant_plane(torch.zeros(2, 1, 3))
+    assert torch.isfinite(n0).all() and torch.isfinite(d0).all()
+
+
+def test_table_height_model_encodes_and_stays_order_invariant():
+    model = ContactDynamicsModel(small_cfg(table_height=True))
+    assert model.pointnet.in_dim == 4 and model.pointnet.global_dim == 4
+    points, wrench = torch.randn(B, P, 3) * 0.1, torch.randn(B, 4, 6)
+    perm = torch.randperm(P)
+    torch.testing.assert_close(model.encode(points, wrench), model.encode(points[:, perm], wrench),
+                               atol=1e-5, rtol=1e-5)
+    terms = contact_dynamics_loss(model, make_batch())
+    terms["loss"].backward()
+    assert model.pointnet.point_mlp[0].weight.grad[:, 3].abs().sum() > 0  # the height channel is used

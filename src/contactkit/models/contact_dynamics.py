@@ -126,6 +126,10 @@ class ContactDynamicsConfig:
     normalize_points: bool = False
     """Standardise cloud coordinates per axis by the dataset's ``points`` stats before the PointNet
     (A.1 does not say; raw metres leave the first layer to resolve millimetre gaps in a ~0.3 m box)."""
+    table_height: bool = False
+    """Give the PointNet each point's height above the cloud's dominant plane (the table, fitted robustly
+    in :meth:`~ContactDynamicsModel.encode`, see :func:`dominant_plane`) as a 4th channel, and the plane
+    itself beside the pooled feature (not in A.1: a max-pool resolves a millimetre tip-table gap badly)."""
     dynamics_residual: bool = False
     """f predicts the change of z, z_{t+1} = z_t + MLP(z^q), instead of z_{t+1} itself (A.1: the latter).
     Same layers and sizes; only the output is added to z_t."""
@@ -248,6 +252,42 @@ def realised_action_offset(X_WE_t: torch.Tensor, X_WE_next: torch.Tensor, action
     return pose_to_action(X_EcEn)
 
 
+# --------------------------------------------------------------------------- table plane feature
+
+_HEIGHT_SCALE = 0.01  # m: per-point heights enter the PointNet in centimetres
+_OFFSET_SCALE = 0.1   # m: the plane's distance from E in decimetres
+_PLANE_SCALES = (0.05, 0.02, 0.01, 0.005, 0.003, 0.003)  # m: IRLS residual scales, coarse to fine
+
+
+@torch.no_grad()
+def dominant_plane(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dominant plane of each cloud (the table under the tool), by iteratively reweighted PCA.
+
+    points: (B, P, 3) metres. Returns the unit normal (B, 3), oriented so the
+    frame origin lies on its positive side, and the origin's distance to the
+    plane (B,) (>= 0), so a point's height above the plane is
+    ``(p · n) + offset``. Each pass fits a weighted plane (smallest principal
+    axis) and reweights points by a Cauchy function of their residual, with the
+    residual scale shrinking from 5 cm to 3 mm: the tool's points, a minority
+    off the plane, lose their weight. Deterministic and independent of point
+    order; a degenerate cloud gives some unit normal, never NaN.
+    """
+    p = points.to(torch.float64)
+    w = torch.ones(p.shape[:2], dtype=p.dtype, device=p.device)
+    normal = centroid = None
+    for scale in _PLANE_SCALES:
+        wn = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+        centroid = (wn[..., None] * p).sum(1)
+        q = p - centroid[:, None]
+        cov = (q * wn[..., None]).transpose(1, 2) @ q
+        normal = torch.linalg.eigh(cov)[1][..., 0]  # eigenvalues ascending
+        r = (q * normal[:, None]).sum(-1)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+    offset = -(centroid * normal).sum(-1)  # signed distance of the origin
+    sign = torch.where(offset < 0, -1.0, 1.0).to(p.dtype)
+    return (normal * sign[:, None]).to(points.dtype), (offset * sign).to(points.dtype)
+
+
 # --------------------------------------------------------------------------- learned model
 
 _NORM_KEYS = {"wrench": 6, "line": 3, "action": 6, "delta_a": 6}
@@ -264,7 +304,9 @@ class ContactDynamicsModel(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or ContactDynamicsConfig()
         vision_dim = cfg.latent - cfg.wrench_embed if cfg.uses_wrench else cfg.latent
-        self.pointnet = PointNetEncoder(vision_dim, cfg.pointnet_widths, cfg.pointnet_head)
+        self.pointnet = PointNetEncoder(vision_dim, cfg.pointnet_widths, cfg.pointnet_head,
+                                        in_dim=4 if cfg.table_height else 3,
+                                        global_dim=4 if cfg.table_height else 0)
         self.wrench_mlp = (
             mlp(cfg.n_wrench_hist * 6, cfg.wrench_hidden, cfg.wrench_embed) if cfg.uses_wrench else None
         )
@@ -343,7 +385,7 @@ class ContactDynamicsModel(nn.Module):
         ignored (may be None) by the vision_only variant.
         Returns z: (B, latent).
         """
-        z_v = self.pointnet(self.normalize("points", points) if self.cfg.normalize_points else points)
+        z_v = self._encode_points(points)
         if self.wrench_mlp is None:
             return z_v
         H = self.cfg.n_wrench_hist
@@ -352,6 +394,15 @@ class ContactDynamicsModel(nn.Module):
             raise SchemaError(f"encode: wrench_hist must be (B={points.shape[0]}, {H}, 6), got {got}")
         z_w = self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2))
         return torch.cat([z_v, z_w], dim=-1)
+
+    def _encode_points(self, points: torch.Tensor) -> torch.Tensor:
+        xyz = self.normalize("points", points) if self.cfg.normalize_points else points
+        if not self.cfg.table_height:
+            return self.pointnet(xyz)
+        normal, offset = dominant_plane(points)
+        height = ((points - (-offset[:, None, None] * normal[:, None, :])) * normal[:, None, :]).sum(-1)
+        per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
+        return self.pointnet(per_point, torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1))
 
     def step(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_{t+1}, Δa_{t+1} = f(z_t, a_t).

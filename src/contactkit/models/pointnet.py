@@ -42,6 +42,8 @@ class PointNetEncoder(nn.Module):
         head: hidden widths of the MLP applied after pooling (may be empty:
             one linear layer).
         in_dim: per-point input channels (3 for xyz).
+        global_dim: size of an optional per-cloud feature concatenated to the
+            pooled feature before the head (0: none).
     """
 
     def __init__(
@@ -50,19 +52,25 @@ class PointNetEncoder(nn.Module):
         widths: Sequence[int] = (64, 128, 256),
         head: Sequence[int] = (128,),
         in_dim: int = 3,
+        global_dim: int = 0,
     ):
         super().__init__()
         if not widths:
             raise SchemaError("PointNetEncoder: widths must name at least one per-point layer")
-        self.in_dim = in_dim
+        self.in_dim, self.global_dim = in_dim, global_dim
         self.point_mlp = mlp(in_dim, widths[:-1], widths[-1], final_activation=True)
-        self.head = mlp(widths[-1], head, out_dim)
+        self.head = mlp(widths[-1] + global_dim, head, out_dim)
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """points: (B, P, in_dim), P >= 1 -> (B, out_dim)."""
+    def forward(self, points: torch.Tensor, global_feature: torch.Tensor | None = None) -> torch.Tensor:
+        """points: (B, P, in_dim), P >= 1; global_feature (B, global_dim) when global_dim > 0 -> (B, out_dim)."""
         if points.ndim != 3 or points.shape[-1] != self.in_dim or points.shape[1] == 0:
             raise SchemaError(
                 f"PointNetEncoder: points must be (B, P>=1, {self.in_dim}), got {tuple(points.shape)}"
             )
-        per_point = self.point_mlp(points)  # (B, P, widths[-1])
-        return self.head(per_point.amax(dim=1))
+        pooled = self.point_mlp(points).amax(dim=1)  # (B, widths[-1])
+        if self.global_dim:
+            if global_feature is None or global_feature.shape != (points.shape[0], self.global_dim):
+                got = None if global_feature is None else tuple(global_feature.shape)
+                raise SchemaError(f"PointNetEncoder: global_feature must be (B, {self.global_dim}), got {got}")
+            pooled = torch.cat([pooled, global_feature], dim=-1)
+        return self.head(pooled)

@@ -24,4 +24,5 @@ line_order: min          # min over both endpoint orders | canonical
 loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
 normalize_points: false  # standardise cloud xyz by the dataset's points stats
+table_height: false      # 4th PointNet channel: height above the cloud's dominant plane
 dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
