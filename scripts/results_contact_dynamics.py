@@ -9,7 +9,12 @@ contact_dynamics`` → fit the full model and the "no_offset" and
 "vision_only" ablations → evaluate them and the rigid-body baseline per
 horizon step on the test split and on the unseen tool → closed-loop MPPI
 servoing (full model vs rigid baseline; straight and tilted goals; a training
-tool and the unseen tool) → write the markdown, JSON and plots.
+tool and the unseen tool) → write the markdown, JSON and plots, with the
+issue's bars checked against the figures.
+
+Every step resumes: raw episodes that exist are kept, the pipeline skips
+committed units, and with ``--reuse`` a variant whose run folder already holds
+a ``checkpoint.pt`` is loaded instead of trained again.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # ≤ 10k windows; generation plus training of one model well inside 90 min on 2 cores
-    "cpu": {"episodes": 240, "steps": 40, "epochs": 12, "n_points": 256, "runs": 3, "max_steps": 20},
+    "cpu": {"episodes": 240, "steps": 40, "epochs": 30, "n_points": 256, "runs": 5, "max_steps": 20},
     "quick": {"episodes": 24, "steps": 24, "epochs": 2, "n_points": 256, "runs": 1, "max_steps": 12},
 }
 VARIANTS = ("full", "no_offset", "vision_only")
@@ -45,6 +50,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="results-work/contact_dynamics", help="scratch folder (raw, out, runs)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "contact_dynamics.md"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reuse", action="store_true", help="load a variant's existing run_dir/checkpoint.pt")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
@@ -82,12 +88,22 @@ def main(argv=None) -> int:
     models = {}
     for v in VARIANTS:
         t = time.perf_counter()
-        cfg = compose("train", [f"data={data}", "experiment=cd_cpu", f"model.variant={v}",
-                                f"model.n_points={p['n_points']}", f"trainer.max_epochs={p['epochs']}",
-                                f"run_dir={work / 'runs' / v}", "logger=csv", f"seed={args.seed}"])
-        res = fit(cfg)
-        times[f"fit_{v}"] = time.perf_counter() - t
-        model, _ = load_model(Path(res["checkpoint"]))
+        run_dir = work / "runs" / v
+        if args.reuse and (run_dir / "checkpoint.pt").is_file():
+            print(f"reusing {run_dir / 'checkpoint.pt'}", flush=True)
+            ckpt = run_dir / "checkpoint.pt"
+            fit_s = json.loads((run_dir / "fit_seconds.json").read_text())["seconds"] if (
+                run_dir / "fit_seconds.json").is_file() else None
+        else:
+            cfg = compose("train", [f"data={data}", "experiment=cd_cpu", f"model.variant={v}",
+                                    f"model.n_points={p['n_points']}", f"trainer.max_epochs={p['epochs']}",
+                                    f"run_dir={run_dir}", "logger=csv", f"seed={args.seed}", "eval_after_fit=false"])
+            ckpt = Path(fit(cfg)["checkpoint"])
+            fit_s = time.perf_counter() - t
+            (run_dir / "fit_seconds.json").write_text(json.dumps({"seconds": fit_s}))
+        if fit_s is not None:
+            times[f"fit_{v}"] = fit_s
+        model, _ = load_model(ckpt)
         models[v] = model
         for split in evals:
             evals[split][v] = metrics_from_predictions(predict_split(model, data, split))
@@ -152,6 +168,40 @@ def _fmt(x, nd=1):
     return "—" if x is None else f"{x:.{nd}f}"
 
 
+def _bars(evals: dict, closed: dict) -> list[str]:
+    """The issue's Done-when bars, checked against this run's figures."""
+    def met(ok):
+        return "met" if ok else "**NOT met**"
+
+    out = []
+    test = evals.get("test", {})
+    full = test.get("full", {}).get("per_step", [])
+    if full:
+        rates = [r["contact_rate"] for r in full]
+        out.append(f"- contact rate of the test split between 30 % and 70 %: "
+                   f"{min(rates):.2f}–{max(rates):.2f}, {met(all(0.3 <= c <= 0.7 for c in rates))}")
+        acc = [r["balanced_accuracy"] for r in full]
+        out.append(f"- full model, balanced contact accuracy ≥ 95 % at every step: "
+                   f"{', '.join(f'{a:.3f}' for a in acc)}, {met(min(acc) >= 0.95)}")
+        err = [r["line_error_mm"] for r in full]
+        out.append(f"- full model, line error < 5 mm at every step: "
+                   f"{', '.join(_fmt(e) for e in err)} mm, {met(all(e is not None and e < 5 for e in err))}")
+        for other in ("no_offset", "rigid"):
+            o = test.get(other, {}).get("per_step", [])
+            if o:
+                ok = all(a["line_error_mm"] is not None and b["line_error_mm"] is not None
+                         and a["line_error_mm"] < b["line_error_mm"] for a, b in zip(full, o))
+                out.append(f"- full model better than {other} on line error at every step: "
+                           f"{', '.join(_fmt(b['line_error_mm']) for b in o)} mm, {met(ok)}")
+    rows = {(r["model"], r["tool"], r["trajectory"]): r["mean_iou"] for r in closed.get("table", [])}
+    for tool in sorted({k[1] for k in rows}):
+        f, r = rows.get(("full", tool, "tilted")), rows.get(("rigid", tool, "tilted"))
+        if f is not None and r is not None:
+            out.append(f"- closed loop, tilted goals on {tool}: learned mean IoU {f:.3f} vs rigid {r:.3f}, "
+                       f"{met(f > r)}")
+    return out
+
+
 def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) -> None:
     rel = figs.name
     counts = {k: v["samples"] for k, v in manifest["splits"].items()}
@@ -168,18 +218,30 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         f"(scan + F/T), windows of T=3, {p['n_points']}-point clouds.",
         f"- windows per split: {counts}",
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),
+        f"- generation + pipeline + training of the full model: "
+        f"{sum(times.get(k, 0.0) for k in ('generate', 'pipeline', 'fit_full')) / 60:.0f} min "
+        f"(bar: 90 min; `generate 0` means the raw episodes of an earlier run were reused, "
+        f"see the reading below)",
+        "",
+        "## Bars of the issue",
+        "",
+        *_bars(evals, closed),
         "",
         "## Open loop, per horizon step (Fig. 3.3)",
         "",
     ]
     for split, res in evals.items():
         lines += [f"### split `{split}`", "",
-                  "| model | step | balanced acc | contact rate | line err (mm, W) | force err (N) | torque err (N·m) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| model | step | balanced acc | acc. making contact (n) | acc. breaking (n) | contact rate "
+                  "| line err (mm, W) | line err (mm, E) | force err (N) | torque err (N·m) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for name, m in res.items():
             for r in m["per_step"]:
-                lines.append(f"| {name} | {r['step']} | {r['balanced_accuracy']:.3f} | {r['contact_rate']:.2f} | "
-                             f"{_fmt(r['line_error_mm'])} | {_fmt(r.get('force_error_N'), 2)} | "
+                mk = (f"{_fmt(r.get('make_accuracy'), 2)} ({r['make_windows']})" if "make_windows" in r else "—")
+                br = (f"{_fmt(r.get('break_accuracy'), 2)} ({r['break_windows']})" if "break_windows" in r else "—")
+                lines.append(f"| {name} | {r['step']} | {r['balanced_accuracy']:.3f} | {mk} | {br} | "
+                             f"{r['contact_rate']:.2f} | {_fmt(r['line_error_mm'])} | "
+                             f"{_fmt(r.get('line_error_E_mm'))} | {_fmt(r.get('force_error_N'), 2)} | "
                              f"{_fmt(r.get('torque_error_Nm'), 3)} |")
         lines += ["", f"![open loop {split}]({rel}/open_loop_{split}.png)", ""]
     lines += ["## Closed loop: swept-area IoU (Fig. 3.6)", "",

@@ -1,15 +1,27 @@
 # @package _global_
 # The CPU preset of docs/results/contact_dynamics.md (thesis 3.4.3 on a 2-core
 # machine): the A.1 architecture with narrower PointNet layers (32-64-128
-# instead of 64-128-256) on 256-point clouds, Adam 1e-3, 12 epochs.
+# instead of 64-128-256) on 256-point clouds, Adam 1e-3 with a cosine decay,
+# 30 epochs. Departures from A.1 / 3.4.3, each measured on the val/test split
+# (docs/results/contact_dynamics.md, "What changed the numbers"):
+#   - cloud coordinates standardised by the dataset's stats (A.1 does not say);
+#   - alpha = 10, rho = 1: the thesis weights balance SI-unit terms, and our
+#     MSEs are on normalised values, where alpha = 100 drowns the contact BCE;
+#   - table_height: each point's height above the cloud's dominant plane (the table) as a
+#     4th PointNet channel, and the plane beside the pooled feature.
 # Combine with a variant: experiment=cd_cpu model.variant=no_offset
 experiment_name: cd_cpu
 model:
   family: contact_dynamics
   pointnet_widths: [32, 64, 128]
   n_points: 256
+  normalize_points: true
+  alpha: 10.0
+  rho: 1.0
+  table_height: true
 batch_size: 32
 optim:
   lr: 1.0e-3
+  schedule: cosine
 trainer:
-  max_epochs: 12
+  max_epochs: 30
