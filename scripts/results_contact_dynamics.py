@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -30,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # ≤ 10k windows; generation plus training of one model well inside 90 min on 2 cores
-    "cpu": {"episodes": 240, "steps": 40, "epochs": 30, "n_points": 256, "runs": 5, "max_steps": 20},
+    "cpu": {"episodes": 240, "steps": 40, "epochs": 20, "n_points": 256, "runs": 5, "max_steps": 20},
     "quick": {"episodes": 24, "steps": 24, "epochs": 2, "n_points": 256, "runs": 1, "max_steps": 12},
 }
 VARIANTS = ("full", "no_offset", "vision_only")
@@ -80,30 +81,40 @@ def main(argv=None) -> int:
     manifest = json.loads((data / "manifest.json").read_text())
 
     from contactkit.train.contact_dynamics import metrics_from_predictions, plot_metrics, predict_split
-    from contactkit.train.fit import compose, fit
     from contactkit.train.checkpoint import load_model
 
     evals: dict[str, dict[str, dict]] = {s: {} for s in ("test", "test_unseen")
                                          if manifest["splits"].get(s, {}).get("samples", 0) > 0}
-    models = {}
+    # The three variants train at the same time, one CPU thread each: on this 2-core VM one process
+    # with two threads was slower per epoch than that (thread contention), and the runs are independent.
+    procs = {}
     for v in VARIANTS:
-        t = time.perf_counter()
         run_dir = work / "runs" / v
         if args.reuse and (run_dir / "checkpoint.pt").is_file():
             print(f"reusing {run_dir / 'checkpoint.pt'}", flush=True)
-            ckpt = run_dir / "checkpoint.pt"
-            fit_s = json.loads((run_dir / "fit_seconds.json").read_text())["seconds"] if (
-                run_dir / "fit_seconds.json").is_file() else None
-        else:
-            cfg = compose("train", [f"data={data}", "experiment=cd_cpu", f"model.variant={v}",
-                                    f"model.n_points={p['n_points']}", f"trainer.max_epochs={p['epochs']}",
-                                    f"run_dir={run_dir}", "logger=csv", f"seed={args.seed}", "eval_after_fit=false"])
-            ckpt = Path(fit(cfg)["checkpoint"])
-            fit_s = time.perf_counter() - t
-            (run_dir / "fit_seconds.json").write_text(json.dumps({"seconds": fit_s}))
-        if fit_s is not None:
-            times[f"fit_{v}"] = fit_s
-        model, _ = load_model(ckpt)
+            continue
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "contactkit", "train", "fit", f"data={data}", "experiment=cd_cpu",
+               f"model.variant={v}", f"model.n_points={p['n_points']}", f"trainer.max_epochs={p['epochs']}",
+               f"run_dir={run_dir}", "logger=csv", f"seed={args.seed}", "eval_after_fit=false",
+               "trainer.enable_progress_bar=false"]
+        log = open(run_dir / "fit.log", "w")
+        procs[v] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                     env={**os.environ, "OMP_NUM_THREADS": "1"}), time.perf_counter(), log)
+        print(f"training {v}: {' '.join(cmd[1:])} (log {run_dir / 'fit.log'})", flush=True)
+    for v, (proc, t0, log) in procs.items():
+        if proc.wait() != 0:
+            print(f"training {v} failed; see {work / 'runs' / v / 'fit.log'}", file=sys.stderr)
+            return 1
+        log.close()
+        (work / "runs" / v / "fit_seconds.json").write_text(json.dumps({"seconds": time.perf_counter() - t0}))
+
+    models = {}
+    for v in VARIANTS:
+        run_dir = work / "runs" / v
+        if (run_dir / "fit_seconds.json").is_file():
+            times[f"fit_{v}"] = json.loads((run_dir / "fit_seconds.json").read_text())["seconds"]
+        model, _ = load_model(run_dir / "checkpoint.pt")
         models[v] = model
         for split in evals:
             evals[split][v] = metrics_from_predictions(predict_split(model, data, split))

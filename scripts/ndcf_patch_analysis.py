@@ -1,0 +1,155 @@
+#!/usr/bin/env python
+"""Where NDCF's contact-patch Chamfer comes from: docs/results/ndcf_patch_analysis.md.
+
+    python scripts/ndcf_patch_analysis.py [--work results-work/ndcf] [--split val]
+
+Reads the kept weights of the runs of ``scripts/results_ndcf.py`` (NDCF and the
+4.5.1 baseline) and, on each press of the split (rotation copy 0), splits the
+patch Chamfer into its two directions: predicted -> true (patch points where
+there is no contact) and true -> predicted (true contact the patch misses).
+It also scores three other ways of reading a patch off the same NDCF
+prediction:
+
+- connected-cluster filtering of the ε patch;
+- ε relative to the press's highest contact probability;
+- an oracle that labels NDCF's own predicted surface by its distance (< 1 mm)
+  to the true patch. This is the best any contact field T could do on that
+  geometry, so it separates geometry error from contact error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, float]:
+    """(pred -> true, true -> pred) mean squared nearest distances, mm², as the metric downsamples."""
+    from scipy.spatial import cKDTree
+
+    from contactkit.geometry.metrics import downsample
+    from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
+
+    r = np.random.default_rng(rng)
+    a = downsample(patch, N_PATCH, PATCH_VOXEL, r)
+    b = downsample(true, N_PATCH, PATCH_VOXEL, r)
+    return (float((cKDTree(b).query(a)[0] ** 2).mean() * 1e6), float((cKDTree(a).query(b)[0] ** 2).mean() * 1e6))
+
+
+def _cluster_filter(points: np.ndarray, radius: float = 0.002, keep: float = 0.3) -> np.ndarray:
+    """Drop connected clusters (radius graph) smaller than ``keep`` times the largest one."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        return points
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
+    _, label = connected_components(graph, directed=False)
+    sizes = np.bincount(label)
+    return points[sizes[label] >= keep * sizes.max()]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--work", default="results-work/ndcf", help="the results_ndcf.py work folder")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_patch_analysis.md"))
+    args = ap.parse_args(argv)
+
+    import torch
+    from scipy.spatial import cKDTree
+
+    torch.set_num_threads(2)
+    from contactkit.train import ndcf as ndcf_train
+    from contactkit.train import ndcf_baseline
+    from contactkit.train.checkpoint import load_model
+    from contactkit.train.ndcf_data import load_split
+    from contactkit.train.ndcf_eval import patch_chamfer
+
+    work = Path(args.work)
+    data = work / "out" / "datasets" / "ndcf"
+    runs = work / "runs"
+    ndcf, _ = load_model(runs / "ndcf_cpu_train" / "selected" / "checkpoint.pt")
+    base, _ = load_model(runs / "ndcf_baseline_cpu" / "selected" / "checkpoint.pt")
+    sel = json.loads((runs / "ndcf_cpu_train" / "selected" / "checkpoint.pt").with_name("selection.json")
+                     .read_text()) if (runs / "ndcf_cpu_train" / "selected" / "selection.json").is_file() else {}
+    trials = [t for t in load_split(data, args.split) if int(t.get("rotation", 0)) == 0]
+    if not trials:
+        print(f"{data}: no presses in split {args.split!r}", file=sys.stderr)
+        return 1
+    eps = 0.1
+    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "oracle_labels_on_ndcf_surface", "baseline"]
+    rows = []
+    for i, t in enumerate(trials):
+        true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
+        p = ndcf_train.predict(ndcf, t, ndcf_train.InferenceConfig(), rng=int(t["trial"]))
+        b = ndcf_baseline.predict(base, t, rng=int(t["trial"]))
+        S, P = p["surface_samples"], p["surface_prob"]
+        near = cKDTree(true).query(S)[0] < 0.001
+        patches = {"ndcf": S[P > eps], "ndcf_cluster": _cluster_filter(S[P > eps]),
+                   "ndcf_relative_0.3": S[P > 0.3 * P.max()], "oracle_labels_on_ndcf_surface": S[near],
+                   "baseline": np.asarray(b["patch"], np.float64)}
+        row = {"key": t["__key__"], "terrain": int(t["terrain"])}
+        for k, patch in patches.items():
+            cd = patch_chamfer(patch, t, rng=i)
+            row[k] = None if cd is None else {"cd": cd, "dir": _directional(patch, true, i)}
+        rows.append(row)
+        print(f"{i + 1}/{len(trials)} {t['__key__']}: " + ", ".join(
+            f"{k} {row[k]['cd']:.1f}" for k in keys if row[k]), flush=True)
+
+    def summary(k):
+        v = [r[k] for r in rows if r[k]]
+        return (np.mean([x["cd"] for x in v]), np.mean([x["dir"][0] for x in v]), np.mean([x["dir"][1] for x in v]),
+                len(v))
+
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    names = {"ndcf": f"NDCF, ε = {eps} (the kept weights and ε of docs/results/ndcf.md)",
+             "ndcf_cluster": "NDCF, ε patch without clusters under 30 % of the largest (2 mm graph)",
+             "ndcf_relative_0.3": "NDCF, ε = 0.3 × the press's highest probability",
+             "oracle_labels_on_ndcf_surface": "oracle: NDCF's surface samples within 1 mm of the true patch",
+             "baseline": "4.5.1 baseline (kept weights)"}
+    lines = ["# Where NDCF's contact-patch Chamfer comes from", "",
+             f"_Written by `python scripts/ndcf_patch_analysis.py --split {args.split}` at git revision `{rev}`, "
+             f"from the runs of `scripts/results_ndcf.py --preset cpu`; {len(trials)} {args.split} presses._", "",
+             "Patch Chamfer (mm², 300 points, 1 mm voxels), split into its two directions: predicted → true "
+             "(patch where there is no contact) and true → predicted (contact the patch misses).", "",
+             "| patch | patch CD mm² | predicted → true | true → predicted | presses |", "|---|---|---|---|---|"]
+    for k in keys:
+        cd, a, b, n = summary(k)
+        lines.append(f"| {names[k]} | {cd:.2f} | {a:.2f} | {b:.2f} | {n} |")
+    cd_o, _, miss_o, _ = summary("oracle_labels_on_ndcf_surface")
+    cd_b = summary("baseline")[0]
+    cd_n = summary("ndcf")[0]
+    d_cl, d_rel = summary("ndcf_cluster")[0] - cd_n, summary("ndcf_relative_0.3")[0] - cd_n
+    lines += ["", "Reading:", "",
+              f"- The oracle labels NDCF's predicted surface perfectly and scores {cd_o:.1f} mm²; the baseline "
+              f"scores {cd_b:.1f} mm². Of the oracle's error, {miss_o:.1f} mm² is true contact that the predicted "
+              f"surface does not come within 1 mm of (true → predicted)."]
+    if cd_o >= 0.8 * cd_b:
+        lines.append("- So on these presses NDCF's geometry near the contact limits the patch metric as much as its "
+                     "contact field T does: a better T alone would not beat the baseline clearly; the deformation D "
+                     "near the contact, which the partial cloud seldom sees (the terrain hides it), has to improve "
+                     "too.")
+    else:
+        lines.append("- A better contact field T on the same geometry would beat the baseline: the gap is in T.")
+    lines += [f"- Reading the patch differently changes the mean by {d_cl:+.2f} mm² (cluster filtering) and "
+              f"{d_rel:+.2f} mm² (relative threshold).", ""]
+    if sel:
+        lines.append(f"Weights: `{sel.get('selected')}` of the NDCF run, picked on val by {sel.get('metric')}.")
+    Path(args.doc).write_text("\n".join(lines) + "\n")
+    (Path(args.doc).with_suffix(".json")).write_text(json.dumps(rows, indent=1, default=float))
+    print(f"wrote {args.doc}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
