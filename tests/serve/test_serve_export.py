@@ -112,3 +112,36 @@ def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
         np.testing.assert_allclose(got[key], ref[key], rtol=1e-5, atol=1e-6, err_msg=key)
     z = runner.run("encoder", inputs)["z"]
     np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
+
+
+def test_table_height_model_exports_to_onnx(tmp_path):
+    # The cd_cpu preset's encoder (standardised cloud + dominant-plane channel) is plain matmuls:
+    # it must export and agree with torch on a table-like cloud, not only on random points.
+    from serve_fixtures import STATS
+
+    from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
+    from contactkit.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = ContactDynamicsConfig(n_points=64, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(16, 32),
+                                pointnet_head=(16,), wrench_hidden=(16,), dynamics_hidden=(32,),
+                                offset_hidden=(16,), contact_hidden=(8,), line_hidden=(16,),
+                                wrench_head_hidden=(16,), normalize_points=True, table_height=True)
+    stats = {"fields": {**STATS["fields"], "points": {"mean": [0.0, 0.0, 0.27], "std": [0.1, 0.1, 0.04]}}}
+    model = ContactDynamicsModel(cfg)
+    model.set_normalization(stats)
+    ckpt = save_checkpoint(tmp_path / "run" / "checkpoint.pt", family="contact_dynamics", family_version="1",
+                           state_dict=model.state_dict(), model_config=cfg.to_dict(),
+                           config={"model": {"family": "contact_dynamics", **cfg.to_dict()}},
+                           data={"kind": "contact_dynamics", "manifest_hash": "sha256:t", "dir": "/d"},
+                           stats=stats, train={"epochs": 1})
+    out = export_model(ckpt or tmp_path / "run" / "checkpoint.pt", tmp_path / "export")
+    g = torch.Generator().manual_seed(1)
+    table = torch.cat([(torch.rand(3, 200, 2, generator=g) - 0.5) * 0.35,
+                       0.3 + torch.randn(3, 200, 1, generator=g) * 0.002], dim=-1)
+    blade = torch.rand(3, 56, 3, generator=g) * torch.tensor([0.05, 0.04, 0.2]) + torch.tensor([0.0, 0.0, 0.05])
+    points, wrench = torch.cat([table, blade], dim=1), torch.randn(3, 4, 6, generator=g)
+    sess = ort.InferenceSession(str(out / "onnx" / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"points": points.numpy(), "wrench_hist": wrench.numpy()})[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(got, model.encode(points, wrench).numpy(), atol=1e-4, rtol=0)

@@ -257,6 +257,7 @@ def realised_action_offset(X_WE_t: torch.Tensor, X_WE_next: torch.Tensor, action
 _HEIGHT_SCALE = 0.01  # m: per-point heights enter the PointNet in centimetres
 _OFFSET_SCALE = 0.1   # m: the plane's distance from E in decimetres
 _PLANE_SCALES = (0.05, 0.02, 0.01, 0.005, 0.003, 0.003)  # m: IRLS residual scales, coarse to fine
+_POWER_STEPS = 40  # power iterations in the first pass (half that in the warm-started later ones)
 
 
 @torch.no_grad()
@@ -270,22 +271,30 @@ def dominant_plane(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     axis) and reweights points by a Cauchy function of their residual, with the
     residual scale shrinking from 5 cm to 3 mm: the tool's points, a minority
     off the plane, lose their weight. Deterministic and independent of point
-    order; a degenerate cloud gives some unit normal, never NaN.
+    order; a degenerate cloud gives some unit normal or zeros, never NaN.
     """
-    p = points.to(torch.float64)
-    w = torch.ones(p.shape[:2], dtype=p.dtype, device=p.device)
-    normal = centroid = None
-    for scale in _PLANE_SCALES:
-        wn = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+    p = points
+    w = torch.ones_like(p[..., 0])
+    # Start from E's z axis (the table faces the tool); each pass warm-starts from the last normal.
+    normal = torch.zeros_like(p[:, 0]) + torch.tensor([0.0, 0.0, 1.0], dtype=p.dtype, device=p.device)
+    eye = torch.eye(3, dtype=p.dtype, device=p.device)
+    centroid = p.mean(1)
+    for i, scale in enumerate(_PLANE_SCALES):
+        wn = w / (w.sum(1, keepdim=True) + 1e-12)
         centroid = (wn[..., None] * p).sum(1)
         q = p - centroid[:, None]
         cov = (q * wn[..., None]).transpose(1, 2) @ q
-        normal = torch.linalg.eigh(cov)[1][..., 0]  # eigenvalues ascending
+        # Smallest principal axis by power iteration on trace·I - cov (plain matmuls, so the model
+        # exports to ONNX, which has no eigensolver); it matches torch.linalg.eigh to ~1e-7.
+        shifted = (cov * eye).sum((-2, -1))[:, None, None] * eye - cov
+        for _ in range(_POWER_STEPS if i == 0 else _POWER_STEPS // 2):
+            normal = (shifted @ normal[..., None])[..., 0]
+            normal = normal / (normal.norm(dim=-1, keepdim=True) + 1e-30)
         r = (q * normal[:, None]).sum(-1)
         w = 1.0 / (1.0 + (r / scale) ** 2)
     offset = -(centroid * normal).sum(-1)  # signed distance of the origin
-    sign = torch.where(offset < 0, -1.0, 1.0).to(p.dtype)
-    return (normal * sign[:, None]).to(points.dtype), (offset * sign).to(points.dtype)
+    sign = 1.0 - 2.0 * (offset < 0).to(p.dtype)
+    return normal * sign[:, None], offset * sign
 
 
 # --------------------------------------------------------------------------- learned model
