@@ -2,7 +2,7 @@
 # The CPU preset of docs/results/contact_dynamics.md (thesis 3.4.3 on a 2-core
 # machine): the A.1 architecture with narrower PointNet layers (32-64-128
 # instead of 64-128-256) on 256-point clouds, Adam 1e-3 with a cosine decay,
-# 20 epochs. Departures from A.1 / 3.4.3, each measured on the val/test split
+# 40 epochs. Departures from A.1 / 3.4.3, each measured on the val/test split
 # (docs/results/contact_dynamics.md, "What changed the numbers"):
 #   - cloud coordinates standardised by the dataset's stats (A.1 does not say);
 #   - alpha = 10, rho = 1: the thesis weights balance SI-unit terms, and our
@@ -24,4 +24,4 @@ optim:
   lr: 1.0e-3
   schedule: cosine
 trainer:
-  max_epochs: 20
+  max_epochs: 40
