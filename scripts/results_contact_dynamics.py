@@ -238,6 +238,9 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         "",
         *_bars(evals, closed),
         "",
+        "How the preset's settings were chosen, with the short runs behind each: "
+        "[contact_dynamics_exploration.md](contact_dynamics_exploration.md).",
+        "",
         "## Open loop, per horizon step (Fig. 3.3)",
         "",
     ]
