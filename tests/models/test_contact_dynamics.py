@@ -531,3 +531,21 @@ def test_table_height_model_encodes_and_stays_order_invariant():
     terms = contact_dynamics_loss(model, make_batch())
     terms["loss"].backward()
     assert model.pointnet.point_mlp[0].weight.grad[:, 3].abs().sum() > 0  # the height channel is used
+
+
+def test_offset_detach_keeps_the_offset_loss_out_of_the_shared_representation():
+    torch.manual_seed(0)
+    for detach in (False, True):
+        model = ContactDynamicsModel(small_cfg(offset_detach=detach))
+        batch = make_batch()
+        terms = contact_dynamics_loss(model, batch)
+        terms["offset"].backward()
+        action_grad = model.action_mlp[0].weight.grad
+        encoder_grad = model.pointnet.point_mlp[0].weight.grad
+        offset_grad = model.offset_mlp[0].weight.grad
+        assert offset_grad is not None and offset_grad.abs().sum() > 0  # the head itself still learns
+        if detach:
+            assert action_grad is None or action_grad.abs().sum() == 0
+            assert encoder_grad is None or encoder_grad.abs().sum() == 0
+        else:
+            assert action_grad.abs().sum() > 0 and encoder_grad.abs().sum() > 0

@@ -130,6 +130,10 @@ class ContactDynamicsConfig:
     """Give the PointNet each point's height above the cloud's dominant plane (the table, fitted robustly
     in :meth:`~ContactDynamicsModel.encode`, see :func:`dominant_plane`) as a 4th channel, and the plane
     itself beside the pooled feature (not in A.1: a max-pool resolves a millimetre tip-table gap badly)."""
+    offset_detach: bool = False
+    """The Δa head reads z^q without passing gradients back into z and the action embedding, so the
+    offset loss does not shape the representation the contact head reads (A.1 shares z^q; sharing
+    it cost future-step contact accuracy here, see docs/results/contact_dynamics_exploration.md)."""
     dynamics_residual: bool = False
     """f predicts the change of z, z_{t+1} = z_t + MLP(z^q), instead of z_{t+1} itself (A.1: the latter).
     Same layers and sizes; only the output is added to z_t."""
@@ -429,7 +433,7 @@ class ContactDynamicsModel(nn.Module):
             z_next = z + z_next
         if self.offset_mlp is None:
             return z_next, torch.zeros_like(a)
-        return z_next, self.denormalize("delta_a", self.offset_mlp(zq))
+        return z_next, self.denormalize("delta_a", self.offset_mlp(zq.detach() if self.cfg.offset_detach else zq))
 
     def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """c_b, c_l, c_w = d(z).
