@@ -309,6 +309,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         "",
         "## Reading the numbers",
         "",
+        "- Where NDCF's patch Chamfer comes from, split into missed and spurious contact, with an oracle contact "
+        "labelling of its own surface: [ndcf_patch_analysis.md](ndcf_patch_analysis.md) "
+        "(`python scripts/ndcf_patch_analysis.py`).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the deformed "
         "surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`). Its deformed "
