@@ -30,13 +30,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, float]:
-    """(pred -> true, true -> pred) mean squared nearest distances, mm², as the metric downsamples."""
+def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, float] | None:
+    """(pred -> true, true -> pred) mean squared nearest distances, mm², downsampled as
+    :func:`contactkit.train.ndcf_eval.patch_chamfer` does (same rng), so their sum is the patch
+    Chamfer; None when either cloud is empty."""
     from scipy.spatial import cKDTree
 
     from contactkit.geometry.metrics import downsample
     from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
 
+    if len(patch) == 0 or len(true) == 0:
+        return None
     r = np.random.default_rng(rng)
     a = downsample(patch, N_PATCH, PATCH_VOXEL, r)
     b = downsample(true, N_PATCH, PATCH_VOXEL, r)
@@ -73,15 +77,14 @@ def main(argv=None) -> int:
     from contactkit.train import ndcf_baseline
     from contactkit.train.checkpoint import load_model
     from contactkit.train.ndcf_data import load_split
-    from contactkit.train.ndcf_eval import patch_chamfer
 
     work = Path(args.work)
     data = work / "out" / "datasets" / "ndcf"
     runs = work / "runs"
     ndcf, _ = load_model(runs / "ndcf_cpu_train" / "selected" / "checkpoint.pt")
     base, _ = load_model(runs / "ndcf_baseline_cpu" / "selected" / "checkpoint.pt")
-    sel = json.loads((runs / "ndcf_cpu_train" / "selected" / "checkpoint.pt").with_name("selection.json")
-                     .read_text()) if (runs / "ndcf_cpu_train" / "selected" / "selection.json").is_file() else {}
+    sel_file = runs / "ndcf_cpu_train" / "selected" / "selection.json"
+    sel = json.loads(sel_file.read_text()) if sel_file.is_file() else {}
     trials = [t for t in load_split(data, args.split) if int(t.get("rotation", 0)) == 0]
     if not trials:
         print(f"{data}: no presses in split {args.split!r}", file=sys.stderr)
@@ -100,8 +103,8 @@ def main(argv=None) -> int:
                    "baseline": np.asarray(b["patch"], np.float64)}
         row = {"key": t["__key__"], "terrain": int(t["terrain"])}
         for k, patch in patches.items():
-            cd = patch_chamfer(patch, t, rng=i)
-            row[k] = None if cd is None else {"cd": cd, "dir": _directional(patch, true, i)}
+            d = _directional(patch, true, i)
+            row[k] = None if d is None else {"cd": d[0] + d[1], "dir": d}
         rows.append(row)
         print(f"{i + 1}/{len(trials)} {t['__key__']}: " + ", ".join(
             f"{k} {row[k]['cd']:.1f}" for k in keys if row[k]), flush=True)

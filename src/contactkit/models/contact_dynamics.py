@@ -282,7 +282,6 @@ def dominant_plane(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     # Start from E's z axis (the table faces the tool); each pass warm-starts from the last normal.
     normal = torch.zeros_like(p[:, 0]) + torch.tensor([0.0, 0.0, 1.0], dtype=p.dtype, device=p.device)
     eye = torch.eye(3, dtype=p.dtype, device=p.device)
-    centroid = p.mean(1)
     for i, scale in enumerate(_PLANE_SCALES):
         wn = w / (w.sum(1, keepdim=True) + 1e-12)
         centroid = (wn[..., None] * p).sum(1)
@@ -413,7 +412,7 @@ class ContactDynamicsModel(nn.Module):
         if not self.cfg.table_height:
             return self.pointnet(xyz)
         normal, offset = dominant_plane(points)
-        height = ((points - (-offset[:, None, None] * normal[:, None, :])) * normal[:, None, :]).sum(-1)
+        height = (points * normal[:, None, :]).sum(-1) + offset[:, None]  # p · n + offset
         per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
         return self.pointnet(per_point, torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1))
 
