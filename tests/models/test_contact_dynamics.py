@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from contactkit.errors import ContactkitError, SchemaError
-from contactkit.geometry.so3_torch import action_to_pose
+from contactkit.geometry.so3_torch import action_to_pose, transform_points
 from contactkit.models.contact_dynamics import (
     VARIANTS,
     ContactDynamicsConfig,
@@ -19,6 +19,7 @@ from contactkit.models.contact_dynamics import (
     line_distance,
     line_error_world,
     line_to_world,
+    move_plane,
     propagate_poses,
     realised_action_offset,
 )
@@ -549,3 +550,45 @@ def test_offset_detach_keeps_the_offset_loss_out_of_the_shared_representation():
             assert encoder_grad is None or encoder_grad.abs().sum() == 0
         else:
             assert action_grad.abs().sum() > 0 and encoder_grad.abs().sum() > 0
+
+
+def test_move_plane_keeps_every_point_at_its_height():
+    # A point's height above the table must not depend on the frame it is written in: heights under
+    # the moved plane in E_{t+1} equal those under the old plane in E_t, for the composed T(a)·T(Δa).
+    g = torch.Generator().manual_seed(3)
+    n = torch.nn.functional.normalize(torch.randn(5, 3, generator=g, dtype=torch.float64), dim=-1)
+    d = torch.rand(5, 1, generator=g, dtype=torch.float64) * 3.0  # offset / 0.1 m
+    a = torch.randn(5, 6, generator=g, dtype=torch.float64) * torch.tensor([0.02] * 3 + [0.3] * 3)
+    da = torch.randn(5, 6, generator=g, dtype=torch.float64) * torch.tensor([0.005] * 3 + [0.05] * 3)
+    moved = move_plane(torch.cat([n, d], -1), a, da)
+    p_next = torch.randn(5, 20, 3, generator=g, dtype=torch.float64) * 0.1  # points in E_{t+1}
+    p_t = transform_points(action_to_pose(a) @ action_to_pose(da), p_next)  # the same points in E_t
+    h_t = (p_t * n[:, None]).sum(-1) + d * 0.1
+    h_next = (p_next * moved[:, None, :3]).sum(-1) + moved[:, 3:] * 0.1
+    torch.testing.assert_close(h_next, h_t, atol=1e-12, rtol=0)
+    torch.testing.assert_close(moved[:, :3].norm(dim=-1), torch.ones(5, dtype=torch.float64))
+
+
+def test_table_state_carries_the_fitted_plane_through_the_kinematics():
+    with pytest.raises(SchemaError, match="table_height"):
+        small_cfg(table_state=True)
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg(table_height=True, table_state=True))
+    assert model.cfg.state_dim == model.cfg.latent + 4
+    g = torch.Generator().manual_seed(1)
+    table = torch.cat([(torch.rand(B, 200, 2, generator=g) - 0.5) * 0.3, 0.25 + torch.zeros(B, 200, 1)], dim=-1)
+    blade = torch.rand(B, 40, 3, generator=g) * torch.tensor([0.05, 0.04, 0.1]) + torch.tensor([0.0, 0.0, 0.15])
+    points, wrench = torch.cat([table, blade], dim=1), torch.randn(B, 4, 6, generator=g)
+    z = model.encode(points, wrench)
+    assert z.shape == (B, model.cfg.state_dim)
+    # the table z = 0.25 m with E's origin above it: normal -z, offset 0.25 m = 2.5 dm
+    torch.testing.assert_close(z[:, -4:], torch.tensor([[0.0, 0.0, -1.0, 2.5]]).expand(B, 4), atol=2e-3, rtol=0)
+    a = torch.randn(B, 6, generator=g) * 0.01
+    z_next, delta = model.step(z, a)
+    torch.testing.assert_close(z_next[:, -4:], move_plane(z[:, -4:], a, delta))
+    out = model.unroll(z, torch.randn(B, T, 6, generator=g) * 0.01)
+    assert out["z"].shape == (B, T + 1, model.cfg.state_dim)
+    terms = contact_dynamics_loss(model, make_batch())
+    terms["loss"].backward()
+    # the heads read the carried plane
+    assert model.contact_head[0].weight.grad[:, -4:].abs().sum() > 0

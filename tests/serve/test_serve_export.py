@@ -114,7 +114,8 @@ def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
     np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
 
 
-def test_table_height_model_exports_to_onnx(tmp_path):
+@pytest.mark.parametrize("table_state", [False, True])
+def test_table_height_model_exports_to_onnx(tmp_path, table_state):
     # The cd_cpu preset's encoder (standardised cloud + dominant-plane channel) is plain matmuls:
     # it must export and agree with torch on a table-like cloud, not only on random points.
     from serve_fixtures import STATS
@@ -126,7 +127,8 @@ def test_table_height_model_exports_to_onnx(tmp_path):
     cfg = ContactDynamicsConfig(n_points=64, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(16, 32),
                                 pointnet_head=(16,), wrench_hidden=(16,), dynamics_hidden=(32,),
                                 offset_hidden=(16,), contact_hidden=(8,), line_hidden=(16,),
-                                wrench_head_hidden=(16,), normalize_points=True, table_height=True)
+                                wrench_head_hidden=(16,), normalize_points=True, table_height=True,
+                                table_state=table_state)
     stats = {"fields": {**STATS["fields"], "points": {"mean": [0.0, 0.0, 0.27], "std": [0.1, 0.1, 0.04]}}}
     model = ContactDynamicsModel(cfg)
     model.set_normalization(stats)
@@ -145,3 +147,15 @@ def test_table_height_model_exports_to_onnx(tmp_path):
     got = sess.run(None, {"points": points.numpy(), "wrench_hist": wrench.numpy()})[0]
     with torch.no_grad():
         np.testing.assert_allclose(got, model.encode(points, wrench).numpy(), atol=1e-4, rtol=0)
+    # the dynamics step (with table_state it moves the carried plane by Rodrigues rotations) and decoder
+    a = (torch.randn(3, 6, generator=g) * 0.01).numpy()
+    dyn = ort.InferenceSession(str(out / "onnx" / "dynamics.onnx"), providers=["CPUExecutionProvider"])
+    z_next, delta = dyn.run(None, {"z": got, "a": a})
+    with torch.no_grad():
+        z_ref, delta_ref = model.step(torch.as_tensor(got), torch.as_tensor(a))
+    np.testing.assert_allclose(z_next, z_ref.numpy(), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(delta, delta_ref.numpy(), atol=1e-5, rtol=0)
+    dec = ort.InferenceSession(str(out / "onnx" / "decoder.onnx"), providers=["CPUExecutionProvider"])
+    logit = dec.run(None, {"z": z_next})[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(logit, model.decode(z_ref)[0].numpy(), atol=1e-4, rtol=0)

@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from contactkit.errors import ContactkitError, SchemaError
-from contactkit.geometry.so3_torch import action_to_pose, invert_pose, pose_to_action, transform_points
+from contactkit.geometry.so3_torch import action_to_pose, exp_so3, invert_pose, pose_to_action, transform_points
 from contactkit.models.pointnet import PointNetEncoder, mlp
 
 VARIANTS = ("full", "no_offset", "vision_only")
@@ -137,6 +137,13 @@ class ContactDynamicsConfig:
     dynamics_residual: bool = False
     """f predicts the change of z, z_{t+1} = z_t + MLP(z^q), instead of z_{t+1} itself (A.1: the latter).
     Same layers and sizes; only the output is added to z_t."""
+    table_state: bool = False
+    """Carry the table plane in the state beside the learned latent: the state is
+    ``[z (latent), n (3), offset / 0.1 m (1)]``, the plane fitted at encode time in E_0 and moved into
+    each E_{t+1} by the kinematics of the step, ``T(a_t) · T(Δa_{t+1})`` (the predicted offset, not
+    differentiated through), instead of being learned by f. Every head and f read the whole state; the
+    latent-consistency term compares the learned part. Needs ``table_height`` (not in A.1: the MLP f
+    moves a millimetre-precise tip-table gap poorly, which is what future-step contact depends on)."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
@@ -166,11 +173,18 @@ class ContactDynamicsConfig:
             raise SchemaError(f"ContactDynamicsConfig.line_order: {self.line_order!r} is not min | canonical")
         if self.loss_space not in ("si", "normalized"):
             raise SchemaError(f"ContactDynamicsConfig.loss_space: {self.loss_space!r} is not si | normalized")
+        if self.table_state and not self.table_height:
+            raise SchemaError("ContactDynamicsConfig.table_state needs table_height=true (the plane it carries)")
 
     @property
     def has_offset(self) -> bool:
         """Whether the model predicts Δa (every variant but no_offset)."""
         return self.variant != "no_offset"
+
+    @property
+    def state_dim(self) -> int:
+        """Size of the state ``encode`` returns and ``step`` / ``decode`` take: latent (+ 4 with table_state)."""
+        return self.latent + (_PLANE_DIM if self.table_state else 0)
 
     @property
     def uses_wrench(self) -> bool:
@@ -262,6 +276,23 @@ _HEIGHT_SCALE = 0.01  # m: per-point heights enter the PointNet in centimetres
 _OFFSET_SCALE = 0.1   # m: the plane's distance from E in decimetres
 _PLANE_SCALES = (0.05, 0.02, 0.01, 0.005, 0.003, 0.003)  # m: IRLS residual scales, coarse to fine
 _POWER_STEPS = 40  # power iterations in the first pass (half that in the warm-started later ones)
+_PLANE_DIM = 4  # the plane as a feature: unit normal (3) and offset / _OFFSET_SCALE (1)
+
+
+def move_plane(plane: torch.Tensor, a: torch.Tensor, delta_a: torch.Tensor) -> torch.Tensor:
+    """The plane feature of E_t expressed in E_{t+1} = E_t · T(a_t) · T(Δa_{t+1}).
+
+    plane: (..., 4) ``[n, offset / 0.1 m]`` as :meth:`ContactDynamicsModel.encode` makes it (a point p of
+    E_t is ``height = p · n + offset`` above the plane); a, delta_a: (..., 6) [m, rad]. With
+    ``X = T(a) T(Δa) = [R | t]`` a point p' of E_{t+1} is ``R p' + t`` in E_t, so
+    ``n' = Rᵀ n`` and ``offset' = offset + n · t``. Rotations only (no 4x4 assembly), so it exports.
+    """
+    n, d = plane[..., :3], plane[..., 3:]
+    R_a, R_d = exp_so3(a[..., 3:]), exp_so3(delta_a[..., 3:])
+    t = a[..., :3] + (R_a @ delta_a[..., :3, None])[..., 0]
+    n_next = (R_d.transpose(-1, -2) @ (R_a.transpose(-1, -2) @ n[..., None]))[..., 0]
+    d_next = d + (n * t).sum(-1, keepdim=True) / _OFFSET_SCALE
+    return torch.cat([n_next, d_next], dim=-1)
 
 
 @torch.no_grad()
@@ -323,12 +354,12 @@ class ContactDynamicsModel(nn.Module):
             mlp(cfg.n_wrench_hist * 6, cfg.wrench_hidden, cfg.wrench_embed) if cfg.uses_wrench else None
         )
         self.action_mlp = mlp(6, (), cfg.action_embed, final_activation=True)
-        zq = cfg.latent + cfg.action_embed
+        zq = cfg.state_dim + cfg.action_embed
         self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
         self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
-        self.contact_head = mlp(cfg.latent, cfg.contact_hidden, 1)
-        self.line_head = mlp(cfg.latent, cfg.line_hidden, 6)
-        self.wrench_head = mlp(cfg.latent, cfg.wrench_head_hidden, 6)
+        self.contact_head = mlp(cfg.state_dim, cfg.contact_hidden, 1)
+        self.line_head = mlp(cfg.state_dim, cfg.line_hidden, 6)
+        self.wrench_head = mlp(cfg.state_dim, cfg.wrench_head_hidden, 6)
         for key, n in self._norm_keys().items():
             self.register_buffer(f"{key}_mean", torch.zeros(n))
             self.register_buffer(f"{key}_std", torch.ones(n))
@@ -395,49 +426,58 @@ class ContactDynamicsModel(nn.Module):
         points: (B, P, 3) metres in the current E frame (clipped around E).
         wrench_hist: (B, H, 6) N, N·m in E, H = cfg.n_wrench_hist, oldest first;
         ignored (may be None) by the vision_only variant.
-        Returns z: (B, latent).
+        Returns the state z: (B, cfg.state_dim), the latent (+ the table plane with table_state).
         """
-        z_v = self._encode_points(points)
-        if self.wrench_mlp is None:
-            return z_v
-        H = self.cfg.n_wrench_hist
-        if wrench_hist is None or wrench_hist.shape[-2:] != (H, 6) or wrench_hist.shape[0] != points.shape[0]:
-            got = None if wrench_hist is None else tuple(wrench_hist.shape)
-            raise SchemaError(f"encode: wrench_hist must be (B={points.shape[0]}, {H}, 6), got {got}")
-        z_w = self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2))
-        return torch.cat([z_v, z_w], dim=-1)
+        z_v, plane = self._encode_points(points)
+        parts = [z_v]
+        if self.wrench_mlp is not None:
+            H = self.cfg.n_wrench_hist
+            if wrench_hist is None or wrench_hist.shape[-2:] != (H, 6) or wrench_hist.shape[0] != points.shape[0]:
+                got = None if wrench_hist is None else tuple(wrench_hist.shape)
+                raise SchemaError(f"encode: wrench_hist must be (B={points.shape[0]}, {H}, 6), got {got}")
+            parts.append(self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2)))
+        if self.cfg.table_state:
+            parts.append(plane)
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else z_v
 
-    def _encode_points(self, points: torch.Tensor) -> torch.Tensor:
+    def _encode_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """PointNet embedding (B, vision part of latent) and the plane feature (B, 4) or None."""
         xyz = self.normalize("points", points) if self.cfg.normalize_points else points
         if not self.cfg.table_height:
-            return self.pointnet(xyz)
+            return self.pointnet(xyz), None
         normal, offset = dominant_plane(points)
         height = (points * normal[:, None, :]).sum(-1) + offset[:, None]  # p · n + offset
         per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
-        return self.pointnet(per_point, torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1))
+        plane = torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1)
+        return self.pointnet(per_point, plane), plane
 
     def step(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_{t+1}, Δa_{t+1} = f(z_t, a_t).
 
-        z: (B, latent); a: (B, 6) commanded [m, rad] in E_t.
-        Returns z_next (B, latent) and delta_a (B, 6) [m, rad] (zeros for no_offset).
+        z: (B, state_dim); a: (B, 6) commanded [m, rad] in E_t.
+        Returns z_next (B, state_dim) and delta_a (B, 6) [m, rad] (zeros for no_offset).
         """
-        if a.shape[-1] != 6 or a.shape[:-1] != z.shape[:-1]:
+        cfg = self.cfg
+        if a.shape[-1] != 6 or a.shape[:-1] != z.shape[:-1] or z.shape[-1] != cfg.state_dim:
             raise SchemaError(
-                f"step: need z (B, {self.cfg.latent}) and a (B, 6), got {tuple(z.shape)}, {tuple(a.shape)}"
+                f"step: need z (B, {cfg.state_dim}) and a (B, 6), got {tuple(z.shape)}, {tuple(a.shape)}"
             )
         zq = torch.cat([z, self.action_mlp(self.normalize("action", a))], dim=-1)
         z_next = self.dynamics_mlp(zq)
-        if self.cfg.dynamics_residual:
-            z_next = z + z_next
+        if cfg.dynamics_residual:
+            z_next = z[..., : cfg.latent] + z_next
         if self.offset_mlp is None:
-            return z_next, torch.zeros_like(a)
-        return z_next, self.denormalize("delta_a", self.offset_mlp(zq.detach() if self.cfg.offset_detach else zq))
+            delta = torch.zeros_like(a)
+        else:
+            delta = self.denormalize("delta_a", self.offset_mlp(zq.detach() if cfg.offset_detach else zq))
+        if cfg.table_state:
+            z_next = torch.cat([z_next, move_plane(z[..., cfg.latent:], a, delta.detach())], dim=-1)
+        return z_next, delta
 
     def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """c_b, c_l, c_w = d(z).
 
-        z: (..., latent). Returns contact_logit (...) (a logit, not a
+        z: (..., state_dim). Returns contact_logit (...) (a logit, not a
         probability: see :meth:`contact_prob`), line (..., 2, 3) metres in the
         E frame of z's step, wrench (..., 6) N, N·m in that frame.
         """
@@ -465,7 +505,7 @@ class ContactDynamicsModel(nn.Module):
         z0: (B, latent); actions: (B, T, 6); X_WE0: optional (B, 4, 4).
         wrench: decode the wrench head too (planners that do not use it pass
         False; ``wrench`` is then absent from the result).
-        Returns ``z`` (B,T+1,latent), ``contact_logit`` and ``contact_prob``
+        Returns ``z`` (B,T+1,state_dim), ``contact_logit`` and ``contact_prob``
         (B,T+1), ``line`` (B,T+1,2,3) m in each step's own E_t, ``wrench``
         (B,T+1,6), ``delta_a`` (B,T,6) with ``delta_a[:, t]`` = Δa_{t+1}; with
         X_WE0 also ``X_WE`` (B,T+1,4,4) propagated poses and ``line_W``
@@ -603,7 +643,8 @@ def contact_dynamics_loss(
         "offset": ((delta_p - delta_t) ** 2).mean(-1).mean(0).sum(),
     }
     target = z_enc[:, 1:].detach() if cfg.latent_stop_grad else z_enc[:, 1:]
-    terms["latent"] = ((out["z"][:, 1:] - target) ** 2).mean(-1).mean(0).sum()
+    L = cfg.latent  # the learned part of the state (the table plane of table_state is kinematics)
+    terms["latent"] = ((out["z"][:, 1:, :L] - target[..., :L]) ** 2).mean(-1).mean(0).sum()
     loss = terms["contact"] + cfg.alpha * terms["line"] + cfg.beta * terms["wrench"] + cfg.gamma * terms["latent"]
     if cfg.has_offset:
         loss = loss + cfg.rho * terms["offset"]

@@ -285,7 +285,7 @@ class ContactDynamicsServe(ServeFamily):
 
     def modules(self, model: ContactDynamicsModel) -> list[ExportModule]:
         cfg = model.cfg
-        L = cfg.latent
+        L = cfg.state_dim  # the state z: the latent, and the table plane with table_state
         obs = self._obs_specs(cfg)
         z_spec = lambda name, doc: tensor_spec(name, ["B", L], doc=doc)  # noqa: E731
 

@@ -8,7 +8,9 @@
 #   - alpha = 10, rho = 1: the thesis weights balance SI-unit terms, and our
 #     MSEs are on normalised values, where alpha = 100 drowns the contact BCE;
 #   - table_height: each point's height above the cloud's dominant plane (the table) as a
-#     4th PointNet channel, and the plane beside the pooled feature.
+#     4th PointNet channel, and the plane beside the pooled feature;
+#   - table_state: that plane also travels in the state, moved into each step's frame by the
+#     kinematics of the commanded action and the predicted offset (3.3.1's pose propagation).
 # Combine with a variant: experiment=cd_cpu model.variant=no_offset
 experiment_name: cd_cpu
 model:
@@ -19,6 +21,7 @@ model:
   alpha: 10.0
   rho: 1.0
   table_height: true
+  table_state: true
 batch_size: 32
 optim:
   lr: 1.0e-3
