@@ -214,6 +214,8 @@ def _bars(evals: dict, closed: dict) -> list[str]:
 
 
 def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) -> None:
+    from contactkit.sim.spatula import HOLDOUT_TOOLS, TRAINING_TOOLS
+
     rel = figs.name
     counts = {k: v["samples"] for k, v in manifest["splits"].items()}
     lines = [
@@ -225,7 +227,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         "## Data",
         "",
         f"- {p['episodes']} spatula episodes × {p['steps']} actions from `contactkit sim spatula` "
-        f"(training tools spatula_a–c; spatula_d unseen), labelled by the pipeline's contact-line labeler "
+        f"(training tools {', '.join(TRAINING_TOOLS)}; {', '.join(HOLDOUT_TOOLS)} unseen, "
+        "see docs/sim-spatula.md#tools), labelled by the pipeline's contact-line labeler "
         f"(scan + F/T), windows of T=3, {p['n_points']}-point clouds.",
         f"- windows per split: {counts}",
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),

@@ -592,3 +592,26 @@ def test_table_state_carries_the_fitted_plane_through_the_kinematics():
     terms["loss"].backward()
     # the heads read the carried plane
     assert model.contact_head[0].weight.grad[:, -4:].abs().sum() > 0
+
+
+def test_tool_keypoints_give_the_heads_the_rigid_clearance():
+    with pytest.raises(SchemaError, match="table_state"):
+        small_cfg(table_height=True, tool_keypoints=4)
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg(variant="no_offset", table_height=True, table_state=True,
+                                           tool_keypoints=4))
+    assert model.cfg.state_dim == model.cfg.latent + 4 + 12
+    g = torch.Generator().manual_seed(2)
+    table = torch.cat([(torch.rand(B, 200, 2, generator=g) - 0.5) * 0.3, 0.25 + torch.zeros(B, 200, 1)], dim=-1)
+    blade = torch.rand(B, 40, 3, generator=g) * torch.tensor([0.05, 0.04, 0.1]) + torch.tensor([0.0, 0.0, 0.13])
+    points = torch.cat([table, blade], dim=1)
+    z = model.encode(points, torch.randn(B, 4, 6, generator=g))
+    lowest = (0.25 - blade[..., 2]).sort(dim=1).values[:, :4]  # the blade's 4 lowest points, heights in m
+    torch.testing.assert_close(model.clearance(z).sort(dim=1).values, lowest, atol=3e-4, rtol=0)
+    # moving E 5 mm toward the table (along -n, here +z of E) lowers every clearance by 5 mm
+    a = torch.tensor([[0.0, 0.0, 0.005, 0.0, 0.0, 0.0]]).expand(B, 6)
+    z_next, _ = model.step(z, a)
+    torch.testing.assert_close(model.clearance(z_next), model.clearance(z) - 0.005, atol=1e-6, rtol=0)
+    terms = contact_dynamics_loss(model, make_batch())
+    terms["loss"].backward()
+    assert model.contact_head[0].weight.grad[:, -2:].abs().sum() > 0  # the clearance features are read

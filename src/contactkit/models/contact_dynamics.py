@@ -144,6 +144,11 @@ class ContactDynamicsConfig:
     differentiated through), instead of being learned by f. Every head and f read the whole state; the
     latent-consistency term compares the learned part. Needs ``table_height`` (not in A.1: the MLP f
     moves a millimetre-precise tip-table gap poorly, which is what future-step contact depends on)."""
+    tool_keypoints: int = 0
+    """With table_state: also carry the K lowest tool points of the encoded cloud (points over 2 mm above
+    the plane; in E, so fixed to the flange), and give every head their heights above the carried plane
+    (the lowest and the mean, in cm): the clearance a rigid tool would have, read from the observation
+    rather than from a tool model. Deflection is left to the learned latent. 0: off."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
@@ -175,6 +180,10 @@ class ContactDynamicsConfig:
             raise SchemaError(f"ContactDynamicsConfig.loss_space: {self.loss_space!r} is not si | normalized")
         if self.table_state and not self.table_height:
             raise SchemaError("ContactDynamicsConfig.table_state needs table_height=true (the plane it carries)")
+        if not isinstance(self.tool_keypoints, int) or self.tool_keypoints < 0:
+            raise SchemaError(f"ContactDynamicsConfig.tool_keypoints: need an int >= 0, got {self.tool_keypoints!r}")
+        if self.tool_keypoints and not self.table_state:
+            raise SchemaError("ContactDynamicsConfig.tool_keypoints needs table_state=true (heights need the plane)")
 
     @property
     def has_offset(self) -> bool:
@@ -184,7 +193,7 @@ class ContactDynamicsConfig:
     @property
     def state_dim(self) -> int:
         """Size of the state ``encode`` returns and ``step`` / ``decode`` take: latent (+ 4 with table_state)."""
-        return self.latent + (_PLANE_DIM if self.table_state else 0)
+        return self.latent + (_PLANE_DIM if self.table_state else 0) + 3 * self.tool_keypoints
 
     @property
     def uses_wrench(self) -> bool:
@@ -277,6 +286,8 @@ _OFFSET_SCALE = 0.1   # m: the plane's distance from E in decimetres
 _PLANE_SCALES = (0.05, 0.02, 0.01, 0.005, 0.003, 0.003)  # m: IRLS residual scales, coarse to fine
 _POWER_STEPS = 40  # power iterations in the first pass (half that in the warm-started later ones)
 _PLANE_DIM = 4  # the plane as a feature: unit normal (3) and offset / _OFFSET_SCALE (1)
+_TOOL_BAND = 0.002  # m: a point this far above the plane counts as the tool's (tool_keypoints)
+_CLEARANCE_DIM = 2  # the heads' clearance features: lowest and mean keypoint height (tool_keypoints)
 
 
 def move_plane(plane: torch.Tensor, a: torch.Tensor, delta_a: torch.Tensor) -> torch.Tensor:
@@ -357,9 +368,10 @@ class ContactDynamicsModel(nn.Module):
         zq = cfg.state_dim + cfg.action_embed
         self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
         self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
-        self.contact_head = mlp(cfg.state_dim, cfg.contact_hidden, 1)
-        self.line_head = mlp(cfg.state_dim, cfg.line_hidden, 6)
-        self.wrench_head = mlp(cfg.state_dim, cfg.wrench_head_hidden, 6)
+        head_in = cfg.state_dim + (_CLEARANCE_DIM if cfg.tool_keypoints else 0)
+        self.contact_head = mlp(head_in, cfg.contact_hidden, 1)
+        self.line_head = mlp(head_in, cfg.line_hidden, 6)
+        self.wrench_head = mlp(head_in, cfg.wrench_head_hidden, 6)
         for key, n in self._norm_keys().items():
             self.register_buffer(f"{key}_mean", torch.zeros(n))
             self.register_buffer(f"{key}_std", torch.ones(n))
@@ -428,7 +440,7 @@ class ContactDynamicsModel(nn.Module):
         ignored (may be None) by the vision_only variant.
         Returns the state z: (B, cfg.state_dim), the latent (+ the table plane with table_state).
         """
-        z_v, plane = self._encode_points(points)
+        z_v, plane, keypoints = self._encode_points(points)
         parts = [z_v]
         if self.wrench_mlp is not None:
             H = self.cfg.n_wrench_hist
@@ -438,18 +450,31 @@ class ContactDynamicsModel(nn.Module):
             parts.append(self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2)))
         if self.cfg.table_state:
             parts.append(plane)
+        if self.cfg.tool_keypoints:
+            parts.append(keypoints.flatten(-2))
         return torch.cat(parts, dim=-1) if len(parts) > 1 else z_v
 
-    def _encode_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """PointNet embedding (B, vision part of latent) and the plane feature (B, 4) or None."""
+    def _encode_points(self, points: torch.Tensor):
+        """PointNet embedding (B, vision part of latent), the plane feature (B, 4) or None, and the
+        tool keypoints (B, K, 3) in units of _OFFSET_SCALE or None."""
         xyz = self.normalize("points", points) if self.cfg.normalize_points else points
         if not self.cfg.table_height:
-            return self.pointnet(xyz), None
+            return self.pointnet(xyz), None, None
         normal, offset = dominant_plane(points)
         height = (points * normal[:, None, :]).sum(-1) + offset[:, None]  # p · n + offset
         per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
         plane = torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1)
-        return self.pointnet(per_point, plane), plane
+        keypoints = None
+        if self.cfg.tool_keypoints:
+            K = min(self.cfg.tool_keypoints, points.shape[1])
+            # lowest points above the band first; table points rank after every tool point
+            rank = torch.where(height > _TOOL_BAND, height, height + 1.0)
+            idx = torch.topk(-rank, K, dim=1).indices
+            keypoints = torch.gather(points, 1, idx[..., None].expand(-1, -1, 3)) / _OFFSET_SCALE
+            if K < self.cfg.tool_keypoints:  # tiny clouds: repeat the last point
+                keypoints = torch.cat(
+                    [keypoints, keypoints[:, -1:].expand(-1, self.cfg.tool_keypoints - K, -1)], dim=1)
+        return self.pointnet(per_point, plane), plane, keypoints
 
     def step(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_{t+1}, Δa_{t+1} = f(z_t, a_t).
@@ -471,7 +496,10 @@ class ContactDynamicsModel(nn.Module):
         else:
             delta = self.denormalize("delta_a", self.offset_mlp(zq.detach() if cfg.offset_detach else zq))
         if cfg.table_state:
-            z_next = torch.cat([z_next, move_plane(z[..., cfg.latent:], a, delta.detach())], dim=-1)
+            L = cfg.latent
+            plane = move_plane(z[..., L:L + _PLANE_DIM], a, delta.detach())
+            # the keypoints are fixed to the flange: they stay as they are in E
+            z_next = torch.cat([z_next, plane, z[..., L + _PLANE_DIM:]], dim=-1)
         return z_next, delta
 
     def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -490,7 +518,19 @@ class ContactDynamicsModel(nn.Module):
 
     # -- rollouts --------------------------------------------------------------
 
+    def clearance(self, z: torch.Tensor) -> torch.Tensor:
+        """Heights of the carried tool keypoints above the carried plane (tool_keypoints): (..., K) metres."""
+        L, K = self.cfg.latent, self.cfg.tool_keypoints
+        if not K:
+            raise ContactkitError("clearance: the model carries no tool keypoints (cfg.tool_keypoints = 0)")
+        plane = z[..., L:L + _PLANE_DIM]
+        keypoints = z[..., L + _PLANE_DIM:].unflatten(-1, (K, 3))
+        return ((keypoints * plane[..., None, :3]).sum(-1) + plane[..., 3:]) * _OFFSET_SCALE
+
     def _heads(self, z: torch.Tensor, wrench: bool):
+        if self.cfg.tool_keypoints:
+            h = self.clearance(z) / _HEIGHT_SCALE
+            z = torch.cat([z, h.amin(-1, keepdim=True), h.mean(-1, keepdim=True)], dim=-1)
         logit = self.contact_head(z).squeeze(-1)
         line = self.denormalize("line", self.line_head(z).unflatten(-1, (2, 3)))
         w = self.denormalize("wrench", self.wrench_head(z)) if wrench else None

@@ -168,9 +168,12 @@ class ToolSpec:
 
 _DEG = math.pi / 180.0
 
-# Three training spatulas and one unseen one (thesis Fig. 3.5): thin steel,
-# nylon and a very soft steel blade for training; a short, wide polymer blade
-# on an offset, yawed mount for the hold-out split.
+# Seven training spatulas and one unseen one. The first three follow thesis
+# Fig. 3.5 (thin steel, nylon, a very soft steel blade); e-h widen the span of
+# geometry and mount (lengths 70-120 mm, widths 50-90 mm, pitch 20-45 deg,
+# yaw -12..+10 deg, root offsets up to 8 mm) so that the hold-out blade, short
+# and wide, in polymer, on an offset, yawed mount, lies inside the training
+# tools' range on every parameter without being close to any one of them.
 TOOLS: dict[str, ToolSpec] = {
     t.name: t
     for t in (
@@ -182,6 +185,14 @@ TOOLS: dict[str, ToolSpec] = {
                  material="thin stainless steel"),
         ToolSpec("spatula_d", 0.080, 0.080, 0.00160, 2.5e9, 0.40, 0.180, 25 * _DEG,
                  mount_yaw=-8 * _DEG, mount_offset=(0.0, 0.005), material="polymer"),
+        ToolSpec("spatula_e", 0.085, 0.090, 0.00165, 2.8e9, 0.39, 0.170, 20 * _DEG,
+                 mount_yaw=-12 * _DEG, mount_offset=(0.004, 0.008), material="nylon, wide"),
+        ToolSpec("spatula_f", 0.070, 0.075, 0.00160, 2.4e9, 0.37, 0.195, 28 * _DEG,
+                 mount_yaw=-4 * _DEG, mount_offset=(-0.004, 0.002), material="polycarbonate, short"),
+        ToolSpec("spatula_g", 0.120, 0.050, 0.00060, 200e9, 0.30, 0.185, 45 * _DEG,
+                 mount_yaw=10 * _DEG, mount_offset=(0.0, -0.006), material="long thin stainless steel"),
+        ToolSpec("spatula_h", 0.095, 0.065, 0.00185, 3.0e9, 0.35, 0.200, 32 * _DEG,
+                 mount_yaw=-6 * _DEG, mount_offset=(0.003, 0.0), material="acetal"),
     )
 }
 HOLDOUT_TOOLS: list[str] = ["spatula_d"]

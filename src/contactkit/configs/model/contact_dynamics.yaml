@@ -28,3 +28,4 @@ table_height: false      # 4th PointNet channel: height above the cloud's domina
 offset_detach: false     # no gradient from the offset loss into z^q
 dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
 table_state: false       # carry the table plane in the state, moved by the kinematics of each step
+tool_keypoints: 0        # with table_state: K lowest tool points carried; heads read their clearance
