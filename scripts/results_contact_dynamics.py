@@ -14,7 +14,10 @@ issue's bars checked against the figures.
 
 Every step resumes: raw episodes that exist are kept, the pipeline skips
 committed units, and with ``--reuse`` a variant whose run folder already holds
-a ``checkpoint.pt`` is loaded instead of trained again.
+a ``checkpoint.pt`` is loaded instead of trained again. The seconds of the
+generation and the pipeline are kept in ``<work>/stage_seconds.json`` by the
+run that did them, so a resumed run reports what they cost, not the skip.
+``--until pipeline`` stops after the data is made.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "contact_dynamics.md"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", action="store_true", help="load a variant's existing run_dir/checkpoint.pt")
+    ap.add_argument("--until", choices=("pipeline", "all"), default="all", help="stop after this step")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
@@ -64,11 +68,23 @@ def main(argv=None) -> int:
     from contactkit.pipeline import jobs
     from contactkit.sim.spatula import generate_spatula_episodes
 
+    stage_file = work / "stage_seconds.json"
+    done = json.loads(stage_file.read_text()) if stage_file.exists() else {}
+
+    def record(stage: str, seconds: float, did_work: bool) -> None:
+        # a skipped stage reports the seconds of the run that did it (when that run recorded them)
+        times[stage] = seconds if did_work or stage not in done else done[stage]
+        if did_work:
+            done[stage] = seconds
+            work.mkdir(parents=True, exist_ok=True)
+            stage_file.write_text(json.dumps(done, indent=1))
+
     t = time.perf_counter()
     raw = work / "raw"
-    if not raw.exists():
+    generated = not raw.exists()
+    if generated:
         generate_spatula_episodes(raw, episodes=p["episodes"], seed=args.seed, steps=p["steps"], progress=True)
-    times["generate"] = time.perf_counter() - t
+    record("generate", time.perf_counter() - t, generated)
 
     t = time.perf_counter()
     out = work / "out"
@@ -76,7 +92,10 @@ def main(argv=None) -> int:
     if rep.exit_code(False):
         print("pipeline failed", file=sys.stderr)
         return 1
-    times["pipeline"] = time.perf_counter() - t
+    record("pipeline", time.perf_counter() - t, any(st.succeeded for st in rep.stages))
+    if args.until == "pipeline":
+        print(f"data ready in {out} ({times})")
+        return 0
     data = out / "datasets" / "contact_dynamics"
     manifest = json.loads((data / "manifest.json").read_text())
 
@@ -234,8 +253,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),
         f"- generation + pipeline + training of the full model: "
         f"{sum(times.get(k, 0.0) for k in ('generate', 'pipeline', 'fit_full')) / 60:.0f} min "
-        f"(bar: 90 min; `generate 0` means the raw episodes of an earlier run were reused, "
-        f"see the reading below)",
+        f"(bar: 90 min; generation and pipeline seconds are those of the run that made the data, "
+        f"kept in the work folder's stage_seconds.json)",
         "",
         "## Bars of the issue",
         "",
