@@ -56,8 +56,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reuse", action="store_true", help="load a variant's existing run_dir/checkpoint.pt")
     ap.add_argument("--until", choices=("pipeline", "all"), default="all", help="stop after this step")
+    ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
     args = ap.parse_args(argv)
-    p = PRESETS[args.preset]
+    p = dict(PRESETS[args.preset])
+    if args.epochs is not None:
+        p["epochs"] = args.epochs
     work = Path(args.work).resolve()
     times: dict[str, float] = {}
 
@@ -240,7 +243,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
     lines = [
         "# Contact-feature dynamics and contact servoing (thesis ch. III) — CPU results",
         "",
-        f"Reproduce: `python scripts/results_contact_dynamics.py --preset {args.preset}` "
+        f"Reproduce: `python scripts/results_contact_dynamics.py --preset {args.preset}"
+        f"{f' --epochs {args.epochs}' if args.epochs is not None else ''}` "
         f"(git revision `{_git_rev()}`; 2-core CPU, no GPU).",
         "",
         "## Data",
