@@ -31,20 +31,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, float] | None:
-    """(pred -> true, true -> pred) mean squared nearest distances, mm², downsampled as
-    :func:`contactkit.train.ndcf_eval.patch_chamfer` does (same rng), so their sum is the patch
-    Chamfer; None when either cloud is empty."""
-    from scipy.spatial import cKDTree
-
-    from contactkit.geometry.metrics import downsample
+    """(pred -> true, true -> pred) terms of the patch Chamfer (mm², downsampled as
+    :func:`contactkit.train.ndcf_eval.patch_chamfer` does, same rng); None when either cloud is empty."""
+    from contactkit.geometry.metrics import chamfer_terms_mm2
     from contactkit.train.ndcf_eval import N_PATCH, PATCH_VOXEL
 
     if len(patch) == 0 or len(true) == 0:
         return None
-    r = np.random.default_rng(rng)
-    a = downsample(patch, N_PATCH, PATCH_VOXEL, r)
-    b = downsample(true, N_PATCH, PATCH_VOXEL, r)
-    return (float((cKDTree(b).query(a)[0] ** 2).mean() * 1e6), float((cKDTree(a).query(b)[0] ** 2).mean() * 1e6))
+    return chamfer_terms_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=rng)
 
 
 def _cluster_filter(points: np.ndarray, radius: float = 0.002, keep: float = 0.3) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 
 from contactkit.errors import ContactkitError
 
-__all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_mm2", "downsample", "volumetric_iou", "mesh_inside_fn"]
+__all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_terms_mm2", "chamfer_mm2", "downsample", "volumetric_iou", "mesh_inside_fn"]
 
 
 def nearest_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -60,11 +60,21 @@ def downsample(points: np.ndarray, n: int, voxel: float | None = None,
     return pts
 
 
+def chamfer_terms_mm2(pred: np.ndarray, true: np.ndarray, n: int = 10_000, voxel: float | None = None,
+                      rng: np.random.Generator | int = 0) -> tuple[float, float]:
+    """The two directions of :func:`chamfer_mm2`, (pred -> true, true -> pred) in mm²: how far predicted
+    points lie from the truth (spurious), and how far true points lie from the prediction (missed)."""
+    rng = np.random.default_rng(rng)
+    a, b = downsample(pred, n, voxel, rng), downsample(true, n, voxel, rng)
+    if len(a) == 0 or len(b) == 0:
+        raise ContactkitError("chamfer_terms_mm2: both clouds need at least one point")
+    return float(nearest_sq_dist(a, b).mean() * 1e6), float(nearest_sq_dist(b, a).mean() * 1e6)
+
+
 def chamfer_mm2(pred: np.ndarray, true: np.ndarray, n: int = 10_000, voxel: float | None = None,
                 rng: np.random.Generator | int = 0) -> float:
     """Table 4.1's Chamfer distance: both clouds (m) downsampled to ``n`` points, in mm²."""
-    rng = np.random.default_rng(rng)
-    return chamfer_distance(downsample(pred, n, voxel, rng), downsample(true, n, voxel, rng)) * 1e6
+    return sum(chamfer_terms_mm2(pred, true, n, voxel, rng))
 
 
 def volumetric_iou(inside_a: Callable[[np.ndarray], np.ndarray], inside_b: Callable[[np.ndarray], np.ndarray],

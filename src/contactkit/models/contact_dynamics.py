@@ -192,7 +192,8 @@ class ContactDynamicsConfig:
 
     @property
     def state_dim(self) -> int:
-        """Size of the state ``encode`` returns and ``step`` / ``decode`` take: latent (+ 4 with table_state)."""
+        """Size of the state ``encode`` returns and ``step`` / ``decode`` take:
+        ``[z (latent), plane (4, with table_state), keypoints (3K, with tool_keypoints = K)]``."""
         return self.latent + (_PLANE_DIM if self.table_state else 0) + 3 * self.tool_keypoints
 
     @property
@@ -452,7 +453,7 @@ class ContactDynamicsModel(nn.Module):
             parts.append(plane)
         if self.cfg.tool_keypoints:
             parts.append(keypoints.flatten(-2))
-        return torch.cat(parts, dim=-1) if len(parts) > 1 else z_v
+        return torch.cat(parts, dim=-1)
 
     def _encode_points(self, points: torch.Tensor):
         """PointNet embedding (B, vision part of latent), the plane feature (B, 4) or None, and the
@@ -496,11 +497,15 @@ class ContactDynamicsModel(nn.Module):
         else:
             delta = self.denormalize("delta_a", self.offset_mlp(zq.detach() if cfg.offset_detach else zq))
         if cfg.table_state:
-            L = cfg.latent
-            plane = move_plane(z[..., L:L + _PLANE_DIM], a, delta.detach())
+            _, plane, keypoints = self._split_state(z)
             # the keypoints are fixed to the flange: they stay as they are in E
-            z_next = torch.cat([z_next, plane, z[..., L + _PLANE_DIM:]], dim=-1)
+            z_next = torch.cat([z_next, move_plane(plane, a, delta.detach()), keypoints], dim=-1)
         return z_next, delta
+
+    def _split_state(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The parts of a state (see ``cfg.state_dim``): latent, plane, flattened keypoints (empty when off)."""
+        L = self.cfg.latent
+        return z[..., :L], z[..., L:L + _PLANE_DIM], z[..., L + _PLANE_DIM:]
 
     def decode(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """c_b, c_l, c_w = d(z).
@@ -520,11 +525,11 @@ class ContactDynamicsModel(nn.Module):
 
     def clearance(self, z: torch.Tensor) -> torch.Tensor:
         """Heights of the carried tool keypoints above the carried plane (tool_keypoints): (..., K) metres."""
-        L, K = self.cfg.latent, self.cfg.tool_keypoints
+        K = self.cfg.tool_keypoints
         if not K:
             raise ContactkitError("clearance: the model carries no tool keypoints (cfg.tool_keypoints = 0)")
-        plane = z[..., L:L + _PLANE_DIM]
-        keypoints = z[..., L + _PLANE_DIM:].unflatten(-1, (K, 3))
+        _, plane, keypoints = self._split_state(z)
+        keypoints = keypoints.unflatten(-1, (K, 3))
         return ((keypoints * plane[..., None, :3]).sum(-1) + plane[..., 3:]) * _OFFSET_SCALE
 
     def _heads(self, z: torch.Tensor, wrench: bool):
