@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from contactkit.datasets.contact_dynamics import ContactDynamicsDataConfig
+from contactkit.datasets.splits import hash_unit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +52,13 @@ class ServoConfig:
 
 
 # --------------------------------------------------------------------------- goals
+
+
+def goal_rng(seed: int, run: int, kind: str, tool: str) -> np.random.Generator:
+    """The generator of one closed-loop goal trajectory: the same on every machine and process
+    (the tool name enters through :func:`~contactkit.datasets.splits.hash_unit`; Python's ``hash()``
+    of a string changes with each process)."""
+    return np.random.default_rng([seed, run, len(kind), int(hash_unit(tool) * 2**31)])
 
 
 def scripted_goals(scene, kind: str, rng: np.random.Generator, cfg: ServoConfig):
@@ -191,7 +199,7 @@ def evaluate_closed_loop(models: dict[str, Any], tools: Sequence[str], kinds: Se
     for tool in tools:
         for kind in kinds:
             for r in range(runs):
-                rng = np.random.default_rng([seed, r, len(kind), hash(tool) % 1000])
+                rng = goal_rng(seed, r, kind, tool)
                 scene = SpatulaScene(tool, seed=seed * 1000 + r)
                 X_begin, goals = scripted_goals(scene, kind, rng, cfg)
                 if len(goals) < 2:
