@@ -615,3 +615,31 @@ def test_tool_keypoints_give_the_heads_the_rigid_clearance():
     terms = contact_dynamics_loss(model, make_batch())
     terms["loss"].backward()
     assert model.contact_head[0].weight.grad[:, -2:].abs().sum() > 0  # the clearance features are read
+
+
+def test_learned_keypoints_are_trained_through_the_clearance_and_fixed_to_the_flange():
+    with pytest.raises(SchemaError, match="keypoints_from"):
+        small_cfg(table_height=True, table_state=True, tool_keypoints=2, keypoints_from="highest")
+    torch.manual_seed(0)
+    # no_offset: a step moves the plane by the command alone, so the check below is exact
+    model = ContactDynamicsModel(small_cfg(variant="no_offset", table_height=True, table_state=True,
+                                           tool_keypoints=2, keypoints_from="learned"))
+    assert model.keypoint_mlp is not None and model.cfg.state_dim == model.cfg.latent + 4 + 6
+    batch = make_batch()
+    z = model.encode(batch["points"][:, 0], batch["wrench_hist"][:, 0])
+    # the keypoints are a function of the cloud (not a constant) ...
+    z_other = model.encode(batch["points"][:, 0] * 1.1, batch["wrench_hist"][:, 0])
+    assert not torch.allclose(z[:, -6:], z_other[:, -6:])
+    # ... and travel unchanged in E, while the plane moves
+    z_next, _ = model.step(z, batch["action"][:, 0])
+    torch.testing.assert_close(z_next[:, -6:], z[:, -6:])
+    a = torch.tensor([[0.0, 0.0, 0.005, 0.0, 0.0, 0.0]]).expand(z.shape[0], 6)
+    lowered = model.step(z, a)[0]
+    change = model.clearance(lowered) - model.clearance(z)  # a translation shifts every keypoint alike
+    normal = z[:, model.cfg.latent:model.cfg.latent + 3]
+    torch.testing.assert_close(change, (normal[:, 2:3] * 0.005).expand(-1, 2), atol=1e-6, rtol=0)
+    # the contact loss reaches the keypoint MLP through the clearance features
+    model.zero_grad()
+    out = model.unroll(z, batch["action"])
+    torch.nn.functional.binary_cross_entropy_with_logits(out["contact_logit"], batch["contact"].float()).backward()
+    assert model.keypoint_mlp[-1].weight.grad.abs().sum() > 0

@@ -114,8 +114,9 @@ def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
     np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
 
 
-@pytest.mark.parametrize("table_state, keypoints", [(False, 0), (True, 0), (True, 8)])
-def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints):
+@pytest.mark.parametrize("table_state, keypoints, keypoints_from",
+                         [(False, 0, "lowest"), (True, 0, "lowest"), (True, 8, "lowest"), (True, 4, "learned")])
+def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, keypoints_from):
     # The cd_cpu preset's encoder (standardised cloud + dominant-plane channel) is plain matmuls:
     # it must export and agree with torch on a table-like cloud, not only on random points.
     from serve_fixtures import STATS
@@ -128,7 +129,8 @@ def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints):
                                 pointnet_head=(16,), wrench_hidden=(16,), dynamics_hidden=(32,),
                                 offset_hidden=(16,), contact_hidden=(8,), line_hidden=(16,),
                                 wrench_head_hidden=(16,), normalize_points=True, table_height=True,
-                                table_state=table_state, tool_keypoints=keypoints)
+                                table_state=table_state, tool_keypoints=keypoints,
+                                keypoints_from=keypoints_from)
     stats = {"fields": {**STATS["fields"], "points": {"mean": [0.0, 0.0, 0.27], "std": [0.1, 0.1, 0.04]}}}
     model = ContactDynamicsModel(cfg)
     model.set_normalization(stats)

@@ -149,10 +149,17 @@ class ContactDynamicsConfig:
     the plane; in E, so fixed to the flange), and give every head their heights above the carried plane
     (the lowest and the mean, in cm): the clearance a rigid tool would have, read from the observation
     rather than from a tool model. Deflection is left to the learned latent. 0: off."""
+    keypoints_from: str = "lowest"
+    """Where the K tool keypoints come from: lowest (the K lowest cloud points over the band; with the
+    scene camera's noise these are mostly noisy table points) | learned (an MLP on the PointNet embedding
+    predicts K points in E, trained end to end through the heads' clearance features: the network says
+    where the rigid tool's lowest points are, and the kinematics carry them)."""
+    keypoint_hidden: tuple[int, ...] = (128,)
+    """Hidden widths of the keypoint MLP (keypoints_from = learned): PointNet embedding -> ... -> 3K."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
-                     "offset_hidden", "contact_hidden", "line_hidden", "wrench_head_hidden"):
+                     "offset_hidden", "contact_hidden", "line_hidden", "wrench_head_hidden", "keypoint_hidden"):
             value = getattr(self, name)
             if isinstance(value, int) or not all(isinstance(w, int) and w > 0 for w in value):
                 raise SchemaError(f"ContactDynamicsConfig.{name}: need a sequence of positive ints, got {value!r}")
@@ -184,6 +191,8 @@ class ContactDynamicsConfig:
             raise SchemaError(f"ContactDynamicsConfig.tool_keypoints: need an int >= 0, got {self.tool_keypoints!r}")
         if self.tool_keypoints and not self.table_state:
             raise SchemaError("ContactDynamicsConfig.tool_keypoints needs table_state=true (heights need the plane)")
+        if self.keypoints_from not in ("lowest", "learned"):
+            raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
     @property
     def has_offset(self) -> bool:
@@ -370,6 +379,10 @@ class ContactDynamicsModel(nn.Module):
         self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
         self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
         head_in = cfg.state_dim + (_CLEARANCE_DIM if cfg.tool_keypoints else 0)
+        self.keypoint_mlp = (
+            mlp(vision_dim + _PLANE_DIM, cfg.keypoint_hidden, 3 * cfg.tool_keypoints)
+            if cfg.tool_keypoints and cfg.keypoints_from == "learned" else None
+        )
         self.contact_head = mlp(head_in, cfg.contact_hidden, 1)
         self.line_head = mlp(head_in, cfg.line_hidden, 6)
         self.wrench_head = mlp(head_in, cfg.wrench_head_hidden, 6)
@@ -466,6 +479,13 @@ class ContactDynamicsModel(nn.Module):
         per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
         plane = torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1)
         keypoints = None
+        if self.keypoint_mlp is not None:
+            z_v = self.pointnet(per_point, plane)
+            # offsets from the cloud's mean position (the points stats), in units of _OFFSET_SCALE
+            base = (self.points_mean if self.cfg.normalize_points else points.mean(1)) / _OFFSET_SCALE
+            keypoints = base[..., None, :] + self.keypoint_mlp(torch.cat([z_v, plane], -1)).unflatten(
+                -1, (self.cfg.tool_keypoints, 3))
+            return z_v, plane, keypoints
         if self.cfg.tool_keypoints:
             K = min(self.cfg.tool_keypoints, points.shape[1])
             # lowest points above the band first; table points rank after every tool point

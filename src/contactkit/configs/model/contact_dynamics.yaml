@@ -29,3 +29,5 @@ offset_detach: false     # no gradient from the offset loss into z^q
 dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
 table_state: false       # carry the table plane in the state, moved by the kinematics of each step
 tool_keypoints: 0        # with table_state: K lowest tool points carried; heads read their clearance
+keypoints_from: lowest   # lowest (cloud points) | learned (an MLP on the PointNet embedding predicts them)
+keypoint_hidden: [128]   # hidden widths of that MLP
