@@ -643,3 +643,33 @@ def test_learned_keypoints_are_trained_through_the_clearance_and_fixed_to_the_fl
     out = model.unroll(z, batch["action"])
     torch.nn.functional.binary_cross_entropy_with_logits(out["contact_logit"], batch["contact"].float()).backward()
     assert model.keypoint_mlp[-1].weight.grad.abs().sum() > 0
+
+
+def test_clearance_hinge_pushes_the_lowest_keypoint_to_the_side_the_label_says():
+    with pytest.raises(SchemaError, match="clearance_weight"):
+        small_cfg(clearance_weight=1.0)
+    torch.manual_seed(0)
+    # no_offset: the untrained offset head of a full model would move the plane by metres
+    cfg = small_cfg(variant="no_offset", table_height=True, table_state=True, tool_keypoints=2,
+                    keypoints_from="learned")
+    model = ContactDynamicsModel(cfg)
+    batch = make_batch()
+    off = contact_dynamics_loss(model, batch)
+    assert off["clearance"] > 0  # reported even with weight 0, and left out of the loss
+    model_w = ContactDynamicsModel(dataclasses.replace(cfg, clearance_weight=2.0))
+    model_w.load_state_dict(model.state_dict())
+    on = contact_dynamics_loss(model_w, batch)
+    torch.testing.assert_close(on["loss"], off["loss"] + 2.0 * off["clearance"])
+    # by hand: relu((margin - sign * lowest height) / 1 cm), batch mean, summed over steps
+    out = model.unroll(model.encode(batch["points"][:, 0], batch["wrench_hist"][:, 0]), batch["action"])
+    lowest = model.clearance(out["z"]).amin(-1)
+    sign = 1.0 - 2.0 * batch["contact"].float()
+    expected = torch.relu((0.001 - sign * lowest) / 0.01).mean(0).sum()
+    torch.testing.assert_close(off["clearance"], expected)
+    # a few steps on the hinge alone move the lowest keypoints to the labelled side
+    opt = torch.optim.Adam(model_w.parameters(), lr=1e-3)
+    for _ in range(60):
+        opt.zero_grad()
+        contact_dynamics_loss(model_w, batch)["clearance"].backward()
+        opt.step()
+    assert contact_dynamics_loss(model_w, batch)["clearance"] < 0.5 * on["clearance"]

@@ -156,6 +156,14 @@ class ContactDynamicsConfig:
     where the rigid tool's lowest points are, and the kinematics carry them)."""
     keypoint_hidden: tuple[int, ...] = (128,)
     """Hidden widths of the keypoint MLP (keypoints_from = learned): PointNet embedding -> ... -> 3K."""
+    clearance_weight: float = 0.0
+    """Weight of the clearance hinge term (with tool_keypoints): at every step of the rollout the lowest
+    keypoint's height above the carried plane must be below ``-clearance_margin`` when the label says
+    contact and above ``+clearance_margin`` when it does not, which is what a rigid tool's lowest points
+    do (a blade in contact is bent up, so its rigid shape would reach into the table). Hinge in cm.
+    0: off (not in A.1)."""
+    clearance_margin: float = 0.001
+    """Margin of that hinge, metres."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
@@ -177,7 +185,7 @@ class ContactDynamicsConfig:
                 f"ContactDynamicsConfig: wrench_embed ({self.wrench_embed}) must be < latent ({self.latent}) "
                 "so the PointNet keeps part of z"
             )
-        for name in ("alpha", "beta", "gamma", "rho"):
+        for name in ("alpha", "beta", "gamma", "rho", "clearance_weight", "clearance_margin"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):
                 raise SchemaError(f"ContactDynamicsConfig.{name}: need a weight >= 0, got {value!r}")
@@ -191,6 +199,8 @@ class ContactDynamicsConfig:
             raise SchemaError(f"ContactDynamicsConfig.tool_keypoints: need an int >= 0, got {self.tool_keypoints!r}")
         if self.tool_keypoints and not self.table_state:
             raise SchemaError("ContactDynamicsConfig.tool_keypoints needs table_state=true (heights need the plane)")
+        if self.clearance_weight and not self.tool_keypoints:
+            raise SchemaError("ContactDynamicsConfig.clearance_weight needs tool_keypoints > 0 (the clearance it shapes)")
         if self.keypoints_from not in ("lowest", "learned"):
             raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
@@ -668,8 +678,11 @@ def contact_dynamics_loss(
     - No Offset has no Δa parameters: its ``offset`` term is reported (the
       offset it cannot explain) but left out of ``loss``.
 
+    - With tool keypoints, ``clearance`` is the hinge of ``cfg.clearance_weight``
+      (reported, and in ``loss`` only with a weight > 0).
+
     Returns unweighted ``contact``, ``line``, ``wrench``, ``offset``,
-    ``latent`` (scalars) and the weighted total ``loss``.
+    ``latent`` (scalars; ``clearance`` with tool keypoints) and the weighted total ``loss``.
     """
     cfg = model.cfg
     missing = [k for k in ("points", "action", "delta_a", "contact", "line", "wrench") if k not in batch]
@@ -713,6 +726,12 @@ def contact_dynamics_loss(
     loss = terms["contact"] + cfg.alpha * terms["line"] + cfg.beta * terms["wrench"] + cfg.gamma * terms["latent"]
     if cfg.has_offset:
         loss = loss + cfg.rho * terms["offset"]
+    if cfg.tool_keypoints:
+        # the rigid-clearance hinge: lowest keypoint below the table in contact, above it out of it
+        lowest = model.clearance(out["z"]).amin(-1)
+        sign = 1.0 - 2.0 * contact
+        terms["clearance"] = F.relu((cfg.clearance_margin - sign * lowest) / _HEIGHT_SCALE).mean(0).sum()
+        loss = loss + cfg.clearance_weight * terms["clearance"]
     terms["loss"] = loss
     return terms
 
