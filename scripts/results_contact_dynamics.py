@@ -95,7 +95,19 @@ def main(argv=None) -> int:
     if rep.exit_code(False):
         print("pipeline failed", file=sys.stderr)
         return 1
-    record("pipeline", time.perf_counter() - t, any(st.succeeded for st in rep.stages))
+    # Per stage: a rerun that only redoes the last stages (say, shards with other settings) still
+    # reports what ingest and labelling cost the run that did them.
+    ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
+    skipped = [st.stage for st in rep.stages if not st.succeeded]
+    per_stage = dict(done.get("pipeline_stages", {}))
+    if all(name in per_stage for name in skipped):
+        before = sum(per_stage[name] for name in skipped)
+    else:  # a record from before per-stage seconds were kept: its whole total (an upper bound)
+        before = done.get("pipeline", 0.0)
+    if ran:
+        per_stage.update(ran)
+        done["pipeline_stages"] = per_stage
+    record("pipeline", before + sum(ran.values()) if ran else time.perf_counter() - t, bool(ran))
     if args.until == "pipeline":
         print(f"data ready in {out} ({times})")
         return 0

@@ -10,7 +10,10 @@
 #   - table_height: each point's height above the cloud's dominant plane (the table) as a
 #     4th PointNet channel, and the plane beside the pooled feature;
 #   - table_state: that plane also travels in the state, moved into each step's frame by the
-#     kinematics of the commanded action and the predicted offset (3.3.1's pose propagation).
+#     kinematics of the commanded action and the predicted offset (3.3.1's pose propagation);
+#   - tool_keypoints (learned): 8 points in E predicted from the PointNet embedding ride along,
+#     fixed to the flange; the heads read their height above the carried plane, and a hinge
+#     (clearance_weight) keeps the lowest one below the plane in contact and above it out of contact.
 # Combine with a variant: experiment=cd_cpu model.variant=no_offset
 experiment_name: cd_cpu
 model:
@@ -22,6 +25,9 @@ model:
   rho: 1.0
   table_height: true
   table_state: true
+  tool_keypoints: 8
+  keypoints_from: learned
+  clearance_weight: 1.0
 batch_size: 32
 optim:
   lr: 1.0e-3
