@@ -8,7 +8,8 @@ import numpy as np
 
 from contactkit.train.servo_eval import goal_rng
 
-SNIPPET = "from contactkit.train.servo_eval import goal_rng; print(goal_rng(0, 1, 'tilted', 'spatula_d').integers(1 << 30))"
+SNIPPET = ("from contactkit.train.servo_eval import goal_rng; "
+           "print(goal_rng(0, 1, 'tilted', 'spatula_d').integers(1 << 30))")
 
 
 def test_goal_rng_does_not_depend_on_the_process_hash_seed():

@@ -145,12 +145,12 @@ class ContactDynamicsConfig:
     latent-consistency term compares the learned part. Needs ``table_height`` (not in A.1: the MLP f
     moves a millimetre-precise tip-table gap poorly, which is what future-step contact depends on)."""
     tool_keypoints: int = 0
-    """With table_state: also carry the K lowest tool points of the encoded cloud (points over 2 mm above
-    the plane; in E, so fixed to the flange), and give every head their heights above the carried plane
-    (the lowest and the mean, in cm): the clearance a rigid tool would have, read from the observation
-    rather than from a tool model. Deflection is left to the learned latent. 0: off."""
+    """With table_state: also carry K tool keypoints found at encode time (see ``keypoints_from``; in E,
+    so fixed to the flange), and give every head their heights above the carried plane (the lowest and
+    the mean, in cm): the clearance a rigid tool would have, read from the observation rather than from
+    a tool model. Deflection is left to the learned latent. 0: off."""
     keypoints_from: str = "lowest"
-    """Where the K tool keypoints come from: lowest (the K lowest cloud points over the band; with the
+    """Where the K tool keypoints come from: lowest (the K lowest cloud points over 2 mm above the plane; with the
     scene camera's noise these are mostly noisy table points) | learned (an MLP on the PointNet embedding
     predicts K points in E, trained end to end through the heads' clearance features: the network says
     where the rigid tool's lowest points are, and the kinematics carry them)."""
@@ -200,7 +200,8 @@ class ContactDynamicsConfig:
         if self.tool_keypoints and not self.table_state:
             raise SchemaError("ContactDynamicsConfig.tool_keypoints needs table_state=true (heights need the plane)")
         if self.clearance_weight and not self.tool_keypoints:
-            raise SchemaError("ContactDynamicsConfig.clearance_weight needs tool_keypoints > 0 (the clearance it shapes)")
+            raise SchemaError("ContactDynamicsConfig.clearance_weight needs tool_keypoints > 0 "
+                              "(the clearance it shapes)")
         if self.keypoints_from not in ("lowest", "learned"):
             raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
@@ -677,7 +678,6 @@ def contact_dynamics_loss(
       ``cfg.latent_stop_grad``.
     - No Offset has no Δa parameters: its ``offset`` term is reported (the
       offset it cannot explain) but left out of ``loss``.
-
     - With tool keypoints, ``clearance`` is the hinge of ``cfg.clearance_weight``
       (reported, and in ``loss`` only with a weight > 0).
 
