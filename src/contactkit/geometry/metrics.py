@@ -21,7 +21,8 @@ import numpy as np
 
 from contactkit.errors import ContactkitError
 
-__all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_terms_mm2", "chamfer_mm2", "downsample", "volumetric_iou", "mesh_inside_fn"]
+__all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_terms_mm2", "chamfer_mm2", "downsample", "volumetric_iou",
+           "mesh_inside_fn"]
 
 
 def nearest_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:

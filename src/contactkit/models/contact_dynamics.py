@@ -489,15 +489,14 @@ class ContactDynamicsModel(nn.Module):
         height = (points * normal[:, None, :]).sum(-1) + offset[:, None]  # p · n + offset
         per_point = torch.cat([xyz, (height / _HEIGHT_SCALE)[..., None]], dim=-1)
         plane = torch.cat([normal, (offset / _OFFSET_SCALE)[:, None]], dim=-1)
+        z_v = self.pointnet(per_point, plane)
         keypoints = None
         if self.keypoint_mlp is not None:
-            z_v = self.pointnet(per_point, plane)
             # offsets from the cloud's mean position (the points stats), in units of _OFFSET_SCALE
             base = (self.points_mean if self.cfg.normalize_points else points.mean(1)) / _OFFSET_SCALE
             keypoints = base[..., None, :] + self.keypoint_mlp(torch.cat([z_v, plane], -1)).unflatten(
                 -1, (self.cfg.tool_keypoints, 3))
-            return z_v, plane, keypoints
-        if self.cfg.tool_keypoints:
+        elif self.cfg.tool_keypoints:
             K = min(self.cfg.tool_keypoints, points.shape[1])
             # lowest points above the band first; table points rank after every tool point
             rank = torch.where(height > _TOOL_BAND, height, height + 1.0)
@@ -506,7 +505,7 @@ class ContactDynamicsModel(nn.Module):
             if K < self.cfg.tool_keypoints:  # tiny clouds: repeat the last point
                 keypoints = torch.cat(
                     [keypoints, keypoints[:, -1:].expand(-1, self.cfg.tool_keypoints - K, -1)], dim=1)
-        return self.pointnet(per_point, plane), plane, keypoints
+        return z_v, plane, keypoints
 
     def step(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_{t+1}, Δa_{t+1} = f(z_t, a_t).
