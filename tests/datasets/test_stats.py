@@ -79,3 +79,12 @@ def test_load_stats_missing(tmp_path):
 
     with pytest.raises(ContactkitError, match="no stats.json"):
         load_stats(tmp_path)
+
+
+def test_non_finite_rows_are_left_out():
+    fs = FieldStats(Field("clearance", "float32", (None,), "m", "", "with gaps"))  # one channel
+    fs.update(np.array([0.01, np.nan, 0.03, np.inf]))
+    fs.update(np.array([0.05, 0.07, np.nan, np.nan]))
+    r = fs.result()
+    assert r["count"] == 4
+    assert r["mean"] == pytest.approx([0.04]) and r["min"] == pytest.approx([0.01]) and r["max"] == pytest.approx([0.07])

@@ -673,3 +673,39 @@ def test_clearance_hinge_pushes_the_lowest_keypoint_to_the_side_the_label_says()
         contact_dynamics_loss(model_w, batch)["clearance"].backward()
         opt.step()
     assert contact_dynamics_loss(model_w, batch)["clearance"] < 0.5 * on["clearance"]
+
+
+def test_scan_clearance_term_regresses_the_lowest_keypoint_on_free_steps_only():
+    with pytest.raises(SchemaError, match="clearance_label_weight"):
+        small_cfg(clearance_label_weight=1.0)
+    torch.manual_seed(0)
+    cfg = small_cfg(variant="no_offset", table_height=True, table_state=True, tool_keypoints=2,
+                    keypoints_from="learned", clearance_label_weight=1.0)
+    model = ContactDynamicsModel(cfg)
+    batch = make_batch()
+    with pytest.raises(SchemaError, match="'clearance'"):
+        contact_dynamics_loss(model, batch)
+    # free steps of make_batch: (0, 2), (2, 1), (2, 2), (2, 3); one of them unmeasured
+    label = torch.full((B, T + 1), 0.004)
+    label[2, 3] = float("nan")
+    label[0, 0] = 0.5  # a contact step: ignored whatever it says
+    batch["clearance"] = label
+    terms = contact_dynamics_loss(model, batch)
+    # by hand: Huber (beta 0.2) in cm, mean over the known free steps per column, summed over the columns
+    z_enc = model.encode(batch["points"].flatten(0, 1), batch["wrench_hist"].flatten(0, 1)).unflatten(0, (B, T + 1))
+    out = model.unroll(z_enc[:, 0], batch["action"])
+    heights = torch.cat([model.clearance(out["z"]).amin(-1), model.clearance(z_enc[:, 1:]).amin(-1)], 1)
+    target = torch.cat([label, label[:, 1:]], 1)
+    known = torch.cat([~batch["contact"], ~batch["contact"][:, 1:]], 1) & torch.isfinite(target)
+    err = torch.nn.functional.smooth_l1_loss(heights.clamp(max=0.03) / 0.01,
+                                             target.nan_to_num(0).clamp(max=0.03) / 0.01, reduction="none", beta=0.2)
+    expected = ((err * known).sum(0) / known.sum(0).clamp(min=1)).sum()
+    torch.testing.assert_close(terms["clearance_label"], expected)
+    assert torch.isfinite(terms["loss"])
+    # optimising it brings the lowest keypoint of the free steps to the 4 mm label
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(150):
+        opt.zero_grad()
+        contact_dynamics_loss(model, batch)["clearance_label"].backward()
+        opt.step()
+    assert contact_dynamics_loss(model, batch)["clearance_label"] < 0.2 * terms["clearance_label"]

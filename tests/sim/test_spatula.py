@@ -300,6 +300,28 @@ def test_pipeline_labeler_recovers_the_truth_line():
     assert np.median(errors) < 0.005
 
 
+@pytest.mark.parametrize("tool", ["spatula_b", "spatula_g"])
+def test_labeler_clearance_measures_a_hovering_blade(tool):
+    """The labeler's clearance (height of the lowest tool point the scan shows) against the scene's
+    rigid tip edge, hovering 2-20 mm over the table: within the blade's thickness plus a millimetre of
+    scan noise, and the same gap in the contact it reads about zero."""
+    from contactkit.pipeline.labelers.contact_line import ContactLineConfig, label_contact_line
+
+    scene = SpatulaScene(tool, seed=1)
+    cfg = ContactLineConfig(box_center_E=(0.0, 0.0, 0.25))
+    for gap in (0.003, 0.006, 0.012, 0.02):
+        obs = scene.reset(scene.pose_above_table([0.5, 0.02], gap, tilt=[0.02, -0.03, 0.0]))
+        lab = label_contact_line(transform_points(scene.scanner.X_WS, obs.scan_points()), obs.X_WE, cfg=cfg)
+        true_gap = scene.rigid_edge_W(obs.X_WE)[:, 2].min()
+        # within band_max (4 mm) a line-only label may read a hover as contact: the pipeline adds F/T
+        assert gap < cfg.band_max or not lab.contact
+        # the scanner sees the blade's upper face: the top of the edge, up to a thickness higher
+        assert -1e-3 < lab.clearance - true_gap < scene.tool.thickness + 1e-3, (gap, lab.clearance, true_gap)
+    pressed = label_contact_line(transform_points(scene.scanner.X_WS, _pressed(scene, 0.01).scan_points()),
+                                 scene.observation.X_WE, cfg=cfg)
+    assert pressed.contact and abs(pressed.clearance) < 2e-3
+
+
 # -- raw episodes ------------------------------------------------------------------------------
 
 

@@ -55,6 +55,11 @@ def test_shards_hold_windows_in_the_kind_schema(dataset):
     # canonical endpoint order: ascending y in E_t
     c = s["contact"]
     assert np.all(s["line"][c][:, 0, 1] <= s["line"][c][:, 1, 1])
+    # the scan-labelled clearance: about zero in contact, the tool's gap out of it
+    gaps = np.stack([w["clearance"] for w in ShardDataset(dataset, "train")])
+    cs = np.stack([w["contact"] for w in ShardDataset(dataset, "train")])
+    assert gaps.shape == cs.shape and np.isfinite(gaps).mean() > 0.9
+    assert np.nanmedian(np.abs(gaps[cs])) < 2e-3 and np.nanmedian(gaps[~cs]) > 2e-3
 
 
 def test_fit_checkpoint_and_eval(dataset, tmp_path):

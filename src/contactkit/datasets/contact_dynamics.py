@@ -12,7 +12,9 @@ interpolated at ``tau_t``); the observation is what the sensors saw then:
   the contact-state wrench ``c_w``);
 - ``contact`` / ``line``: the contact-line label (``labels.zarr/<ep>/contact_line``)
   of the scan nearest ``tau_t`` (within ``label_tolerance_ms``), the line moved
-  into E_t with its endpoints in canonical order (ascending y in E_t).
+  into E_t with its endpoints in canonical order (ascending y in E_t);
+- ``clearance``: that label's height of the lowest tool point above the table
+  (NaN where the label has none, e.g. labels written before the labeler measured it).
 
 The commanded motion of step t, in E_t: ``a_t = log(X_WE(t)^-1 · X_cmd(t))``
 with ``T(a) = [Rodrigues(a[3:]) | a[:3]]``, so ``X_WE(t)·T(a_t)`` is the
@@ -97,9 +99,11 @@ def make_kind() -> DatasetKind:
               "contact line c_l, endpoints by ascending y in E_t (zeros without contact)"),
         Field("line_W", "float32", (T1, 2, 3), "m", "W", "the same line in the world (zeros without contact)"),
         Field("wrench", "float32", (T1, 6), "N, N*m", "E_t", "contact-state wrench c_w (newest of wrench_hist)"),
+        Field("clearance", "float32", (T1,), "m", "table normal",
+              "scan label: height of the lowest tool point above the table (NaN when unknown)"),
         Field("X_WE", "float64", (T1, 4, 4), "m", "W", "realised end-effector poses at tau_t"),
     )
-    return DatasetKind(KIND_NAME, 1, fields, group_key="tool", build=build_samples,
+    return DatasetKind(KIND_NAME, 2, fields, group_key="tool", build=build_samples,
                        doc="Windows of T+1 commands for contact-feature dynamics (thesis 3.3.1).")
 
 
@@ -166,6 +170,7 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     c_pts = cg["points"]
     lab = labels[cfg.label]
     l_t, l_line, l_contact = lab["t"][:], lab["data"][:], lab["contact"][:]
+    l_clear = lab["clearance"][:] if "clearance" in lab else np.full(len(l_t), np.nan)
 
     n = len(cmd_t)
     X_WE = interpolate_poses(pose_t, pose_X, cmd_t)  # realised pose at each command
@@ -194,8 +199,10 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     contact = np.zeros(n, bool)
     line_E = np.zeros((n, 2, 3), np.float32)
     line_W = np.zeros((n, 2, 3), np.float32)
+    clearance = np.full(n, np.nan, np.float32)
     for k in np.flatnonzero(valid):
         li = label_idx[k]
+        clearance[k] = l_clear[li]
         if bool(l_contact[li]) and np.all(np.isfinite(l_line[li])):
             contact[k] = True
             le = _canonical(transform_points(X_EW[k], l_line[li].astype(np.float64)))
@@ -243,6 +250,7 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
                 "line": line_E[steps],
                 "line_W": line_W[steps],
                 "wrench": hist[steps, -1],
+                "clearance": clearance[steps],
                 "X_WE": X_WE[steps],
             }
         # Drop the cloud cache of the step that leaves the window.

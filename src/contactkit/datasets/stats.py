@@ -7,7 +7,8 @@ be deterministic: the same samples in the same order give the same bytes.
 For every numeric field (integer or floating, ``.npy``-encoded; bool and image
 fields have no stats) the channel axis is the last axis of the field's shape;
 a scalar field, or one whose last axis is free (``None``), is one channel over
-all its values. Per channel:
+all its values. Rows with a non-finite value (NaN marks a missing value, e.g.
+an unmeasured label) are left out. Per channel:
 
 - ``count``, ``mean``, ``std`` (population, ddof=0), ``min``, ``max``: exact,
   streamed in float64 with Chan/Welford merges (no sum-of-squares
@@ -68,6 +69,7 @@ class FieldStats:
     def update(self, value: np.ndarray) -> None:
         """Add one sample's value of the field (any array of the field's shape)."""
         rows = np.asarray(value, dtype=np.float64).reshape(-1, self.channels)
+        rows = rows[np.isfinite(rows).all(axis=1)]
         nb = rows.shape[0]
         if nb == 0:
             return

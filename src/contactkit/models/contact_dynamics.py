@@ -72,6 +72,7 @@ BATCH_FIELDS: dict[str, str] = {
     "line": "(B, T+1, 2, 3) float32 m contact line in E_t (endpoints in canonical order by y)",
     "wrench": "(B, T+1, 6) float32 N, N·m in E_t, the contact-state wrench c_w",
     "X_WE": "(B, T+1, 4, 4) float64 realised poses (optional; metrics only)",
+    "clearance": "(B, T+1) float32 m scan-labelled tool clearance, NaN unknown (needed by clearance_label_weight)",
 }
 
 
@@ -164,6 +165,16 @@ class ContactDynamicsConfig:
     0: off (not in A.1)."""
     clearance_margin: float = 0.001
     """Margin of that hinge, metres."""
+    clearance_label_weight: float = 0.0
+    """Weight of the scan-clearance term (with tool_keypoints; the batch needs a ``clearance`` field, the
+    labeler's height of the lowest tool point above the table): at every step where the label says no
+    contact and the clearance is known, the lowest keypoint's height above the plane is regressed onto
+    it (Huber in cm, both clipped at ``clearance_clip``), for the rollout's carried plane at t = 0..T and
+    for the plane fitted when encoding each observation at t = 1..T. The hinge only bounds that height;
+    this says what it is, so the keypoints measure the gap a hovering tool leaves. 0: off (not in A.1)."""
+    clearance_clip: float = 0.03
+    """Clearances above this (metres) count as this in that term: how high a tool hovers far from
+    contact does not matter for what happens next."""
 
     def __post_init__(self) -> None:
         for name in ("pointnet_widths", "pointnet_head", "wrench_hidden", "dynamics_hidden",
@@ -185,7 +196,8 @@ class ContactDynamicsConfig:
                 f"ContactDynamicsConfig: wrench_embed ({self.wrench_embed}) must be < latent ({self.latent}) "
                 "so the PointNet keeps part of z"
             )
-        for name in ("alpha", "beta", "gamma", "rho", "clearance_weight", "clearance_margin"):
+        for name in ("alpha", "beta", "gamma", "rho", "clearance_weight", "clearance_margin",
+                     "clearance_label_weight", "clearance_clip"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):
                 raise SchemaError(f"ContactDynamicsConfig.{name}: need a weight >= 0, got {value!r}")
@@ -199,9 +211,9 @@ class ContactDynamicsConfig:
             raise SchemaError(f"ContactDynamicsConfig.tool_keypoints: need an int >= 0, got {self.tool_keypoints!r}")
         if self.tool_keypoints and not self.table_state:
             raise SchemaError("ContactDynamicsConfig.tool_keypoints needs table_state=true (heights need the plane)")
-        if self.clearance_weight and not self.tool_keypoints:
-            raise SchemaError("ContactDynamicsConfig.clearance_weight needs tool_keypoints > 0 "
-                              "(the clearance it shapes)")
+        for name in ("clearance_weight", "clearance_label_weight"):
+            if getattr(self, name) and not self.tool_keypoints:
+                raise SchemaError(f"ContactDynamicsConfig.{name} needs tool_keypoints > 0 (the clearance it shapes)")
         if self.keypoints_from not in ("lowest", "learned"):
             raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
@@ -678,7 +690,9 @@ def contact_dynamics_loss(
     - No Offset has no Δa parameters: its ``offset`` term is reported (the
       offset it cannot explain) but left out of ``loss``.
     - With tool keypoints, ``clearance`` is the hinge of ``cfg.clearance_weight``
-      (reported, and in ``loss`` only with a weight > 0).
+      (reported, and in ``loss`` only with a weight > 0); with
+      ``cfg.clearance_label_weight`` > 0, ``clearance_label`` is the Huber term on the
+      scan-labelled clearance (mean over the free steps with a label, summed over t).
 
     Returns unweighted ``contact``, ``line``, ``wrench``, ``offset``,
     ``latent`` (scalars; ``clearance`` with tool keypoints) and the weighted total ``loss``.
@@ -731,6 +745,20 @@ def contact_dynamics_loss(
         sign = 1.0 - 2.0 * contact
         terms["clearance"] = F.relu((cfg.clearance_margin - sign * lowest) / _HEIGHT_SCALE).mean(0).sum()
         loss = loss + cfg.clearance_weight * terms["clearance"]
+    if cfg.clearance_label_weight:
+        if "clearance" not in batch:
+            raise SchemaError("contact_dynamics_loss: clearance_label_weight needs the batch field 'clearance' "
+                              "(contact_dynamics shards of kind version 2, labelled by contact_line v2)")
+        label = batch["clearance"].to(lowest.dtype)
+        known = (torch.isfinite(label) & (contact < 0.5)).to(lowest.dtype)
+        target = label.nan_to_num(0.0).clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE
+        # the rollout (carried plane, t = 0..T) and each encoded observation (fitted plane, t = 1..T)
+        heights = torch.cat([lowest, model.clearance(z_enc[:, 1:]).amin(-1)], dim=1)
+        target, known = torch.cat([target, target[:, 1:]], 1), torch.cat([known, known[:, 1:]], 1)
+        err = F.smooth_l1_loss(heights.clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE, target,
+                               reduction="none", beta=0.2)
+        terms["clearance_label"] = ((err * known).sum(0) / known.sum(0).clamp(min=1.0)).sum()
+        loss = loss + cfg.clearance_label_weight * terms["clearance_label"]
     terms["loss"] = loss
     return terms
 

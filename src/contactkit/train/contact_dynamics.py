@@ -143,7 +143,10 @@ def predict_split(model, data_dir: Path, split: str, batch_size: int = 64,
     episodes: only windows of these episode ids (None: all).
 
     Returns per-window arrays: predicted/true contact (N,T+1), world-frame line
-    error (N,T+1) metres, force / torque error (N,T+1), true contact.
+    error (N,T+1) metres, force / torque error (N,T+1), true contact; for a model
+    with tool keypoints and shards with the scan clearance, ``clearance_err``
+    (N,T+1) metres, the lowest keypoint's height over the carried plane minus the
+    labelled clearance (NaN where the label says contact or has none).
     """
     from contactkit.datasets.loader import ShardDataset
 
@@ -169,6 +172,10 @@ def predict_split(model, data_dir: Path, split: str, batch_size: int = 64,
         out["line_err_E"].append(line_distance(pred["line"], b["line"]).numpy())
         out["contact_pred"].append((pred["contact_prob"] > 0.5).numpy())
         out["contact_true"].append(b["contact"].numpy().astype(bool))
+        if getattr(getattr(model, "cfg", None), "tool_keypoints", 0) and "clearance" in batch[0]:
+            label = np.stack([s["clearance"] for s in batch]).astype(np.float64)
+            err = model.clearance(pred["z"]).amin(-1).double().numpy() - label
+            out.setdefault("clearance_err", []).append(np.where(b["contact"].numpy(), np.nan, err))
         if "wrench" in pred:
             d = (pred["wrench"] - b["wrench"]).numpy()
             out["force_err"].append(np.linalg.norm(d[..., :3], axis=-1))
@@ -207,6 +214,12 @@ def metrics_from_predictions(p: dict[str, np.ndarray]) -> dict[str, Any]:
             for name, m in (("make", ~c0 & c), ("break", c0 & ~c)):
                 row[f"{name}_windows"] = int(m.sum())
                 row[f"{name}_accuracy"] = float(right[m].mean()) if m.any() else None
+        if "clearance_err" in p:
+            e = p["clearance_err"][:, t]
+            e = e[np.isfinite(e)]
+            # out of contact: the keypoints' gap to the table against the scan's (median, and its spread)
+            row["clearance_bias_mm"] = float(np.median(e) * 1e3) if len(e) else None
+            row["clearance_mad_mm"] = float(np.median(np.abs(e - np.median(e))) * 1e3) if len(e) else None
         if "force_err" in p:
             row["force_error_N"] = float(p["force_err"][:, t].mean())
             row["torque_error_Nm"] = float(p["torque_err"][:, t].mean())

@@ -49,10 +49,11 @@ __all__ = [
     "label_contact_line",
     "line_error",
     "label_episode_contact_lines",
+    "tool_clearance",
 ]
 
 LABELER_NAME = "contact_line"
-LABELER_VERSION = "1"
+LABELER_VERSION = "2"
 
 _CONTACT_FROM = ("line", "ft", "both", "either")
 _REFINE = ("edge", "none")
@@ -165,6 +166,9 @@ class ContactLineLabel:
     line_E: (2, 3) the same endpoints in E; None without a line or without X_WE.
     n_points: points in the cluster the line came from (0 without a line).
     plane: (4,) the table plane [n, d] in W, normal pointing up (away from the table).
+    clearance: height above the table of the lowest tool point the scan shows, m (the gap a hovering tool
+        leaves; about the band's lower end in contact); NaN when no cluster of ``min_cluster_points`` lies
+        in the clip box above the band's lower end. See :func:`tool_clearance`.
     """
 
     contact: bool
@@ -172,6 +176,7 @@ class ContactLineLabel:
     line_E: np.ndarray | None
     n_points: int
     plane: np.ndarray = field(repr=False)
+    clearance: float = float("nan")
 
 
 # --------------------------------------------------------------------------- geometry
@@ -193,6 +198,33 @@ def line_error(pred: np.ndarray, true: np.ndarray) -> float | np.ndarray:
     swap = 0.5 * np.linalg.norm(p - t[..., ::-1, :], axis=-1).sum(axis=-1)
     err = np.minimum(same, swap)
     return float(err) if err.ndim == 0 else err
+
+
+_CLEARANCE_CANDIDATES = 4000
+"""tool_clearance clusters at most this many of the lowest points over the band (the tool's lower end)."""
+
+
+def tool_clearance(P: np.ndarray, h: np.ndarray, cfg: ContactLineConfig) -> float:
+    """Height above the table of the lowest tool point, m, or NaN when no tool is seen.
+
+    P: (N, 3) scan points in the clip box above the band's lower end, h: (N,) their heights. The lowest
+    points are clustered (``cluster_radius``); clusters under ``min_cluster_points`` are noise (stray
+    table points over the band), and of the points in the others the third lowest is the clearance, so
+    one noisy point does not set it. It is measured on the scanned surface: for a blade seen from above,
+    the top of its edge, a blade thickness over its lowest point.
+    """
+    if len(P) < cfg.min_cluster_points:
+        return float("nan")
+    if len(P) > _CLEARANCE_CANDIDATES:
+        low = np.argpartition(h, _CLEARANCE_CANDIDATES - 1)[:_CLEARANCE_CANDIDATES]
+        P, h = P[low], h[low]
+    labels = radius_clusters(P, cfg.cluster_radius)
+    sizes = np.bincount(labels)
+    keep = sizes[labels] >= cfg.min_cluster_points
+    if not keep.any():
+        return float("nan")
+    hk = np.sort(h[keep])
+    return float(hk[min(2, len(hk) - 1)])
 
 
 def _table_plane(
@@ -402,6 +434,8 @@ def label_contact_line(
     boxed = in_box(points_W, X_WB, cfg.box_size)
     cand = (h >= band_min) & (h <= cfg.band_max) & boxed
     P, hP = points_W[cand], h[cand]
+    over = boxed & (h >= band_min)
+    clearance = tool_clearance(points_W[over], h[over], cfg)
 
     line_W = None
     n_points = 0
@@ -435,7 +469,8 @@ def label_contact_line(
     else:
         ft = force > cfg.force_threshold
         contact = {"ft": ft, "both": found and ft, "either": found or ft}[cfg.contact_from]
-    return ContactLineLabel(contact=bool(contact), line_W=line_W, line_E=line_E, n_points=n_points, plane=plane)
+    return ContactLineLabel(contact=bool(contact), line_W=line_W, line_E=line_E, n_points=n_points, plane=plane,
+                            clearance=clearance)
 
 
 # --------------------------------------------------------------------------- stage
@@ -470,7 +505,8 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
 
     Writes ``t`` int64 [K], ``data`` float64 [K, 2, 3] (line in W, NaN when
     none), ``contact`` bool [K], ``line_E`` float64 [K, 2, 3] (NaN when none),
-    ``n_points`` int64 [K]; attrs ``units``, ``frame``, ``labeler``. The pose
+    ``n_points`` int64 [K], ``clearance`` float64 [K] (m, NaN when no tool was seen); attrs ``units``,
+    ``frame``, ``labeler``. The pose
     at each scan is interpolated (linear + slerp); the wrench is the mean of
     the samples within ``wrench_window_s``. Returns a summary dict.
 
@@ -516,6 +552,7 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
     line_E = np.full((K, 2, 3), np.nan)
     contact = np.zeros(K, dtype=bool)
     n_points = np.zeros(K, dtype=np.int64)
+    clearance = np.full(K, np.nan)
     for k in range(K):
         t = int(t_scan[k])
         if abs(int(t_pose[_nearest(t_pose, t)]) - t) > gap_ns:
@@ -541,6 +578,7 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
             raise EpisodeError(f"{episode}: scan {k} at t={t} ns: {exc}") from None
         contact[k] = lab.contact
         n_points[k] = lab.n_points
+        clearance[k] = lab.clearance
         if lab.line_W is not None:
             data[k] = lab.line_W
             line_E[k] = lab.line_E
@@ -554,6 +592,8 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
     out.create_array("contact", data=contact, attributes={"doc": "binary contact c_b"})
     out.create_array("line_E", data=line_E, attributes={"units": "m", "frame": "E", "doc": "endpoints in E at the scan"})
     out.create_array("n_points", data=n_points, attributes={"doc": "points in the line's cluster"})
+    out.create_array("clearance", data=clearance, attributes={
+        "units": "m", "doc": "height above the table of the lowest tool point in the clip box, NaN when none"})
     return {
         "scans": K,
         "contact": int(contact.sum()),
