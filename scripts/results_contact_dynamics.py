@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # ≤ 10k windows; generation plus training of one model well inside 90 min on 2 cores
-    "cpu": {"episodes": 240, "steps": 40, "epochs": 40, "n_points": 256, "runs": 5, "max_steps": 20},
+    "cpu": {"episodes": 240, "steps": 40, "epochs": 60, "n_points": 256, "runs": 5, "max_steps": 20},
     "quick": {"episodes": 24, "steps": 24, "epochs": 2, "n_points": 256, "runs": 1, "max_steps": 12},
 }
 VARIANTS = ("full", "no_offset", "vision_only")

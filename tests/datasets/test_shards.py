@@ -159,6 +159,23 @@ def test_image_fields_round_trip(tmp_path):
     assert stats["fields"] == {}  # images have no stats
 
 
+def test_nan_missing_fields_carry_nan_and_nothing_else(tmp_path):
+    with pytest.raises(SchemaError, match="nan_missing needs a floating"):
+        Field("n", "int64", (), nan_missing=True)
+    kind = DatasetKind("gappy", 1, (Field("gap", "float32", (3,), "m", nan_missing=True), Field("x", "float32", (3,))))
+    samples = [{"gap": np.array([0.1, np.nan, 0.3], np.float32), "x": np.zeros(3, np.float32)}]
+    stage_episode_samples(kind, "e", "e", samples, tmp_path / "st")
+    pack_shards(kind, [tmp_path / "st"], tmp_path / "out", split_cfg={"fractions": {"train": 1.0}})
+    assert read_manifest(tmp_path / "out")["fields"]["gap"]["nan_missing"] is True
+    with tarfile.open(tmp_path / "out" / "shards" / "train" / "shard-000000.tar") as tar:
+        got = decode_member("npy", tar.extractfile("e__000000.gap.npy").read())
+    np.testing.assert_array_equal(got, samples[0]["gap"])  # NaN kept where it was
+    for bad in ({"gap": np.array([0.1, np.inf, 0.3], np.float32), "x": np.zeros(3, np.float32)},
+                {"gap": np.zeros(3, np.float32), "x": np.array([np.nan, 0, 0], np.float32)}):
+        with pytest.raises(EpisodeError, match="non-finite"):
+            stage_episode_samples(kind, "e", "e", [bad], tmp_path / f"bad{len(list(tmp_path.iterdir()))}")
+
+
 def test_stage_rejects_bad_input(tmp_path):
     bad = list(toy_samples(0, 3))
     bad[1]["x"] = np.array([0, np.nan, 0], np.float32)

@@ -709,3 +709,25 @@ def test_scan_clearance_term_regresses_the_lowest_keypoint_on_free_steps_only():
         contact_dynamics_loss(model, batch)["clearance_label"].backward()
         opt.step()
     assert contact_dynamics_loss(model, batch)["clearance_label"] < 0.2 * terms["clearance_label"]
+
+
+@pytest.mark.parametrize("encoder", ["shared", "detached", "own"])
+def test_keypoint_encoder_decides_what_the_scan_clearance_term_trains(encoder):
+    with pytest.raises(SchemaError, match="keypoint_encoder"):
+        small_cfg(keypoint_encoder="mine")
+    torch.manual_seed(0)
+    cfg = small_cfg(variant="no_offset", table_height=True, table_state=True, tool_keypoints=2,
+                    keypoints_from="learned", clearance_label_weight=1.0, keypoint_encoder=encoder)
+    model = ContactDynamicsModel(cfg)
+    assert (model.keypoint_pointnet is not None) == (encoder == "own")
+    batch = make_batch()
+    batch["clearance"] = torch.full((B, T + 1), 0.004)
+    contact_dynamics_loss(model, batch)["clearance_label"].backward()
+
+    def grad(module):
+        return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+    assert grad(model.keypoint_mlp) > 0
+    assert (grad(model.pointnet) > 0) == (encoder == "shared")
+    if encoder == "own":
+        assert grad(model.keypoint_pointnet) > 0

@@ -100,7 +100,7 @@ def make_kind() -> DatasetKind:
         Field("line_W", "float32", (T1, 2, 3), "m", "W", "the same line in the world (zeros without contact)"),
         Field("wrench", "float32", (T1, 6), "N, N*m", "E_t", "contact-state wrench c_w (newest of wrench_hist)"),
         Field("clearance", "float32", (T1,), "m", "table normal",
-              "scan label: height of the lowest tool point above the table (NaN when unknown)"),
+              "scan label: height of the lowest tool point above the table (NaN when unknown)", nan_missing=True),
         Field("X_WE", "float64", (T1, 4, 4), "m", "W", "realised end-effector poses at tau_t"),
     )
     return DatasetKind(KIND_NAME, 2, fields, group_key="tool", build=build_samples,

@@ -59,6 +59,9 @@ class Field:
         doc: one line saying what the field holds.
         encoding: ``"npy"`` (any dtype) or ``"png"`` / ``"jpg"`` for uint8
             images of shape ``(H, W)`` or ``(H, W, 3)`` RGB.
+        nan_missing: a floating field whose NaN entries mean "not measured"
+            (the shard writer accepts NaN there, still not inf; stats skip it).
+            Every other float field must be finite.
     """
 
     name: str
@@ -68,6 +71,7 @@ class Field:
     frame: str = ""
     doc: str = ""
     encoding: str = "npy"
+    nan_missing: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _FIELD_NAME.match(self.name):
@@ -94,6 +98,8 @@ class Field:
             raise SchemaError(
                 f"field {self.name!r}: encoding {self.encoding!r} is not one of {ENCODINGS}"
             )
+        if self.nan_missing and dtype.kind != "f":
+            raise SchemaError(f"field {self.name!r}: nan_missing needs a floating dtype, got {dtype}")
         if self.encoding != "npy":
             is_image = len(self.shape) == 2 or (len(self.shape) == 3 and self.shape[2] == 3)
             if self.dtype != "uint8" or not is_image:
@@ -116,6 +122,7 @@ class Field:
             "frame": self.frame,
             "doc": self.doc,
             "encoding": self.encoding,
+            **({"nan_missing": True} if self.nan_missing else {}),
         }
 
 

@@ -168,7 +168,7 @@ def stage_episode_samples(
                 raise SchemaError(f"episode {episode_id} step {step}: {exc}") from exc
             for f in kind.fields:
                 value = sample[f.name]
-                if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+                if value.dtype.kind == "f" and not np.all(np.isfinite(value) | (f.nan_missing & np.isnan(value))):
                     raise EpisodeError(
                         f"episode {episode_id} step {step}: field {f.name!r} has non-finite values"
                     )

@@ -157,6 +157,10 @@ class ContactDynamicsConfig:
     where the rigid tool's lowest points are, and the kinematics carry them)."""
     keypoint_hidden: tuple[int, ...] = (128,)
     """Hidden widths of the keypoint MLP (keypoints_from = learned): PointNet embedding -> ... -> 3K."""
+    keypoint_encoder: str = "shared"
+    """What the keypoint MLP reads (keypoints_from = learned): shared (the PointNet embedding of z, the
+    keypoint terms shaping it too) | detached (the same embedding, no gradient back into the PointNet) |
+    own (a second PointNet of the same widths, so the keypoint terms leave the latent's encoder alone)."""
     clearance_weight: float = 0.0
     """Weight of the clearance hinge term (with tool_keypoints): at every step of the rollout the lowest
     keypoint's height above the carried plane must be below ``-clearance_margin`` when the label says
@@ -214,6 +218,9 @@ class ContactDynamicsConfig:
         for name in ("clearance_weight", "clearance_label_weight"):
             if getattr(self, name) and not self.tool_keypoints:
                 raise SchemaError(f"ContactDynamicsConfig.{name} needs tool_keypoints > 0 (the clearance it shapes)")
+        if self.keypoint_encoder not in ("shared", "detached", "own"):
+            raise SchemaError(f"ContactDynamicsConfig.keypoint_encoder: {self.keypoint_encoder!r} is not "
+                              "shared | detached | own")
         if self.keypoints_from not in ("lowest", "learned"):
             raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
@@ -402,9 +409,13 @@ class ContactDynamicsModel(nn.Module):
         self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
         self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
         head_in = cfg.state_dim + (_CLEARANCE_DIM if cfg.tool_keypoints else 0)
+        learned = bool(cfg.tool_keypoints) and cfg.keypoints_from == "learned"
         self.keypoint_mlp = (
-            mlp(vision_dim + _PLANE_DIM, cfg.keypoint_hidden, 3 * cfg.tool_keypoints)
-            if cfg.tool_keypoints and cfg.keypoints_from == "learned" else None
+            mlp(vision_dim + _PLANE_DIM, cfg.keypoint_hidden, 3 * cfg.tool_keypoints) if learned else None
+        )
+        self.keypoint_pointnet = (
+            PointNetEncoder(vision_dim, cfg.pointnet_widths, cfg.pointnet_head, in_dim=4, global_dim=4)
+            if learned and cfg.keypoint_encoder == "own" else None
         )
         self.contact_head = mlp(head_in, cfg.contact_hidden, 1)
         self.line_head = mlp(head_in, cfg.line_hidden, 6)
@@ -506,7 +517,11 @@ class ContactDynamicsModel(nn.Module):
         if self.keypoint_mlp is not None:
             # offsets from the cloud's mean position (the points stats), in units of _OFFSET_SCALE
             base = (self.points_mean if self.cfg.normalize_points else points.mean(1)) / _OFFSET_SCALE
-            keypoints = base[..., None, :] + self.keypoint_mlp(torch.cat([z_v, plane], -1)).unflatten(
+            if self.keypoint_pointnet is not None:
+                z_k = self.keypoint_pointnet(per_point, plane)
+            else:
+                z_k = z_v.detach() if self.cfg.keypoint_encoder == "detached" else z_v
+            keypoints = base[..., None, :] + self.keypoint_mlp(torch.cat([z_k, plane], -1)).unflatten(
                 -1, (self.cfg.tool_keypoints, 3))
         elif self.cfg.tool_keypoints:
             K = min(self.cfg.tool_keypoints, points.shape[1])

@@ -31,5 +31,8 @@ table_state: false       # carry the table plane in the state, moved by the kine
 tool_keypoints: 0        # with table_state: K lowest tool points carried; heads read their clearance
 keypoints_from: lowest   # lowest (cloud points) | learned (an MLP on the PointNet embedding predicts them)
 keypoint_hidden: [128]   # hidden widths of that MLP
+keypoint_encoder: shared # what that MLP reads: shared | detached (no gradient into the PointNet) | own PointNet
 clearance_weight: 0.0    # hinge: lowest keypoint below the table in contact, above it out of contact
 clearance_margin: 0.001  # m
+clearance_label_weight: 0.0  # out of contact, regress the lowest keypoint onto the scan clearance label
+clearance_clip: 0.03     # m: clearances above this count as this there
