@@ -645,6 +645,16 @@ def test_learned_keypoints_are_trained_through_the_clearance_and_fixed_to_the_fl
     assert model.keypoint_mlp[-1].weight.grad.abs().sum() > 0
 
 
+def _optimise_term(model, batch, term: str, steps: int, lr: float) -> torch.Tensor:
+    """Adam on one loss term alone for ``steps`` steps; the term's value afterwards."""
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    for _ in range(steps):
+        opt.zero_grad()
+        contact_dynamics_loss(model, batch)[term].backward()
+        opt.step()
+    return contact_dynamics_loss(model, batch)[term]
+
+
 def test_clearance_hinge_pushes_the_lowest_keypoint_to_the_side_the_label_says():
     with pytest.raises(SchemaError, match="clearance_weight"):
         small_cfg(clearance_weight=1.0)
@@ -667,12 +677,7 @@ def test_clearance_hinge_pushes_the_lowest_keypoint_to_the_side_the_label_says()
     expected = torch.relu((0.001 - sign * lowest) / 0.01).mean(0).sum()
     torch.testing.assert_close(off["clearance"], expected)
     # a few steps on the hinge alone move the lowest keypoints to the labelled side
-    opt = torch.optim.Adam(model_w.parameters(), lr=1e-3)
-    for _ in range(60):
-        opt.zero_grad()
-        contact_dynamics_loss(model_w, batch)["clearance"].backward()
-        opt.step()
-    assert contact_dynamics_loss(model_w, batch)["clearance"] < 0.5 * on["clearance"]
+    assert _optimise_term(model_w, batch, "clearance", steps=60, lr=1e-3) < 0.5 * on["clearance"]
 
 
 def test_scan_clearance_term_regresses_the_lowest_keypoint_on_free_steps_only():
@@ -703,12 +708,7 @@ def test_scan_clearance_term_regresses_the_lowest_keypoint_on_free_steps_only():
     torch.testing.assert_close(terms["clearance_label"], expected)
     assert torch.isfinite(terms["loss"])
     # optimising it brings the lowest keypoint of the free steps to the 4 mm label
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    for _ in range(150):
-        opt.zero_grad()
-        contact_dynamics_loss(model, batch)["clearance_label"].backward()
-        opt.step()
-    assert contact_dynamics_loss(model, batch)["clearance_label"] < 0.2 * terms["clearance_label"]
+    assert _optimise_term(model, batch, "clearance_label", steps=150, lr=3e-3) < 0.2 * terms["clearance_label"]
 
 
 @pytest.mark.parametrize("encoder", ["shared", "detached", "own"])

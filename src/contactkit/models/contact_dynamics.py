@@ -764,13 +764,13 @@ def contact_dynamics_loss(
         if "clearance" not in batch:
             raise SchemaError("contact_dynamics_loss: clearance_label_weight needs the batch field 'clearance' "
                               "(contact_dynamics shards of kind version 2, labelled by contact_line v2)")
-        label = batch["clearance"].to(lowest.dtype)
-        known = (torch.isfinite(label) & (contact < 0.5)).to(lowest.dtype)
-        target = label.nan_to_num(0.0).clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE
         # the rollout (carried plane, t = 0..T) and each encoded observation (fitted plane, t = 1..T)
         heights = torch.cat([lowest, model.clearance(z_enc[:, 1:]).amin(-1)], dim=1)
-        target, known = torch.cat([target, target[:, 1:]], 1), torch.cat([known, known[:, 1:]], 1)
-        err = F.smooth_l1_loss(heights.clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE, target,
+        label = batch["clearance"].to(lowest.dtype)
+        label, free = torch.cat([label, label[:, 1:]], 1), torch.cat([contact, contact[:, 1:]], 1) < 0.5
+        known = (torch.isfinite(label) & free).to(lowest.dtype)
+        err = F.smooth_l1_loss(heights.clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE,
+                               label.nan_to_num(0.0).clamp(max=cfg.clearance_clip) / _HEIGHT_SCALE,
                                reduction="none", beta=0.2)
         terms["clearance_label"] = ((err * known).sum(0) / known.sum(0).clamp(min=1.0)).sum()
         loss = loss + cfg.clearance_label_weight * terms["clearance_label"]

@@ -432,10 +432,10 @@ def label_contact_line(
         centre = np.median(above, axis=0) if len(above) else points_W.mean(axis=0)
         X_WB = make_pose(plane_basis(plane), centre)
     boxed = in_box(points_W, X_WB, cfg.box_size)
-    cand = (h >= band_min) & (h <= cfg.band_max) & boxed
-    P, hP = points_W[cand], h[cand]
     over = boxed & (h >= band_min)
     clearance = tool_clearance(points_W[over], h[over], cfg)
+    cand = over & (h <= cfg.band_max)
+    P, hP = points_W[cand], h[cand]
 
     line_W = None
     n_points = 0
