@@ -731,3 +731,25 @@ def test_keypoint_encoder_decides_what_the_scan_clearance_term_trains(encoder):
     assert (grad(model.pointnet) > 0) == (encoder == "shared")
     if encoder == "own":
         assert grad(model.keypoint_pointnet) > 0
+
+
+@pytest.mark.parametrize("heights", ["summary", "each"])
+def test_head_heights_decide_which_keypoint_heights_every_head_reads(heights):
+    with pytest.raises(SchemaError, match="head_heights"):
+        small_cfg(head_heights="all")
+    torch.manual_seed(0)
+    K = 3
+    model = ContactDynamicsModel(small_cfg(variant="no_offset", table_height=True, table_state=True, tool_keypoints=K,
+                                           keypoints_from="learned", head_heights=heights))
+    batch = make_batch()
+    z = model.encode(batch["points"][:, 0], batch["wrench_hist"][:, 0])
+    seen = {}
+    hooks = [getattr(model, f"{name}_head").register_forward_hook(
+        lambda mod, args, out, name=name: seen.__setitem__(name, args[0])) for name in ("contact", "line", "wrench")]
+    model.decode(z)
+    for h in hooks:
+        h.remove()
+    h = model.clearance(z) / 0.01  # cm
+    expected = [z, h.amin(-1, keepdim=True), h.mean(-1, keepdim=True)] + ([h] if heights == "each" else [])
+    for name, x in seen.items():
+        torch.testing.assert_close(x, torch.cat(expected, -1), msg=name)

@@ -161,6 +161,10 @@ class ContactDynamicsConfig:
     """What the keypoint MLP reads (keypoints_from = learned): shared (the PointNet embedding of z, the
     keypoint terms shaping it too) | detached (the same embedding, no gradient back into the PointNet) |
     own (a second PointNet of the same widths, so the keypoint terms leave the latent's encoder alone)."""
+    head_heights: str = "summary"
+    """Which keypoint heights the heads read beside the state (with tool_keypoints): summary (the lowest and the
+    mean) | each (those two and every keypoint's own height, so a head can tell a level edge from a tilted one
+    touching at a corner: which part of the edge is near the table is what the contact line is)."""
     clearance_weight: float = 0.0
     """Weight of the clearance hinge term (with tool_keypoints): at every step of the rollout the lowest
     keypoint's height above the carried plane must be below ``-clearance_margin`` when the label says
@@ -221,6 +225,8 @@ class ContactDynamicsConfig:
         if self.keypoint_encoder not in ("shared", "detached", "own"):
             raise SchemaError(f"ContactDynamicsConfig.keypoint_encoder: {self.keypoint_encoder!r} is not "
                               "shared | detached | own")
+        if self.head_heights not in ("summary", "each"):
+            raise SchemaError(f"ContactDynamicsConfig.head_heights: {self.head_heights!r} is not summary | each")
         if self.keypoints_from not in ("lowest", "learned"):
             raise SchemaError(f"ContactDynamicsConfig.keypoints_from: {self.keypoints_from!r} is not lowest | learned")
 
@@ -409,6 +415,8 @@ class ContactDynamicsModel(nn.Module):
         self.dynamics_mlp = mlp(zq, cfg.dynamics_hidden, cfg.latent)
         self.offset_mlp = mlp(zq, cfg.offset_hidden, 6) if cfg.has_offset else None
         head_in = cfg.state_dim + (_CLEARANCE_DIM if cfg.tool_keypoints else 0)
+        if cfg.tool_keypoints and cfg.head_heights == "each":
+            head_in += cfg.tool_keypoints
         learned = bool(cfg.tool_keypoints) and cfg.keypoints_from == "learned"
         self.keypoint_mlp = (
             mlp(vision_dim + _PLANE_DIM, cfg.keypoint_hidden, 3 * cfg.tool_keypoints) if learned else None
@@ -592,7 +600,10 @@ class ContactDynamicsModel(nn.Module):
     def _heads(self, z: torch.Tensor, wrench: bool):
         if self.cfg.tool_keypoints:
             h = self.clearance(z) / _HEIGHT_SCALE
-            z = torch.cat([z, h.amin(-1, keepdim=True), h.mean(-1, keepdim=True)], dim=-1)
+            parts = [z, h.amin(-1, keepdim=True), h.mean(-1, keepdim=True)]
+            if self.cfg.head_heights == "each":
+                parts.append(h)
+            z = torch.cat(parts, dim=-1)
         logit = self.contact_head(z).squeeze(-1)
         line = self.denormalize("line", self.line_head(z).unflatten(-1, (2, 3)))
         w = self.denormalize("wrench", self.wrench_head(z)) if wrench else None

@@ -32,6 +32,7 @@ tool_keypoints: 0        # with table_state: K lowest tool points carried; heads
 keypoints_from: lowest   # lowest (cloud points) | learned (an MLP on the PointNet embedding predicts them)
 keypoint_hidden: [128]   # hidden widths of that MLP
 keypoint_encoder: shared # what that MLP reads: shared | detached (no gradient into the PointNet) | own PointNet
+head_heights: summary    # keypoint heights the heads read: summary (lowest, mean) | each (also every keypoint's)
 clearance_weight: 0.0    # hinge: lowest keypoint below the table in contact, above it out of contact
 clearance_margin: 0.001  # m
 clearance_label_weight: 0.0  # out of contact, regress the lowest keypoint onto the scan clearance label
