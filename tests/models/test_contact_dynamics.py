@@ -15,7 +15,9 @@ from contactkit.models.contact_dynamics import (
     ContactDynamicsModel,
     RigidBaseline,
     RigidBaselineConfig,
+    centre_of_pressure,
     contact_dynamics_loss,
+    dominant_plane,
     line_distance,
     line_error_world,
     line_to_world,
@@ -753,3 +755,54 @@ def test_head_heights_decide_which_keypoint_heights_every_head_reads(heights):
     expected = [z, h.amin(-1, keepdim=True), h.mean(-1, keepdim=True)] + ([h] if heights == "each" else [])
     for name, x in seen.items():
         torch.testing.assert_close(x, torch.cat(expected, -1), msg=name)
+
+
+def test_centre_of_pressure_finds_where_a_force_meets_the_table():
+    g = torch.Generator().manual_seed(3)
+    # a tilted table 0.25 m below E, and forces applied at points on it
+    n = torch.nn.functional.normalize(torch.tensor([[0.1, -0.05, -1.0]]), dim=-1).expand(4, 3)
+    plane = torch.cat([n, torch.full((4, 1), 0.25 / 0.1)], -1)
+    points = torch.randn(4, 2, 3, generator=g) * 0.04
+    points = points - n[:, None] * ((points * n[:, None]).sum(-1, keepdim=True) + 0.25)  # onto the plane
+    # forces mostly along the normal (into the tool), with friction; the last one tangential, the third tiny
+    force = -n[:, None] * torch.tensor([[8.0], [3.0], [0.05], [0.0]]).view(4, 1, 1) + torch.randn(4, 2, 3, generator=g)
+    force[3] = torch.tensor([2.0, 1.0, 0.0]) - n[3] * (n[3] @ torch.tensor([2.0, 1.0, 0.0]))
+    moment = torch.linalg.cross(points, force)
+    out = centre_of_pressure(torch.cat([force, moment], -1), plane)
+    nF = (force * n[:, None]).sum(-1)
+    gate = nF ** 2 / (nF ** 2 + 1.0)
+    torch.testing.assert_close(out[..., 3], gate)
+    # where the normal force is well over 1 N, the centre of pressure is the point of application
+    strong = nF.abs() > 1.0
+    assert strong[:2].all() and not strong[3].any()
+    torch.testing.assert_close(out[..., :3][strong] / gate[strong][:, None] * 0.1, points[strong], atol=1e-5, rtol=0)
+    # a force along the table says nothing, and nothing is ever NaN or far away
+    assert out[3].abs().max() < 1e-6 and torch.isfinite(out).all() and out[..., :3].abs().max() <= 5.0
+    # the same wrench read against a plane 1 cm lower moves the point along the force's line of action
+    lower = plane.clone()
+    lower[:, 3] += 0.1
+    moved = centre_of_pressure(torch.cat([force, moment], -1), lower)[0, 0, :3] / gate[0, 0] * 0.1
+    along = moved - points[0, 0]
+    torch.testing.assert_close(torch.linalg.cross(along, force[0, 0]), torch.zeros(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close((along * n[0]).sum(), torch.tensor(-0.01), atol=1e-6, rtol=0)
+
+
+def test_wrench_cop_feeds_the_wrench_mlp_the_centre_of_pressure():
+    with pytest.raises(SchemaError, match="wrench_cop"):
+        small_cfg(wrench_cop=True)
+    torch.manual_seed(0)
+    cfg = small_cfg(table_height=True, wrench_cop=True)
+    model = ContactDynamicsModel(cfg)
+    assert model.wrench_mlp[0].in_features == cfg.n_wrench_hist * 10
+    batch = make_batch()
+    seen = {}
+    model.wrench_mlp.register_forward_hook(lambda mod, args, out: seen.__setitem__("x", args[0]))
+    z = model.encode(batch["points"][:, 0], batch["wrench_hist"][:, 0])
+    assert z.shape == (B, cfg.state_dim) and torch.isfinite(z).all()
+    normal, offset = dominant_plane(batch["points"][:, 0])
+    cop = centre_of_pressure(batch["wrench_hist"][:, 0], torch.cat([normal, offset[:, None] / 0.1], -1))
+    expected = torch.cat([model.normalize("wrench", batch["wrench_hist"][:, 0]), cop], -1).flatten(-2)
+    torch.testing.assert_close(seen["x"], expected)
+    # the loss trains through it
+    contact_dynamics_loss(model, batch)["loss"].backward()
+    assert model.wrench_mlp[0].weight.grad[:, 6:10].abs().sum() > 0

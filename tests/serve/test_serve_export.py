@@ -114,12 +114,12 @@ def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
     np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
 
 
-@pytest.mark.parametrize("table_state, keypoints, keypoints_from, keypoint_encoder, head_heights",
-                         [(False, 0, "lowest", "shared", "summary"), (True, 0, "lowest", "shared", "summary"),
-                          (True, 8, "lowest", "shared", "summary"), (True, 4, "learned", "shared", "summary"),
-                          (True, 4, "learned", "own", "each")])
+@pytest.mark.parametrize("table_state, keypoints, keypoints_from, keypoint_encoder, extra",
+                         [(False, 0, "lowest", "shared", {}), (True, 0, "lowest", "shared", {}),
+                          (True, 8, "lowest", "shared", {}), (True, 4, "learned", "shared", {}),
+                          (True, 4, "learned", "own", {"head_heights": "each", "wrench_cop": True})])
 def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, keypoints_from, keypoint_encoder,
-                                            head_heights):
+                                            extra):
     # The cd_cpu preset's encoder (standardised cloud + dominant-plane channel) is plain matmuls:
     # it must export and agree with torch on a table-like cloud, not only on random points.
     from serve_fixtures import STATS
@@ -133,8 +133,7 @@ def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, ke
                                 offset_hidden=(16,), contact_hidden=(8,), line_hidden=(16,),
                                 wrench_head_hidden=(16,), normalize_points=True, table_height=True,
                                 table_state=table_state, tool_keypoints=keypoints,
-                                keypoints_from=keypoints_from, keypoint_encoder=keypoint_encoder,
-                                head_heights=head_heights)
+                                keypoints_from=keypoints_from, keypoint_encoder=keypoint_encoder, **extra)
     stats = {"fields": {**STATS["fields"], "points": {"mean": [0.0, 0.0, 0.27], "std": [0.1, 0.1, 0.04]}}}
     model = ContactDynamicsModel(cfg)
     model.set_normalization(stats)

@@ -131,6 +131,12 @@ class ContactDynamicsConfig:
     """Give the PointNet each point's height above the cloud's dominant plane (the table, fitted robustly
     in :meth:`~ContactDynamicsModel.encode`, see :func:`dominant_plane`) as a 4th channel, and the plane
     itself beside the pooled feature (not in A.1: a max-pool resolves a millimetre tip-table gap badly)."""
+    wrench_cop: bool = False
+    """With table_height (full / no_offset): the wrench MLP also reads, for each wrench of the history, the
+    point where its line of action meets the cloud's table plane (the centre of pressure a force plate
+    measures, in E, decimetres) and how much of the force is normal to the plane (0..1). One extrinsic
+    contact puts the point on it, a line of contact at its middle: what tells a level edge from one corner.
+    Recovering it from (F, M) takes a division an MLP finds hard to learn (not in A.1)."""
     offset_detach: bool = False
     """The Δa head reads z^q without passing gradients back into z and the action embedding, so the
     offset loss does not shape the representation the contact head reads (A.1 shares z^q; sharing
@@ -225,6 +231,8 @@ class ContactDynamicsConfig:
         if self.keypoint_encoder not in ("shared", "detached", "own"):
             raise SchemaError(f"ContactDynamicsConfig.keypoint_encoder: {self.keypoint_encoder!r} is not "
                               "shared | detached | own")
+        if self.wrench_cop and not self.table_height:
+            raise SchemaError("ContactDynamicsConfig.wrench_cop needs table_height=true (the plane it intersects)")
         if self.head_heights not in ("summary", "each"):
             raise SchemaError(f"ContactDynamicsConfig.head_heights: {self.head_heights!r} is not summary | each")
         if self.keypoints_from not in ("lowest", "learned"):
@@ -336,6 +344,35 @@ _TOOL_BAND = 0.002  # m: a point this far above the plane counts as the tool's (
 _CLEARANCE_DIM = 2  # the heads' clearance features: lowest and mean keypoint height (tool_keypoints)
 
 
+_COP_DIM = 4  # wrench_cop: the centre of pressure (3, in units of _OFFSET_SCALE) and the normal-force share
+_COP_FORCE = 1.0  # N: normal force at which the centre of pressure counts half (it is noise near zero force)
+_COP_REACH = 0.5  # m: centres of pressure are clipped to this distance from E in each coordinate
+
+
+def centre_of_pressure(wrench: torch.Tensor, plane: torch.Tensor) -> torch.Tensor:
+    """Where each wrench's line of action meets the plane, gated by its normal force.
+
+    wrench: (B, H, 6) force (N) and moment about E's origin (N·m) in E; plane: (B, 4) as ``encode``
+    carries it (unit normal, offset / _OFFSET_SCALE; height of x is n·x + offset). The line of action
+    of (F, M) is {F×M / |F|² + s F}; it crosses the plane at c = p0 - F (n·p0 + offset) / (n·F).
+    Returns (B, H, 4): g·c / _OFFSET_SCALE and g = (n·F)² / ((n·F)² + (1 N)²), so a wrench with
+    little force into the plane says little; c is clipped to ±0.5 m per coordinate.
+    """
+    F, M = wrench[..., :3], wrench[..., 3:]
+    n = plane[:, None, :3].to(F.dtype)
+    offset = plane[:, None, 3:].to(F.dtype) * _OFFSET_SCALE
+    # F x M written out, so the ONNX export needs no cross-product operator
+    FxM = torch.stack([F[..., 1] * M[..., 2] - F[..., 2] * M[..., 1],
+                       F[..., 2] * M[..., 0] - F[..., 0] * M[..., 2],
+                       F[..., 0] * M[..., 1] - F[..., 1] * M[..., 0]], dim=-1)
+    p0 = FxM / ((F * F).sum(-1, keepdim=True) + 1e-6)
+    nF = (n * F).sum(-1, keepdim=True)
+    safe = torch.where(nF < 0, -1.0, 1.0) * nF.abs().clamp(min=_COP_FORCE)
+    c = (p0 - F * ((n * p0).sum(-1, keepdim=True) + offset) / safe).clamp(-_COP_REACH, _COP_REACH)
+    g = nF * nF / (nF * nF + _COP_FORCE ** 2)
+    return torch.cat([g * c / _OFFSET_SCALE, g], dim=-1)
+
+
 def move_plane(plane: torch.Tensor, a: torch.Tensor, delta_a: torch.Tensor) -> torch.Tensor:
     """The plane feature of E_t expressed in E_{t+1} = E_t · T(a_t) · T(Δa_{t+1}).
 
@@ -408,7 +445,8 @@ class ContactDynamicsModel(nn.Module):
                                         in_dim=4 if cfg.table_height else 3,
                                         global_dim=4 if cfg.table_height else 0)
         self.wrench_mlp = (
-            mlp(cfg.n_wrench_hist * 6, cfg.wrench_hidden, cfg.wrench_embed) if cfg.uses_wrench else None
+            mlp(cfg.n_wrench_hist * (6 + (_COP_DIM if cfg.wrench_cop else 0)), cfg.wrench_hidden, cfg.wrench_embed)
+            if cfg.uses_wrench else None
         )
         self.action_mlp = mlp(6, (), cfg.action_embed, final_activation=True)
         zq = cfg.state_dim + cfg.action_embed
@@ -503,7 +541,10 @@ class ContactDynamicsModel(nn.Module):
             if wrench_hist is None or wrench_hist.shape[-2:] != (H, 6) or wrench_hist.shape[0] != points.shape[0]:
                 got = None if wrench_hist is None else tuple(wrench_hist.shape)
                 raise SchemaError(f"encode: wrench_hist must be (B={points.shape[0]}, {H}, 6), got {got}")
-            parts.append(self.wrench_mlp(self.normalize("wrench", wrench_hist).flatten(-2)))
+            w = self.normalize("wrench", wrench_hist)
+            if self.cfg.wrench_cop:
+                w = torch.cat([w, centre_of_pressure(wrench_hist, plane).to(w.dtype)], dim=-1)
+            parts.append(self.wrench_mlp(w.flatten(-2)))
         if self.cfg.table_state:
             parts.append(plane)
         if self.cfg.tool_keypoints:
