@@ -25,7 +25,7 @@ loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
 normalize_points: false  # standardise cloud xyz by the dataset's points stats
 table_height: false      # 4th PointNet channel: height above the cloud's dominant plane
-wrench_cop: false        # with table_height: the wrench MLP also reads where each wrench's line of action meets the table
+wrench_cop: false        # with table_height: the wrench MLP also reads where each wrench meets the table
 offset_detach: false     # no gradient from the offset loss into z^q
 dynamics_residual: false # z_{t+1} = z_t + f(z^q) instead of f(z^q) (A.1)
 table_state: false       # carry the table plane in the state, moved by the kinematics of each step
