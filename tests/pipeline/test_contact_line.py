@@ -239,6 +239,51 @@ def test_contact_from_force():
         label_contact_line(scene.points_W, scene.X_WE, None, ContactLineConfig(contact_from="ft"))
 
 
+def _load_wrench(X_WT: np.ndarray, a_lo: float, a_hi: float, deep: str, f: float = 6.0) -> np.ndarray:
+    """The wrench in W (about W's origin) of a linearly growing load on the table-frame edge [a_lo, a_hi]
+    along x, deepest at ``deep`` ("lo" | "hi" | "even": uniform), with some friction."""
+    a = np.linspace(a_lo, a_hi, 201)
+    w = {"lo": a_hi - a, "hi": a - a_lo, "even": np.ones_like(a)}[deep]
+    w = f * w / w.sum()
+    R = X_WT[:3, :3]
+    p = transform_points(X_WT, np.stack([a, np.zeros_like(a), np.zeros_like(a)], 1))
+    F = (R @ np.array([0.15, -0.1, 1.0]))[None] * w[:, None]  # pushing the tool off the table, with friction
+    return np.concatenate([F.sum(0), np.cross(p, F).sum(0)])
+
+
+def test_wrench_cut_keeps_the_stretch_the_centre_of_pressure_says_touches():
+    from contactkit.pipeline.labelers.contact_line import _wrench_cut
+
+    rng = np.random.default_rng(5)
+    X_WT = make_pose(axis_angle_to_matrix(rng.normal(size=3) * 0.5), rng.uniform(-0.5, 0.5, 3))
+    n = X_WT[:3, 2]
+    plane = np.r_[n, -n @ X_WT[:3, 3]]
+    full = transform_points(X_WT, np.array([[-0.035, 0, 0], [0.035, 0, 0]]))
+    cfg = ContactLineConfig(refine_with_wrench=True)
+    # a corner contact over [0.015, 0.035] that the scan sees as the whole edge: cut to it
+    for deep, lo, hi in (("hi", 0.015, 0.035), ("lo", -0.035, -0.01)):
+        cut = _wrench_cut(full, plane, _load_wrench(X_WT, lo, hi, deep), cfg)
+        true = transform_points(X_WT, np.array([[lo, 0, 0], [hi, 0, 0]]))
+        assert line_error(cut, true) < 1e-4, deep
+    # a load the whole edge carries (even, or a trapezoid), a weak force, a load off the line: unchanged
+    for w in (_load_wrench(X_WT, -0.035, 0.035, "even"), _load_wrench(X_WT, -0.035, 0.035, "hi"),
+              _load_wrench(X_WT, 0.02, 0.035, "hi", f=0.1),
+              _load_wrench(X_WT @ make_pose(p=[0.0, 0.03, 0.0]), 0.015, 0.035, "hi")):
+        np.testing.assert_array_equal(_wrench_cut(full, plane, w, cfg), full)
+
+
+def test_refine_with_wrench_needs_a_pose_and_a_wrench():
+    rng = np.random.default_rng(6)
+    scene = make_scene(rng, contact=True)
+    cfg = ContactLineConfig(refine_with_wrench=True)
+    with pytest.raises(ContactkitError, match="refine_with_wrench needs a wrench"):
+        label_contact_line(scene.points_W, scene.X_WE, None, cfg)
+    with pytest.raises(ContactkitError, match="X_WE"):
+        label_contact_line(scene.points_W, None, np.zeros(6), cfg)
+    with pytest.raises(ContactkitError, match="X_EF"):
+        label_contact_line(scene.points_W, scene.X_WE, np.zeros(6), cfg, X_EF=np.ones((4, 4)))
+
+
 def test_line_error_takes_the_better_order():
     a = np.array([[0.0, 0, 0], [1.0, 0, 0]])
     np.testing.assert_allclose(line_error(a, a[::-1]), 0.0)
@@ -254,6 +299,10 @@ def test_config_validation():
         ContactLineConfig(contact_from="maybe")
     with pytest.raises(ContactkitError, match="unknown key"):
         ContactLineConfig.from_dict({"band_mx": 1.0})
+    with pytest.raises(ContactkitError, match="cop_fraction"):
+        ContactLineConfig(cop_fraction=0.7)
+    with pytest.raises(ContactkitError, match="cop_tol"):
+        ContactLineConfig(cop_tol=0.0)
     cfg = ContactLineConfig.from_dict({"box_size": [0.3, 0.3, 0.3], "band_max": 0.005})
     assert cfg.box_size == (0.3, 0.3, 0.3) and cfg.to_dict()["box_size"] == [0.3, 0.3, 0.3]
 
@@ -261,10 +310,13 @@ def test_config_validation():
 # --------------------------------------------------------------------------- stage
 
 
-def _write_episode(root: Path, scenes: list[Scene], t_scans: list[int], with_wrench=True):
+def _write_episode(root: Path, scenes: list[Scene], t_scans: list[int], with_wrench=True, wrench_F=None, X_EF=None):
+    """wrench_F: one (6,) wrench in F per scene (default: 6 N along -z in contact); X_EF: into the episode's meta."""
     import zarr
 
     g = zarr.open_group(str(root / "episodes.zarr"), mode="w", zarr_format=3).create_group("ep_000")
+    if X_EF is not None:
+        g.attrs["episode"] = {"episode_id": "ep_000", "calibration": {"ft": {"X_EF": np.asarray(X_EF).tolist()}}}
     pts = [s.points_W[np.all(np.isfinite(s.points_W), axis=1)].astype(np.float32) for s in scenes]
     scans = g.create_group("scans", attributes={"units": "m", "frame": "W"})
     scans.create_array("t", data=np.asarray(t_scans, dtype=np.int64))
@@ -284,7 +336,10 @@ def _write_episode(root: Path, scenes: list[Scene], t_scans: list[int], with_wre
         tw = np.asarray(t_pose, dtype=np.int64)
         fz = np.array([-6.0 if s.line_W is not None else 0.2 for s in scenes for _ in range(21)])
         w.create_array("t", data=tw)
-        w.create_array("data", data=np.stack([np.zeros_like(fz)] * 2 + [fz] + [np.zeros_like(fz)] * 3, axis=1))
+        if wrench_F is None:
+            w.create_array("data", data=np.stack([np.zeros_like(fz)] * 2 + [fz] + [np.zeros_like(fz)] * 3, axis=1))
+        else:
+            w.create_array("data", data=np.repeat(np.asarray(wrench_F, dtype=np.float64), 21, axis=0))
     return g
 
 
@@ -316,6 +371,32 @@ def test_stage_writes_the_documented_layout(tmp_path):
     json.dumps(attrs)  # plain JSON
     with pytest.raises(Exception):  # a fresh group: never writes over one
         label_episode_contact_lines(g, dest, {})
+
+
+def test_stage_moves_the_wrench_into_W_with_the_episodes_X_EF(tmp_path):
+    import zarr
+
+    from contactkit.geometry.transforms import transform_wrench
+
+    rng = np.random.default_rng(12)
+    scene = make_scene(rng, True, partial=False)
+    a, b = transform_points(pose_inverse(scene.X_WT), scene.line_W)[:, 0]
+    lo, hi = min(a, b), max(a, b)
+    # the whole edge lies on the table, but a corner carries the load: the wrench says where
+    w_W = _load_wrench(scene.X_WT, hi - 0.4 * (hi - lo), hi, "hi")
+    X_EF = make_pose(axis_angle_to_matrix([0.0, 0.0, 0.5]), [0.0, 0.01, 0.04])
+    w_F = transform_wrench(pose_inverse(scene.X_WE @ X_EF), w_W)
+    g = _write_episode(tmp_path, [scene], [1_000_000_000], wrench_F=[w_F], X_EF=X_EF)
+    params = {"contact_from": "both", "refine_with_wrench": True}
+    label_episode_contact_lines(g, tmp_path / "lab" / "contact_line", params)
+    got = zarr.open_group(str(tmp_path / "lab" / "contact_line"), mode="r")["data"][0]
+    cfg = ContactLineConfig.from_dict(params)
+    direct = label_contact_line(scene.points_W, scene.X_WE, w_F, cfg, X_EF=X_EF).line_W
+    np.testing.assert_allclose(got, direct, atol=1e-9)
+    true = transform_points(scene.X_WT, np.array([[hi - 0.4 * (hi - lo), 0, 0], [hi, 0, 0]]))
+    assert line_error(got, true) < 3e-3
+    scan_only = label_contact_line(scene.points_W, scene.X_WE, w_F, ContactLineConfig(contact_from="both")).line_W
+    assert line_error(scan_only, true) > 0.01  # the scan alone labels the whole edge
 
 
 def test_stage_rejects_bad_episodes(tmp_path):
@@ -450,14 +531,17 @@ def test_on_spatula_scene_scans():
 
     Its steel blades are 0.6-1.8 mm thin and its scanner's noise 0.15 mm, unlike
     the scene model above. Some of its corner contacts leave the rest of the
-    edge hovering under half a millimetre: no scan resolves that, so the label
-    spans the whole edge there. The median, not the mean, is asserted. Its
-    policy also hovers the edge 0.3-3 mm above the table, in the band: the
+    edge hovering under half a millimetre: no scan resolves that, so the scan's
+    label spans the whole edge there (its median, not its mean, is under 3 mm).
+    The wrench's centre of pressure (``refine_with_wrench``) tells those apart:
+    then the mean is under 3 mm too. Its policy also hovers the edge 0.3-3 mm above the table, in the band: the
     flag needs the F/T as well there (``contact_from="both"``).
     """
     sim = pytest.importorskip("contactkit.sim.spatula")
-    cfg = ContactLineConfig(contact_from="both", force_threshold=0.25)  # 5 sigma of the F/T noise
-    errors, correct, n = [], 0, 0
+    cfgs = {"scan": ContactLineConfig(contact_from="both", force_threshold=0.25),  # 5 sigma of the F/T noise
+            "wrench": ContactLineConfig(contact_from="both", force_threshold=0.25, refine_with_wrench=True)}
+    errors = {k: [] for k in cfgs}
+    correct, n = 0, 0
     for ep in range(6):  # 72 scans: 98 % allows one miss
         scene = sim.SpatulaScene(sim.TRAINING_TOOLS[ep % len(sim.TRAINING_TOOLS)], seed=ep)
         policy = sim.ContactSeekingPolicy(np.random.default_rng(ep))
@@ -465,11 +549,15 @@ def test_on_spatula_scene_scans():
         for _ in range(12):
             obs = scene.step(policy(scene, obs))
             points_W = transform_points(scene.scanner.X_WS, obs.scan_points().astype(np.float64))
-            lab = label_contact_line(points_W, obs.X_WE, obs.wrench_F, cfg)
             n += 1
-            correct += lab.contact == obs.contact
-            if obs.contact and lab.line_W is not None:
-                errors.append(line_error(lab.line_W, obs.line_W))
+            for k, cfg in cfgs.items():
+                lab = label_contact_line(points_W, obs.X_WE, obs.wrench_F, cfg, X_EF=scene.params.X_EF)
+                correct += k == "scan" and lab.contact == obs.contact
+                if obs.contact and lab.line_W is not None:
+                    errors[k].append(line_error(lab.line_W, obs.line_W))
     assert correct / n >= 0.98
-    assert len(errors) >= 5
-    assert np.median(errors) < 3e-3, np.round(np.array(errors) * 1e3, 1)
+    scan, wrench = (np.array(errors[k]) for k in cfgs)
+    assert len(scan) >= 5 and len(wrench) == len(scan)
+    assert np.median(scan) < 3e-3, np.round(scan * 1e3, 1)
+    # the F/T's centre of pressure settles the corner contacts the scan sees as whole edges
+    assert wrench.mean() < 3e-3 and wrench.mean() < 0.6 * scan.mean(), (scan.mean(), wrench.mean())

@@ -18,6 +18,13 @@ accuracy (docs/labelers.md has the numbers):
   its diagonal corners, up to a strip width away from the edge. ``"none"``
   keeps the thesis' two furthest points.
 
+- ``refine_with_wrench`` (off by default; on in the contact-dynamics job)
+  lets the F/T decide what a scan cannot: an edge whose far end hovers
+  under a millimetre lies in the band as a whole, but the wrench's centre
+  of pressure on the table plane shows where the load is. Where it lies
+  nearer one end than a partial contact's load would put it, the line is
+  cut to the contact that load implies (:func:`_wrench_cut`).
+
 Endpoints are stored in a canonical order (ascending y in the end-effector
 frame E, or in W without a pose) so that equal contacts give equal labels;
 :func:`line_error` compares lines in either order anyway.
@@ -39,7 +46,8 @@ import numpy as np
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.geometry.planes import fit_plane_ransac, orient_plane, plane_basis, signed_distance
 from contactkit.geometry.pointcloud import furthest_pair, in_box, radius_clusters
-from contactkit.geometry.transforms import interpolate_poses, is_rigid_transform, make_pose, pose_inverse, transform_points
+from contactkit.geometry.transforms import (interpolate_poses, is_rigid_transform, make_pose, pose_inverse,
+                                            transform_points, transform_wrench)
 
 __all__ = [
     "LABELER_NAME",
@@ -53,7 +61,7 @@ __all__ = [
 ]
 
 LABELER_NAME = "contact_line"
-LABELER_VERSION = "2"
+LABELER_VERSION = "3"
 
 _CONTACT_FROM = ("line", "ft", "both", "either")
 _REFINE = ("edge", "none")
@@ -95,6 +103,19 @@ class ContactLineConfig:
     """Below this height-per-metre slope across the cluster there is no "outer" side: keep the furthest pair."""
     project_to_table: bool = True
     """Put the endpoints on the table plane (the contact lies on it)."""
+    refine_with_wrench: bool = False
+    """Cut the line to the contact the wrench's centre of pressure implies (needs the wrench; see
+    :func:`_wrench_cut`). Off: the scan alone decides, as in the thesis."""
+    cop_fraction: float = 1.0 / 3.0
+    """Where a partial contact's centre of pressure lies, as a fraction of its length from its loaded end:
+    1/3 when pressure grows linearly with how far the edge presses in (an elastic table or penalty contact,
+    a triangular load); 1/2 for a uniform load."""
+    cop_tol: float = 3.0e-3
+    """The centre of pressure must lie this far nearer an end than a full-length contact allows before the line
+    is cut, m (the F/T's noise moves it by a few millimetres)."""
+    cop_max_offset: float = 1.0e-2
+    """A centre of pressure further than this from the scan's line (across it, or past its ends) is a load the
+    line does not explain (another contact, a bad wrench): the line is kept, m."""
     plane_threshold: float = 1.0e-3
     """RANSAC inlier distance for the table plane, m (~2σ of the scan noise)."""
     plane_iterations: int = 200
@@ -120,7 +141,10 @@ class ContactLineConfig:
             raise bad(f"box_size must be three positive lengths, got {self.box_size}")
         if len(self.box_center_E) != 3:
             raise bad(f"box_center_E must have three entries, got {self.box_center_E}")
-        for name in ("cluster_radius", "edge_bin", "edge_depth", "lift_tol", "plane_threshold", "wrench_window_s", "max_time_gap_s"):
+        if not 0 < self.cop_fraction <= 0.5:
+            raise bad(f"cop_fraction must be in (0, 0.5], got {self.cop_fraction}")
+        for name in ("cluster_radius", "edge_bin", "edge_depth", "lift_tol", "plane_threshold", "wrench_window_s",
+                     "max_time_gap_s", "cop_tol", "cop_max_offset"):
             if not getattr(self, name) > 0:
                 raise bad(f"{name} must be > 0, got {getattr(self, name)}")
         if self.min_cluster_points < 2:
@@ -378,11 +402,45 @@ def _lift_off_ends(
     return ends[0], ends[1]
 
 
+def _wrench_cut(line_W: np.ndarray, plane: np.ndarray, wrench_W: np.ndarray, cfg: ContactLineConfig) -> np.ndarray:
+    """The part of a scan's line that the wrench says carries the load, (2, 3) in W.
+
+    line_W: (2, 3) endpoints on the table plane; plane: [n, d] in W; wrench_W: (6,) force and moment
+    about W's origin. The wrench's line of action ``{F×M/|F|² + sF}`` meets the plane at the centre of
+    pressure c. A contact spanning the whole line puts c at least ``cop_fraction`` of its length from
+    either end (a triangular load gives exactly that, a level edge's even load the middle); c nearer an
+    end than that, by more than ``cop_tol``, means only that end's stretch touches, of length
+    ``distance(c, end) / cop_fraction``. The line is returned unchanged when the normal force is under
+    ``force_threshold`` or c lies more than ``cop_max_offset`` off the line.
+    """
+    F, M = wrench_W[:3], wrench_W[3:]
+    n, d = plane[:3], float(plane[3])
+    nF = float(n @ F)
+    if abs(nF) < cfg.force_threshold:
+        return line_W
+    p0 = np.cross(F, M) / float(F @ F)
+    c = p0 - F * (float(n @ p0) + d) / nF
+    a, b = line_W
+    L = float(np.linalg.norm(b - a))
+    if L <= 2 * cfg.cop_tol:
+        return line_W
+    u = (b - a) / L
+    s = float((c - a) @ u)
+    if np.linalg.norm(c - a - s * u) > cfg.cop_max_offset or not -cfg.cop_max_offset <= s <= L + cfg.cop_max_offset:
+        return line_W
+    near = min(s, L - s)
+    if near >= cfg.cop_fraction * L - cfg.cop_tol:
+        return line_W
+    length = max(near, 0.0) / cfg.cop_fraction
+    return np.stack([a, a + length * u]) if s <= L - s else np.stack([b - length * u, b])
+
+
 def label_contact_line(
     points_W: np.ndarray,
     X_WE: np.ndarray | None = None,
     wrench_F: np.ndarray | None = None,
     cfg: ContactLineConfig | None = None,
+    X_EF: np.ndarray | None = None,
 ) -> ContactLineLabel:
     """Label one scan with binary contact and a contact line (thesis 3.3.3).
 
@@ -392,9 +450,13 @@ def label_contact_line(
         (``cfg.box_center_E``, ``cfg.box_size``) and orders the endpoints by
         y in E. Without it the box is centred on the median of the points
         above the table, axes along the table, and endpoints order by y in W.
-    wrench_F: (6,) bias-removed wrench [f, τ] (N, N·m) in the F/T frame; only
-        its force norm is used. Needed when ``cfg.contact_from`` is not "line".
+    wrench_F: (6,) bias-removed wrench [f, τ] (N, N·m) in the F/T frame F, the
+        tool's weight removed. The flag uses its force norm; ``refine_with_wrench``
+        its line of action. Needed when ``cfg.contact_from`` is not "line" or with
+        ``refine_with_wrench``.
     cfg: :class:`ContactLineConfig` (defaults when None).
+    X_EF: (4, 4) the F/T frame in E (identity when None); with ``refine_with_wrench``
+        (which needs X_WE then) the wrench is moved to W by ``X_WE @ X_EF``.
 
     Raises ContactkitError for malformed inputs (wrong shapes, a non-rigid
     pose, fewer than 3 finite points, a missing wrench the config needs).
@@ -411,9 +473,12 @@ def label_contact_line(
         if not is_rigid_transform(X_WE, atol=1e-5):
             raise ContactkitError("X_WE must be a finite 4x4 rigid transform")
     force = None
-    if cfg.contact_from != "line":
+    if cfg.refine_with_wrench and X_WE is None:
+        raise ContactkitError("refine_with_wrench needs the end-effector pose X_WE (to put the wrench in W)")
+    if cfg.contact_from != "line" or cfg.refine_with_wrench:
         if wrench_F is None:
-            raise ContactkitError(f"contact_from={cfg.contact_from!r} needs a wrench; got none")
+            need = f"contact_from={cfg.contact_from!r}" if cfg.contact_from != "line" else "refine_with_wrench"
+            raise ContactkitError(f"{need} needs a wrench; got none")
         wrench_F = np.asarray(wrench_F, dtype=np.float64).reshape(-1)
         if wrench_F.shape != (6,) or not np.all(np.isfinite(wrench_F)):
             raise ContactkitError("wrench must be 6 finite numbers [fx, fy, fz, tx, ty, tz]")
@@ -451,6 +516,11 @@ def label_contact_line(
                 line_W = C[[i, j]]
                 if cfg.project_to_table:
                     line_W = line_W - signed_distance(plane, line_W)[:, None] * plane[:3]
+            if cfg.refine_with_wrench:
+                X_EF = np.eye(4) if X_EF is None else np.asarray(X_EF, dtype=np.float64)
+                if not is_rigid_transform(X_EF, atol=1e-5):
+                    raise ContactkitError("X_EF must be a finite 4x4 rigid transform")
+                line_W = _wrench_cut(line_W, plane, transform_wrench(X_WE @ X_EF, wrench_F), cfg)
 
     line_E = None
     if line_W is not None:
@@ -498,7 +568,7 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
     episode_group: the episode's zarr group in ``episodes.zarr`` with
         ``scans`` (``t`` [K] int64 ns, ``points`` float32 [M, 3] m in W,
         ``offsets`` int64 [K+1]), ``ee_pose`` (``t``, ``data`` [N, 4, 4]) and,
-        when ``contact_from`` needs it, ``wrench`` (``t``, ``data`` [N, 6], F).
+        when ``contact_from`` or ``refine_with_wrench`` needs it, ``wrench`` (``t``, ``data`` [N, 6], F).
     dest: path of the group to create (must not exist); the runner renames it
         to ``<out>/labels.zarr/<episode_id>/contact_line``.
     cfg: the stage's config section, keys of :class:`ContactLineConfig`.
@@ -540,7 +610,9 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
     X_WE_all = interpolate_poses(t_pose, X_pose, t_scan)
 
     wrench_t = wrench_d = None
-    if config.contact_from != "line":
+    meta = dict(episode_group.attrs.get("episode", {}))
+    X_EF = np.asarray(meta.get("calibration", {}).get("ft", {}).get("X_EF", np.eye(4)), np.float64)
+    if config.contact_from != "line" or config.refine_with_wrench:
         wrench = _stream(episode_group, "wrench", episode)
         wrench_t = np.asarray(wrench["t"][:], dtype=np.int64)
         wrench_d = np.asarray(wrench["data"][:], dtype=np.float64)
@@ -573,7 +645,7 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
         if len(pts) < 3:
             raise EpisodeError(f"{episode}: scan {k} at t={t} ns is empty ({len(pts)} finite points)")
         try:
-            lab = label_contact_line(pts, X_WE_all[k], w, config)
+            lab = label_contact_line(pts, X_WE_all[k], w, config, X_EF=X_EF)
         except ContactkitError as exc:
             raise EpisodeError(f"{episode}: scan {k} at t={t} ns: {exc}") from None
         contact[k] = lab.contact
