@@ -16,9 +16,7 @@
 #     (clearance_weight) keeps the lowest one below the plane in contact and above it out of contact;
 #   - clearance_label_weight: out of contact, the lowest keypoint's height is regressed onto the
 #     labeler's scan clearance (the gap between the tool and the table), and the keypoints have their
-#     own PointNet (keypoint_encoder: own) so that term leaves the latent's encoder alone;
-#   - wrench_cop: the wrench MLP also reads where each wrench's line of action meets the table plane
-#     (the centre of pressure the labeler's refine_with_wrench cuts lines with).
+#     own PointNet (keypoint_encoder: own) so that term leaves the latent's encoder alone.
 # Combine with a variant: experiment=cd_cpu model.variant=no_offset
 experiment_name: cd_cpu
 model:
@@ -35,7 +33,6 @@ model:
   clearance_weight: 1.0
   clearance_label_weight: 1.0
   keypoint_encoder: own
-  wrench_cop: true
 batch_size: 32
 optim:
   lr: 1.0e-3

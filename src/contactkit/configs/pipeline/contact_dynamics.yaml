@@ -24,7 +24,7 @@ label:
   params:              # ContactLineConfig fields (docs/labelers.md)
     contact_from: both # a line in the scan and |F| over the threshold: a hovering blade reads no contact
     force_threshold: 0.25   # N: 5 sigma of the F/T noise; light grazes (0.3-1 N) count as contact
-    refine_with_wrench: true  # the F/T's centre of pressure cuts an edge the scan sees whole to the part that touches
+    refine_with_wrench: false  # true: the F/T's centre of pressure cuts a line the scan sees whole (labelers.md)
 
 samples:
   kind: contact_dynamics

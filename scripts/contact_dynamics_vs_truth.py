@@ -1,0 +1,88 @@
+#!/usr/bin/env python
+"""Score contact-dynamics runs against the simulator's true contact lines, not the labels.
+
+    python scripts/contact_dynamics_vs_truth.py --work results-work/contact_dynamics [--split test] RUN...
+
+The open-loop eval (``contactkit train eval``) measures a model against the labels in its shards: what a
+lab with real scans can measure. Scenes from ``contactkit sim spatula`` also write the true line of every
+step (``truth/contact.npz``), so there two labelers (or two label settings) can be compared by what their
+models learn of the real contact. For each RUN (a run folder with ``checkpoint.pt``, trained on the
+shards of ``<work>/out``) this prints, per horizon step, the mean and median world-frame line error of
+the rollout (poses propagated by the model, as in the eval) against the true line, and the labels' own
+error against it, over the windows where both the label and the truth say contact.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _line_err(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean endpoint distance, the better of both orders (as ``line_error``)."""
+    return float(min(np.linalg.norm(a - b, axis=-1).mean(), np.linalg.norm(a[::-1] - b, axis=-1).mean()))
+
+
+def score(work: Path, run: Path, split: str) -> dict:
+    from contactkit.datasets.loader import ShardDataset
+    from contactkit.train.checkpoint import load_model
+
+    loaded = load_model(run / "checkpoint.pt")
+    model = (loaded[0] if isinstance(loaded, tuple) else loaded).eval()
+    ds = ShardDataset(work / "out" / "datasets" / "contact_dynamics", split, shuffle=False, rank=0, world_size=1)
+    truth: dict[str, dict] = {}
+    model_err: dict[int, list] = {}
+    label_err: dict[int, list] = {}
+    batch: list[dict] = []
+
+    def flush() -> None:
+        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in ("points", "wrench_hist", "action", "X_WE")}
+        with torch.no_grad():
+            out = model.unroll(model.encode(b["points"][:, 0], b["wrench_hist"][:, 0]), b["action"], b["X_WE"][:, 0])
+        line_W = out["line_W"].numpy()
+        for i, s in enumerate(batch):
+            episode, step = s["__key__"].split("__")
+            if episode not in truth:
+                path = work / "raw" / episode / "truth" / "contact.npz"
+                if not path.is_file():
+                    raise SystemExit(f"{path}: no truth file (only contactkit sim spatula episodes have one)")
+                truth[episode] = dict(np.load(path))
+            d, t0 = truth[episode], int(step)
+            for t in range(line_W.shape[1]):
+                if s["contact"][t] and d["contact"][t0 + t]:
+                    model_err.setdefault(t, []).append(_line_err(line_W[i, t], d["line_W"][t0 + t]))
+                    label_err.setdefault(t, []).append(_line_err(s["line_W"][t], d["line_W"][t0 + t]))
+        batch.clear()
+
+    for s in ds:
+        batch.append(s)
+        if len(batch) == 128:
+            flush()
+    if batch:
+        flush()
+    steps = sorted(model_err)
+    return {"run": str(run), "split": split, "windows": {t: len(model_err[t]) for t in steps},
+            "model_vs_truth_mm": [round(float(np.mean(model_err[t])) * 1e3, 2) for t in steps],
+            "model_vs_truth_median_mm": [round(float(np.median(model_err[t])) * 1e3, 2) for t in steps],
+            "labels_vs_truth_mm": [round(float(np.mean(label_err[t])) * 1e3, 2) for t in steps]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--work", required=True, help="the results script's work folder (raw/, out/)")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("runs", nargs="+", help="run folders holding checkpoint.pt")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    for run in args.runs:
+        print(json.dumps(score(Path(args.work), Path(run), args.split)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
