@@ -561,3 +561,13 @@ def test_on_spatula_scene_scans():
     assert np.median(scan) < 3e-3, np.round(scan * 1e3, 1)
     # the F/T's centre of pressure settles the corner contacts the scan sees as whole edges
     assert wrench.mean() < 3e-3 and wrench.mean() < 0.6 * scan.mean(), (scan.mean(), wrench.mean())
+
+
+def test_stage_with_a_malformed_X_EF_is_an_episode_error(tmp_path):
+    rng = np.random.default_rng(13)
+    g = _write_episode(tmp_path, [make_scene(rng, True)], [1_000_000_000], X_EF=np.eye(4))
+    g.attrs["episode"] = {"calibration": {"ft": {"X_EF": [[1, 0], [0]]}}}
+    with pytest.raises(EpisodeError, match="X_EF"):
+        label_episode_contact_lines(g, tmp_path / "lab" / "contact_line", {"refine_with_wrench": True})
+    # without the option the calibration is not read
+    label_episode_contact_lines(g, tmp_path / "lab2" / "contact_line", {})

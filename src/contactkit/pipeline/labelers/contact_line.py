@@ -18,12 +18,12 @@ accuracy (docs/labelers.md has the numbers):
   its diagonal corners, up to a strip width away from the edge. ``"none"``
   keeps the thesis' two furthest points.
 
-- ``refine_with_wrench`` (off by default; on in the contact-dynamics job)
-  lets the F/T decide what a scan cannot: an edge whose far end hovers
-  under a millimetre lies in the band as a whole, but the wrench's centre
-  of pressure on the table plane shows where the load is. Where it lies
-  nearer one end than a partial contact's load would put it, the line is
-  cut to the contact that load implies (:func:`_wrench_cut`).
+- ``refine_with_wrench`` (off by default) lets the F/T decide what a scan
+  cannot: an edge whose far end hovers under a millimetre lies in the band
+  as a whole, but the wrench's centre of pressure on the table plane shows
+  where the load is. Where it lies nearer one end than a partial contact's
+  load would put it, the line is cut to the contact that load implies
+  (:func:`_wrench_cut`).
 
 Endpoints are stored in a canonical order (ascending y in the end-effector
 frame E, or in W without a pose) so that equal contacts give equal labels;
@@ -610,8 +610,13 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
     X_WE_all = interpolate_poses(t_pose, X_pose, t_scan)
 
     wrench_t = wrench_d = None
-    meta = dict(episode_group.attrs.get("episode", {}))
-    X_EF = np.asarray(meta.get("calibration", {}).get("ft", {}).get("X_EF", np.eye(4)), np.float64)
+    X_EF = None
+    if config.refine_with_wrench:
+        meta = dict(episode_group.attrs.get("episode", {}))
+        try:
+            X_EF = np.asarray(meta.get("calibration", {}).get("ft", {}).get("X_EF", np.eye(4)), np.float64)
+        except (TypeError, ValueError):
+            raise EpisodeError(f"{episode}: calibration.ft.X_EF is not a 4x4 pose") from None
     if config.contact_from != "line" or config.refine_with_wrench:
         wrench = _stream(episode_group, "wrench", episode)
         wrench_t = np.asarray(wrench["t"][:], dtype=np.int64)
