@@ -42,8 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         if run == "rigid":
             models[run] = "rigid"
             continue
-        loaded = load_model(Path(run) / "checkpoint.pt")
-        models[run] = (loaded[0] if isinstance(loaded, tuple) else loaded).eval()
+        models[run], _ = load_model(Path(run) / "checkpoint.pt")
     res = evaluate_closed_loop(models, tools=args.tools, kinds=tuple(args.kinds), runs=args.runs, seed=args.seed,
                                cfg=ServoConfig(max_steps=args.max_steps), data_cfg=data_cfg)
     for row in res["table"]:

@@ -23,17 +23,12 @@ import numpy as np
 import torch
 
 
-def _line_err(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean endpoint distance, the better of both orders (as ``line_error``)."""
-    return float(min(np.linalg.norm(a - b, axis=-1).mean(), np.linalg.norm(a[::-1] - b, axis=-1).mean()))
-
-
 def score(work: Path, run: Path, split: str) -> dict:
     from contactkit.datasets.loader import ShardDataset
+    from contactkit.pipeline.labelers.contact_line import line_error
     from contactkit.train.checkpoint import load_model
 
-    loaded = load_model(run / "checkpoint.pt")
-    model = (loaded[0] if isinstance(loaded, tuple) else loaded).eval()
+    model, _ = load_model(run / "checkpoint.pt")
     ds = ShardDataset(work / "out" / "datasets" / "contact_dynamics", split, shuffle=False, rank=0, world_size=1)
     truth: dict[str, dict] = {}
     model_err: dict[int, list] = {}
@@ -55,8 +50,8 @@ def score(work: Path, run: Path, split: str) -> dict:
             d, t0 = truth[episode], int(step)
             for t in range(line_W.shape[1]):
                 if s["contact"][t] and d["contact"][t0 + t]:
-                    model_err.setdefault(t, []).append(_line_err(line_W[i, t], d["line_W"][t0 + t]))
-                    label_err.setdefault(t, []).append(_line_err(s["line_W"][t], d["line_W"][t0 + t]))
+                    model_err.setdefault(t, []).append(line_error(line_W[i, t], d["line_W"][t0 + t]))
+                    label_err.setdefault(t, []).append(line_error(s["line_W"][t], d["line_W"][t0 + t]))
         batch.clear()
 
     for s in ds:

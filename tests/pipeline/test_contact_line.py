@@ -534,8 +534,9 @@ def test_on_spatula_scene_scans():
     edge hovering under half a millimetre: no scan resolves that, so the scan's
     label spans the whole edge there (its median, not its mean, is under 3 mm).
     The wrench's centre of pressure (``refine_with_wrench``) tells those apart:
-    then the mean is under 3 mm too. Its policy also hovers the edge 0.3-3 mm above the table, in the band: the
-    flag needs the F/T as well there (``contact_from="both"``).
+    then the mean is under 3 mm too. Its policy also hovers the edge 0.3-3 mm
+    above the table, in the band: the flag needs the F/T as well there
+    (``contact_from="both"``).
     """
     sim = pytest.importorskip("contactkit.sim.spatula")
     cfgs = {"scan": ContactLineConfig(contact_from="both", force_threshold=0.25),  # 5 sigma of the F/T noise

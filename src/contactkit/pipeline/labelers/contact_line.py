@@ -483,6 +483,12 @@ def label_contact_line(
         if wrench_F.shape != (6,) or not np.all(np.isfinite(wrench_F)):
             raise ContactkitError("wrench must be 6 finite numbers [fx, fy, fz, tx, ty, tz]")
         force = float(np.linalg.norm(wrench_F[:3]))
+    wrench_W = None
+    if cfg.refine_with_wrench:
+        X_EF = np.eye(4) if X_EF is None else np.asarray(X_EF, dtype=np.float64)
+        if not is_rigid_transform(X_EF, atol=1e-5):
+            raise ContactkitError("X_EF must be a finite 4x4 rigid transform")
+        wrench_W = transform_wrench(X_WE @ X_EF, wrench_F)
 
     plane, sigma = _table_plane(points_W, X_WE, cfg)
     h = signed_distance(plane, points_W)
@@ -516,11 +522,8 @@ def label_contact_line(
                 line_W = C[[i, j]]
                 if cfg.project_to_table:
                     line_W = line_W - signed_distance(plane, line_W)[:, None] * plane[:3]
-            if cfg.refine_with_wrench:
-                X_EF = np.eye(4) if X_EF is None else np.asarray(X_EF, dtype=np.float64)
-                if not is_rigid_transform(X_EF, atol=1e-5):
-                    raise ContactkitError("X_EF must be a finite 4x4 rigid transform")
-                line_W = _wrench_cut(line_W, plane, transform_wrench(X_WE @ X_EF, wrench_F), cfg)
+            if wrench_W is not None:
+                line_W = _wrench_cut(line_W, plane, wrench_W, cfg)
 
     line_E = None
     if line_W is not None:
