@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from contactkit.cli import main as cli
+from contactkit.errors import ContactkitError
 from contactkit.pipeline import jobs
 from contactkit.sim.spatula import generate_spatula_episodes
 from contactkit.train.fit import CONFIG_DIR, compose, evaluate, fit
@@ -132,6 +133,25 @@ def test_every_experiment_preset_trains_one_step(experiment, dataset, tmp_path):
                             "eval_after_fit=false"])
     res = fit(cfg)
     assert Path(res["checkpoint"]).is_file()
+
+
+def test_weight_average_is_validated_selected_and_saved(dataset, tmp_path):
+    """optim.ema_decay: the saved weights are the moving average, not the last step's; constants stay exact."""
+    run = tmp_path / "ema"
+    cfg = compose("train", [f"data={dataset}", f"run_dir={run}", *TINY, "trainer.max_epochs=2",
+                            "optim.ema_decay=0.5", "optim.optimizer=adamw", "optim.weight_decay=0.01",
+                            "eval_after_fit=false"])
+    res = fit(cfg)
+    last = torch.load(run / "lightning" / "last.ckpt", map_location="cpu", weights_only=False)
+    average, current = last["state_dict"], last["current_model_state"]
+    moved = [k for k in average if not torch.equal(average[k], current[k])]
+    assert moved and all(k.endswith((".weight", ".bias")) for k in moved)  # parameters only
+    assert torch.equal(average["model.wrench_std"], current["model.wrench_std"])
+    best = torch.load(next((run / "lightning").glob("best-*.ckpt")), map_location="cpu", weights_only=False)
+    saved = torch.load(res["checkpoint"], weights_only=True)["state_dict"]
+    assert all(torch.equal(saved[k], best["state_dict"]["model." + k]) for k in saved)
+    with pytest.raises(ContactkitError, match="optim.ema_decay"):
+        fit(compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'bad'}", *TINY, "optim.ema_decay=1.5"]))
 
 
 @pytest.mark.parametrize("trainer", ["cpu", "gpu", "ddp"])

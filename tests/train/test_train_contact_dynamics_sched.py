@@ -34,6 +34,14 @@ def test_no_schedule_is_a_plain_adam_and_unknown_schedule_is_refused():
         ContactDynamicsModule(ContactDynamicsConfig(), None, schedule="step")
 
 
+def test_adamw_decays_the_weights_apart_from_the_gradient():
+    module = ContactDynamicsModule(ContactDynamicsConfig(), None, weight_decay=0.05, optimizer="adamw")
+    opt = module.configure_optimizers()
+    assert isinstance(opt, torch.optim.AdamW) and opt.param_groups[0]["weight_decay"] == 0.05
+    with pytest.raises(ContactkitError, match="optim.optimizer"):
+        ContactDynamicsModule(ContactDynamicsConfig(), None, optimizer="sgd")
+
+
 def test_metrics_split_transitions_into_make_and_break():
     import numpy as np
 

@@ -20,4 +20,6 @@ stage: train           # families trained in stages read it (ndcf: pretrain | tr
 optim:
   lr: 1.0e-3
   weight_decay: 0.0
+  optimizer: adam      # adam (weight_decay is an L2 term) | adamw (decoupled decay); families that read it
+  ema_decay: null      # e.g. 0.999: validate, select and save an exponential moving average of the weights
   schedule: none       # none | cosine (to 1 % of lr over trainer.max_epochs; families that read it)

@@ -41,15 +41,17 @@ class ContactDynamicsModule(L.LightningModule):
     """Eq. 3.2 on windows of the ``contact_dynamics`` dataset kind."""
 
     def __init__(self, model_cfg: ContactDynamicsConfig, stats: Mapping[str, Any] | None,
-                 lr: float = 1e-3, weight_decay: float = 0.0, schedule: str = "none"):
+                 lr: float = 1e-3, weight_decay: float = 0.0, schedule: str = "none", optimizer: str = "adam"):
         super().__init__()
         if schedule not in ("none", "cosine"):
             raise ContactkitError(f"optim.schedule: {schedule!r} is not none | cosine")
+        if optimizer not in ("adam", "adamw"):
+            raise ContactkitError(f"optim.optimizer: {optimizer!r} is not adam | adamw")
         self.model = ContactDynamicsModel(model_cfg)
         if stats:
             # stats.json keeps per-field statistics under "fields"
             self.model.set_normalization(stats.get("fields", stats))
-        self.lr, self.weight_decay, self.schedule = lr, weight_decay, schedule
+        self.lr, self.weight_decay, self.schedule, self.optimizer = lr, weight_decay, schedule, optimizer
 
     def model_config_dict(self) -> dict:
         return self.model.cfg.to_dict()
@@ -72,7 +74,9 @@ class ContactDynamicsModule(L.LightningModule):
         self._step(batch, "test")
 
     def configure_optimizers(self):
-        opt = torch.optim.Adam(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        # adam: weight_decay is an L2 term in the gradient; adamw: the weights decay apart from it
+        Opt = torch.optim.AdamW if self.optimizer == "adamw" else torch.optim.Adam
+        opt = Opt(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
         if self.schedule == "none":
             return opt
         # cosine: lr decays from optim.lr to 1 % of it over trainer.max_epochs, stepped per epoch
@@ -112,7 +116,8 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> ContactDynamicsMo
     return ContactDynamicsModule(model_config_from(cfg["model"]), fields,
                                  lr=float(optim.get("lr", 1e-3)),
                                  weight_decay=float(optim.get("weight_decay", 0.0)),
-                                 schedule=str(optim.get("schedule", "none")))
+                                 schedule=str(optim.get("schedule", "none")),
+                                 optimizer=str(optim.get("optimizer") or "adam"))
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
