@@ -78,7 +78,12 @@ _STATS = {
     "line": {"mean": [0.0, 0.0, -0.15], "std": [0.03, 0.03, 0.01]},
     "action": {"mean": [0.0] * 6, "std": [0.004] * 3 + [0.03] * 3},
     "delta_a": {"mean": [0.0] * 6, "std": [0.001] * 3 + [0.01] * 3},
+    # read only by models with normalize_points (the cd_cpu preset): a tool cloud some 0.26 m below E
+    "points": {"mean": [0.03, -0.02, 0.26], "std": [0.1, 0.1, 0.04]},
 }
+
+PRESET = "cd_cpu"
+"""The experiment preset of the documented chapter III run, timed beside the A.1 model."""
 
 
 # --------------------------------------------------------------------------- problem
@@ -90,6 +95,14 @@ def build_model(seed: int = SEED, cfg: ContactDynamicsConfig | None = None) -> C
     model = ContactDynamicsModel(cfg or ContactDynamicsConfig())
     model.set_normalization(_STATS)
     return model.eval()
+
+
+def preset_config(experiment: str = PRESET) -> ContactDynamicsConfig:
+    """The model configuration of an ``experiment=`` preset, as ``contactkit train fit`` builds it."""
+    from contactkit.train.contact_dynamics import model_config_from
+    from contactkit.train.fit import compose
+
+    return model_config_from(compose("train", [f"experiment={experiment}", "data=unused"])["model"])
 
 
 @dataclass
@@ -171,7 +184,7 @@ _BOTTOM_ROW = torch.tensor([0.0, 0.0, 0.0, 1.0])
 class PytorchMPPIDriver:
     """:class:`pytorch_mppi.MPPI` driving a :class:`ContactDynamicsModel` with the Eq. 3.3 cost.
 
-    MPPI state s = [z (latent), X_WE[:3, :4] row-major (12)] float32, so the
+    MPPI state s = [z (state_dim), X_WE[:3, :4] row-major (12)] float32, so the
     running cost can put the decoded line in W. ``dynamics(s, a)`` is one
     :meth:`ContactDynamicsModel.step` and X_WE(t+1) = X_WE(t) T(a_t) T(Δa_{t+1});
     ``running_cost(s_{t+1}, a_t, t)`` is d(^W c_l, g_{t+1}) + phi max(0, psi - c_b)
@@ -185,13 +198,13 @@ class PytorchMPPIDriver:
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise ContactkitError("benchmark mppi needs pytorch_mppi: pip install pytorch-mppi==0.9.1") from exc
         self.model, self.cfg = model, cfg
-        self.latent = model.cfg.latent
+        self.n_state = model.cfg.state_dim  # the whole state z: latent, carried plane and keypoints
         self.goals = torch.zeros(cfg.horizon, 2, 3)
         sigma = torch.tensor(cfg.noise_sigma, dtype=torch.float32)
         self.mppi = MPPI(
             self._dynamics,
             self._running_cost,
-            nx=self.latent + 12,
+            nx=self.n_state + 12,
             noise_sigma=torch.diag(sigma**2),
             num_samples=cfg.n_samples,
             horizon=cfg.horizon,
@@ -213,9 +226,9 @@ class PytorchMPPIDriver:
         return g
 
     def _split(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(K, latent + 12) -> z (K, latent), X_WE (K, 4, 4)."""
-        X = s[:, self.latent :].reshape(-1, 3, 4)
-        return s[:, : self.latent], torch.cat([X, _BOTTOM_ROW.expand(X.shape[0], 1, 4)], dim=1)
+        """(K, state_dim + 12) -> z (K, state_dim), X_WE (K, 4, 4)."""
+        X = s[:, self.n_state :].reshape(-1, 3, 4)
+        return s[:, : self.n_state], torch.cat([X, _BOTTOM_ROW.expand(X.shape[0], 1, 4)], dim=1)
 
     def _dynamics(self, s: torch.Tensor, a: torch.Tensor, t: int) -> torch.Tensor:
         z, X = self._split(s)
@@ -232,7 +245,7 @@ class PytorchMPPIDriver:
         return dist + self.cfg.contact_weight * penalty
 
     def state(self, points: np.ndarray, wrench_hist: np.ndarray, X_WE: np.ndarray) -> torch.Tensor:
-        """Encode one observation: points (P, 3) m in E, wrench_hist (4, 6), X_WE (4, 4) -> s (latent + 12,)."""
+        """Encode one observation: points (P, 3) m in E, wrench_hist (4, 6), X_WE (4, 4) -> s (state_dim + 12,)."""
         z = self.model.encode(torch.from_numpy(np.asarray(points, dtype=np.float32))[None],
                               torch.from_numpy(np.asarray(wrench_hist, dtype=np.float32))[None])[0]
         return torch.cat([z, torch.as_tensor(X_WE[:3], dtype=torch.float32).flatten()])
@@ -385,31 +398,38 @@ def run_sized(
                           np.zeros_like(problem.reference_actions), problem.goals_W)
     figures: dict[str, float] = {"cost_reference": round(ref_cost, 6), "cost_zero": round(zero_cost, 6)}
     raw: dict[str, Any] = {}
+    # The documented run's architecture beside A.1's (same protocol, its own reachable goals).
+    preset = build_model(SEED, preset_config())
+    models = {"A.1": (model, problem, ""), PRESET: (preset, make_problem(preset, n_steps=n_warmup + n_timed,
+                                                                          horizon=base.horizon, seed=SEED),
+                                                   f"{PRESET}_")}
     try:
         for threads in threads_list:
-            res = _time_loop(model, base, problem, n_warmup, threads)
-            raw[f"threads={threads}"] = res
-            for name, r in res.items():
-                sec = r["seconds"]
-                mean = statistics.fmean(sec)
-                hz = 1.0 / mean
-                row = {
-                    "controller": name,
-                    "torch threads": threads,
-                    "rate Hz": round(hz, 1),
-                    "median ms": round(1e3 * statistics.median(sec), 2),
-                    "p95 ms": round(1e3 * float(np.quantile(sec, 0.95)), 2),
-                    f">= {TARGET_HZ:g} Hz": ("yes" if hz >= TARGET_HZ else "no") if r["costs"] else "",
-                    "Eq. 3.3 cost (median, m)": round(statistics.median(r["costs"]), 5) if r["costs"] else "",
-                }
-                table.append(row)
-                key = _short(name)
-                figures[f"hz_{key}_t{threads}"] = round(hz, 2)
-                if r["costs"]:
-                    figures[f"cost_{key}_t{threads}"] = round(statistics.median(r["costs"]), 6)
-            figures[f"speedup_ours_n1_vs_pytorch_mppi_t{threads}"] = round(
-                figures[f"hz_ours_n1_t{threads}"] / figures[f"hz_pytorch_mppi_t{threads}"], 3
-            )
+            for label, (m, prob, prefix) in models.items():
+                res = _time_loop(m, base, prob, n_warmup, threads)
+                raw[f"{prefix}threads={threads}"] = res
+                for name, r in res.items():
+                    sec = r["seconds"]
+                    mean = statistics.fmean(sec)
+                    hz = 1.0 / mean
+                    row = {
+                        "model": label,
+                        "controller": name,
+                        "torch threads": threads,
+                        "rate Hz": round(hz, 1),
+                        "median ms": round(1e3 * statistics.median(sec), 2),
+                        "p95 ms": round(1e3 * float(np.quantile(sec, 0.95)), 2),
+                        f">= {TARGET_HZ:g} Hz": ("yes" if hz >= TARGET_HZ else "no") if r["costs"] else "",
+                        "Eq. 3.3 cost (median, m)": round(statistics.median(r["costs"]), 5) if r["costs"] else "",
+                    }
+                    table.append(row)
+                    key = prefix + _short(name)
+                    figures[f"hz_{key}_t{threads}"] = round(hz, 2)
+                    if r["costs"]:
+                        figures[f"cost_{key}_t{threads}"] = round(statistics.median(r["costs"]), 6)
+                figures[f"speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}"] = round(
+                    figures[f"hz_{prefix}ours_n1_t{threads}"] / figures[f"hz_{prefix}pytorch_mppi_t{threads}"], 3
+                )
         cold = _cold_start_costs(model, base, n_problems)
     finally:
         torch.set_num_threads(threads_before)
@@ -420,15 +440,15 @@ def run_sized(
     (workdir / "mppi_timings.json").write_text(json.dumps({"timed": raw, "cold_start_costs": cold}, indent=1))
 
     verdicts = []
-    for threads in threads_list:
-        rates = {k: figures[f"hz_{k}_t{threads}"] for k in ("ours_default", "ours_n1", "pytorch_mppi")}
+    for threads, (label, (_, _, prefix)) in ((t, m) for m in models.items() for t in threads_list):
+        rates = {k: figures[f"hz_{prefix}{k}_t{threads}"] for k in ("ours_default", "ours_n1", "pytorch_mppi")}
         verdicts.append(
-            f"{threads} thread{'s' if threads > 1 else ''}: ours (n_iterations={base.n_iterations}) "
+            f"{label}, {threads} thread{'s' if threads > 1 else ''}: ours (n_iterations={base.n_iterations}) "
             f"{rates['ours_default']:.1f} Hz ({'meets' if rates['ours_default'] >= TARGET_HZ else 'misses'} "
             f"{TARGET_HZ:g} Hz), ours (n_iterations=1) {rates['ours_n1']:.1f} Hz "
             f"({'meets' if rates['ours_n1'] >= TARGET_HZ else 'misses'}), pytorch_mppi "
             f"{rates['pytorch_mppi']:.1f} Hz; like-for-like ratio ours / pytorch_mppi "
-            f"{figures[f'speedup_ours_n1_vs_pytorch_mppi_t{threads}']:.2f}."
+            f"{figures[f'speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}']:.2f}."
         )
     verdict = "\n".join(f"- {v}" for v in verdicts)
     cold_lines = "\n".join(f"| {name} | {statistics.fmean(v):.5f} |" for name, v in cold.items())
@@ -443,6 +463,13 @@ K = {base.n_samples} samples x H = {base.horizon} through the chapter III model 
 noise, 0.2 N wrench noise per step). Warm-up: {n_warmup} steps, then {n_timed} timed steps per
 controller, the controllers stepped round-robin so that load bursts hit all alike; rate = 1 / mean
 step time. `torch.set_num_threads` in turn {', '.join(map(str, threads_list))}. Everything seeded (seed {SEED}).
+
+**The `{PRESET}` rows** time the same loop with the architecture of the documented chapter III run
+(`experiment={PRESET}`, untrained and seeded like the A.1 model, its own reachable goals): narrower
+PointNet layers, but at encode time the table plane is fitted (reweighted PCA) and 8 tool keypoints
+come from a second PointNet, and each step carries the plane and the keypoints in the state, whose
+heights over the plane the heads read. Its encode alone: {1e3 / figures[f"hz_{PRESET}_encode_t1"]:.1f} ms at
+1 thread, against {1e3 / figures["hz_encode_t1"]:.1f} ms for A.1.
 
 **Baseline.** pytorch_mppi {_peer_version()} `MPPI` driving the same model object in the same run: state = [z, X_WE
 rows 1-3] (float32), dynamics = `ContactDynamicsModel.step` + the 3.3.1 pose propagation, step-dependent

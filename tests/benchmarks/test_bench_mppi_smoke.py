@@ -93,17 +93,22 @@ def test_run_sized_keeps_the_result_contract(tmp_path):
     result = bench.run_sized(n_warmup=1, n_timed=2, n_problems=1, threads_list=(1,), workdir=tmp_path)
     assert torch.get_num_threads() == threads_before  # restored for whoever runs next
     assert set(result) == {"table", "notes", "figures"}
-    controllers = [row["controller"] for row in result["table"]]
-    assert len(controllers) == 4 and any(c.startswith("pytorch_mppi") for c in controllers)
-    assert "encode only" in controllers
+    for label in ("A.1", bench.PRESET):  # the A.1 sizes and the documented run's architecture
+        controllers = [row["controller"] for row in result["table"] if row["model"] == label]
+        assert len(controllers) == 4 and any(c.startswith("pytorch_mppi") for c in controllers)
+        assert "encode only" in controllers
     for row in result["table"]:
         assert row["torch threads"] == 1 and row["rate Hz"] > 0
     figures = result["figures"]
+    p = bench.PRESET
     for key in ("hz_ours_default_t1", "hz_ours_n1_t1", "hz_pytorch_mppi_t1", "hz_encode_t1",
-                "speedup_ours_n1_vs_pytorch_mppi_t1", "cold_cost_pytorch_mppi", "cold_cost_ours_n1",
+                "speedup_ours_n1_vs_pytorch_mppi_t1", f"hz_{p}_ours_default_t1", f"hz_{p}_encode_t1",
+                f"speedup_{p}_ours_n1_vs_pytorch_mppi_t1", "cold_cost_pytorch_mppi", "cold_cost_ours_n1",
                 "cold_cost_zero", "cold_cost_reference"):
         assert math.isfinite(figures[key]) and figures[key] >= 0, key
     assert figures["cold_cost_ours_default"] < figures["cold_cost_zero"]
     assert "pytorch_mppi" in result["notes"] and "untrained" in result["notes"]
     raw = json.loads((tmp_path / "mppi_timings.json").read_text())
     assert len(raw["timed"]["threads=1"]["encode only"]["seconds"]) == 2
+    assert len(raw["timed"][f"{p}_threads=1"]["encode only"]["seconds"]) == 2
+    assert bench.preset_config().tool_keypoints > 0  # the preset's own options, not the A.1 defaults
