@@ -22,6 +22,10 @@ for three controllers driving the *same* :class:`ContactDynamicsModel`:
   propagation, and its step-dependent running cost is Eq. 3.3 on the decoded
   line and contact likelihood at step t against goal g_t.
 
+It does so for the A.1 sizes and again for the architecture of the documented
+CPU run (``experiment=cd_cpu``: the table plane fitted at encode time, learned
+tool keypoints, both carried in the state), which costs more per step.
+
 The controllers are stepped round-robin (one command each, in turn) so that a
 burst of load on this shared machine hits all of them alike; rates are only
 compared within one run. Both also get a sanity figure: the Eq. 3.3 cost of

@@ -152,6 +152,8 @@ def test_weight_average_is_validated_selected_and_saved(dataset, tmp_path):
     assert all(torch.equal(saved[k], best["state_dict"]["model." + k]) for k in saved)
     with pytest.raises(ContactkitError, match="optim.ema_decay"):
         fit(compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'bad'}", *TINY, "optim.ema_decay=1.5"]))
+    with pytest.raises(ContactkitError, match="optim.ema_decay"):
+        fit(compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'bad'}", *TINY, "optim.ema_decay=slow"]))
 
 
 @pytest.mark.parametrize("trainer", ["cpu", "gpu", "ddp"])

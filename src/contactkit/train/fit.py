@@ -142,11 +142,15 @@ def fit(cfg: dict) -> dict[str, Any]:
         # (so the selection above picks among averaged weights) and it replaces the weights at the end.
         from lightning.pytorch.callbacks import EMAWeightAveraging
 
-        if not 0.0 < float(ema) < 1.0:
+        try:
+            decay = float(ema)
+        except (TypeError, ValueError):
+            decay = float("nan")
+        if not 0.0 < decay < 1.0:
             raise ContactkitError(f"optim.ema_decay: {ema!r} is not a number in (0, 1)")
         # use_buffers=False: our families' buffers are constants (normalisation stats, tool geometry), which
         # averaging would only round; no family has running statistics (batch norm) to average.
-        callbacks.append(EMAWeightAveraging(decay=float(ema), use_buffers=False))
+        callbacks.append(EMAWeightAveraging(decay=decay, use_buffers=False))
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
                         callbacks=callbacks, enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
