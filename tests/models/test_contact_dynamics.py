@@ -806,3 +806,25 @@ def test_wrench_cop_feeds_the_wrench_mlp_the_centre_of_pressure():
     # the loss trains through it
     contact_dynamics_loss(model, batch)["loss"].backward()
     assert model.wrench_mlp[0].weight.grad[:, 6:10].abs().sum() > 0
+
+
+def test_world_line_term_reaches_the_offsets_and_ignores_where_the_world_is():
+    """world_line_weight: a line MSE after the model's own pose propagation, in E_0."""
+    torch.manual_seed(0)
+    model = ContactDynamicsModel(small_cfg(world_line_weight=1.0))
+    batch = make_batch()
+    batch["X_WE"] = random_poses(B * (T + 1), 0).reshape(B, T + 1, 4, 4)
+    terms = contact_dynamics_loss(model, batch)
+    assert terms["line_world"] > 0
+    terms["line_world"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.offset_mlp.parameters())
+    model.zero_grad()
+    contact_dynamics_loss(model, batch)["line"].backward()  # the E-frame line term does not move the offsets
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.offset_mlp.parameters())
+    # the same scene anywhere in the world: the term is taken in E_0
+    moved = dict(batch, X_WE=random_poses(1, 7)[0] @ batch["X_WE"])
+    assert contact_dynamics_loss(model, moved)["line_world"].item() == pytest.approx(terms["line_world"].item(),
+                                                                                     rel=1e-5)
+    del batch["X_WE"]
+    with pytest.raises(SchemaError, match="world_line_weight"):
+        contact_dynamics_loss(model, batch)

@@ -120,6 +120,11 @@ class ContactDynamicsConfig:
     """Eq. 3.2 weight of the action-offset MSE."""
     line_order: str = "min"
     """Line loss endpoint matching: min (better of both endpoint orders) | canonical (as labelled)."""
+    world_line_weight: float = 0.0
+    """Weight of a line MSE after the model's own pose propagation (the eval's world-frame line error,
+    taken in E_0), at the in-contact steps t >= 1; needs the batch field ``X_WE``. Its gradient reaches
+    the offset head through the propagated poses, weighting each offset error by how far it moves the
+    line. 0: off (the thesis has no such term)."""
     loss_space: str = "si"
     """Regression MSEs in si units (metres, N; what the thesis weights balance) | normalized (by the stats)."""
     latent_stop_grad: bool = False
@@ -211,7 +216,7 @@ class ContactDynamicsConfig:
                 "so the PointNet keeps part of z"
             )
         for name in ("alpha", "beta", "gamma", "rho", "clearance_weight", "clearance_margin",
-                     "clearance_label_weight", "clearance_clip"):
+                     "clearance_label_weight", "clearance_clip", "world_line_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):
                 raise SchemaError(f"ContactDynamicsConfig.{name}: need a weight >= 0, got {value!r}")
@@ -826,6 +831,21 @@ def contact_dynamics_loss(
                                reduction="none", beta=0.2)
         terms["clearance_label"] = ((err * known).sum(0) / known.sum(0).clamp(min=1.0)).sum()
         loss = loss + cfg.clearance_label_weight * terms["clearance_label"]
+    if cfg.world_line_weight:
+        if "X_WE" not in batch:
+            raise SchemaError("contact_dynamics_loss: world_line_weight needs the batch field 'X_WE'")
+        # Both lines in E_0: the label through the realised poses, the prediction through the model's own.
+        X = batch["X_WE"].to(torch.float64)
+        X_0t = invert_pose(X[:, :1]) @ X
+        eye = torch.eye(4, dtype=torch.float64, device=X.device).expand(B, 4, 4)
+        X_0t_pred = propagate_poses(eye, actions, out["delta_a"] if cfg.has_offset else None)
+        lines = [transform_points(P_, L_.to(torch.float64)).to(line_p.dtype)
+                 for P_, L_ in ((X_0t_pred, out["line"]), (X_0t, batch["line"]))]
+        if cfg.loss_space == "normalized":
+            lines = [model.normalize("line", x) for x in lines]
+        mse = _line_mse(lines[0][:, 1:], lines[1][:, 1:], cfg.line_order)
+        terms["line_world"] = (contact[:, 1:] * mse).mean(0).sum()
+        loss = loss + cfg.world_line_weight * terms["line_world"]
     terms["loss"] = loss
     return terms
 

@@ -21,6 +21,7 @@ beta: 0.1                # wrench
 gamma: 0.1               # latent consistency
 rho: 0.1                 # action offset
 line_order: min          # min over both endpoint orders | canonical
+world_line_weight: 0.0   # line MSE after the model's own pose propagation (reaches the offset head)
 loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
 normalize_points: false  # standardise cloud xyz by the dataset's points stats
