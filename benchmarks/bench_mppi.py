@@ -444,16 +444,17 @@ def run_sized(
     (workdir / "mppi_timings.json").write_text(json.dumps({"timed": raw, "cold_start_costs": cold}, indent=1))
 
     verdicts = []
-    for threads, (label, (_, _, prefix)) in ((t, m) for m in models.items() for t in threads_list):
-        rates = {k: figures[f"hz_{prefix}{k}_t{threads}"] for k in ("ours_default", "ours_n1", "pytorch_mppi")}
-        verdicts.append(
-            f"{label}, {threads} thread{'s' if threads > 1 else ''}: ours (n_iterations={base.n_iterations}) "
-            f"{rates['ours_default']:.1f} Hz ({'meets' if rates['ours_default'] >= TARGET_HZ else 'misses'} "
-            f"{TARGET_HZ:g} Hz), ours (n_iterations=1) {rates['ours_n1']:.1f} Hz "
-            f"({'meets' if rates['ours_n1'] >= TARGET_HZ else 'misses'}), pytorch_mppi "
-            f"{rates['pytorch_mppi']:.1f} Hz; like-for-like ratio ours / pytorch_mppi "
-            f"{figures[f'speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}']:.2f}."
-        )
+    for label, (_, _, prefix) in models.items():
+        for threads in threads_list:
+            rates = {k: figures[f"hz_{prefix}{k}_t{threads}"] for k in ("ours_default", "ours_n1", "pytorch_mppi")}
+            verdicts.append(
+                f"{label}, {threads} thread{'s' if threads > 1 else ''}: ours (n_iterations={base.n_iterations}) "
+                f"{rates['ours_default']:.1f} Hz ({'meets' if rates['ours_default'] >= TARGET_HZ else 'misses'} "
+                f"{TARGET_HZ:g} Hz), ours (n_iterations=1) {rates['ours_n1']:.1f} Hz "
+                f"({'meets' if rates['ours_n1'] >= TARGET_HZ else 'misses'}), pytorch_mppi "
+                f"{rates['pytorch_mppi']:.1f} Hz; like-for-like ratio ours / pytorch_mppi "
+                f"{figures[f'speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}']:.2f}."
+            )
     verdict = "\n".join(f"- {v}" for v in verdicts)
     cold_lines = "\n".join(f"| {name} | {statistics.fmean(v):.5f} |" for name, v in cold.items())
     notes = f"""\

@@ -51,7 +51,7 @@ def _rollout(model, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 def _line_err_mm(line_W: np.ndarray, label_W: np.ndarray, contact: np.ndarray) -> list[float]:
     from contactkit.pipeline.labelers.contact_line import line_error
 
-    return [float(np.mean([line_error(line_W[i, t], label_W[i, t]) for i in np.flatnonzero(contact[:, t])]) * 1e3)
+    return [float(line_error(line_W[contact[:, t], t], label_W[contact[:, t], t]).mean() * 1e3)
             for t in range(contact.shape[1])]
 
 

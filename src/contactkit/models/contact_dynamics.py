@@ -839,8 +839,8 @@ def contact_dynamics_loss(
         X_0t = invert_pose(X[:, :1]) @ X
         eye = torch.eye(4, dtype=torch.float64, device=X.device).expand(B, 4, 4)
         X_0t_pred = propagate_poses(eye, actions, out["delta_a"] if cfg.has_offset else None)
-        lines = [transform_points(P_, L_.to(torch.float64)).to(line_p.dtype)
-                 for P_, L_ in ((X_0t_pred, out["line"]), (X_0t, batch["line"]))]
+        lines = [line_to_world(X_0t_pred, out["line"].double()).to(line_p.dtype),
+                 line_to_world(X_0t, batch["line"].double()).to(line_p.dtype)]
         if cfg.loss_space == "normalized":
             lines = [model.normalize("line", x) for x in lines]
         mse = _line_mse(lines[0][:, 1:], lines[1][:, 1:], cfg.line_order)

@@ -82,6 +82,20 @@ def default_run_dir(cfg: dict, stage: str | None = None) -> Path:
     return Path("runs") / fam / (f"{exp}_{stage}" if stage else exp)
 
 
+def _ema_decay(cfg: dict) -> float | None:
+    """``optim.ema_decay`` as a float in (0, 1), or None when off."""
+    ema = (cfg.get("optim") or {}).get("ema_decay")
+    if ema is None:
+        return None
+    try:
+        decay = float(ema)
+    except (TypeError, ValueError):
+        decay = float("nan")
+    if not 0.0 < decay < 1.0:
+        raise ContactkitError(f"optim.ema_decay: {ema!r} is not a number in (0, 1)")
+    return decay
+
+
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
@@ -102,6 +116,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     if manifest.get("kind") != family.kind:
         raise ContactkitError(f"model={family.name} trains on dataset kind {family.kind!r}, "
                               f"but data={data_dir} holds {manifest.get('kind')!r}")
+    ema_decay = _ema_decay(cfg)  # checked before anything is written
     run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
@@ -136,21 +151,14 @@ def fit(cfg: dict) -> dict[str, Any]:
         callbacks.append(ModelCheckpoint(dirpath=str(run_dir / "snapshots"), monitor=None, save_top_k=-1,
                                          train_time_interval=timedelta(minutes=float(cfg["snapshot_minutes"])),
                                          filename="snap-{epoch}-{step}", save_weights_only=True))
-    ema = (cfg.get("optim") or {}).get("ema_decay")
-    if ema is not None:
+    if ema_decay is not None:
         # An exponential moving average of the weights: Lightning validates it, the checkpoints hold it
         # (so the selection above picks among averaged weights) and it replaces the weights at the end.
-        from lightning.pytorch.callbacks import EMAWeightAveraging
-
-        try:
-            decay = float(ema)
-        except (TypeError, ValueError):
-            decay = float("nan")
-        if not 0.0 < decay < 1.0:
-            raise ContactkitError(f"optim.ema_decay: {ema!r} is not a number in (0, 1)")
         # use_buffers=False: our families' buffers are constants (normalisation stats, tool geometry), which
         # averaging would only round; no family has running statistics (batch norm) to average.
-        callbacks.append(EMAWeightAveraging(decay=decay, use_buffers=False))
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        callbacks.append(EMAWeightAveraging(decay=ema_decay, use_buffers=False))
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
                         callbacks=callbacks, enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
