@@ -828,3 +828,42 @@ def test_world_line_term_reaches_the_offsets_and_ignores_where_the_world_is():
     del batch["X_WE"]
     with pytest.raises(SchemaError, match="world_line_weight"):
         contact_dynamics_loss(model, batch)
+
+
+def test_subsample_points_random_subset_and_strided_eval():
+    from contactkit.models.contact_dynamics import subsample_points
+
+    pts = torch.arange(2 * 10 * 3, dtype=torch.float32).reshape(2, 10, 3)  # every row distinct
+    torch.manual_seed(0)
+    a = subsample_points(pts, 4, random=True)
+    b = subsample_points(pts, 4, random=True)
+    assert a.shape == (2, 4, 3)
+    for cloud, sub in zip(pts, a):
+        rows = {tuple(r.tolist()) for r in cloud}
+        picked = [tuple(r.tolist()) for r in sub]
+        assert len(set(picked)) == 4 and set(picked) <= rows  # without replacement, from the cloud
+    assert not torch.equal(a, b)  # a fresh draw per call
+    torch.testing.assert_close(subsample_points(pts, 5, random=False), pts[:, ::2])
+    assert subsample_points(pts, 10, random=True) is pts and subsample_points(pts, 12, random=False) is pts
+
+
+def test_resample_points_encodes_n_points_fresh_in_training_strided_in_eval():
+    torch.manual_seed(0)
+    cfg = small_cfg(n_points=32, table_height=True, resample_points=True)
+    model = ContactDynamicsModel(cfg)
+    plain = ContactDynamicsModel(dataclasses.replace(cfg, resample_points=False))
+    plain.load_state_dict(model.state_dict())
+    points, wrench = torch.randn(B, 64, 3) * 0.1, torch.randn(B, 4, 6)
+    model.eval()
+    plain.eval()
+    # eval: the strided half of the cloud, the same every call
+    torch.testing.assert_close(model.encode(points, wrench), plain.encode(points[:, ::2], wrench))
+    assert not torch.allclose(model.encode(points, wrench), plain.encode(points, wrench))
+    # a cloud of n_points passes as it is
+    torch.testing.assert_close(model.encode(points[:, :32], wrench), plain.encode(points[:, :32], wrench))
+    # training: each call draws its own subset, and the loss still reaches the PointNet
+    model.train()
+    assert not torch.allclose(model.encode(points, wrench), model.encode(points, wrench))
+    terms = contact_dynamics_loss(model, make_batch(p=64))
+    terms["loss"].backward()
+    assert model.pointnet.point_mlp[0].weight.grad.abs().sum() > 0

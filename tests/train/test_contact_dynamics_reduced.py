@@ -19,7 +19,7 @@ def test_reduced_cpu_preset_learns_contact_dynamics(tmp_path):
 
     raw = tmp_path / "raw"
     generate_spatula_episodes(raw, episodes=48, seed=3, steps=30, tools=["spatula_a", "spatula_b", "spatula_c"])
-    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={tmp_path / 'out'}", "samples.n_points=256"])
+    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={tmp_path / 'out'}", "samples.n_points=512"])
     assert rep.exit_code(False) == 0
     data = tmp_path / "out" / "datasets" / "contact_dynamics"
     results = {}

@@ -84,6 +84,12 @@ class ContactDynamicsConfig:
     """full | no_offset (no Δa head, frames propagate by commands only) | vision_only (no wrench input MLP)."""
     n_points: int = 512
     """Points per input cloud the data is resampled to (the encoder itself accepts any P >= 1)."""
+    resample_points: bool = False
+    """Encode ``n_points`` of a cloud that holds more (shards written with a larger ``samples.n_points``).
+    In training mode each batch draws a fresh random subset of every cloud: a PointNet that sees the same
+    points of a window every epoch can learn them by heart. In eval mode (validation, eval, planning) the
+    subset is evenly strided, so results do not depend on a draw. Clouds of at most ``n_points`` pass as
+    they are. False: every point of the cloud is encoded (A.1 does not say)."""
     n_wrench_hist: int = 4
     """Number H of past wrenches in the tactile input h_0 (H x 6)."""
     latent: int = 128
@@ -430,6 +436,22 @@ def dominant_plane(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return normal * sign[:, None], offset * sign
 
 
+def subsample_points(points: torch.Tensor, n: int, random: bool) -> torch.Tensor:
+    """``n`` of each cloud's P points: (B, P, 3) -> (B, min(n, P), 3).
+
+    random: a uniform subset without replacement per cloud, drawn from torch's generator; otherwise
+    every (P/n)-th point (the shards' clouds are already a uniform draw, so a stride is one too).
+    """
+    B, P = points.shape[:2]
+    if P <= n:
+        return points
+    if random:
+        idx = torch.rand(B, P, device=points.device).argsort(dim=1)[:, :n]
+        return torch.gather(points, 1, idx[..., None].expand(-1, -1, points.shape[-1]))
+    idx = torch.arange(n, device=points.device) * P // n
+    return points[:, idx]
+
+
 # --------------------------------------------------------------------------- learned model
 
 _NORM_KEYS = {"wrench": 6, "line": 3, "action": 6, "delta_a": 6}
@@ -559,6 +581,8 @@ class ContactDynamicsModel(nn.Module):
     def _encode_points(self, points: torch.Tensor):
         """PointNet embedding (B, vision part of latent), the plane feature (B, 4) or None, and the
         tool keypoints (B, K, 3) in units of _OFFSET_SCALE or None."""
+        if self.cfg.resample_points:
+            points = subsample_points(points, self.cfg.n_points, random=self.training)
         xyz = self.normalize("points", points) if self.cfg.normalize_points else points
         if not self.cfg.table_height:
             return self.pointnet(xyz), None, None

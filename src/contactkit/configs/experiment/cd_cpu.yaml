@@ -4,6 +4,8 @@
 # instead of 64-128-256) on 256-point clouds, Adam 1e-3 with a cosine decay,
 # 60 epochs. Departures from A.1 / 3.4.3, each measured on the val/test split
 # (docs/results/contact_dynamics.md, "What changed the numbers"):
+#   - resample_points: the shards keep 512 points per cloud (samples.n_points=512) and each training
+#     batch encodes a fresh random 256 of them (eval: an evenly strided 256);
 #   - cloud coordinates standardised by the dataset's stats (A.1 does not say);
 #   - alpha = 10, rho = 1: the thesis weights balance SI-unit terms, and our
 #     MSEs are on normalised values, where alpha = 100 drowns the contact BCE;
@@ -23,6 +25,7 @@ model:
   family: contact_dynamics
   pointnet_widths: [32, 64, 128]
   n_points: 256
+  resample_points: true
   normalize_points: true
   alpha: 10.0
   rho: 1.0

@@ -3,6 +3,7 @@
 family: contact_dynamics
 variant: full            # full | no_offset | vision_only
 n_points: 512            # P, points per cloud (documentation; the PointNet takes any P)
+resample_points: false   # encode n_points of larger clouds: a random subset per training batch, strided in eval
 n_wrench_hist: 4         # H, F/T samples in the wrench input
 latent: 128              # z
 wrench_embed: 64         # wrench part of z (the PointNet gives latent - wrench_embed)
