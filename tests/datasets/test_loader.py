@@ -157,3 +157,36 @@ def test_bad_arguments(dataset):
         ShardDataset(dataset, "train", rank=0, world_size=2, batch_size=40, num_workers=2)
     with pytest.raises(ContactkitError, match="lower batch_size"):
         list(ShardDataset(dataset, "train", batch_size=200))
+
+
+def test_cache_yields_the_same_epochs_and_reads_no_shard_twice(dataset, monkeypatch):
+    def epochs(ds):
+        out = []
+        for epoch in range(3):
+            ds.set_epoch(epoch)
+            out.append([(s["__key__"], s["x"].tobytes()) for s in ds])
+        return out
+
+    plain = ShardDataset(dataset, "train", shuffle=True, seed=3, batch_size=BATCH, num_workers=0, shuffle_buffer=8)
+    cached = ShardDataset(dataset, "train", shuffle=True, seed=3, batch_size=BATCH, num_workers=0, shuffle_buffer=8,
+                          cache=True)
+    opened = Counter()
+    read_shard = ShardDataset._read_shard
+
+    def counting(self, name, count, lo, hi):
+        opened[(id(self), name)] += 1
+        return read_shard(self, name, count, lo, hi)
+
+    monkeypatch.setattr(ShardDataset, "_read_shard", counting)
+    want, got = epochs(plain), epochs(cached)
+    assert got == want and want[0] != want[1]  # the same batches, epochs still shuffled
+    n_shards = len(read_manifest(dataset)["splits"]["train"]["shards"])
+    assert {k[1] for k in opened if k[0] == id(cached)} and all(
+        c == 1 for k, c in opened.items() if k[0] == id(cached))  # each shard read once
+    assert sum(c for k, c in opened.items() if k[0] == id(plain)) > n_shards  # the plain one re-reads
+    # a transform that edits samples in place does not reach the cache
+    editing = ShardDataset(dataset, "val", cache=True, transform=lambda s: (s["x"].__imul__(0), s)[1])
+    first = [s["x"].copy() for s in editing]
+    editing.transform = None
+    again = [s["x"] for s in editing]
+    assert all(not f.any() for f in first) and any(a.any() for a in again)

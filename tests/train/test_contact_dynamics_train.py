@@ -156,6 +156,23 @@ def test_weight_average_is_validated_selected_and_saved(dataset, tmp_path):
         fit(compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'bad'}", *TINY, "optim.ema_decay=slow"]))
 
 
+def test_cached_samples_train_the_same_weights(dataset, tmp_path):
+    """cache_samples: the same batches as reading the shards each epoch, so the same weights; here with
+    resample_points too, whose random subsets come from the seeded generator."""
+    common = [f"data={dataset}", *TINY, "trainer.max_epochs=2", "eval_after_fit=false", "model.n_points=32",
+              "model.resample_points=true"]
+    saved = {}
+    for cache in (False, True):
+        res = fit(compose("train", [*common, f"run_dir={tmp_path / str(cache)}", f"cache_samples={cache}"]))
+        saved[cache] = torch.load(res["checkpoint"], weights_only=True)["state_dict"]
+    assert saved[True].keys() == saved[False].keys()
+    assert all(torch.equal(saved[True][k], saved[False][k]) for k in saved[True])
+    for bad, match in (("cache_samples=yes", "cache_samples"), ("num_workers=1", "num_workers=0")):
+        with pytest.raises(ContactkitError, match=match):
+            fit(compose("train", [*common, f"run_dir={tmp_path / 'bad'}", "cache_samples=true", bad]))
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.parametrize("trainer", ["cpu", "gpu", "ddp"])
 def test_trainer_presets_compose(trainer, dataset):
     cfg = compose("train", [f"data={dataset}", f"trainer={trainer}"])

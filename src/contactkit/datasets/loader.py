@@ -29,6 +29,12 @@ Samples are dicts of numpy arrays (``.npy`` members decoded with
 collate function's job (``contactkit.train.datamodule.collate_samples``), so a
 ``transform`` can still work in numpy.
 
+With ``cache=True`` a dataset keeps every shard it has read, decoded, in memory, and later epochs
+read from there: the same samples in the same order (the cache changes no batch), without the tar
+reading and ``.npy`` decoding that otherwise take a good part of a small model's epoch. The cache
+lives in the process that iterates, so it lasts across epochs with ``num_workers=0`` or persistent
+workers; the split must fit in memory.
+
 Call ``set_epoch(epoch)`` before each epoch. DataLoader workers receive a
 copy of the dataset when an epoch's iterator starts, so ``set_epoch`` reaches
 them unless the loader uses ``persistent_workers=True`` (then rebuild it).
@@ -127,6 +133,7 @@ class ShardDataset(IterableDataset):
         shuffle_buffer: samples held by the per-slot shuffle buffer.
         num_workers: the DataLoader's ``num_workers``, only needed for
             ``len()`` in balanced mode (the iterator then checks it).
+        cache: keep decoded shards in memory for later epochs (see above).
     """
 
     def __init__(
@@ -145,6 +152,7 @@ class ShardDataset(IterableDataset):
         transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         shuffle_buffer: int = 1000,
         num_workers: int | None = None,
+        cache: bool = False,
     ) -> None:
         super().__init__()
         self.dataset_dir = Path(dataset_dir)
@@ -184,6 +192,7 @@ class ShardDataset(IterableDataset):
         self.transform = transform
         self.shuffle_buffer = max(1, int(shuffle_buffer))
         self.num_workers = num_workers
+        self._cache: dict[str, list[dict[str, Any]]] | None = {} if cache else None
         if num_workers is not None:
             self._check_quota(max(1, num_workers))
 
@@ -268,7 +277,14 @@ class ShardDataset(IterableDataset):
             name, count = self.shards[idx]
             lo, hi = max(start - offset, 0), min(stop - offset, count)
             if lo < hi:
-                yield from self._read_shard(name, count, lo, hi)
+                if self._cache is None:
+                    yield from self._read_shard(name, count, lo, hi)
+                else:
+                    if name not in self._cache:  # the whole shard, so any later range is there
+                        self._cache[name] = list(self._read_shard(name, count, 0, count))
+                    # copies: a transform that edits a sample in place leaves the cache as read
+                    for sample in self._cache[name][lo:hi]:
+                        yield {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in sample.items()}
             offset += count
             if offset >= stop:
                 return

@@ -76,6 +76,9 @@ class ShardDataModule(L.LightningDataModule):
         seed: shuffling seed of the train split (same on every rank).
         shuffle_buffer: per-worker shuffle buffer of the train split, samples.
         splits: names of the train/val/test splits in the manifest.
+        cache: keep the decoded samples of each split in memory after its first epoch
+            (``ShardDataset(cache=True)``: the same batches, faster epochs; with workers, only
+            when they persist).
 
     Batches are dicts: field name -> ``(B, *shape)`` tensor, ``"__key__"`` ->
     list of sample keys. ``manifest``, ``manifest_hash`` and ``stats`` are
@@ -91,6 +94,7 @@ class ShardDataModule(L.LightningDataModule):
         seed: int = 0,
         shuffle_buffer: int = 1000,
         splits: tuple[str, str, str] = ("train", "val", "test"),
+        cache: bool = False,
     ) -> None:
         super().__init__()
         # Lightning warns that an IterableDataset's len() may be wrong with
@@ -104,6 +108,7 @@ class ShardDataModule(L.LightningDataModule):
         self.seed = int(seed)
         self.shuffle_buffer = int(shuffle_buffer)
         self.train_split, self.val_split, self.test_split = splits
+        self.cache = bool(cache)
         self.manifest = read_manifest(self.data_dir)
         self.manifest_hash = manifest_hash(self.data_dir)
         self.stats = load_stats(self.data_dir)
@@ -130,6 +135,7 @@ class ShardDataModule(L.LightningDataModule):
             fields=self.fields,
             shuffle_buffer=self.shuffle_buffer,
             num_workers=self.num_workers,
+            cache=self.cache,
         )
 
     def _loader(self, split: str, train: bool) -> DataLoader:

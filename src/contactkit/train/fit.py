@@ -96,6 +96,17 @@ def _ema_decay(cfg: dict) -> float | None:
     return decay
 
 
+def _cache_samples(cfg: dict) -> bool:
+    """``cache_samples`` as a bool; it needs ``num_workers=0`` (workers would drop it every epoch)."""
+    cache = cfg.get("cache_samples", False)
+    if not isinstance(cache, bool):
+        raise ContactkitError(f"cache_samples: {cache!r} is not true | false")
+    if cache and int(cfg.get("num_workers", 0)) > 0:
+        raise ContactkitError("cache_samples=true needs num_workers=0: DataLoader workers restart each epoch "
+                              "and would drop the cache")
+    return cache
+
+
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
@@ -117,6 +128,7 @@ def fit(cfg: dict) -> dict[str, Any]:
         raise ContactkitError(f"model={family.name} trains on dataset kind {family.kind!r}, "
                               f"but data={data_dir} holds {manifest.get('kind')!r}")
     ema_decay = _ema_decay(cfg)  # checked before anything is written
+    cache = _cache_samples(cfg)
     run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
@@ -127,7 +139,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     else:
         dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
                              num_workers=int(cfg.get("num_workers", 0)),
-                             seed=int(cfg.get("seed", 0)))
+                             seed=int(cfg.get("seed", 0)), cache=cache)
     tcfg = dict(cfg.get("trainer") or {})
     tcfg.pop("name", None)
     # Select on validation loss; a dataset without a val split falls back to train loss.
