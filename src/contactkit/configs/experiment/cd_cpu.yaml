@@ -37,6 +37,7 @@ model:
   clearance_label_weight: 1.0
   keypoint_encoder: own
 batch_size: 32
+cache_samples: true   # decoded samples stay in memory after epoch 1: the same batches, faster epochs
 optim:
   lr: 1.0e-3
   schedule: cosine
