@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
-    # ≤ 10k windows; generation plus training of one model well inside 90 min on 2 cores
+    # ≤ 10k windows; generation plus training of one model inside 90 min on 2 cores
     "cpu": {"episodes": 240, "steps": 40, "epochs": 60, "n_points": 256, "store_points": 512, "runs": 5,
             "max_steps": 20},
     "quick": {"episodes": 24, "steps": 24, "epochs": 2, "n_points": 256, "store_points": 512, "runs": 1,
@@ -138,12 +138,20 @@ def main(argv=None) -> int:
         procs[v] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                      env={**os.environ, "OMP_NUM_THREADS": "1"}), time.perf_counter(), log)
         print(f"training {v}: {' '.join(cmd[1:])} (log {run_dir / 'fit.log'})", flush=True)
-    for v, (proc, t0, log) in procs.items():
-        if proc.wait() != 0:
-            print(f"training {v} failed; see {work / 'runs' / v / 'fit.log'}", file=sys.stderr)
-            return 1
-        log.close()
-        (work / "runs" / v / "fit_seconds.json").write_text(json.dumps({"seconds": time.perf_counter() - t0}))
+    # Poll, so each variant's seconds end when it does, not when the variants before it are collected.
+    pending = dict(procs)
+    while pending:
+        for v, (proc, t0, log) in list(pending.items()):
+            if proc.poll() is None:
+                continue
+            del pending[v]
+            log.close()
+            if proc.returncode != 0:
+                print(f"training {v} failed; see {work / 'runs' / v / 'fit.log'}", file=sys.stderr)
+                return 1
+            (work / "runs" / v / "fit_seconds.json").write_text(json.dumps({"seconds": time.perf_counter() - t0}))
+        if pending:
+            time.sleep(2.0)
 
     models = {}
     for v in VARIANTS:
@@ -266,7 +274,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         f"- {p['episodes']} spatula episodes × {p['steps']} actions from `contactkit sim spatula` "
         f"(training tools {', '.join(TRAINING_TOOLS)}; {', '.join(HOLDOUT_TOOLS)} unseen, "
         "see docs/sim-spatula.md#tools), labelled by the pipeline's contact-line labeler "
-        f"(scan + F/T), windows of T=3, clouds of {p['store_points']} points of which the model encodes {p['n_points']}.",
+        f"(scan + F/T), windows of T=3, clouds of {p['store_points']} points, of which the model encodes "
+        f"{p['n_points']}.",
         f"- windows per split: {counts}",
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),
         f"- generation + pipeline + training of the full model: "
