@@ -51,6 +51,7 @@ def _loader_epochs(data: Path, cache: bool, epochs: int) -> list[float]:
 def measure(workdir: Path, episodes: int, steps: int, loader_epochs: int, fit_epochs: int) -> dict:
     import torch
 
+    from contactkit.datasets.shards import read_manifest
     from contactkit.train.fit import compose, fit
 
     workdir = Path(workdir)
@@ -61,18 +62,18 @@ def measure(workdir: Path, episodes: int, steps: int, loader_epochs: int, fit_ep
     try:
         for cache in (False, True):
             label = "cache_samples=true" if cache else "shards each epoch (baseline)"
+            key = "cache" if cache else "plain"
             ep = _loader_epochs(data, cache, loader_epochs)
             later = sum(ep[1:]) / len(ep[1:])
             t0 = time.perf_counter()
             res = fit(compose("train", [f"data={data}", "experiment=cd_cpu", f"trainer.max_epochs={fit_epochs}",
-                                        f"run_dir={workdir / ('cache' if cache else 'plain')}", "logger=csv",
+                                        f"run_dir={workdir / key}", "logger=csv",
                                         "trainer.enable_progress_bar=false", "eval_after_fit=false",
                                         f"cache_samples={cache}"]))
             fit_s = time.perf_counter() - t0
             weights[cache] = torch.load(res["checkpoint"], weights_only=True)["state_dict"]
             rows.append({"data reading": label, "loader s, epoch 1": round(ep[0], 2),
                          "loader s/epoch, later": round(later, 3), f"fit s ({fit_epochs} epochs)": round(fit_s, 1)})
-            key = "cache" if cache else "plain"
             fig[f"{key}_loader_later_s"] = round(later, 4)
             fig[f"{key}_fit_s"] = round(fit_s, 2)
     finally:
@@ -83,10 +84,7 @@ def measure(workdir: Path, episodes: int, steps: int, loader_epochs: int, fit_ep
     fig["loader_speedup_later_epochs"] = round(fig["plain_loader_later_s"] / fig["cache_loader_later_s"], 1)
     fig["fit_ratio_cache_over_plain"] = round(fig["cache_fit_s"] / fig["plain_fit_s"], 3)
     fig["same_weights"] = int(same)  # 1: the two runs saved identical tensors
-    import json
-
-    man = json.loads((data / "manifest.json").read_text())
-    n_train = man["splits"]["train"]["samples"]
+    n_train = read_manifest(data)["splits"]["train"]["samples"]
     notes = (f"{episodes} generated spatula episodes x {steps} actions, the `contact_dynamics` job with 512-point "
              f"clouds: {n_train} train windows. Loader: the train split's batches of 32, collated, "
              f"{loader_epochs} epochs; epoch 1 fills the cache, so the later epochs are the comparison. Fit: "
