@@ -37,15 +37,18 @@ def _load_split(data: Path, split: str) -> tuple[list[dict], dict[str, torch.Ten
     samples = list(ShardDataset(data, split, shuffle=False, rank=0, world_size=1))
     if not samples:
         raise SystemExit(f"{data}: split {split!r} has no windows")
-    keys = ("points", "wrench_hist", "action", "X_WE", "delta_a", "wrench", "line")
-    batch = {k: torch.as_tensor(np.stack([s[k] for s in samples])) for k in keys}
+    keys = ("points", "wrench_hist", "action", "X_WE", "delta_a", "wrench", "line", "prev_wrench", "prev_action")
+    batch = {k: torch.as_tensor(np.stack([s[k] for s in samples])) for k in keys if k in samples[0]}
     batch["contact"] = torch.as_tensor(np.stack([s["contact"] for s in samples]).astype(bool))
     return samples, batch
 
 
 def _rollout(model, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    from contactkit.models.contact_dynamics import encoder_inputs
+
     with torch.no_grad():
-        return model.unroll(model.encode(b["points"][:, 0], b["wrench_hist"][:, 0]), b["action"], b["X_WE"][:, 0])
+        return model.unroll(model.encode(b["points"][:, 0], **encoder_inputs(model.cfg, b, 0)), b["action"],
+                            b["X_WE"][:, 0])
 
 
 def _line_err_mm(line_W: np.ndarray, label_W: np.ndarray, contact: np.ndarray) -> list[float]:

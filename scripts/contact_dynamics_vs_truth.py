@@ -25,6 +25,7 @@ import torch
 
 def score(work: Path, run: Path, split: str) -> dict:
     from contactkit.datasets.loader import ShardDataset
+    from contactkit.models.contact_dynamics import encoder_inputs
     from contactkit.pipeline.labelers.contact_line import line_error
     from contactkit.train.checkpoint import load_model
 
@@ -36,9 +37,11 @@ def score(work: Path, run: Path, split: str) -> dict:
     batch: list[dict] = []
 
     def flush() -> None:
-        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in ("points", "wrench_hist", "action", "X_WE")}
+        keys = ("points", "wrench_hist", "action", "X_WE", "prev_wrench", "prev_action")
+        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in keys if k in batch[0]}
         with torch.no_grad():
-            out = model.unroll(model.encode(b["points"][:, 0], b["wrench_hist"][:, 0]), b["action"], b["X_WE"][:, 0])
+            z = model.encode(b["points"][:, 0], **encoder_inputs(model.cfg, b, 0))
+            out = model.unroll(z, b["action"], b["X_WE"][:, 0])
         line_W = out["line_W"].numpy()
         for i, s in enumerate(batch):
             episode, step = s["__key__"].split("__")

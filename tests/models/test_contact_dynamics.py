@@ -867,3 +867,52 @@ def test_resample_points_encodes_n_points_fresh_in_training_strided_in_eval():
     terms = contact_dynamics_loss(model, make_batch(p=64))
     terms["loss"].backward()
     assert model.pointnet.point_mlp[0].weight.grad.abs().sum() > 0
+
+
+def test_prev_step_feeds_the_wrench_mlp_the_step_before_and_fills_in_held_still():
+    torch.manual_seed(0)
+    cfg = small_cfg(prev_step=True)
+    model = ContactDynamicsModel(cfg)
+    assert model.wrench_mlp[0].in_features == cfg.n_wrench_hist * 6 + 12
+    batch = make_batch()
+    g = torch.Generator().manual_seed(5)
+    batch["prev_wrench"] = torch.randn(B, T + 1, 6, generator=g)
+    batch["prev_action"] = torch.randn(B, T + 1, 6, generator=g) * 0.01
+    seen = {}
+    model.wrench_mlp.register_forward_hook(lambda mod, args, out: seen.__setitem__("x", args[0]))
+    pts, wh = batch["points"][:, 0], batch["wrench_hist"][:, 0]
+    z = model.encode(pts, wh, batch["prev_wrench"][:, 0], batch["prev_action"][:, 0])
+    expected = torch.cat([model.normalize("wrench", wh).flatten(-2), model.normalize("wrench", batch["prev_wrench"][:, 0]),
+                          model.normalize("action", batch["prev_action"][:, 0])], -1)
+    torch.testing.assert_close(seen["x"], expected)
+    # the step before changes the state; without it the robot held still: its newest wrench, no motion
+    held = model.encode(pts, wh, wh[:, -1], torch.zeros(B, 6))
+    assert not torch.allclose(z, held)
+    torch.testing.assert_close(model.encode(pts, wh), held)
+    with pytest.raises(SchemaError, match="prev_action"):
+        model.encode(pts, wh, None, torch.zeros(B, 5))
+    # the loss encodes every step with its own step before, and trains the new inputs
+    terms = contact_dynamics_loss(model, batch)
+    terms["loss"].backward()
+    assert model.wrench_mlp[0].weight.grad[:, -12:].abs().sum() > 0
+    del batch["prev_action"]
+    with pytest.raises(SchemaError, match="prev_action"):
+        contact_dynamics_loss(model, batch)
+    # vision_only reads no wrench input, so it has nothing to read the step before with
+    vo = ContactDynamicsModel(small_cfg(prev_step=True, variant="vision_only"))
+    assert vo.wrench_mlp is None and contact_dynamics_loss(vo, make_batch())["loss"].isfinite()
+
+
+def test_encoder_inputs_pick_one_step_or_flatten_every_step():
+    from contactkit.models.contact_dynamics import encoder_inputs
+
+    batch = make_batch()
+    batch["prev_wrench"] = torch.randn(B, T + 1, 6)
+    batch["prev_action"] = torch.randn(B, T + 1, 6)
+    one = encoder_inputs(small_cfg(prev_step=True), batch, 2)
+    assert set(one) == {"wrench_hist", "prev_wrench", "prev_action"}
+    torch.testing.assert_close(one["prev_action"], batch["prev_action"][:, 2])
+    every = encoder_inputs(small_cfg(prev_step=True), batch)
+    torch.testing.assert_close(every["wrench_hist"], batch["wrench_hist"].flatten(0, 1))
+    assert set(encoder_inputs(small_cfg(), batch, 0)) == {"wrench_hist"}
+    assert encoder_inputs(small_cfg(variant="vision_only"), batch, 0) == {}

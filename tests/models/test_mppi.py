@@ -222,3 +222,33 @@ def test_iou_table_frame_and_errors():
         swept_area_iou(goal[:1], goal)
     with pytest.raises(SchemaError):
         swept_area_iou(goal, goal, [True])
+
+
+def test_the_step_before_reaches_a_model_that_reads_it():
+    torch.manual_seed(0)
+    cfg = ContactDynamicsConfig(prev_step=True, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(8,),
+                                pointnet_head=(), wrench_hidden=(8,), dynamics_hidden=(16,), offset_hidden=(8,),
+                                contact_hidden=(8,), line_hidden=(8,), wrench_head_hidden=(8,))
+    model = ContactDynamicsModel(cfg)
+    seen = []
+    model.wrench_mlp.register_forward_hook(lambda mod, args, out: seen.append(args[0][0, -12:].clone()))
+    rng = np.random.default_rng(0)
+    points, hist = rng.normal(size=(64, 3)) * 0.05, rng.normal(size=(4, 6))
+    prev_w, prev_a = rng.normal(size=6), rng.normal(size=6) * 0.01
+    controller = MPPIController(model, MPPIConfig(seed=0, n_samples=8, n_iterations=1))
+    follower = ContactTrajectoryFollower(controller, LINE0[None], epsilon=1e-9)
+    follower.command(points, hist, np.eye(4), prev_wrench=prev_w, prev_action=prev_a)
+    expected = torch.cat([model.normalize("wrench", torch.as_tensor(prev_w, dtype=torch.float32)),
+                          model.normalize("action", torch.as_tensor(prev_a, dtype=torch.float32))])
+    torch.testing.assert_close(seen[-1], expected)
+    controller.plan(points, hist, LINE0)  # without them: held still
+    held = torch.cat([model.normalize("wrench", torch.as_tensor(hist[-1], dtype=torch.float32)),
+                      model.normalize("action", torch.zeros(6))])
+    torch.testing.assert_close(seen[-1], held)
+    with pytest.raises(ContactkitError, match="prev_action"):
+        controller.plan(points, hist, LINE0, prev_action=np.full(6, np.nan))
+    # a model without the option (the rigid baseline here too) is not handed them
+    plain = MPPIController(ContactDynamicsModel(ContactDynamicsConfig(
+        latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(8,), pointnet_head=(), wrench_hidden=(8,))),
+        MPPIConfig(seed=0, n_samples=8, n_iterations=1))
+    assert np.isfinite(plain.plan(points, hist, LINE0, prev_wrench=prev_w, prev_action=prev_a).action).all()

@@ -164,3 +164,46 @@ def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, ke
     logit = dec.run(None, {"z": z_next})[0]
     with torch.no_grad():
         np.testing.assert_allclose(logit, model.decode(z_ref)[0].numpy(), atol=1e-4, rtol=0)
+
+
+def test_a_model_reading_the_step_before_exports_it_as_inputs(tmp_path):
+    # prev_step: the encoder graph, the predict spec and both runtimes take prev_wrench / prev_action.
+    from serve_fixtures import STATS
+
+    from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
+    from contactkit.train.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = ContactDynamicsConfig(n_points=64, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(16,),
+                                pointnet_head=(), wrench_hidden=(16,), dynamics_hidden=(16,), offset_hidden=(8,),
+                                contact_hidden=(8,), line_hidden=(8,), wrench_head_hidden=(8,), prev_step=True)
+    model = ContactDynamicsModel(cfg)
+    model.set_normalization(STATS)
+    model.eval()
+    ckpt = save_checkpoint(tmp_path / "run" / "checkpoint.pt", family="contact_dynamics", family_version="1",
+                           state_dict=model.state_dict(), model_config=cfg.to_dict(),
+                           config={"model": {"family": "contact_dynamics", **cfg.to_dict()}},
+                           data={"kind": "contact_dynamics", "manifest_hash": "sha256:t", "dir": "/d"},
+                           stats=STATS, train={"epochs": 1})
+    out = export_model(ckpt or tmp_path / "run" / "checkpoint.pt", tmp_path / "export")
+    config = json.loads((out / "config.json").read_text())
+    names = [s["name"] for s in config["modules"]["encoder"]["inputs"]]
+    assert names == ["points", "wrench_hist", "prev_wrench", "prev_action"]
+    assert [s["name"] for s in config["predict"]["inputs"]][:4] == names
+    points, wrench, actions, X = observation(B=3, P=40, seed=3)
+    g = torch.Generator().manual_seed(4)
+    prev_w, prev_a = torch.randn(3, 6, generator=g), torch.randn(3, 6, generator=g) * 0.01
+    inputs = {"points": points.numpy(), "wrench_hist": wrench.numpy(), "prev_wrench": prev_w.numpy(),
+              "prev_action": prev_a.numpy(), "actions": actions.numpy(), "X_WE0": X.numpy()}
+    with torch.no_grad():
+        z_ref = model.encode(points, wrench, prev_w, prev_a).numpy()
+        rollout_ref = model.rollout(points, wrench, actions, X)
+    runner, pred = load_dir(out, backend="onnx"), load_dir(out)
+    np.testing.assert_allclose(runner.run("encoder", inputs)["z"], z_ref, atol=1e-5)
+    np.testing.assert_allclose(pred.run("encoder", inputs)["z"], z_ref, atol=1e-6)
+    for backend in (runner, pred):
+        got = backend.run("rollout", inputs)
+        np.testing.assert_allclose(got["contact_logit"][:, 0], model.decode(torch.as_tensor(z_ref))[0].detach().numpy(),
+                                   atol=1e-5)
+    # the step before matters: the held-still rollout differs
+    assert not np.allclose(pred.run("rollout", inputs)["line"], rollout_ref["line"].numpy(), atol=1e-6)

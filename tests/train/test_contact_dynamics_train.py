@@ -4,11 +4,13 @@ quarantine of bad scans in the job."""
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
 import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +65,29 @@ def test_shards_hold_windows_in_the_kind_schema(dataset):
     assert np.nanmedian(np.abs(gaps[cs])) < 2e-3 and np.nanmedian(gaps[~cs]) > 2e-3
 
 
+def test_shards_hold_the_step_before_each_step(dataset):
+    from contactkit.datasets.loader import ShardDataset
+
+    windows = sorted(ShardDataset(dataset, "train", shuffle=False), key=lambda w: (w["__key__"].split("__")[0],
+                                                                                   int(w["step"])))
+    assert windows
+    for w in windows:
+        # inside a window, step t's previous step is the window's step t-1
+        np.testing.assert_array_equal(w["prev_action"][1:], w["action"])
+        np.testing.assert_array_equal(w["prev_wrench"][1:], w["wrench"][:-1])
+        if int(w["step"]) == 0:  # an episode's first command: the robot held still before it
+            np.testing.assert_array_equal(w["prev_action"][0], np.zeros(6, np.float32))
+            np.testing.assert_array_equal(w["prev_wrench"][0], w["wrench"][0])
+    # a window's first step sees the command before it, as the window one step earlier holds it
+    by_key = {(w["__key__"].split("__")[0], int(w["step"])): w for w in windows}
+    pairs = [(by_key[(ep, s - 1)], w) for (ep, s), w in by_key.items() if (ep, s - 1) in by_key]
+    assert pairs
+    for before, w in pairs:
+        np.testing.assert_array_equal(w["prev_action"][0], before["action"][0])
+        np.testing.assert_array_equal(w["prev_wrench"][0], before["wrench"][0])
+    assert np.abs(np.stack([w["prev_action"][0] for _, w in pairs])).max() > 0
+
+
 def test_fit_checkpoint_and_eval(dataset, tmp_path):
     cfg = compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'run'}", "eval_split=test_unseen", *TINY])
     res = fit(cfg)
@@ -83,6 +108,30 @@ def test_fit_checkpoint_and_eval(dataset, tmp_path):
                 f"out={tmp_path / 'eval2'}"]) == 0
     m2 = json.loads((tmp_path / "eval2" / "metrics.json").read_text())
     assert m2["per_step"] == m["per_step"]
+
+
+def test_a_model_reading_the_step_before_fits_and_evaluates(dataset, tmp_path):
+    from contactkit.train.checkpoint import load_model
+    from contactkit.train.contact_dynamics import predict_split
+
+    cfg = compose("train", [f"data={dataset}", f"run_dir={tmp_path / 'run'}", "eval_split=test_unseen", *TINY,
+                            "model.prev_step=true"])
+    res = fit(cfg)
+    model, _ = load_model(res["checkpoint"])
+    assert model.cfg.prev_step and model.wrench_mlp[0].in_features == 4 * 6 + 12
+    m = json.loads((tmp_path / "run" / "eval" / "metrics.json").read_text())
+    assert [r["step"] for r in m["per_step"]] == [0, 1, 2, 3]
+    # shards without the fields (written before kind version 3) are refused with a clear message
+    old = tmp_path / "old"
+    shutil.copytree(dataset, old)
+    for tar in old.rglob("*.tar"):
+        with tarfile.open(tar) as src:
+            members = [(m, src.extractfile(m).read()) for m in src.getmembers() if "prev_" not in m.name]
+        with tarfile.open(tar, "w") as dst:
+            for member, data in members:
+                dst.addfile(member, io.BytesIO(data))
+    with pytest.raises(ContactkitError, match="prev_wrench"):
+        predict_split(model, old, "test_unseen")
 
 
 def test_no_offset_loses_in_world_frame(dataset):

@@ -14,7 +14,12 @@ interpolated at ``tau_t``); the observation is what the sensors saw then:
   of the scan nearest ``tau_t`` (within ``label_tolerance_ms``), the line moved
   into E_t with its endpoints in canonical order (ascending y in E_t);
 - ``clearance``: that label's height of the lowest tool point above the table
-  (NaN where the label has none, e.g. labels written before the labeler measured it).
+  (NaN where the label has none, e.g. labels written before the labeler measured it);
+- ``prev_wrench`` / ``prev_action``: the step before each step, what the robot
+  knows of its last motion: the newest F/T sample before the previous command
+  (in E_{t-1}) and the previous commanded motion ``a_{t-1}``. Where there is no
+  valid previous step (an episode's first command) the robot held still: the
+  step's own wrench and a zero action.
 
 The commanded motion of step t, in E_t: ``a_t = log(X_WE(t)^-1 · X_cmd(t))``
 with ``T(a) = [Rodrigues(a[3:]) | a[:3]]``, so ``X_WE(t)·T(a_t)`` is the
@@ -102,8 +107,12 @@ def make_kind() -> DatasetKind:
         Field("clearance", "float32", (T1,), "m", "table normal",
               "scan label: height of the lowest tool point above the table (NaN when unknown)", nan_missing=True),
         Field("X_WE", "float64", (T1, 4, 4), "m", "W", "realised end-effector poses at tau_t"),
+        Field("prev_wrench", "float32", (T1, 6), "N, N*m", "E_{t-1}",
+              "newest F/T sample before the previous command (the step's own wrench at an episode's start)"),
+        Field("prev_action", "float32", (T1, 6), "m, rad", "E_{t-1}",
+              "the previous commanded motion a_{t-1} (zeros at an episode's start: the robot held still)"),
     )
-    return DatasetKind(KIND_NAME, 2, fields, group_key="tool", build=build_samples,
+    return DatasetKind(KIND_NAME, 3, fields, group_key="tool", build=build_samples,
                        doc="Windows of T+1 commands for contact-feature dynamics (thesis 3.3.1).")
 
 
@@ -181,6 +190,7 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
 
     H = cfg.n_wrench_hist
     hist = np.zeros((n, H, 6), np.float32)
+    pose_ok = valid.copy()
     for k in range(n):
         j = int(np.searchsorted(w_t, cmd_t[k], side="left"))  # samples strictly before tau_k
         if j < H:
@@ -188,6 +198,13 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
             continue
         # F/T frame → E_t; X_EF is fixed, so E_t only matters through the frame E.
         hist[k] = transform_wrench(X_EF, w_F[j - H:j]).astype(np.float32)
+    # The step before each step; an episode's first command (or one after a gap) held still.
+    has_prev = np.zeros(n, bool)
+    has_prev[1:] = valid[:-1] & pose_ok[:-1] & pose_ok[1:]
+    prev_wrench = hist[:, -1].copy()
+    prev_wrench[1:][has_prev[1:]] = hist[:-1, -1][has_prev[1:]]
+    prev_action = np.zeros((n, 6), np.float32)
+    prev_action[1:][has_prev[1:]] = action[:-1][has_prev[1:]]
 
     tol_c = int(cfg.cloud_tolerance_ms * 1e6)
     tol_l = int(cfg.label_tolerance_ms * 1e6)
@@ -252,6 +269,8 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
                 "wrench": hist[steps, -1],
                 "clearance": clearance[steps],
                 "X_WE": X_WE[steps],
+                "prev_wrench": prev_wrench[steps],
+                "prev_action": prev_action[steps],
             }
         # Drop the cloud cache of the step that leaves the window.
         for c in range(copies):

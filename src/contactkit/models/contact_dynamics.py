@@ -38,7 +38,8 @@ likelihood the thesis thresholds (psi = 0.45 in MPPI).
 Planning interface (what :class:`contactkit.models.mppi.MPPIController`
 needs; both the learned model and the rigid baseline implement it):
 
-- ``encode(points (B,P,3), wrench_hist (B,H,6)) -> state (B, ...)``
+- ``encode(points (B,P,3), wrench_hist (B,H,6)) -> state (B, ...)`` (models with
+  ``prev_step`` also take ``prev_wrench`` and ``prev_action``, each (B,6))
 - ``unroll(state, actions (B,T,6), X_WE0 (B,4,4) | None) -> dict`` with at
   least ``contact_prob`` (B,T+1), ``line_W`` (B,T+1,2,3) and ``X_WE``
   (B,T+1,4,4) when ``X_WE0`` is given.
@@ -73,6 +74,8 @@ BATCH_FIELDS: dict[str, str] = {
     "wrench": "(B, T+1, 6) float32 N, N·m in E_t, the contact-state wrench c_w",
     "X_WE": "(B, T+1, 4, 4) float64 realised poses (optional; metrics only)",
     "clearance": "(B, T+1) float32 m scan-labelled tool clearance, NaN unknown (needed by clearance_label_weight)",
+    "prev_wrench": "(B, T+1, 6) float32 N, N·m: newest wrench before the previous command (needed by prev_step)",
+    "prev_action": "(B, T+1, 6) float32 previous commanded motion a_{t-1} in E_{t-1} (needed by prev_step)",
 }
 
 
@@ -92,6 +95,12 @@ class ContactDynamicsConfig:
     they are. False: every point of the cloud is encoded (A.1 does not say)."""
     n_wrench_hist: int = 4
     """Number H of past wrenches in the tactile input h_0 (H x 6)."""
+    prev_step: bool = False
+    """The wrench MLP also reads the step before: the newest wrench before the previous command and the
+    previous commanded motion a_{t-1} (batch fields ``prev_wrench``, ``prev_action``). How the wrench
+    changed under a known motion tells how stiff the tool in contact is, which the history's H samples,
+    all taken at one resting pose, do not; the wrench after the next action, and so the offset Δa,
+    depends on it. Ignored by vision_only (no wrench input). Not in A.1."""
     latent: int = 128
     """Size of the latent state z."""
     wrench_embed: int = 64
@@ -472,7 +481,8 @@ class ContactDynamicsModel(nn.Module):
                                         in_dim=4 if cfg.table_height else 3,
                                         global_dim=4 if cfg.table_height else 0)
         self.wrench_mlp = (
-            mlp(cfg.n_wrench_hist * (6 + (_COP_DIM if cfg.wrench_cop else 0)), cfg.wrench_hidden, cfg.wrench_embed)
+            mlp(cfg.n_wrench_hist * (6 + (_COP_DIM if cfg.wrench_cop else 0)) + (12 if cfg.prev_step else 0),
+                cfg.wrench_hidden, cfg.wrench_embed)
             if cfg.uses_wrench else None
         )
         self.action_mlp = mlp(6, (), cfg.action_embed, final_activation=True)
@@ -553,12 +563,18 @@ class ContactDynamicsModel(nn.Module):
 
     # -- e, f, d ---------------------------------------------------------------
 
-    def encode(self, points: torch.Tensor, wrench_hist: torch.Tensor | None = None) -> torch.Tensor:
+    def encode(
+        self, points: torch.Tensor, wrench_hist: torch.Tensor | None = None,
+        prev_wrench: torch.Tensor | None = None, prev_action: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """z_0 = e(v_0, h_0).
 
         points: (B, P, 3) metres in the current E frame (clipped around E).
         wrench_hist: (B, H, 6) N, N·m in E, H = cfg.n_wrench_hist, oldest first;
         ignored (may be None) by the vision_only variant.
+        prev_wrench, prev_action: (B, 6) each, read with ``cfg.prev_step`` (ignored otherwise): the newest
+        wrench before the previous command and that command's motion a_{t-1} in E_{t-1}. None means the
+        robot held still: the newest wrench of ``wrench_hist`` and a zero motion.
         Returns the state z: (B, cfg.state_dim), the latent (+ the table plane with table_state).
         """
         z_v, plane, keypoints = self._encode_points(points)
@@ -571,12 +587,29 @@ class ContactDynamicsModel(nn.Module):
             w = self.normalize("wrench", wrench_hist)
             if self.cfg.wrench_cop:
                 w = torch.cat([w, centre_of_pressure(wrench_hist, plane).to(w.dtype)], dim=-1)
-            parts.append(self.wrench_mlp(w.flatten(-2)))
+            w = w.flatten(-2)
+            if self.cfg.prev_step:
+                w = torch.cat([w, self._prev_features(wrench_hist, prev_wrench, prev_action)], dim=-1)
+            parts.append(self.wrench_mlp(w))
         if self.cfg.table_state:
             parts.append(plane)
         if self.cfg.tool_keypoints:
             parts.append(keypoints.flatten(-2))
         return torch.cat(parts, dim=-1)
+
+    def _prev_features(self, wrench_hist: torch.Tensor, prev_wrench: torch.Tensor | None,
+                       prev_action: torch.Tensor | None) -> torch.Tensor:
+        """Normalised [prev_wrench, prev_action] (B, 12); None fills in "held still"."""
+        B = wrench_hist.shape[0]
+        if prev_wrench is None:
+            prev_wrench = wrench_hist[:, -1]
+        if prev_action is None:
+            prev_action = wrench_hist.new_zeros(B, 6)
+        for name, value in (("prev_wrench", prev_wrench), ("prev_action", prev_action)):
+            if tuple(value.shape) != (B, 6):
+                raise SchemaError(f"encode: {name} must be (B={B}, 6), got {tuple(value.shape)}")
+        return torch.cat([self.normalize("wrench", prev_wrench.to(wrench_hist.dtype)),
+                          self.normalize("action", prev_action.to(wrench_hist.dtype))], dim=-1)
 
     def _encode_points(self, points: torch.Tensor):
         """PointNet embedding (B, vision part of latent), the plane feature (B, 4) or None, and the
@@ -747,6 +780,27 @@ class ContactDynamicsModel(nn.Module):
     forward = rollout
 
 
+def encoder_inputs(cfg: ContactDynamicsConfig, batch: Mapping[str, torch.Tensor],
+                   step: int | None = None) -> dict[str, torch.Tensor | None]:
+    """The keyword arguments of ``encode`` besides the points, from a batch of windows (BATCH_FIELDS).
+
+    step: the window's step to take (fields (B, T+1, ...) -> (B, ...)); None takes every step,
+    flattened into the batch axis ((B*(T+1), ...), in the order of ``points.flatten(0, 1)``).
+    """
+    def pick(key: str) -> torch.Tensor | None:
+        value = batch.get(key)
+        if value is None:
+            return None
+        return value[:, step] if step is not None else value.flatten(0, 1)
+
+    if not cfg.uses_wrench:
+        return {}
+    out = {"wrench_hist": pick("wrench_hist")}
+    if cfg.prev_step:
+        out.update(prev_wrench=pick("prev_wrench"), prev_action=pick("prev_action"))
+    return out
+
+
 # --------------------------------------------------------------------------- loss (Eq. 3.2)
 
 
@@ -797,6 +851,8 @@ def contact_dynamics_loss(
     missing = [k for k in ("points", "action", "delta_a", "contact", "line", "wrench") if k not in batch]
     if cfg.uses_wrench and "wrench_hist" not in batch:
         missing.append("wrench_hist")
+    if cfg.uses_wrench and cfg.prev_step:
+        missing += [k for k in ("prev_wrench", "prev_action") if k not in batch]
     if missing:
         raise SchemaError(f"contact_dynamics_loss: batch lacks {missing}")
     points, actions = batch["points"], batch["action"]
@@ -808,10 +864,7 @@ def contact_dynamics_loss(
 
     # Encode all T+1 observations at once: z_0 starts the rollout, the rest are
     # the latent-consistency targets.
-    wrench_hist = batch.get("wrench_hist")
-    z_enc = model.encode(
-        points.flatten(0, 1), None if wrench_hist is None or not cfg.uses_wrench else wrench_hist.flatten(0, 1)
-    ).unflatten(0, (B, T1))
+    z_enc = model.encode(points.flatten(0, 1), **encoder_inputs(cfg, batch)).unflatten(0, (B, T1))
     out = model.unroll(z_enc[:, 0], actions)
 
     contact = batch["contact"].to(out["contact_logit"].dtype)

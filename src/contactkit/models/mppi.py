@@ -169,14 +169,18 @@ class MPPIController:
         return (dist + self.cfg.contact_weight * penalty).sum(-1)
 
     @torch.no_grad()
-    def plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None) -> MPPIPlan:
+    def plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None,
+             prev_wrench: Any = None, prev_action: Any = None) -> MPPIPlan:
         """Optimise the action sequence for the current observation.
 
         points: (P, 3) metres in the current E frame; wrench_hist: (H, 6) N,
         N·m in E (may be None for models that ignore it); goals: (2, 3) one
         goal line or (L, 2, 3) the goal sequence g_{i+1}, g_{i+2}, ... in W
         (the first H are used, the last repeated if fewer); X_WE: (4, 4)
-        current pose in W, or None to plan in E.
+        current pose in W, or None to plan in E. prev_wrench, prev_action: (6,)
+        each, the newest wrench before the previous command and that command's
+        motion, for a model that reads them (``cfg.prev_step``); None: the robot
+        held still.
         """
         cfg, K, H = self.cfg, self.cfg.n_samples, self.cfg.horizon
         pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=self.device)
@@ -197,7 +201,16 @@ class MPPIController:
 
         if hasattr(self.model, "eval"):
             self.model.eval()
-        state = self.model.encode(pts[None], wh)
+        prev = {}
+        if getattr(getattr(self.model, "cfg", None), "prev_step", False):
+            for name, value in (("prev_wrench", prev_wrench), ("prev_action", prev_action)):
+                if value is None:
+                    continue
+                v = torch.as_tensor(np.asarray(value, dtype=np.float32), device=self.device)
+                if v.shape != (6,) or not torch.isfinite(v).all():
+                    raise ContactkitError(f"MPPI: {name} must be a finite (6,) vector, got shape {tuple(v.shape)}")
+                prev[name] = v[None]
+        state = self.model.encode(pts[None], wh, **prev)
         state_K = state.expand(K, *state.shape[1:])
         X_K = X.expand(K, 4, 4)
         for _ in range(cfg.n_iterations):
@@ -225,9 +238,9 @@ class MPPIController:
         self.mean = torch.cat([self.mean[1:], fill])
         return plan
 
-    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None) -> np.ndarray:
+    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None, **prev: Any) -> np.ndarray:
         """Next action (6,) [m, rad] in the current E frame; arguments as :meth:`plan`."""
-        return self.plan(points, wrench_hist, goals, X_WE).action
+        return self.plan(points, wrench_hist, goals, X_WE, **prev).action
 
 
 class ContactTrajectoryFollower:
@@ -255,11 +268,11 @@ class ContactTrajectoryFollower:
         """Whether every goal line has been reached."""
         return self.index >= len(self.goals)
 
-    def command(self, points: Any, wrench_hist: Any, X_WE: Any) -> np.ndarray:
-        """Next action (6,); points/wrench_hist as :meth:`MPPIController.plan`, X_WE (4, 4) in W."""
+    def command(self, points: Any, wrench_hist: Any, X_WE: Any, **prev: Any) -> np.ndarray:
+        """Next action (6,); points/wrench_hist/prev_* as :meth:`MPPIController.plan`, X_WE (4, 4) in W."""
         if self.done:
             return np.zeros(6)
-        plan = self.controller.plan(points, wrench_hist, self.goals[self.index :], X_WE)
+        plan = self.controller.plan(points, wrench_hist, self.goals[self.index :], X_WE, **prev)
         self.last_plan = plan
         g = torch.as_tensor(self.goals[self.index])
         if float(line_distance(torch.as_tensor(plan.line_W[1]), g)) < self.epsilon:

@@ -5,6 +5,7 @@ the observation once and then unrolls K sampled action sequences, so the
 family exports three modules, each to its own ONNX graph with a dynamic batch:
 
 - ``encoder``: (points, wrench_hist) -> z            e(v_0, h_0)
+  (a model trained with ``prev_step`` also takes prev_wrench and prev_action)
 - ``dynamics``: (z, a) -> (z_next, delta_a)          f(z_t, a_t), offset included
 - ``decoder``: z -> (contact_logit, line, wrench)    d(z)
 
@@ -36,8 +37,8 @@ class _Encoder(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, points, wrench_hist=None):
-        return self.model.encode(points, wrench_hist)
+    def forward(self, points, wrench_hist=None, prev_wrench=None, prev_action=None):
+        return self.model.encode(points, wrench_hist, prev_wrench, prev_action)
 
 
 class _Dynamics(nn.Module):
@@ -111,11 +112,18 @@ class ContactDynamicsPredictor:
     # -- e, f, d -----------------------------------------------------------------
 
     @torch.no_grad()
-    def encode(self, points: Any, wrench_hist: Any = None) -> torch.Tensor:
-        """z = e(v, h). points (B, P, 3) m in E; wrench_hist (B, H, 6) N, N·m in E -> (B, latent)."""
+    def encode(self, points: Any, wrench_hist: Any = None, prev_wrench: Any = None,
+               prev_action: Any = None) -> torch.Tensor:
+        """z = e(v, h). points (B, P, 3) m in E; wrench_hist (B, H, 6) N, N·m in E -> (B, latent).
+
+        prev_wrench, prev_action (B, 6): the step before, for a model with ``prev_step`` (None: held still)."""
         dev = self.device
         wh = None if wrench_hist is None or not self.cfg.uses_wrench else _as_tensor(wrench_hist, torch.float32, dev)
-        return self.model.encode(_as_tensor(points, torch.float32, dev), wh)
+        return self.model.encode(_as_tensor(points, torch.float32, dev), wh, *self._prev(prev_wrench, prev_action))
+
+    def _prev(self, prev_wrench: Any, prev_action: Any) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        dev = self.device
+        return tuple(None if v is None else _as_tensor(v, torch.float32, dev) for v in (prev_wrench, prev_action))
 
     @torch.no_grad()
     def step(self, z: Any, a: Any) -> tuple[torch.Tensor, torch.Tensor]:
@@ -141,13 +149,18 @@ class ContactDynamicsPredictor:
         return self.model.unroll(_as_tensor(state, torch.float32, dev), _as_tensor(actions, torch.float32, dev), X)
 
     @torch.no_grad()
-    def rollout(self, points: Any, wrench_hist: Any, actions: Any, X_WE0: Any = None) -> dict[str, torch.Tensor]:
-        """``unroll(encode(points, wrench_hist), actions, X_WE0)``; poses from identity without X_WE0."""
+    def rollout(self, points: Any, wrench_hist: Any, actions: Any, X_WE0: Any = None,
+                prev_wrench: Any = None, prev_action: Any = None) -> dict[str, torch.Tensor]:
+        """``unroll(encode(points, wrench_hist, prev_wrench, prev_action), actions, X_WE0)``; poses from
+        identity without X_WE0."""
         dev = self.device
         wh = None if wrench_hist is None or not self.cfg.uses_wrench else _as_tensor(wrench_hist, torch.float32, dev)
         X = None if X_WE0 is None else _as_tensor(X_WE0, torch.float64, dev)
-        return self.model.rollout(_as_tensor(points, torch.float32, dev), wh,
-                                  _as_tensor(actions, torch.float32, dev), X)
+        pts = _as_tensor(points, torch.float32, dev)
+        if X is None:
+            X = torch.eye(4, dtype=torch.float64, device=dev).expand(pts.shape[0], 4, 4)
+        z = self.model.encode(pts, wh, *self._prev(prev_wrench, prev_action))
+        return self.model.unroll(z, _as_tensor(actions, torch.float32, dev), X)
 
     # -- the service's predict ---------------------------------------------------
 
@@ -157,11 +170,14 @@ class ContactDynamicsPredictor:
         Returns numpy arrays named as the module's output spec in config.json.
         """
         if module == "rollout":
-            out = self.rollout(inputs["points"], inputs.get("wrench_hist"), inputs["actions"], inputs.get("X_WE0"))
+            out = self.rollout(inputs["points"], inputs.get("wrench_hist"), inputs["actions"], inputs.get("X_WE0"),
+                               inputs.get("prev_wrench"), inputs.get("prev_action"))
             keys = [s["name"] for s in self.config["predict"]["outputs"]]
             return {k: out[k].cpu().numpy() for k in keys}
         if module == "encoder":
-            return {"z": self.encode(inputs["points"], inputs.get("wrench_hist")).cpu().numpy()}
+            z = self.encode(inputs["points"], inputs.get("wrench_hist"), inputs.get("prev_wrench"),
+                            inputs.get("prev_action"))
+            return {"z": z.cpu().numpy()}
         if module == "dynamics":
             z_next, delta_a = self.step(inputs["z"], inputs["a"])
             return {"z_next": z_next.cpu().numpy(), "delta_a": delta_a.cpu().numpy()}
@@ -281,6 +297,11 @@ class ContactDynamicsServe(ServeFamily):
         if cfg.uses_wrench:
             specs.append(tensor_spec("wrench_hist", ["B", cfg.n_wrench_hist, 6], units="N, N·m", frame="E",
                                      doc="last H wrenches [fx fy fz tx ty tz] on the tool, oldest first"))
+            if cfg.prev_step:
+                specs.append(tensor_spec("prev_wrench", ["B", 6], units="N, N·m", frame="E",
+                                         doc="newest wrench before the previous command (at rest: wrench_hist's newest)"))
+                specs.append(tensor_spec("prev_action", ["B", 6], units="m, rad", frame="E",
+                                         doc="the previous commanded motion a_{t-1} (at rest: zeros)"))
         return specs
 
     def modules(self, model: ContactDynamicsModel) -> list[ExportModule]:
@@ -294,7 +315,10 @@ class ContactDynamicsServe(ServeFamily):
             points = torch.randn(s["B"], s["P"], 3, generator=g) * 0.05
             if not cfg.uses_wrench:
                 return (points,)
-            return points, torch.randn(s["B"], cfg.n_wrench_hist, 6, generator=g) * 2.0
+            hist = torch.randn(s["B"], cfg.n_wrench_hist, 6, generator=g) * 2.0
+            if not cfg.prev_step:
+                return points, hist
+            return points, hist, hist[:, -1] + 0.5, torch.randn(s["B"], 6, generator=g) * 0.005
 
         def z_example(s):
             g = torch.Generator().manual_seed(int(s.get("seed", 0)) + 1)

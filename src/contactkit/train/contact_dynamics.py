@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from contactkit.models.contact_dynamics import (ContactDynamicsConfig, ContactDynamicsModel,
-                                                contact_dynamics_loss, line_distance,
+                                                contact_dynamics_loss, encoder_inputs, line_distance,
                                                 line_to_world, propagate_poses)
 from contactkit.errors import ContactkitError
 from contactkit.train.registry import Family, register_family
@@ -164,10 +164,17 @@ def predict_split(model, data_dir: Path, split: str, batch_size: int = 64,
     def flush():
         if not batch:
             return
-        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in
-             ("points", "wrench_hist", "action", "contact", "line", "line_W", "wrench", "X_WE")}
+        keys = ("points", "wrench_hist", "action", "contact", "line", "line_W", "wrench", "X_WE",
+                "prev_wrench", "prev_action")
+        b = {k: torch.as_tensor(np.stack([s[k] for s in batch])) for k in keys if k in batch[0]}
         # encode + unroll: the planning interface, which the rigid baseline has too
-        state = model.encode(b["points"][:, 0], b["wrench_hist"][:, 0])
+        if isinstance(model, ContactDynamicsModel):
+            if model.cfg.prev_step and model.cfg.uses_wrench and "prev_wrench" not in b:
+                raise ContactkitError(f"{data_dir}: the model reads the previous step (prev_step), and these "
+                                      "shards have no prev_wrench field (kind version < 3); rebuild the samples")
+            state = model.encode(b["points"][:, 0], **encoder_inputs(model.cfg, b, 0))
+        else:
+            state = model.encode(b["points"][:, 0], b["wrench_hist"][:, 0])
         pred = model.unroll(state, b["action"], b["X_WE"][:, 0])
         X_pred = pred.get("X_WE")
         if X_pred is None:

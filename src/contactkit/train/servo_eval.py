@@ -162,9 +162,11 @@ def run_servo(model, scene, X_begin: np.ndarray, goals: np.ndarray, cfg: ServoCo
     follower = ContactTrajectoryFollower(controller, goals, epsilon=cfg.epsilon)
     obs = scene.reset(X_begin)
     lines, contact = [], []
+    prev: dict[str, np.ndarray] = {}  # the step before (none at the start: the robot held still)
     for _ in range(cfg.max_steps):
         points, hist = observe(scene, obs, data_cfg, rng)
-        a = follower.command(points, hist, obs.X_WE)
+        a = follower.command(points, hist, obs.X_WE, **prev)
+        prev = {"prev_wrench": hist[-1], "prev_action": np.asarray(a, np.float32)}
         # The model's action moves the *realised* pose (X_WE·T(a) is the
         # command); the scene composes actions on its last command.
         X_cmd = obs.X_WE @ make_pose(axis_angle_to_matrix(a[3:]), a[:3])

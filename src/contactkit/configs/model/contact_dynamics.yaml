@@ -5,6 +5,7 @@ variant: full            # full | no_offset | vision_only
 n_points: 512            # P, points per cloud (documentation; the PointNet takes any P)
 resample_points: false   # encode n_points of larger clouds: a random subset per training batch, strided in eval
 n_wrench_hist: 4         # H, F/T samples in the wrench input
+prev_step: false         # the wrench MLP also reads the step before (prev_wrench, prev_action)
 latent: 128              # z
 wrench_embed: 64         # wrench part of z (the PointNet gives latent - wrench_embed)
 action_embed: 64
