@@ -114,6 +114,19 @@ def test_onnx_runner_matches_the_torch_predictor(exported, with_pose):
     np.testing.assert_allclose(z, pred.run("encoder", inputs)["z"], atol=1e-5)
 
 
+def _export(model, stats, tmp_path):
+    """Save ``model`` as a checkpoint under tmp_path/run and export it to tmp_path/export."""
+    from contactkit.train.checkpoint import save_checkpoint
+
+    cfg = model.cfg
+    ckpt = save_checkpoint(tmp_path / "run" / "checkpoint.pt", family="contact_dynamics", family_version="1",
+                           state_dict=model.state_dict(), model_config=cfg.to_dict(),
+                           config={"model": {"family": "contact_dynamics", **cfg.to_dict()}},
+                           data={"kind": "contact_dynamics", "manifest_hash": "sha256:t", "dir": "/d"},
+                           stats=stats, train={"epochs": 1})
+    return export_model(ckpt or tmp_path / "run" / "checkpoint.pt", tmp_path / "export")
+
+
 @pytest.mark.parametrize("table_state, keypoints, keypoints_from, keypoint_encoder, extra",
                          [(False, 0, "lowest", "shared", {}), (True, 0, "lowest", "shared", {}),
                           (True, 8, "lowest", "shared", {}), (True, 4, "learned", "shared", {}),
@@ -125,7 +138,6 @@ def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, ke
     from serve_fixtures import STATS
 
     from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
-    from contactkit.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     cfg = ContactDynamicsConfig(n_points=64, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(16, 32),
@@ -137,12 +149,7 @@ def test_table_height_model_exports_to_onnx(tmp_path, table_state, keypoints, ke
     stats = {"fields": {**STATS["fields"], "points": {"mean": [0.0, 0.0, 0.27], "std": [0.1, 0.1, 0.04]}}}
     model = ContactDynamicsModel(cfg)
     model.set_normalization(stats)
-    ckpt = save_checkpoint(tmp_path / "run" / "checkpoint.pt", family="contact_dynamics", family_version="1",
-                           state_dict=model.state_dict(), model_config=cfg.to_dict(),
-                           config={"model": {"family": "contact_dynamics", **cfg.to_dict()}},
-                           data={"kind": "contact_dynamics", "manifest_hash": "sha256:t", "dir": "/d"},
-                           stats=stats, train={"epochs": 1})
-    out = export_model(ckpt or tmp_path / "run" / "checkpoint.pt", tmp_path / "export")
+    out = _export(model, stats, tmp_path)
     g = torch.Generator().manual_seed(1)
     table = torch.cat([(torch.rand(3, 200, 2, generator=g) - 0.5) * 0.35,
                        0.3 + torch.randn(3, 200, 1, generator=g) * 0.002], dim=-1)
@@ -171,7 +178,6 @@ def test_a_model_reading_the_step_before_exports_it_as_inputs(tmp_path):
     from serve_fixtures import STATS
 
     from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
-    from contactkit.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     cfg = ContactDynamicsConfig(n_points=64, latent=16, wrench_embed=8, action_embed=8, pointnet_widths=(16,),
@@ -180,12 +186,7 @@ def test_a_model_reading_the_step_before_exports_it_as_inputs(tmp_path):
     model = ContactDynamicsModel(cfg)
     model.set_normalization(STATS)
     model.eval()
-    ckpt = save_checkpoint(tmp_path / "run" / "checkpoint.pt", family="contact_dynamics", family_version="1",
-                           state_dict=model.state_dict(), model_config=cfg.to_dict(),
-                           config={"model": {"family": "contact_dynamics", **cfg.to_dict()}},
-                           data={"kind": "contact_dynamics", "manifest_hash": "sha256:t", "dir": "/d"},
-                           stats=STATS, train={"epochs": 1})
-    out = export_model(ckpt or tmp_path / "run" / "checkpoint.pt", tmp_path / "export")
+    out = _export(model, STATS, tmp_path)
     config = json.loads((out / "config.json").read_text())
     names = [s["name"] for s in config["modules"]["encoder"]["inputs"]]
     assert names == ["points", "wrench_hist", "prev_wrench", "prev_action"]
