@@ -79,6 +79,26 @@ def test_rerun_skips_everything(raw, reference, tmp_path):
     assert _digest_tree(out / "datasets") == before
 
 
+def test_a_new_kind_version_restages_the_samples(raw, reference, tmp_path):
+    import dataclasses
+
+    from contactkit.datasets.kinds import get_kind, register_kind
+    from contactkit.pipeline import jobs
+
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    old = get_kind("ft_pose")
+    register_kind(dataclasses.replace(old, version=old.version + 1), replace=True)
+    try:
+        rep = jobs.run("ingest", [f"raw={raw}", f"out={out}", "workers=0"])
+    finally:
+        register_kind(old, replace=True)
+    # ingest is done; the samples of the new kind version and their pack are not
+    assert [s.skipped for s in rep.stages] == [6, 0, 0]
+    man = json.loads((out / "datasets" / "ft_pose" / "manifest.json").read_text())
+    assert man["kind_version"] == old.version + 1
+
+
 def _bad_raw(root: Path, good_from: Path) -> dict[str, str]:
     """Copy two good episodes and add one episode per kind of bad input.
     Returns {episode id: a word its quarantine reason must contain}."""

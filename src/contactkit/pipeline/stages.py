@@ -185,8 +185,15 @@ class SamplesStage(Stage):
     """Episode (+ labels) → the episode's samples of one dataset kind, staged (map)."""
 
     name = "samples"
-    version = "1"
     kind = "map"
+
+    @property
+    def version(self) -> str:
+        """The stage's own version and the dataset kind's: bumping a kind (a new field, say) restages
+        its samples on the next run instead of skipping them as done."""
+        from contactkit.datasets.kinds import get_kind
+
+        return f"1+{_kind_name(self.config)}.v{get_kind(_kind_name(self.config)).version}"
 
     def units(self, ctx: RunContext) -> list[Unit]:
         from contactkit.datasets.kinds import get_kind
