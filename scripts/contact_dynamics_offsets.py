@@ -14,7 +14,8 @@ against the labels, as the eval) with the poses propagated by
 - ``K⁻¹ · wrench`` with K the scene's impedance stiffness (``truth/scene.json``), from the model's
   predicted wrench and from the labelled one (the scene's offset is that, up to sensor noise),
 
-the mean force and torque error per step, and the balanced contact accuracy at the 0.5 threshold and
+the mean force and torque error per step (the force error in contact also split, in W, into its part
+along the table normal and its part along the table), and the balanced contact accuracy at the 0.5 threshold and
 at the per-step threshold that is best on the val split. With more than one RUN it also scores their
 ensemble: contact probabilities averaged, and the world-frame lines averaged after putting each run's
 endpoints in the order of the first run's.
@@ -114,6 +115,17 @@ def main(argv: list[str] | None = None) -> int:
         dw = (out["wrench"] - b["wrench"]).double()
         print(f"  force error (N)               {_fmt(dw[..., :3].norm(dim=-1).mean(0).tolist())}")
         print(f"  torque error (N*m)            {_fmt(dw[..., 3:].norm(dim=-1).mean(0).tolist(), 3)}")
+        # The force error in W, in contact: along the table normal (z_W) and along the table.
+        f_W = torch.einsum("ntij,ntj->nti", b["X_WE"][..., :3, :3].double(), dw[..., :3])
+        in_contact = torch.as_tensor(contact)
+        normal = [float(f_W[in_contact[:, t], t, 2].abs().mean()) for t in range(contact.shape[1])]
+        along = [float(f_W[in_contact[:, t], t, :2].norm(dim=-1).mean()) for t in range(contact.shape[1])]
+        true_W = torch.einsum("ntij,ntj->nti", b["X_WE"][..., :3, :3].double(), b["wrench"][..., :3].double())
+        size = [float(true_W[in_contact[:, t], t].norm(dim=-1).mean()) for t in range(contact.shape[1])]
+        tangential = [float(true_W[in_contact[:, t], t, :2].norm(dim=-1).mean()) for t in range(contact.shape[1])]
+        print(f"  in contact, labelled |F| (N)  {_fmt(size)} (along the table {_fmt(tangential)})")
+        print(f"  in contact, along table normal {_fmt(normal)}")
+        print(f"  in contact, along the table   {_fmt(along)}")
         prob = out["contact_prob"].numpy()
         prob_v, contact_v = _rollout(model, bv)["contact_prob"].numpy(), bv["contact"].numpy()
         best = [float(ths[int(np.argmax([_bacc(prob_v[:, [t]], contact_v[:, [t]], h)[0] for h in ths]))])
