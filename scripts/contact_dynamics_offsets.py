@@ -14,7 +14,8 @@ against the labels, as the eval) with the poses propagated by
 - ``K⁻¹ · wrench`` with K the scene's impedance stiffness (``truth/scene.json``), from the model's
   predicted wrench and from the labelled one (the scene's offset is that, up to sensor noise),
 
-the mean force and torque error per step (the force error in contact also split, in W, into its part
+the line error with its own offsets per tool (``tool`` of each episode's ``episode.yaml``), the mean
+force and torque error per step (the force error in contact also split, in W, into its part
 along the table normal and its part along the table), and the balanced contact accuracy at the 0.5 threshold and
 at the per-step threshold that is best on the val split. With more than one RUN it also scores their
 ensemble: contact probabilities averaged, and the world-frame lines averaged after putting each run's
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 
 def _load_split(data: Path, split: str) -> tuple[list[dict], dict[str, torch.Tensor]]:
@@ -86,8 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     K = np.asarray(json.loads(scenes[0].read_text())["params"]["impedance_stiffness"], dtype=np.float64)
     k_inv = torch.as_tensor(1.0 / K)
 
-    _, b = _load_split(data, args.split)
+    samples, b = _load_split(data, args.split)
     _, bv = _load_split(data, "val")
+    tool_of: dict[str, str] = {}
+    for ep in sorted({sm["__key__"].split("__")[0] for sm in samples}):
+        meta = yaml.safe_load((args.work / "raw" / ep / "episode.yaml").read_text()) or {}
+        tool_of[ep] = str(meta.get("tool", "?"))
+    tools = np.array([tool_of[sm["__key__"].split("__")[0]] for sm in samples])
     contact = b["contact"].numpy()
     label_W = line_to_world(b["X_WE"], b["line"].double()).numpy()
     ths = np.linspace(0.05, 0.95, 91)
@@ -113,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  K^-1 * its predicted wrench   {err(out['wrench'][:, 1:].double() * k_inv)}")
         print(f"  K^-1 * the labelled wrench    {err(b['wrench'][:, 1:].double() * k_inv)}")
         dw = (out["wrench"] - b["wrench"]).double()
+        own_W = line_to_world(propagate_poses(b["X_WE"][:, 0], b["action"], own), line_E).numpy()
+        for tool in sorted(set(tools)):
+            m = tools == tool
+            print(f"  {tool + ' (its own offsets)':30s}{_fmt(_line_err_mm(own_W[m], label_W[m], contact[m]))}")
         print(f"  force error (N)               {_fmt(dw[..., :3].norm(dim=-1).mean(0).tolist())}")
         print(f"  torque error (N*m)            {_fmt(dw[..., 3:].norm(dim=-1).mean(0).tolist(), 3)}")
         # The force error in W, in contact: along the table normal (z_W) and along the table.
