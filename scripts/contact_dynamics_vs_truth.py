@@ -9,7 +9,8 @@ step (``truth/contact.npz``), so there two labelers (or two label settings) can 
 models learn of the real contact. For each RUN (a run folder with ``checkpoint.pt``, trained on the
 shards of ``<work>/out``) this prints, per horizon step, the mean and median world-frame line error of
 the rollout (poses propagated by the model, as in the eval) against the true line, and the labels' own
-error against it, over the windows where both the label and the truth say contact.
+error against it, over the windows where both the label and the truth say contact; and both at step 0 per
+tool (``tool`` of each episode's ``episode.yaml``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 
 def score(work: Path, run: Path, split: str) -> dict:
@@ -34,6 +36,7 @@ def score(work: Path, run: Path, split: str) -> dict:
     truth: dict[str, dict] = {}
     model_err: dict[int, list] = {}
     label_err: dict[int, list] = {}
+    per_tool: dict[str, dict[str, list]] = {}  # tool -> model / label errors at step 0
     batch: list[dict] = []
 
     def flush() -> None:
@@ -50,7 +53,13 @@ def score(work: Path, run: Path, split: str) -> dict:
                 if not path.is_file():
                     raise SystemExit(f"{path}: no truth file (only contactkit sim spatula episodes have one)")
                 truth[episode] = dict(np.load(path))
+                meta = yaml.safe_load((work / "raw" / episode / "episode.yaml").read_text()) or {}
+                truth[episode]["tool"] = str(meta.get("tool", "?"))
             d, t0 = truth[episode], int(step)
+            if s["contact"][0] and d["contact"][t0]:
+                tool = per_tool.setdefault(d["tool"], {"model": [], "label": []})
+                tool["model"].append(line_error(line_W[i, 0], d["line_W"][t0]))
+                tool["label"].append(line_error(s["line_W"][0], d["line_W"][t0]))
             for t in range(line_W.shape[1]):
                 if s["contact"][t] and d["contact"][t0 + t]:
                     model_err.setdefault(t, []).append(line_error(line_W[i, t], d["line_W"][t0 + t]))
@@ -67,7 +76,10 @@ def score(work: Path, run: Path, split: str) -> dict:
     return {"run": str(run), "split": split, "windows": {t: len(model_err[t]) for t in steps},
             "model_vs_truth_mm": [round(float(np.mean(model_err[t])) * 1e3, 2) for t in steps],
             "model_vs_truth_median_mm": [round(float(np.median(model_err[t])) * 1e3, 2) for t in steps],
-            "labels_vs_truth_mm": [round(float(np.mean(label_err[t])) * 1e3, 2) for t in steps]}
+            "labels_vs_truth_mm": [round(float(np.mean(label_err[t])) * 1e3, 2) for t in steps],
+            "step0_by_tool_mm": {tool: {"model_vs_truth": round(float(np.mean(e["model"])) * 1e3, 2),
+                                        "labels_vs_truth": round(float(np.mean(e["label"])) * 1e3, 2),
+                                        "windows": len(e["model"])} for tool, e in sorted(per_tool.items())}}
 
 
 def main(argv: list[str] | None = None) -> int:
