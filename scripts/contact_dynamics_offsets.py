@@ -14,7 +14,7 @@ against the labels, as the eval) with the poses propagated by
 - ``K⁻¹ · wrench`` with K the scene's impedance stiffness (``truth/scene.json``), from the model's
   predicted wrench and from the labelled one (the scene's offset is that, up to sensor noise),
 
-the line error with its own offsets per tool (``tool`` of each episode's ``episode.yaml``), the mean
+the line error with its own offsets per tool (each episode's ``truth/tool.json``), the mean
 force and torque error per step (the force error in contact also split, in W, into its part
 along the table normal and its part along the table), and the balanced contact accuracy at the 0.5 threshold and
 at the per-step threshold that is best on the val split. With more than one RUN it also scores their
@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 
 def _load_split(data: Path, split: str) -> tuple[list[dict], dict[str, torch.Tensor]]:
@@ -74,6 +73,7 @@ def _fmt(values, digits: int = 2) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from contactkit.models.contact_dynamics import line_to_world, propagate_poses
+    from contactkit.sim.spatula import episode_tools
     from contactkit.train.checkpoint import load_model
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -90,11 +90,8 @@ def main(argv: list[str] | None = None) -> int:
 
     samples, b = _load_split(data, args.split)
     _, bv = _load_split(data, "val")
-    tool_of: dict[str, str] = {}
-    for ep in sorted({sm["__key__"].split("__")[0] for sm in samples}):
-        meta = yaml.safe_load((args.work / "raw" / ep / "episode.yaml").read_text()) or {}
-        tool_of[ep] = str(meta.get("tool", "?"))
-    tools = np.array([tool_of[sm["__key__"].split("__")[0]] for sm in samples])
+    tool_of = episode_tools(args.work / "raw")
+    tools = np.array([tool_of.get(sm["__key__"].split("__")[0], "?") for sm in samples])
     contact = b["contact"].numpy()
     label_W = line_to_world(b["X_WE"], b["line"].double()).numpy()
     ths = np.linspace(0.05, 0.95, 91)

@@ -10,7 +10,7 @@ models learn of the real contact. For each RUN (a run folder with ``checkpoint.p
 shards of ``<work>/out``) this prints, per horizon step, the mean and median world-frame line error of
 the rollout (poses propagated by the model, as in the eval) against the true line, and the labels' own
 error against it, over the windows where both the label and the truth say contact; and both at step 0 per
-tool (``tool`` of each episode's ``episode.yaml``).
+tool (each episode's ``truth/tool.json``).
 """
 
 from __future__ import annotations
@@ -22,18 +22,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 
 def score(work: Path, run: Path, split: str) -> dict:
     from contactkit.datasets.loader import ShardDataset
     from contactkit.models.contact_dynamics import encoder_inputs
     from contactkit.pipeline.labelers.contact_line import line_error
+    from contactkit.sim.spatula import episode_tools
     from contactkit.train.checkpoint import load_model
 
     model, _ = load_model(run / "checkpoint.pt")
     ds = ShardDataset(work / "out" / "datasets" / "contact_dynamics", split, shuffle=False, rank=0, world_size=1)
     truth: dict[str, dict] = {}
+    tools = episode_tools(work / "raw")
     model_err: dict[int, list] = {}
     label_err: dict[int, list] = {}
     per_tool: dict[str, dict[str, list]] = {}  # tool -> model / label errors at step 0
@@ -53,11 +54,9 @@ def score(work: Path, run: Path, split: str) -> dict:
                 if not path.is_file():
                     raise SystemExit(f"{path}: no truth file (only contactkit sim spatula episodes have one)")
                 truth[episode] = dict(np.load(path))
-                meta = yaml.safe_load((work / "raw" / episode / "episode.yaml").read_text()) or {}
-                truth[episode]["tool"] = str(meta.get("tool", "?"))
             d, t0 = truth[episode], int(step)
             if s["contact"][0] and d["contact"][t0]:
-                tool = per_tool.setdefault(d["tool"], {"model": [], "label": []})
+                tool = per_tool.setdefault(tools.get(episode, "?"), {"model": [], "label": []})
                 tool["model"].append(line_error(line_W[i, 0], d["line_W"][t0]))
                 tool["label"].append(line_error(s["line_W"][0], d["line_W"][t0]))
             for t in range(line_W.shape[1]):

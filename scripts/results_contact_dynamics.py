@@ -195,17 +195,11 @@ def _rigid_eval(data: Path, split: str, manifest: dict) -> dict | None:
     import numpy as np
 
     from contactkit.errors import ContactkitError
-    from contactkit.sim.spatula import SpatulaScene
+    from contactkit.sim.spatula import SpatulaScene, episode_tools
     from contactkit.train.contact_dynamics import metrics_from_predictions, predict_split
     from contactkit.train.servo_eval import rigid_baseline_for
 
-    # Tool of each episode, from the simulator's truth sidecar.
-    raw = data.parent.parent.parent / "raw"
-    tools = {}
-    for ep in raw.iterdir():
-        tj = ep / "truth" / "tool.json"
-        if tj.is_file():
-            tools[ep.name] = json.loads(tj.read_text())["name"]
+    tools = episode_tools(data.parent.parent.parent / "raw")  # from the simulator's truth sidecars
     parts = []
     for tool in sorted(set(tools.values())):
         model = rigid_baseline_for(SpatulaScene(tool))

@@ -445,3 +445,12 @@ def test_cli_writes_episodes(tmp_path, capsys):
     with pytest.raises(ContactkitError, match="unknown tools"):
         main(["--out", str(tmp_path / "x"), "--episodes", "1", "--tools", "nope"])
     assert math.isfinite(TOOLS["spatula_c"].torsional_stiffness)
+
+
+def test_episode_tools_names_each_generated_episodes_tool(tmp_path):
+    from contactkit.sim.spatula import episode_tools
+
+    generate_spatula_episodes(tmp_path, episodes=2, seed=0, steps=2, tools=["spatula_b", "spatula_d"], scans=False)
+    (tmp_path / "not_generated").mkdir()
+    tools = episode_tools(tmp_path)
+    assert sorted(tools.values()) == ["spatula_b", "spatula_d"] and "not_generated" not in tools

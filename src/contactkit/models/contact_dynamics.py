@@ -767,15 +767,17 @@ class ContactDynamicsModel(nn.Module):
         wrench_hist: torch.Tensor | None,
         actions: torch.Tensor,
         X_WE0: torch.Tensor | None = None,
+        prev_wrench: torch.Tensor | None = None,
+        prev_action: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """``unroll(encode(points, wrench_hist), actions, X_WE0)``; shapes as there.
+        """``unroll(encode(points, wrench_hist, prev_wrench, prev_action), actions, X_WE0)``; shapes as there.
 
         Without X_WE0 the poses are propagated from the identity (float64), so
         ``X_WE`` is then the pose of each E_t in E_0 and ``line_W`` is in E_0.
         """
         if X_WE0 is None:
             X_WE0 = torch.eye(4, dtype=torch.float64, device=points.device).expand(points.shape[0], 4, 4)
-        return self.unroll(self.encode(points, wrench_hist), actions, X_WE0)
+        return self.unroll(self.encode(points, wrench_hist, prev_wrench, prev_action), actions, X_WE0)
 
     forward = rollout
 

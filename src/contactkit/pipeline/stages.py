@@ -193,7 +193,8 @@ class SamplesStage(Stage):
         its samples on the next run instead of skipping them as done."""
         from contactkit.datasets.kinds import get_kind
 
-        return f"1+{_kind_name(self.config)}.v{get_kind(_kind_name(self.config)).version}"
+        kind = _kind_name(self.config)
+        return f"1+{kind}.v{get_kind(kind).version}"
 
     def units(self, ctx: RunContext) -> list[Unit]:
         from contactkit.datasets.kinds import get_kind

@@ -156,11 +156,8 @@ class ContactDynamicsPredictor:
         dev = self.device
         wh = None if wrench_hist is None or not self.cfg.uses_wrench else _as_tensor(wrench_hist, torch.float32, dev)
         X = None if X_WE0 is None else _as_tensor(X_WE0, torch.float64, dev)
-        pts = _as_tensor(points, torch.float32, dev)
-        if X is None:
-            X = torch.eye(4, dtype=torch.float64, device=dev).expand(pts.shape[0], 4, 4)
-        z = self.model.encode(pts, wh, *self._prev(prev_wrench, prev_action))
-        return self.model.unroll(z, _as_tensor(actions, torch.float32, dev), X)
+        return self.model.rollout(_as_tensor(points, torch.float32, dev), wh,
+                                  _as_tensor(actions, torch.float32, dev), X, *self._prev(prev_wrench, prev_action))
 
     # -- the service's predict ---------------------------------------------------
 
@@ -299,7 +296,8 @@ class ContactDynamicsServe(ServeFamily):
                                      doc="last H wrenches [fx fy fz tx ty tz] on the tool, oldest first"))
             if cfg.prev_step:
                 specs.append(tensor_spec("prev_wrench", ["B", 6], units="N, N·m", frame="E",
-                                         doc="newest wrench before the previous command (at rest: wrench_hist's newest)"))
+                                         doc="newest wrench before the previous command "
+                                             "(at rest: wrench_hist's newest)"))
                 specs.append(tensor_spec("prev_action", ["B", 6], units="m, rad", frame="E",
                                          doc="the previous commanded motion a_{t-1} (at rest: zeros)"))
         return specs

@@ -25,6 +25,7 @@ measured non-rigidity, in ``docs/sim-spatula.md``.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +72,7 @@ __all__ = [
     "EpisodeTiming",
     "generate_spatula_episodes",
     "write_spatula_episode",
+    "episode_tools",
     "nonrigidity_figures",
     "main",
 ]
@@ -531,6 +533,17 @@ def write_spatula_episode(
                          "pose_error m; actions (K,6) applied at action_t.",
         })
     return out / episode_id
+
+
+def episode_tools(raw: str | Path) -> dict[str, str]:
+    """Episode id -> tool name for the generated episodes under ``raw`` (from each ``truth/tool.json``);
+    episodes without that sidecar (not from this generator) are left out."""
+    tools = {}
+    for ep in sorted(Path(raw).iterdir()):
+        path = ep / "truth" / "tool.json"
+        if path.is_file():
+            tools[ep.name] = json.loads(path.read_text())["name"]
+    return tools
 
 
 def generate_spatula_episodes(
