@@ -34,10 +34,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
     # ≤ 10k windows; generation plus training of one model inside 90 min on 2 cores
-    "cpu": {"episodes": 240, "steps": 40, "epochs": 60, "n_points": 256, "store_points": 512, "runs": 5,
-            "max_steps": 20},
-    "quick": {"episodes": 24, "steps": 24, "epochs": 2, "n_points": 256, "store_points": 512, "runs": 1,
-              "max_steps": 12},
+    "cpu": {"episodes": 480, "steps": 40, "window_stride": 2, "epochs": 60, "n_points": 256, "store_points": 512,
+            "runs": 5, "max_steps": 20},
+    "quick": {"episodes": 24, "steps": 24, "window_stride": 1, "epochs": 2, "n_points": 256, "store_points": 512,
+              "runs": 1, "max_steps": 12},
 }
 VARIANTS = ("full", "no_offset", "vision_only")
 
@@ -93,7 +93,8 @@ def main(argv=None) -> int:
 
     t = time.perf_counter()
     out = work / "out"
-    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={out}", f"samples.n_points={p['store_points']}"])
+    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={out}", f"samples.n_points={p['store_points']}",
+                                          f"samples.window_stride={p['window_stride']}"])
     if rep.exit_code(False):
         print("pipeline failed", file=sys.stderr)
         return 1
@@ -268,7 +269,7 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         f"- {p['episodes']} spatula episodes × {p['steps']} actions from `contactkit sim spatula` "
         f"(training tools {', '.join(TRAINING_TOOLS)}; {', '.join(HOLDOUT_TOOLS)} unseen, "
         "see docs/sim-spatula.md#tools), labelled by the pipeline's contact-line labeler "
-        f"(scan + F/T), windows of T=3, clouds of {p['store_points']} points, of which the model encodes "
+        f"(scan + F/T), windows of T=3 starting every {p['window_stride']} step(s), clouds of {p['store_points']} points, of which the model encodes "
         f"{p['n_points']}.",
         f"- windows per split: {counts}",
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),

@@ -26,6 +26,8 @@ with ``T(a) = [Rodrigues(a[3:]) | a[:3]]``, so ``X_WE(t)·T(a_t)`` is the
 command. The realised offset ``Δa_{t+1} = log(T(a_t)^-1 · X_WE(t)^-1 · X_WE(t+1))``
 closes the pose propagation of 3.3.1 exactly on the data. A sample is a window
 of ``horizon + 1`` consecutive valid steps; its key step is the window's first.
+Windows start every ``window_stride`` steps of the episode (1: every step, so
+neighbouring windows share T of their T+1 steps).
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ class ContactDynamicsDataConfig:
     """Largest gap between a command and the scan whose label it takes."""
     label: str = "contact_line"
     """Label group in labels.zarr holding t, data (line in W), contact."""
+    window_stride: int = 1
+    """Steps between the first steps of consecutive windows (1: a window at every step)."""
     min_points: int = 32
     """A step whose clipped cloud has fewer points is invalid (occluded or off-view)."""
     occlusion: bool = False
@@ -79,8 +83,8 @@ class ContactDynamicsDataConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items() if k in names}
         out = cls(**kwargs)
-        if out.horizon < 1 or out.n_points < 1 or out.n_wrench_hist < 1:
-            raise ContactkitError("contact_dynamics: horizon, n_points and n_wrench_hist must be >= 1")
+        if out.horizon < 1 or out.n_points < 1 or out.n_wrench_hist < 1 or out.window_stride < 1:
+            raise ContactkitError("contact_dynamics: horizon, n_points, n_wrench_hist and window_stride must be >= 1")
         return out
 
 
@@ -247,7 +251,8 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
 
     T = cfg.horizon
     copies = cfg.occlusion_copies + 1 if cfg.occlusion else 1
-    for s in range(0, n - T):
+    stride = cfg.window_stride
+    for s in range(0, n - T, stride):
         steps = np.arange(s, s + T + 1)
         if not valid[steps].all():
             continue
@@ -272,9 +277,10 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
                 "prev_wrench": prev_wrench[steps],
                 "prev_action": prev_action[steps],
             }
-        # Drop the cloud cache of the step that leaves the window.
-        for c in range(copies):
-            clouds.pop((s, c), None)
+        # Drop the cloud cache of the steps that leave the window.
+        for k in range(s, s + stride):
+            for c in range(copies):
+                clouds.pop((k, c), None)
 
 
 def _se3_exp_inv(a: np.ndarray) -> np.ndarray:

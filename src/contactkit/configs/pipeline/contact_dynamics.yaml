@@ -32,6 +32,7 @@ samples:
   horizon: 3
   n_points: 512
   n_wrench_hist: 4
+  window_stride: 1     # steps between window starts; 2 halves the windows of an episode (less overlap)
   camera: scene
   box_center_E: [0.0, 0.0, 0.2]
   box_extents: [0.35, 0.35, 0.3]
