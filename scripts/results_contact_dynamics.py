@@ -269,8 +269,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         f"- {p['episodes']} spatula episodes × {p['steps']} actions from `contactkit sim spatula` "
         f"(training tools {', '.join(TRAINING_TOOLS)}; {', '.join(HOLDOUT_TOOLS)} unseen, "
         "see docs/sim-spatula.md#tools), labelled by the pipeline's contact-line labeler "
-        f"(scan + F/T), windows of T=3 starting every {p['window_stride']} step(s), clouds of {p['store_points']} points, of which the model encodes "
-        f"{p['n_points']}.",
+        f"(scan + F/T), windows of T=3 starting every {p['window_stride']} step(s), "
+        f"clouds of {p['store_points']} points, of which the model encodes {p['n_points']}.",
         f"- windows per split: {counts}",
         "- timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()),
         f"- generation + pipeline + training of the full model: "
