@@ -78,7 +78,7 @@ def test_config_defaults_follow_appendix_a1():
 @pytest.mark.parametrize(
     "kw",
     [dict(variant="rigid"), dict(wrench_embed=128), dict(alpha=-1.0), dict(latent=0), dict(line_order="x"),
-     dict(loss_space="raw"), dict(dynamics_hidden=(256, 0)), dict(pointnet_widths=())],
+     dict(line_robust=-0.1), dict(loss_space="raw"), dict(dynamics_hidden=(256, 0)), dict(pointnet_widths=())],
 )
 def test_config_rejects_bad_values(kw):
     with pytest.raises(SchemaError):
@@ -314,6 +314,36 @@ def test_line_order_min_vs_canonical():
         a = float(contact_dynamics_loss(model, batch)["line"])
         b = float(contact_dynamics_loss(model, swapped)["line"])
         assert np.isclose(a, b) == same, order
+
+
+def test_robust_line_loss_is_the_mse_for_small_errors_and_picks_the_likelier_of_two_lines():
+    from contactkit.models.contact_dynamics import _line_mse
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(64, 2, 3, generator=g)
+    near = target + 1e-3 * torch.randn(64, 2, 3, generator=g)
+    mse, rob = _line_mse(near, target, "min"), _line_mse(near, target, "min", robust=0.5)
+    torch.testing.assert_close(rob, mse, rtol=1e-4, atol=0.0)
+    far = target + torch.tensor([0.0, 20.0, 0.0])  # both endpoints 20 away: 2δ·e per endpoint, not e²
+    torch.testing.assert_close(_line_mse(far, target, "canonical", robust=0.5),
+                               torch.full((64,), 2 * (2 * 0.25 * (np.sqrt(1 + 400 / 0.25) - 1)) / 6))
+    # One prediction fitted to labels that are one line 60 % of the time and another, 3 away, 40 %:
+    # the MSE lands between them, the robust loss on the likelier line.
+    a = torch.zeros(2, 3)
+    a[1, 0] = 1.0
+    b = a + torch.tensor([0.0, 3.0, 0.0])
+    labels = torch.stack([a] * 6 + [b] * 4)
+    fitted = {}
+    for robust in (0.0, 0.1):
+        pred = torch.zeros(2, 3, requires_grad=True)
+        opt = torch.optim.Adam([pred], lr=0.02)
+        for _ in range(1500):
+            opt.zero_grad()
+            _line_mse(pred.expand(10, 2, 3), labels, "canonical", robust).mean().backward()
+            opt.step()
+        fitted[robust] = float(pred.detach()[:, 1].mean())
+    assert abs(fitted[0.0] - 1.2) < 0.05  # the mean: 0.4 · 3
+    assert abs(fitted[0.1]) < 0.3         # near the likelier line
 
 
 @torch.no_grad()

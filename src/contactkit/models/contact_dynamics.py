@@ -135,6 +135,11 @@ class ContactDynamicsConfig:
     """Eq. 3.2 weight of the action-offset MSE."""
     line_order: str = "min"
     """Line loss endpoint matching: min (better of both endpoint orders) | canonical (as labelled)."""
+    line_robust: float = 0.0
+    """δ of a pseudo-Huber loss on each endpoint's distance, in the line loss's space (normalised
+    units with ``loss_space=normalized``). 0: the MSE of Eq. 3.2. Below δ the loss equals the MSE,
+    beyond it grows linearly. Where the label could be either of two lines (a corner or the whole edge),
+    that pulls the prediction to the likelier one instead of between them."""
     world_line_weight: float = 0.0
     """Weight of a line MSE after the model's own pose propagation (the eval's world-frame line error,
     taken in E_0), at the in-contact steps t >= 1; needs the batch field ``X_WE``. Its gradient reaches
@@ -231,7 +236,7 @@ class ContactDynamicsConfig:
                 "so the PointNet keeps part of z"
             )
         for name in ("alpha", "beta", "gamma", "rho", "clearance_weight", "clearance_margin",
-                     "clearance_label_weight", "clearance_clip", "world_line_weight"):
+                     "clearance_label_weight", "clearance_clip", "world_line_weight", "line_robust"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0):
                 raise SchemaError(f"ContactDynamicsConfig.{name}: need a weight >= 0, got {value!r}")
@@ -806,12 +811,23 @@ def encoder_inputs(cfg: ContactDynamicsConfig, batch: Mapping[str, torch.Tensor]
 # --------------------------------------------------------------------------- loss (Eq. 3.2)
 
 
-def _line_mse(pred: torch.Tensor, target: torch.Tensor, order: str) -> torch.Tensor:
-    """Per-sample MSE over the 6 line coordinates: (..., 2, 3) -> (...)."""
-    mse = ((pred - target) ** 2).mean(dim=(-1, -2))
+def _line_mse(pred: torch.Tensor, target: torch.Tensor, order: str, robust: float = 0.0) -> torch.Tensor:
+    """Per-sample MSE over the 6 line coordinates: (..., 2, 3) -> (...).
+
+    With ``robust`` = δ > 0 each endpoint's squared distance e² becomes the pseudo-Huber
+    2δ²(√(1 + e²/δ²) − 1): the same as e² for e ≪ δ, 2δ·e for e ≫ δ.
+    """
+
+    def one(t: torch.Tensor) -> torch.Tensor:
+        sq = ((pred - t) ** 2).sum(-1)  # (..., 2) squared endpoint distances
+        if robust > 0:
+            sq = 2 * sq / (torch.sqrt(1 + sq / robust**2) + 1)  # = 2δ²(√(1+e²/δ²) − 1), no cancellation
+        return sq.sum(-1) / 6.0
+
+    loss = one(target)
     if order == "canonical":
-        return mse
-    return torch.minimum(mse, ((pred - target.flip(-2)) ** 2).mean(dim=(-1, -2)))
+        return loss
+    return torch.minimum(loss, one(target.flip(-2)))
 
 
 def contact_dynamics_loss(
@@ -833,6 +849,9 @@ def contact_dynamics_loss(
       two together. Endpoint order: ``cfg.line_order`` (default min over the
       two orders, so a label's canonical-by-y order never flips the target
       discontinuously when a line turns through the y axis).
+    - ``cfg.line_robust`` > 0 puts a pseudo-Huber on each endpoint's distance
+      in the line term (and ``line_world``): the MSE for small errors, linear
+      for large ones (:func:`_line_mse`).
     - ``cfg.loss_space`` "si": line/wrench/Δa MSEs in metres, N and N·m, rad
       (the alpha = 100, beta = 0.1 of 3.4.3 balance those scales);
       "normalized": both sides normalised by the model's stats first.
@@ -880,7 +899,7 @@ def contact_dynamics_loss(
     bce = F.binary_cross_entropy_with_logits(out["contact_logit"], contact, reduction="none")
     terms = {
         "contact": bce.mean(0).sum(),
-        "line": (contact * _line_mse(line_p, line_t, cfg.line_order)).mean(0).sum(),
+        "line": (contact * _line_mse(line_p, line_t, cfg.line_order, cfg.line_robust)).mean(0).sum(),
         "wrench": ((wrench_p - wrench_t) ** 2).mean(-1).mean(0).sum(),
         "offset": ((delta_p - delta_t) ** 2).mean(-1).mean(0).sum(),
     }
@@ -922,7 +941,7 @@ def contact_dynamics_loss(
                  line_to_world(X_0t, batch["line"].double()).to(line_p.dtype)]
         if cfg.loss_space == "normalized":
             lines = [model.normalize("line", x) for x in lines]
-        mse = _line_mse(lines[0][:, 1:], lines[1][:, 1:], cfg.line_order)
+        mse = _line_mse(lines[0][:, 1:], lines[1][:, 1:], cfg.line_order, cfg.line_robust)
         terms["line_world"] = (contact[:, 1:] * mse).mean(0).sum()
         loss = loss + cfg.world_line_weight * terms["line_world"]
     terms["loss"] = loss

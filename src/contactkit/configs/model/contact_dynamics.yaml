@@ -23,6 +23,7 @@ beta: 0.1                # wrench
 gamma: 0.1               # latent consistency
 rho: 0.1                 # action offset
 line_order: min          # min over both endpoint orders | canonical
+line_robust: 0.0         # >0: pseudo-Huber δ on each endpoint's distance (loss space units); 0: MSE
 world_line_weight: 0.0   # line MSE after the model's own pose propagation (reaches the offset head)
 loss_space: normalized   # MSEs on dataset-normalised values | si (metres, N)
 latent_stop_grad: false
