@@ -14,7 +14,8 @@ against the labels, as the eval) with the poses propagated by
 - ``K⁻¹ · wrench`` with K the scene's impedance stiffness (``truth/scene.json``), from the model's
   predicted wrench and from the labelled one (the scene's offset is that, up to sensor noise),
 
-the line error with its own offsets per tool (each episode's ``truth/tool.json``), the mean
+the median line error and the share of its sum from windows over 15 mm, the line error with its own
+offsets per tool (each episode's ``truth/tool.json``), the mean
 force and torque error per step (the force error in contact also split, in W, into its part
 along the table normal and its part along the table), and the balanced contact accuracy at the 0.5 threshold and
 at the per-step threshold that is best on the val split. With more than one RUN it also scores their
@@ -118,6 +119,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  K^-1 * the labelled wrench    {err(b['wrench'][:, 1:].double() * k_inv)}")
         dw = (out["wrench"] - b["wrench"]).double()
         own_W = line_to_world(propagate_poses(b["X_WE"][:, 0], b["action"], own), line_E).numpy()
+        # How heavy the tail is: the windows over 15 mm (one corner against the whole edge, mostly).
+        from contactkit.pipeline.labelers.contact_line import line_error
+
+        errs = [line_error(own_W[contact[:, t], t], label_W[contact[:, t], t]) * 1e3 for t in range(contact.shape[1])]
+        print(f"  median (its own offsets)      {_fmt([float(np.median(e)) for e in errs])}")
+        print(f"  share of the sum over 15 mm   {_fmt([float(e[e > 15].sum() / e.sum()) for e in errs])} "
+              f"({' / '.join(str(int((e > 15).sum())) for e in errs)} windows of "
+              f"{' / '.join(str(len(e)) for e in errs)})")
         for tool in sorted(set(tools)):
             m = tools == tool
             print(f"  {tool + ' (its own offsets)':30s}{_fmt(_line_err_mm(own_W[m], label_W[m], contact[m]))}")
