@@ -19,6 +19,8 @@
 #   - clearance_label_weight: out of contact, the lowest keypoint's height is regressed onto the
 #     labeler's scan clearance (the gap between the tool and the table), and the keypoints have their
 #     own PointNet (keypoint_encoder: own) so that term leaves the latent's encoder alone.
+# The documented data: 480 episodes, samples.n_points=512 and samples.window_stride=2 (a window every
+# other step: about 9k windows of twice the scenes; scripts/results_contact_dynamics.py makes it).
 # Combine with a variant: experiment=cd_cpu model.variant=no_offset
 experiment_name: cd_cpu
 model:
