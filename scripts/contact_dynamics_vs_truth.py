@@ -48,7 +48,9 @@ def score(work: Path, run: Path, split: str) -> dict:
             out = model.unroll(z, b["action"], b["X_WE"][:, 0])
         line_W = out["line_W"].numpy()
         for i, s in enumerate(batch):
-            episode, step = s["__key__"].split("__")
+            # The key numbers an episode's samples (docs/data-layout.md); the window's first command
+            # is the sample's ``step`` field (they differ with window_stride > 1 or skipped windows).
+            episode, step = s["__key__"].split("__")[0], s["step"]
             if episode not in truth:
                 path = work / "raw" / episode / "truth" / "contact.npz"
                 if not path.is_file():

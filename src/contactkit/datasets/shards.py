@@ -72,7 +72,7 @@ _JPG_PARAMS = (1, 95)  # cv2.IMWRITE_JPEG_QUALITY, 95
 
 
 def sample_key(episode_id: str, step: int) -> str:
-    """The webdataset key of a sample: ``<episode_id>__<step:06d>``."""
+    """The webdataset key of a sample: ``<episode_id>__<step:06d>``, ``step`` counting the episode's samples."""
     return f"{episode_id}__{step:06d}"
 
 
