@@ -25,7 +25,9 @@ The commanded motion of step t, in E_t: ``a_t = log(X_WE(t)^-1 · X_cmd(t))``
 with ``T(a) = [Rodrigues(a[3:]) | a[:3]]``, so ``X_WE(t)·T(a_t)`` is the
 command. The realised offset ``Δa_{t+1} = log(T(a_t)^-1 · X_WE(t)^-1 · X_WE(t+1))``
 closes the pose propagation of 3.3.1 exactly on the data. A sample is a window
-of ``horizon + 1`` consecutive valid steps; its key step is the window's first.
+of ``horizon + 1`` consecutive valid steps; its ``step`` field is the window's first
+(the sample key numbers an episode's samples, which is not the same thing once
+windows are skipped or strided).
 Windows start every ``window_stride`` steps of the episode (1: every step, so
 neighbouring windows share T of their T+1 steps).
 """
