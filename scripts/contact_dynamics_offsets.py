@@ -54,11 +54,15 @@ def _rollout(model, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
                             b["X_WE"][:, 0])
 
 
-def _line_err_mm(line_W: np.ndarray, label_W: np.ndarray, contact: np.ndarray) -> list[float]:
+def _line_errs_mm(line_W: np.ndarray, label_W: np.ndarray, contact: np.ndarray) -> list[np.ndarray]:
+    """Per step, the line error (mm) of each window in contact there."""
     from contactkit.pipeline.labelers.contact_line import line_error
 
-    return [float(line_error(line_W[contact[:, t], t], label_W[contact[:, t], t]).mean() * 1e3)
-            for t in range(contact.shape[1])]
+    return [line_error(line_W[contact[:, t], t], label_W[contact[:, t], t]) * 1e3 for t in range(contact.shape[1])]
+
+
+def _line_err_mm(line_W: np.ndarray, label_W: np.ndarray, contact: np.ndarray) -> list[float]:
+    return [float(e.mean()) for e in _line_errs_mm(line_W, label_W, contact)]
 
 
 def _bacc(prob: np.ndarray, contact: np.ndarray, threshold) -> list[float]:
@@ -120,9 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         dw = (out["wrench"] - b["wrench"]).double()
         own_W = line_to_world(propagate_poses(b["X_WE"][:, 0], b["action"], own), line_E).numpy()
         # How heavy the tail is: the windows over 15 mm (one corner against the whole edge, mostly).
-        from contactkit.pipeline.labelers.contact_line import line_error
-
-        errs = [line_error(own_W[contact[:, t], t], label_W[contact[:, t], t]) * 1e3 for t in range(contact.shape[1])]
+        errs = _line_errs_mm(own_W, label_W, contact)
         print(f"  median (its own offsets)      {_fmt([float(np.median(e)) for e in errs])}")
         print(f"  share of the sum over 15 mm   {_fmt([float(e[e > 15].sum() / e.sum()) for e in errs])} "
               f"({' / '.join(str(int((e > 15).sum())) for e in errs)} windows of "

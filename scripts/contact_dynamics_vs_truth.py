@@ -57,14 +57,16 @@ def score(work: Path, run: Path, split: str) -> dict:
                     raise SystemExit(f"{path}: no truth file (only contactkit sim spatula episodes have one)")
                 truth[episode] = dict(np.load(path))
             d, t0 = truth[episode], int(step)
-            if s["contact"][0] and d["contact"][t0]:
-                tool = per_tool.setdefault(tools.get(episode, "?"), {"model": [], "label": []})
-                tool["model"].append(line_error(line_W[i, 0], d["line_W"][t0]))
-                tool["label"].append(line_error(s["line_W"][0], d["line_W"][t0]))
             for t in range(line_W.shape[1]):
                 if s["contact"][t] and d["contact"][t0 + t]:
-                    model_err.setdefault(t, []).append(line_error(line_W[i, t], d["line_W"][t0 + t]))
-                    label_err.setdefault(t, []).append(line_error(s["line_W"][t], d["line_W"][t0 + t]))
+                    m = line_error(line_W[i, t], d["line_W"][t0 + t])
+                    lab = line_error(s["line_W"][t], d["line_W"][t0 + t])
+                    model_err.setdefault(t, []).append(m)
+                    label_err.setdefault(t, []).append(lab)
+                    if t == 0:
+                        tool = per_tool.setdefault(tools.get(episode, "?"), {"model": [], "label": []})
+                        tool["model"].append(m)
+                        tool["label"].append(lab)
         batch.clear()
 
     for s in ds:
