@@ -147,3 +147,61 @@ def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_
     m0 = (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns
     assert select_snapshot(run, data, metric="patch_cd_mm2", split="train")["selected"] == rec["selected"]
     assert (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns == m0
+
+
+def test_stage_contact_trains_t_alone_on_the_codes_evaluation_infers(trained, tmp_path):
+    from contactkit.train.ndcf import InferenceConfig, predict
+    from contactkit.train.ndcf_data import load_split
+
+    data, _, train = trained
+    res = fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'contact'}",
+                                f"model.trained={train['checkpoint']}", "model.contact_band=0.002",
+                                "model.contact_codes=2", "model.contact_partial=256", "+eval.n_partial=256"]))
+    before, after = load_checkpoint(Path(train["checkpoint"])), load_checkpoint(Path(res["checkpoint"]))
+    assert after["model_config"]["stage"] == "contact"
+    assert set(before["state_dict"]) == set(after["state_dict"]), "the codes buffer is not a model weight"
+    for k, v in before["state_dict"].items():
+        same = torch.equal(after["state_dict"][k], v)
+        assert same != k.startswith("contact."), f"{k}: only T's hypernetwork may change in stage=contact"
+    # Only T changed, and evaluation seeds per trial: the geometry metrics are the stage=train model's.
+    m0 = evaluate(Path(train["checkpoint"]), data, split="train", out_dir=tmp_path / "e0",
+                  eval_overrides={"n_partial": 256})
+    assert res["metrics"]["geometry_cd_mm2"] == pytest.approx(m0["geometry_cd_mm2"], rel=1e-4)
+    assert res["metrics"]["iou"] == pytest.approx(m0["iou"], abs=2e-3)
+    # The codes it trained on: code 0 of a trial is the one evaluation infers for that trial.
+    lightning = torch.load(tmp_path / "contact" / "lightning" / "last.ckpt", map_location="cpu", weights_only=True)
+    codes = lightning["state_dict"]["contact_codes"]
+    n_train = len(json.loads((data / "manifest.json").read_text())["ndcf"]["trials"]["train"])
+    assert codes.shape == (n_train, 2, 16) and bool(lightning["state_dict"]["contact_codes_ready"])
+    model, _ = load_model(Path(train["checkpoint"]))
+    trial = load_split(data, "train", limit=2)[1]
+    phi = predict(model, trial, InferenceConfig(n_partial=256, resolution=16, patch_samples=200),
+                  rng=int(trial["trial"]))["phi"]
+    assert np.allclose(codes[1, 0].numpy(), phi, atol=1e-4)
+    assert not torch.allclose(codes[1, 0], codes[1, 1]), "the second code comes from another resample"
+
+
+def test_band_labels_mark_query_points_near_the_true_contact(trained):
+    from contactkit.train.ndcf import band_labels
+    from contactkit.train.ndcf_data import load_split
+
+    data, _, _ = trained
+    t = next(t for t in load_split(data, "train") if t["surface_contact"].any())
+    pts, lab = band_labels(t, 0.002)
+    assert len(pts) > 0 and (np.abs(t["query_sdf"]) < 0.002).sum() == len(pts)
+    contact = t["surface_points"][t["surface_contact"]]
+    d = np.sqrt(((pts[:, None, :] - contact[None]) ** 2).sum(-1)).min(1)  # brute force, independent of the KD-tree
+    assert np.array_equal(lab, d < 0.002) and 0 < lab.sum() < len(lab)
+
+
+def test_stage_contact_needs_a_stage_train_checkpoint(trained, tmp_path):
+    data, pre, _ = trained
+    with pytest.raises(ContactkitError, match="stage=train first"):
+        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'x'}",
+                              "experiment_name=never_trained"]))
+    with pytest.raises(ContactkitError, match="not an ndcf stage=train checkpoint"):
+        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'y'}",
+                              f"model.trained={pre['checkpoint']}"]))
+    with pytest.raises(ContactkitError, match="contact_band"):
+        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'z'}",
+                              "model.contact_band=-1"]))

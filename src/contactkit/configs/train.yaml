@@ -17,7 +17,7 @@ resume: null           # a Lightning checkpoint (run_dir/lightning/last.ckpt) to
 eval_after_fit: true
 snapshot_minutes: null  # keep the weights every N minutes of training in run_dir/snapshots/ (all of them)
 eval_split: test
-stage: train           # families trained in stages read it (ndcf: pretrain | train); others ignore it
+stage: train           # families trained in stages read it (ndcf: pretrain | train | contact); others ignore it
 optim:
   lr: 1.0e-3
   weight_decay: 0.0

@@ -325,20 +325,25 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
 
 def infer_latent(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, mask: torch.Tensor | None = None,
                  steps: int | None = None, lr: float | None = None, eta: float | None = None,
-                 generator: torch.Generator | None = None) -> torch.Tensor:
+                 generator: torch.Generator | None = None, init: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. 4.6, batched: the codes φ (B, L) that put the partial points on the zero level set.
 
     partial: (B, P, 3) m in E (pad ragged clouds and pass ``mask`` (B, P) bool);
     wrench: (B, 6). Minimises mean |s| over the points + η‖φ‖² with Adam
     (Eq. 4.6 writes O(·); its intent, points *on* the surface, needs |O(·)|).
-    Network weights are not changed.
+    Network weights are not changed. The codes start from ``init`` (B, L) when given, else from
+    N(0, code_init_std²) drawn with ``generator``; each trial's code is optimised independently of the
+    others' (Adam is per element), so a batch gives each trial's own result.
     """
     cfg = model.cfg
     steps = cfg.infer_steps if steps is None else steps
     lr = cfg.infer_lr if lr is None else lr
     eta = cfg.eta if eta is None else eta
     B = partial.shape[0]
-    phi = (torch.randn(B, cfg.latent_dim, generator=generator, device=partial.device) * cfg.code_init_std)
+    if init is not None:
+        phi = init.detach().clone().to(partial.device)
+    else:
+        phi = torch.randn(B, cfg.latent_dim, generator=generator, device=partial.device) * cfg.code_init_std
     phi.requires_grad_(True)
     opt = torch.optim.Adam([phi], lr=lr)
     w = mask.float() if mask is not None else torch.ones(partial.shape[:2], device=partial.device)

@@ -1,6 +1,6 @@
 """Training and evaluation of the ``ndcf`` family (thesis ch. IV, 4.3–4.4).
 
-Two stages, one family (``model.stage``):
+Three stages, one family (``model.stage``):
 
 - ``stage=pretrain``: the nominal SDF O alone on the nominal samples of the
   dataset (L1 + ξ·normal loss, 4.3.2 (1)); the checkpoint holds the whole
@@ -8,6 +8,11 @@ Two stages, one family (``model.stage``):
 - ``stage=train``: O loaded from ``model.pretrained`` and frozen; E, H_D,
   H_T and the trial codes trained end to end with every term and weight of
   4.3.2 / 4.4.1–4.4.2 (:func:`contactkit.models.ndcf.train_loss`).
+- ``stage=contact`` (ours, not in the thesis): a ``stage=train`` model loaded
+  whole, everything frozen but the contact hypernetwork H_T, which is trained
+  on codes inferred from each train trial's partial cloud as evaluation
+  infers them (Eq. 4.6), instead of the auto-decoded codes it saw in
+  ``stage=train`` (docs/ndcf.md). The geometry is unchanged.
 
 Each step draws, per trial of the batch, ``n_query`` off-surface query
 points, ``n_surface`` surface points and ``n_nominal`` nominal-surface points
@@ -30,6 +35,7 @@ from typing import Any, Mapping
 import lightning as L
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from contactkit.errors import ContactkitError
 from contactkit.models.ndcf import (NdcfConfig, NdcfModel, contact_patch, extract_mesh, infer_latent,
@@ -39,10 +45,11 @@ from contactkit.train.registry import Family, register_family
 
 FAMILY = "ndcf"
 VERSION = "1"
-STAGES = ("pretrain", "train")
+STAGES = ("pretrain", "train", "contact")
 
 # Keys of the ``model`` config section that are not NdcfConfig fields.
-_RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench")
+_RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench",
+             "trained", "contact_codes", "contact_partial", "contact_band")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +57,7 @@ class NdcfRunConfig:
     """How one ``ndcf`` fit runs (the non-architecture keys of the ``model`` section)."""
 
     stage: str = "train"
-    """pretrain | train."""
+    """pretrain | train | contact."""
     pretrained: str | None = None
     """stage=train: checkpoint of a stage=pretrain run; its O is loaded and frozen."""
     n_query: int = 4000
@@ -61,16 +68,28 @@ class NdcfRunConfig:
     """Nominal samples per trial per step (pretraining), or nominal surface points (Chamfer target P*)."""
     code_lr: float | None = None
     """Learning rate of the trial codes (default: optim.lr)."""
+    trained: str | None = None
+    """stage=contact: checkpoint of a stage=train run, loaded whole."""
+    contact_codes: int = 1
+    """stage=contact: codes inferred per train trial, each from another resample of its partial cloud."""
+    contact_partial: int = 1024
+    """stage=contact: partial points each code is inferred from (evaluation's n_partial)."""
+    contact_band: float = 0.0
+    """stage=contact: r (m); > 0 adds the contact BCE on query points within r of the surface, labelled by
+    their distance to the true contact (< r); 0: surface points only."""
 
     @classmethod
     def from_model_section(cls, section: Mapping[str, Any]) -> "NdcfRunConfig":
-        kwargs = {k: section[k] for k in ("stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr")
+        kwargs = {k: section[k] for k in ("stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr",
+                                          "trained", "contact_codes", "contact_partial", "contact_band")
                   if k in section}
         out = cls(**kwargs)
         if out.stage not in STAGES:
             raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
         if min(out.n_query, out.n_surface, out.n_nominal) < 1:
             raise ContactkitError("model.n_query, n_surface and n_nominal must be >= 1")
+        if out.contact_codes < 1 or out.contact_partial < 1 or not out.contact_band >= 0:
+            raise ContactkitError("model.contact_codes and contact_partial must be >= 1 and contact_band >= 0 (m)")
         return out
 
 
@@ -79,14 +98,28 @@ def model_config_from(section: Mapping[str, Any]) -> NdcfConfig:
 
 
 class NdcfModule(L.LightningModule):
-    """NDCF pretraining (O) or end-to-end training (E, H_D, H_T, codes; O frozen)."""
+    """NDCF pretraining (O), end-to-end training (E, H_D, H_T, codes; O frozen) or H_T on inferred codes.
+
+    pretrained_state: stage=train, the pretrain checkpoint's weights (O is taken);
+    stage=contact, the stage=train checkpoint's weights (all are taken).
+    """
 
     def __init__(self, model_cfg: NdcfConfig, run: NdcfRunConfig, n_trials: int, lr: float = 1e-4,
                  pretrained_state: Mapping[str, torch.Tensor] | None = None):
         super().__init__()
         self.model = NdcfModel(model_cfg, n_trials=n_trials)
         self.run, self.lr, self.n_trials = run, float(lr), int(n_trials)
-        if run.stage == "train":
+        if run.stage == "contact":
+            if pretrained_state is None:
+                raise ContactkitError("stage=contact needs model.trained=<checkpoint of a stage=train run>")
+            self.model.load_state_dict(dict(pretrained_state))
+            self.model.requires_grad_(False)
+            self.model.contact.requires_grad_(True)
+            # The codes T trains on, inferred once at the start of fitting (Lightning's checkpoints keep
+            # them, so a resumed run does not infer them again); not part of the model's weights.
+            self.register_buffer("contact_codes", torch.zeros(n_trials, run.contact_codes, model_cfg.latent_dim))
+            self.register_buffer("contact_codes_ready", torch.zeros((), dtype=torch.bool))
+        elif run.stage == "train":
             if pretrained_state is None:
                 raise ContactkitError("stage=train needs model.pretrained=<checkpoint of a stage=pretrain run>")
             obj = {k[len("object."):]: v for k, v in pretrained_state.items() if k.startswith("object.")}
@@ -109,6 +142,8 @@ class NdcfModule(L.LightningModule):
                     "nominal_sdf": torch.as_tensor(np.stack([t["nominal_sdf"][i] for t, i in zip(trials, idx)])),
                     "nominal_normals": torch.as_tensor(np.stack([t["nominal_normals"][i] for t, i in zip(trials, idx)])),
                     "nominal_surface": torch.as_tensor(np.stack([t["nominal_surface"][i] for t, i in zip(trials, idx)]))}
+        if r.stage == "contact":
+            return self._contact_batch(trials, rng)
         out: dict[str, list] = {k: [] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
                                                 "surface_contact", "nominal_points", "nominal_surface", "wrench")}
         for t in trials:
@@ -126,7 +161,46 @@ class NdcfModule(L.LightningModule):
             out["wrench"].append(t["wrench"])
         return {k: torch.as_tensor(np.stack(v)) for k, v in out.items()}
 
+    def _contact_batch(self, trials: list[dict], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """stage=contact: surface points with their labels, band points (contact_band > 0), a code pick."""
+        r = self.run
+        pts, lab = [], []
+        for t in trials:
+            js = pick_indices(rng, len(t["surface_points"]), r.n_surface)
+            p, c = [t["surface_points"][js]], [t["surface_contact"][js]]
+            if r.contact_band > 0:
+                bp, bc = band_labels(t, r.contact_band)
+                if len(bp) == 0:  # nothing near the surface: surface points stand in
+                    bp, bc = t["surface_points"], t["surface_contact"]
+                jb = pick_indices(rng, len(bp), r.n_query)
+                p.append(bp[jb])
+                c.append(bc[jb])
+            pts.append(np.concatenate(p))
+            lab.append(np.concatenate(c))
+        return {"points": torch.as_tensor(np.stack(pts)), "contact": torch.as_tensor(np.stack(lab)),
+                "wrench": torch.as_tensor(np.stack([t["wrench"] for t in trials])),
+                "code_pick": torch.as_tensor(rng.integers(r.contact_codes, size=len(trials)), dtype=torch.int64)}
+
+    def on_fit_start(self) -> None:
+        if self.run.stage != "contact" or bool(self.contact_codes_ready):
+            return
+        trials = self.trainer.datamodule.trials
+        t0 = time.perf_counter()
+        print(f"[contactkit] ndcf stage=contact: inferring {self.run.contact_codes} code(s) for each of "
+              f"{len(trials)} train trials (Eq. 4.6, {self.run.contact_partial} partial points)", flush=True)
+        codes = infer_trial_codes(self.model, trials, self.run.contact_codes, self.run.contact_partial)
+        self.contact_codes.copy_(codes)
+        self.contact_codes_ready.fill_(True)
+        print(f"[contactkit] ndcf stage=contact: codes inferred in {time.perf_counter() - t0:.0f} s", flush=True)
+
     def training_step(self, batch, batch_idx):
+        if self.run.stage == "contact":
+            terms = contact_loss(self.model, batch, self.contact_codes[batch["trial"], batch["code_pick"]])
+            bs = len(batch["trial"])
+            for k, v in terms.items():
+                self.log(f"train/{k}", v, batch_size=bs, prog_bar=(k == "contact_bce"), on_step=False,
+                         on_epoch=True)
+            return terms["loss"]
         if self.run.stage == "pretrain":
             terms = pretrain_loss(self.model, batch["nominal_points"], batch["nominal_sdf"],
                                   batch["nominal_normals"], batch["nominal_surface"])
@@ -148,9 +222,72 @@ class NdcfModule(L.LightningModule):
                 return opt
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr / 100)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+        if self.run.stage == "contact":
+            return torch.optim.Adam(self.model.contact.parameters(), lr=self.lr)
         nets = [p for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith("codes.")]
         return torch.optim.Adam([{"params": nets, "lr": self.lr},
                                  {"params": self.model.codes.parameters(), "lr": self.run.code_lr or self.lr}])
+
+
+def band_labels(trial: dict, band: float) -> tuple[np.ndarray, np.ndarray]:
+    """Query points within ``band`` (m) of the deformed surface and whether each lies within ``band`` of a
+    contact surface point: (M, 3) float32, (M,) bool. Cached in the trial dict."""
+    key = ("_band", float(band))
+    if key not in trial:
+        from scipy.spatial import cKDTree
+
+        near = np.abs(trial["query_sdf"]) < band
+        pts = np.asarray(trial["query_points"][near], np.float32)
+        contact = np.asarray(trial["surface_points"])[np.asarray(trial["surface_contact"], bool)]
+        if len(contact) and len(pts):
+            dist, _ = cKDTree(contact).query(pts, distance_upper_bound=band)
+            lab = np.isfinite(dist)
+        else:
+            lab = np.zeros(len(pts), bool)
+        trial[key] = (pts, lab)
+    return trial[key]
+
+
+def infer_trial_codes(model: NdcfModel, trials: list[dict], per_trial: int = 1, n_partial: int = 1024,
+                      batch: int = 32) -> torch.Tensor:
+    """Codes (len(trials), per_trial, L) inferred by Eq. 4.6 from each trial's partial cloud (all cameras).
+
+    Code k of a trial is what evaluation (:func:`predict`) infers for it with seed ``trial + k * 100003``
+    (k = 0: evaluation's own seed, the trial's index): the same resample of its cloud and the same
+    initial code; batched over trials.
+    """
+    out = torch.zeros(len(trials), per_trial, model.cfg.latent_dim)
+    jobs = [(i, k) for k in range(per_trial) for i in range(len(trials))]
+    done, last = 0, time.perf_counter()
+    for s in range(0, len(jobs), batch):
+        chunk = jobs[s:s + batch]
+        seeds = [int(trials[i]["trial"]) + k * 100003 for i, k in chunk]
+        partial = torch.as_tensor(np.stack([partial_cloud(trials[i], n_partial, rng=sd)
+                                            for (i, _), sd in zip(chunk, seeds)]))
+        wrench = torch.as_tensor(np.stack([np.asarray(trials[i]["wrench"], np.float32) for i, _ in chunk]))
+        init = torch.cat([torch.randn(1, model.cfg.latent_dim, generator=torch.Generator().manual_seed(sd))
+                          for sd in seeds]) * model.cfg.code_init_std
+        phi = infer_latent(model, partial, wrench, init=init)
+        for (i, k), code in zip(chunk, phi):
+            out[i, k] = code
+        done += len(chunk)
+        if time.perf_counter() - last > 30 or done == len(jobs):
+            print(f"[contactkit] ndcf stage=contact: {done}/{len(jobs)} codes", flush=True)
+            last = time.perf_counter()
+    return out
+
+
+def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.Tensor) -> dict[str, torch.Tensor]:
+    """stage=contact: γ·BCE of T at ``points`` (B, N, 3) against ``contact`` (B, N) + ζ·H_T's outputs².
+
+    phi: the trials' inferred codes (B, L).
+    """
+    code = torch.cat([phi, model.encode_wrench(batch["wrench"])], dim=-1)
+    logit, hT = model.contact(model.normalise(batch["points"]), code)
+    bce = F.binary_cross_entropy_with_logits(logit.squeeze(-1), batch["contact"].float())
+    hyper = hT.pow(2).mean()
+    return {"loss": model.cfg.gamma * bce + model.cfg.zeta * hyper, "contact_bce": bce.detach(),
+            "hyper": hyper.detach()}
 
 
 def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
@@ -175,6 +312,9 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
             raise ContactkitError(f"model.pretrained={path} is a {ck['family']!r} checkpoint, not ndcf")
         pretrained = ck["state_dict"]
     lr = float((cfg.get("optim") or {}).get("lr", 1e-4))
+    if run.stage == "contact":
+        mcfg, state = _trained_model_config(cfg, run, n_trials)
+        return NdcfModule(mcfg, run, n_trials, lr=lr, pretrained_state=state)
     mcfg = model_config_from(section)
     if section.get("normalize_wrench"):
         # E's input standardised per channel with the dataset's statistics (kept in the model config).
@@ -184,6 +324,29 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
         mcfg = dataclasses.replace(mcfg, wrench_mean=tuple(float(x) for x in w["mean"]),
                                    wrench_std=tuple(max(float(x), 1e-6) for x in w["std"]))
     return NdcfModule(mcfg, run, n_trials, lr=lr, pretrained_state=pretrained)
+
+
+def _trained_model_config(cfg: Mapping[str, Any], run: NdcfRunConfig,
+                          n_trials: int) -> tuple[NdcfConfig, Mapping[str, torch.Tensor]]:
+    """stage=contact: the model config and weights of the stage=train checkpoint it starts from."""
+    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.train.fit import default_run_dir
+
+    path = Path(run.trained).expanduser() if run.trained else default_run_dir(cfg, "train") / "checkpoint.pt"
+    if not path.is_file():
+        raise ContactkitError(f"stage=contact needs a stage=train model: {path} does not exist "
+                              "(run stage=train first, or set model.trained=CHECKPOINT)")
+    ck = load_checkpoint(path)
+    mc = dict(ck.get("model_config") or {})
+    if ck["family"] != FAMILY or mc.get("stage") != "train":
+        raise ContactkitError(f"model.trained={path} is not an ndcf stage=train checkpoint "
+                              f"(family {ck['family']!r}, stage {mc.get('stage')!r})")
+    if int(mc.get("n_trials", -1)) != n_trials:
+        raise ContactkitError(f"model.trained={path} was trained on {mc.get('n_trials')} train trials; "
+                              f"data={cfg['data']} has {n_trials}: stage=contact needs the same dataset")
+    mc.pop("n_trials")
+    mc.pop("stage")
+    return NdcfConfig.from_mapping(mc), ck["state_dict"]
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
@@ -197,10 +360,11 @@ def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tens
 
 
 def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule):
-    fields = (["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"]
-              if module.run.stage == "pretrain" else
-              ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
-               "nominal_points", "nominal_surface", "wrench"])
+    fields = {"pretrain": ["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"],
+              "train": ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
+                        "nominal_points", "nominal_surface", "wrench"],
+              "contact": ["query_points", "query_sdf", "surface_points", "surface_contact", "partial_points",
+                          "partial_camera", "wrench"]}[module.run.stage]
     return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
                           seed=int(cfg.get("seed", 0)), fields=fields)
 

@@ -1,16 +1,21 @@
 # Neural Deforming Contact Fields (thesis ch. IV; sizes and weights of 4.4.1-4.4.2).
-# Trained in two stages on an `ndcf` dataset (docs/ndcf.md):
+# Trained in stages on an `ndcf` dataset (docs/ndcf.md):
 #   contactkit train fit model=ndcf stage=pretrain data=DIR     # O on the nominal SDF samples
 #   contactkit train fit model=ndcf stage=train data=DIR        # O frozen; E, H_D, H_T, codes
+#   contactkit train fit model=ndcf stage=contact data=DIR      # optional: H_T on inferred codes (docs/ndcf.md)
 # Every field of contactkit.models.ndcf.NdcfConfig can be overridden (model.latent_dim=…).
 family: ndcf
-stage: ${stage}          # pretrain | train (the top-level `stage=`)
+stage: ${stage}          # pretrain | train | contact (the top-level `stage=`)
 pretrained: null         # stage=train: checkpoint of the pretrain run (default runs/ndcf/<exp>_pretrain/checkpoint.pt)
 n_query: 4000            # off-surface query points per trial per step
 n_surface: 2000          # surface points per trial per step
 n_nominal: 2000          # nominal samples (pretrain) / nominal surface points (Chamfer target) per trial per step
 code_lr: null            # learning rate of the trial codes (default optim.lr)
 normalize_wrench: false  # standardise E's wrench input with stats.json (torques are ~100x smaller than forces)
+trained: null            # stage=contact: the stage=train checkpoint (default runs/ndcf/<exp>_train/checkpoint.pt)
+contact_codes: 1         # stage=contact: codes inferred per train trial (Eq. 4.6), each from another resample
+contact_partial: 1024    # stage=contact: partial points a code is inferred from (evaluation's n_partial)
+contact_band: 0.0        # stage=contact: r (m) > 0 adds query points within r of the surface, in contact within r
 latent_dim: 16           # L: trial code phi and wrench code psi
 wrench_hidden: 16        # E: one hidden layer
 object_hidden: [256, 256]
