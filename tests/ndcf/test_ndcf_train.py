@@ -97,16 +97,19 @@ def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(train
     ("ndcf_pretrain_cpu", []),
     ("ndcf_cpu", ["stage=train"]),
     ("ndcf_cpu", ["stage=train", "model.normalize_wrench=true"]),
+    ("ndcf_cpu", ["stage=contact"]),
     ("ndcf_baseline_cpu", ["model=ndcf_baseline"]),
     ("ndcf_baseline_template_cpu", ["model=ndcf_baseline"]),
 ])
 def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_path):
-    data, pre, _ = trained
+    data, pre, train = trained
     over = [f"data={data}", "model=ndcf", f"experiment={experiment}", *extra, f"run_dir={tmp_path / 'run'}",
             "logger=csv", "trainer.enable_progress_bar=false", "+trainer.limit_train_batches=1",
             "trainer.max_epochs=1", "eval_after_fit=false", "batch_size=2"]
     if "stage=train" in extra:
         over.append(f"model.pretrained={pre['checkpoint']}")
+    if "stage=contact" in extra:
+        over.append(f"model.trained={train['checkpoint']}")
     res = fit(compose("train", over))
     ck = load_checkpoint(Path(res["checkpoint"]))
     assert ck["train"]["steps"] == 1 and ck["config"]["experiment_name"] == experiment.replace("_pretrain", "")
@@ -179,6 +182,21 @@ def test_stage_contact_trains_t_alone_on_the_codes_evaluation_infers(trained, tm
                   rng=int(trial["trial"]))["phi"]
     assert np.allclose(codes[1, 0].numpy(), phi, atol=1e-4)
     assert not torch.allclose(codes[1, 0], codes[1, 1]), "the second code comes from another resample"
+
+
+def test_a_resumed_stage_contact_keeps_its_codes_and_does_not_infer_them_again(trained, tmp_path, capfd):
+    data, _, train = trained
+    run = tmp_path / "contact"
+    over = [*TINY, f"data={data}", "stage=contact", f"run_dir={run}", f"model.trained={train['checkpoint']}",
+            "model.contact_partial=128", "eval_after_fit=false"]
+    fit(compose("train", [*over, "trainer.max_epochs=1"]))
+    first = torch.load(run / "lightning" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert "inferring" in capfd.readouterr().out
+    fit(compose("train", [*over, "trainer.max_epochs=2", f"resume={run / 'lightning' / 'last.ckpt'}"]))
+    second = torch.load(run / "lightning" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert "inferring" not in capfd.readouterr().out
+    assert second["epoch"] > first["epoch"]
+    assert torch.equal(first["state_dict"]["contact_codes"], second["state_dict"]["contact_codes"])
 
 
 def test_band_labels_mark_query_points_near_the_true_contact(trained):

@@ -181,7 +181,8 @@ class NdcfModule(L.LightningModule):
                 "wrench": torch.as_tensor(np.stack([t["wrench"] for t in trials])),
                 "code_pick": torch.as_tensor(rng.integers(r.contact_codes, size=len(trials)), dtype=torch.int64)}
 
-    def on_fit_start(self) -> None:
+    def on_train_start(self) -> None:
+        # Here, not in on_fit_start: Lightning's Timer has started, so trainer.max_time covers the inference.
         if self.run.stage != "contact" or bool(self.contact_codes_ready):
             return
         trials = self.trainer.datamodule.trials

@@ -5,6 +5,7 @@
 # rate than the thesis's 1e-4 (fewer steps here). Pretrain first:
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=pretrain data=DIR
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=DIR
+#   contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=DIR   # T on inferred codes (ours)
 #   contactkit train select run=RUN_DIR data=DIR metric=patch_cd_mm2   # training length on val
 experiment_name: ndcf_cpu
 model:
@@ -15,6 +16,8 @@ model:
   code_lr: 5.0e-3       # few epochs here: the codes need larger steps than the networks
   normalize_wrench: true  # E reads the wrench standardised by stats.json (torques ~1e-3 N·m beside ~1 N);
                           # picked on the val presses over the raw wrench (docs/results/ndcf.md)
+  contact_partial: 512    # stage=contact: codes inferred from 512 partial points (half the time of 1024)
+  contact_band: 0.0015    # stage=contact: T also learns the 1.5 mm shell around the true contact
 batch_size: 4
 optim:
   lr: 5.0e-4
