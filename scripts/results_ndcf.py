@@ -7,9 +7,11 @@
 Steps (each timed; a step whose output exists is reused, so a killed run
 resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
 ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
-``stage=train`` (NDCF) → the 4.5.1 baseline for the same wall-clock time →
-evaluation of both on the held-out test presses (Table 4.1 / 4.2, pictures)
-→ the markdown.
+``stage=train`` then ``stage=contact`` (NDCF) beside the 4.5.1 baseline, for
+the same wall-clock time → the template baseline beside ``stage=contact``
+without its band (the ablation) → each run's training length picked on the
+val presses, then evaluation on the held-out test presses (Table 4.1 / 4.2,
+pictures) → the markdown.
 """
 
 from __future__ import annotations
@@ -20,17 +22,19 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
 PRESETS = {
-    # at most 200 presses, about 6k query points per step, training within 60 min on 2 cores
-    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 45.0, "snapshot_minutes": 5,
-            "limit": None},
-    "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.0, "snapshot_minutes": 0.3,
-              "limit": 3},
+    # at most 200 presses, about 6k query points per step, training within 60 min on 2 cores.
+    # train_minutes: each method's budget; NDCF spends contact_minutes of it in stage=contact.
+    "cpu": {"presses": 200, "rotations": 4, "pretrain_epochs": 30, "train_minutes": 45.0, "contact_minutes": 15.0,
+            "snapshot_minutes": 5, "contact_snapshot_minutes": 3, "limit": None},
+    "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.5, "contact_minutes": 0.5,
+              "snapshot_minutes": 0.3, "contact_snapshot_minutes": 0.2, "limit": 3},
 }
 
 
@@ -48,13 +52,6 @@ def _git_rev() -> str:
 def _hms(minutes: float) -> str:
     s = int(round(minutes * 60))
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
-def _preset_normalizes() -> bool:
-    """Whether the CPU preset standardises E's wrench input (experiment=ndcf_cpu)."""
-    from contactkit.train.fit import compose
-
-    return bool(compose("train", ["model=ndcf", "experiment=ndcf_cpu", "data=unused"])["model"]["normalize_wrench"])
 
 
 def _fit(overrides: list[str]) -> dict:
@@ -99,53 +96,68 @@ def main(argv=None) -> int:
         _fit(["model=ndcf", "experiment=ndcf_pretrain_cpu", *common, f"run_dir={pre_ckpt.parent}",
               f"trainer.max_epochs={p['pretrain_epochs']}"])
         times["pretrain"] = time.perf_counter() - t
-    budget = _hms(p["train_minutes"])
     # NDCF and the baselines train two at a time, one core and one thread each, for the same
-    # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget"), keeping
-    # their weights every few minutes; each run's training length is then picked on the val presses.
-    snap = f"snapshot_minutes={p['snapshot_minutes']}"
-    norm = _preset_normalizes()
-    jobs_ = {"ndcf": (runs / "ndcf_cpu_train",
-                      ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
-                       "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap]),
-             "baseline": (runs / "ndcf_baseline_cpu",
-                          ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", f"trainer.max_time={budget}", snap]),
-             "baseline_template": (runs / "ndcf_baseline_template_cpu",
-                                   ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu",
-                                    f"trainer.max_time={budget}", snap]),
-             # NDCF with the other wrench input of E (standardised or raw): the ablation row.
-             "ndcf_ablation": (runs / "ndcf_cpu_train_ablation",
-                               ["model=ndcf", "experiment=ndcf_cpu", "stage=train", f"model.pretrained={pre_ckpt}",
-                                f"model.normalize_wrench={str(not norm).lower()}",
-                                "trainer.max_epochs=100000", f"+trainer.max_time={budget}", snap])}
+    # wall-clock budget (4.5.1: "trained on the same data for the same wall-clock budget"): NDCF's
+    # is stage=train then stage=contact. Each run keeps its weights every few minutes; its training
+    # length is then picked on the val presses.
+    nd_train, nd_contact = p["train_minutes"] - p["contact_minutes"], p["contact_minutes"]
+    snap, csnap = f"snapshot_minutes={p['snapshot_minutes']}", f"snapshot_minutes={p['contact_snapshot_minutes']}"
+    train_ckpt = runs / "ndcf_cpu_train" / "checkpoint.pt"
+    nd = ["model=ndcf", "experiment=ndcf_cpu", "trainer.max_epochs=100000"]
+    jobs_ = {"ndcf_train": (runs / "ndcf_cpu_train", nd_train,
+                            [*nd, "stage=train", f"model.pretrained={pre_ckpt}", snap]),
+             "ndcf": (runs / "ndcf_cpu_contact", nd_contact,
+                      [*nd, "stage=contact", f"model.trained={train_ckpt}", csnap]),
+             "baseline": (runs / "ndcf_baseline_cpu", p["train_minutes"],
+                          ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", snap]),
+             "baseline_template": (runs / "ndcf_baseline_template_cpu", p["train_minutes"],
+                                   ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu", snap]),
+             # stage=contact without the band around the contact: the ablation row.
+             "ndcf_noband": (runs / "ndcf_cpu_contact_noband", nd_contact,
+                             [*nd, "stage=contact", f"model.trained={train_ckpt}", "model.contact_band=0", csnap])}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
+    def run_job(name: str) -> None:
+        run_dir, minutes, over = jobs_[name]
+        over = [*over, f"+trainer.max_time={_hms(minutes)}"]
+        done = (run_dir / "eval" / "metrics.json").is_file()
+        last = run_dir / "lightning" / "last.ckpt"
+        trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
+        if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (minutes - 1):
+            # A run of a smaller budget (or one killed part-way) is continued to the budget:
+            # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
+            over = [*over, f"resume={last}"]
+            (run_dir / "eval" / "metrics.json").unlink()
+            done = False
+        elif not done and last.is_file():
+            over = [*over, f"resume={last}"]
+        if done:
+            return
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(run_dir / "fit.log", "a") as log:
+            rc = subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *over, *common, *evals,
+                                 f"run_dir={run_dir}"], env=env, stdout=log, stderr=subprocess.STDOUT,
+                                cwd=ROOT).returncode
+        if rc != 0:
+            failed.append(f"{name} training failed: see {run_dir / 'fit.log'}")
+
+    def run_slot(names: tuple[str, ...]) -> None:
+        for name in names:  # one after the other (stage=contact starts from stage=train's weights)
+            run_job(name)
+            if failed:
+                return
+
+    failed: list[str] = []
     t = time.perf_counter()
-    for wave in (("ndcf", "baseline"), ("baseline_template", "ndcf_ablation")):
-        procs = {}
-        for name in wave:
-            run_dir, over = jobs_[name]
-            done = (run_dir / "eval" / "metrics.json").is_file()
-            last = run_dir / "lightning" / "last.ckpt"
-            trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
-            if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (p["train_minutes"] - 1):
-                # A run of a smaller budget (or one killed part-way) is continued to the budget:
-                # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
-                over = [*over, f"resume={last}"]
-                (run_dir / "eval" / "metrics.json").unlink()
-                done = False
-            elif not done and last.is_file():
-                over = [*over, f"resume={last}"]
-            if not done:
-                run_dir.mkdir(parents=True, exist_ok=True)
-                log = open(run_dir / "fit.log", "a")
-                procs[name] = subprocess.Popen([sys.executable, "-m", "contactkit", "train", "fit", *over, *common,
-                                                *evals, f"run_dir={run_dir}"], env=env, stdout=log,
-                                               stderr=subprocess.STDOUT, cwd=ROOT)
-        for name, proc in procs.items():
-            if proc.wait() != 0:
-                raise SystemExit(f"{name} training failed: see {jobs_[name][0] / 'fit.log'}")
+    for wave in ((("ndcf_train", "ndcf"), ("baseline",)), (("baseline_template",), ("ndcf_noband",))):
+        threads = [threading.Thread(target=run_slot, args=(slot,)) for slot in wave]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        if failed:
+            raise SystemExit("; ".join(failed))
     if time.perf_counter() - t > 60:
         times["train (two runs at a time) + eval of the final weights"] = time.perf_counter() - t
 
@@ -153,7 +165,7 @@ def main(argv=None) -> int:
     from contactkit.train.select import select_snapshot
 
     results = {}
-    for name, (run_dir, _) in jobs_.items():
+    for name, (run_dir, _, _) in jobs_.items():
         final = json.loads((run_dir / "eval" / "metrics.json").read_text())
         final["train"] = load_checkpoint(run_dir / "checkpoint.pt")["train"]
         if not list((run_dir / "snapshots").glob("snap-*.ckpt")):
@@ -175,14 +187,14 @@ def main(argv=None) -> int:
         results[name] = res
     figs = Path(args.doc).with_suffix("")
     figs.mkdir(parents=True, exist_ok=True)
-    for name, (run_dir, _) in jobs_.items():
+    for name, (run_dir, _, _) in jobs_.items():
         results[name]["doc_plots"] = []
         for png in results[name].get("plots", []):
             dest = png if name in ("ndcf", "baseline") else f"{name}_{png}"  # same label, other variant
             shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
-    _write_doc(Path(args.doc), args, p, manifest, results, times, figs, norm)
+    _write_doc(Path(args.doc), args, p, manifest, results, times, figs, _code_seconds(jobs_["ndcf"][0]))
     print(f"wrote {args.doc}")
     return 0
 
@@ -230,16 +242,33 @@ def _val_best(res: dict) -> str:
     return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
 
 
-def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: bool) -> None:
-    """norm: whether the preset standardises E's wrench input (the ablation has the other setting)."""
-    nd, bl, bt, na = results["ndcf"], results["baseline"], results["baseline_template"], results["ndcf_ablation"]
-    wrench_in = {True: "wrench standardised before E", False: "raw wrench into E"}
+def _code_seconds(run_dir: Path) -> float | None:
+    """Seconds stage=contact spent inferring the train trials' codes (its fit.log says), the last run's."""
+    import re
+
+    log = run_dir / "fit.log"
+    found = re.findall(r"codes inferred in (\d+) s", log.read_text()) if log.is_file() else []
+    return float(found[-1]) if found else None
+
+
+def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s: float | None) -> None:
+    """code_s: seconds of stage=contact's code inference (part of its budget)."""
+    nd, nt, nb = results["ndcf"], results["ndcf_train"], results["ndcf_noband"]
+    bl, bt = results["baseline"], results["baseline_template"]
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
     presses = {k: len({t["episode"] for t in rows}) for k, rows in manifest["ndcf"]["trials"].items()}
     bars = {"IoU >= 0.95": nd["iou"] >= 0.95, "deformed CD < 2 mm²": nd["geometry_cd_mm2"] < 2.0,
             **{f"beats the 4.5.1 baseline on {k}": v for k, v in _beats(nd, bl).items()}}
     vs_template = _beats(nd, bt)
+    band_mm = 1.5
+    try:
+        from contactkit.train.fit import compose
+
+        band_mm = 1e3 * float(compose("train", ["model=ndcf", "experiment=ndcf_cpu", "data=unused"])
+                              ["model"]["contact_band"])
+    except Exception:  # noqa: BLE001 - only the label of a row
+        pass
     lines = [
         "# NDCF on FEM presses (thesis ch. IV), CPU preset",
         "",
@@ -255,8 +284,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         "",
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
-        _row(f"NDCF (ours; {wrench_in[norm]})", nd),
-        _row(f"NDCF ablation: {wrench_in[not norm]}", na),
+        _row(f"NDCF (ours: `stage=train`, then `stage=contact` with a {band_mm:g} mm band)", nd),
+        _row("NDCF, `stage=contact` without the band (ablation)", nb),
+        _row("NDCF without `stage=contact` (T as trained in `stage=train`, the thesis's method)", nt),
         _row("point-cloud baseline (4.5.1: decoders output points)", bl),
         _row("baseline with a nominal-cube template (ours, not in the thesis)", bt),
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
@@ -274,11 +304,13 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         + (" and worse on " + ", ".join(k for k, v in vs_template.items() if not v) if not all(vs_template.values())
            else "") + ".",
         "",
-        "Training length, picked on the val presses (`contactkit train select metric=patch_cd_mm2`: each run kept "
-        f"its weights every {p['snapshot_minutes']} min; bold: the one kept):",
+        "Training length, picked on the val presses (`contactkit train select metric=patch_cd_mm2`: the "
+        f"`stage=train` and baseline runs kept their weights every {p['snapshot_minutes']} min, the "
+        f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
         "",
-        *_selection_lines("NDCF", nd),
-        *_selection_lines("NDCF ablation", na),
+        *_selection_lines("NDCF (`stage=contact`)", nd),
+        *_selection_lines("NDCF, `stage=contact` without the band", nb),
+        *_selection_lines("NDCF `stage=train`", nt),
         *_selection_lines("4.5.1 baseline", bl),
         *_selection_lines("template baseline", bt),
         "",
@@ -287,7 +319,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
         "|---|---|---|---|---|",
     ]
-    for label, res in (("NDCF", nd), ("NDCF ablation", na), ("4.5.1 baseline", bl), ("template baseline", bt)):
+    for label, res in (("NDCF", nd), ("NDCF without the band", nb), ("NDCF without stage=contact", nt),
+                       ("4.5.1 baseline", bl), ("template baseline", bt)):
         for terrain, b in res["summary"].items():
             if terrain != "all":
                 lines.append(f"| {label} ({terrain}) | {b['trials']} | {_fmt(b['geometry_cd_mm2'])} | {_fmt(b['iou'])} | "
@@ -309,34 +342,12 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         "",
         "## Reading the numbers",
         "",
-        "- Where NDCF's patch Chamfer comes from, split into missed and spurious contact, with an oracle contact "
-        "labelling of its own surface: [ndcf_patch_analysis.md](ndcf_patch_analysis.md) "
-        "(`python scripts/ndcf_patch_analysis.py`).",
-        "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
-        "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the deformed "
-        "surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`). Its deformed "
-        f"CD here, {_fmt(s_bl['geometry_cd_mm2'])} mm², compares with the thesis's 5.746 mm².",
-        "- The template baseline changes one thing: its decoders output offsets from points on the nominal cube "
-        "and on its contact face (`template=true`), so an untrained model already outputs the undeformed sponge "
-        "and training only has to learn millimetres of deformation. On this CPU budget that makes it much "
-        f"stronger on geometry ({_fmt(bt['summary']['all']['geometry_cd_mm2'])} mm²). It is reported as an extra, "
-        "harder comparison; the issue's bars are against 4.5.1's baseline.",
-        f"- E's wrench input: the torques of these presses are about 1e-3 N·m next to forces of about 1 N, so an "
-        f"unscaled E barely sees them, while the torque is what places the centre of pressure. The preset "
-        f"({wrench_in[norm]}) has patch CD {_fmt(s_nd['patch_cd_mm2'], 2)} mm² on the test presses; the ablation "
-        f"({wrench_in[not norm]}) {_fmt(na['summary']['all']['patch_cd_mm2'], 2)} mm². The baselines standardise "
-        "their wrench input.",
-        "- Where NDCF's patch Chamfer is large, the predicted patch covers the main contact but misses a second, "
-        "smaller one or is shifted along the face: the contact field T follows the code inferred from the partial "
-        "cloud (Eq. 4.6 fits geometry only), and a contact the cameras barely see moves the geometry little.",
-        "- 12 test presses: the patch CD's standard deviation is close to its mean, so a difference of a few mm² "
-        "is within the noise of this test set. The patch gap to the baselines is not only that: on the "
-        f"{nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses the kept weights "
-        f"score {_val_best(nd)} mm² (NDCF) against {_val_best(bl)} (4.5.1 baseline) and {_val_best(bt)} (template).",
-        "- Training length: the baselines' val patch CD is best after about 5 minutes and grows after that (their "
-        "patch decoders fit the train presses), while NDCF's moves between about 29 and 39 mm² without a trend; "
-        "picking the length on val is what makes the baselines' test patch CD drop from their final weights' "
-        "values (listed above).",
+        *READING,
+        f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
+        f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
+        f"{_val_best(nb)} (without the band), {_val_best(nt)} (without `stage=contact`), {_val_best(bl)} (4.5.1 "
+        f"baseline) and {_val_best(bt)} (template). The test set has 12 presses and the patch CD's standard "
+        "deviation is close to its mean there, so a difference of a few mm² on test alone is within its noise.",
         "",
         "## Pictures",
         "",
@@ -358,6 +369,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
                 if res.get("selection") else "")
         return f"{label}: {minutes(fin) / 60:.1f} min ({fin['epochs']} epochs, {fin['steps']} steps){kept}"
 
+    codes = f", of which {code_s:.0f} s inferred the codes of the {splits.get('train')} train trials" if code_s else ""
     lines += [
         "## Data and training",
         "",
@@ -367,13 +379,17 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         f"- Trials (×{p['rotations']} rotation copies about z_E): {splits}; presses per split: {presses} (split by "
         "press, so the copies of a press share a split).",
         f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples, "
-        f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train`, "
-        + trained("trained for", nd) + "; 4 trials × (1000 off-surface + 500 surface) points per step.",
+        f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
+        + trained("trained for", nt) + "; 4 trials × (1000 off-surface + 500 surface) points per step. "
+        "Then `stage=contact` from the final `stage=train` weights, " + trained("trained for", nd) + codes
+        + f"; 4 trials × (500 surface + 1000 band) points per step. The budget of `stage=train` + "
+        f"`stage=contact` is the baselines' {p['train_minutes']:g} min.",
         "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
         "reconstruction for the IoU): " + trained("4.5.1", bl) + "; " + trained("template", bt) + ".",
-        "- NDCF ablation (" + wrench_in[not norm] + "): " + trained("trained for", na) + ".",
-        "- NDCF and the 4.5.1 baseline trained at the same time, one core each; then the template baseline and "
-        "the NDCF ablation, the same way.",
+        "- Ablation, `stage=contact` without the band, from the same `stage=train` weights: "
+        + trained("trained for", nb) + ".",
+        "- Two runs at a time, one core each: NDCF (`stage=train`, then `stage=contact`) beside the 4.5.1 "
+        "baseline; then the template baseline beside the ablation.",
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",
         "",
@@ -390,14 +406,20 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
         f"contactkit pipeline run ndcf raw=RAW out=OUT samples.rotations={p['rotations']}",
         "contactkit train fit model=ndcf experiment=ndcf_pretrain_cpu data=OUT/datasets/ndcf",
         f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
-        f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_cpu_train",
+        f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'] - p['contact_minutes'])} "
+        "run_dir=RUNS/ndcf_cpu_train",
+        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
+        f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt trainer.max_epochs=100000 "
+        f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
+        "run_dir=RUNS/ndcf_cpu_contact",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=OUT/datasets/ndcf "
         f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_cpu",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
         f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu",
-        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
-        f"model.normalize_wrench={str(not norm).lower()} trainer.max_epochs=100000 "
-        f"+trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_cpu_train_ablation",
+        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
+        f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0 trainer.max_epochs=100000 "
+        f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
+        "run_dir=RUNS/ndcf_cpu_contact_noband",
         "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
@@ -408,6 +430,18 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, norm: 
     path.write_text("\n".join(lines))
     (path.parent / f"{path.stem}.json").write_text(json.dumps(_relative({"results": results, "times": times}),
                                                               indent=1, default=str))
+
+
+# What the numbers say that the figures alone do not; written from the run the page reports.
+READING = [
+    "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
+    "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the deformed "
+    "surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
+    "- The template baseline changes one thing: its decoders output offsets from points on the nominal cube "
+    "and on its contact face (`template=true`), so an untrained model already outputs the undeformed sponge "
+    "and training only has to learn millimetres of deformation. It is reported as an extra, harder "
+    "comparison; the issue's bars are against 4.5.1's baseline.",
+]
 
 
 def _relative(obj):
