@@ -120,7 +120,7 @@ def main(argv=None) -> int:
 
     def run_job(name: str) -> None:
         run_dir, minutes, over = jobs_[name]
-        over = [*over, f"+trainer.max_time={_hms(minutes)}"]
+        over = [*over, f"++trainer.max_time={_hms(minutes)}"]  # ++: set whether or not the preset has one
         done = (run_dir / "eval" / "metrics.json").is_file()
         last = run_dir / "lightning" / "last.ckpt"
         trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
