@@ -1,15 +1,16 @@
 #!/usr/bin/env python
 """Reproduce docs/results/ndcf.md (thesis ch. IV on a CPU).
 
-    python scripts/results_ndcf.py --preset cpu      # the documented run (about 90 min on 2 cores)
+    python scripts/results_ndcf.py --preset cpu      # the documented run (about 80 min on 2 cores)
+    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline and ablation (45 min more)
     python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
 
 Steps (each timed; a step whose output exists is reused, so a killed run
 resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
 ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
 ``stage=train`` then ``stage=contact`` (NDCF) beside the 4.5.1 baseline, for
-the same wall-clock time → the template baseline beside ``stage=contact``
-without its band (the ablation) → each run's training length picked on the
+the same wall-clock time → with ``--extras``, the template baseline beside
+``stage=contact`` without its band (the ablation) → each run's training length picked on the
 val presses, then evaluation on the held-out test presses (Table 4.1 / 4.2,
 pictures) → the markdown.
 """
@@ -67,6 +68,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="results-work/ndcf", help="scratch folder (raw, out, runs)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf.md"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--extras", action="store_true",
+                    help="also the template baseline and the ablation (stage=contact without its band)")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
@@ -150,7 +153,13 @@ def main(argv=None) -> int:
 
     failed: list[str] = []
     t = time.perf_counter()
-    for wave in ((("ndcf_train", "ndcf"), ("baseline",)), (("baseline_template",), ("ndcf_noband",))):
+    waves = [(("ndcf_train", "ndcf"), ("baseline",))]
+    if args.extras:
+        waves.append((("baseline_template",), ("ndcf_noband",)))
+    else:  # an extra already trained (an earlier --extras run) is still reported
+        jobs_ = {k: v for k, v in jobs_.items() if k not in ("baseline_template", "ndcf_noband")
+                 or (v[0] / "eval" / "metrics.json").is_file()}
+    for wave in waves:
         threads = [threading.Thread(target=run_slot, args=(slot,)) for slot in wave]
         for th in threads:
             th.start()
@@ -253,14 +262,14 @@ def _code_seconds(run_dir: Path) -> float | None:
 
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s: float | None) -> None:
     """code_s: seconds of stage=contact's code inference (part of its budget)."""
-    nd, nt, nb = results["ndcf"], results["ndcf_train"], results["ndcf_noband"]
-    bl, bt = results["baseline"], results["baseline_template"]
+    nd, nt, nb = results["ndcf"], results["ndcf_train"], results.get("ndcf_noband")
+    bl, bt = results["baseline"], results.get("baseline_template")
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
     presses = {k: len({t["episode"] for t in rows}) for k, rows in manifest["ndcf"]["trials"].items()}
     bars = {"IoU >= 0.95": nd["iou"] >= 0.95, "deformed CD < 2 mm²": nd["geometry_cd_mm2"] < 2.0,
             **{f"beats the 4.5.1 baseline on {k}": v for k, v in _beats(nd, bl).items()}}
-    vs_template = _beats(nd, bt)
+    vs_template = _beats(nd, bt) if bt else None
     band_mm = 1.5
     try:
         from contactkit.train.fit import compose
@@ -285,10 +294,10 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
         _row(f"NDCF (ours: `stage=train`, then `stage=contact` with a {band_mm:g} mm band)", nd),
-        _row("NDCF, `stage=contact` without the band (ablation)", nb),
+        *([_row("NDCF, `stage=contact` without the band (ablation)", nb)] if nb else []),
         _row("NDCF without `stage=contact` (T as trained in `stage=train`, the thesis's method)", nt),
         _row("point-cloud baseline (4.5.1: decoders output points)", bl),
-        _row("baseline with a nominal-cube template (ours, not in the thesis)", bt),
+        *([_row("baseline with a nominal-cube template (ours, not in the thesis)", bt)] if bt else []),
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
         "| thesis Table 4.1, baseline | 298 | 5.746 (1.091) | 0.817 (0.058) | 36.537 (19.046) | – |",
         "",
@@ -299,20 +308,19 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
         "",
-        "Against the stronger template variant, NDCF is better on "
-        + (", ".join(k for k, v in vs_template.items() if v) or "none of the three")
-        + (" and worse on " + ", ".join(k for k, v in vs_template.items() if not v) if not all(vs_template.values())
-           else "") + ".",
-        "",
+        *(["Against the stronger template variant, NDCF is better on "
+           + (", ".join(k for k, v in vs_template.items() if v) or "none of the three")
+           + (" and worse on " + ", ".join(k for k, v in vs_template.items() if not v)
+              if not all(vs_template.values()) else "") + ".", ""] if vs_template else []),
         "Training length, picked on the val presses (`contactkit train select metric=patch_cd_mm2`: the "
         f"`stage=train` and baseline runs kept their weights every {p['snapshot_minutes']} min, the "
         f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
         "",
         *_selection_lines("NDCF (`stage=contact`)", nd),
-        *_selection_lines("NDCF, `stage=contact` without the band", nb),
+        *(_selection_lines("NDCF, `stage=contact` without the band", nb) if nb else []),
         *_selection_lines("NDCF `stage=train`", nt),
         *_selection_lines("4.5.1 baseline", bl),
-        *_selection_lines("template baseline", bt),
+        *(_selection_lines("template baseline", bt) if bt else []),
         "",
         "Per terrain:",
         "",
@@ -321,6 +329,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
     ]
     for label, res in (("NDCF", nd), ("NDCF without the band", nb), ("NDCF without stage=contact", nt),
                        ("4.5.1 baseline", bl), ("template baseline", bt)):
+        if not res:
+            continue
         for terrain, b in res["summary"].items():
             if terrain != "all":
                 lines.append(f"| {label} ({terrain}) | {b['trials']} | {_fmt(b['geometry_cd_mm2'])} | {_fmt(b['iou'])} | "
@@ -334,7 +344,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "|---|---|---|",
         f"| NDCF | {_fmt(s_nd['infer_s'])} | {_fmt(s_nd['mesh_s'])} |",
         f"| 4.5.1 baseline | {_fmt(s_bl['infer_s'])} | {_fmt(s_bl['mesh_s'])} |",
-        f"| template baseline | {_fmt(bt['summary']['all']['infer_s'])} | {_fmt(bt['summary']['all']['mesh_s'])} |",
+        *([f"| template baseline | {_fmt(bt['summary']['all']['infer_s'])} | {_fmt(bt['summary']['all']['mesh_s'])} |"]
+          if bt else []),
         "| thesis Table 4.2 NDCF (GPU) | 0.173 (0.006) | 1.906 (0.378) |",
         "",
         "The fixed-protocol timing (1024 points, 100 latent steps, 64³ mesh, 2 threads) is in "
@@ -345,9 +356,11 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *READING,
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
         f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
-        f"{_val_best(nb)} (without the band), {_val_best(nt)} (without `stage=contact`), {_val_best(bl)} (4.5.1 "
-        f"baseline) and {_val_best(bt)} (template). The test set has 12 presses and the patch CD's standard "
-        "deviation is close to its mean there, so a difference of a few mm² on test alone is within its noise.",
+        + (f"{_val_best(nb)} (without the band), " if nb else "")
+        + f"{_val_best(nt)} (without `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
+        + (f"; the template baseline {_val_best(bt)}" if bt else "") + f". The test set has {s_nd['trials']} presses and the patch CD's "
+        "standard deviation is close to its mean there, so a difference of a few mm² on test alone is within its "
+        "noise.",
         "",
         "## Pictures",
         "",
@@ -356,6 +369,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
     ]
     for name, res in (("NDCF", nd), ("4.5.1 baseline", bl), ("template baseline", bt)):
+        if not res:
+            continue
         for png in res.get("doc_plots", []):
             lines.append(f"![{name} {png}]({figs.name}/{png})")
             lines.append("")
@@ -385,18 +400,18 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         + f"; 4 trials × (500 surface + 1000 band) points per step. The budget of `stage=train` + "
         f"`stage=contact` is the baselines' {p['train_minutes']:g} min.",
         "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
-        "reconstruction for the IoU): " + trained("4.5.1", bl) + "; " + trained("template", bt) + ".",
-        "- Ablation, `stage=contact` without the band, from the same `stage=train` weights: "
-        + trained("trained for", nb) + ".",
+        "reconstruction for the IoU): " + trained("4.5.1", bl) + ("; " + trained("template", bt) if bt else "") + ".",
+        *(["- Ablation, `stage=contact` without the band, from the same `stage=train` weights: "
+           + trained("trained for", nb) + "."] if nb else []),
         "- Two runs at a time, one core each: NDCF (`stage=train`, then `stage=contact`) beside the 4.5.1 "
-        "baseline; then the template baseline beside the ablation.",
+        "baseline" + ("; then the template baseline beside the ablation." if bt or nb else "."),
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",
         "",
         "## Reproduce",
         "",
         "```",
-        f"python scripts/results_ndcf.py --preset {args.preset}",
+        f"python scripts/results_ndcf.py --preset {args.preset}" + (" --extras" if bt or nb else ""),
         "```",
         "",
         "which runs:",
@@ -414,12 +429,12 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "run_dir=RUNS/ndcf_cpu_contact",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=OUT/datasets/ndcf "
         f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_cpu",
-        f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
-        f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu",
-        f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
-        f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0 trainer.max_epochs=100000 "
-        f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
-        "run_dir=RUNS/ndcf_cpu_contact_noband",
+        *([f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
+           f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu"] if bt else []),
+        *([f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
+           f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0 trainer.max_epochs=100000 "
+           f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
+           "run_dir=RUNS/ndcf_cpu_contact_noband"] if nb else []),
         "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
