@@ -3,7 +3,8 @@
 
     python scripts/ndcf_patch_analysis.py [--work results-work/ndcf] [--split val]
 
-Reads the kept weights of the runs of ``scripts/results_ndcf.py`` (NDCF and the
+Reads the kept weights of the runs of ``scripts/results_ndcf.py`` (NDCF, after
+``stage=contact`` when that run exists, at the ε its evaluation selected, and the
 4.5.1 baseline) and, on each press of the split (rotation copy 0), splits the
 patch Chamfer into its two directions: predicted -> true (patch points where
 there is no contact) and true -> predicted (true contact the patch misses).
@@ -12,9 +13,10 @@ prediction:
 
 - connected-cluster filtering of the ε patch;
 - ε relative to the press's highest contact probability;
-- an oracle that labels NDCF's own predicted surface by its distance (< 1 mm)
-  to the true patch. This is the best any contact field T could do on that
-  geometry, so it separates geometry error from contact error.
+- oracles that label NDCF's own predicted surface by its distance (< 1 mm,
+  < 1.5 mm) to the true patch. This is about the best any contact field T
+  could do on that geometry, so it separates geometry error from contact
+  error.
 """
 
 from __future__ import annotations
@@ -75,25 +77,33 @@ def main(argv=None) -> int:
     work = Path(args.work)
     data = work / "out" / "datasets" / "ndcf"
     runs = work / "runs"
-    ndcf, _ = load_model(runs / "ndcf_cpu_train" / "selected" / "checkpoint.pt")
+    run = runs / "ndcf_cpu_contact"
+    if not (run / "selected" / "checkpoint.pt").is_file():
+        run = runs / "ndcf_cpu_train"  # a work folder from before stage=contact
+    ndcf, _ = load_model(run / "selected" / "checkpoint.pt")
     base, _ = load_model(runs / "ndcf_baseline_cpu" / "selected" / "checkpoint.pt")
-    sel_file = runs / "ndcf_cpu_train" / "selected" / "selection.json"
+    sel_file = run / "selected" / "selection.json"
     sel = json.loads(sel_file.read_text()) if sel_file.is_file() else {}
+    metrics_file = run / "selected" / "eval" / "metrics.json"
+    eps = 0.1
+    if metrics_file.is_file():
+        eps = float((json.loads(metrics_file.read_text()).get("eps_selection") or {}).get("eps", eps))
     trials = [t for t in load_split(data, args.split) if int(t.get("rotation", 0)) == 0]
     if not trials:
         print(f"{data}: no presses in split {args.split!r}", file=sys.stderr)
         return 1
-    eps = 0.1
-    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "oracle_labels_on_ndcf_surface", "baseline"]
+    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "oracle_labels_on_ndcf_surface", "oracle_1.5mm",
+            "baseline"]
     rows = []
     for i, t in enumerate(trials):
         true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
         p = ndcf_train.predict(ndcf, t, ndcf_train.InferenceConfig(), rng=int(t["trial"]))
         b = ndcf_baseline.predict(base, t, rng=int(t["trial"]))
         S, P = p["surface_samples"], p["surface_prob"]
-        near = cKDTree(true).query(S)[0] < 0.001
+        dist = cKDTree(true).query(S)[0]
         patches = {"ndcf": S[P > eps], "ndcf_cluster": _cluster_filter(S[P > eps]),
-                   "ndcf_relative_0.3": S[P > 0.3 * P.max()], "oracle_labels_on_ndcf_surface": S[near],
+                   "ndcf_relative_0.3": S[P > 0.3 * P.max()], "oracle_labels_on_ndcf_surface": S[dist < 0.001],
+                   "oracle_1.5mm": S[dist < 0.0015],
                    "baseline": np.asarray(b["patch"], np.float64)}
         row = {"key": t["__key__"], "terrain": int(t["terrain"])}
         for k, patch in patches.items():
@@ -109,10 +119,11 @@ def main(argv=None) -> int:
                 len(v))
 
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    names = {"ndcf": f"NDCF, ε = {eps} (the kept weights and ε of docs/results/ndcf.md)",
+    names = {"ndcf": f"NDCF ({run.name}), ε = {eps} (the kept weights and ε of docs/results/ndcf.md)",
              "ndcf_cluster": "NDCF, ε patch without clusters under 30 % of the largest (2 mm graph)",
              "ndcf_relative_0.3": "NDCF, ε = 0.3 × the press's highest probability",
              "oracle_labels_on_ndcf_surface": "oracle: NDCF's surface samples within 1 mm of the true patch",
+             "oracle_1.5mm": "oracle: NDCF's surface samples within 1.5 mm of the true patch",
              "baseline": "4.5.1 baseline (kept weights)"}
     lines = ["# Where NDCF's contact-patch Chamfer comes from", "",
              f"_Written by `python scripts/ndcf_patch_analysis.py --split {args.split}` at git revision `{rev}`, "
@@ -127,10 +138,13 @@ def main(argv=None) -> int:
     cd_b = summary("baseline")[0]
     cd_n = summary("ndcf")[0]
     d_cl, d_rel = summary("ndcf_cluster")[0] - cd_n, summary("ndcf_relative_0.3")[0] - cd_n
+    cd_o15 = summary("oracle_1.5mm")[0]
     lines += ["", "Reading:", "",
-              f"- The oracle labels NDCF's predicted surface perfectly and scores {cd_o:.1f} mm²; the baseline "
+              f"- The 1 mm oracle labels NDCF's predicted surface perfectly and scores {cd_o:.1f} mm²; the baseline "
               f"scores {cd_b:.1f} mm². Of the oracle's error, {miss_o:.1f} mm² is true contact that the predicted "
-              f"surface does not come within 1 mm of (true → predicted)."]
+              f"surface does not come within 1 mm of (true → predicted). Counting surface within 1.5 mm of the true "
+              f"patch as contact (what `stage=contact`'s band teaches T), the oracle scores {cd_o15:.1f} mm²; "
+              f"NDCF's own patch scores {cd_n:.1f} mm²."]
     if cd_o >= 0.8 * cd_b:
         lines.append("- So on these presses NDCF's geometry near the contact limits the patch metric as much as its "
                      "contact field T does: a better T alone would not beat the baseline clearly; the deformation D "
