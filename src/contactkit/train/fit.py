@@ -107,12 +107,26 @@ def _cache_samples(cfg: dict) -> bool:
     return cache
 
 
+def flush_denormals() -> None:
+    """Flush denormal floats to zero in this process (CPU).
+
+    Softplus(β=100) layers (NDCF) and sigmoids give gradients and activations of
+    1e-40 and less; x86 matrix multiplies on such denormal numbers run about 100x
+    slower (an NDCF pretraining step: 1.6 s instead of 0.17 s on one core), while
+    flushing them changes no value above 1.2e-38. Training and evaluation call it.
+    """
+    import torch
+
+    torch.set_flush_denormal(True)
+
+
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
     Returns ``{"run_dir", "checkpoint", "metrics"}``; writes the run directory
     described in the module docstring (only rank 0 writes in DDP).
     """
+    flush_denormals()
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
     from omegaconf import OmegaConf
@@ -225,6 +239,7 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
     ``eval_overrides``: family evaluation settings over the checkpoint config's ``eval`` section
     (``contactkit train eval … eval.KEY=VALUE``).
     """
+    flush_denormals()
     from contactkit.train.checkpoint import load_model
     from contactkit.train.registry import get_family
 
