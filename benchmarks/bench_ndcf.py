@@ -7,7 +7,9 @@ Protocol (fixed, as in the issue and 4.5.3):
   η = 1e-3), then marching cubes on a 64³-equivalent grid over the sponge's
   padded box (coarse to fine: a 16³ pass, then the fine grid only near the
   surface) and the contact patch from 20k surface samples (Eq. 4.2, ε = 0.2);
-  ``torch.set_num_threads(2)``, one press at a time. Field evaluations
+  ``torch.set_num_threads(2)``, denormal floats flushed to zero as in
+  training and evaluation (``contactkit.train.fit.flush_denormals``), one
+  press at a time. Field evaluations
   without gradients run in cache-sized calls of 4096 points
   (``contactkit.models.ndcf.EVAL_CHUNK``; 65536-point calls were about 1.8x
   slower here, memory-bound), and the fine grid is evaluated exactly only
@@ -44,7 +46,10 @@ NAME = "ndcf"
 TITLE = "NDCF: inference + meshing per press (1024 points, 100 latent steps, 64³ mesh, 2 threads)"
 
 REPO = Path(__file__).resolve().parent.parent
-DEFAULT_CKPT = REPO / "results-work" / "ndcf" / "runs" / "ndcf_cpu_train" / "checkpoint.pt"
+# NDCF after stage=contact (the row docs/results/ndcf.md reports); a work folder from before it has stage=train's.
+_RUNS = REPO / "results-work" / "ndcf" / "runs"
+DEFAULT_CKPT = next((_RUNS / r / "checkpoint.pt" for r in ("ndcf_cpu_contact", "ndcf_cpu_train")
+                     if (_RUNS / r / "checkpoint.pt").is_file()), _RUNS / "ndcf_cpu_contact" / "checkpoint.pt")
 DEFAULT_DATA = REPO / "results-work" / "ndcf" / "out" / "datasets" / "ndcf"
 THESIS_INFER_S, THESIS_MESH_S = 0.173, 1.906
 TARGET_S = 1.0
@@ -93,9 +98,11 @@ def _load(quick: bool):
 def run(quick: bool, workdir: Path) -> dict:
     import torch
 
+    from contactkit.train.fit import flush_denormals
     from contactkit.train.ndcf import InferenceConfig, predict
     from contactkit.train.ndcf_eval import score_trial
 
+    flush_denormals()
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
