@@ -228,18 +228,22 @@ def _beats(nd: dict, other: dict) -> dict[str, bool]:
             "patch CD": (nd["patch_cd_mm2"] or 1e9) < (other["patch_cd_mm2"] or 1e9)}
 
 
-def _selection_lines(label: str, res: dict) -> list[str]:
+def _selection_lines(label: str, res: dict, by_steps: bool = False) -> list[str]:
+    """by_steps: name candidates by their step (stage=contact: its code inference comes before the first
+    step, so a snapshot's share of the training time is not its share of the steps)."""
     sel = res.get("selection")
     if not sel:
         return [f"- {label}: the final weights (this run kept no snapshots)."]
     parts = []
     for c in sel["candidates"]:
         m = (c["train_seconds_total"] or 0) / 60
-        minutes = "end" if c["name"] == "final" else (f"{m:.0f} min" if m >= 5 else f"{m:.1f} min")
+        when = f"step {c['step']}" if by_steps else (f"{m:.0f} min" if m >= 5 else f"{m:.1f} min")
+        when = "end" if c["name"] == "final" else when
         mark = "**" if c["name"] == sel["selected"] else ""
-        parts.append(f"{mark}{minutes}: {c[sel['metric']]:.1f}{mark}")
+        parts.append(f"{mark}{when}: {c[sel['metric']]:.1f}{mark}")
     fw = res.get("final_weights") or {}
-    return [f"- {label}: val patch CD (mm²) by training time: " + ", ".join(parts) + ". "
+    return [f"- {label}: val patch CD (mm²) by training " + ("step" if by_steps else "time") + ": "
+            + ", ".join(parts) + ". "
             f"The final weights on the test presses: deformed CD {fw.get('geometry_cd_mm2', float('nan')):.3f} mm², "
             f"IoU {fw.get('iou', float('nan')):.3f}, patch CD {fw.get('patch_cd_mm2') or float('nan'):.2f} mm²."]
 
@@ -316,8 +320,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         f"`stage=train` and baseline runs kept their weights every {p['snapshot_minutes']} min, the "
         f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
         "",
-        *_selection_lines("NDCF (`stage=contact`)", nd),
-        *(_selection_lines("NDCF, `stage=contact` without the band", nb) if nb else []),
+        *_selection_lines("NDCF (`stage=contact`)", nd, by_steps=True),
+        *(_selection_lines("NDCF, `stage=contact` without the band", nb, by_steps=True) if nb else []),
         *_selection_lines("NDCF `stage=train`", nt),
         *_selection_lines("4.5.1 baseline", bl),
         *(_selection_lines("template baseline", bt) if bt else []),
@@ -353,12 +357,13 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "## Reading the numbers",
         "",
-        *READING,
+        *_reading(nd, nt, nb, bl, bt),
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
         f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
         + (f"{_val_best(nb)} (without the band), " if nb else "")
         + f"{_val_best(nt)} (without `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
-        + (f"; the template baseline {_val_best(bt)}" if bt else "") + f". The test set has {s_nd['trials']} presses and the patch CD's "
+        + (f"; the template baseline {_val_best(bt)}" if bt else "")
+        + f". The test set has {s_nd['trials']} presses and the patch CD's "
         "standard deviation is close to its mean there, so a difference of a few mm² on test alone is within its "
         "noise.",
         "",
@@ -447,16 +452,51 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
                                                               indent=1, default=str))
 
 
-# What the numbers say that the figures alone do not; written from the run the page reports.
-READING = [
-    "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
-    "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the deformed "
-    "surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
-    "- The template baseline changes one thing: its decoders output offsets from points on the nominal cube "
-    "and on its contact face (`template=true`), so an untrained model already outputs the undeformed sponge "
-    "and training only has to learn millimetres of deformation. It is reported as an extra, harder "
-    "comparison; the issue's bars are against 4.5.1's baseline.",
-]
+def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> list[str]:
+    """What the numbers say that the tables alone do not (the figures are this run's)."""
+    def fw(res, key="patch_cd_mm2"):
+        v = (res.get("final_weights") or {}).get(key)
+        return "–" if v is None else f"{v:.1f}"
+
+    def steps(res):
+        sel = res.get("selection") or {}
+        return next((c["step"] for c in sel.get("candidates", []) if c["name"] == sel.get("selected")), "?")
+
+    lines = [
+        "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
+        "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
+        "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
+        "- `stage=contact` (ours, docs/ndcf.md) retrains only T's hypernetwork, on codes inferred from each train "
+        "trial's partial cloud the way evaluation infers a held-out press's (in `stage=train`, T only ever read "
+        "auto-decoded codes, fitted to every label of their trial), and with a band: query points near the surface "
+        "count as contact within the band of the true patch. The geometry is unchanged by it. Its val patch CD "
+        f"is best after {steps(nd)} steps ({_val_best(nd)} mm², against {_val_best(nt)} for the kept `stage=train` "
+        "weights) and grows with training after that; its final weights score "
+        f"{fw(nd)} mm² on the test presses. T learns the train trials' inferred codes and what it learns does not "
+        "carry over to held-out presses: on test the kept weights are no better than `stage=train`'s "
+        f"({_fmt(nd['summary']['all']['patch_cd_mm2'], 2)} against {_fmt(nt['summary']['all']['patch_cd_mm2'], 2)} "
+        "mm²). The code of a press, inferred from geometry alone, does not tell T where the contact is well "
+        "enough, with or without retraining.",
+    ]
+    if nb:
+        lines.append(f"- Without the band, `stage=contact`'s best val patch CD is {_val_best(nb)} mm² (with it "
+                     f"{_val_best(nd)}); final weights on test {fw(nb)} mm².")
+    lines += [
+        "- E's wrench input is standardised (`model.normalize_wrench=true`): the torques of these presses are "
+        "about 1e-3 N·m next to forces of about 1 N, so an unscaled E barely sees them. The run at revision "
+        "`6d42b73` picked it on val (29.0 against 29.7 mm²; test 32.0 against 35.1).",
+        "- Where NDCF's patch Chamfer is large, the predicted patch covers the main contact but misses a second, "
+        "smaller one or is shifted along the face: the cameras seldom see the contact (the terrain hides it), "
+        "and the code inferred from what they see moves little with it. The 4.5.1 baseline regresses the patch "
+        "from the cloud and wrench directly, with a Chamfer loss on the patch itself, and is best on val after "
+        "a few minutes of training (its decoders then fit the train presses).",
+    ]
+    if bt:
+        lines.append("- The template baseline changes one thing: its decoders output offsets from points on the "
+                     "nominal cube and on its contact face (`template=true`), so an untrained model already outputs "
+                     "the undeformed sponge. It is reported as an extra, harder comparison; the issue's bars are "
+                     "against 4.5.1's baseline.")
+    return lines
 
 
 def _relative(obj):
