@@ -203,6 +203,7 @@ def main(argv=None) -> int:
             shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
+    results["contact_variants"] = _contact_variants(runs, data, p)
     _write_doc(Path(args.doc), args, p, manifest, results, times, figs, _code_seconds(jobs_["ndcf"][0]))
     print(f"wrote {args.doc}")
     return 0
@@ -248,11 +249,57 @@ def _selection_lines(label: str, res: dict, by_steps: bool = False) -> list[str]
             f"IoU {fw.get('iou', float('nan')):.3f}, patch CD {fw.get('patch_cd_mm2') or float('nan'):.2f} mm²."]
 
 
+def _variant_lines(rows: list[dict]) -> list[str]:
+    if len(rows) < 2:
+        return []
+    out = ["`stage=contact` settings tried, each from the same `stage=train` weights for the same "
+           "budget, its length picked on val (the preset is the first row's settings; every row of this table was "
+           "seen on val before the preset was fixed, so its val figure is optimistic by the choice among them):", "",
+           "| run | band mm | learning rate | val patch CD, kept weights | test patch CD, kept weights | "
+           "test patch CD, final weights |", "|---|---|---|---|---|---|"]
+    rows = sorted(rows, key=lambda r: r["run"] != "ndcf_cpu_contact")
+    for r in rows:
+        f = r.get("test_final_patch_cd_mm2")
+        out.append(f"| `{r['run']}` | {r['band_mm']:g} | {r['lr']:g} | {r['val_best']:.1f} | "
+                   f"{r['test_patch_cd_mm2']:.1f} | {'–' if f is None else f'{f:.1f}'} |")
+    return out + [""]
+
+
 def _val_best(res: dict) -> str:
     sel = res.get("selection")
     if not sel:
         return "–"
     return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
+
+
+def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
+    """Every stage=contact run in the work folder (the preset's and the settings tried beside it): its band,
+    learning rate, best val patch CD and the test patch CD of its val-picked weights."""
+    from omegaconf import OmegaConf
+
+    from contactkit.train.fit import evaluate
+    from contactkit.train.select import select_snapshot
+
+    rows = []
+    for run_dir in sorted(runs.glob("ndcf_cpu_contact*")):
+        if not (run_dir / "config.yaml").is_file() or not list((run_dir / "snapshots").glob("snap-*.ckpt")):
+            continue
+        cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"))
+        if not (run_dir / "selected" / "selection.json").is_file():
+            select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
+                            eval_overrides={"limit": p["limit"]} if p["limit"] else None)
+        test_file = run_dir / "selected" / "eval" / "metrics.json"
+        if not test_file.is_file():
+            evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test")
+        sel = json.loads((run_dir / "selected" / "selection.json").read_text())
+        test = json.loads(test_file.read_text())
+        final = json.loads((run_dir / "eval" / "metrics.json").read_text()) if (
+            run_dir / "eval" / "metrics.json").is_file() else {}
+        rows.append({"run": run_dir.name, "band_mm": 1e3 * float(cfg["model"].get("contact_band") or 0.0),
+                     "lr": float(cfg["optim"]["lr"]), "val_best": min(c[sel["metric"]] for c in sel["candidates"]),
+                     "selected": sel["selected"], "test_patch_cd_mm2": test.get("patch_cd_mm2"),
+                     "test_final_patch_cd_mm2": final.get("patch_cd_mm2")})
+    return rows
 
 
 def _code_seconds(run_dir: Path) -> float | None:
@@ -326,6 +373,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *_selection_lines("4.5.1 baseline", bl),
         *(_selection_lines("template baseline", bt) if bt else []),
         "",
+        *_variant_lines(results.get("contact_variants") or []),
         "Per terrain:",
         "",
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
