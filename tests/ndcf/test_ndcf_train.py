@@ -159,7 +159,8 @@ def test_stage_contact_trains_t_alone_on_the_codes_evaluation_infers(trained, tm
     data, _, train = trained
     res = fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'contact'}",
                                 f"model.trained={train['checkpoint']}", "model.contact_band=0.002",
-                                "model.contact_codes=2", "model.contact_partial=256", "+eval.n_partial=256"]))
+                                "model.contact_codes=2", "model.contact_partial=256", "+eval.n_partial=256",
+                                "model.contact_lr=0.002"]))
     before, after = load_checkpoint(Path(train["checkpoint"])), load_checkpoint(Path(res["checkpoint"]))
     assert after["model_config"]["stage"] == "contact"
     assert set(before["state_dict"]) == set(after["state_dict"]), "the codes buffer is not a model weight"
@@ -176,6 +177,8 @@ def test_stage_contact_trains_t_alone_on_the_codes_evaluation_infers(trained, tm
     codes = lightning["state_dict"]["contact_codes"]
     n_train = len(json.loads((data / "manifest.json").read_text())["ndcf"]["trials"]["train"])
     assert codes.shape == (n_train, 2, 16) and bool(lightning["state_dict"]["contact_codes_ready"])
+    groups = lightning["optimizer_states"][0]["param_groups"]
+    assert len(groups) == 1 and groups[0]["lr"] == 0.002, "one optimiser group, T's, at model.contact_lr"
     model, _ = load_model(Path(train["checkpoint"]))
     trial = load_split(data, "train", limit=2)[1]
     phi = predict(model, trial, InferenceConfig(n_partial=256, resolution=16, patch_samples=200),

@@ -49,7 +49,7 @@ STAGES = ("pretrain", "train", "contact")
 
 # Keys of the ``model`` config section that are not NdcfConfig fields.
 _RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench",
-             "trained", "contact_codes", "contact_partial", "contact_band")
+             "trained", "contact_codes", "contact_partial", "contact_band", "contact_lr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,11 +77,14 @@ class NdcfRunConfig:
     contact_band: float = 0.0
     """stage=contact: r (m); > 0 adds the contact BCE on query points within r of the surface, labelled by
     their distance to the true contact (< r); 0: surface points only."""
+    contact_lr: float | None = None
+    """stage=contact: learning rate of H_T (default: optim.lr)."""
 
     @classmethod
     def from_model_section(cls, section: Mapping[str, Any]) -> "NdcfRunConfig":
         kwargs = {k: section[k] for k in ("stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr",
-                                          "trained", "contact_codes", "contact_partial", "contact_band")
+                                          "trained", "contact_codes", "contact_partial", "contact_band",
+                                          "contact_lr")
                   if k in section}
         out = cls(**kwargs)
         if out.stage not in STAGES:
@@ -224,7 +227,7 @@ class NdcfModule(L.LightningModule):
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr / 100)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
         if self.run.stage == "contact":
-            return torch.optim.Adam(self.model.contact.parameters(), lr=self.lr)
+            return torch.optim.Adam(self.model.contact.parameters(), lr=self.run.contact_lr or self.lr)
         nets = [p for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith("codes.")]
         return torch.optim.Adam([{"params": nets, "lr": self.lr},
                                  {"params": self.model.codes.parameters(), "lr": self.run.code_lr or self.lr}])

@@ -16,6 +16,7 @@ trained: null            # stage=contact: the stage=train checkpoint (default ru
 contact_codes: 1         # stage=contact: codes inferred per train trial (Eq. 4.6), each from another resample
 contact_partial: 1024    # stage=contact: partial points a code is inferred from (evaluation's n_partial)
 contact_band: 0.0        # stage=contact: r (m) > 0 adds query points within r of the surface, in contact within r
+contact_lr: null         # stage=contact: learning rate of T's hypernetwork (default optim.lr)
 latent_dim: 16           # L: trial code phi and wrench code psi
 wrench_hidden: 16        # E: one hidden layer
 object_hidden: [256, 256]
