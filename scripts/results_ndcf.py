@@ -10,7 +10,7 @@ resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
 ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
 ``stage=train`` then ``stage=contact`` (NDCF) beside the 4.5.1 baseline, for
 the same wall-clock time → with ``--extras``, the template baseline beside
-``stage=contact`` without its band (the ablation) → each run's training length picked on the
+``stage=contact`` with a band (the ablation) → each run's training length picked on the
 val presses, then evaluation on the held-out test presses (Table 4.1 / 4.2,
 pictures) → the markdown.
 """
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf.md"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--extras", action="store_true",
-                    help="also the template baseline and the ablation (stage=contact without its band)")
+                    help="also the template baseline and the ablation (stage=contact with a 1.5 mm band)")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
@@ -115,9 +115,9 @@ def main(argv=None) -> int:
                           ["model=ndcf_baseline", "experiment=ndcf_baseline_cpu", snap]),
              "baseline_template": (runs / "ndcf_baseline_template_cpu", p["train_minutes"],
                                    ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu", snap]),
-             # stage=contact without the band around the contact: the ablation row.
-             "ndcf_noband": (runs / "ndcf_cpu_contact_noband", nd_contact,
-                             [*nd, "stage=contact", f"model.trained={train_ckpt}", "model.contact_band=0", csnap])}
+             # stage=contact with a 1.5 mm band around the contact (the preset has none): the ablation row.
+             "ndcf_band": (runs / "ndcf_cpu_contact_band", nd_contact,
+                           [*nd, "stage=contact", f"model.trained={train_ckpt}", "model.contact_band=0.0015", csnap])}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
@@ -155,9 +155,9 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     waves = [(("ndcf_train", "ndcf"), ("baseline",))]
     if args.extras:
-        waves.append((("baseline_template",), ("ndcf_noband",)))
+        waves.append((("baseline_template",), ("ndcf_band",)))
     else:  # an extra already trained (an earlier --extras run) is still reported
-        jobs_ = {k: v for k, v in jobs_.items() if k not in ("baseline_template", "ndcf_noband")
+        jobs_ = {k: v for k, v in jobs_.items() if k not in ("baseline_template", "ndcf_band")
                  or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:
         threads = [threading.Thread(target=run_slot, args=(slot,)) for slot in wave]
@@ -313,7 +313,7 @@ def _code_seconds(run_dir: Path) -> float | None:
 
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s: float | None) -> None:
     """code_s: seconds of stage=contact's code inference (part of its budget)."""
-    nd, nt, nb = results["ndcf"], results["ndcf_train"], results.get("ndcf_noband")
+    nd, nt, nb = results["ndcf"], results["ndcf_train"], results.get("ndcf_band")
     bl, bt = results["baseline"], results.get("baseline_template")
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
@@ -344,8 +344,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
-        _row(f"NDCF (ours: `stage=train`, then `stage=contact` with a {band_mm:g} mm band)", nd),
-        *([_row("NDCF, `stage=contact` without the band (ablation)", nb)] if nb else []),
+        _row("NDCF (ours: `stage=train`, then `stage=contact`" + (f" with a {band_mm:g} mm band)" if band_mm else ")"),
+             nd),
+        *([_row("NDCF, `stage=contact` with a 1.5 mm band (ablation)", nb)] if nb else []),
         _row("NDCF without `stage=contact` (T as trained in `stage=train`, the thesis's method)", nt),
         _row("point-cloud baseline (4.5.1: decoders output points)", bl),
         *([_row("baseline with a nominal-cube template (ours, not in the thesis)", bt)] if bt else []),
@@ -368,7 +369,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
         "",
         *_selection_lines("NDCF (`stage=contact`)", nd, by_steps=True),
-        *(_selection_lines("NDCF, `stage=contact` without the band", nb, by_steps=True) if nb else []),
+        *(_selection_lines("NDCF, `stage=contact` with the band", nb, by_steps=True) if nb else []),
         *_selection_lines("NDCF `stage=train`", nt),
         *_selection_lines("4.5.1 baseline", bl),
         *(_selection_lines("template baseline", bt) if bt else []),
@@ -379,7 +380,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
         "|---|---|---|---|---|",
     ]
-    for label, res in (("NDCF", nd), ("NDCF without the band", nb), ("NDCF without stage=contact", nt),
+    for label, res in (("NDCF", nd), ("NDCF with the band", nb), ("NDCF without stage=contact", nt),
                        ("4.5.1 baseline", bl), ("template baseline", bt)):
         if not res:
             continue
@@ -408,7 +409,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *_reading(nd, nt, nb, bl, bt),
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
         f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
-        + (f"{_val_best(nb)} (without the band), " if nb else "")
+        + (f"{_val_best(nb)} (with the band), " if nb else "")
         + f"{_val_best(nt)} (without `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
         + (f"; the template baseline {_val_best(bt)}" if bt else "")
         + f". The test set has {s_nd['trials']} presses and the patch CD's "
@@ -450,11 +451,12 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
         + trained("trained for", nt) + "; 4 trials × (1000 off-surface + 500 surface) points per step. "
         "Then `stage=contact` from the final `stage=train` weights, " + trained("trained for", nd) + codes
-        + f"; 4 trials × (500 surface + 1000 band) points per step. The budget of `stage=train` + "
+        + "; 4 trials × 500 surface points per step" + (" + 1000 band points" if band_mm else "")
+        + f". The budget of `stage=train` + "
         f"`stage=contact` is the baselines' {p['train_minutes']:g} min.",
         "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
         "reconstruction for the IoU): " + trained("4.5.1", bl) + ("; " + trained("template", bt) if bt else "") + ".",
-        *(["- Ablation, `stage=contact` without the band, from the same `stage=train` weights: "
+        *(["- Ablation, `stage=contact` with a 1.5 mm band, from the same `stage=train` weights: "
            + trained("trained for", nb) + "."] if nb else []),
         "- Two runs at a time, one core each: NDCF (`stage=train`, then `stage=contact`) beside the 4.5.1 "
         "baseline" + ("; then the template baseline beside the ablation." if bt or nb else "."),
@@ -485,9 +487,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *([f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
            f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu"] if bt else []),
         *([f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
-           f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0 trainer.max_epochs=100000 "
+           f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0.0015 trainer.max_epochs=100000 "
            f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
-           "run_dir=RUNS/ndcf_cpu_contact_noband"] if nb else []),
+           "run_dir=RUNS/ndcf_cpu_contact_band"] if nb else []),
         "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
@@ -527,7 +529,7 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         "enough, with or without retraining.",
     ]
     if nb:
-        lines.append(f"- Without the band, `stage=contact`'s best val patch CD is {_val_best(nb)} mm² (with it "
+        lines.append(f"- With a 1.5 mm band, `stage=contact`'s best val patch CD is {_val_best(nb)} mm² (without, "
                      f"{_val_best(nd)}); final weights on test {fw(nb)} mm².")
     lines += [
         "- E's wrench input is standardised (`model.normalize_wrench=true`): the torques of these presses are "

@@ -17,7 +17,7 @@ model:
   normalize_wrench: true  # E reads the wrench standardised by stats.json (torques ~1e-3 N·m beside ~1 N);
                           # picked on the val presses over the raw wrench (docs/results/ndcf.md)
   contact_partial: 512    # stage=contact: codes inferred from 512 partial points (half the time of 1024)
-  contact_band: 0.0015    # stage=contact: T also learns the 1.5 mm shell around the true contact
+  contact_band: 0.0       # stage=contact: no band; 1.5 mm scored worse on the val presses (docs/results/ndcf.md)
 batch_size: 4
 optim:
   lr: 5.0e-4
