@@ -252,9 +252,9 @@ def _selection_lines(label: str, res: dict, by_steps: bool = False) -> list[str]
 def _variant_lines(rows: list[dict]) -> list[str]:
     if len(rows) < 2:
         return []
-    out = ["`stage=contact` settings tried, each from the same `stage=train` weights for the same "
-           "budget, its length picked on val (the preset is the first row's settings; every row of this table was "
-           "seen on val before the preset was fixed, so its val figure is optimistic by the choice among them):", "",
+    out = ["`stage=contact` settings tried, each from the same final `stage=train` weights for the same "
+           "budget, its length picked on val (the first row has the settings of `experiment=ndcf_cpu "
+           "stage=contact`, picked as the best of these on val):", "",
            "| run | band mm | learning rate | val patch CD, kept weights | test patch CD, kept weights | "
            "test patch CD, final weights |", "|---|---|---|---|---|---|"]
     rows = sorted(rows, key=lambda r: r["run"] != "ndcf_cpu_contact")
@@ -313,7 +313,8 @@ def _code_seconds(run_dir: Path) -> float | None:
 
 def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s: float | None) -> None:
     """code_s: seconds of stage=contact's code inference (part of its budget)."""
-    nd, nt, nb = results["ndcf"], results["ndcf_train"], results.get("ndcf_band")
+    # nd: NDCF as reported (stage=train, the thesis's method); nt: + stage=contact (tried, not adopted).
+    nt, nd, nb = results["ndcf"], results["ndcf_train"], results.get("ndcf_band")
     bl, bt = results["baseline"], results.get("baseline_template")
     s_nd, s_bl = nd["summary"]["all"], bl["summary"]["all"]
     splits = {k: v["samples"] for k, v in manifest["splits"].items()}
@@ -344,10 +345,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "| method | presses | deformed CD mm² | IoU | patch CD mm² | no patch |",
         "|---|---|---|---|---|---|",
-        _row("NDCF (ours: `stage=train`, then `stage=contact`" + (f" with a {band_mm:g} mm band)" if band_mm else ")"),
-             nd),
-        *([_row("NDCF, `stage=contact` with a 1.5 mm band (ablation)", nb)] if nb else []),
-        _row("NDCF without `stage=contact` (T as trained in `stage=train`, the thesis's method)", nt),
+        _row("NDCF (`stage=train`, the thesis's method)", nd),
+        *([_row("NDCF + `stage=contact` with a 1.5 mm band (not adopted)", nb)] if nb else []),
+        _row("NDCF + `stage=contact` (ours: T retrained on inferred codes; not adopted)", nt),
         _row("point-cloud baseline (4.5.1: decoders output points)", bl),
         *([_row("baseline with a nominal-cube template (ours, not in the thesis)", bt)] if bt else []),
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
@@ -368,9 +368,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         f"`stage=train` and baseline runs kept their weights every {p['snapshot_minutes']} min, the "
         f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
         "",
-        *_selection_lines("NDCF (`stage=contact`)", nd, by_steps=True),
+        *_selection_lines("NDCF `stage=train`", nd),
         *(_selection_lines("NDCF, `stage=contact` with the band", nb, by_steps=True) if nb else []),
-        *_selection_lines("NDCF `stage=train`", nt),
+        *_selection_lines("NDCF + `stage=contact`", nt, by_steps=True),
         *_selection_lines("4.5.1 baseline", bl),
         *(_selection_lines("template baseline", bt) if bt else []),
         "",
@@ -380,7 +380,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
         "|---|---|---|---|---|",
     ]
-    for label, res in (("NDCF", nd), ("NDCF with the band", nb), ("NDCF without stage=contact", nt),
+    for label, res in (("NDCF", nd), ("NDCF with the band", nb), ("NDCF + stage=contact", nt),
                        ("4.5.1 baseline", bl), ("template baseline", bt)):
         if not res:
             continue
@@ -406,11 +406,11 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "## Reading the numbers",
         "",
-        *_reading(nd, nt, nb, bl, bt),
+        *_reading(nt, nd, nb, bl, bt),
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
         f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
         + (f"{_val_best(nb)} (with the band), " if nb else "")
-        + f"{_val_best(nt)} (without `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
+        + f"{_val_best(nt)} (+ `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
         + (f"; the template baseline {_val_best(bt)}" if bt else "")
         + f". The test set has {s_nd['trials']} presses and the patch CD's "
         "standard deviation is close to its mean there, so a difference of a few mm² on test alone is within its "
@@ -449,8 +449,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "press, so the copies of a press share a split).",
         f"- NDCF: `stage=pretrain` ({p['pretrain_epochs']} epochs of O on the nominal samples, "
         f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
-        + trained("trained for", nt) + "; 4 trials × (1000 off-surface + 500 surface) points per step. "
-        "Then `stage=contact` from the final `stage=train` weights, " + trained("trained for", nd) + codes
+        + trained("trained for", nd) + "; 4 trials × (1000 off-surface + 500 surface) points per step. "
+        "Then (tried, not adopted) `stage=contact` from the final `stage=train` weights, "
+        + trained("trained for", nt) + codes
         + "; 4 trials × 500 surface points per step" + (" + 1000 band points" if band_mm else "")
         + f". The budget of `stage=train` + "
         f"`stage=contact` is the baselines' {p['train_minutes']:g} min.",
@@ -516,17 +517,16 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
-        "- `stage=contact` (ours, docs/ndcf.md) retrains only T's hypernetwork, on codes inferred from each train "
-        "trial's partial cloud the way evaluation infers a held-out press's (in `stage=train`, T only ever read "
-        "auto-decoded codes, fitted to every label of their trial), and with a band: query points near the surface "
-        "count as contact within the band of the true patch. The geometry is unchanged by it. Its val patch CD "
-        f"is best after {steps(nd)} steps ({_val_best(nd)} mm², against {_val_best(nt)} for the kept `stage=train` "
-        "weights) and grows with training after that; its final weights score "
-        f"{fw(nd)} mm² on the test presses. T learns the train trials' inferred codes and what it learns does not "
-        "carry over to held-out presses: on test the kept weights are no better than `stage=train`'s "
+        "- `stage=contact` (ours, docs/ndcf.md) was tried and is not adopted. It retrains only T's hypernetwork, "
+        "on codes inferred from each train trial's partial cloud the way evaluation infers a held-out press's "
+        "(in `stage=train`, T only ever reads auto-decoded codes, fitted to every label of their trial); the "
+        f"geometry is unchanged. Its kept weights look better on val ({_val_best(nd)} mm² after {steps(nd)} "
+        f"steps, against {_val_best(nt)}) and are far worse on test "
         f"({_fmt(nd['summary']['all']['patch_cd_mm2'], 2)} against {_fmt(nt['summary']['all']['patch_cd_mm2'], 2)} "
-        "mm²). The code of a press, inferred from geometry alone, does not tell T where the contact is well "
-        "enough, with or without retraining.",
+        "mm²); so are the other settings tried (table above). On some held-out presses the retrained T marks "
+        "contact far from the true patch, which a Chamfer distance punishes hard: it has learned the 568 train "
+        "trials' inferred codes, and a held-out press's code, inferred from geometry alone, lands where that "
+        "does not hold. 17 val presses did not show it; picking among settings on them was misleading here.",
     ]
     if nb:
         lines.append(f"- With a 1.5 mm band, `stage=contact`'s best val patch CD is {_val_best(nb)} mm² (without, "

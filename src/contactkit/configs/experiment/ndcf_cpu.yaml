@@ -5,7 +5,7 @@
 # rate than the thesis's 1e-4 (fewer steps here). Pretrain first:
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=pretrain data=DIR
 #   contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=DIR
-#   contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=DIR   # T on inferred codes (ours)
+#   contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=DIR   # optional; tried, not adopted
 #   contactkit train select run=RUN_DIR data=DIR metric=patch_cd_mm2   # training length on val
 experiment_name: ndcf_cpu
 model:
