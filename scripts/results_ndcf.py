@@ -198,8 +198,10 @@ def main(argv=None) -> int:
     figs.mkdir(parents=True, exist_ok=True)
     for name, (run_dir, _, _) in jobs_.items():
         results[name]["doc_plots"] = []
+        if name not in ("ndcf_train", "baseline", "baseline_template"):
+            continue  # the page shows the reported NDCF and the baselines
         for png in results[name].get("plots", []):
-            dest = png if name in ("ndcf", "baseline") else f"{name}_{png}"  # same label, other variant
+            dest = png if name in ("ndcf_train", "baseline") else f"{name}_{png}"  # same label, other variant
             shutil.copy(Path(results[name].get("eval_dir", run_dir / "eval")) / png, figs / dest)
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
@@ -432,9 +434,11 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
     def minutes(tr):
         return tr.get("train_seconds_total") or tr.get("seconds") or 0.0
 
-    def trained(label, res):
+    def trained(label, res, by_steps=False):
+        """by_steps: the kept weights by step alone (stage=contact infers its codes before its first step)."""
         tr, fin = res["train"], res.get("final_train") or res["train"]
-        kept = (f"; weights kept from {minutes(tr) / 60:.1f} min ({tr['epochs']} epochs, {tr['steps']} steps)"
+        when = "" if by_steps else f"{minutes(tr) / 60:.1f} min "
+        kept = (f"; weights kept from {when}({tr['epochs']} epochs, {tr['steps']} steps)"
                 if res.get("selection") else "")
         return f"{label}: {minutes(fin) / 60:.1f} min ({fin['epochs']} epochs, {fin['steps']} steps){kept}"
 
@@ -451,16 +455,16 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         f"{results['pretrain']['train']['seconds'] / 60:.1f} min), then `stage=train` "
         + trained("trained for", nd) + "; 4 trials × (1000 off-surface + 500 surface) points per step. "
         "Then (tried, not adopted) `stage=contact` from the final `stage=train` weights, "
-        + trained("trained for", nt) + codes
+        + trained("trained for", nt, by_steps=True) + codes
         + "; 4 trials × 500 surface points per step" + (" + 1000 band points" if band_mm else "")
         + f". The budget of `stage=train` + "
         f"`stage=contact` is the baselines' {p['train_minutes']:g} min.",
         "- Baselines, on the same trials with camera-subset augmentation (their surface clouds meshed by Poisson "
         "reconstruction for the IoU): " + trained("4.5.1", bl) + ("; " + trained("template", bt) if bt else "") + ".",
         *(["- Ablation, `stage=contact` with a 1.5 mm band, from the same `stage=train` weights: "
-           + trained("trained for", nb) + "."] if nb else []),
+           + trained("trained for", nb, by_steps=True) + "."] if nb else []),
         "- Two runs at a time, one core each: NDCF (`stage=train`, then `stage=contact`) beside the 4.5.1 "
-        "baseline" + ("; then the template baseline beside the ablation." if bt or nb else "."),
+        "baseline; the other runs of this page two at a time after them.",
         "- Wall time of each step of this script (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
         + " (steps reused from an earlier run are not listed).",
         "",
