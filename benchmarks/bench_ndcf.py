@@ -46,10 +46,7 @@ NAME = "ndcf"
 TITLE = "NDCF: inference + meshing per press (1024 points, 100 latent steps, 64³ mesh, 2 threads)"
 
 REPO = Path(__file__).resolve().parent.parent
-# NDCF after stage=contact (the row docs/results/ndcf.md reports); a work folder from before it has stage=train's.
-_RUNS = REPO / "results-work" / "ndcf" / "runs"
-DEFAULT_CKPT = next((_RUNS / r / "checkpoint.pt" for r in ("ndcf_cpu_contact", "ndcf_cpu_train")
-                     if (_RUNS / r / "checkpoint.pt").is_file()), _RUNS / "ndcf_cpu_contact" / "checkpoint.pt")
+DEFAULT_CKPT = REPO / "results-work" / "ndcf" / "runs" / "ndcf_cpu_train" / "checkpoint.pt"  # the NDCF reported
 DEFAULT_DATA = REPO / "results-work" / "ndcf" / "out" / "datasets" / "ndcf"
 THESIS_INFER_S, THESIS_MESH_S = 0.173, 1.906
 TARGET_S = 1.0

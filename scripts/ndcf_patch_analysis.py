@@ -3,9 +3,9 @@
 
     python scripts/ndcf_patch_analysis.py [--work results-work/ndcf] [--split val]
 
-Reads the kept weights of the runs of ``scripts/results_ndcf.py`` (NDCF, after
-``stage=contact`` when that run exists, at the ε its evaluation selected, and the
-4.5.1 baseline) and, on each press of the split (rotation copy 0), splits the
+Reads the kept weights of the runs of ``scripts/results_ndcf.py`` (the NDCF it
+reports, ``stage=train``, at the ε its evaluation selected, and the 4.5.1
+baseline) and, on each press of the split (rotation copy 0), splits the
 patch Chamfer into its two directions: predicted -> true (patch points where
 there is no contact) and true -> predicted (true contact the patch misses).
 It also scores three other ways of reading a patch off the same NDCF
@@ -77,9 +77,7 @@ def main(argv=None) -> int:
     work = Path(args.work)
     data = work / "out" / "datasets" / "ndcf"
     runs = work / "runs"
-    run = runs / "ndcf_cpu_contact"
-    if not (run / "selected" / "checkpoint.pt").is_file():
-        run = runs / "ndcf_cpu_train"  # a work folder from before stage=contact
+    run = runs / "ndcf_cpu_train"
     ndcf, _ = load_model(run / "selected" / "checkpoint.pt")
     base, _ = load_model(runs / "ndcf_baseline_cpu" / "selected" / "checkpoint.pt")
     sel_file = run / "selected" / "selection.json"
