@@ -518,6 +518,9 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         return next((c["step"] for c in sel.get("candidates", []) if c["name"] == sel.get("selected")), "?")
 
     lines = [
+        "- Where NDCF's patch Chamfer comes from, split into missed and spurious contact, with oracle contact "
+        "labellings of its own predicted surface: [ndcf_patch_analysis.md](ndcf_patch_analysis.md) "
+        "(`python scripts/ndcf_patch_analysis.py`).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
