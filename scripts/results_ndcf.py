@@ -482,19 +482,23 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "contactkit train fit model=ndcf experiment=ndcf_pretrain_cpu data=OUT/datasets/ndcf",
         f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=OUT/datasets/ndcf "
         f"trainer.max_epochs=100000 +trainer.max_time={_hms(p['train_minutes'] - p['contact_minutes'])} "
-        "run_dir=RUNS/ndcf_cpu_train",
+        f"snapshot_minutes={p['snapshot_minutes']} run_dir=RUNS/ndcf_cpu_train",
         f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
         f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt trainer.max_epochs=100000 "
         f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
         "run_dir=RUNS/ndcf_cpu_contact",
         f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=OUT/datasets/ndcf "
-        f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_cpu",
+        f"trainer.max_time={_hms(p['train_minutes'])} snapshot_minutes={p['snapshot_minutes']} "
+        "run_dir=RUNS/ndcf_baseline_cpu",
         *([f"contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_template_cpu data=OUT/datasets/ndcf "
            f"trainer.max_time={_hms(p['train_minutes'])} run_dir=RUNS/ndcf_baseline_template_cpu"] if bt else []),
         *([f"contactkit train fit model=ndcf experiment=ndcf_cpu stage=contact data=OUT/datasets/ndcf "
            f"model.trained=RUNS/ndcf_cpu_train/checkpoint.pt model.contact_band=0.0015 trainer.max_epochs=100000 "
            f"+trainer.max_time={_hms(p['contact_minutes'])} snapshot_minutes={p['contact_snapshot_minutes']} "
            "run_dir=RUNS/ndcf_cpu_contact_band"] if nb else []),
+        *(["# the other stage=contact settings of the table: the stage=contact command above with "
+           "model.contact_band=BAND_M optim.lr=LR run_dir=RUNS/RUN"]
+          if len(results.get("contact_variants") or []) > 2 else []),
         "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
