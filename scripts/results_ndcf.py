@@ -324,14 +324,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
     bars = {"IoU >= 0.95": nd["iou"] >= 0.95, "deformed CD < 2 mm²": nd["geometry_cd_mm2"] < 2.0,
             **{f"beats the 4.5.1 baseline on {k}": v for k, v in _beats(nd, bl).items()}}
     vs_template = _beats(nd, bt) if bt else None
-    band_mm = 1.5
-    try:
-        from contactkit.train.fit import compose
-
-        band_mm = 1e3 * float(compose("train", ["model=ndcf", "experiment=ndcf_cpu", "data=unused"])
-                              ["model"]["contact_band"])
-    except Exception:  # noqa: BLE001 - only the label of a row
-        pass
+    # The band of the stage=contact run this page reports (its own config, as _contact_variants read it).
+    band_mm = next((r["band_mm"] for r in results.get("contact_variants") or [] if r["run"] == "ndcf_cpu_contact"),
+                   0.0)
     lines = [
         "# NDCF on FEM presses (thesis ch. IV), CPU preset",
         "",

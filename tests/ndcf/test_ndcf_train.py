@@ -74,13 +74,16 @@ def test_pretrain_checkpoint_evaluates_the_nominal_sdf(trained):
     assert m["stage"] == "pretrain" and 0 < m["nominal_sdf_mae_mm"] < 50
 
 
+def _refused(data, run_dir, match: str, *over: str) -> None:
+    """A TINY fit on ``data`` with ``over`` stops with a ContactkitError matching ``match``."""
+    with pytest.raises(ContactkitError, match=match):
+        fit(compose("train", [*TINY, f"data={data}", f"run_dir={run_dir}", *over]))
+
+
 def test_stage_train_without_a_pretrained_o_is_refused(trained, tmp_path):
     data, _, _ = trained
-    with pytest.raises(ContactkitError, match="stage=pretrain"):
-        fit(compose("train", [*TINY, f"data={data}", "stage=train", f"run_dir={tmp_path / 'x'}",
-                              "experiment_name=never_pretrained"]))
-    with pytest.raises(ContactkitError, match="model.stage"):
-        fit(compose("train", [*TINY, f"data={data}", "stage=finetune", f"run_dir={tmp_path / 'y'}"]))
+    _refused(data, tmp_path / "x", "stage=pretrain", "stage=train", "experiment_name=never_pretrained")
+    _refused(data, tmp_path / "y", "model.stage", "stage=finetune")
 
 
 def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(trained, tmp_path):
@@ -217,12 +220,7 @@ def test_band_labels_mark_query_points_near_the_true_contact(trained):
 
 def test_stage_contact_needs_a_stage_train_checkpoint(trained, tmp_path):
     data, pre, _ = trained
-    with pytest.raises(ContactkitError, match="stage=train first"):
-        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'x'}",
-                              "experiment_name=never_trained"]))
-    with pytest.raises(ContactkitError, match="not an ndcf stage=train checkpoint"):
-        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'y'}",
-                              f"model.trained={pre['checkpoint']}"]))
-    with pytest.raises(ContactkitError, match="contact_band"):
-        fit(compose("train", [*TINY, f"data={data}", "stage=contact", f"run_dir={tmp_path / 'z'}",
-                              "model.contact_band=-1"]))
+    _refused(data, tmp_path / "x", "stage=train first", "stage=contact", "experiment_name=never_trained")
+    _refused(data, tmp_path / "y", "not an ndcf stage=train checkpoint", "stage=contact",
+             f"model.trained={pre['checkpoint']}")
+    _refused(data, tmp_path / "z", "contact_band", "stage=contact", "model.contact_band=-1")

@@ -82,10 +82,7 @@ class NdcfRunConfig:
 
     @classmethod
     def from_model_section(cls, section: Mapping[str, Any]) -> "NdcfRunConfig":
-        kwargs = {k: section[k] for k in ("stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr",
-                                          "trained", "contact_codes", "contact_partial", "contact_band",
-                                          "contact_lr")
-                  if k in section}
+        kwargs = {f.name: section[f.name] for f in dataclasses.fields(cls) if f.name in section}
         out = cls(**kwargs)
         if out.stage not in STAGES:
             raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
@@ -200,12 +197,7 @@ class NdcfModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         if self.run.stage == "contact":
             terms = contact_loss(self.model, batch, self.contact_codes[batch["trial"], batch["code_pick"]])
-            bs = len(batch["trial"])
-            for k, v in terms.items():
-                self.log(f"train/{k}", v, batch_size=bs, prog_bar=(k == "contact_bce"), on_step=False,
-                         on_epoch=True)
-            return terms["loss"]
-        if self.run.stage == "pretrain":
+        elif self.run.stage == "pretrain":
             terms = pretrain_loss(self.model, batch["nominal_points"], batch["nominal_sdf"],
                                   batch["nominal_normals"], batch["nominal_surface"])
         else:
@@ -213,7 +205,7 @@ class NdcfModule(L.LightningModule):
             terms = train_loss(self.model, batch, phi)
         bs = len(batch["trial"])
         for k, v in terms.items():
-            self.log(f"train/{k}", v, batch_size=bs, prog_bar=(k in ("loss", "sdf_l1")), on_step=False,
+            self.log(f"train/{k}", v, batch_size=bs, prog_bar=(k in ("loss", "sdf_l1", "contact_bce")), on_step=False,
                      on_epoch=True)
         return terms["loss"]
 
@@ -345,20 +337,25 @@ def _trained_model_config(cfg: Mapping[str, Any], run: NdcfRunConfig,
     if ck["family"] != FAMILY or mc.get("stage") != "train":
         raise ContactkitError(f"model.trained={path} is not an ndcf stage=train checkpoint "
                               f"(family {ck['family']!r}, stage {mc.get('stage')!r})")
-    if int(mc.get("n_trials", -1)) != n_trials:
-        raise ContactkitError(f"model.trained={path} was trained on {mc.get('n_trials')} train trials; "
+    mcfg, trained_on = _checkpoint_model_config(mc)
+    if trained_on != n_trials:
+        raise ContactkitError(f"model.trained={path} was trained on {trained_on} train trials; "
                               f"data={cfg['data']} has {n_trials}: stage=contact needs the same dataset")
-    mc.pop("n_trials")
-    mc.pop("stage")
-    return NdcfConfig.from_mapping(mc), ck["state_dict"]
+    return mcfg, ck["state_dict"]
+
+
+def _checkpoint_model_config(model_cfg: Mapping[str, Any]) -> tuple[NdcfConfig, int]:
+    """A checkpoint's ``model_config`` as the NdcfConfig and the number of trial codes it holds."""
+    cfg = dict(model_cfg)
+    n_trials = int(cfg.pop("n_trials", 0))
+    cfg.pop("stage", None)
+    return NdcfConfig.from_mapping(cfg), n_trials
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
                stats: Mapping[str, Any]) -> NdcfModel:
-    cfg = dict(model_cfg)
-    n_trials = int(cfg.pop("n_trials", 0))
-    cfg.pop("stage", None)
-    model = NdcfModel(NdcfConfig.from_mapping(cfg), n_trials=n_trials)
+    mcfg, n_trials = _checkpoint_model_config(model_cfg)
+    model = NdcfModel(mcfg, n_trials=n_trials)
     model.load_state_dict(dict(state_dict))
     return model.eval()
 
