@@ -43,6 +43,12 @@ __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfM
            "train_loss", "chamfer_torch", "infer_latent", "extract_mesh", "contact_patch", "sdf_gradient"]
 
 
+CONTACT_INPUTS = ("point", "geometry")
+# contact_inputs=geometry: D's displacement and O's value enter T in units of scale / GEOMETRY_GAIN (3 mm),
+# so they are O(1) like the normalised point.
+GEOMETRY_GAIN = 10.0
+
+
 @dataclasses.dataclass(frozen=True)
 class NdcfConfig:
     """Sizes and loss weights of NDCF; defaults are the thesis's (4.4.1, 4.4.2, 4.5.3)."""
@@ -85,6 +91,15 @@ class NdcfConfig:
     """Adam steps of inference."""
     contact_threshold: float = 0.2
     """ε: contact probability threshold of the patch (Eq. 4.2)."""
+    contact_inputs: str = "point"
+    """What T reads at a query point: ``point`` (the thesis: the point alone) or ``geometry`` (ours): the
+    point and the predicted geometry there, D's displacement and the nominal SDF O at the point (how far
+    the deformed surface is pushed into the nominal one), both detached (T reads the geometry, it does
+    not shape it)."""
+    contact_detach: bool = False
+    """Training: the contact BCE does not shape the trial codes φ (ours; the thesis trains φ with every
+    term). Inference finds φ from the geometry alone (Eq. 4.6), so T then learns contact from codes made
+    the same way."""
     wrench_mean: tuple[float, ...] | None = None
     """Per-channel wrench mean (N, N·m) subtracted before E; None: the raw wrench enters E."""
     wrench_std: tuple[float, ...] | None = None
@@ -100,6 +115,9 @@ class NdcfConfig:
         out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
         if out.latent_dim < 1 or out.scale <= 0:
             raise ContactkitError("ndcf model config: latent_dim >= 1 and scale > 0 are required")
+        if out.contact_inputs not in CONTACT_INPUTS:
+            raise ContactkitError(f"ndcf model config: contact_inputs must be one of {', '.join(CONTACT_INPUTS)}, "
+                                  f"got {out.contact_inputs!r}")
         return out
 
 
@@ -190,7 +208,8 @@ class NdcfModel(nn.Module):
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
-        self.contact = HyperMLP(2 * L, [3, *cfg.contact_hidden, 1], cfg.hyper_hidden)
+        t_in = 3 if cfg.contact_inputs == "point" else 7
+        self.contact = HyperMLP(2 * L, [t_in, *cfg.contact_hidden, 1], cfg.hyper_hidden)
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
         self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
@@ -227,7 +246,7 @@ class NdcfModel(nn.Module):
         dx, hD = self.deform(x, code)
         delta = dx * self.cfg.scale
         sdf = self.object(x + dx) * self.cfg.scale
-        logit, hT = self.contact(x, code)
+        logit, hT = self.contact(self.contact_features(x, dx), code)
         return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
 
     def sdf(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
@@ -240,10 +259,22 @@ class NdcfModel(nn.Module):
         dx, _ = self.deform(x, code)
         return self.object(x + dx) * self.cfg.scale
 
+    def contact_features(self, x: torch.Tensor, dx: torch.Tensor | None = None,
+                         code: torch.Tensor | None = None) -> torch.Tensor:
+        """T's input at normalised points x (B, N, 3): x itself (``contact_inputs=point``), or x with D's
+        displacement dx (computed from ``code`` when not given) and O(x), detached (``geometry``)."""
+        if self.cfg.contact_inputs == "point":
+            return x
+        if dx is None:
+            dx, _ = self.deform(x, code)
+        nominal = self.object(x).unsqueeze(-1)
+        return torch.cat([x, GEOMETRY_GAIN * dx.detach(), GEOMETRY_GAIN * nominal.detach()], dim=-1)
+
     def contact_logit(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
-        """The contact logit alone (B, N) at q (B, N, 3): T without D and O."""
+        """The contact logit alone (B, N) at q (B, N, 3): T (with D and O when T reads the geometry)."""
         code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
-        logit, _ = self.contact(self.normalise(q), code)
+        x = self.normalise(q)
+        logit, _ = self.contact(self.contact_features(x, code=code), code)
         return logit.squeeze(-1)
 
 
@@ -301,7 +332,8 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     dxs, _ = model.deform(xs, code)
     sdf_o = model.object(xo + dxo) * cfg.scale
     sdf_s = model.object(xs + dxs) * cfg.scale
-    logit_s, hT = model.contact(xs, code)
+    code_T = torch.cat([phi.detach(), code[:, phi.shape[-1]:]], dim=-1) if cfg.contact_detach else code
+    logit_s, hT = model.contact(model.contact_features(xs, dxs), code_T)
     logit_s = logit_s.squeeze(-1)
     delta_s = dxs * cfg.scale
     l_sdf = ((sdf_o - batch["query_sdf"]).abs().sum(1) + sdf_s.abs().sum(1)).mean() / (N + S)

@@ -279,7 +279,10 @@ def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch
     phi: the trials' inferred codes (B, L).
     """
     code = torch.cat([phi, model.encode_wrench(batch["wrench"])], dim=-1)
-    logit, hT = model.contact(model.normalise(batch["points"]), code)
+    x = model.normalise(batch["points"])
+    with torch.no_grad():  # the geometry T may read is frozen here
+        feats = model.contact_features(x, code=code)
+    logit, hT = model.contact(feats, code)
     bce = F.binary_cross_entropy_with_logits(logit.squeeze(-1), batch["contact"].float())
     hyper = hT.pow(2).mean()
     return {"loss": model.cfg.gamma * bce + model.cfg.zeta * hyper, "contact_bce": bce.detach(),

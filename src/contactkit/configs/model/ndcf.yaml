@@ -36,3 +36,5 @@ eta: 1.0e-3              # inference latent regulariser (Eq. 4.6; 0.1 on real da
 infer_lr: 2.0e-3
 infer_steps: 100
 contact_threshold: 0.2   # epsilon of Eq. 4.2
+contact_inputs: point    # point (thesis): T(q); geometry (ours): T also reads D(q) and O(q) (docs/ndcf.md)
+contact_detach: false    # true (ours): the contact BCE does not train the codes phi
