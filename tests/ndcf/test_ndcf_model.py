@@ -198,3 +198,66 @@ def test_contact_patch_keeps_points_over_threshold(pretrained):
     assert len(patch) == int((prob > 0.2).sum())
     patch_all, _ = contact_patch(m, phi, w, v, f, n_samples=2000, eps=-1.0)
     assert len(patch_all) == 2000
+
+
+def _random_batch(B: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"query_points": torch.randn(B, 40, 3, generator=g) * 0.02,
+            "query_sdf": torch.randn(B, 40, generator=g) * 0.01,
+            "surface_points": torch.randn(B, 30, 3, generator=g) * 0.02,
+            "surface_normals": F.normalize(torch.randn(B, 30, 3, generator=g), dim=-1),
+            "surface_contact": torch.rand(B, 30, generator=g) > 0.5,
+            "nominal_points": torch.randn(B, 20, 3, generator=g) * 0.02,
+            "nominal_surface": torch.ones(B, 20, dtype=torch.bool), "wrench": torch.randn(B, 6, generator=g)}
+
+
+def test_contact_detach_keeps_the_contact_loss_off_the_codes():
+    import dataclasses
+
+    torch.manual_seed(4)
+    base = NdcfModel(NdcfConfig(**SMALL), n_trials=3)
+    batch, idx = _random_batch(), torch.tensor([0, 2])
+
+    def code_grad(**cfg):
+        m = NdcfModel(dataclasses.replace(base.cfg, **cfg), n_trials=3)
+        m.load_state_dict(base.state_dict())
+        phi = m.codes(idx)
+        (g,) = torch.autograd.grad(train_loss(m, batch, phi)["loss"], phi)
+        return g, m
+
+    g_thesis, _ = code_grad()
+    g_detach, m = code_grad(contact_detach=True)
+    g_no_contact, _ = code_grad(gamma=0.0)
+    # Detached, the codes' gradient is the loss's without the contact term; the thesis's differs from it.
+    torch.testing.assert_close(g_detach, g_no_contact)
+    assert (g_thesis - g_no_contact).abs().max() > 1e-3 * g_no_contact.abs().max()
+    # T itself still learns from the contact term.
+    m.zero_grad(set_to_none=True)
+    train_loss(m, batch, m.codes(idx))["loss"].backward()
+    assert m.contact.hyper[0].weight.grad.abs().sum() > 0
+
+
+def test_contact_inputs_geometry_reads_the_predicted_geometry_without_shaping_it():
+    torch.manual_seed(5)
+    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs="geometry"), n_trials=2)
+    assert m.contact.sizes[0] == 7 and NdcfModel(NdcfConfig(**SMALL)).contact.sizes[0] == 3
+    q, phi, w = torch.randn(2, 25, 3) * 0.02, m.codes.weight.detach(), torch.randn(2, 6)
+    out = m(q, phi, w)
+    torch.testing.assert_close(m.contact_logit(q, phi, w), out["contact_logit"])
+    # The features are the point, D's displacement and O at the point.
+    x = m.normalise(q)
+    feats = m.contact_features(x, code=torch.cat([phi, m.encode_wrench(w)], -1))
+    torch.testing.assert_close(feats[..., :3], x)
+    torch.testing.assert_close(feats[..., 3:6] / 10.0, out["delta"] / m.cfg.scale)
+    torch.testing.assert_close(feats[..., 6] / 10.0, m.object(x))
+    # T's loss does not reach D or O through them ...
+    m.zero_grad(set_to_none=True)
+    out["contact_logit"].sum().backward()
+    assert m.deform.hyper[0].weight.grad is None and all(p.grad is None for p in m.object.parameters())
+    assert m.contact.hyper[0].weight.grad.abs().sum() > 0
+    # ... but T's output follows the geometry: another deformation, another contact field.
+    with torch.no_grad():
+        m.deform.hyper[-1].bias.add_(0.05)
+    assert (m.contact_logit(q, phi, w) - out["contact_logit"].detach()).abs().max() > 1e-4
+    with pytest.raises(Exception, match="contact_inputs"):
+        NdcfConfig.from_mapping({"contact_inputs": "wrench"})
