@@ -96,6 +96,12 @@ class NdcfConfig:
     point and the predicted geometry there, D's displacement and the nominal SDF O at the point (how far
     the deformed surface is pushed into the nominal one), both detached (T reads the geometry, it does
     not shape it)."""
+    contact_reads_code: bool = True
+    """False (ours): T's hypernetwork reads the wrench code ψ alone (φ's half of its input is zero), in
+    training and inference: the contact field is a function of the wrench, the geometry of φ alone."""
+    contact_code_dropout: float = 0.0
+    """Training (ours): the probability, per trial of a batch, that T reads φ = 0 instead of the trial's
+    code, so T(q | 0, ψ), what a code inferred near 0 gives, is trained too."""
     contact_detach: bool = False
     """Training: the contact BCE does not shape the trial codes φ (ours; the thesis trains φ with every
     term). Inference finds φ from the geometry alone (Eq. 4.6), so T then learns contact from codes made
@@ -115,6 +121,8 @@ class NdcfConfig:
         out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
         if out.latent_dim < 1 or out.scale <= 0:
             raise ContactkitError("ndcf model config: latent_dim >= 1 and scale > 0 are required")
+        if not 0.0 <= out.contact_code_dropout <= 1.0:
+            raise ContactkitError("ndcf model config: contact_code_dropout must be in [0, 1]")
         if out.contact_inputs not in CONTACT_INPUTS:
             raise ContactkitError(f"ndcf model config: contact_inputs must be one of {', '.join(CONTACT_INPUTS)}, "
                                   f"got {out.contact_inputs!r}")
@@ -246,7 +254,7 @@ class NdcfModel(nn.Module):
         dx, hD = self.deform(x, code)
         delta = dx * self.cfg.scale
         sdf = self.object(x + dx) * self.cfg.scale
-        logit, hT = self.contact(self.contact_features(x, dx), code)
+        logit, hT = self.contact(self.contact_features(x, dx), self.contact_code(code))
         return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
 
     def sdf(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
@@ -274,8 +282,16 @@ class NdcfModel(nn.Module):
         """The contact logit alone (B, N) at q (B, N, 3): T (with D and O when T reads the geometry)."""
         code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
         x = self.normalise(q)
-        logit, _ = self.contact(self.contact_features(x, code=code), code)
+        logit, _ = self.contact(self.contact_features(x, code=code), self.contact_code(code))
         return logit.squeeze(-1)
+
+    def contact_code(self, code: torch.Tensor) -> torch.Tensor:
+        """What T's hypernetwork reads of a code (φ, ψ) (B, 2L): all of it, or (0, ψ) when
+        ``contact_reads_code`` is off."""
+        if self.cfg.contact_reads_code:
+            return code
+        L = self.cfg.latent_dim
+        return torch.cat([torch.zeros_like(code[:, :L]), code[:, L:]], dim=-1)
 
 
 def sdf_gradient(sdf: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -332,7 +348,11 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     dxs, _ = model.deform(xs, code)
     sdf_o = model.object(xo + dxo) * cfg.scale
     sdf_s = model.object(xs + dxs) * cfg.scale
-    code_T = torch.cat([phi.detach(), code[:, phi.shape[-1]:]], dim=-1) if cfg.contact_detach else code
+    phi_T = phi.detach() if cfg.contact_detach else phi
+    if cfg.contact_code_dropout > 0:
+        keep = torch.rand(phi.shape[0], 1, device=phi.device) >= cfg.contact_code_dropout
+        phi_T = phi_T * keep
+    code_T = model.contact_code(torch.cat([phi_T, code[:, phi.shape[-1]:]], dim=-1))
     logit_s, hT = model.contact(model.contact_features(xs, dxs), code_T)
     logit_s = logit_s.squeeze(-1)
     delta_s = dxs * cfg.scale

@@ -282,7 +282,7 @@ def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch
     x = model.normalise(batch["points"])
     with torch.no_grad():  # the geometry T may read is frozen here
         feats = model.contact_features(x, code=code)
-    logit, hT = model.contact(feats, code)
+    logit, hT = model.contact(feats, model.contact_code(code))
     bce = F.binary_cross_entropy_with_logits(logit.squeeze(-1), batch["contact"].float())
     hyper = hT.pow(2).mean()
     return {"loss": model.cfg.gamma * bce + model.cfg.zeta * hyper, "contact_bce": bce.detach(),
