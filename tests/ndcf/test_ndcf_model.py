@@ -261,3 +261,34 @@ def test_contact_inputs_geometry_reads_the_predicted_geometry_without_shaping_it
     assert (m.contact_logit(q, phi, w) - out["contact_logit"].detach()).abs().max() > 1e-4
     with pytest.raises(Exception, match="contact_inputs"):
         NdcfConfig.from_mapping({"contact_inputs": "wrench"})
+
+
+def test_contact_from_the_wrench_alone_and_code_dropout():
+    import dataclasses
+
+    torch.manual_seed(6)
+    base = NdcfModel(NdcfConfig(**SMALL), n_trials=3)
+    batch, idx = _random_batch(seed=1), torch.tensor([1, 2])
+
+    def variant(**cfg):
+        m = NdcfModel(dataclasses.replace(base.cfg, **cfg), n_trials=3)
+        m.load_state_dict(base.state_dict())
+        return m
+
+    wrench_only = variant(contact_reads_code=False)
+    q, w = torch.randn(2, 20, 3) * 0.02, torch.randn(2, 6)
+    # T no longer depends on φ (the SDF still does) ...
+    a, b = wrench_only(q, torch.randn(2, 16), w), wrench_only(q, torch.randn(2, 16), w)
+    torch.testing.assert_close(a["contact_logit"], b["contact_logit"])
+    assert (a["sdf"] - b["sdf"]).abs().max() > 0
+    torch.testing.assert_close(wrench_only.contact_logit(q, torch.randn(2, 16), w), a["contact_logit"])
+    # ... and equals the thesis model's T at φ = 0.
+    torch.testing.assert_close(base.contact_logit(q, torch.zeros(2, 16), w), a["contact_logit"])
+    # Dropout 1: every trial's T reads φ = 0 in training, the same loss as T without the code.
+    phi = base.codes(idx)
+    torch.testing.assert_close(train_loss(variant(contact_code_dropout=1.0), batch, phi)["contact_bce"],
+                               train_loss(wrench_only, batch, phi)["contact_bce"])
+    assert not torch.allclose(train_loss(base, batch, phi)["contact_bce"],
+                              train_loss(wrench_only, batch, phi)["contact_bce"])
+    with pytest.raises(Exception, match="contact_code_dropout"):
+        NdcfConfig.from_mapping({"contact_code_dropout": 1.5})
