@@ -13,6 +13,8 @@ prediction:
 
 - connected-cluster filtering of the ε patch;
 - ε relative to the press's highest contact probability;
+- T read at φ = 0 instead of the inferred code (how much of the patch the
+  inferred code carries);
 - oracles that label NDCF's own predicted surface by its distance (< 1 mm,
   < 1.5 mm) to the true patch. This is about the best any contact field T
   could do on that geometry, so it separates geometry error from contact
@@ -69,8 +71,12 @@ def main(argv=None) -> int:
     from scipy.spatial import cKDTree
 
     torch.set_num_threads(2)
+    from contactkit.train.fit import flush_denormals
+
+    flush_denormals()
     from contactkit.train import ndcf as ndcf_train
     from contactkit.train import ndcf_baseline
+    from contactkit.models.ndcf import _eval_field
     from contactkit.train.checkpoint import load_model
     from contactkit.train.ndcf_data import load_split
 
@@ -90,8 +96,8 @@ def main(argv=None) -> int:
     if not trials:
         print(f"{data}: no presses in split {args.split!r}", file=sys.stderr)
         return 1
-    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "oracle_labels_on_ndcf_surface", "oracle_1.5mm",
-            "baseline"]
+    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "ndcf_code_zero", "oracle_labels_on_ndcf_surface",
+            "oracle_1.5mm", "baseline"]
     rows = []
     for i, t in enumerate(trials):
         true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
@@ -99,8 +105,12 @@ def main(argv=None) -> int:
         b = ndcf_baseline.predict(base, t, rng=int(t["trial"]))
         S, P = p["surface_samples"], p["surface_prob"]
         dist = cKDTree(true).query(S)[0]
+        w = torch.as_tensor(np.asarray(t["wrench"], np.float32))[None]
+        zero = torch.zeros(1, ndcf.cfg.latent_dim)
+        p_zero = _eval_field(lambda q: torch.sigmoid(ndcf.contact_logit(q, zero, w)), S)
         patches = {"ndcf": S[P > eps], "ndcf_cluster": _cluster_filter(S[P > eps]),
-                   "ndcf_relative_0.3": S[P > 0.3 * P.max()], "oracle_labels_on_ndcf_surface": S[dist < 0.001],
+                   "ndcf_relative_0.3": S[P > 0.3 * P.max()],
+                   "ndcf_code_zero": S[p_zero > eps], "oracle_labels_on_ndcf_surface": S[dist < 0.001],
                    "oracle_1.5mm": S[dist < 0.0015],
                    "baseline": np.asarray(b["patch"], np.float64)}
         row = {"key": t["__key__"], "terrain": int(t["terrain"])}
@@ -120,6 +130,7 @@ def main(argv=None) -> int:
     names = {"ndcf": f"NDCF ({run.name}), ε = {eps} (the kept weights and ε of docs/results/ndcf.md)",
              "ndcf_cluster": "NDCF, ε patch without clusters under 30 % of the largest (2 mm graph)",
              "ndcf_relative_0.3": "NDCF, ε = 0.3 × the press's highest probability",
+             "ndcf_code_zero": "NDCF, T read at φ = 0 instead of the inferred code (same surface, same ε)",
              "oracle_labels_on_ndcf_surface": "oracle: NDCF's surface samples within 1 mm of the true patch",
              "oracle_1.5mm": "oracle: NDCF's surface samples within 1.5 mm of the true patch",
              "baseline": "4.5.1 baseline (kept weights)"}
@@ -150,8 +161,12 @@ def main(argv=None) -> int:
                      "too.")
     else:
         lines.append("- A better contact field T on the same geometry would beat the baseline: the gap is in T.")
+    d_zero = summary("ndcf_code_zero")[0] - cd_n
     lines += [f"- Reading the patch differently changes the mean by {d_cl:+.2f} mm² (cluster filtering) and "
-              f"{d_rel:+.2f} mm² (relative threshold).", ""]
+              f"{d_rel:+.2f} mm² (relative threshold).",
+              f"- Reading T at φ = 0 instead of the inferred code changes it by {d_zero:+.2f} mm²"
+              + (": the code inferred from the partial cloud carries little of the contact; T's patch comes from the "
+                 "wrench code ψ." if abs(d_zero) < 0.1 * cd_n else "."), ""]
     if sel:
         lines.append(f"Weights: `{sel.get('selected')}` of the NDCF run, picked on val by {sel.get('metric')}.")
     Path(args.doc).write_text("\n".join(lines) + "\n")

@@ -2,7 +2,7 @@
 """Reproduce docs/results/ndcf.md (thesis ch. IV on a CPU).
 
     python scripts/results_ndcf.py --preset cpu      # the documented run (about 80 min on 2 cores)
-    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline and ablation (45 min more)
+    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (2 h 15 more)
     python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
 
 Steps (each timed; a step whose output exists is reused, so a killed run
@@ -10,7 +10,8 @@ resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
 ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
 ``stage=train`` then ``stage=contact`` (NDCF) beside the 4.5.1 baseline, for
 the same wall-clock time → with ``--extras``, the template baseline beside
-``stage=contact`` with a band (the ablation) → each run's training length picked on the
+``stage=contact`` with a band (the ablation), then the ``stage=train`` variants
+of ``TRAIN_VARIANTS``, two at a time → each run's training length picked on the
 val presses, then evaluation on the held-out test presses (Table 4.1 / 4.2,
 pictures) → the markdown.
 """
@@ -37,6 +38,18 @@ PRESETS = {
     "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.5, "contact_minutes": 0.5,
               "snapshot_minutes": 0.3, "contact_snapshot_minutes": 0.2, "limit": 3},
 }
+
+
+# stage=train variants of ours for --extras (docs/ndcf.md): name -> overrides; each is
+# RUNS/ndcf_cpu_train_<name>, trained for stage=train's budget and reported in the variants table.
+TRAIN_VARIANTS = {
+    "detach": ["model.contact_detach=true"],
+    "geometry": ["model.contact_detach=true", "model.contact_inputs=geometry"],
+    "wrenchonly": ["model.contact_reads_code=false"],
+    "dropout": ["model.contact_code_dropout=0.5"],
+    "ema": ["optim.ema_decay=0.999"],
+}
+EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 
 
 def _git_rev() -> str:
@@ -69,7 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf.md"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--extras", action="store_true",
-                    help="also the template baseline and the ablation (stage=contact with a 1.5 mm band)")
+                    help="also the template baseline, the ablation (stage=contact with a 1.5 mm band) and the "
+                         "stage=train variants (TRAIN_VARIANTS)")
     args = ap.parse_args(argv)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
@@ -117,7 +131,11 @@ def main(argv=None) -> int:
                                    ["model=ndcf_baseline", "experiment=ndcf_baseline_template_cpu", snap]),
              # stage=contact with a 1.5 mm band around the contact (the preset has none): the ablation row.
              "ndcf_band": (runs / "ndcf_cpu_contact_band", nd_contact,
-                           [*nd, "stage=contact", f"model.trained={train_ckpt}", "model.contact_band=0.0015", csnap])}
+                           [*nd, "stage=contact", f"model.trained={train_ckpt}", "model.contact_band=0.0015", csnap]),
+             # stage=train with one of our contact-field options (docs/ndcf.md), same budget: the variants table.
+             **{f"ndcf_train_{name}": (runs / f"ndcf_cpu_train_{name}", nd_train,
+                                       [*nd, "stage=train", f"model.pretrained={pre_ckpt}", snap, *opts])
+                for name, opts in TRAIN_VARIANTS.items()}}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
@@ -154,11 +172,11 @@ def main(argv=None) -> int:
     failed: list[str] = []
     t = time.perf_counter()
     waves = [(("ndcf_train", "ndcf"), ("baseline",))]
-    if args.extras:
-        waves.append((("baseline_template",), ("ndcf_band",)))
+    if args.extras:  # two at a time, one core each, as the first wave
+        extras = list(EXTRAS)
+        waves += [tuple((name,) for name in extras[i:i + 2]) for i in range(0, len(extras), 2)]
     else:  # an extra already trained (an earlier --extras run) is still reported
-        jobs_ = {k: v for k, v in jobs_.items() if k not in ("baseline_template", "ndcf_band")
-                 or (v[0] / "eval" / "metrics.json").is_file()}
+        jobs_ = {k: v for k, v in jobs_.items() if k not in EXTRAS or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:
         threads = [threading.Thread(target=run_slot, args=(slot,)) for slot in wave]
         for th in threads:
@@ -206,6 +224,7 @@ def main(argv=None) -> int:
             results[name]["doc_plots"].append(dest)
     results["pretrain"] = {"train": load_checkpoint(pre_ckpt)["train"]}
     results["contact_variants"] = _contact_variants(runs, data, p)
+    results["train_variants"] = _train_variants(results)
     _write_doc(Path(args.doc), args, p, manifest, results, times, figs, _code_seconds(jobs_["ndcf"][0]))
     print(f"wrote {args.doc}")
     return 0
@@ -272,6 +291,51 @@ def _val_best(res: dict) -> str:
     if not sel:
         return "–"
     return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
+
+
+def _train_variants(results: dict) -> list[dict]:
+    """The stage=train runs with one of our contact-field options (TRAIN_VARIANTS) that this run has."""
+    rows = []
+    for name, opts in TRAIN_VARIANTS.items():
+        res = results.get(f"ndcf_train_{name}")
+        if not res:
+            continue
+        rows.append({"run": f"ndcf_cpu_train_{name}", "overrides": opts, "val_best": _val_best(res),
+                     "test": {k: res.get(k) for k in ("geometry_cd_mm2", "iou", "patch_cd_mm2")},
+                     "test_final": res.get("final_weights") or {},
+                     "eps": (res.get("eps_selection") or {}).get("eps")})
+    return rows
+
+
+def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
+    if not rows:
+        return []
+    out = ["`stage=train` with one of our contact-field options (docs/ndcf.md; `--extras`), each from the same "
+           "pretrained O for the same budget, its training length and ε picked on val as above; the first row is "
+           "the reported NDCF:", "",
+           "| run | options | val patch CD, kept weights | test deformed CD | test IoU | test patch CD, kept weights "
+           "| test patch CD, final weights |", "|---|---|---|---|---|---|---|",
+           f"| `ndcf_cpu_train` | (the thesis's) | {_val_best(nd)} | {nd['geometry_cd_mm2']:.3f} | {nd['iou']:.3f} | "
+           f"{nd['patch_cd_mm2']:.1f} | {(nd.get('final_weights') or {}).get('patch_cd_mm2') or float('nan'):.1f} |"]
+    for r in rows:
+        t, f = r["test"], r["test_final"]
+        out.append(f"| `{r['run']}` | {' '.join(f'`{o}`' for o in r['overrides'])} | {r['val_best']} | "
+                   f"{t['geometry_cd_mm2']:.3f} | {t['iou']:.3f} | {t['patch_cd_mm2']:.1f} | "
+                   f"{f.get('patch_cd_mm2') or float('nan'):.1f} |")
+    return out + [""]
+
+
+def _train_variant_reading(nd: dict, rows: list[dict]) -> list[str]:
+    """Which variants beat the reported NDCF on val, and whether that held on test (this run's figures)."""
+    if not rows:
+        return []
+    val_nd = float(_val_best(nd))
+    better = [r for r in rows if float(r["val_best"]) < val_nd]
+    held = [r for r in better if r["test"]["patch_cd_mm2"] < nd["patch_cd_mm2"]]
+    names = lambda rs: ", ".join(f"`{r['run']}`" for r in rs) or "none"  # noqa: E731
+    return [f"Better than the reported NDCF on val ({val_nd:.1f} mm²): {names(better)}; of those, better on test "
+            f"too: {names(held)}. None is adopted: the page reports the thesis's `stage=train`, whose settings were "
+            "fixed before these were tried, so that the test presses pick nothing.", ""]
 
 
 def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
@@ -372,6 +436,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *(_selection_lines("template baseline", bt) if bt else []),
         "",
         *_variant_lines(results.get("contact_variants") or []),
+        *_train_variant_lines(nd, results.get("train_variants") or []),
+        *_train_variant_reading(nd, results.get("train_variants") or []),
         "Per terrain:",
         "",
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
@@ -494,6 +560,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *(["# the other stage=contact settings of the table: the stage=contact command above with "
            "model.contact_band=BAND_M optim.lr=LR run_dir=RUNS/RUN"]
           if len(results.get("contact_variants") or []) > 2 else []),
+        *(["# the stage=train variants of the table: the stage=train command above with the row's options and "
+           "run_dir=RUNS/RUN"] if results.get("train_variants") else []),
         "# for each run: training length on the val presses, then the test presses",
         "contactkit train select run=RUN_DIR data=OUT/datasets/ndcf metric=patch_cd_mm2",
         "contactkit train eval ckpt=RUN_DIR/selected/checkpoint.pt data=OUT/datasets/ndcf",
