@@ -325,7 +325,7 @@ def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
     return out + [""]
 
 
-def _train_variant_reading(nd: dict, rows: list[dict]) -> list[str]:
+def _train_variant_reading(nd: dict, bl: dict, rows: list[dict]) -> list[str]:
     """Which variants beat the reported NDCF on val, and whether that held on test (this run's figures)."""
     if not rows:
         return []
@@ -333,9 +333,14 @@ def _train_variant_reading(nd: dict, rows: list[dict]) -> list[str]:
     better = [r for r in rows if float(r["val_best"]) < val_nd]
     held = [r for r in better if r["test"]["patch_cd_mm2"] < nd["patch_cd_mm2"]]
     names = lambda rs: ", ".join(f"`{r['run']}`" for r in rs) or "none"  # noqa: E731
+    pick = min(rows, key=lambda r: float(r["val_best"]))
+    pick_line = (f"Picked on val among these runs, NDCF would be `{pick['run']}` (val {pick['val_best']} mm²), which "
+                 f"scores {pick['test']['patch_cd_mm2']:.1f} mm² on test (the baseline: {bl['patch_cd_mm2']:.1f})."
+                 if float(pick["val_best"]) < val_nd else "")
     return [f"Better than the reported NDCF on val ({val_nd:.1f} mm²): {names(better)}; of those, better on test "
-            f"too: {names(held)}. None is adopted: the page reports the thesis's `stage=train`, whose settings were "
-            "fixed before these were tried, so that the test presses pick nothing.", ""]
+            f"too: {names(held)}. {pick_line} The headline reports the thesis's `stage=train`, whose settings were "
+            "fixed before these variants were tried; they are listed, not adopted, so that the test presses pick "
+            "nothing.", ""]
 
 
 def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
@@ -437,7 +442,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         *_variant_lines(results.get("contact_variants") or []),
         *_train_variant_lines(nd, results.get("train_variants") or []),
-        *_train_variant_reading(nd, results.get("train_variants") or []),
+        *_train_variant_reading(nd, bl, results.get("train_variants") or []),
         "Per terrain:",
         "",
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
