@@ -14,7 +14,7 @@ prediction:
 - connected-cluster filtering of the ε patch;
 - ε relative to the press's highest contact probability;
 - T read at φ = 0 instead of the inferred code (how much of the patch the
-  inferred code carries);
+  inferred code carries), and codes inferred with a 100x smaller η;
 - oracles that label NDCF's own predicted surface by its distance (< 1 mm,
   < 1.5 mm) to the true patch. This is about the best any contact field T
   could do on that geometry, so it separates geometry error from contact
@@ -24,6 +24,8 @@ prediction:
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import subprocess
 import sys
@@ -96,9 +98,11 @@ def main(argv=None) -> int:
     if not trials:
         print(f"{data}: no presses in split {args.split!r}", file=sys.stderr)
         return 1
-    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "ndcf_code_zero", "oracle_labels_on_ndcf_surface",
-            "oracle_1.5mm", "baseline"]
-    rows = []
+    loose = copy.copy(ndcf)  # the same weights, inference with a 100x smaller η
+    loose.cfg = dataclasses.replace(ndcf.cfg, eta=ndcf.cfg.eta / 100)
+    keys = ["ndcf", "ndcf_cluster", "ndcf_relative_0.3", "ndcf_code_zero", "ndcf_eta_small",
+            "oracle_labels_on_ndcf_surface", "oracle_1.5mm", "baseline"]
+    rows, norms = [], []
     for i, t in enumerate(trials):
         true = np.asarray(t["surface_points"], np.float64)[np.asarray(t["surface_contact"], bool)]
         p = ndcf_train.predict(ndcf, t, ndcf_train.InferenceConfig(), rng=int(t["trial"]))
@@ -106,11 +110,15 @@ def main(argv=None) -> int:
         S, P = p["surface_samples"], p["surface_prob"]
         dist = cKDTree(true).query(S)[0]
         w = torch.as_tensor(np.asarray(t["wrench"], np.float32))[None]
+        pl = ndcf_train.predict(loose, t, ndcf_train.InferenceConfig(), rng=int(t["trial"]))
+        norms.append((float(np.linalg.norm(p["phi"])), float(np.linalg.norm(pl["phi"]))))
         zero = torch.zeros(1, ndcf.cfg.latent_dim)
         p_zero = _eval_field(lambda q: torch.sigmoid(ndcf.contact_logit(q, zero, w)), S)
         patches = {"ndcf": S[P > eps], "ndcf_cluster": _cluster_filter(S[P > eps]),
                    "ndcf_relative_0.3": S[P > 0.3 * P.max()],
-                   "ndcf_code_zero": S[p_zero > eps], "oracle_labels_on_ndcf_surface": S[dist < 0.001],
+                   "ndcf_code_zero": S[p_zero > eps],
+                   "ndcf_eta_small": pl["surface_samples"][pl["surface_prob"] > eps],
+                   "oracle_labels_on_ndcf_surface": S[dist < 0.001],
                    "oracle_1.5mm": S[dist < 0.0015],
                    "baseline": np.asarray(b["patch"], np.float64)}
         row = {"key": t["__key__"], "terrain": int(t["terrain"])}
@@ -131,6 +139,7 @@ def main(argv=None) -> int:
              "ndcf_cluster": "NDCF, ε patch without clusters under 30 % of the largest (2 mm graph)",
              "ndcf_relative_0.3": "NDCF, ε = 0.3 × the press's highest probability",
              "ndcf_code_zero": "NDCF, T read at φ = 0 instead of the inferred code (same surface, same ε)",
+             "ndcf_eta_small": f"NDCF, codes inferred with η = {loose.cfg.eta:g} instead of {ndcf.cfg.eta:g}",
              "oracle_labels_on_ndcf_surface": "oracle: NDCF's surface samples within 1 mm of the true patch",
              "oracle_1.5mm": "oracle: NDCF's surface samples within 1.5 mm of the true patch",
              "baseline": "4.5.1 baseline (kept weights)"}
@@ -166,7 +175,11 @@ def main(argv=None) -> int:
               f"{d_rel:+.2f} mm² (relative threshold).",
               f"- Reading T at φ = 0 instead of the inferred code changes it by {d_zero:+.2f} mm²"
               + (": the code inferred from the partial cloud carries little of the contact; T's patch comes from the "
-                 "wrench code ψ." if abs(d_zero) < 0.1 * cd_n else "."), ""]
+                 "wrench code ψ." if abs(d_zero) < 0.1 * cd_n else "."),
+              f"- The inferred codes are small: mean ‖φ‖ {np.mean([n[0] for n in norms]):.2f} on these presses, against "
+              f"{float(ndcf.codes.weight.norm(dim=1).mean()):.2f} for the train trials' auto-decoded codes (η of "
+              f"Eq. 4.6, {ndcf.cfg.eta:g}, holds them near 0). With η = {loose.cfg.eta:g}, ‖φ‖ is "
+              f"{np.mean([n[1] for n in norms]):.2f} and the patch CD {summary('ndcf_eta_small')[0]:.2f} mm².", ""]
     if sel:
         lines.append(f"Weights: `{sel.get('selected')}` of the NDCF run, picked on val by {sel.get('metric')}.")
     Path(args.doc).write_text("\n".join(lines) + "\n")
