@@ -2,7 +2,7 @@
 """Reproduce docs/results/ndcf.md (thesis ch. IV on a CPU).
 
     python scripts/results_ndcf.py --preset cpu      # the documented run (about 80 min on 2 cores)
-    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (2 h 15 more)
+    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (3 h more)
     python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
 
 Steps (each timed; a step whose output exists is reused, so a killed run
@@ -48,6 +48,8 @@ TRAIN_VARIANTS = {
     "wrenchonly": ["model.contact_reads_code=false"],
     "dropout": ["model.contact_code_dropout=0.5"],
     "ema": ["optim.ema_decay=0.999"],
+    "dropout_ema": ["model.contact_code_dropout=0.5", "optim.ema_decay=0.999"],
+    "ema_slow": ["optim.ema_decay=0.9995"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 

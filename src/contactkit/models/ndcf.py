@@ -98,7 +98,8 @@ class NdcfConfig:
     not shape it)."""
     contact_reads_code: bool = True
     """False (ours): T's hypernetwork reads the wrench code ψ alone (φ's half of its input is zero), in
-    training and inference: the contact field is a function of the wrench, the geometry of φ alone."""
+    training and inference: T is then a function of the point and the wrench, and φ only shapes the
+    geometry."""
     contact_code_dropout: float = 0.0
     """Training (ours): the probability, per trial of a batch, that T reads φ = 0 instead of the trial's
     code, so T(q | 0, ψ), what a code inferred near 0 gives, is trained too."""
