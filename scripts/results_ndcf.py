@@ -175,8 +175,7 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     waves = [(("ndcf_train", "ndcf"), ("baseline",))]
     if args.extras:  # two at a time, one core each, as the first wave
-        extras = list(EXTRAS)
-        waves += [tuple((name,) for name in extras[i:i + 2]) for i in range(0, len(extras), 2)]
+        waves += [tuple((name,) for name in EXTRAS[i:i + 2]) for i in range(0, len(EXTRAS), 2)]
     else:  # an extra already trained (an earlier --extras run) is still reported
         jobs_ = {k: v for k, v in jobs_.items() if k not in EXTRAS or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:
@@ -288,11 +287,15 @@ def _variant_lines(rows: list[dict]) -> list[str]:
     return out + [""]
 
 
-def _val_best(res: dict) -> str:
+def _val_min(res: dict) -> float:
+    """The best val value among a run's selection candidates (inf: the run kept no snapshots)."""
     sel = res.get("selection")
-    if not sel:
-        return "–"
-    return f"{min(c[sel['metric']] for c in sel['candidates']):.1f}"
+    return min(c[sel["metric"]] for c in sel["candidates"]) if sel else float("inf")
+
+
+def _val_best(res: dict) -> str:
+    v = _val_min(res)
+    return "–" if v == float("inf") else f"{v:.1f}"
 
 
 def _train_variants(results: dict) -> list[dict]:
@@ -302,7 +305,7 @@ def _train_variants(results: dict) -> list[dict]:
         res = results.get(f"ndcf_train_{name}")
         if not res:
             continue
-        rows.append({"run": f"ndcf_cpu_train_{name}", "overrides": opts, "val_best": _val_best(res),
+        rows.append({"run": f"ndcf_cpu_train_{name}", "overrides": opts, "val_best": _val_min(res),
                      "test": {k: res.get(k) for k in ("geometry_cd_mm2", "iou", "patch_cd_mm2")},
                      "test_final": res.get("final_weights") or {},
                      "eps": (res.get("eps_selection") or {}).get("eps")})
@@ -321,7 +324,7 @@ def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
            f"{nd['patch_cd_mm2']:.1f} | {(nd.get('final_weights') or {}).get('patch_cd_mm2') or float('nan'):.1f} |"]
     for r in rows:
         t, f = r["test"], r["test_final"]
-        out.append(f"| `{r['run']}` | {' '.join(f'`{o}`' for o in r['overrides'])} | {r['val_best']} | "
+        out.append(f"| `{r['run']}` | {' '.join(f'`{o}`' for o in r['overrides'])} | {r['val_best']:.1f} | "
                    f"{t['geometry_cd_mm2']:.3f} | {t['iou']:.3f} | {t['patch_cd_mm2']:.1f} | "
                    f"{f.get('patch_cd_mm2') or float('nan'):.1f} |")
     return out + [""]
@@ -331,14 +334,14 @@ def _train_variant_reading(nd: dict, bl: dict, rows: list[dict]) -> list[str]:
     """Which variants beat the reported NDCF on val, and whether that held on test (this run's figures)."""
     if not rows:
         return []
-    val_nd = float(_val_best(nd))
-    better = [r for r in rows if float(r["val_best"]) < val_nd]
+    val_nd = _val_min(nd)
+    better = [r for r in rows if r["val_best"] < val_nd]
     held = [r for r in better if r["test"]["patch_cd_mm2"] < nd["patch_cd_mm2"]]
     names = lambda rs: ", ".join(f"`{r['run']}`" for r in rs) or "none"  # noqa: E731
-    pick = min(rows, key=lambda r: float(r["val_best"]))
-    pick_line = (f"Picked on val among these runs, NDCF would be `{pick['run']}` (val {pick['val_best']} mm²), which "
+    pick = min(rows, key=lambda r: r["val_best"])
+    pick_line = (f"Picked on val among these runs, NDCF would be `{pick['run']}` (val {pick['val_best']:.1f} mm²), which "
                  f"scores {pick['test']['patch_cd_mm2']:.1f} mm² on test (the baseline: {bl['patch_cd_mm2']:.1f})."
-                 if float(pick["val_best"]) < val_nd else "")
+                 if pick["val_best"] < val_nd else "")
     return [f"Better than the reported NDCF on val ({val_nd:.1f} mm²): {names(better)}; of those, better on test "
             f"too: {names(held)}. {pick_line} The headline reports the thesis's `stage=train`, whose settings were "
             "fixed before these variants were tried; they are listed, not adopted, so that the test presses pick "

@@ -343,7 +343,8 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     # Two passes: the off-surface queries need the SDF and D only; the surface points also need T
     # (the contact BCE is on surface points only) and the input gradient (normal loss), whose
     # double-backward graph is then built over S points instead of N + S.
-    code = torch.cat([phi, model.encode_wrench(batch["wrench"])], dim=-1)
+    psi = model.encode_wrench(batch["wrench"])
+    code = torch.cat([phi, psi], dim=-1)
     xo, xs = model.normalise(qo), model.normalise(qs)
     dxo, hD = model.deform(xo, code)
     dxs, _ = model.deform(xs, code)
@@ -353,7 +354,7 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     if cfg.contact_code_dropout > 0:
         keep = torch.rand(phi.shape[0], 1, device=phi.device) >= cfg.contact_code_dropout
         phi_T = phi_T * keep
-    code_T = model.contact_code(torch.cat([phi_T, code[:, phi.shape[-1]:]], dim=-1))
+    code_T = model.contact_code(torch.cat([phi_T, psi], dim=-1))
     logit_s, hT = model.contact(model.contact_features(xs, dxs), code_T)
     logit_s = logit_s.squeeze(-1)
     delta_s = dxs * cfg.scale
