@@ -50,6 +50,8 @@ TRAIN_VARIANTS = {
     "ema": ["optim.ema_decay=0.999"],
     "dropout_ema": ["model.contact_code_dropout=0.5", "optim.ema_decay=0.999"],
     "ema_slow": ["optim.ema_decay=0.9995"],
+    "wrenchline": ["model.contact_inputs=wrench_line"],
+    "wrenchline_ema": ["model.contact_inputs=wrench_line", "optim.ema_decay=0.999"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 

@@ -40,13 +40,15 @@ from torch.nn import functional as F
 from contactkit.errors import ContactkitError
 
 __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfModel", "pretrain_loss",
-           "train_loss", "chamfer_torch", "infer_latent", "extract_mesh", "contact_patch", "sdf_gradient"]
+           "train_loss", "chamfer_torch", "wrench_line_offset", "infer_latent", "extract_mesh", "contact_patch", "sdf_gradient"]
 
 
-CONTACT_INPUTS = ("point", "geometry")
+CONTACT_INPUTS = ("point", "geometry", "wrench_line")
 # contact_inputs=geometry: D's displacement and O's value enter T in units of scale / GEOMETRY_GAIN (3 mm),
 # so they are O(1) like the normalised point.
 GEOMETRY_GAIN = 10.0
+# contact_inputs=wrench_line: below this force (N) the line of action is undefined and T reads zero offsets.
+LINE_MIN_FORCE = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +97,9 @@ class NdcfConfig:
     """What T reads at a query point: ``point`` (the thesis: the point alone) or ``geometry`` (ours): the
     point and the predicted geometry there, D's displacement and the nominal SDF O at the point (how far
     the deformed surface is pushed into the nominal one), both detached (T reads the geometry, it does
-    not shape it)."""
+    not shape it); or ``wrench_line`` (ours): the point and its offset from the measured wrench's line of
+    action (:func:`wrench_line_offset`), the line a single force equivalent to the contact acts along, which
+    passes near the centre of pressure."""
     contact_reads_code: bool = True
     """False (ours): T's hypernetwork reads the wrench code ψ alone (φ's half of its input is zero), in
     training and inference: T is then a function of the point and the wrench, and φ only shapes the
@@ -217,7 +221,7 @@ class NdcfModel(nn.Module):
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
-        t_in = 3 if cfg.contact_inputs == "point" else 7
+        t_in = 3 if cfg.contact_inputs == "point" else 7  # geometry: x, dx, O; wrench_line: x, p, |p|
         self.contact = HyperMLP(2 * L, [t_in, *cfg.contact_hidden, 1], cfg.hyper_hidden)
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
@@ -255,7 +259,7 @@ class NdcfModel(nn.Module):
         dx, hD = self.deform(x, code)
         delta = dx * self.cfg.scale
         sdf = self.object(x + dx) * self.cfg.scale
-        logit, hT = self.contact(self.contact_features(x, dx), self.contact_code(code))
+        logit, hT = self.contact(self.contact_features(x, dx, wrench=wrench), self.contact_code(code))
         return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
 
     def sdf(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
@@ -269,11 +273,17 @@ class NdcfModel(nn.Module):
         return self.object(x + dx) * self.cfg.scale
 
     def contact_features(self, x: torch.Tensor, dx: torch.Tensor | None = None,
-                         code: torch.Tensor | None = None) -> torch.Tensor:
-        """T's input at normalised points x (B, N, 3): x itself (``contact_inputs=point``), or x with D's
-        displacement dx (computed from ``code`` when not given) and O(x), detached (``geometry``)."""
+                         code: torch.Tensor | None = None, wrench: torch.Tensor | None = None) -> torch.Tensor:
+        """T's input at normalised points x (B, N, 3): x itself (``contact_inputs=point``); x with D's
+        displacement dx (computed from ``code`` when not given) and O(x), detached (``geometry``); or x with
+        its offset p from the line of action of ``wrench`` (B, 6) and |p|, in units of scale (``wrench_line``)."""
         if self.cfg.contact_inputs == "point":
             return x
+        if self.cfg.contact_inputs == "wrench_line":
+            if wrench is None:
+                raise ContactkitError("ndcf: contact_inputs=wrench_line needs the wrench")
+            p = wrench_line_offset(x * self.cfg.scale + self.center, wrench) / self.cfg.scale
+            return torch.cat([x, p, p.norm(dim=-1, keepdim=True)], dim=-1)
         if dx is None:
             dx, _ = self.deform(x, code)
         nominal = self.object(x).unsqueeze(-1)
@@ -283,7 +293,7 @@ class NdcfModel(nn.Module):
         """The contact logit alone (B, N) at q (B, N, 3): T (with D and O when T reads the geometry)."""
         code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
         x = self.normalise(q)
-        logit, _ = self.contact(self.contact_features(x, code=code), self.contact_code(code))
+        logit, _ = self.contact(self.contact_features(x, code=code, wrench=wrench), self.contact_code(code))
         return logit.squeeze(-1)
 
     def contact_code(self, code: torch.Tensor) -> torch.Tensor:
@@ -293,6 +303,22 @@ class NdcfModel(nn.Module):
             return code
         L = self.cfg.latent_dim
         return torch.cat([torch.zeros_like(code[:, :L]), code[:, L:]], dim=-1)
+
+
+def wrench_line_offset(q: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
+    """Offset (B, N, 3) m of points q (B, N, 3) m from the line of action of wrenches (B, 6) [f, τ] in E.
+
+    τ is about E's origin; the line is {r : r × f = τ}, through r0 = f × τ / |f|² along f. For a contact
+    whose forces are all parallel it passes through their centre of pressure. The offset is the part of
+    q − r0 perpendicular to f; zero where |f| < ``LINE_MIN_FORCE`` (no line).
+    """
+    f, tau = wrench[:, None, :3], wrench[:, None, 3:]
+    f2 = f.pow(2).sum(-1, keepdim=True)
+    ok = f2 > LINE_MIN_FORCE ** 2
+    f2 = torch.where(ok, f2, torch.ones_like(f2))
+    u = f / f2.sqrt()
+    v = q - torch.cross(f, tau, dim=-1) / f2
+    return torch.where(ok, v - (v * u).sum(-1, keepdim=True) * u, torch.zeros_like(v))
 
 
 def sdf_gradient(sdf: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -355,7 +381,7 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
         keep = torch.rand(phi.shape[0], 1, device=phi.device) >= cfg.contact_code_dropout
         phi_T = phi_T * keep
     code_T = model.contact_code(torch.cat([phi_T, psi], dim=-1))
-    logit_s, hT = model.contact(model.contact_features(xs, dxs), code_T)
+    logit_s, hT = model.contact(model.contact_features(xs, dxs, wrench=batch["wrench"]), code_T)
     logit_s = logit_s.squeeze(-1)
     delta_s = dxs * cfg.scale
     l_sdf = ((sdf_o - batch["query_sdf"]).abs().sum(1) + sdf_s.abs().sum(1)).mean() / (N + S)

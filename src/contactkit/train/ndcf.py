@@ -281,7 +281,7 @@ def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch
     code = torch.cat([phi, model.encode_wrench(batch["wrench"])], dim=-1)
     x = model.normalise(batch["points"])
     with torch.no_grad():  # the geometry T may read is frozen here
-        feats = model.contact_features(x, code=code)
+        feats = model.contact_features(x, code=code, wrench=batch["wrench"])
     logit, hT = model.contact(feats, model.contact_code(code))
     bce = F.binary_cross_entropy_with_logits(logit.squeeze(-1), batch["contact"].float())
     hyper = hT.pow(2).mean()
