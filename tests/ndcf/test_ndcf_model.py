@@ -9,7 +9,8 @@ from torch.nn import functional as F
 
 from contactkit.geometry.sdf import box_sdf
 from contactkit.models.ndcf import (HyperMLP, NdcfConfig, NdcfModel, chamfer_torch, contact_patch, extract_mesh,
-                                    infer_latent, pretrain_loss, sdf_gradient, train_loss)
+                                    infer_latent, pretrain_loss, sdf_gradient, train_loss,
+                                    wrench_line_offset)
 
 SMALL = dict(object_hidden=(64, 64), deform_hidden=(16,), contact_hidden=(16, 16), hyper_hidden=(16,))
 
@@ -261,6 +262,46 @@ def test_contact_inputs_geometry_reads_the_predicted_geometry_without_shaping_it
     assert (m.contact_logit(q, phi, w) - out["contact_logit"].detach()).abs().max() > 1e-4
     with pytest.raises(Exception, match="contact_inputs"):
         NdcfConfig.from_mapping({"contact_inputs": "wrench"})
+
+
+def test_wrench_line_offset_is_the_distance_from_a_point_forces_line_of_action():
+    torch.manual_seed(8)
+    r = torch.tensor([[0.01, -0.005, 0.046], [-0.02, 0.015, 0.04]])  # where a single force acts (m, E)
+    f = torch.tensor([[0.3, -0.2, -1.5], [0.0, 0.4, -0.8]])
+    wrench = torch.cat([f, torch.cross(r, f, dim=-1)], -1)  # τ about E's origin
+    u = f / f.norm(dim=-1, keepdim=True)
+    n = torch.cross(u, torch.tensor([[1.0, 0, 0], [1.0, 0, 0]]), dim=-1)
+    n = 0.007 * n / n.norm(dim=-1, keepdim=True)  # 7 mm off the line, perpendicular to it
+    q = torch.stack([r, r + 0.02 * u, r + n, r + n - 0.01 * u], dim=1)  # (2, 4, 3)
+    p = wrench_line_offset(q, wrench)
+    torch.testing.assert_close(p[:, :2], torch.zeros(2, 2, 3), atol=1e-7, rtol=0)  # on the line: no offset
+    torch.testing.assert_close(p[:, 2], n, atol=1e-7, rtol=0)
+    torch.testing.assert_close(p[:, 3], n, atol=1e-7, rtol=0)  # moving along the force does not change it
+    # No force, no line: zero offsets rather than NaN.
+    assert torch.equal(wrench_line_offset(q, torch.zeros(2, 6)), torch.zeros_like(q))
+
+
+def test_contact_inputs_wrench_line_reads_the_offset_from_the_line_of_action():
+    torch.manual_seed(9)
+    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs="wrench_line"), n_trials=2)
+    assert m.contact.sizes[0] == 7
+    q, phi = torch.randn(2, 25, 3) * 0.02 + m.center, m.codes.weight.detach()
+    w = torch.tensor([[0.2, 0.1, -1.2, 0.01, -0.02, 0.001], [0.0, -0.3, -0.9, -0.005, 0.0, 0.0]])
+    out = m(q, phi, w)
+    torch.testing.assert_close(m.contact_logit(q, phi, w), out["contact_logit"])
+    x = m.normalise(q)
+    feats = m.contact_features(x, wrench=w)
+    p = wrench_line_offset(q, w)
+    torch.testing.assert_close(feats[..., :3], x)
+    torch.testing.assert_close(feats[..., 3:6], p / m.cfg.scale, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(feats[..., 6], p.norm(dim=-1) / m.cfg.scale, atol=1e-6, rtol=1e-5)
+    # The same force acting along another line (another torque) moves T's field.
+    w2 = w.clone()
+    w2[:, 3:] += torch.cross(torch.tensor([[0.005, 0.0, 0.0]] * 2), w[:, :3], dim=-1)  # the line moved 5 mm in x
+    out2 = m(q, phi, w2)
+    assert (out2["contact_logit"] - out["contact_logit"]).abs().max() > 1e-4
+    with pytest.raises(Exception, match="needs the wrench"):
+        m.contact_features(x)
 
 
 def test_contact_from_the_wrench_alone_and_code_dropout():
