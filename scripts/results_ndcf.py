@@ -52,6 +52,9 @@ TRAIN_VARIANTS = {
     "ema_slow": ["optim.ema_decay=0.9995"],
     "wrenchline": ["model.contact_inputs=wrench_line"],
     "wrenchline_ema": ["model.contact_inputs=wrench_line", "optim.ema_decay=0.999"],
+    "wrenchline_only": ["model.contact_inputs=wrench_line", "model.contact_reads_code=false"],
+    "wrenchline_only_ema": ["model.contact_inputs=wrench_line", "model.contact_reads_code=false",
+                            "optim.ema_decay=0.999"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 
