@@ -55,6 +55,9 @@ TRAIN_VARIANTS = {
     "wrenchline_only": ["model.contact_inputs=wrench_line", "model.contact_reads_code=false"],
     "wrenchline_only_ema": ["model.contact_inputs=wrench_line", "model.contact_reads_code=false",
                             "optim.ema_decay=0.999"],
+    # Run-to-run noise: the thesis's settings and the wrench-line T with EMA again, another seed.
+    "seed1": ["seed=1"],
+    "wrenchline_ema_seed1": ["model.contact_inputs=wrench_line", "optim.ema_decay=0.999", "seed=1"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 
@@ -163,8 +166,10 @@ def main(argv=None) -> int:
         if done:
             return
         run_dir.mkdir(parents=True, exist_ok=True)
+        own_seed = any(o.startswith("seed=") for o in over)  # a variant's own seed wins over --seed
+        common_ = [c for c in common if not (own_seed and c.startswith("seed="))]
         with open(run_dir / "fit.log", "a") as log:
-            rc = subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *over, *common, *evals,
+            rc = subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *over, *common_, *evals,
                                  f"run_dir={run_dir}"], env=env, stdout=log, stderr=subprocess.STDOUT,
                                 cwd=ROOT).returncode
         if rc != 0:
@@ -350,7 +355,26 @@ def _train_variant_reading(nd: dict, bl: dict, rows: list[dict]) -> list[str]:
     return [f"Better than the reported NDCF on val ({val_nd:.1f} mm²): {names(better)}; of those, better on test "
             f"too: {names(held)}. {pick_line} The headline reports the thesis's `stage=train`, whose settings were "
             "fixed before these variants were tried; they are listed, not adopted, so that the test presses pick "
-            "nothing.", ""]
+            "nothing.", "", *_seed_lines(nd, rows)]
+
+
+def _seed_lines(nd: dict, rows: list[dict]) -> list[str]:
+    """Runs that repeat another run's settings with another seed, beside it: how far one run's figures move."""
+    by_opts = {tuple(r["overrides"]): r for r in rows}
+    seed0 = {"run": "ndcf_cpu_train", "val_best": _val_min(nd), "test": nd}
+    out = []
+    for r in rows:
+        if not any(o.startswith("seed=") for o in r["overrides"]):
+            continue
+        rest = tuple(o for o in r["overrides"] if not o.startswith("seed="))
+        other = by_opts.get(rest) if rest else seed0
+        if other is None:
+            continue
+        seed = " ".join(o for o in r["overrides"] if o.startswith("seed="))
+        out.append(f"- Seed noise: `{r['run']}` repeats `{other['run']}` with `{seed}`: "
+                   f"val {r['val_best']:.1f} against {other['val_best']:.1f} mm², test {r['test']['patch_cd_mm2']:.1f} "
+                   f"against {other['test']['patch_cd_mm2']:.1f} mm² (patch CD, kept weights).")
+    return out + [""] if out else []
 
 
 def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
