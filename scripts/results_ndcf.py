@@ -377,6 +377,44 @@ def _seed_lines(nd: dict, rows: list[dict]) -> list[str]:
     return out + [""] if out else []
 
 
+def _per_press_lines(results: dict) -> list[str]:
+    """Test patch CD press by press (kept weights): the baseline, the reported NDCF and each stage=train variant,
+    with the mean, the median and how many presses each beats the baseline on."""
+    cols = [("baseline", "baseline"), ("NDCF", "ndcf_train"),
+            *((name, f"ndcf_train_{name}") for name in TRAIN_VARIANTS if f"ndcf_train_{name}" in results)]
+    per: dict[str, dict[str, float]] = {}
+    for label, key in cols:
+        res = results[key]
+        trials_file = Path(res.get("eval_dir") or "") / "trials.json"
+        if not trials_file.is_file():
+            return []
+        per[label] = {t["key"]: t["patch_cd_mm2"] for t in json.loads(trials_file.read_text())}
+    keys = list(per["baseline"])
+    if not keys or any(set(v) != set(keys) for v in per.values()):
+        return []
+    import numpy as np
+
+    def cell(v):
+        return "–" if v is None else f"{v:.1f}"
+
+    lines = ["Test patch CD press by press (mm², kept weights; bold: better than the baseline; –: no point over ε):",
+             "",
+             "| press | " + " | ".join(label for label, _ in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for k in keys:
+        b = per["baseline"][k]
+        vals = [cell(b)] + [(f"**{cell(per[label][k])}**" if per[label][k] is not None and b is not None
+                             and per[label][k] < b else cell(per[label][k])) for label, _ in cols[1:]]
+        lines.append(f"| {k.split('__')[0]} | " + " | ".join(vals) + " |")
+    stats = {label: [v for v in per[label].values() if v is not None] for label, _ in cols}
+    lines.append("| mean | " + " | ".join(f"{np.mean(stats[label]):.1f}" for label, _ in cols) + " |")
+    lines.append("| median | " + " | ".join(f"{np.median(stats[label]):.1f}" for label, _ in cols) + " |")
+    wins = {label: sum(per[label][k] is not None and per["baseline"][k] is not None and
+                       per[label][k] < per["baseline"][k] for k in keys) for label, _ in cols[1:]}
+    lines.append(f"| presses better than the baseline (of {len(keys)}) | – | "
+                 + " | ".join(str(wins[label]) for label, _ in cols[1:]) + " |")
+    return lines + [""]
+
+
 def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
     """Every stage=contact run in the work folder (the preset's and the settings tried beside it): its band,
     learning rate, best val patch CD and the test patch CD of its val-picked weights."""
@@ -477,6 +515,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         *_variant_lines(results.get("contact_variants") or []),
         *_train_variant_lines(nd, results.get("train_variants") or []),
         *_train_variant_reading(nd, bl, results.get("train_variants") or []),
+        *_per_press_lines(results),
         "Per terrain:",
         "",
         "| method (terrain) | presses | deformed CD mm² | IoU | patch CD mm² |",
