@@ -40,7 +40,8 @@ from torch.nn import functional as F
 from contactkit.errors import ContactkitError
 
 __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfModel", "pretrain_loss",
-           "train_loss", "chamfer_torch", "wrench_line_offset", "infer_latent", "extract_mesh", "contact_patch", "sdf_gradient"]
+           "train_loss", "chamfer_torch", "wrench_line_offset", "infer_latent", "extract_mesh", "contact_patch",
+           "sdf_gradient"]
 
 
 CONTACT_INPUTS = ("point", "geometry", "wrench_line")
