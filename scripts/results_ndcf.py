@@ -372,8 +372,8 @@ def _seed_lines(nd: dict, rows: list[dict]) -> list[str]:
             continue
         seed = " ".join(o for o in r["overrides"] if o.startswith("seed="))
         out.append(f"- Seed noise: `{r['run']}` repeats `{other['run']}` with `{seed}`: "
-                   f"val {r['val_best']:.1f} against {other['val_best']:.1f} mm², test {r['test']['patch_cd_mm2']:.1f} "
-                   f"against {other['test']['patch_cd_mm2']:.1f} mm² (patch CD, kept weights).")
+                   f"val {r['val_best']:.1f} against {other['val_best']:.1f} mm², "
+                   f"test {r['test']['patch_cd_mm2']:.1f} against {other['test']['patch_cd_mm2']:.1f} mm² (patch CD, kept weights).")
     return out + [""] if out else []
 
 
@@ -397,8 +397,8 @@ def _per_press_lines(results: dict) -> list[str]:
     def cell(v):
         return "–" if v is None else f"{v:.1f}"
 
-    lines = ["Test patch CD press by press (mm², kept weights; bold: better than the baseline; –: no point over ε):",
-             "",
+    lines = ["Test patch CD press by press (mm², kept weights; bold: better than the baseline; "
+             "–: no point over ε):", "",
              "| press | " + " | ".join(label for label, _ in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for k in keys:
         b = per["baseline"][k]
