@@ -415,8 +415,10 @@ def _per_press_lines(results: dict) -> list[str]:
     big = {label: sum(v is None or v > 50 for v in per[label].values()) for label, _ in cols}
     nd_cols = [label for label, _ in cols[1:]]
     med_gap = [float(np.median(stats[label]) - np.median(stats["baseline"])) for label in nd_cols]
-    lines += ["", f"Reading: the NDCF runs' median press is {min(med_gap):+.1f} to {max(med_gap):+.1f} mm² from the "
-              f"baseline's ({np.median(stats['baseline']):.1f}); their means are set by the few presses over 50 mm² "
+    close = sum(abs(g) <= 3 for g in med_gap)
+    lines += ["", f"Reading: the reported NDCF's median press is {med_gap[0]:+.1f} mm² from the baseline's "
+              f"({np.median(stats['baseline']):.1f}), and {close} of the {len(nd_cols)} NDCF runs have a median within "
+              f"3 mm² of it; their means are set by the few presses over 50 mm² "
               f"or without a patch ({min(big[label] for label in nd_cols)} to {max(big[label] for label in nd_cols)} "
               f"per run; the baseline has {big['baseline']}), and which presses those are changes from run to run."]
     return lines + [""]
