@@ -244,3 +244,10 @@ def test_evaluate_through_evaluate_family(tmp_path, monkeypatch):
     assert metrics["label"] == "baseline" and metrics["trials"] == 1
     assert metrics["iou"] > 0.8 and metrics["geometry_cd_mm2"] < 1.0 and metrics["patch_cd_mm2"] is not None
     assert (tmp_path / "eval" / "trials.json").is_file()
+    # `contactkit train eval … eval.all_rotations=true`: the overrides reach the baseline as they reach NDCF.
+    trials.append(box_trial(CUBE_LO, CUBE_HI, seed=10, key="cube_r1"))
+    trials[-1]["rotation"] = 1
+    model = template_model(n_partial=256, n_surface_out=512, n_patch_out=64)
+    assert nb.evaluate(model, tmp_path / "data", tmp_path / "e1", {"split": "test"})["trials"] == 1
+    assert nb.evaluate(model, tmp_path / "data", tmp_path / "e2",
+                       {"split": "test", "eval_overrides": {"all_rotations": True}})["trials"] == 2

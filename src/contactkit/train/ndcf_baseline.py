@@ -259,12 +259,13 @@ def evaluate(model: NdcfBaselineModel, data_dir: Path, out_dir: Path, opts: Mapp
     """Table 4.1 / 4.2 metrics on ``opts['split']`` via :func:`contactkit.train.ndcf_eval.evaluate_family`.
 
     The checkpoint config's ``eval`` section may set ``limit``, ``all_rotations``
-    and ``mesh_depth``; each trial's partial cloud is drawn with its trial index as seed.
+    and ``mesh_depth``, and ``opts['eval_overrides']`` (``contactkit train eval … eval.KEY=VALUE``)
+    overrides it, as for NDCF; each trial's partial cloud is drawn with its trial index as seed.
     """
     from contactkit.train.ndcf_eval import evaluate_family
 
     ckpt = opts.get("checkpoint") or {}
-    ecfg = dict((ckpt.get("config") or {}).get("eval") or {})
+    ecfg = {**dict((ckpt.get("config") or {}).get("eval") or {}), **dict(opts.get("eval_overrides") or {})}
     picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
     depth = int(ecfg.get("mesh_depth", 6))
     return evaluate_family(lambda m, t: predict(m, t, rng=int(t.get("trial", 0)), mesh_depth=depth), model,
