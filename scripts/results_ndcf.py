@@ -675,6 +675,9 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         "- Where NDCF's patch Chamfer comes from, split into missed and spurious contact, with oracle contact "
         "labellings of its own predicted surface: [ndcf_patch_analysis.md](ndcf_patch_analysis.md) "
         "(`python scripts/ndcf_patch_analysis.py`).",
+        "- The same kept weights on all four rotation copies of the test presses (48 trials, correlated copies "
+        "of 12 presses), a check of the headline on a larger sample: "
+        "[ndcf_all_rotations.md](ndcf_all_rotations.md).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
