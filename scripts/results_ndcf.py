@@ -373,7 +373,8 @@ def _seed_lines(nd: dict, rows: list[dict]) -> list[str]:
         seed = " ".join(o for o in r["overrides"] if o.startswith("seed="))
         out.append(f"- Seed noise: `{r['run']}` repeats `{other['run']}` with `{seed}`: "
                    f"val {r['val_best']:.1f} against {other['val_best']:.1f} mm², "
-                   f"test {r['test']['patch_cd_mm2']:.1f} against {other['test']['patch_cd_mm2']:.1f} mm² (patch CD, kept weights).")
+                   f"test {r['test']['patch_cd_mm2']:.1f} against {other['test']['patch_cd_mm2']:.1f} mm² "
+                   "(patch CD, kept weights).")
     return out + [""] if out else []
 
 
@@ -412,15 +413,16 @@ def _per_press_lines(results: dict) -> list[str]:
                        per[label][k] < per["baseline"][k] for k in keys) for label, _ in cols[1:]}
     lines.append(f"| presses better than the baseline (of {len(keys)}) | – | "
                  + " | ".join(str(wins[label]) for label, _ in cols[1:]) + " |")
-    big = {label: sum(v is None or v > 50 for v in per[label].values()) for label, _ in cols}
+    big = {label: sum(v is not None and v > 50 for v in per[label].values()) for label, _ in cols}
     nd_cols = [label for label, _ in cols[1:]]
     med_gap = [float(np.median(stats[label]) - np.median(stats["baseline"])) for label in nd_cols]
     close = sum(abs(g) <= 3 for g in med_gap)
     lines += ["", f"Reading: the reported NDCF's median press is {med_gap[0]:+.1f} mm² from the baseline's "
               f"({np.median(stats['baseline']):.1f}), and {close} of the {len(nd_cols)} NDCF runs have a median within "
               f"3 mm² of it; their means are set by the few presses over 50 mm² "
-              f"or without a patch ({min(big[label] for label in nd_cols)} to {max(big[label] for label in nd_cols)} "
-              f"per run; the baseline has {big['baseline']}), and which presses those are changes from run to run."]
+              f"({min(big[label] for label in nd_cols)} to {max(big[label] for label in nd_cols)} per run; the "
+              f"baseline has {big['baseline']}), and which presses those are changes from run to run. A press "
+              "without a patch is left out of the mean, as in the tables above."]
     return lines + [""]
 
 
