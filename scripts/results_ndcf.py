@@ -2,7 +2,7 @@
 """Reproduce docs/results/ndcf.md (thesis ch. IV on a CPU).
 
     python scripts/results_ndcf.py --preset cpu      # the documented run (about 80 min on 2 cores)
-    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (3 h more)
+    python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (4 h more)
     python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
 
 Steps (each timed; a step whose output exists is reused, so a killed run
@@ -325,8 +325,9 @@ def _train_variants(results: dict) -> list[dict]:
 def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
     if not rows:
         return []
-    out = ["`stage=train` with one of our contact-field options (docs/ndcf.md; `--extras`), each from the same "
-           "pretrained O for the same budget, its training length and ε picked on val as above; the first row is "
+    out = ["`stage=train` with one of our contact-field options or another seed (docs/ndcf.md; `--extras`), each "
+           "from the same pretrained O for the same budget, its training length and ε picked on val as above; the "
+           "first row is "
            "the reported NDCF:", "",
            "| run | options | val patch CD, kept weights | test deformed CD | test IoU | test patch CD, kept weights "
            "| test patch CD, final weights |", "|---|---|---|---|---|---|---|",
