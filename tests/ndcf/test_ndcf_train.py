@@ -141,6 +141,13 @@ def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_
     assert rec["selected"] == min(cands, key=lambda c: c["patch_cd_mm2"])["name"]
     steps = [c["step"] for c in cands]
     assert steps == sorted(steps) and all(0 <= c["train_seconds_total"] for c in cands[:-1])
+    # Beside each snapshot, fit wrote its step and training seconds; the candidates carry those seconds.
+    clocks = [json.loads(p.with_suffix(".json").read_text()) for p in snaps]
+    assert [c["step"] for c in clocks] == [int(p.stem.rsplit("=", 1)[1]) for p in snaps] == steps[:-1]
+    seconds = [c["train_seconds_total"] for c in clocks]
+    assert seconds == sorted(seconds) and seconds[0] > 0
+    assert [c["train_seconds_total"] for c in cands[:-1]] == pytest.approx(seconds)
+    assert load_checkpoint(Path(cands[0]["checkpoint"]))["train"]["train_seconds_from"] == "snapshot"
     chosen = load_checkpoint(run / "selected" / "checkpoint.pt")
     source = load_checkpoint(Path(next(c["checkpoint"] for c in cands if c["name"] == rec["selected"])))
     assert chosen["train"]["selected_from"] == rec["selected"]
@@ -153,6 +160,27 @@ def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_
     m0 = (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns
     assert select_snapshot(run, data, metric="patch_cd_mm2", split="train")["selected"] == rec["selected"]
     assert (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns == m0
+
+
+
+def test_select_scales_the_run_time_by_steps_for_a_snapshot_without_its_clock(trained, tmp_path):
+    """Runs fitted before fit wrote snap-….json: the snapshot's seconds are the run's share by steps."""
+    from contactkit.train.select import select_snapshot
+
+    data, _, _ = trained
+    run = tmp_path / "run"
+    fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
+                          f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
+                          "trainer.max_epochs=2", "trainer.max_time=null", "eval_after_fit=false",
+                          "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
+    snap = sorted((run / "snapshots").glob("snap-*.ckpt"), key=lambda p: int(p.stem.rsplit("=", 1)[1]))[0]
+    snap.with_suffix(".json").unlink()
+    rec = select_snapshot(run, data, metric="patch_cd_mm2", split="train")
+    first = next(c for c in rec["candidates"] if c["name"] == snap.stem)
+    total = load_checkpoint(run / "checkpoint.pt")["train"]
+    assert first["train_seconds_total"] == pytest.approx(
+        total["train_seconds_total"] * first["step"] / total["steps"])
+    assert load_checkpoint(Path(first["checkpoint"]))["train"]["train_seconds_from"] == "steps"
 
 
 def test_stage_contact_trains_t_alone_on_the_codes_evaluation_infers(trained, tmp_path):

@@ -174,9 +174,9 @@ def fit(cfg: dict) -> dict[str, Any]:
         # training length on a validation metric the family computes outside the loop (ndcf).
         from datetime import timedelta
 
-        callbacks.append(ModelCheckpoint(dirpath=str(run_dir / "snapshots"), monitor=None, save_top_k=-1,
-                                         train_time_interval=timedelta(minutes=float(cfg["snapshot_minutes"])),
-                                         filename="snap-{epoch}-{step}", save_weights_only=True))
+        callbacks.append(_snapshot_checkpoint(dirpath=str(run_dir / "snapshots"), monitor=None, save_top_k=-1,
+                                              train_time_interval=timedelta(minutes=float(cfg["snapshot_minutes"])),
+                                              filename="snap-{epoch}-{step}", save_weights_only=True))
     if ema_decay is not None:
         # An exponential moving average of the weights: Lightning validates it, the checkpoints hold it
         # (so the selection above picks among averaged weights) and it replaces the weights at the end.
@@ -219,6 +219,29 @@ def fit(cfg: dict) -> dict[str, Any]:
         else:
             print(f"[contactkit] no eval after fit: split {split!r} is empty (eval_split=… picks another)")
     return result
+
+
+def _snapshot_checkpoint(**kwargs):
+    """A ModelCheckpoint (``kwargs``) that also writes ``snap-….json`` beside each snapshot: the step it was
+    taken at and the training seconds until then (``train_seconds_total``, counted as the run's checkpoint
+    counts them). ``contactkit train select`` reports that as the snapshot's training time; a share of the
+    run's steps is not that when a stage works before its first step (stage=contact infers its codes first)."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    class Snapshots(ModelCheckpoint):
+        def on_train_start(self, trainer, pl_module) -> None:
+            super().on_train_start(trainer, pl_module)
+            self._clock0 = time.perf_counter()
+
+        def _save_checkpoint(self, trainer, filepath: str) -> None:
+            super()._save_checkpoint(trainer, filepath)
+            if trainer.is_global_zero:
+                own = time.perf_counter() - getattr(self, "_clock0", time.perf_counter())
+                Path(filepath).with_suffix(".json").write_text(json.dumps(
+                    {"step": int(trainer.global_step), "epoch": int(trainer.current_epoch),
+                     "train_seconds_total": _train_seconds_total(trainer, own)}))
+
+    return Snapshots(**kwargs)
 
 
 def _train_seconds_total(trainer, seconds: float) -> float:

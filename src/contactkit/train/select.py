@@ -13,15 +13,18 @@ whose validation metric is too costly to compute inside the training loop
 Layout (added to the run directory of ``contactkit.train.fit``)::
 
     snapshots/snap-epoch=E-step=S.ckpt     written during training
+    snapshots/snap-epoch=E-step=S.json     its step and training seconds (``train_seconds_total``)
     snapshots/<name>/checkpoint.pt         each candidate as a contactkit checkpoint
     snapshots/<name>/eval/metrics.json     its validation metrics
     selected/checkpoint.pt                 the chosen candidate (a copy)
     selected/selection.json                metric, split, every candidate's value, the choice
 
 The selected checkpoint's ``train`` section carries ``selected_from`` (the
-candidate's name), its epoch and step, and ``train_seconds_total`` scaled
-from the run's total by the step count (snapshots are taken on a time
-interval, so the scaling is exact up to one interval's rounding).
+candidate's name), its epoch and step, and ``train_seconds_total``: the
+training seconds until the snapshot, which ``fit`` writes beside it
+(``snap-….json``). For snapshots of runs older than that file, the run's
+total scaled by the step count (``train_seconds_from: steps``), which is
+off when a stage works before its first step.
 """
 
 from __future__ import annotations
@@ -65,8 +68,13 @@ def _as_checkpoint(final: dict, snap_path: Path, out: Path) -> Path:
     steps_total = max(int(train.get("steps") or 0), 1)
     step = int(snap.get("global_step", 0))
     total_s = train.get("train_seconds_total", train.get("seconds"))
+    clock = snap_path.with_suffix(".json")
+    if clock.is_file():  # written by fit beside the snapshot: its own training seconds
+        seconds, source = json.loads(clock.read_text()).get("train_seconds_total"), "snapshot"
+    else:
+        seconds, source = (float(total_s) * step / steps_total) if total_s else None, "steps"
     train.update({"epochs": int(snap.get("epoch", 0)), "steps": step, "snapshot": snap_path.name,
-                  "train_seconds_total": (float(total_s) * step / steps_total) if total_s else None})
+                  "train_seconds_total": seconds, "train_seconds_from": source})
     fields = {k: final[k] for k in _CHECKPOINT_FIELDS if k != "state_dict"}
     return save_checkpoint(out, **fields, state_dict=state, train=train)
 
