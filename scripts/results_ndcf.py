@@ -60,6 +60,29 @@ TRAIN_VARIANTS = {
     "wrenchline_ema_seed1": ["model.contact_inputs=wrench_line", "optim.ema_decay=0.999", "seed=1"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
+# NDCF's inference settings, picked on the val presses for each run's kept weights (4.4.2: η of Eq. 4.6, ε
+# and the number of latent steps, by grid search); the kept weights themselves are picked with the ε grid of
+# the experiment's eval section alone, every snapshot at the preset's η and steps.
+INFERENCE_GRID = {"select_eps": [0.05, 0.1, 0.2, 0.3, 0.5], "select_eta": [1e-4, 1e-3, 1e-2],
+                  "select_steps": [50, 100, 200]}
+
+
+def _test_eval(run_dir: Path, data: Path, p: dict) -> None:
+    """Pick the run's training length on val (if not done), then evaluate its kept weights on test; an NDCF
+    run's test evaluation first picks its inference settings on val (INFERENCE_GRID). Reused when done."""
+    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.train.fit import evaluate
+    from contactkit.train.select import select_snapshot
+
+    if not (run_dir / "selected" / "selection.json").is_file():
+        select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
+                        eval_overrides={"limit": p["limit"]} if p["limit"] else None)
+    grid = INFERENCE_GRID if load_checkpoint(run_dir / "checkpoint.pt")["family"] == "ndcf" else None
+    test_file = run_dir / "selected" / "eval" / "metrics.json"
+    done = json.loads(test_file.read_text()) if test_file.is_file() else None
+    if done is None or (grid and "grid" not in (done.get("eps_selection") or {})):
+        over = {**(grid or {}), **({"limit": p["limit"]} if p["limit"] else {})}
+        evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test", eval_overrides=over or None)
 
 
 def _git_rev() -> str:
@@ -199,9 +222,6 @@ def main(argv=None) -> int:
     if time.perf_counter() - t > 60:
         times["train (two runs at a time) + eval of the final weights"] = time.perf_counter() - t
 
-    from contactkit.train.fit import evaluate
-    from contactkit.train.select import select_snapshot
-
     results = {}
     for name, (run_dir, _, _) in jobs_.items():
         final = json.loads((run_dir / "eval" / "metrics.json").read_text())
@@ -211,10 +231,8 @@ def main(argv=None) -> int:
             continue
         t = time.perf_counter()
         sel_file = run_dir / "selected" / "eval" / "metrics.json"
-        if not sel_file.is_file():
-            select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
-                            eval_overrides={"limit": p["limit"]} if p["limit"] else None)
-            evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test")
+        _test_eval(run_dir, data, p)
+        if time.perf_counter() - t > 5:
             times[f"select on val + test eval ({name})"] = time.perf_counter() - t
         res = json.loads(sel_file.read_text())
         res["train"] = load_checkpoint(run_dir / "selected" / "checkpoint.pt")["train"]
@@ -432,20 +450,13 @@ def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
     learning rate, best val patch CD and the test patch CD of its val-picked weights."""
     from omegaconf import OmegaConf
 
-    from contactkit.train.fit import evaluate
-    from contactkit.train.select import select_snapshot
-
     rows = []
     for run_dir in sorted(runs.glob("ndcf_cpu_contact*")):
         if not (run_dir / "config.yaml").is_file() or not list((run_dir / "snapshots").glob("snap-*.ckpt")):
             continue
         cfg = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"))
-        if not (run_dir / "selected" / "selection.json").is_file():
-            select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
-                            eval_overrides={"limit": p["limit"]} if p["limit"] else None)
+        _test_eval(run_dir, data, p)
         test_file = run_dir / "selected" / "eval" / "metrics.json"
-        if not test_file.is_file():
-            evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test")
         sel = json.loads((run_dir / "selected" / "selection.json").read_text())
         test = json.loads(test_file.read_text())
         final = json.loads((run_dir / "eval" / "metrics.json").read_text()) if (

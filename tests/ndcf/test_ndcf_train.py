@@ -96,6 +96,27 @@ def test_eps_is_selected_on_a_split_and_the_default_eps_reported_beside_it(train
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["eps_selection"]["eps"] == sel["eps"]
 
 
+def test_eta_steps_and_eps_are_selected_as_a_grid_on_a_split(trained, tmp_path):
+    """4.4.2: η, ε and the number of latent steps picked on a validation split; evaluation then uses them."""
+    data, _, train = trained
+    m = evaluate(Path(train["checkpoint"]), data, split="train", out_dir=tmp_path / "eval",
+                 eval_overrides={"select_eps": [0.0, 0.95], "select_eta": [1e-3, 10.0], "select_steps": [1, 6],
+                                 "select_split": "train", "limit": 1})
+    sel = m["eps_selection"]
+    grid = sel["grid"]
+    assert {(g["eta"], g["steps"], g["eps"]) for g in grid} == {
+        (eta, st, e) for eta in (1e-3, 10.0) for st in (1, 6) for e in (0.0, 0.95)}
+    best = min(grid, key=lambda g: g["val_patch_cd_mm2"])
+    assert (sel["eta"], sel["steps"], sel["eps"]) == (best["eta"], best["steps"], best["eps"])
+    assert (m["inference"]["eta"], m["inference"]["steps"], m["inference"]["eps"]) == (
+        sel["eta"], sel["steps"], sel["eps"])
+    # The settings change the inferred code, so the grid's values differ between them (ε = 0: the whole surface).
+    assert len({round(g["val_patch_cd_mm2"], 6) for g in grid if g["eps"] == 0.0}) > 1
+    with pytest.raises(ContactkitError, match="needs presses in split 'nope'"):
+        evaluate(Path(train["checkpoint"]), data, split="train", out_dir=tmp_path / "e2",
+                 eval_overrides={"select_eta": [1e-3], "select_split": "nope", "limit": 1})
+
+
 @pytest.mark.parametrize("experiment, extra", [
     ("ndcf_pretrain_cpu", []),
     ("ndcf_cpu", ["stage=train"]),

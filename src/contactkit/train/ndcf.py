@@ -384,6 +384,8 @@ class InferenceConfig:
     """Partial points the code is inferred from (all 8 cameras, resampled)."""
     steps: int | None = None
     """Latent optimisation steps (default: the model's infer_steps, 100)."""
+    eta: float | None = None
+    """η of Eq. 4.6, the latent regulariser (default: the model's eta, 1e-3)."""
     resolution: int = 64
     """Marching-cubes grid (64³-equivalent, coarse to fine)."""
     coarse: int = 4
@@ -397,15 +399,22 @@ class InferenceConfig:
     select_eps: tuple[float, ...] = ()
     """Candidates for ε: when given, evaluation picks the one with the lowest mean patch Chamfer on the
     ``val`` split first (4.5.3 selects its inference settings on validation presses), then uses it."""
+    select_eta: tuple[float, ...] = ()
+    """Candidates for η, searched on the same split as a grid with ``select_steps`` and ``select_eps``
+    (4.4.2: "a small validation set to select the choice of η, ε and the number of gradient descent
+    iterations"); empty: ``eta`` alone."""
+    select_steps: tuple[int, ...] = ()
+    """Candidates for the number of latent steps (with ``select_eta``); empty: ``steps`` alone."""
     select_split: str = "val"
-    """The split ε is selected on."""
+    """The split the settings are selected on."""
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "InferenceConfig":
         names = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: v for k, v in dict(cfg or {}).items() if k in names}
-        if "select_eps" in kwargs:
-            kwargs["select_eps"] = tuple(float(e) for e in kwargs["select_eps"] or ())
+        for key, kind in (("select_eps", float), ("select_eta", float), ("select_steps", int)):
+            if key in kwargs:
+                kwargs[key] = tuple(kind(e) for e in kwargs[key] or ())
         return cls(**kwargs)
 
 
@@ -428,7 +437,8 @@ def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | 
     partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, rng=rng))[None]
     wrench = torch.as_tensor(np.asarray(trial["wrench"], np.float32))[None]
     t0 = time.perf_counter()
-    phi = infer_latent(model, partial, wrench, steps=icfg.steps, generator=torch.Generator().manual_seed(rng))
+    phi = infer_latent(model, partial, wrench, steps=icfg.steps, eta=icfg.eta,
+                       generator=torch.Generator().manual_seed(rng))
     t1 = time.perf_counter()
     lo, hi = mesh_box(model, icfg.pad)
     verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
@@ -453,9 +463,9 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     # Evaluating the split ε is selected on: the selection's predictions are the evaluation's
     # (same trials, same seeds; only the patch threshold differs), so they are not computed twice.
     reuse: dict[str, dict] | None = {} if opts.get("split", "test") == icfg.select_split else None
-    if icfg.select_eps:
+    if icfg.select_eps or icfg.select_eta or icfg.select_steps:
         selection = select_eps(model, data_dir, icfg, limit=ecfg.get("limit"), predictions=reuse)
-        icfg = dataclasses.replace(icfg, eps=selection["eps"])
+        icfg = dataclasses.replace(icfg, eps=selection["eps"], eta=selection["eta"], steps=selection["steps"])
     at_default: list[float] = []  # with a selected ε, the patch Chamfer at the model's own ε too (transparency)
 
     def _predict(m, t):
@@ -482,34 +492,63 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
 
 def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: int | None = None,
                predictions: dict[str, dict] | None = None) -> dict:
-    """The ε of ``icfg.select_eps`` with the lowest mean contact-patch Chamfer on the val presses.
+    """The inference settings with the lowest mean contact-patch Chamfer on the val presses (4.4.2).
 
-    predictions: when given, each press's :func:`predict` output is stored in it by trial key.
+    A grid: every η of ``icfg.select_eta`` (or ``icfg.eta``) × every step count of ``icfg.select_steps``
+    (or ``icfg.steps``), each inferring and meshing every press once, × every ε of ``icfg.select_eps``
+    (or ``icfg.eps``), which only re-thresholds the patch. predictions: when given, each press's
+    :func:`predict` output at the chosen η and steps is stored in it by trial key.
     """
+    import itertools
+
     from contactkit.train.ndcf_data import load_split
     from contactkit.train.ndcf_eval import patch_chamfer
 
     trials = [t for t in load_split(data_dir, icfg.select_split) if int(t.get("rotation", 0)) == 0][: limit or None]
     if not trials:
-        raise ContactkitError(f"data={data_dir}: eval.select_eps needs presses in split {icfg.select_split!r}; "
-                              "it is empty")
-    scores: dict[float, list[float]] = {e: [] for e in icfg.select_eps}
-    for i, t in enumerate(trials):
-        pred = predict(model, t, icfg, rng=int(t["trial"]))
-        if predictions is not None:
-            predictions[t["__key__"]] = pred
-        for e in icfg.select_eps:
-            cd = patch_chamfer(pred["surface_samples"][pred["surface_prob"] > e], t, rng=i)
-            if cd is not None:
-                scores[e].append(cd)
-    # A candidate that leaves presses without a patch is judged on the presses it covers, as the
-    # metric is; one that covers none cannot win.
-    mean = {e: (float(np.mean(v)) if v else float("inf")) for e, v in scores.items()}
-    best = min(mean, key=mean.get)
-    print(f"[contactkit] eval NDCF: eps selected on {len(trials)} {icfg.select_split} presses: {best} "
-          f"(mean patch CD by eps: {', '.join(f'{e}: {m:.2f}' for e, m in mean.items())})", flush=True)
-    return {"eps": best, "val_presses": len(trials), "val_patch_cd_mm2": {str(e): m for e, m in mean.items()},
-            "val_without_patch": {str(e): len(trials) - len(v) for e, v in scores.items()}}
+        raise ContactkitError(f"data={data_dir}: selecting inference settings (eval.select_eps, select_eta, "
+                              f"select_steps) needs presses in split {icfg.select_split!r}; it is empty")
+    etas = icfg.select_eta or (model.cfg.eta if icfg.eta is None else icfg.eta,)
+    steps_ = icfg.select_steps or (model.cfg.infer_steps if icfg.steps is None else icfg.steps,)
+    epss = icfg.select_eps or (model.cfg.contact_threshold if icfg.eps is None else icfg.eps,)
+    grid: list[dict] = []
+    kept: tuple[float, dict] = (float("inf"), {})  # the best η and steps so far: its score, its predictions
+    for eta, steps in itertools.product(etas, steps_):
+        run = dataclasses.replace(icfg, eta=float(eta), steps=int(steps))
+        scores: dict[float, list[float]] = {e: [] for e in epss}
+        preds = {}
+        for i, t in enumerate(trials):
+            pred = predict(model, t, run, rng=int(t["trial"]))
+            if predictions is not None:
+                preds[t["__key__"]] = pred
+            for e in epss:
+                cd = patch_chamfer(pred["surface_samples"][pred["surface_prob"] > e], t, rng=i)
+                if cd is not None:
+                    scores[e].append(cd)
+        # A candidate that leaves presses without a patch is judged on the presses it covers, as the
+        # metric is; one that covers none cannot win.
+        for e, v in scores.items():
+            grid.append({"eta": float(eta), "steps": int(steps), "eps": float(e),
+                         "val_patch_cd_mm2": float(np.mean(v)) if v else float("inf"),
+                         "without_patch": len(trials) - len(v)})
+        score = min(g["val_patch_cd_mm2"] for g in grid[-len(epss):])
+        if score < kept[0] or not kept[1]:
+            kept = (score, preds)
+        if len(etas) * len(steps_) > 1:
+            print(f"[contactkit] eval NDCF: eta {eta:g}, {steps} steps: mean val patch CD by eps: "
+                  + ", ".join(f"{g['eps']}: {g['val_patch_cd_mm2']:.2f}" for g in grid[-len(epss):]), flush=True)
+    best = min(grid, key=lambda g: g["val_patch_cd_mm2"])
+    if predictions is not None:
+        predictions.update(kept[1])
+    at = [g for g in grid if g["eta"] == best["eta"] and g["steps"] == best["steps"]]
+    by_eps = ", ".join(f"{g['eps']}: {g['val_patch_cd_mm2']:.2f}" for g in at)
+    print(f"[contactkit] eval NDCF: inference settings selected on {len(trials)} {icfg.select_split} presses: "
+          f"eps {best['eps']}, eta {best['eta']:g}, {best['steps']} steps (mean patch CD by eps there: {by_eps})",
+          flush=True)
+    return {"eps": best["eps"], "eta": best["eta"], "steps": best["steps"], "val_presses": len(trials),
+            "val_patch_cd_mm2": {str(g["eps"]): g["val_patch_cd_mm2"] for g in at},
+            "val_without_patch": {str(g["eps"]): g["without_patch"] for g in at},
+            **({"grid": grid} if len(etas) * len(steps_) > 1 else {})}
 
 
 def evaluate_nominal(model: NdcfModel, data_dir: Path, split: str) -> dict:
