@@ -268,6 +268,30 @@ def _eps02(nd: dict) -> str:
     return "see trials.json" if v is None else f"{v:.2f} mm²"
 
 
+def _settings_line(nd: dict) -> str:
+    """How NDCF's inference settings (ε; with the grid also η and the latent steps) were picked on val."""
+    sel = nd.get("eps_selection")
+    if not sel:
+        return ""
+    by_eps = ", ".join(f"{e} ({m:.1f} mm²)" for e, m in sel["val_patch_cd_mm2"].items())
+    tail = f" The thesis's ε = 0.2 with these η and steps, on the test presses: {_eps02(nd)}."
+    if "grid" not in sel:
+        return (f"NDCF's contact threshold ε = {sel['eps']} was picked on the {sel['val_presses']} val presses from "
+                f"{by_eps} (mean val patch CD), as 4.5.3 selects its inference settings on validation presses."
+                + tail)
+    grid = sel["grid"]
+    values = {k: sorted({g[k] for g in grid}) for k in ("eta", "steps", "eps")}
+    default = [g for g in grid if g["eta"] == 1e-3 and g["steps"] == 100]
+    at_default = (f" At the preset's η = 0.001 and 100 steps the best ε gave "
+                  f"{min(g['val_patch_cd_mm2'] for g in default):.1f} mm² on val." if default else "")
+    return (f"NDCF's inference settings were picked on the {sel['val_presses']} val presses by grid search, as "
+            "4.4.2 picks η of Eq. 4.6, ε and the number of latent steps: η ∈ {"
+            + ", ".join(f"{v:g}" for v in values["eta"]) + "}, steps ∈ {" + ", ".join(map(str, values["steps"]))
+            + "}, ε ∈ {" + ", ".join(f"{v:g}" for v in values["eps"]) + f"}} ({len(grid)} settings, mean val patch "
+            f"CD). Picked: ε = {sel['eps']:g}, η = {sel['eta']:g}, {sel['steps']} steps; val patch CD by ε there: "
+            f"{by_eps}.{at_default}" + tail)
+
+
 def _row(label: str, res: dict) -> str:
     a = res["summary"]["all"]
     return (f"| {label} | {a['trials']} | {_fmt(a['geometry_cd_mm2'])} | {_fmt(a['iou'])} | "
@@ -344,7 +368,8 @@ def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
     if not rows:
         return []
     out = ["`stage=train` with one of our contact-field options or another seed (docs/ndcf.md; `--extras`), each "
-           "from the same pretrained O for the same budget, its training length and ε picked on val as above; the "
+           "from the same pretrained O for the same budget, its training length and inference settings picked on val "
+           "as above; the "
            "first row is "
            "the reported NDCF:", "",
            "| run | options | val patch CD, kept weights | test deformed CD | test IoU | test patch CD, kept weights "
@@ -514,10 +539,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "| thesis Table 4.1, NDCF (sim, 298 presses) | 298 | 0.910 (0.158) | 0.987 (0.007) | 22.840 (40.414) | 2 |",
         "| thesis Table 4.1, baseline | 298 | 5.746 (1.091) | 0.817 (0.058) | 36.537 (19.046) | – |",
         "",
-        (f"NDCF's contact threshold ε = {nd['eps_selection']['eps']} was picked on the {nd['eps_selection']['val_presses']} "
-         "val presses from " + ", ".join(f"{e} ({m:.1f} mm²)" for e, m in nd["eps_selection"]["val_patch_cd_mm2"].items())
-         + " (mean val patch CD), as 4.5.3 selects its inference settings on validation presses; the thesis's "
-         "ε = 0.2 on the test presses: " + _eps02(nd) + ".") if nd.get("eps_selection") else "",
+        _settings_line(nd),
         "",
         "Bars of the issue: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".",
         "",
@@ -692,6 +714,8 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         "- The same kept weights on all four rotation copies of the test presses (48 trials, correlated copies "
         "of 12 presses), a check of the headline on a larger sample: "
         "[ndcf_all_rotations.md](ndcf_all_rotations.md).",
+        "- The same kept weights, with the settings each picked on val, on over a hundred new held-out presses, a far larger "
+        "test than these 12: [ndcf_heldout.md](ndcf_heldout.md) (`python scripts/results_ndcf_heldout.py`).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",

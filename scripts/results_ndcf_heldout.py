@@ -1,0 +1,223 @@
+#!/usr/bin/env python
+"""Reproduce docs/results/ndcf_heldout.md: the kept weights of docs/results/ndcf.md on more held-out presses.
+
+    python scripts/results_ndcf_heldout.py            # after scripts/results_ndcf.py --preset cpu (about 25 min)
+
+The test split of the CPU preset has 12 presses, too few to tell apart two
+methods whose patch Chamfer swings by several mm² from seed to seed. This
+script draws new presses from the same generator (``contactkit sim press``,
+same seed, press indices after the preset's, so none was trained on or used
+for any choice), labels them into an ``ndcf`` dataset whose presses are all
+in ``test`` (rotation copy 0 only), and evaluates on it every run of the
+work folder that kept weights picked on the preset's val presses: each with
+the ε, η and latent steps it picked there (no selection on these presses). The page reports
+mean, median, per-press wins against the 4.5.1 baseline and a paired
+bootstrap interval of the difference in means.
+
+Steps are reused when their output exists, so a killed run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from results_ndcf import PRESETS, TRAIN_VARIANTS, _git_rev  # noqa: E402
+
+METRICS = ("geometry_cd_mm2", "iou", "patch_cd_mm2")
+LABELS = {"geometry_cd_mm2": "deformed CD mm²", "iou": "IoU", "patch_cd_mm2": "patch CD mm²"}
+BIG = 50.0  # mm²: a patch CD over this is a patch in the wrong place (docs/results/ndcf.md, press table)
+
+
+def _runs(runs: Path) -> list[tuple[str, str, Path]]:
+    """(key, label, run dir) of every run with val-picked weights: the baseline first, then NDCF as reported."""
+    cands = [("baseline", "4.5.1 baseline", runs / "ndcf_baseline_cpu"),
+             ("ndcf_train", "NDCF (`stage=train`, reported)", runs / "ndcf_cpu_train"),
+             ("baseline_template", "template baseline", runs / "ndcf_baseline_template_cpu"),
+             ("ndcf", "NDCF + `stage=contact` (not adopted)", runs / "ndcf_cpu_contact"),
+             ("ndcf_band", "NDCF + `stage=contact` with a 1.5 mm band (not adopted)", runs / "ndcf_cpu_contact_band"),
+             *((f"ndcf_train_{n}", f"NDCF variant `{n}`: " + " ".join(opts), runs / f"ndcf_cpu_train_{n}")
+               for n, opts in TRAIN_VARIANTS.items())]
+    return [(k, label, d) for k, label, d in cands if (d / "selected" / "checkpoint.pt").is_file()]
+
+
+def _paired_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of a − b over presses and its 95 % bootstrap interval (presses resampled with replacement)."""
+    d = a - b
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--work", default=str(ROOT / "results-work" / "ndcf"),
+                    help="the work folder of scripts/results_ndcf.py (its runs are evaluated)")
+    ap.add_argument("--presses", type=int, default=150, help="new presses to draw (some are quarantined or pruned)")
+    ap.add_argument("--seed", type=int, default=0, help="the generator's seed (the preset's)")
+    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_heldout.md"))
+    args = ap.parse_args(argv)
+    work = Path(args.work).resolve()
+    runs, held = work / "runs", work / "heldout"
+    raw, out = held / "raw", held / "out"
+    data = out / "datasets" / "ndcf"
+    start = PRESETS["cpu"]["presses"]  # after the preset's presses: none of these was seen
+    times: dict[str, float] = {}
+
+    import torch
+
+    torch.set_num_threads(2)
+    from contactkit.pipeline import jobs
+    from contactkit.train.fit import evaluate
+
+    found = _runs(runs)
+    if not any(k == "baseline" for k, _, _ in found) or not any(k == "ndcf_train" for k, _, _ in found):
+        raise SystemExit(f"{runs}: no kept weights of the baseline and NDCF; run scripts/results_ndcf.py first")
+    t = time.perf_counter()
+    jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={args.presses}", f"generate.start={start}",
+                              "generate.terrain=all", f"generate.seed={args.seed}"])
+    times["generate"] = time.perf_counter() - t
+    t = time.perf_counter()
+    jobs.run("ndcf", [f"raw={raw}", f"out={out}", "samples.rotations=1", "samples.split.fractions.train=0",
+                      "samples.split.fractions.val=0", "samples.split.fractions.test=1"])
+    times["label"] = time.perf_counter() - t
+    manifest = json.loads((data / "manifest.json").read_text())
+
+    per: dict[str, dict[str, dict]] = {}
+    eps: dict[str, dict | None] = {}
+    for key, label, run_dir in found:
+        sel = run_dir / "selected"
+        own = json.loads((sel / "eval" / "metrics.json").read_text()) if (sel / "eval" / "metrics.json").is_file() \
+            else {}
+        chosen = own.get("eps_selection")
+        # ε, η and steps as picked on the preset's val presses; nothing is selected on these presses.
+        eps[key] = {k: chosen.get(k) for k in ("eps", "eta", "steps") if chosen.get(k) is not None} if chosen \
+            else None
+        over = {"select_eps": [], "select_eta": [], "select_steps": [], **eps[key]} if eps[key] else {}
+        out_dir = sel / "eval_heldout"
+        done = json.loads((out_dir / "metrics.json").read_text()) if (out_dir / "metrics.json").is_file() else None
+        stale = done is not None and any((done.get("inference") or {}).get(k) != v for k, v in (eps[key] or {}).items())
+        if done is None or stale:
+            t = time.perf_counter()
+            evaluate(sel / "checkpoint.pt", data, split="test", out_dir=out_dir, eval_overrides=over)
+            times[f"eval ({key})"] = time.perf_counter() - t
+            print(f"[heldout] {key}: evaluated in {times[f'eval ({key})']:.0f} s", flush=True)
+        per[key] = {r["key"]: r for r in json.loads((out_dir / "trials.json").read_text())}
+    _write_doc(Path(args.doc), args, start, manifest, found, per, eps, times, work)
+    print(f"wrote {args.doc}")
+    return 0
+
+
+def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, times, work: Path) -> None:
+    keys = sorted(per["baseline"])
+    n_gen = args.presses
+    n_press = len(keys)
+    errors = work / "heldout" / "raw" / "errors.jsonl"
+    quarantined = sum(1 for line in errors.read_text().splitlines() if line.strip()) if errors.is_file() else 0
+
+    def col(key: str, metric: str) -> np.ndarray:
+        return np.array([np.nan if per[key][k][metric] is None else per[key][k][metric] for k in keys], float)
+
+    base_patch = col("baseline", "patch_cd_mm2")
+    lines = [
+        "# NDCF on more held-out presses",
+        "",
+        f"_Written by `python scripts/results_ndcf_heldout.py` at git revision `{_git_rev()}`, "
+        f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
+        "",
+        "The kept weights of [ndcf.md](ndcf.md), each run with the training length and the inference settings "
+        f"(ε, η, latent steps) it picked on the preset's 17 val presses, on {n_press} new presses: {n_gen} drawn "
+        "from the same generator and seed as the preset's presses, with "
+        f"indices {start} to {start + n_gen - 1} (the preset used 0 to {start - 1}), so none was trained on or "
+        f"used for a choice; {quarantined} quarantined by the simulation check, "
+        f"{len(manifest['ndcf']['pruned'])} pruned for contact area under 1e-5 m², as in the preset. Rotation "
+        "copy 0 of each press; the same metrics (thesis 4.5.2). Nothing was selected on these presses.",
+        "",
+        "| method | ε, η, latent steps (picked on val) | presses | deformed CD mm² | IoU | "
+        f"patch CD mm² mean (std) | patch CD median | patch CD > {BIG:g} | "
+        "presses better than the baseline on patch CD | no patch |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    summary: dict[str, dict] = {}
+    for key, label, _ in found:
+        geo, iou, patch = col(key, "geometry_cd_mm2"), col(key, "iou"), col(key, "patch_cd_mm2")
+        ok = ~np.isnan(patch)
+        both = ok & ~np.isnan(base_patch)
+        wins = int(np.sum(patch[both] < base_patch[both])) if key != "baseline" else None
+        summary[key] = {"presses": n_press, "geometry_cd_mm2": float(np.mean(geo)), "iou": float(np.mean(iou)),
+                        "patch_cd_mm2": float(np.mean(patch[ok])), "patch_cd_median": float(np.median(patch[ok])),
+                        "patch_cd_over_50": int(np.sum(patch[ok] > BIG)), "wins": wins,
+                        "no_patch": int(np.sum(~ok)), "eps": eps.get(key)}
+        s = summary[key]
+        st = eps.get(key)
+        settings = ", ".join("–" if st.get(k) is None else f"{st[k]:g}" for k in ("eps", "eta", "steps")) \
+            if st else "–"
+        lines.append(f"| {label} | {settings} | {n_press} | {np.mean(geo):.3f} ({np.std(geo):.3f}) | "
+                     f"{np.mean(iou):.3f} ({np.std(iou):.3f}) | {s['patch_cd_mm2']:.2f} ({np.std(patch[ok]):.2f}) | "
+                     f"{s['patch_cd_median']:.2f} | {s['patch_cd_over_50']} | "
+                     f"{'–' if wins is None else f'{wins} of {int(both.sum())}'} | {s['no_patch']} |")
+    lines += ["", "Reported NDCF minus the 4.5.1 baseline, mean over the presses both cover, with a 95 % paired "
+              "bootstrap interval (10 000 resamples of the presses; an interval that excludes 0 is a difference "
+              "these presses resolve):", "",
+              "| metric | NDCF | baseline | NDCF − baseline | 95 % interval | better |", "|---|---|---|---|---|---|"]
+    diffs = {}
+    for metric in METRICS:
+        a, b = col("ndcf_train", metric), col("baseline", metric)
+        m = ~np.isnan(a) & ~np.isnan(b)
+        d, lo, hi = _paired_ci(a[m], b[m])
+        better = (d > 0) if metric == "iou" else (d < 0)
+        resolved = lo > 0 or hi < 0
+        diffs[metric] = {"ndcf": float(a[m].mean()), "baseline": float(b[m].mean()), "diff": d, "ci95": [lo, hi],
+                         "presses": int(m.sum())}
+        lines.append(f"| {LABELS[metric]} | {a[m].mean():.3f} | {b[m].mean():.3f} | {d:+.3f} | "
+                     f"[{lo:+.3f}, {hi:+.3f}] | {('NDCF' if better else 'baseline') if resolved else 'unresolved'} |")
+    # Per terrain, patch CD: where the failures are.
+    terr = {0: "box", 1: "curves", 2: "ridges"}
+    lines += ["", "Patch CD by terrain (mean / median, mm²):", "",
+              "| method | " + " | ".join(f"{terr[t]} ({sum(per['baseline'][k]['terrain'] == t for k in keys)})"
+                                        for t in terr) + " |", "|---" * 4 + "|"]
+    for key, label, _ in found:
+        cells = []
+        for t in terr:
+            v = np.array([per[key][k]["patch_cd_mm2"] for k in keys if per[key][k]["terrain"] == t
+                          and per[key][k]["patch_cd_mm2"] is not None], float)
+            cells.append(f"{v.mean():.1f} / {np.median(v):.1f}" if len(v) else "–")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    s_nd, s_bl = summary["ndcf_train"], summary["baseline"]
+    bars = {"IoU ≥ 0.95": s_nd["iou"] >= 0.95, "deformed CD < 2 mm²": s_nd["geometry_cd_mm2"] < 2.0,
+            "beats the baseline on deformed CD": s_nd["geometry_cd_mm2"] < s_bl["geometry_cd_mm2"],
+            "on IoU": s_nd["iou"] > s_bl["iou"], "on patch CD (mean)": s_nd["patch_cd_mm2"] < s_bl["patch_cd_mm2"]}
+    lines += ["", "Bars of the issue on these presses (reported NDCF): "
+              + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".", "",
+              "Wall time of each step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
+              + " (steps reused from an earlier run are not listed).", "",
+              "## Reproduce", "", "```", "python scripts/results_ndcf.py --preset cpu   # the runs (reused if present)",
+              f"python scripts/results_ndcf_heldout.py --presses {n_gen}", "```", "", "which runs:", "", "```",
+              f"contactkit sim press --out HELD/raw --episodes {n_gen} --terrain all --seed {args.seed} "
+              f"generate.start={start}",
+              "contactkit pipeline run ndcf raw=HELD/raw out=HELD/out samples.rotations=1 "
+              "samples.split.fractions.train=0 samples.split.fractions.val=0 samples.split.fractions.test=1",
+              "contactkit train eval ckpt=RUNS/<run>/selected/checkpoint.pt data=HELD/out/datasets/ndcf "
+              "eval.select_eps=[] eval.select_eta=[] eval.select_steps=[] eval.eps=E eval.eta=H eval.steps=S "
+              "out=RUNS/<run>/selected/eval_heldout", "```", "",
+              "with E, H, S the ε, η and steps the run picked on the preset's val presses "
+              "(its `selected/eval/metrics.json`, `eps_selection`).", ""]
+    path.write_text("\n".join(lines))
+    record = {"revision": _git_rev(), "presses": n_press, "generated": n_gen, "start": start,
+              "quarantined": quarantined, "pruned": len(manifest["ndcf"]["pruned"]), "summary": summary,
+              "ndcf_minus_baseline": diffs, "bars": bars,
+              "per_press_patch_cd_mm2": {key: [per[key][k]["patch_cd_mm2"] for k in keys] for key, _, _ in found},
+              "press_keys": keys}
+    path.with_suffix(".json").write_text(json.dumps(record, indent=1))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
