@@ -329,7 +329,7 @@ def _variant_lines(rows: list[dict]) -> list[str]:
     out = ["`stage=contact` settings tried, each from the same final `stage=train` weights for the same "
            "budget, its length picked on val (the first row has the settings of `experiment=ndcf_cpu "
            "stage=contact`, picked as the best of these on val):", "",
-           "| run | band mm | learning rate | val patch CD, kept weights | test patch CD, kept weights | "
+           "| run | band mm | learning rate | val patch CD, kept weights and settings | test patch CD, kept weights | "
            "test patch CD, final weights |", "|---|---|---|---|---|---|"]
     rows = sorted(rows, key=lambda r: r["run"] != "ndcf_cpu_contact")
     for r in rows:
@@ -340,7 +340,11 @@ def _variant_lines(rows: list[dict]) -> list[str]:
 
 
 def _val_min(res: dict) -> float:
-    """The best val value among a run's selection candidates (inf: the run kept no snapshots)."""
+    """A run's val patch CD as reported: with NDCF's inference grid, the best grid point of its kept weights
+    (the settings its test figures use); otherwise the best of its selection candidates (inf: no snapshots)."""
+    grid = (res.get("eps_selection") or {}).get("grid")
+    if grid:
+        return min(g["val_patch_cd_mm2"] for g in grid)
     sel = res.get("selection")
     return min(c[sel["metric"]] for c in sel["candidates"]) if sel else float("inf")
 
@@ -372,8 +376,8 @@ def _train_variant_lines(nd: dict, rows: list[dict]) -> list[str]:
            "as above; the "
            "first row is "
            "the reported NDCF:", "",
-           "| run | options | val patch CD, kept weights | test deformed CD | test IoU | test patch CD, kept weights "
-           "| test patch CD, final weights |", "|---|---|---|---|---|---|---|",
+           "| run | options | val patch CD, kept weights and settings | test deformed CD | test IoU | "
+           "test patch CD, kept weights | test patch CD, final weights |", "|---|---|---|---|---|---|---|",
            f"| `ndcf_cpu_train` | (the thesis's) | {_val_best(nd)} | {nd['geometry_cd_mm2']:.3f} | {nd['iou']:.3f} | "
            f"{nd['patch_cd_mm2']:.1f} | {(nd.get('final_weights') or {}).get('patch_cd_mm2') or float('nan'):.1f} |"]
     for r in rows:
@@ -487,7 +491,7 @@ def _contact_variants(runs: Path, data: Path, p: dict) -> list[dict]:
         final = json.loads((run_dir / "eval" / "metrics.json").read_text()) if (
             run_dir / "eval" / "metrics.json").is_file() else {}
         rows.append({"run": run_dir.name, "band_mm": 1e3 * float(cfg["model"].get("contact_band") or 0.0),
-                     "lr": float(cfg["optim"]["lr"]), "val_best": min(c[sel["metric"]] for c in sel["candidates"]),
+                     "lr": float(cfg["optim"]["lr"]), "val_best": _val_min({**test, "selection": sel}),
                      "selected": sel["selected"], "test_patch_cd_mm2": test.get("patch_cd_mm2"),
                      "test_final_patch_cd_mm2": final.get("patch_cd_mm2")})
     return rows
@@ -594,7 +598,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         *_reading(nt, nd, nb, bl, bt),
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
-        f"every training length and ε was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
+        f"every training length and inference setting was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
         + (f"{_val_best(nb)} (with the band), " if nb else "")
         + f"{_val_best(nt)} (+ `stage=contact`) and {_val_best(bl)} (4.5.1 baseline)"
         + (f"; the template baseline {_val_best(bt)}" if bt else "")
