@@ -180,9 +180,10 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, ti
         lines.append(f"| {LABELS[metric]} | {a[m].mean():.3f} | {b[m].mean():.3f} | {d:+.3f} | "
                      f"[{lo:+.3f}, {hi:+.3f}] | {('NDCF' if better else 'baseline') if resolved else 'unresolved'} |")
     # Per terrain, patch CD: where the failures are.
-    terr = {0: "box", 1: "curves", 2: "ridges"}
-    lines += ["", "Patch CD by terrain (mean / median, mm²):", "",
-              "| method | " + " | ".join(f"{terr[t]} ({sum(per['baseline'][k]['terrain'] == t for k in keys)})"
+    terr = ("box", "curves", "ridges")  # trials.json names the terrain
+    by_t: dict[str, dict[str, tuple[float, float]]] = {}  # run -> terrain -> (mean, median) patch CD
+    lines += ["", "Patch CD by terrain (mean / median, mm²; presses in brackets):", "",
+              "| method | " + " | ".join(f"{t} ({sum(per['baseline'][k]['terrain'] == t for k in keys)})"
                                         for t in terr) + " |", "|---" * 4 + "|"]
     for key, label, _ in found:
         cells = []
@@ -190,15 +191,39 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, ti
             v = np.array([per[key][k]["patch_cd_mm2"] for k in keys if per[key][k]["terrain"] == t
                           and per[key][k]["patch_cd_mm2"] is not None], float)
             cells.append(f"{v.mean():.1f} / {np.median(v):.1f}" if len(v) else "–")
+            by_t.setdefault(key, {})[t] = (float(v.mean()), float(np.median(v))) if len(v) else (np.nan, np.nan)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     s_nd, s_bl = summary["ndcf_train"], summary["baseline"]
     bars = {"IoU ≥ 0.95": s_nd["iou"] >= 0.95, "deformed CD < 2 mm²": s_nd["geometry_cd_mm2"] < 2.0,
             "beats the baseline on deformed CD": s_nd["geometry_cd_mm2"] < s_bl["geometry_cd_mm2"],
             "on IoU": s_nd["iou"] > s_bl["iou"], "on patch CD (mean)": s_nd["patch_cd_mm2"] < s_bl["patch_cd_mm2"]}
+    nd_runs = [(k, label) for k, label, _ in found if k not in ("baseline", "baseline_template")]
+    slow = ", ".join(f"{k} {v:.0f}" for k, v in times.items() if v >= 60)
+    best_k, best_label = min(nd_runs, key=lambda kl: summary[kl[0]]["patch_cd_mm2"])
     lines += ["", "Bars of the issue on these presses (reported NDCF): "
               + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".", "",
-              "Wall time of each step (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items())
-              + " (steps reused from an earlier run are not listed).", "",
+              "Reading:", "",
+              "- NDCF's geometry lead over the baseline holds on these presses (deformed CD and IoU, intervals "
+              "above). Its patch Chamfer does not: the reported NDCF's mean is "
+              f"{s_nd['patch_cd_mm2'] - s_bl['patch_cd_mm2']:+.1f} mm² from the baseline's, an interval that "
+              f"excludes 0, while its median press is {s_nd['patch_cd_median'] - s_bl['patch_cd_median']:+.1f} mm² "
+              f"from the baseline's and it is better on {s_nd['wins']} of {n_press} presses. The mean is set by the "
+              f"{s_nd['patch_cd_over_50']} presses over {BIG:g} mm² (the baseline has {s_bl['patch_cd_over_50']}): "
+              "a patch in the wrong place or of the wrong extent costs far more under a Chamfer distance than "
+              "the baseline's hedged cloud of points, as the thesis notes of its own NDCF (B.1: its average "
+              "\"is pulled up by outliers\").",
+              f"- By terrain (table above), the reported NDCF's median press is {by_t['ndcf_train']['box'][1]:.1f} "
+              f"mm² on the flat box against the baseline's {by_t['baseline']['box'][1]:.1f}; on curves and ridges "
+              f"its means are {by_t['ndcf_train']['curves'][0]:.1f} and {by_t['ndcf_train']['ridges'][0]:.1f} "
+              f"against {by_t['baseline']['curves'][0]:.1f} and {by_t['baseline']['ridges'][0]:.1f}. There the "
+              "patch's shape follows the terrain's, which the wrench does not carry and the code inferred from "
+              "the partial cloud carries little of ([ndcf_patch_analysis.md](ndcf_patch_analysis.md)).",
+              f"- No NDCF run of the work folder beats the baseline's mean on these presses; the lowest is "
+              f"{best_label} at {summary[best_k]['patch_cd_mm2']:.1f} mm² (median "
+              f"{summary[best_k]['patch_cd_median']:.1f}). It is listed, not adopted: these presses choose nothing.",
+              "",
+              *([f"Wall time of each step (s): {slow} (steps reused from an earlier run, or under a minute, are "
+                 "not listed).", ""] if slow else []),
               "## Reproduce", "", "```", "python scripts/results_ndcf.py --preset cpu   # the runs (reused if present)",
               f"python scripts/results_ndcf_heldout.py --presses {n_gen}", "```", "", "which runs:", "", "```",
               f"contactkit sim press --out HELD/raw --episodes {n_gen} --terrain all --seed {args.seed} "
@@ -213,7 +238,7 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, ti
     path.write_text("\n".join(lines))
     record = {"revision": _git_rev(), "presses": n_press, "generated": n_gen, "start": start,
               "quarantined": quarantined, "pruned": len(manifest["ndcf"]["pruned"]), "summary": summary,
-              "ndcf_minus_baseline": diffs, "bars": bars,
+              "ndcf_minus_baseline": diffs, "bars": bars, "patch_cd_by_terrain_mean_median": by_t,
               "per_press_patch_cd_mm2": {key: [per[key][k]["patch_cd_mm2"] for k in keys] for key, _, _ in found},
               "press_keys": keys}
     path.with_suffix(".json").write_text(json.dumps(record, indent=1))
