@@ -553,7 +553,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
               if not all(vs_template.values()) else "") + ".", ""] if vs_template else []),
         "Training length, picked on the val presses (`contactkit train select metric=patch_cd_mm2`: the "
         f"`stage=train` and baseline runs kept their weights every {p['snapshot_minutes']} min, the "
-        f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; bold: the one kept):",
+        f"`stage=contact` runs every {p['contact_snapshot_minutes']} min; NDCF's snapshots are scored with the ε "
+        "grid of the experiment's eval section at η = 0.001 and 100 latent steps, and the inference grid above then "
+        "runs on the kept weights; bold: the one kept):",
         "",
         *_selection_lines("NDCF `stage=train`", nd),
         *(_selection_lines("NDCF, `stage=contact` with the band", nb, by_steps=True) if nb else []),
