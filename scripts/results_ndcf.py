@@ -12,8 +12,10 @@ ndcf`` (labels, rotation copies, shards) → ``stage=pretrain`` (O) →
 the same wall-clock time → with ``--extras``, the template baseline beside
 ``stage=contact`` with a band (the ablation), then the ``stage=train`` variants
 of ``TRAIN_VARIANTS``, two at a time → each run's training length picked on the
-val presses, then evaluation on the held-out test presses (Table 4.1 / 4.2,
-pictures) → the markdown.
+val presses, then (NDCF) its inference settings by grid on the val presses
+(``INFERENCE_GRID``), then evaluation on the held-out test presses (Table 4.1 /
+4.2, pictures) → the markdown. ``scripts/results_ndcf_heldout.py`` then scores
+the same runs on more held-out presses.
 """
 
 from __future__ import annotations
