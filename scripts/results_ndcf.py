@@ -705,8 +705,9 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
                                                               indent=1, default=str))
 
 
-def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> list[str]:
-    """What the numbers say that the tables alone do not (the figures are this run's)."""
+def _reading(contact: dict, train: dict, nb: dict | None, bl: dict, bt: dict | None) -> list[str]:
+    """What the numbers say that the tables alone do not (the figures are this run's); contact: the
+    stage=contact run, train: the reported stage=train run."""
     def fw(res, key="patch_cd_mm2"):
         v = (res.get("final_weights") or {}).get(key)
         return "–" if v is None else f"{v:.1f}"
@@ -730,9 +731,10 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
         "- `stage=contact` (ours, docs/ndcf.md) was tried and is not adopted. It retrains only T's hypernetwork, "
         "on codes inferred from each train trial's partial cloud the way evaluation infers a held-out press's "
         "(in `stage=train`, T only ever reads auto-decoded codes, fitted to every label of their trial); the "
-        f"geometry is unchanged. Its kept weights look better on val ({_val_best(nd)} mm² after {steps(nd)} "
-        f"steps, against {_val_best(nt)}) and are far worse on test "
-        f"({_fmt(nd['summary']['all']['patch_cd_mm2'], 2)} against {_fmt(nt['summary']['all']['patch_cd_mm2'], 2)} "
+        f"geometry is unchanged. Its kept weights look better on val ({_val_best(contact)} mm² after "
+        f"{steps(contact)} steps, against {_val_best(train)}) and are far worse on test "
+        f"({_fmt(contact['summary']['all']['patch_cd_mm2'], 2)} against "
+        f"{_fmt(train['summary']['all']['patch_cd_mm2'], 2)} "
         "mm²); so are the other settings tried (table above). On some held-out presses the retrained T marks "
         "contact far from the true patch, which a Chamfer distance punishes hard: it has learned the 568 train "
         "trials' inferred codes, and a held-out press's code, inferred from geometry alone, lands where that "
@@ -740,7 +742,7 @@ def _reading(nd: dict, nt: dict, nb: dict | None, bl: dict, bt: dict | None) -> 
     ]
     if nb:
         lines.append(f"- With a 1.5 mm band, `stage=contact`'s best val patch CD is {_val_best(nb)} mm² (without, "
-                     f"{_val_best(nd)}); final weights on test {fw(nb)} mm².")
+                     f"{_val_best(contact)}); final weights on test {fw(nb)} mm².")
     lines += [
         "- E's wrench input is standardised (`model.normalize_wrench=true`): the torques of these presses are "
         "about 1e-3 N·m next to forces of about 1 N, so an unscaled E barely sees them. The run at revision "
