@@ -143,16 +143,21 @@ def test_every_ndcf_cpu_preset_trains_one_step(experiment, extra, trained, tmp_p
         assert len(ck["model_config"]["wrench_std"]) == 6 and min(ck["model_config"]["wrench_std"]) > 0
 
 
+def _fit_with_snapshots(data: Path, run: Path) -> list[Path]:
+    """A short baseline fit keeping a snapshot every 30 ms; its snapshots, by step."""
+    fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
+                          f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
+                          "trainer.max_epochs=2", "trainer.max_time=null", "eval_after_fit=false",
+                          "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
+    return sorted((run / "snapshots").glob("snap-*.ckpt"), key=lambda p: int(p.stem.rsplit("=", 1)[1]))
+
+
 def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_path):
     from contactkit.train.select import select_snapshot
 
     data, _, _ = trained
     run = tmp_path / "run"
-    fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
-                          f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
-                          "trainer.max_epochs=2", "trainer.max_time=null", "eval_after_fit=false",
-                          "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
-    snaps = sorted((run / "snapshots").glob("snap-*.ckpt"), key=lambda p: int(p.stem.rsplit("=", 1)[1]))
+    snaps = _fit_with_snapshots(data, run)
     assert len(snaps) >= 2, "a 30 ms snapshot interval over 2 epochs gives several snapshots"
     with pytest.raises(ContactkitError, match="not a number"):
         select_snapshot(run, data, metric="no_such_metric", split="train")
@@ -189,11 +194,7 @@ def test_select_scales_the_run_time_by_steps_for_a_snapshot_without_its_clock(tr
 
     data, _, _ = trained
     run = tmp_path / "run"
-    fit(compose("train", [f"data={data}", "model=ndcf_baseline", "experiment=ndcf_baseline_cpu",
-                          f"run_dir={run}", "logger=csv", "trainer.enable_progress_bar=false", "batch_size=2",
-                          "trainer.max_epochs=2", "trainer.max_time=null", "eval_after_fit=false",
-                          "snapshot_minutes=0.0005", "+eval.limit=1", "+eval.mesh_depth=4"]))
-    snap = sorted((run / "snapshots").glob("snap-*.ckpt"), key=lambda p: int(p.stem.rsplit("=", 1)[1]))[0]
+    snap = _fit_with_snapshots(data, run)[0]
     snap.with_suffix(".json").unlink()
     rec = select_snapshot(run, data, metric="patch_cd_mm2", split="train")
     first = next(c for c in rec["candidates"] if c["name"] == snap.stem)

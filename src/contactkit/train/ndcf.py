@@ -512,7 +512,7 @@ def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: i
     steps_ = icfg.select_steps or (model.cfg.infer_steps if icfg.steps is None else icfg.steps,)
     epss = icfg.select_eps or (model.cfg.contact_threshold if icfg.eps is None else icfg.eps,)
     grid: list[dict] = []
-    kept: tuple[float, dict] = (float("inf"), {})  # the best η and steps so far: its score, its predictions
+    kept_score, kept = float("inf"), {}  # the predictions of the best η and steps so far, and its score
     for eta, steps in itertools.product(etas, steps_):
         run = dataclasses.replace(icfg, eta=float(eta), steps=int(steps))
         scores: dict[float, list[float]] = {e: [] for e in epss}
@@ -532,14 +532,14 @@ def select_eps(model: NdcfModel, data_dir: Path, icfg: InferenceConfig, limit: i
                          "val_patch_cd_mm2": float(np.mean(v)) if v else float("inf"),
                          "without_patch": len(trials) - len(v)})
         score = min(g["val_patch_cd_mm2"] for g in grid[-len(epss):])
-        if score < kept[0] or not kept[1]:
-            kept = (score, preds)
+        if score < kept_score:  # strictly: ties keep the first, as the min over the grid below does
+            kept_score, kept = score, preds
         if len(etas) * len(steps_) > 1:
             print(f"[contactkit] eval NDCF: eta {eta:g}, {steps} steps: mean val patch CD by eps: "
                   + ", ".join(f"{g['eps']}: {g['val_patch_cd_mm2']:.2f}" for g in grid[-len(epss):]), flush=True)
     best = min(grid, key=lambda g: g["val_patch_cd_mm2"])
     if predictions is not None:
-        predictions.update(kept[1])
+        predictions.update(kept)
     at = [g for g in grid if g["eta"] == best["eta"] and g["steps"] == best["steps"]]
     by_eps = ", ".join(f"{g['eps']}: {g['val_patch_cd_mm2']:.2f}" for g in at)
     print(f"[contactkit] eval NDCF: inference settings selected on {len(trials)} {icfg.select_split} presses: "
