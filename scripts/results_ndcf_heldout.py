@@ -92,31 +92,32 @@ def main(argv=None) -> int:
     manifest = json.loads((data / "manifest.json").read_text())
 
     per: dict[str, dict[str, dict]] = {}
-    eps: dict[str, dict | None] = {}
+    settings: dict[str, dict | None] = {}  # run -> the ε, η and steps it picked on the preset's val presses
     for key, label, run_dir in found:
         sel = run_dir / "selected"
         own = json.loads((sel / "eval" / "metrics.json").read_text()) if (sel / "eval" / "metrics.json").is_file() \
             else {}
         chosen = own.get("eps_selection")
         # ε, η and steps as picked on the preset's val presses; nothing is selected on these presses.
-        eps[key] = {k: chosen.get(k) for k in ("eps", "eta", "steps") if chosen.get(k) is not None} if chosen \
+        settings[key] = {k: chosen.get(k) for k in ("eps", "eta", "steps") if chosen.get(k) is not None} if chosen \
             else None
-        over = {"select_eps": [], "select_eta": [], "select_steps": [], **eps[key]} if eps[key] else {}
+        over = {"select_eps": [], "select_eta": [], "select_steps": [], **settings[key]} if settings[key] else {}
         out_dir = sel / "eval_heldout"
         done = json.loads((out_dir / "metrics.json").read_text()) if (out_dir / "metrics.json").is_file() else None
-        stale = done is not None and any((done.get("inference") or {}).get(k) != v for k, v in (eps[key] or {}).items())
+        used = (done or {}).get("inference") or {}
+        stale = done is not None and any(used.get(k) != v for k, v in (settings[key] or {}).items())
         if done is None or stale:
             t = time.perf_counter()
             evaluate(sel / "checkpoint.pt", data, split="test", out_dir=out_dir, eval_overrides=over)
             times[f"eval ({key})"] = time.perf_counter() - t
             print(f"[heldout] {key}: evaluated in {times[f'eval ({key})']:.0f} s", flush=True)
         per[key] = {r["key"]: r for r in json.loads((out_dir / "trials.json").read_text())}
-    _write_doc(Path(args.doc), args, start, manifest, found, per, eps, times, work)
+    _write_doc(Path(args.doc), args, start, manifest, found, per, settings, times, work)
     print(f"wrote {args.doc}")
     return 0
 
 
-def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, times, work: Path) -> None:
+def _write_doc(path: Path, args, start: int, manifest: dict, found, per, settings, times, work: Path) -> None:
     keys = sorted(per["baseline"])
     n_gen = args.presses
     n_press = len(keys)
@@ -155,9 +156,9 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, eps, ti
         summary[key] = {"presses": n_press, "geometry_cd_mm2": float(np.mean(geo)), "iou": float(np.mean(iou)),
                         "patch_cd_mm2": float(np.mean(patch[ok])), "patch_cd_median": float(np.median(patch[ok])),
                         "patch_cd_over_50": int(np.sum(patch[ok] > BIG)), "wins": wins,
-                        "no_patch": int(np.sum(~ok)), "eps": eps.get(key)}
+                        "no_patch": int(np.sum(~ok)), "eps": settings.get(key)}
         s = summary[key]
-        st = eps.get(key)
+        st = settings.get(key)
         settings = ", ".join("–" if st.get(k) is None else f"{st[k]:g}" for k in ("eps", "eta", "steps")) \
             if st else "–"
         lines.append(f"| {label} | {settings} | {n_press} | {np.mean(geo):.3f} ({np.std(geo):.3f}) | "
