@@ -159,9 +159,9 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
                         "no_patch": int(np.sum(~ok)), "eps": settings.get(key)}
         s = summary[key]
         st = settings.get(key)
-        settings = ", ".join("–" if st.get(k) is None else f"{st[k]:g}" for k in ("eps", "eta", "steps")) \
+        picked = ", ".join("–" if st.get(k) is None else f"{st[k]:g}" for k in ("eps", "eta", "steps")) \
             if st else "–"
-        lines.append(f"| {label} | {settings} | {n_press} | {np.mean(geo):.3f} ({np.std(geo):.3f}) | "
+        lines.append(f"| {label} | {picked} | {n_press} | {np.mean(geo):.3f} ({np.std(geo):.3f}) | "
                      f"{np.mean(iou):.3f} ({np.std(iou):.3f}) | {s['patch_cd_mm2']:.2f} ({np.std(patch[ok]):.2f}) | "
                      f"{s['patch_cd_median']:.2f} | {s['patch_cd_over_50']} | "
                      f"{'–' if wins is None else f'{wins} of {int(both.sum())}'} | {s['no_patch']} |")
