@@ -126,6 +126,48 @@ def test_ndcf_shards_rotation_copies_and_trials(press_job):
     assert set(np.unique(s0["partial_camera"])) <= set(range(8)) and len(np.unique(s0["partial_camera"])) >= 6
 
 
+def test_ndcf_mirrored_copies_are_the_same_press_reflected(press_job):
+    # samples.mirror=true: copy 4+k is copy k reflected in E's y-z plane. Its SDF labels still agree with its
+    # own (reversed-triangle) mesh, its world points are the press's own, and its torque about the contact
+    # centroid keeps its size (a torque is an axial vector: with the polar sign rule it would not).
+    from contactkit.datasets.ndcf import build_samples
+    from contactkit.geometry.sdf import MeshSDF
+    from contactkit.geometry.transforms import transform_points
+
+    _, out, _, _ = press_job
+    ep = "press_00001"  # curves: an asymmetric patch
+    group = zarr.open_group(out / "episodes.zarr" / ep, mode="r")
+    labels = zarr.open_group(out / "labels.zarr" / ep, mode="r")
+    copies = list(build_samples(group, labels, {"rotations": 4, "mirror": True}))
+    assert [int(c["rotation"]) for c in copies] == list(range(8))
+    assert [bool(c["mirrored"]) for c in copies] == [False] * 4 + [True] * 4
+    assert len(list(build_samples(group, labels, {"rotations": 2}))) == 2
+    s0, m0 = copies[0], copies[4]
+    np.testing.assert_allclose(m0["surface_points"][:, 0], -s0["surface_points"][:, 0], atol=1e-7)
+    np.testing.assert_allclose(m0["surface_points"][:, 1:], s0["surface_points"][:, 1:], atol=1e-7)
+    p_W = transform_points(s0["X_WE"], s0["surface_points"].astype(np.float64))
+    for c in copies[1:]:
+        np.testing.assert_allclose(transform_points(c["X_WE"], c["surface_points"].astype(np.float64)), p_W, atol=1e-6)
+    for c in (copies[5], copies[7]):
+        sdf = MeshSDF(c["mesh_vertices"].astype(np.float64), c["mesh_triangles"])
+        q, s = c["query_points"][:2000].astype(np.float64), c["query_sdf"][:2000]
+        clear = np.abs(s) > 2e-4
+        assert np.mean(np.sign(sdf.signed_distance(q[clear])) == np.sign(s[clear])) > 0.99
+
+    def torque_about_patch(c):
+        centroid = c["surface_points"][c["surface_contact"]].astype(np.float64).mean(axis=0)
+        f, tau = c["wrench"][:3].astype(np.float64), c["wrench"][3:].astype(np.float64)
+        return tau - np.cross(centroid, f)
+
+    ref = np.linalg.norm(torque_about_patch(s0))
+    lever = np.cross(s0["surface_points"][s0["surface_contact"]].mean(axis=0), s0["wrench"][:3])
+    assert abs(np.linalg.norm(s0["wrench"][3:] + lever) - ref) > 0.1 * ref  # the wrong sign rule would show
+    for c in copies:
+        assert np.linalg.norm(torque_about_patch(c)) == pytest.approx(ref, rel=1e-3, abs=1e-7)
+    with pytest.raises(Exception, match="mirror must be true or false"):
+        list(build_samples(group, labels, {"rotations": 4, "mirror": "yes"}))
+
+
 def test_press_cli_and_parser(tmp_path):
     import argparse
 

@@ -3,10 +3,16 @@
 A trial is a press (a ``kind: fem_press`` episode with its ``ndcf`` labels,
 docs/ndcf.md), possibly rotated about the tool's z axis: the sponge is a
 cube, so a rotation by a multiple of 90° maps its nominal geometry onto
-itself and gives a new, equally valid press (4.4.3.1's augmentation). Each
-rotated copy is its own sample (``step`` = rotation index) and so its own
-trial code; ``pack_ndcf`` lists the trials with their indices in the
-manifest. Presses whose contact area is under ``min_contact_area`` (1e-5 m²,
+itself and gives a new, equally valid press (4.4.3.1's augmentation). With
+``mirror`` (ours, not in the thesis) each rotated copy also comes mirrored
+in E's y-z plane (x -> -x): the cube, its isotropic material and the FEM
+are symmetric under that reflection too, so the mirrored press is as valid
+(points and forces reflect; torques, axial vectors, reflect with the
+opposite sign; triangles reverse their order to stay outward). Each copy is
+its own sample (``step`` = copy index, the ``rotation`` field: copy k is
+rotation k mod ``rotations``, mirrored when k >= ``rotations``; copy 0 is
+the press itself) and so its own trial code; ``pack_ndcf`` lists the trials
+with their indices in the manifest. Presses whose contact area is under ``min_contact_area`` (1e-5 m²,
 4.4.3.1) yield no samples (pruned).
 
 Everything is in E (rotated E for copies), metres; SDF negative inside.
@@ -33,6 +39,8 @@ class NdcfDataConfig:
 
     rotations: int = 1
     """Copies per press rotated by k·360°/rotations about E's z (1, 2 or 4: the cube's symmetries)."""
+    mirror: bool = False
+    """Also a mirrored (x -> -x in E) version of every rotated copy: twice the trials (see module doc)."""
     min_contact_area: float = 1e-5
     """Presses with less contact area (m², Drake's contact surfaces) are pruned (4.4.3.1)."""
     label: str = "ndcf"
@@ -45,6 +53,8 @@ class NdcfDataConfig:
         out = cls(**{k: v for k, v in cfg.items() if k in names})
         if out.rotations not in (1, 2, 4):
             raise ContactkitError(f"ndcf: rotations must be 1, 2 or 4 (the cube's z symmetries), got {out.rotations}")
+        if not isinstance(out.mirror, bool):
+            raise ContactkitError(f"ndcf: mirror must be true or false, got {out.mirror!r}")
         return out
 
 
@@ -65,9 +75,12 @@ def make_kind() -> DatasetKind:
         Field("wrench", "float32", (6,), "N, N*m", "E", "wrist wrench [f, tau] the terrain exerts on the sponge"),
         Field("mesh_vertices", "float32", (V, 3), "m", "E", "deformed surface mesh vertices (ground truth)"),
         Field("mesh_triangles", "int32", (F, 3), "", "", "deformed surface mesh triangles, outward"),
-        Field("X_WE", "float64", (4, 4), "m", "W", "pose of the (rotated) E in the world"),
-        Field("rotation", "int64", (), "", "", "rotation copy k (angle k*360/rotations deg about z_E)"),
-        Field("rotation_angle", "float32", (), "rad", "", "angle of the rotation copy"),
+        Field("X_WE", "float64", (4, 4), "m", "W", "pose of the copy's E in the world (a reflection, det -1, "
+              "for a mirrored copy)"),
+        Field("rotation", "int64", (), "", "", "copy k: rotation k mod rotations (k*360/rotations deg about z_E), "
+              "mirrored when k >= rotations; 0 is the press itself"),
+        Field("rotation_angle", "float32", (), "rad", "", "angle of the copy's rotation"),
+        Field("mirrored", "bool", (), "", "", "the copy is mirrored in E's y-z plane (after its rotation)"),
         Field("terrain", "int64", (), "", "", "terrain: 0 box, 1 curves, 2 ridges"),
         Field("contact_area", "float32", (), "m^2", "", "total contact area Drake reports"),
     )
@@ -81,7 +94,7 @@ def _rz(a: float) -> np.ndarray:
 
 
 def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
-    """The trials of one press: ``rotations`` copies, none when pruned (see module doc)."""
+    """The trials of one press: ``rotations`` copies (twice that with ``mirror``), none when pruned (module doc)."""
     cfg = NdcfDataConfig.from_mapping(config)
     meta = dict(group.attrs.get("episode", {}))
     eid = str(meta.get("episode_id", "?"))
@@ -98,20 +111,29 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
                                    "nominal_surface", "partial_points", "partial_camera",
                                    "mesh_vertices", "mesh_triangles")}
     terrain = TERRAIN_CODES.get(str(lab.attrs.get("terrain", "")), -1)
-    for k in range(cfg.rotations):
+    copies = [(k, False) for k in range(cfg.rotations)]
+    if cfg.mirror:
+        copies += [(k, True) for k in range(cfg.rotations)]
+    for copy, (k, mirrored) in enumerate(copies):
         a = 2 * math.pi * k / cfg.rotations
-        # Copy k is the press seen from E' = E·Rz(a): a vector v_E reads v_E' = Rz(a)ᵀ v_E.
+        # Copy k is the press seen from E' = E·Rz(a): a vector v_E reads v_E' = Rz(a)ᵀ v_E; a mirrored
+        # copy then flips x. Points, normals and forces map by R; torques by det(R)·R.
         R = _rz(a).T
+        if mirrored:
+            R = np.diag([-1.0, 1.0, 1.0]) @ R
         s = dict(base)
         for name in ("query_points", "surface_points", "surface_normals", "nominal_points",
                      "nominal_normals", "partial_points", "mesh_vertices"):
             s[name] = (base[name].astype(np.float64) @ R.T).astype(np.float32)
-        s["wrench"] = np.r_[R @ w[:3], R @ w[3:]].astype(np.float32)
+        if mirrored:
+            s["mesh_triangles"] = np.ascontiguousarray(base["mesh_triangles"][:, ::-1])
+        s["wrench"] = np.r_[R @ w[:3], np.linalg.det(R) * (R @ w[3:])].astype(np.float32)
         X = X_WE.copy()
-        X[:3, :3] = X_WE[:3, :3] @ _rz(a)
+        X[:3, :3] = X_WE[:3, :3] @ R.T  # maps the copy's coordinates to W (det -1 when mirrored)
         s["X_WE"] = X
-        s["rotation"] = np.asarray(k, np.int64)
+        s["rotation"] = np.asarray(copy, np.int64)
         s["rotation_angle"] = np.asarray(a, np.float32)
+        s["mirrored"] = np.asarray(mirrored, bool)
         s["terrain"] = np.asarray(terrain, np.int64)
         s["contact_area"] = np.asarray(area, np.float32)
         yield s

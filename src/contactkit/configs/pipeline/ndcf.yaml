@@ -1,7 +1,7 @@
 # @package _global_
 # Thesis ch. IV (NDCF): FEM presses → episode store → ndcf labels → ndcf shards (docs/ndcf.md).
 #   contactkit sim press --out RAW --episodes 200 --terrain all --seed 0
-#   contactkit pipeline run ndcf raw=RAW out=OUT [samples.rotations=4]
+#   contactkit pipeline run ndcf raw=RAW out=OUT [samples.rotations=4] [samples.mirror=true]
 job: ndcf
 raw: ???
 out: ???
@@ -39,6 +39,7 @@ samples:
   kind: ndcf
   after: [ingest, ndcf_label]
   rotations: 1                # 1 | 2 | 4 copies rotated about z_E (each its own trial)
+  mirror: false               # true: each copy also mirrored (x -> -x in E): twice the trials (ours)
   min_contact_area: 1.0e-5    # presses with less contact area are pruned (m^2)
   split:
     by: episode_id
