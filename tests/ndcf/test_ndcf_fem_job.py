@@ -168,6 +168,26 @@ def test_ndcf_mirrored_copies_are_the_same_press_reflected(press_job):
         list(build_samples(group, labels, {"rotations": 4, "mirror": "yes"}))
 
 
+def test_ndcf_job_with_mirror_lists_twice_the_trials(press_job, tmp_path):
+    # `contactkit pipeline run ndcf … samples.mirror=true`: the option reaches the kind through the job config.
+    from contactkit.datasets.loader import ShardDataset
+
+    raw, out, _, _ = press_job
+    res = jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'out'}", "workers=0", "samples.rotations=2",
+                            "samples.mirror=true", "ndcf_label.params.n_query=2000",
+                            "ndcf_label.params.n_surface=2000", "ndcf_label.params.n_nominal=1000"])
+    assert not res.errors
+    ds = tmp_path / "out" / "datasets" / "ndcf"
+    manifest = json.loads((ds / "manifest.json").read_text())
+    reference = json.loads((out / "datasets" / "ndcf" / "manifest.json").read_text())
+    trials = [t for rows in manifest["ndcf"]["trials"].values() for t in rows]
+    presses = {t["episode"] for rows in reference["ndcf"]["trials"].values() for t in rows}
+    assert len(trials) == 4 * len(presses) and {t["rotation"] for t in trials} == {0, 1, 2, 3}
+    split = next(s for s, rows in manifest["ndcf"]["trials"].items() if rows)
+    flags = {int(s["rotation"]): bool(s["mirrored"]) for s in ShardDataset(ds, split, fields=["rotation", "mirrored"])}
+    assert flags == {0: False, 1: False, 2: True, 3: True}
+
+
 def test_press_cli_and_parser(tmp_path):
     import argparse
 
