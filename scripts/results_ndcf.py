@@ -725,6 +725,9 @@ def _reading(contact: dict, train: dict, nb: dict | None, bl: dict, bt: dict | N
         "[ndcf_all_rotations.md](ndcf_all_rotations.md).",
         "- The same kept weights, with the settings each picked on val, on over a hundred new held-out presses, a far larger "
         "test than these 12: [ndcf_heldout.md](ndcf_heldout.md) (`python scripts/results_ndcf_heldout.py`).",
+        "- Both methods trained again with every trial also mirrored (`samples.mirror=true`, twice the train "
+        "trials), scored on these, the held-out presses and a 90-press dev set: "
+        "[ndcf_mirror.md](ndcf_mirror.md) (`python scripts/results_ndcf_mirror.py`).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
