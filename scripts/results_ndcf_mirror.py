@@ -190,8 +190,9 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
                       "iou": float(np.nanmean(_col(per, key, s, "iou", keys[s])))}
         ch = per[key]["picked"].get("eps_selection") or {}
         row["settings"] = {k: ch.get(k) for k in ("eps", "eta", "steps") if ch.get(k) is not None}
-        row["val_patch_cd_mm2"] = ch.get("val_patch_cd_mm2")
-        if row["val_patch_cd_mm2"] is None:  # the baseline: its kept snapshot's val figure
+        if ch.get("grid"):  # NDCF: val at the settings it picked (the best grid point), as ndcf.md reports
+            row["val_patch_cd_mm2"] = min(g["val_patch_cd_mm2"] for g in ch["grid"])
+        else:  # the baseline: its kept snapshot's val figure
             sel = json.loads((work / RUNS[key][1] / "selected" / "selection.json").read_text())
             row["val_patch_cd_mm2"] = next(c["patch_cd_mm2"] for c in sel["candidates"] if c["name"] == sel["selected"])
         summary[key] = row
