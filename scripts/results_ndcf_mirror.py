@@ -216,9 +216,9 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         "time, one thread each, as in [ndcf.md](ndcf.md). Each run's training length and inference settings "
         "(ε, η, latent steps) were picked on the preset's 17 val presses. Patch CD in mm²; sets: the preset's "
         f"{n['test']} test presses; the {n['heldout']} held-out presses of [ndcf_heldout.md](ndcf_heldout.md) "
-        f"(indices 200–349); a dev set of {n['dev']} presses drawn here (indices {DEV_START}–"
-        f"{DEV_START + DEV_PRESSES - 1}; {quarantined} quarantined, {len(dev_man['ndcf']['pruned'])} pruned; all in "
-        "`val`), which "
+        f"(indices 200–349); a dev set of {DEV_PRESSES} new presses drawn here (indices {DEV_START}–"
+        f"{DEV_START + DEV_PRESSES - 1}; {quarantined} quarantined, {len(dev_man['ndcf']['pruned'])} pruned, "
+        f"{n['dev']} kept, all in `val`), which "
         "decides whether the option is adopted. The unmirrored rows are the runs of ndcf.md, scored the same way.",
         "",
         "| method | training data | ε, η, steps (val) | val | test | dev mean | held-out mean (median) | "
@@ -266,6 +266,12 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         f"{s['baseline_mirror']['heldout']['patch_cd_mm2']:.1f}, with {s[best_nd]['heldout']['patch_cd_over_50']} "
         f"presses over {BIG:g} mm² against {s['baseline_mirror']['heldout']['patch_cd_over_50']}. NDCF's geometry "
         "lead holds on every set.",
+        f"- Val and dev disagree again: on the 17 val presses the mirrored NDCF is "
+        f"{s['ndcf_mirror']['val_patch_cd_mm2']:.1f} against the unmirrored {s['ndcf']['val_patch_cd_mm2']:.1f}, "
+        f"on the {n['dev']} dev presses {s['ndcf_mirror']['dev']['patch_cd_mm2']:.1f} against "
+        f"{s['ndcf']['dev']['patch_cd_mm2']:.1f}; with EMA, {s['ndcf_ema_mirror']['val_patch_cd_mm2']:.1f} "
+        f"against {s['ndcf_ema']['val_patch_cd_mm2']:.1f} on val, {s['ndcf_ema_mirror']['dev']['patch_cd_mm2']:.1f} "
+        f"against {s['ndcf_ema']['dev']['patch_cd_mm2']:.1f} on dev.",
         "- " + ("Adopted: " if adopted else "Not adopted for the reported run: ") +
         ("the mirrored NDCF beats the mirrored baseline on dev." if adopted else
          "the option does not make NDCF beat the baseline trained on the same data, and the comparison of "
