@@ -266,12 +266,13 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         f"{s['baseline_mirror']['heldout']['patch_cd_mm2']:.1f}, with {s[best_nd]['heldout']['patch_cd_over_50']} "
         f"presses over {BIG:g} mm² against {s['baseline_mirror']['heldout']['patch_cd_over_50']}. NDCF's geometry "
         "lead holds on every set.",
-        f"- Val and dev disagree again: on the 17 val presses the mirrored NDCF is "
-        f"{s['ndcf_mirror']['val_patch_cd_mm2']:.1f} against the unmirrored {s['ndcf']['val_patch_cd_mm2']:.1f}, "
-        f"on the {n['dev']} dev presses {s['ndcf_mirror']['dev']['patch_cd_mm2']:.1f} against "
-        f"{s['ndcf']['dev']['patch_cd_mm2']:.1f}; with EMA, {s['ndcf_ema_mirror']['val_patch_cd_mm2']:.1f} "
-        f"against {s['ndcf_ema']['val_patch_cd_mm2']:.1f} on val, {s['ndcf_ema_mirror']['dev']['patch_cd_mm2']:.1f} "
-        f"against {s['ndcf_ema']['dev']['patch_cd_mm2']:.1f} on dev.",
+        "- Val (17 presses) and dev (" + str(n["dev"]) + "), mirrored against unmirrored: " + "; ".join(
+            f"{label} {s[m]['val_patch_cd_mm2']:.1f} against {s[u]['val_patch_cd_mm2']:.1f} on val, "
+            f"{s[m]['dev']['patch_cd_mm2']:.1f} against {s[u]['dev']['patch_cd_mm2']:.1f} on dev ("
+            + ("the same order" if (s[m]['val_patch_cd_mm2'] < s[u]['val_patch_cd_mm2'])
+               == (s[m]['dev']['patch_cd_mm2'] < s[u]['dev']['patch_cd_mm2']) else "opposite orders") + ")"
+            for label, m, u in (("NDCF", "ndcf_mirror", "ndcf"), ("with EMA", "ndcf_ema_mirror", "ndcf_ema"),
+                                ("the baseline", "baseline_mirror", "baseline"))) + ".",
         "- " + ("Adopted: " if adopted else "Not adopted for the reported run: ") +
         ("the mirrored NDCF beats the mirrored baseline on dev." if adopted else
          "the option does not make NDCF beat the baseline trained on the same data, and the comparison of "
