@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Reproduce docs/results/ndcf_mirror.md: NDCF and the 4.5.1 baseline trained on mirrored presses as well.
 
-    python scripts/results_ndcf_mirror.py   # after results_ndcf.py --preset cpu and results_ndcf_heldout.py (2 h)
+    python scripts/results_ndcf_mirror.py   # after results_ndcf.py --preset cpu and results_ndcf_heldout.py (2.5 h)
 
 The dataset option ``samples.mirror=true`` (docs/ndcf.md) adds, to each of
 the preset's 4 rotation copies, its mirror image in E's y-z plane: the same
@@ -9,10 +9,11 @@ the preset's 4 rotation copies, its mirror image in E's y-z plane: the same
 twice the contact configurations close NDCF's patch-Chamfer gap to the
 baseline (T's generalisation from 142 presses is the limit docs/results/
 ndcf_heldout.md points to). Both methods train on the mirrored data with
-the preset's budgets (NDCF ``stage=train`` 30 min, twice: the thesis's
-settings and EMA 0.999; the baseline 45 min), two at a time, one thread
-each. Each run's training length and inference settings are picked on the
-preset's 17 val presses as in results_ndcf.py. Every run, the unmirrored
+the preset's budgets (NDCF ``stage=train`` 30 min, three times: the
+thesis's settings, EMA 0.999, and T reading the wrench's line of action;
+the baseline 45 min), two at a time, one thread each. Each run's training
+length and inference settings are picked on the preset's 17 val presses
+as in results_ndcf.py. Every run, the unmirrored
 ones of the work folder included, is then scored on three held-out sets:
 the preset's 12 test presses, the 135 held-out presses of
 results_ndcf_heldout.py (indices 200–349), and a dev set of new presses
@@ -49,9 +50,13 @@ RUNS = {
     "baseline": ("4.5.1 baseline", "runs/ndcf_baseline_cpu", None),
     "ndcf": ("NDCF (reported in ndcf.md)", "runs/ndcf_cpu_train", None),
     "ndcf_ema": ("NDCF, EMA 0.999", "runs/ndcf_cpu_train_ema", None),
+    "ndcf_wrenchline": ("NDCF, wrench-line T", "runs/ndcf_cpu_train_wrenchline", None),
     "baseline_mirror": ("4.5.1 baseline", "mirror/runs/ndcf_baseline_cpu_mirror", BASELINE),
     "ndcf_mirror": ("NDCF", "mirror/runs/ndcf_cpu_train_mirror", NDCF),
     "ndcf_ema_mirror": ("NDCF, EMA 0.999", "mirror/runs/ndcf_cpu_train_mirror_ema", [*NDCF, "optim.ema_decay=0.999"]),
+    # T also reads the offset from the wrench's line of action (the lowest held-out mean of ndcf_heldout.md).
+    "ndcf_wrenchline_mirror": ("NDCF, wrench-line T", "mirror/runs/ndcf_cpu_train_mirror_wrenchline",
+                               [*NDCF, "model.contact_inputs=wrench_line"]),
 }
 METRICS = ("geometry_cd_mm2", "iou", "patch_cd_mm2")
 
@@ -133,7 +138,8 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     nd_minutes = p["train_minutes"] - p["contact_minutes"]
     slots = [lambda: [_train(work, data, k, nd_minutes, args.seed) for k in ("ndcf_mirror", "ndcf_ema_mirror")],
-             lambda: _train(work, data, "baseline_mirror", p["train_minutes"], args.seed)]
+             lambda: [_train(work, data, "baseline_mirror", p["train_minutes"], args.seed),
+                      _train(work, data, "ndcf_wrenchline_mirror", nd_minutes, args.seed)]]
     errors: list[BaseException] = []
 
     def guard(fn):
@@ -212,8 +218,9 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         "The preset's presses with each of the 4 rotation copies also mirrored in E's y-z plane "
         f"([ndcf.md](../ndcf.md), dataset kind `ndcf`): {trials.get('train', 0)} train trials from the same "
         "142 presses (the preset has 568). NDCF (`stage=train`, the same pretrained O, 30 min; the thesis's "
-        "settings and, as a second run, EMA 0.999) and the 4.5.1 baseline (45 min) trained on them, two at a "
-        "time, one thread each, as in [ndcf.md](ndcf.md). Each run's training length and inference settings "
+        "settings, EMA 0.999, and T reading the wrench's line of action, `model.contact_inputs=wrench_line`) and "
+        "the 4.5.1 baseline (45 min) trained on them, two at a time, one thread each, as in [ndcf.md](ndcf.md). "
+        "Each run's training length and inference settings "
         "(ε, η, latent steps) were picked on the preset's 17 val presses. Patch CD in mm²; sets: the preset's "
         f"{n['test']} test presses; the {n['heldout']} held-out presses of [ndcf_heldout.md](ndcf_heldout.md) "
         f"(indices 200–349); a dev set of {DEV_PRESSES} new presses drawn here (indices {DEV_START}–"
@@ -236,7 +243,9 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
     # Paired intervals on the dev + held-out presses together (235 presses, none used for a choice but dev's).
     pairs = [("ndcf_mirror", "baseline_mirror", "NDCF − baseline, both on mirrored data"),
              ("ndcf_ema_mirror", "baseline_mirror", "NDCF (EMA) − baseline, both on mirrored data"),
+             ("ndcf_wrenchline_mirror", "baseline_mirror", "NDCF (wrench-line T) − baseline, both on mirrored data"),
              ("ndcf_mirror", "ndcf", "NDCF mirrored − NDCF rotations only"),
+             ("ndcf_wrenchline_mirror", "ndcf_wrenchline", "NDCF (wrench-line T) mirrored − rotations only"),
              ("baseline_mirror", "baseline", "baseline mirrored − baseline rotations only")]
     lines += ["", "Paired differences in patch CD, mean over the dev and held-out presses together "
               f"({n['dev'] + n['heldout']}), with a 95 % bootstrap interval (10 000 resamples of the presses):", "",
@@ -250,17 +259,20 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         diffs[f"{a} - {b}"] = {"diff": d, "ci95": [lo, hi], "presses": int(m.sum())}
         lines.append(f"| {label} | {d:+.2f} | [{lo:+.2f}, {hi:+.2f}] |")
     s = summary
-    best_nd = min(("ndcf_mirror", "ndcf_ema_mirror"), key=lambda k: s[k]["dev"]["patch_cd_mm2"])
+    best_nd = min(("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror"),
+                  key=lambda k: s[k]["dev"]["patch_cd_mm2"])
     adopted = s[best_nd]["dev"]["patch_cd_mm2"] < s["baseline_mirror"]["dev"]["patch_cd_mm2"]
     gain = {k: s[k]["dev"]["patch_cd_mm2"] - s[k.replace("_mirror", "")]["dev"]["patch_cd_mm2"]
-            for k in ("ndcf_mirror", "ndcf_ema_mirror", "baseline_mirror")}
+            for k in ("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror", "baseline_mirror")}
     lines += [
         "", "Reading:", "",
         f"- Mirroring changes the dev patch CD (negative: better) of NDCF by {gain['ndcf_mirror']:+.1f} mm² "
         f"({s['ndcf']['dev']['patch_cd_mm2']:.1f} → {s['ndcf_mirror']['dev']['patch_cd_mm2']:.1f}), of NDCF with "
-        f"EMA by {gain['ndcf_ema_mirror']:+.1f}, of the baseline by {gain['baseline_mirror']:+.1f} "
+        f"EMA by {gain['ndcf_ema_mirror']:+.1f}, of NDCF with the wrench-line T by "
+        f"{gain['ndcf_wrenchline_mirror']:+.1f}, of the baseline by {gain['baseline_mirror']:+.1f} "
         f"({s['baseline']['dev']['patch_cd_mm2']:.1f} → {s['baseline_mirror']['dev']['patch_cd_mm2']:.1f}).",
-        f"- The gap stays: on dev the better mirrored NDCF run scores {s[best_nd]['dev']['patch_cd_mm2']:.1f} "
+        f"- The gap stays: on dev the best mirrored NDCF run ({RUNS[best_nd][0]}) scores "
+        f"{s[best_nd]['dev']['patch_cd_mm2']:.1f} "
         f"against the mirrored baseline's {s['baseline_mirror']['dev']['patch_cd_mm2']:.1f}, and on the held-out "
         f"presses {s[best_nd]['heldout']['patch_cd_mm2']:.1f} against "
         f"{s['baseline_mirror']['heldout']['patch_cd_mm2']:.1f}, with {s[best_nd]['heldout']['patch_cd_over_50']} "
@@ -272,6 +284,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
             + ("the same order" if (s[m]['val_patch_cd_mm2'] < s[u]['val_patch_cd_mm2'])
                == (s[m]['dev']['patch_cd_mm2'] < s[u]['dev']['patch_cd_mm2']) else "opposite orders") + ")"
             for label, m, u in (("NDCF", "ndcf_mirror", "ndcf"), ("with EMA", "ndcf_ema_mirror", "ndcf_ema"),
+                                ("with the wrench-line T", "ndcf_wrenchline_mirror", "ndcf_wrenchline"),
                                 ("the baseline", "baseline_mirror", "baseline"))) + ".",
         "- " + ("Adopted: " if adopted else "Not adopted for the reported run: ") +
         ("the mirrored NDCF beats the mirrored baseline on dev." if adopted else
@@ -294,7 +307,8 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
               "samples.split.fractions.train=0 samples.split.fractions.val=1 samples.split.fractions.test=0",
               "contactkit train fit model=ndcf experiment=ndcf_cpu stage=train data=MIRROR/datasets/ndcf "
               "model.pretrained=RUNS/ndcf_cpu_pretrain/checkpoint.pt trainer.max_epochs=100000 "
-              "+trainer.max_time=00:00:30:00 snapshot_minutes=5 [optim.ema_decay=0.999]",
+              "+trainer.max_time=00:00:30:00 snapshot_minutes=5 [optim.ema_decay=0.999 | "
+              "model.contact_inputs=wrench_line]",
               "contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=MIRROR/datasets/ndcf "
               "trainer.max_time=00:00:45:00 snapshot_minutes=5", "```", ""]
     path.write_text("\n".join(lines))
