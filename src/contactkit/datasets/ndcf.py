@@ -12,8 +12,11 @@ opposite sign; triangles reverse their order to stay outward). Each copy is
 its own sample (``step`` = copy index, the ``rotation`` field: copy k is
 rotation k mod ``rotations``, mirrored when k >= ``rotations``; copy 0 is
 the press itself) and so its own trial code; ``pack_ndcf`` lists the trials
-with their indices in the manifest. Presses whose contact area is under ``min_contact_area`` (1e-5 m²,
-4.4.3.1) yield no samples (pruned).
+with their indices in the manifest. Presses whose contact area is under
+``min_contact_area`` (1e-5 m², 4.4.3.1) yield no samples (pruned).
+
+Kind version 2 added the ``mirrored`` field (version 1 datasets have only
+unmirrored copies and read the same way).
 
 Everything is in E (rotated E for copies), metres; SDF negative inside.
 """
@@ -84,7 +87,7 @@ def make_kind() -> DatasetKind:
         Field("terrain", "int64", (), "", "", "terrain: 0 box, 1 curves, 2 ridges"),
         Field("contact_area", "float32", (), "m^2", "", "total contact area Drake reports"),
     )
-    return DatasetKind(KIND_NAME, 1, fields, build=build_samples,
+    return DatasetKind(KIND_NAME, 2, fields, build=build_samples,
                        doc="NDCF trials: SDF/contact supervision, partial clouds and wrench per press (thesis 4.4.3.1).")
 
 
