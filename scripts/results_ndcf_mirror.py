@@ -58,7 +58,6 @@ RUNS = {
     "ndcf_wrenchline_mirror": ("NDCF, wrench-line T", "mirror/runs/ndcf_cpu_train_mirror_wrenchline",
                                [*NDCF, "model.contact_inputs=wrench_line"]),
 }
-METRICS = ("geometry_cd_mm2", "iou", "patch_cd_mm2")
 
 
 def _train(work: Path, data: Path, key: str, minutes: float, seed: int) -> None:
@@ -110,9 +109,9 @@ def main(argv=None) -> int:
     work = Path(args.work).resolve()
     p = PRESETS["cpu"]
     held = work / "heldout" / "out" / "datasets" / "ndcf"
-    for key in ("baseline", "ndcf"):
-        if not (work / RUNS[key][1] / "selected" / "eval" / "metrics.json").is_file():
-            raise SystemExit(f"{work}: no kept weights of {key}; run scripts/results_ndcf.py --preset cpu first")
+    for key, (_, rel, over) in RUNS.items():
+        if over is None and not (work / rel / "selected" / "eval" / "metrics.json").is_file():
+            raise SystemExit(f"{work / rel}: no kept weights; run scripts/results_ndcf.py --preset cpu --extras first")
     if not (held / "manifest.json").is_file():
         raise SystemExit(f"{held}: no held-out presses; run scripts/results_ndcf_heldout.py first")
     times: dict[str, float] = {}
@@ -134,7 +133,8 @@ def main(argv=None) -> int:
     dev = work / "dev" / "out" / "datasets" / "ndcf"
     times["data (mirrored copies, dev presses)"] = time.perf_counter() - t
 
-    # Two at a time, one thread each, as results_ndcf.py: NDCF's two runs one after the other beside the baseline.
+    # Two at a time, one thread each, as results_ndcf.py: two NDCF runs one after the other, beside the baseline
+    # and then the third.
     t = time.perf_counter()
     nd_minutes = p["train_minutes"] - p["contact_minutes"]
     slots = [lambda: [_train(work, data, k, nd_minutes, args.seed) for k in ("ndcf_mirror", "ndcf_ema_mirror")],
