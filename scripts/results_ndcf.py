@@ -103,6 +103,35 @@ def _hms(minutes: float) -> str:
     return f"00:{s // 3600:02d}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _fit_in_subprocess(run_dir: Path, overrides: list[str]) -> int:
+    """``contactkit train fit … run_dir=RUN`` in a child process on one thread (two run at a time, one per
+    core), its output appended to ``RUN/fit.log``; the return code."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(run_dir / "fit.log", "a") as log:
+        return subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *overrides, f"run_dir={run_dir}"],
+                              env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+
+
+def _in_parallel(slots) -> None:
+    """Run each callable in its own thread and wait for all; re-raise the first error one raised."""
+    errors: list[BaseException] = []
+
+    def guard(fn):
+        try:
+            fn()
+        except BaseException as e:  # noqa: BLE001 (re-raised below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=guard, args=(fn,)) for fn in slots]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    if errors:
+        raise errors[0]
+
+
 def _fit(overrides: list[str]) -> dict:
     """One fit in this process."""
     from contactkit.train.fit import compose, fit
@@ -171,7 +200,6 @@ def main(argv=None) -> int:
              **{f"ndcf_train_{name}": (runs / f"ndcf_cpu_train_{name}", nd_train,
                                        [*nd, "stage=train", f"model.pretrained={pre_ckpt}", snap, *opts])
                 for name, opts in TRAIN_VARIANTS.items()}}
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     from contactkit.train.checkpoint import load_checkpoint
 
     def run_job(name: str) -> None:
@@ -190,14 +218,9 @@ def main(argv=None) -> int:
             over = [*over, f"resume={last}"]
         if done:
             return
-        run_dir.mkdir(parents=True, exist_ok=True)
         own_seed = any(o.startswith("seed=") for o in over)  # a variant's own seed wins over --seed
         common_ = [c for c in common if not (own_seed and c.startswith("seed="))]
-        with open(run_dir / "fit.log", "a") as log:
-            rc = subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *over, *common_, *evals,
-                                 f"run_dir={run_dir}"], env=env, stdout=log, stderr=subprocess.STDOUT,
-                                cwd=ROOT).returncode
-        if rc != 0:
+        if _fit_in_subprocess(run_dir, [*over, *common_, *evals]) != 0:
             failed.append(f"{name} training failed: see {run_dir / 'fit.log'}")
 
     def run_slot(names: tuple[str, ...]) -> None:
@@ -214,11 +237,7 @@ def main(argv=None) -> int:
     else:  # an extra already trained (an earlier --extras run) is still reported
         jobs_ = {k: v for k, v in jobs_.items() if k not in EXTRAS or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:
-        threads = [threading.Thread(target=run_slot, args=(slot,)) for slot in wave]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
+        _in_parallel([lambda slot=slot: run_slot(slot) for slot in wave])
         if failed:
             raise SystemExit("; ".join(failed))
     if time.perf_counter() - t > 60:

@@ -49,6 +49,28 @@ def _runs(runs: Path) -> list[tuple[str, str, Path]]:
     return [(k, label, d) for k, label, d in cands if (d / "selected" / "checkpoint.pt").is_file()]
 
 
+def _eval_at_picked(sel: Path, data: Path, split: str, name: str) -> tuple[dict | None, list[dict], float | None]:
+    """Evaluate a run's kept weights (``RUN/selected``) on another dataset with the ε, η and latent steps it
+    picked on the preset's val presses (``selected/eval/metrics.json``); nothing is selected on that dataset.
+    Writes ``selected/<name>``, reused when done at those settings. Returns (settings or None for a run without
+    them, per-press rows, seconds spent or None when reused)."""
+    from contactkit.train.fit import evaluate
+
+    own = sel / "eval" / "metrics.json"
+    chosen = (json.loads(own.read_text()) if own.is_file() else {}).get("eps_selection") or {}
+    settings = {k: chosen[k] for k in ("eps", "eta", "steps") if chosen.get(k) is not None}
+    out_dir = sel / name
+    done = json.loads((out_dir / "metrics.json").read_text()) if (out_dir / "metrics.json").is_file() else None
+    used = (done or {}).get("inference") or {}
+    seconds = None
+    if done is None or any(used.get(k) != v for k, v in settings.items()):
+        t = time.perf_counter()
+        over = {"select_eps": [], "select_eta": [], "select_steps": [], **settings} if settings else None
+        evaluate(sel / "checkpoint.pt", data, split=split, out_dir=out_dir, eval_overrides=over)
+        seconds = time.perf_counter() - t
+    return settings or None, json.loads((out_dir / "trials.json").read_text()), seconds
+
+
 def _paired_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
     """Mean of a − b over presses and its 95 % bootstrap interval (presses resampled with replacement)."""
     d = a - b
@@ -76,7 +98,6 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(2)
     from contactkit.pipeline import jobs
-    from contactkit.train.fit import evaluate
 
     found = _runs(runs)
     if not any(k == "baseline" for k, _, _ in found) or not any(k == "ndcf_train" for k, _, _ in found):
@@ -94,24 +115,11 @@ def main(argv=None) -> int:
     per: dict[str, dict[str, dict]] = {}
     settings: dict[str, dict | None] = {}  # run -> the ε, η and steps it picked on the preset's val presses
     for key, label, run_dir in found:
-        sel = run_dir / "selected"
-        own = json.loads((sel / "eval" / "metrics.json").read_text()) if (sel / "eval" / "metrics.json").is_file() \
-            else {}
-        chosen = own.get("eps_selection")
-        # ε, η and steps as picked on the preset's val presses; nothing is selected on these presses.
-        settings[key] = {k: chosen.get(k) for k in ("eps", "eta", "steps") if chosen.get(k) is not None} if chosen \
-            else None
-        over = {"select_eps": [], "select_eta": [], "select_steps": [], **settings[key]} if settings[key] else {}
-        out_dir = sel / "eval_heldout"
-        done = json.loads((out_dir / "metrics.json").read_text()) if (out_dir / "metrics.json").is_file() else None
-        used = (done or {}).get("inference") or {}
-        stale = done is not None and any(used.get(k) != v for k, v in (settings[key] or {}).items())
-        if done is None or stale:
-            t = time.perf_counter()
-            evaluate(sel / "checkpoint.pt", data, split="test", out_dir=out_dir, eval_overrides=over)
-            times[f"eval ({key})"] = time.perf_counter() - t
-            print(f"[heldout] {key}: evaluated in {times[f'eval ({key})']:.0f} s", flush=True)
-        per[key] = {r["key"]: r for r in json.loads((out_dir / "trials.json").read_text())}
+        settings[key], rows, seconds = _eval_at_picked(run_dir / "selected", data, "test", "eval_heldout")
+        if seconds is not None:
+            times[f"eval ({key})"] = seconds
+            print(f"[heldout] {key}: evaluated in {seconds:.0f} s", flush=True)
+        per[key] = {r["key"]: r for r in rows}
     _write_doc(Path(args.doc), args, start, manifest, found, per, settings, times, work)
     print(f"wrote {args.doc}")
     return 0

@@ -27,10 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -39,8 +36,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from results_ndcf import PRESETS, _git_rev, _hms, _test_eval  # noqa: E402
-from results_ndcf_heldout import BIG, _paired_ci  # noqa: E402
+from results_ndcf import PRESETS, _fit_in_subprocess, _git_rev, _hms, _in_parallel, _test_eval  # noqa: E402
+from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci  # noqa: E402
 
 DEV_START, DEV_PRESSES = 350, 100  # after the held-out presses (200–349)
 NDCF = ["model=ndcf", "experiment=ndcf_cpu", "stage=train", "trainer.max_epochs=100000"]
@@ -66,37 +63,14 @@ def _train(work: Path, data: Path, key: str, minutes: float, seed: int) -> None:
     run_dir = work / rel
     if (run_dir / "eval" / "metrics.json").is_file():
         return
-    run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "lightning" / "last.ckpt"
     extra = [f"model.pretrained={work / 'runs' / 'ndcf_cpu_pretrain' / 'checkpoint.pt'}",
              f"snapshot_minutes={PRESETS['cpu']['snapshot_minutes']}"] if over[0] == "model=ndcf" else \
         [f"snapshot_minutes={PRESETS['cpu']['snapshot_minutes']}"]
-    cmd = [sys.executable, "-m", "contactkit", "train", "fit", *over, *extra, f"data={data}", "logger=csv",
-           "trainer.enable_progress_bar=false", f"seed={seed}", f"++trainer.max_time={_hms(minutes)}",
-           f"run_dir={run_dir}", *([f"resume={last}"] if last.is_file() else [])]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with open(run_dir / "fit.log", "a") as log:
-        if subprocess.run(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode != 0:
-            raise SystemExit(f"{key}: training failed, see {run_dir / 'fit.log'}")
-
-
-def _scored(run_dir: Path, sets: dict[str, tuple[Path, str]]) -> dict[str, dict]:
-    """The run's per-press results on each extra set, with the ε, η, steps it picked on val (nothing picked here)."""
-    from contactkit.train.fit import evaluate
-
-    sel = run_dir / "selected"
-    chosen = json.loads((sel / "eval" / "metrics.json").read_text()).get("eps_selection") or {}
-    settings = {k: chosen[k] for k in ("eps", "eta", "steps") if chosen.get(k) is not None}
-    over = {"select_eps": [], "select_eta": [], "select_steps": [], **settings} if settings else None
-    out = {}
-    for name, (data, split) in sets.items():
-        d = sel / f"eval_{name}"
-        done = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").is_file() else None
-        used = (done or {}).get("inference") or {}
-        if done is None or any(used.get(k) != v for k, v in settings.items()):
-            evaluate(sel / "checkpoint.pt", data, split=split, out_dir=d, eval_overrides=over)
-        out[name] = {r["key"]: r for r in json.loads((d / "trials.json").read_text())}
-    return out
+    over = [*over, *extra, f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={seed}",
+            f"++trainer.max_time={_hms(minutes)}", *([f"resume={last}"] if last.is_file() else [])]
+    if _fit_in_subprocess(run_dir, over) != 0:
+        raise SystemExit(f"{key}: training failed, see {run_dir / 'fit.log'}")
 
 
 def main(argv=None) -> int:
@@ -140,21 +114,7 @@ def main(argv=None) -> int:
     slots = [lambda: [_train(work, data, k, nd_minutes, args.seed) for k in ("ndcf_mirror", "ndcf_ema_mirror")],
              lambda: [_train(work, data, "baseline_mirror", p["train_minutes"], args.seed),
                       _train(work, data, "ndcf_wrenchline_mirror", nd_minutes, args.seed)]]
-    errors: list[BaseException] = []
-
-    def guard(fn):
-        try:
-            fn()
-        except BaseException as e:  # noqa: BLE001 (re-raised below)
-            errors.append(e)
-
-    threads = [threading.Thread(target=guard, args=(fn,)) for fn in slots]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    if errors:
-        raise errors[0]
+    _in_parallel(slots)
     if time.perf_counter() - t > 60:
         times["train (two at a time)"] = time.perf_counter() - t
 
@@ -163,7 +123,8 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         run_dir = work / rel
         _test_eval(run_dir, data if over else work / "out" / "datasets" / "ndcf", p)
-        per[key] = _scored(run_dir, {"heldout": (held, "test"), "dev": (dev, "val")})
+        per[key] = {name: {r["key"]: r for r in _eval_at_picked(run_dir / "selected", d, split, f"eval_{name}")[1]}
+                    for name, d, split in (("heldout", held, "test"), ("dev", dev, "val"))}
         per[key]["test"] = {r["key"]: r for r in json.loads((run_dir / "selected" / "eval" / "trials.json")
                                                             .read_text())}
         per[key]["picked"] = json.loads((run_dir / "selected" / "eval" / "metrics.json").read_text())
