@@ -24,8 +24,11 @@ def pipeline_run(args) -> int:
 
     report = jobs.run(args.job, args.overrides)
     for s in report.stages:
-        print(f"{s.stage:>10}: {s.succeeded} done, {s.skipped} skipped, {s.failed} failed "
+        kept = f" ({s.kept} kept from an earlier run)" if s.kept else ""
+        print(f"{s.stage:>10}: {s.succeeded} done, {s.skipped} skipped, {s.failed} failed{kept} "
               f"of {s.total} ({s.seconds:.1f} s)")
+    if any(s.kept for s in report.stages):
+        print("bad input fails the same way again: fix it (its key changes) or re-run with retry_quarantined=true")
     if report.errors:
         print(f"{len(report.errors)} quarantined: see {report.out / 'errors.jsonl'}")
         for e in report.errors[:10]:

@@ -38,6 +38,22 @@ def test_failed_and_diverged_presses_are_quarantined(press_job):
     assert again.stages[0].skipped == 3 and again.stages[0].succeeded == 0
 
 
+def test_quarantined_presses_are_not_simulated_again(press_job):
+    raw, _, gen, _ = press_job
+    same = [f"out={raw}", "generate.episodes=5", "generate.terrain=all", "workers=0",
+            "+generate.per_press.3.poissons_ratio=0.5", "+generate.per_press.4.hold=0.0", *COARSE]
+    jobs.run("fem_generate", same)  # the fixture's state, whatever ran on this folder before
+    records = sorted((raw / ".contactkit" / "errors" / "generate").glob("*.json"))
+    assert [p.stem for p in records] == ["press_00003", "press_00004"]
+    before = [p.stat().st_mtime_ns for p in records]
+    again = jobs.run("fem_generate", same)
+    s = again.stages[0]
+    assert (s.skipped, s.succeeded, s.failed, s.kept) == (3, 0, 2, 2)
+    assert [p.stat().st_mtime_ns for p in records] == before  # no new attempt wrote its record
+    assert {e["episode"]: e["reason"] for e in again.errors} == {e["episode"]: e["reason"] for e in gen.errors}
+    assert all(e["retry"] is False for e in again.errors)
+
+
 def test_raw_episode_contract(press_job):
     raw, out, _, lab = press_job
     assert not lab.errors

@@ -26,6 +26,10 @@ class WriteStage(Stage):
         return ctx.out / "items" / f"{unit.id}.txt"
 
     def execute(self, ctx, unit, tmp):
+        with open(ctx.out / "attempts.log", "a") as f:
+            f.write(unit.id + "\n")
+        if "flaky" in unit.id:
+            raise EpisodeError(f"{unit.id}: timed out", retry=True)
         if "bad" in unit.id:
             raise EpisodeError(f"{unit.id}: wrench has non-finite values")
         if "boom" in unit.id:
@@ -90,6 +94,43 @@ def test_quarantine_keeps_others_and_errors_jsonl_has_no_duplicates(tmp_path):
     # Fixing the input (here: dropping the bad ids) clears their error lines.
     run_job([WriteStage({"ids": ["ok1", "ok2"]})], ctx, LocalExecutor(0))
     assert (ctx.out / "errors.jsonl").read_text() == ""
+
+
+def test_bad_input_stays_quarantined_without_running_again(tmp_path):
+    ctx = _ctx(tmp_path)
+    ids = ["ok1", "bad1", "boom1", "flaky1"]
+
+    def attempts():
+        return (ctx.out / "attempts.log").read_text().split()
+
+    rep = run_job([WriteStage({"ids": ids})], ctx, LocalExecutor(0))
+    assert (rep.stages[0].failed, rep.stages[0].kept) == (3, 0)
+    assert attempts() == ids
+    # Same key: the bad input is not run again, a crash and a retry=True failure are.
+    rep = run_job([WriteStage({"ids": ids})], ctx, LocalExecutor(0))
+    s = rep.stages[0]
+    assert (s.skipped, s.succeeded, s.failed, s.kept) == (1, 0, 3, 1)
+    assert attempts() == ids + ["boom1", "flaky1"]
+    lines = [json.loads(l) for l in (ctx.out / "errors.jsonl").read_text().splitlines()]
+    assert [l["episode"] for l in lines] == ["bad1", "boom1", "flaky1"]
+    assert [l["retry"] for l in lines] == [False, True, True]
+    assert job_status(ctx.out) == [{"stage": "write", "done": 1, "failed": 3, "pending": 0}]
+    # retry_quarantined runs it anyway; so does a new key (a config change).
+    n = len(attempts())
+    ctx_retry = RunContext(out=ctx.out, raw=None, config={"retry_quarantined": True})
+    rep = run_job([WriteStage({"ids": ids})], ctx_retry, LocalExecutor(0))
+    assert rep.stages[0].kept == 0 and attempts()[n:] == ["bad1", "boom1", "flaky1"]
+    n = len(attempts())
+    rep = run_job([WriteStage({"ids": ids, "salt": "x"})], ctx, LocalExecutor(2))
+    assert rep.stages[0].kept == 0 and sorted(attempts()[n:]) == sorted(ids)
+
+
+def test_episode_error_keeps_retry_across_processes():
+    import pickle
+
+    err = pickle.loads(pickle.dumps(EpisodeError("p1: timed out", retry=True)))
+    assert isinstance(err, EpisodeError) and err.retry and str(err) == "p1: timed out"
+    assert pickle.loads(pickle.dumps(EpisodeError("p2: bad"))).retry is False
 
 
 def test_everything_failing_exits_nonzero(tmp_path):

@@ -14,7 +14,10 @@ follows committed). The runner
   (also by rename). A run killed at any moment leaves no half output and no
   second copy (see docs/data-layout.md, "Run state");
 * quarantines a unit whose input is bad (:class:`contactkit.errors.EpisodeError`)
-  or whose stage crashed, with a one-line reason, and goes on with the others;
+  or whose stage crashed, with a one-line reason, and goes on with the others.
+  Bad input stays bad: a later run keeps such a unit quarantined without running
+  it again while its key is unchanged (``retry_quarantined=true`` runs it
+  anyway); a crash, or an EpisodeError raised with ``retry=True``, is tried again;
 * shows progress: a bar on a terminal, plain log lines otherwise.
 """
 
@@ -167,6 +170,18 @@ def is_committed(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> bool:
     return rec.get("key") == key and all((ctx.out / o).exists() for o in rec.get("outputs", []))
 
 
+def kept_quarantined(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> bool:
+    """True when the unit's last attempt failed on bad input with this same key: running it again
+    would fail the same way, so it stays quarantined (``retry_quarantined`` in the job config runs it)."""
+    if ctx.config.get("retry_quarantined"):
+        return False
+    try:
+        rec = json.loads(ctx.error_path(stage.name, unit.id).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return rec.get("key") == key and rec.get("retry") is False
+
+
 def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
     """Run one unit and commit it; never raises for bad input (returns a failure record).
 
@@ -214,7 +229,8 @@ def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
             reason = f"{type(exc).__name__} in stage {stage.name}: {exc}".replace("\n", " ")
         reason = " ".join(reason.split())[:500]
         record = {"episode": unit.id, "stage": stage.name, "reason": reason,
-                  "error": type(exc).__name__}
+                  "error": type(exc).__name__, "key": key,
+                  "retry": not isinstance(exc, EpisodeError) or bool(getattr(exc, "retry", False))}
         if not isinstance(exc, EpisodeError):
             record["traceback"] = traceback.format_exc(limit=8)
         _atomic_write_json(err_path, record)
@@ -369,7 +385,10 @@ class StageReport:
     skipped: int
     succeeded: int
     failed: int
+    """Units quarantined after this run: new failures plus ``kept``."""
     seconds: float
+    kept: int = 0
+    """Units left quarantined without running again (bad input, same key as the failed attempt)."""
 
 
 @dataclasses.dataclass
@@ -429,7 +448,7 @@ def rebuild_errors(ctx: RunContext, stage_order: list[str]) -> list[dict]:
     tmp = ctx.out / f".errors.jsonl.{uuid.uuid4().hex}.tmp"
     with open(tmp, "w") as f:
         for r in records:
-            f.write(json.dumps({k: r[k] for k in ("episode", "stage", "reason", "error")}) + "\n")
+            f.write(json.dumps({k: r[k] for k in ("episode", "stage", "reason", "error", "retry") if k in r}) + "\n")
     os.replace(tmp, ctx.out / "errors.jsonl")
     return records
 
@@ -453,7 +472,7 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                 units = stage.units(ctx)
                 plan[stage.name] = [u.id for u in units]
                 _atomic_write_json(ctx.state / "plan" / f"{stage.name}.json", plan[stage.name])
-                todo, skipped = [], 0
+                todo, skipped, kept = [], 0, 0
                 for u in units:
                     key = unit_key(stage, u)
                     if is_committed(ctx, stage, u, key):
@@ -461,8 +480,13 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                         err = ctx.error_path(stage.name, u.id)
                         if err.exists():
                             err.unlink()
+                    elif kept_quarantined(ctx, stage, u, key):
+                        kept += 1
                     else:
                         todo.append((u, key))
+                if kept:
+                    log.info("%s: %d unit(s) stay quarantined from an earlier run (same input; "
+                             "retry_quarantined=true runs them again)", stage.name, kept)
                 # Units of this stage that are no longer planned (an episode removed
                 # from raw/) keep neither an error record nor a stale claim.
                 planned = set(plan[stage.name])
@@ -480,8 +504,8 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                         log.warning("%s: %s quarantined: %s", stage.name, result["unit"], result["reason"])
                     progress.update(result["ok"])
                 progress.close()
-                reports.append(StageReport(stage.name, len(units), skipped, ok, failed,
-                                           time.perf_counter() - t0))
+                reports.append(StageReport(stage.name, len(units), skipped, ok, failed + kept,
+                                           time.perf_counter() - t0, kept))
         finally:
             if own_executor:
                 executor.close()

@@ -472,12 +472,14 @@ def simulate_press_isolated(cfg: PressConfig, spec: PressSpec, workdir: Path,
     try:
         if not recv.poll(timeout_s):
             proc.kill()
-            raise EpisodeError(f"{spec.episode_id}: simulation timed out after {timeout_s:g} s")
+            raise EpisodeError(f"{spec.episode_id}: simulation timed out after {timeout_s:g} s", retry=True)
         try:
             payload = pickle.loads(recv.recv_bytes())
         except EOFError:
             proc.join(5)
-            raise EpisodeError(f"{spec.episode_id}: Drake simulation crashed (exit code {proc.exitcode})") from None
+            # An abort (a Drake assertion, -6) repeats; a kill from outside (-9, out of memory) may not.
+            raise EpisodeError(f"{spec.episode_id}: Drake simulation crashed (exit code {proc.exitcode})",
+                               retry=proc.exitcode in (None, -9)) from None
     finally:
         proc.join(5)
         recv.close()

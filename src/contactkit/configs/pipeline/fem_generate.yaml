@@ -9,6 +9,7 @@ out: ???              # the raw folder: <out>/<press_id>/ are the raw episodes
 executor: local
 workers: null
 strict: false
+retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
 ray:
   address: auto
   num_cpus_per_task: 1

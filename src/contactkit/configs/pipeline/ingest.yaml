@@ -7,6 +7,7 @@ out: ???              # output root (docs/data-layout.md)
 executor: local       # local (process pool, no services) | ray (one task per episode)
 workers: null         # local: processes (null = one per core, 0 = run inline)
 strict: false         # exit non-zero if any episode is quarantined
+retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
 ray:
   address: auto       # auto | HOST:PORT | local (start an embedded Ray)
   num_cpus_per_task: 1
