@@ -60,6 +60,9 @@ TRAIN_VARIANTS = {
     # Run-to-run noise: the thesis's settings and the wrench-line T with EMA again, another seed.
     "seed1": ["seed=1"],
     "wrenchline_ema_seed1": ["model.contact_inputs=wrench_line", "optim.ema_decay=0.999", "seed=1"],
+    # T also reads the indentation O(q) (docs/ndcf.md), twice: seeds 0 and 1.
+    "wrenchline_indent": ["model.contact_inputs=wrench_line_indent"],
+    "wrenchline_indent_seed1": ["model.contact_inputs=wrench_line_indent", "seed=1"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 # NDCF's inference settings, picked on the val presses for each run's kept weights (4.4.2: η of Eq. 4.6, ε
@@ -202,13 +205,19 @@ def main(argv=None) -> int:
                 for name, opts in TRAIN_VARIANTS.items()}}
     from contactkit.train.checkpoint import load_checkpoint
 
+    def trained_to_budget(name: str) -> bool:
+        run_dir, minutes, _ = jobs_[name]
+        if not (run_dir / "eval" / "metrics.json").is_file():
+            return False
+        trained = load_checkpoint(run_dir / "checkpoint.pt")["train"]
+        return trained.get("train_seconds_total", trained.get("seconds", 0)) >= 60 * (minutes - 1)
+
     def run_job(name: str) -> None:
         run_dir, minutes, over = jobs_[name]
         over = [*over, f"++trainer.max_time={_hms(minutes)}"]  # ++: set whether or not the preset has one
         done = (run_dir / "eval" / "metrics.json").is_file()
         last = run_dir / "lightning" / "last.ckpt"
-        trained = load_checkpoint(run_dir / "checkpoint.pt")["train"] if done else {}
-        if done and trained.get("train_seconds_total", trained.get("seconds", 0)) < 60 * (minutes - 1):
+        if done and not trained_to_budget(name):
             # A run of a smaller budget (or one killed part-way) is continued to the budget:
             # Lightning restores its weights, optimiser and elapsed time from last.ckpt.
             over = [*over, f"resume={last}"]
@@ -232,8 +241,9 @@ def main(argv=None) -> int:
     failed: list[str] = []
     t = time.perf_counter()
     waves = [(("ndcf_train", "ndcf"), ("baseline",))]
-    if args.extras:  # two at a time, one core each, as the first wave
-        waves += [tuple((name,) for name in EXTRAS[i:i + 2]) for i in range(0, len(EXTRAS), 2)]
+    if args.extras:  # two at a time, one core each, as the first wave; runs already trained are not paired
+        pending = [name for name in EXTRAS if not trained_to_budget(name)]
+        waves += [tuple((name,) for name in pending[i:i + 2]) for i in range(0, len(pending), 2)]
     else:  # an extra already trained (an earlier --extras run) is still reported
         jobs_ = {k: v for k, v in jobs_.items() if k not in EXTRAS or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:

@@ -304,6 +304,25 @@ def test_contact_inputs_wrench_line_reads_the_offset_from_the_line_of_action():
         m.contact_features(x)
 
 
+def test_contact_inputs_wrench_line_indent_adds_the_nominal_sdf():
+    from contactkit.models.ndcf import GEOMETRY_GAIN
+
+    torch.manual_seed(10)
+    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs="wrench_line_indent"), n_trials=2)
+    assert m.contact.sizes[0] == 8
+    q, phi = torch.randn(2, 25, 3) * 0.02 + m.center, m.codes.weight.detach()
+    w = torch.tensor([[0.2, 0.1, -1.2, 0.01, -0.02, 0.001], [0.0, -0.3, -0.9, -0.005, 0.0, 0.0]])
+    x = m.normalise(q)
+    feats = m.contact_features(x, wrench=w)
+    torch.testing.assert_close(feats[..., 3:6], wrench_line_offset(q, w) / m.cfg.scale, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(feats[..., 7], GEOMETRY_GAIN * m.nominal_sdf(q) / m.cfg.scale, atol=1e-5, rtol=1e-4)
+    # T's loss does not reach O through the indentation input.
+    out = m(q, phi, w)
+    out["contact_logit"].sum().backward()
+    assert all(p.grad is None or p.grad.abs().max() == 0 for p in m.object.parameters())
+    torch.testing.assert_close(m.contact_logit(q, phi, w), out["contact_logit"])
+
+
 def test_contact_from_the_wrench_alone_and_code_dropout():
     import dataclasses
 

@@ -44,8 +44,9 @@ __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfM
            "sdf_gradient"]
 
 
-CONTACT_INPUTS = ("point", "geometry", "wrench_line")
-# contact_inputs=geometry: D's displacement and O's value enter T in units of scale / GEOMETRY_GAIN (3 mm),
+CONTACT_INPUTS = ("point", "geometry", "wrench_line", "wrench_line_indent")
+# contact_inputs=geometry (and O in wrench_line_indent): D's displacement and O's value enter T in units of
+# scale / GEOMETRY_GAIN (3 mm),
 # so they are O(1) like the normalised point.
 GEOMETRY_GAIN = 10.0
 # contact_inputs=wrench_line: below this force (N) the line of action is undefined and T reads zero offsets.
@@ -100,7 +101,9 @@ class NdcfConfig:
     the deformed surface is pushed into the nominal one), both detached (T reads the geometry, it does
     not shape it); or ``wrench_line`` (ours): the point and its offset from the measured wrench's line of
     action (:func:`wrench_line_offset`), the line a single force equivalent to the contact acts along, which
-    passes near the centre of pressure."""
+    passes near the centre of pressure; or ``wrench_line_indent`` (ours): those and the nominal SDF O at the
+    point, detached (negative where the deformed surface is pushed into the undeformed sponge: a press
+    indents the sponge where it touches)."""
     contact_reads_code: bool = True
     """False (ours): T's hypernetwork reads the wrench code ψ alone (φ's half of its input is zero), in
     training and inference: T is then a function of the point and the wrench, and φ only shapes the
@@ -222,7 +225,8 @@ class NdcfModel(nn.Module):
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
-        t_in = 3 if cfg.contact_inputs == "point" else 7  # geometry: x, dx, O; wrench_line: x, p, |p|
+        # geometry: x, dx, O; wrench_line: x, p, |p|; wrench_line_indent: x, p, |p|, O
+        t_in = {"point": 3, "geometry": 7, "wrench_line": 7, "wrench_line_indent": 8}[cfg.contact_inputs]
         self.contact = HyperMLP(2 * L, [t_in, *cfg.contact_hidden, 1], cfg.hyper_hidden)
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
@@ -276,15 +280,19 @@ class NdcfModel(nn.Module):
     def contact_features(self, x: torch.Tensor, dx: torch.Tensor | None = None,
                          code: torch.Tensor | None = None, wrench: torch.Tensor | None = None) -> torch.Tensor:
         """T's input at normalised points x (B, N, 3): x itself (``contact_inputs=point``); x with D's
-        displacement dx (computed from ``code`` when not given) and O(x), detached (``geometry``); or x with
-        its offset p from the line of action of ``wrench`` (B, 6) and |p|, in units of scale (``wrench_line``)."""
+        displacement dx (computed from ``code`` when not given) and O(x), detached (``geometry``); x with
+        its offset p from the line of action of ``wrench`` (B, 6) and |p|, in units of scale (``wrench_line``);
+        or those and O(x), detached (``wrench_line_indent``)."""
         if self.cfg.contact_inputs == "point":
             return x
-        if self.cfg.contact_inputs == "wrench_line":
+        if self.cfg.contact_inputs.startswith("wrench_line"):
             if wrench is None:
-                raise ContactkitError("ndcf: contact_inputs=wrench_line needs the wrench")
+                raise ContactkitError(f"ndcf: contact_inputs={self.cfg.contact_inputs} needs the wrench")
             p = wrench_line_offset(x * self.cfg.scale + self.center, wrench) / self.cfg.scale
-            return torch.cat([x, p, p.norm(dim=-1, keepdim=True)], dim=-1)
+            feats = [x, p, p.norm(dim=-1, keepdim=True)]
+            if self.cfg.contact_inputs == "wrench_line_indent":
+                feats.append(GEOMETRY_GAIN * self.object(x).unsqueeze(-1).detach())
+            return torch.cat(feats, dim=-1)
         if dx is None:
             dx, _ = self.deform(x, code)
         nominal = self.object(x).unsqueeze(-1)

@@ -36,7 +36,7 @@ eta: 1.0e-3              # inference latent regulariser (Eq. 4.6; 0.1 on real da
 infer_lr: 2.0e-3
 infer_steps: 100
 contact_threshold: 0.2   # epsilon of Eq. 4.2
-contact_inputs: point    # point (thesis): T(q); geometry (ours): T also reads D(q) and O(q) (docs/ndcf.md)
+contact_inputs: point    # point (thesis): T(q); ours: geometry, wrench_line, wrench_line_indent (docs/ndcf.md)
 contact_reads_code: true  # false (ours): T reads the wrench code psi alone
 contact_code_dropout: 0.0 # ours: probability that T reads phi = 0 for a trial of a training batch
 contact_detach: false    # true (ours): the contact BCE does not train the codes phi
