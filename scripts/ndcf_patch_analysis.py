@@ -204,7 +204,8 @@ def main(argv=None) -> int:
     lines += [f"- Reading the patch differently changes the mean by {d_cl:+.2f} mm² (cluster filtering), "
               f"{d_rel:+.2f} mm² (relative threshold) and {d_gate:+.2f} mm² (indentation gate).",
               f"- Geometry alone, on the *true* deformed surface, labels contact where the sponge is indented: "
-              f"{geo:.1f} mm² at the better of the two depths, against the baseline's {cd_b:.1f} mm²"
+              f"{geo:.1f} mm² at the better of the two depths (picked on these presses, so optimistic), against the "
+              f"baseline's {cd_b:.1f} mm²"
               + (". Perfect geometry read this way does not beat the baseline: the patch has to come from a learned "
                  "contact field." if geo >= cd_b else "."),
               f"- Reading T at φ = 0 instead of the inferred code changes it by {d_zero:+.2f} mm²"
