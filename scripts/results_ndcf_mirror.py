@@ -57,6 +57,19 @@ RUNS = {
 }
 
 
+def make_dev_set(work: Path, seed: int = 0) -> Path:
+    """The dev presses (indices DEV_START…, all in ``val``) under WORK/dev, generated and labelled when missing
+    (both steps resume); returns their ndcf dataset."""
+    from contactkit.pipeline import jobs
+
+    jobs.run("fem_generate", [f"out={work / 'dev' / 'raw'}", f"generate.episodes={DEV_PRESSES}",
+                              f"generate.start={DEV_START}", "generate.terrain=all", f"generate.seed={seed}"])
+    jobs.run("ndcf", [f"raw={work / 'dev' / 'raw'}", f"out={work / 'dev' / 'out'}", "samples.rotations=1",
+                      "samples.split.fractions.train=0", "samples.split.fractions.val=1",
+                      "samples.split.fractions.test=0"])
+    return work / "dev" / "out" / "datasets" / "ndcf"
+
+
 def _train(work: Path, data: Path, key: str, minutes: float, seed: int) -> None:
     """Train one mirrored run for its budget (resumed from Lightning's last.ckpt if killed)."""
     _, rel, over = RUNS[key]
@@ -99,12 +112,7 @@ def main(argv=None) -> int:
     jobs.run("ndcf", [f"raw={work / 'raw'}", f"out={work / 'mirror' / 'out'}", f"samples.rotations={p['rotations']}",
                       "samples.mirror=true"])
     data = work / "mirror" / "out" / "datasets" / "ndcf"
-    jobs.run("fem_generate", [f"out={work / 'dev' / 'raw'}", f"generate.episodes={DEV_PRESSES}",
-                              f"generate.start={DEV_START}", "generate.terrain=all", f"generate.seed={args.seed}"])
-    jobs.run("ndcf", [f"raw={work / 'dev' / 'raw'}", f"out={work / 'dev' / 'out'}", "samples.rotations=1",
-                      "samples.split.fractions.train=0", "samples.split.fractions.val=1",
-                      "samples.split.fractions.test=0"])
-    dev = work / "dev" / "out" / "datasets" / "ndcf"
+    dev = make_dev_set(work, args.seed)
     times["data (mirrored copies, dev presses)"] = time.perf_counter() - t
 
     # Two at a time, one thread each, as results_ndcf.py: two NDCF runs one after the other, beside the baseline
