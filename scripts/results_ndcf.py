@@ -757,6 +757,8 @@ def _reading(contact: dict, train: dict, nb: dict | None, bl: dict, bt: dict | N
         "- Both methods trained again with every trial also mirrored (`samples.mirror=true`, twice the train "
         "trials), scored on these, the held-out presses and a 90-press dev set: "
         "[ndcf_mirror.md](ndcf_mirror.md) (`python scripts/results_ndcf_mirror.py`).",
+        "- The baseline, this NDCF and chosen variants on that dev set, where a choice between runs is made: "
+        "[ndcf_dev.md](ndcf_dev.md) (`python scripts/results_ndcf_dev.py`).",
         "- The 4.5.1 baseline is the thesis's encoder-decoder: a PointNet encoder of the partial cloud, the "
         "wrench embedding concatenated to its bottleneck, and two fully-connected decoders that output the "
         "deformed surface and the contact patch as points (`contactkit.models.ndcf_baseline`, `template=false`).",
