@@ -639,7 +639,9 @@ def press_from_args(args) -> int:
 
     report = jobs.run("fem_generate", overrides)
     done = sum(s.succeeded + s.skipped for s in report.stages)
-    print(f"wrote {done} presses to {args.out} ({len(report.errors)} quarantined, see {args.out}/errors.jsonl)")
+    kept = sum(s.kept for s in report.stages)
+    again = f"; {kept} of them kept from an earlier run, not simulated again (retry_quarantined=true)" if kept else ""
+    print(f"wrote {done} presses to {args.out} ({len(report.errors)} quarantined{again}, see {args.out}/errors.jsonl)")
     return report.exit_code(report.strict)
 
 
