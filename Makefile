@@ -41,7 +41,10 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	@# The full install takes about 4 GB (torch, drake, open3d, ray); say so before pip fails half-way.
 	@free=$$(df -Pk $(VENV) | awk 'NR==2 {print int($$4/1048576)}'); \
-	  if [ "$$free" -lt 5 ]; then echo "warning: only $${free} GB free where $(VENV) lives; the install needs about 4 GB and the tests about 1 GB of temp space" >&2; fi
+	  if [ "$$free" -lt 5 ]; then \
+	    echo "warning: only $${free} GB free where $(VENV) lives; the install needs about 4 GB," \
+	         "the tests about 1 GB of temp space" >&2; \
+	  fi
 	@# Keep a torch that is already there (a CUDA build, say); else take $(TORCH).
 	@$(PY) -c 'import torch' 2>/dev/null || $(PIP) install -q --no-cache-dir $(TORCH)
 	$(PIP) install -q --no-cache-dir -e '.[$(EXTRAS)]'

@@ -54,12 +54,6 @@ def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, 
     return chamfer_terms_mm2(patch, true, n=N_PATCH, voxel=PATCH_VOXEL, rng=rng)
 
 
-def _cube_sdf(points: np.ndarray, half: float = 0.023, center=(0.0, 0.0, 0.023)) -> np.ndarray:
-    """Exact SDF (m, negative inside) of the undeformed 46 mm sponge in E."""
-    q = np.abs(points - np.asarray(center)) - half
-    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
-
-
 def _cluster_filter(points: np.ndarray, radius: float = 0.002, keep: float = 0.3) -> np.ndarray:
     """Drop connected clusters (radius graph) smaller than ``keep`` times the largest one."""
     from scipy.sparse import coo_matrix
@@ -82,6 +76,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=None, help="the ndcf dataset (default: WORK/out/datasets/ndcf)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_patch_analysis.md"))
     args = ap.parse_args(argv)
+    if args.data and args.doc == ap.get_default("doc"):
+        ap.error("--data needs its own --doc (the default page is the preset's val presses)")
 
     import torch
     from scipy.spatial import cKDTree
@@ -94,7 +90,7 @@ def main(argv=None) -> int:
     from contactkit.train import ndcf_baseline
     from contactkit.models.ndcf import _eval_field
     from contactkit.train.checkpoint import load_model
-    from contactkit.geometry.sdf import sample_surface
+    from contactkit.geometry.sdf import box_sdf, sample_surface
     from contactkit.train.ndcf_data import load_split
 
     work = Path(args.work)
@@ -134,7 +130,8 @@ def main(argv=None) -> int:
             indent = -_eval_field(ndcf.nominal_sdf, S)
         true_surf, _ = sample_surface(np.asarray(t["mesh_vertices"], np.float64),
                                       np.asarray(t["mesh_triangles"], np.int64), len(S), int(t["trial"]))
-        true_indent = -_cube_sdf(true_surf)
+        nominal = np.asarray(t["nominal_points"], np.float64)[np.asarray(t["nominal_surface"], bool)]
+        true_indent = -box_sdf(true_surf, nominal.min(0), nominal.max(0))[0]  # the undeformed sponge, a box
         patches = {"ndcf": S[P > eps], "ndcf_cluster": _cluster_filter(S[P > eps]),
                    "ndcf_relative_0.3": S[P > 0.3 * P.max()],
                    "ndcf_code_zero": S[p_zero > eps],
@@ -158,7 +155,8 @@ def main(argv=None) -> int:
         return (np.mean([x["cd"] for x in v]), np.mean([x["dir"][0] for x in v]), np.mean([x["dir"][1] for x in v]),
                 len(v))
 
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                         text=True).stdout.strip()
     names = {"ndcf": f"NDCF ({run.name}), ε = {eps:g}, η = {eta:g}, {steps} latent steps (the kept weights "
                      "and val-picked settings of docs/results/ndcf.md)",
              "ndcf_cluster": "NDCF, ε patch without clusters under 30 % of the largest (2 mm graph)",
@@ -172,8 +170,10 @@ def main(argv=None) -> int:
              "true_indent_2mm": "geometry alone: the true deformed surface > 2 mm inside the undeformed cube",
              "baseline": "4.5.1 baseline (kept weights)"}
     lines = ["# Where NDCF's contact-patch Chamfer comes from", "",
-             f"_Written by `python scripts/ndcf_patch_analysis.py --split {args.split}` at git revision `{rev}`, "
-             f"from the runs of `scripts/results_ndcf.py --preset cpu`; {len(trials)} {args.split} presses._", "",
+             f"_Written by `python scripts/ndcf_patch_analysis.py --split {args.split}"
+             + (f" --data {args.data if not Path(args.data).is_absolute() else 'DIR'} --doc …" if args.data else "")
+             + f"` at git revision `{rev}`, from the runs of `scripts/results_ndcf.py --preset cpu`; {len(trials)} "
+             f"{args.split} presses._", "",
              "Patch Chamfer (mm², 300 points, 1 mm voxels), split into its two directions: predicted → true "
              "(patch where there is no contact) and true → predicted (contact the patch misses).", "",
              "| patch | patch CD mm² | predicted → true | true → predicted | presses |", "|---|---|---|---|---|"]
@@ -211,8 +211,10 @@ def main(argv=None) -> int:
               f"- Reading T at φ = 0 instead of the inferred code changes it by {d_zero:+.2f} mm²"
               + (": the code inferred from the partial cloud carries little of the contact; T's patch comes from the "
                  "wrench code ψ." if abs(d_zero) < 0.1 * cd_n else "."),
-              f"- The inferred codes are small: mean ‖φ‖ {np.mean([n[0] for n in norms]):.2f} on these presses, against "
-              f"{float(ndcf.codes.weight.detach().norm(dim=1).mean()):.2f} for the train trials' auto-decoded codes (η of "
+              f"- The inferred codes are small: mean ‖φ‖ {np.mean([n[0] for n in norms]):.2f} on these presses, "
+              "against "
+              f"{float(ndcf.codes.weight.detach().norm(dim=1).mean()):.2f} for the train trials' auto-decoded codes "
+              "(η of "
               f"Eq. 4.6, {eta:g}, holds them near 0). With η = {loose_icfg.eta:g}, ‖φ‖ is "
               f"{np.mean([n[1] for n in norms]):.2f} and the patch CD {summary('ndcf_eta_small')[0]:.2f} mm².", ""]
     if sel:

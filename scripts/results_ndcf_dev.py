@@ -30,29 +30,17 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from results_ndcf import _git_rev  # noqa: E402
-from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci, _runs  # noqa: E402
+from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci, _runs, _val_figure  # noqa: E402
 from results_ndcf_mirror import DEV_PRESSES, DEV_START, make_dev_set  # noqa: E402
 
 # The variants scored by default: the lowest held-out mean of ndcf_heldout.md and T reading the indentation too.
 DEV_VARIANTS = ("wrenchline", "wrenchline_indent", "wrenchline_indent_seed1")
 
 
-def _val_figure(run_dir: Path) -> float | None:
-    """The run's val patch CD at what it picked: the best point of its inference grid (NDCF), else its kept
-    snapshot's figure (the baseline)."""
-    sel = run_dir / "selected"
-    chosen = (json.loads((sel / "eval" / "metrics.json").read_text()).get("eps_selection") or {})
-    if chosen.get("grid"):
-        return min(g["val_patch_cd_mm2"] for g in chosen["grid"])
-    s = json.loads((sel / "selection.json").read_text())
-    return next((c["patch_cd_mm2"] for c in s["candidates"] if c["name"] == s["selected"]), None)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--work", default=str(ROOT / "results-work" / "ndcf"), help="the results_ndcf.py work folder")
     ap.add_argument("--all", action="store_true", help="every trained stage=train variant, not only DEV_VARIANTS")
-    ap.add_argument("--seed", type=int, default=0, help="the generator seed of the dev presses")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_dev.md"))
     args = ap.parse_args(argv)
     work = Path(args.work).resolve()
@@ -69,7 +57,7 @@ def main(argv=None) -> int:
     if not runs or runs[0][0] != "baseline":
         raise SystemExit(f"{work / 'runs'}: no kept baseline weights; run scripts/results_ndcf.py --preset cpu first")
     t = time.perf_counter()
-    dev = make_dev_set(work, args.seed)
+    dev = make_dev_set(work)  # the preset's generator seed: evaluations are reused by settings, not by set
     times = {"dev presses (generate + label)": time.perf_counter() - t}
     per: dict[str, dict] = {}
     for key, label, run_dir in runs:
@@ -78,13 +66,14 @@ def main(argv=None) -> int:
                     "val": _val_figure(run_dir)}
         if seconds:
             times[f"dev eval ({key})"] = seconds
-        print(f"{key}: dev patch CD {np.nanmean([r['patch_cd_mm2'] or np.nan for r in rows]):.2f}", flush=True)
-    _write_doc(Path(args.doc), work, dev, per, times)
+        cds = [np.nan if r["patch_cd_mm2"] is None else r["patch_cd_mm2"] for r in rows]
+        print(f"{key}: dev patch CD {np.nanmean(cds):.2f}", flush=True)
+    _write_doc(Path(args.doc), work, dev, per, times, args.all)
     print(f"wrote {args.doc}")
     return 0
 
 
-def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict) -> None:
+def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool) -> None:
     man = json.loads((dev / "manifest.json").read_text())
     keys = sorted(per["baseline"]["rows"])
     errors = work / "dev" / "raw" / "errors.jsonl"
@@ -149,7 +138,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict) -> Non
         lines += [f"Wall time of each step (s): {slow} (steps reused from an earlier run are not listed).", ""]
     lines += ["## Reproduce", "", "```",
               "python scripts/results_ndcf.py --preset cpu --extras   # the runs (reused if present)",
-              "python scripts/results_ndcf_dev.py" + (" --all" if len(per) > 2 + len(DEV_VARIANTS) else ""), "```",
+              "python scripts/results_ndcf_dev.py" + (" --all" if every else ""), "```",
               "", "which runs:", "", "```",
               f"contactkit sim press --out DEV/raw --episodes {DEV_PRESSES} --terrain all --seed 0 "
               f"generate.start={DEV_START}",

@@ -71,6 +71,20 @@ def _eval_at_picked(sel: Path, data: Path, split: str, name: str) -> tuple[dict 
     return settings or None, json.loads((out_dir / "trials.json").read_text()), seconds
 
 
+def _val_figure(run_dir: Path) -> float | None:
+    """A run's val patch CD at what it picked: the best point of its inference grid (NDCF), else its kept
+    snapshot's figure (the baseline); None when the run has neither."""
+    own = run_dir / "selected" / "eval" / "metrics.json"
+    chosen = (json.loads(own.read_text()).get("eps_selection") or {}) if own.is_file() else {}
+    if chosen.get("grid"):
+        return min(g["val_patch_cd_mm2"] for g in chosen["grid"])
+    sel_file = run_dir / "selected" / "selection.json"
+    if not sel_file.is_file():
+        return None
+    sel = json.loads(sel_file.read_text())
+    return next((c["patch_cd_mm2"] for c in sel["candidates"] if c["name"] == sel["selected"]), None)
+
+
 def _paired_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
     """Mean of a − b over presses and its 95 % bootstrap interval (presses resampled with replacement)."""
     d = a - b

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from results_ndcf import PRESETS, _fit_in_subprocess, _git_rev, _hms, _in_parallel, _test_eval  # noqa: E402
-from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci  # noqa: E402
+from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci, _val_figure  # noqa: E402
 
 DEV_START, DEV_PRESSES = 350, 100  # after the held-out presses (200–349)
 NDCF = ["model=ndcf", "experiment=ndcf_cpu", "stage=train", "trainer.max_epochs=100000"]
@@ -165,11 +165,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
                       "iou": float(np.nanmean(_col(per, key, s, "iou", keys[s])))}
         ch = per[key]["picked"].get("eps_selection") or {}
         row["settings"] = {k: ch.get(k) for k in ("eps", "eta", "steps") if ch.get(k) is not None}
-        if ch.get("grid"):  # NDCF: val at the settings it picked (the best grid point), as ndcf.md reports
-            row["val_patch_cd_mm2"] = min(g["val_patch_cd_mm2"] for g in ch["grid"])
-        else:  # the baseline: its kept snapshot's val figure
-            sel = json.loads((work / RUNS[key][1] / "selected" / "selection.json").read_text())
-            row["val_patch_cd_mm2"] = next(c["patch_cd_mm2"] for c in sel["candidates"] if c["name"] == sel["selected"])
+        row["val_patch_cd_mm2"] = _val_figure(work / RUNS[key][1])  # as ndcf.md reports it
         summary[key] = row
 
     def fmt_settings(st):

@@ -14,19 +14,13 @@ class EpisodeError(ContactkitError):
     Bad input stays bad: a re-run keeps the unit quarantined without running
     it again while its key (stage version, config, inputs) is unchanged. Pass
     ``retry=True`` for a failure that may not repeat (a timeout, a killed
-    worker): such a unit is tried again on every run.
+    worker): such a unit is tried again on every run, as is one raised
+    ``from`` an OSError or MemoryError (a read error on a worker, a full disk).
     """
 
     def __init__(self, *args, retry: bool = False):
         super().__init__(*args)
         self.retry = retry
-
-    def __reduce__(self):  # keep ``retry`` across processes (pickle rebuilds from args alone)
-        return _episode_error, (type(self), self.args, self.retry)
-
-
-def _episode_error(cls, args, retry):
-    return cls(*args, retry=retry)
 
 
 class SchemaError(ContactkitError):

@@ -63,6 +63,7 @@ def test_ingest_job_writes_store_and_shards(raw, reference, capsys):
     prov = man["provenance"]
     assert set(prov["inputs"]) >= {f"{i}/episode.yaml" for i in ids}
     assert str(raw) not in json.dumps(man)
+    assert "retry_quarantined" not in prov["config"] and "strict" not in prov["config"]  # how it ran, not what
     assert cli(["pipeline", "status", str(reference)]) == 0
     out = capsys.readouterr().out
     assert "ingest" in out and " 6 " in out

@@ -30,6 +30,11 @@ class WriteStage(Stage):
             f.write(unit.id + "\n")
         if "flaky" in unit.id:
             raise EpisodeError(f"{unit.id}: timed out", retry=True)
+        if "eio" in unit.id:
+            try:
+                raise OSError(5, "Input/output error")
+            except OSError as exc:
+                raise EpisodeError(f"{unit.id}: unreadable") from exc
         if "bad" in unit.id:
             raise EpisodeError(f"{unit.id}: wrench has non-finite values")
         if "boom" in unit.id:
@@ -98,31 +103,44 @@ def test_quarantine_keeps_others_and_errors_jsonl_has_no_duplicates(tmp_path):
 
 def test_bad_input_stays_quarantined_without_running_again(tmp_path):
     ctx = _ctx(tmp_path)
-    ids = ["ok1", "bad1", "boom1", "flaky1"]
+    ids = ["ok1", "bad1", "boom1", "flaky1", "eio1"]
 
     def attempts():
         return (ctx.out / "attempts.log").read_text().split()
 
     rep = run_job([WriteStage({"ids": ids})], ctx, LocalExecutor(0))
-    assert (rep.stages[0].failed, rep.stages[0].kept) == (3, 0)
+    assert (rep.stages[0].failed, rep.stages[0].kept) == (4, 0)
     assert attempts() == ids
-    # Same key: the bad input is not run again, a crash and a retry=True failure are.
+    # Same key: the bad input is not run again; a crash, a retry=True failure and a read error are.
     rep = run_job([WriteStage({"ids": ids})], ctx, LocalExecutor(0))
     s = rep.stages[0]
-    assert (s.skipped, s.succeeded, s.failed, s.kept) == (1, 0, 3, 1)
-    assert attempts() == ids + ["boom1", "flaky1"]
+    assert (s.skipped, s.succeeded, s.failed, s.kept) == (1, 0, 4, 1)
+    assert attempts() == ids + ["boom1", "flaky1", "eio1"]
     lines = [json.loads(l) for l in (ctx.out / "errors.jsonl").read_text().splitlines()]
-    assert [l["episode"] for l in lines] == ["bad1", "boom1", "flaky1"]
-    assert [l["retry"] for l in lines] == [False, True, True]
-    assert job_status(ctx.out) == [{"stage": "write", "done": 1, "failed": 3, "pending": 0}]
+    assert [l["episode"] for l in lines] == ["bad1", "boom1", "eio1", "flaky1"]
+    assert [l["retry"] for l in lines] == [False, True, True, True]
+    assert job_status(ctx.out) == [{"stage": "write", "done": 1, "failed": 4, "pending": 0}]
     # retry_quarantined runs it anyway; so does a new key (a config change).
     n = len(attempts())
     ctx_retry = RunContext(out=ctx.out, raw=None, config={"retry_quarantined": True})
     rep = run_job([WriteStage({"ids": ids})], ctx_retry, LocalExecutor(0))
-    assert rep.stages[0].kept == 0 and attempts()[n:] == ["bad1", "boom1", "flaky1"]
+    assert rep.stages[0].kept == 0 and attempts()[n:] == ["bad1", "boom1", "flaky1", "eio1"]
     n = len(attempts())
     rep = run_job([WriteStage({"ids": ids, "salt": "x"})], ctx, LocalExecutor(2))
     assert rep.stages[0].kept == 0 and sorted(attempts()[n:]) == sorted(ids)
+
+
+def test_a_record_from_before_retry_existed_is_tried_again(tmp_path):
+    ctx = _ctx(tmp_path)
+    run_job([WriteStage({"ids": ["bad1"]})], ctx, LocalExecutor(0))
+    rec_path = ctx.error_path("write", "bad1")
+    old = {k: v for k, v in json.loads(rec_path.read_text()).items() if k not in ("key", "retry")}
+    rec_path.write_text(json.dumps(old))
+    rep = run_job([CountStage()], ctx, LocalExecutor(0))  # another stage's run rebuilds errors.jsonl
+    assert json.loads((ctx.out / "errors.jsonl").read_text())["retry"] is True
+    rep = run_job([WriteStage({"ids": ["bad1"]})], ctx, LocalExecutor(0))
+    assert rep.stages[0].kept == 0
+    assert (ctx.out / "attempts.log").read_text().split() == ["bad1", "bad1"]
 
 
 def test_episode_error_keeps_retry_across_processes():

@@ -46,8 +46,7 @@ __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfM
 
 CONTACT_INPUTS = ("point", "geometry", "wrench_line", "wrench_line_indent")
 # contact_inputs=geometry (and O in wrench_line_indent): D's displacement and O's value enter T in units of
-# scale / GEOMETRY_GAIN (3 mm),
-# so they are O(1) like the normalised point.
+# scale / GEOMETRY_GAIN (3 mm), so they are O(1) like the normalised point.
 GEOMETRY_GAIN = 10.0
 # contact_inputs=wrench_line: below this force (N) the line of action is undefined and T reads zero offsets.
 LINE_MIN_FORCE = 1e-3

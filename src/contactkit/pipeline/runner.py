@@ -170,6 +170,15 @@ def is_committed(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> bool:
     return rec.get("key") == key and all((ctx.out / o).exists() for o in rec.get("outputs", []))
 
 
+def _may_pass(exc: BaseException) -> bool:
+    """Whether running the unit again could succeed with the same key: a crash of the stage's code, an
+    EpisodeError raised with ``retry=True``, or one raised from an OSError or MemoryError (a read error on a
+    worker, a full disk) may; bad input does not."""
+    if not isinstance(exc, EpisodeError):
+        return True
+    return bool(getattr(exc, "retry", False)) or isinstance(exc.__cause__, (OSError, MemoryError))
+
+
 def kept_quarantined(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> bool:
     """True when the unit's last attempt failed on bad input with this same key: running it again
     would fail the same way, so it stays quarantined (``retry_quarantined`` in the job config runs it)."""
@@ -203,6 +212,10 @@ def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
         commit = ctx.commit_path(stage.name, unit.id)
         if commit.exists():
             commit.unlink()
+        # The failure record goes before the output arrives: a run killed between the two renames must not
+        # leave an uncommitted output beside a record that keeps the unit quarantined.
+        if err_path.exists():
+            err_path.unlink()
         dest.parent.mkdir(parents=True, exist_ok=True)
         if dest.exists() or dest.is_symlink():
             trash = tmp_root / f"trash-{uuid.uuid4().hex}"
@@ -212,8 +225,6 @@ def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
         _atomic_write_json(commit, {"stage": stage.name, "version": stage.version,
                                     "unit": unit.id, "key": key, "outputs": [rel],
                                     "inputs": dict(unit.inputs), "info": info})
-        if err_path.exists():
-            err_path.unlink()
         return {"unit": unit.id, "ok": True, "info": info,
                 "seconds": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001 - quarantine, then go on
@@ -229,8 +240,7 @@ def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
             reason = f"{type(exc).__name__} in stage {stage.name}: {exc}".replace("\n", " ")
         reason = " ".join(reason.split())[:500]
         record = {"episode": unit.id, "stage": stage.name, "reason": reason,
-                  "error": type(exc).__name__, "key": key,
-                  "retry": not isinstance(exc, EpisodeError) or bool(getattr(exc, "retry", False))}
+                  "error": type(exc).__name__, "key": key, "retry": _may_pass(exc)}
         if not isinstance(exc, EpisodeError):
             record["traceback"] = traceback.format_exc(limit=8)
         _atomic_write_json(err_path, record)
@@ -448,7 +458,9 @@ def rebuild_errors(ctx: RunContext, stage_order: list[str]) -> list[dict]:
     tmp = ctx.out / f".errors.jsonl.{uuid.uuid4().hex}.tmp"
     with open(tmp, "w") as f:
         for r in records:
-            f.write(json.dumps({k: r[k] for k in ("episode", "stage", "reason", "error", "retry") if k in r}) + "\n")
+            # A record from before ``retry`` existed has no key either: the next run tries it again.
+            line = {**{k: r[k] for k in ("episode", "stage", "reason", "error")}, "retry": r.get("retry", True)}
+            f.write(json.dumps(line) + "\n")
     os.replace(tmp, ctx.out / "errors.jsonl")
     return records
 

@@ -451,6 +451,7 @@ def simulate_press_isolated(cfg: PressConfig, spec: PressSpec, workdir: Path,
     """
     import multiprocessing as mp
     import pickle
+    import signal
     import traceback
 
     ctx = mp.get_context("fork")
@@ -460,7 +461,7 @@ def simulate_press_isolated(cfg: PressConfig, spec: PressSpec, workdir: Path,
         try:
             payload = ("ok", simulate_press(cfg, spec, workdir))
         except EpisodeError as exc:
-            payload = ("episode", str(exc))
+            payload = ("episode", str(exc), exc.retry)
         except BaseException as exc:  # noqa: BLE001 - reported to the parent
             payload = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=4))
         send.send_bytes(pickle.dumps(payload))
@@ -477,16 +478,20 @@ def simulate_press_isolated(cfg: PressConfig, spec: PressSpec, workdir: Path,
             payload = pickle.loads(recv.recv_bytes())
         except EOFError:
             proc.join(5)
-            # An abort (a Drake assertion, -6) repeats; a kill from outside (-9, out of memory) may not.
+            if proc.exitcode is None:
+                proc.kill()
+            # An abort (a Drake assertion) or a segfault repeats with the same press; anything else (a kill
+            # from outside, out of memory, the child failing to send its result) may not.
+            crash = proc.exitcode in (-signal.SIGABRT, -signal.SIGSEGV)
             raise EpisodeError(f"{spec.episode_id}: Drake simulation crashed (exit code {proc.exitcode})",
-                               retry=proc.exitcode in (None, -9)) from None
+                               retry=not crash) from None
     finally:
         proc.join(5)
         recv.close()
     if payload[0] == "ok":
         return payload[1]
     if payload[0] == "episode":
-        raise EpisodeError(payload[1])
+        raise EpisodeError(payload[1], retry=payload[2])
     raise ContactkitError(f"{spec.episode_id}: {payload[1]}")
 
 
@@ -640,8 +645,9 @@ def press_from_args(args) -> int:
     report = jobs.run("fem_generate", overrides)
     done = sum(s.succeeded + s.skipped for s in report.stages)
     kept = sum(s.kept for s in report.stages)
-    again = f"; {kept} of them kept from an earlier run, not simulated again (retry_quarantined=true)" if kept else ""
-    print(f"wrote {done} presses to {args.out} ({len(report.errors)} quarantined{again}, see {args.out}/errors.jsonl)")
+    again = f", {kept} of them from an earlier run and not simulated again" if kept else ""
+    print(f"wrote {done} presses to {args.out}; {len(report.errors)} quarantined{again}: see {args.out}/errors.jsonl"
+          + (" (retry_quarantined=true simulates them again)" if kept else ""))
     return report.exit_code(report.strict)
 
 
