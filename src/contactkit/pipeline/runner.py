@@ -17,7 +17,8 @@ follows committed). The runner
   or whose stage crashed, with a one-line reason, and goes on with the others.
   Bad input stays bad: a later run keeps such a unit quarantined without running
   it again while its key is unchanged (``retry_quarantined=true`` runs it
-  anyway); a crash, or an EpisodeError raised with ``retry=True``, is tried again;
+  anyway); a crash, or an EpisodeError raised with ``retry=True`` or from an
+  OSError or MemoryError, is tried again;
 * shows progress: a bar on a terminal, plain log lines otherwise.
 """
 
