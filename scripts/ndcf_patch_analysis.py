@@ -41,6 +41,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from results_ndcf_heldout import _picked  # noqa: E402
 
 
 def _directional(patch: np.ndarray, true: np.ndarray, rng: int) -> tuple[float, float] | None:
@@ -101,8 +104,7 @@ def main(argv=None) -> int:
     base, _ = load_model(runs / "ndcf_baseline_cpu" / "selected" / "checkpoint.pt")
     sel_file = run / "selected" / "selection.json"
     sel = json.loads(sel_file.read_text()) if sel_file.is_file() else {}
-    metrics_file = run / "selected" / "eval" / "metrics.json"
-    picked = (json.loads(metrics_file.read_text()).get("eps_selection") or {}) if metrics_file.is_file() else {}
+    picked = _picked(run)
     eps = float(picked.get("eps", 0.1))
     icfg = dataclasses.replace(ndcf_train.InferenceConfig(), eta=picked.get("eta"), steps=picked.get("steps"))
     eta = icfg.eta if icfg.eta is not None else ndcf.cfg.eta

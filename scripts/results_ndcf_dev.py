@@ -30,7 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from results_ndcf import _git_rev  # noqa: E402
-from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci, _runs, _val_figure  # noqa: E402
+from results_ndcf_heldout import (BIG, _column, _eval_at_picked, _fmt_settings, _paired_ci, _quarantined,  # noqa: E402
+                                  _runs, _val_figure)
 from results_ndcf_mirror import DEV_PRESSES, DEV_START, make_dev_set  # noqa: E402
 
 # The variants scored by default: the lowest held-out mean of ndcf_heldout.md and T reading the indentation too.
@@ -76,12 +77,10 @@ def main(argv=None) -> int:
 def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool) -> None:
     man = json.loads((dev / "manifest.json").read_text())
     keys = sorted(per["baseline"]["rows"])
-    errors = work / "dev" / "raw" / "errors.jsonl"
-    quarantined = sum(1 for line in errors.read_text().splitlines() if line.strip()) if errors.is_file() else 0
+    quarantined = _quarantined(work / "dev" / "raw")
 
     def col(key: str, metric: str) -> np.ndarray:
-        rows = per[key]["rows"]
-        return np.array([np.nan if rows[k][metric] is None else rows[k][metric] for k in keys], float)
+        return _column(per[key]["rows"], keys, metric)
 
     base = col("baseline", "patch_cd_mm2")
     summary = {}
@@ -113,10 +112,8 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
             s["minus_baseline"] = {"diff": d, "ci95": [lo, hi], "presses": int(m.sum())}
             diff = f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"
         summary[key] = s
-        st = r["settings"]
-        picked = ", ".join(f"{st[k]:g}" for k in ("eps", "eta", "steps")) if st else "–"
         val = "–" if r["val"] is None else f"{r['val']:.2f}"
-        lines.append(f"| {r['label']} | {picked} | {val} | {s['patch_cd_mm2']:.2f} | "
+        lines.append(f"| {r['label']} | {_fmt_settings(r['settings'])} | {val} | {s['patch_cd_mm2']:.2f} | "
                      f"{s['patch_cd_median']:.2f} | {s['over_50']} | {diff} | {s['geometry_cd_mm2']:.3f} | "
                      f"{s['iou']:.3f} |")
     nd = [k for k in per if k != "baseline"]

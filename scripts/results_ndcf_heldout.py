@@ -49,6 +49,28 @@ def _runs(runs: Path) -> list[tuple[str, str, Path]]:
     return [(k, label, d) for k, label, d in cands if (d / "selected" / "checkpoint.pt").is_file()]
 
 
+def _picked(run_dir: Path) -> dict:
+    """What a run's evaluation picked on the preset's val presses (``selected/eval/metrics.json``,
+    ``eps_selection``: ε, η, steps and the grid); {} for a run without it (the baseline)."""
+    own = run_dir / "selected" / "eval" / "metrics.json"
+    return (json.loads(own.read_text()).get("eps_selection") or {}) if own.is_file() else {}
+
+
+def _quarantined(raw: Path) -> int:
+    """Presses of a generated raw folder that the simulation check quarantined (its ``errors.jsonl``)."""
+    errors = raw / "errors.jsonl"
+    return sum(1 for line in errors.read_text().splitlines() if line.strip()) if errors.is_file() else 0
+
+
+def _column(rows: dict[str, dict], keys: list[str], metric: str) -> np.ndarray:
+    """One metric of per-press rows (by press key) in the order of ``keys``; NaN where it is None."""
+    return np.array([np.nan if rows[k][metric] is None else rows[k][metric] for k in keys], float)
+
+
+def _fmt_settings(st: dict | None) -> str:
+    return ", ".join(f"{st[k]:g}" for k in ("eps", "eta", "steps")) if st else "–"
+
+
 def _eval_at_picked(sel: Path, data: Path, split: str, name: str) -> tuple[dict | None, list[dict], float | None]:
     """Evaluate a run's kept weights (``RUN/selected``) on another dataset with the ε, η and latent steps it
     picked on the preset's val presses (``selected/eval/metrics.json``); nothing is selected on that dataset.
@@ -56,8 +78,7 @@ def _eval_at_picked(sel: Path, data: Path, split: str, name: str) -> tuple[dict 
     them, per-press rows, seconds spent or None when reused)."""
     from contactkit.train.fit import evaluate
 
-    own = sel / "eval" / "metrics.json"
-    chosen = (json.loads(own.read_text()) if own.is_file() else {}).get("eps_selection") or {}
+    chosen = _picked(sel.parent)
     settings = {k: chosen[k] for k in ("eps", "eta", "steps") if chosen.get(k) is not None}
     out_dir = sel / name
     done = json.loads((out_dir / "metrics.json").read_text()) if (out_dir / "metrics.json").is_file() else None
@@ -74,8 +95,7 @@ def _eval_at_picked(sel: Path, data: Path, split: str, name: str) -> tuple[dict 
 def _val_figure(run_dir: Path) -> float | None:
     """A run's val patch CD at what it picked: the best point of its inference grid (NDCF), else its kept
     snapshot's figure (the baseline); None when the run has neither."""
-    own = run_dir / "selected" / "eval" / "metrics.json"
-    chosen = (json.loads(own.read_text()).get("eps_selection") or {}) if own.is_file() else {}
+    chosen = _picked(run_dir)
     if chosen.get("grid"):
         return min(g["val_patch_cd_mm2"] for g in chosen["grid"])
     sel_file = run_dir / "selected" / "selection.json"
@@ -143,11 +163,10 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
     keys = sorted(per["baseline"])
     n_gen = args.presses
     n_press = len(keys)
-    errors = work / "heldout" / "raw" / "errors.jsonl"
-    quarantined = sum(1 for line in errors.read_text().splitlines() if line.strip()) if errors.is_file() else 0
+    quarantined = _quarantined(work / "heldout" / "raw")
 
     def col(key: str, metric: str) -> np.ndarray:
-        return np.array([np.nan if per[key][k][metric] is None else per[key][k][metric] for k in keys], float)
+        return _column(per[key], keys, metric)
 
     base_patch = col("baseline", "patch_cd_mm2")
     lines = [

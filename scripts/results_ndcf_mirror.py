@@ -37,7 +37,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from results_ndcf import PRESETS, _fit_in_subprocess, _git_rev, _hms, _in_parallel, _test_eval  # noqa: E402
-from results_ndcf_heldout import BIG, _eval_at_picked, _paired_ci, _val_figure  # noqa: E402
+from results_ndcf_heldout import (BIG, _column, _eval_at_picked, _fmt_settings, _paired_ci, _picked,  # noqa: E402
+                                  _quarantined, _val_figure)
 
 DEV_START, DEV_PRESSES = 350, 100  # after the held-out presses (200–349)
 NDCF = ["model=ndcf", "experiment=ndcf_cpu", "stage=train", "trainer.max_epochs=100000"]
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
                     for name, d, split in (("heldout", held, "test"), ("dev", dev, "val"))}
         per[key]["test"] = {r["key"]: r for r in json.loads((run_dir / "selected" / "eval" / "trials.json")
                                                             .read_text())}
-        per[key]["picked"] = json.loads((run_dir / "selected" / "eval" / "metrics.json").read_text())
+        per[key]["picked"] = _picked(run_dir)
         if time.perf_counter() - t > 60:
             times[f"select + eval ({key})"] = time.perf_counter() - t
     _write_doc(Path(args.doc), work, data, dev, per, times)
@@ -144,8 +145,7 @@ def main(argv=None) -> int:
 
 
 def _col(per: dict, key: str, split: str, metric: str, keys: list[str]) -> np.ndarray:
-    return np.array([np.nan if per[key][split][k][metric] is None else per[key][split][k][metric] for k in keys],
-                    float)
+    return _column(per[key][split], keys, metric)
 
 
 def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: dict) -> None:
@@ -163,17 +163,13 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
                       "patch_cd_over_50": int(np.sum(patch[ok] > BIG)), "no_patch": int(np.sum(~ok)),
                       "geometry_cd_mm2": float(np.nanmean(_col(per, key, s, "geometry_cd_mm2", keys[s]))),
                       "iou": float(np.nanmean(_col(per, key, s, "iou", keys[s])))}
-        ch = per[key]["picked"].get("eps_selection") or {}
+        ch = per[key]["picked"]
         row["settings"] = {k: ch.get(k) for k in ("eps", "eta", "steps") if ch.get(k) is not None}
         row["val_patch_cd_mm2"] = _val_figure(work / RUNS[key][1])  # as ndcf.md reports it
         summary[key] = row
 
-    def fmt_settings(st):
-        return ", ".join(f"{st[k]:g}" for k in ("eps", "eta", "steps")) if st else "–"
-
     trials = {s: len(rows) for s, rows in man["ndcf"]["trials"].items()}
-    errors = work / "dev" / "raw" / "errors.jsonl"
-    quarantined = sum(1 for line in errors.read_text().splitlines() if line.strip()) if errors.is_file() else 0
+    quarantined = _quarantined(work / "dev" / "raw")
     lines = [
         "# NDCF and the baseline on mirrored presses (`samples.mirror=true`)",
         "",
@@ -199,7 +195,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
     ]
     for key, (label, _, over) in RUNS.items():
         r = summary[key]
-        lines.append(f"| {label} | {'mirrored' if over else 'rotations only'} | {fmt_settings(r['settings'])} | "
+        lines.append(f"| {label} | {'mirrored' if over else 'rotations only'} | {_fmt_settings(r['settings'])} | "
                      f"{r['val_patch_cd_mm2']:.2f} | {r['test']['patch_cd_mm2']:.2f} | "
                      f"{r['dev']['patch_cd_mm2']:.2f} | "
                      f"{r['heldout']['patch_cd_mm2']:.2f} ({r['heldout']['patch_cd_median']:.2f}) | "

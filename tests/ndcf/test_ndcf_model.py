@@ -281,12 +281,18 @@ def test_wrench_line_offset_is_the_distance_from_a_point_forces_line_of_action()
     assert torch.equal(wrench_line_offset(q, torch.zeros(2, 6)), torch.zeros_like(q))
 
 
-def test_contact_inputs_wrench_line_reads_the_offset_from_the_line_of_action():
-    torch.manual_seed(9)
-    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs="wrench_line"), n_trials=2)
-    assert m.contact.sizes[0] == 7
+def _wrench_line_model(contact_inputs: str, seed: int):
+    """A small model reading the wrench line, 25 points near the sponge, the trial codes and two wrenches."""
+    torch.manual_seed(seed)
+    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs=contact_inputs), n_trials=2)
     q, phi = torch.randn(2, 25, 3) * 0.02 + m.center, m.codes.weight.detach()
     w = torch.tensor([[0.2, 0.1, -1.2, 0.01, -0.02, 0.001], [0.0, -0.3, -0.9, -0.005, 0.0, 0.0]])
+    return m, q, phi, w
+
+
+def test_contact_inputs_wrench_line_reads_the_offset_from_the_line_of_action():
+    m, q, phi, w = _wrench_line_model("wrench_line", seed=9)
+    assert m.contact.sizes[0] == 7
     out = m(q, phi, w)
     torch.testing.assert_close(m.contact_logit(q, phi, w), out["contact_logit"])
     x = m.normalise(q)
@@ -307,11 +313,8 @@ def test_contact_inputs_wrench_line_reads_the_offset_from_the_line_of_action():
 def test_contact_inputs_wrench_line_indent_adds_the_nominal_sdf():
     from contactkit.models.ndcf import GEOMETRY_GAIN
 
-    torch.manual_seed(10)
-    m = NdcfModel(NdcfConfig(**SMALL, contact_inputs="wrench_line_indent"), n_trials=2)
+    m, q, phi, w = _wrench_line_model("wrench_line_indent", seed=10)
     assert m.contact.sizes[0] == 8
-    q, phi = torch.randn(2, 25, 3) * 0.02 + m.center, m.codes.weight.detach()
-    w = torch.tensor([[0.2, 0.1, -1.2, 0.01, -0.02, 0.001], [0.0, -0.3, -0.9, -0.005, 0.0, 0.0]])
     x = m.normalise(q)
     feats = m.contact_features(x, wrench=w)
     torch.testing.assert_close(feats[..., 3:6], wrench_line_offset(q, w) / m.cfg.scale, atol=1e-6, rtol=1e-5)

@@ -44,7 +44,9 @@ __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfM
            "sdf_gradient"]
 
 
-CONTACT_INPUTS = ("point", "geometry", "wrench_line", "wrench_line_indent")
+# What T can read at a query point -> its number of input features (NdcfConfig.contact_inputs):
+# point: x; geometry: x, dx, O; wrench_line: x, p, |p|; wrench_line_indent: x, p, |p|, O.
+CONTACT_INPUTS = {"point": 3, "geometry": 7, "wrench_line": 7, "wrench_line_indent": 8}
 # contact_inputs=geometry (and O in wrench_line_indent): D's displacement and O's value enter T in units of
 # scale / GEOMETRY_GAIN (3 mm), so they are O(1) like the normalised point.
 GEOMETRY_GAIN = 10.0
@@ -224,9 +226,7 @@ class NdcfModel(nn.Module):
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
-        # geometry: x, dx, O; wrench_line: x, p, |p|; wrench_line_indent: x, p, |p|, O
-        t_in = {"point": 3, "geometry": 7, "wrench_line": 7, "wrench_line_indent": 8}[cfg.contact_inputs]
-        self.contact = HyperMLP(2 * L, [t_in, *cfg.contact_hidden, 1], cfg.hyper_hidden)
+        self.contact = HyperMLP(2 * L, [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden)
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
         self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
