@@ -355,3 +355,30 @@ def test_contact_from_the_wrench_alone_and_code_dropout():
                               train_loss(wrench_only, batch, phi)["contact_bce"])
     with pytest.raises(Exception, match="contact_code_dropout"):
         NdcfConfig.from_mapping({"contact_code_dropout": 1.5})
+
+
+def test_contact_cloud_t_reads_the_partial_clouds_code():
+    torch.manual_seed(11)
+    m = NdcfModel(NdcfConfig(**SMALL, contact_cloud=True), n_trials=3)
+    assert m.contact.hyper[0].in_features == 3 * m.cfg.latent_dim
+    batch, idx = _random_batch(seed=2), torch.tensor([0, 2])
+    g = torch.Generator().manual_seed(3)
+    cloud = torch.randn(2, 64, 3, generator=g) * 0.02 + m.center
+    q, phi, w = batch["surface_points"], m.codes(idx).detach(), batch["wrench"]
+    c = m.encode_cloud(cloud)
+    assert c.shape == (2, m.cfg.latent_dim)
+    out = m(q, phi, w, cloud_code=c)
+    torch.testing.assert_close(m.contact_logit(q, phi, w, c), out["contact_logit"])
+    # Another cloud moves T's field and leaves the geometry as it was.
+    out2 = m(q, phi, w, cloud_code=m.encode_cloud(cloud.flip(0)))
+    assert (out2["contact_logit"] - out["contact_logit"]).abs().max() > 1e-6  # the hypernetwork starts small
+    torch.testing.assert_close(out2["sdf"], out["sdf"])
+    # The encoder is point-order invariant, and trained by the contact loss through T.
+    torch.testing.assert_close(m.encode_cloud(cloud[:, torch.randperm(64)]), c)
+    loss = train_loss(m, {**batch, "partial_points": cloud}, m.codes(idx))
+    loss["loss"].backward()
+    assert m.cloud_encoder.point_mlp[0].weight.grad.abs().sum() > 0
+    with pytest.raises(Exception, match="contact_cloud"):
+        m.contact_logit(q, phi, w)
+    with pytest.raises(Exception, match="contact_cloud=true"):
+        NdcfModel(NdcfConfig(**SMALL), n_trials=1).encode_cloud(cloud)

@@ -273,3 +273,30 @@ def test_stage_contact_needs_a_stage_train_checkpoint(trained, tmp_path):
     _refused(data, tmp_path / "y", "not an ndcf stage=train checkpoint", "stage=contact",
              f"model.trained={pre['checkpoint']}")
     _refused(data, tmp_path / "z", "contact_band", "stage=contact", "model.contact_band=-1")
+
+
+def test_stage_train_with_t_reading_the_partial_cloud(trained, tmp_path):
+    data, pre, _ = trained
+    res = fit(compose("train", [*TINY, f"data={data}", "stage=train", f"run_dir={tmp_path / 'cloud'}",
+                                f"model.pretrained={pre['checkpoint']}", "model.contact_cloud=true",
+                                "model.n_cloud=64"]))
+    ck = load_checkpoint(Path(res["checkpoint"]))
+    assert ck["model_config"]["contact_cloud"] is True
+    assert any(k.startswith("cloud_encoder.") for k in ck["state_dict"])
+    assert res["metrics"]["trials"] == 1 and np.isfinite(res["metrics"]["iou"])
+    # Inference encodes the partial cloud the code is inferred from: the patch probabilities are T's for it.
+    from contactkit.train.ndcf import InferenceConfig, predict
+    from contactkit.train.ndcf_data import load_split, partial_cloud
+
+    model, _ = load_model(Path(res["checkpoint"]))
+    t = load_split(data, "train", limit=1)[0]
+    icfg = InferenceConfig(steps=3, resolution=16, patch_samples=500)
+    p = predict(model, t, icfg, rng=4)
+    partial = torch.as_tensor(partial_cloud(t, icfg.n_partial, rng=4))[None]
+    with torch.no_grad():
+        q = torch.as_tensor(p["surface_samples"], dtype=torch.float32)[None]
+        w = torch.as_tensor(np.asarray(t["wrench"], np.float32))[None]
+        ref = torch.sigmoid(model.contact_logit(q, torch.as_tensor(p["phi"])[None], w, model.encode_cloud(partial)))
+    np.testing.assert_allclose(p["surface_prob"], ref[0].numpy(), rtol=1e-5, atol=1e-6)
+    _refused(data, tmp_path / "contact", "does not train a T that reads the partial cloud", "stage=contact",
+             f"model.trained={res['checkpoint']}")

@@ -38,6 +38,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from contactkit.errors import ContactkitError
+from contactkit.models.pointnet import PointNetEncoder
 
 __all__ = ["NdcfConfig", "MLP", "ObjectSDF", "WrenchEncoder", "HyperMLP", "NdcfModel", "pretrain_loss",
            "train_loss", "chamfer_torch", "wrench_line_offset", "infer_latent", "extract_mesh", "contact_patch",
@@ -112,6 +113,12 @@ class NdcfConfig:
     contact_code_dropout: float = 0.0
     """Training (ours): the probability, per trial of a batch, that T reads φ = 0 instead of the trial's
     code, so T(q | 0, ψ), what a code inferred near 0 gives, is trained too."""
+    contact_cloud: bool = False
+    """T's hypernetwork also reads a PointNet encoding c of the partial cloud (ours; the thesis's T reads
+    (φ, ψ)): T(q | φ, ψ, c). The cloud is what latent inference fits φ to, but φ is found by the geometry
+    terms alone, and the encoder C gives T the observation directly, as the 4.5.1 baseline's encoder has
+    it. C trains by the contact loss only; evaluation encodes the same partial cloud the code is inferred
+    from (:meth:`NdcfModel.encode_cloud`)."""
     contact_detach: bool = False
     """Training: the contact BCE does not shape the trial codes φ (ours; the thesis trains φ with every
     term). Inference finds φ from the geometry alone (Eq. 4.6), so T then learns contact from codes made
@@ -226,7 +233,10 @@ class NdcfModel(nn.Module):
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
-        self.contact = HyperMLP(2 * L, [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden)
+        self.contact = HyperMLP((3 if cfg.contact_cloud else 2) * L,
+                                [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden)
+        # contact_cloud: C, the partial cloud's encoder for T (the 4.5.1 baseline's PointNet shape).
+        self.cloud_encoder = PointNetEncoder(L, widths=(64, 128, 256), head=(128,)) if cfg.contact_cloud else None
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
         self.register_buffer("center", torch.tensor(cfg.center, dtype=torch.float32))
@@ -242,6 +252,12 @@ class NdcfModel(nn.Module):
         """ψ = E(w) for wrenches (B, 6) N, N·m in E (standardised first when the config says so)."""
         return self.wrench_encoder((wrench - self.wrench_mean) / self.wrench_std)
 
+    def encode_cloud(self, partial: torch.Tensor) -> torch.Tensor:
+        """c = C(P̃) (B, L) for partial clouds (B, P, 3) m in E (``contact_cloud``): what T reads of them."""
+        if self.cloud_encoder is None:
+            raise ContactkitError("ndcf: encode_cloud needs a model with contact_cloud=true")
+        return self.cloud_encoder(self.normalise(partial))
+
     # -- coordinates
     def normalise(self, q: torch.Tensor) -> torch.Tensor:
         return (q - self.center) / self.cfg.scale
@@ -250,8 +266,10 @@ class NdcfModel(nn.Module):
         """O at points q (..., 3) m in E -> SDF (...,) m."""
         return self.object(self.normalise(q)) * self.cfg.scale
 
-    def forward(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Fields at q (B, N, 3) m in E for codes φ (B, L) and wrenches (B, 6) N, N·m in E.
+    def forward(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor,
+                cloud_code: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Fields at q (B, N, 3) m in E for codes φ (B, L) and wrenches (B, 6) N, N·m in E (and, for a
+        ``contact_cloud`` model, the partial clouds' codes c (B, L) of :meth:`encode_cloud`).
 
         Returns ``sdf`` (B, N) m, ``delta`` (B, N, 3) m (D: from the deformed to the
         nominal geometry), ``contact_logit`` (B, N), ``hyper_D`` / ``hyper_T``
@@ -263,7 +281,7 @@ class NdcfModel(nn.Module):
         dx, hD = self.deform(x, code)
         delta = dx * self.cfg.scale
         sdf = self.object(x + dx) * self.cfg.scale
-        logit, hT = self.contact(self.contact_features(x, dx, wrench=wrench), self.contact_code(code))
+        logit, hT = self.contact(self.contact_features(x, dx, wrench=wrench), self.contact_code(code, cloud_code))
         return {"sdf": sdf, "delta": delta, "contact_logit": logit.squeeze(-1), "hyper_D": hD, "hyper_T": hT}
 
     def sdf(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
@@ -297,20 +315,27 @@ class NdcfModel(nn.Module):
         nominal = self.object(x).unsqueeze(-1)
         return torch.cat([x, GEOMETRY_GAIN * dx.detach(), GEOMETRY_GAIN * nominal.detach()], dim=-1)
 
-    def contact_logit(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
+    def contact_logit(self, q: torch.Tensor, phi: torch.Tensor, wrench: torch.Tensor,
+                      cloud_code: torch.Tensor | None = None) -> torch.Tensor:
         """The contact logit alone (B, N) at q (B, N, 3): T (with D and O when T reads the geometry)."""
         code = torch.cat([phi, self.encode_wrench(wrench)], dim=-1)
         x = self.normalise(q)
-        logit, _ = self.contact(self.contact_features(x, code=code, wrench=wrench), self.contact_code(code))
+        logit, _ = self.contact(self.contact_features(x, code=code, wrench=wrench),
+                                self.contact_code(code, cloud_code))
         return logit.squeeze(-1)
 
-    def contact_code(self, code: torch.Tensor) -> torch.Tensor:
+    def contact_code(self, code: torch.Tensor, cloud_code: torch.Tensor | None = None) -> torch.Tensor:
         """What T's hypernetwork reads of a code (φ, ψ) (B, 2L): all of it, or (0, ψ) when
-        ``contact_reads_code`` is off."""
-        if self.cfg.contact_reads_code:
-            return code
-        L = self.cfg.latent_dim
-        return torch.cat([torch.zeros_like(code[:, :L]), code[:, L:]], dim=-1)
+        ``contact_reads_code`` is off; with ``contact_cloud``, followed by the cloud's code c (B, L)."""
+        if not self.cfg.contact_reads_code:
+            L = self.cfg.latent_dim
+            code = torch.cat([torch.zeros_like(code[:, :L]), code[:, L:]], dim=-1)
+        if self.cfg.contact_cloud:
+            if cloud_code is None:
+                raise ContactkitError("ndcf: this model's T reads the partial cloud (contact_cloud=true); "
+                                      "pass cloud_code=model.encode_cloud(partial)")
+            code = torch.cat([code, cloud_code.expand(code.shape[0], -1)], dim=-1)
+        return code
 
 
 def wrench_line_offset(q: torch.Tensor, wrench: torch.Tensor) -> torch.Tensor:
@@ -368,7 +393,8 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     batch: ``query_points`` (B, N, 3), ``query_sdf`` (B, N), ``surface_points``
     (B, S, 3), ``surface_normals`` (B, S, 3), ``surface_contact`` (B, S) bool,
     ``nominal_points`` (B, K, 3) with ``nominal_surface`` (B, K) (the nominal
-    surface cloud P*), ``wrench`` (B, 6). phi: (B, L) trial codes.
+    surface cloud P*), ``wrench`` (B, 6); ``partial_points`` (B, P, 3) for a
+    ``contact_cloud`` model. phi: (B, L) trial codes.
     """
     cfg = model.cfg
     qo = batch["query_points"]
@@ -388,7 +414,8 @@ def train_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch.T
     if cfg.contact_code_dropout > 0:
         keep = torch.rand(phi.shape[0], 1, device=phi.device) >= cfg.contact_code_dropout
         phi_T = phi_T * keep
-    code_T = model.contact_code(torch.cat([phi_T, psi], dim=-1))
+    cloud_code = model.encode_cloud(batch["partial_points"]) if cfg.contact_cloud else None
+    code_T = model.contact_code(torch.cat([phi_T, psi], dim=-1), cloud_code)
     logit_s, hT = model.contact(model.contact_features(xs, dxs, wrench=batch["wrench"]), code_T)
     logit_s = logit_s.squeeze(-1)
     delta_s = dxs * cfg.scale
@@ -572,8 +599,11 @@ def extract_mesh(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, lo, 
 @torch.no_grad()
 def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, vertices: np.ndarray,
                   faces: np.ndarray, n_samples: int = 20_000, eps: float | None = None,
-                  rng: np.random.Generator | int = 0, return_samples: bool = False) -> tuple[np.ndarray, ...]:
+                  rng: np.random.Generator | int = 0, return_samples: bool = False,
+                  cloud_code: torch.Tensor | None = None) -> tuple[np.ndarray, ...]:
     """Eq. 4.2: points sampled on the predicted surface whose contact probability exceeds ε.
+
+    cloud_code: (L,) the partial cloud's code, for a ``contact_cloud`` model.
 
     Returns the patch (M, 3) float64 m in E and the probabilities of all
     ``n_samples`` surface samples (n,); with ``return_samples`` also the samples (n, 3).
@@ -584,5 +614,6 @@ def contact_patch(model: NdcfModel, phi: torch.Tensor, wrench: torch.Tensor, ver
     if len(faces) == 0:
         return (np.zeros((0, 3)), np.zeros(0)) + ((np.zeros((0, 3)),) if return_samples else ())
     pts, _ = sample_surface(vertices, faces, n_samples, rng)
-    prob = _eval_field(lambda q: torch.sigmoid(model.contact_logit(q, phi[None], wrench[None])), pts)
+    cc = None if cloud_code is None else cloud_code[None]
+    prob = _eval_field(lambda q: torch.sigmoid(model.contact_logit(q, phi[None], wrench[None], cc)), pts)
     return (pts[prob > eps], prob) + ((pts,) if return_samples else ())

@@ -49,7 +49,7 @@ STAGES = ("pretrain", "train", "contact")
 
 # Keys of the ``model`` config section that are not NdcfConfig fields.
 _RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench",
-             "trained", "contact_codes", "contact_partial", "contact_band", "contact_lr")
+             "trained", "contact_codes", "contact_partial", "contact_band", "contact_lr", "n_cloud")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +68,9 @@ class NdcfRunConfig:
     """Nominal samples per trial per step (pretraining), or nominal surface points (Chamfer target P*)."""
     code_lr: float | None = None
     """Learning rate of the trial codes (default: optim.lr)."""
+    n_cloud: int = 1024
+    """stage=train with ``contact_cloud``: partial points (all cameras, resampled per step) T's encoder
+    reads per trial; evaluation's n_partial."""
     trained: str | None = None
     """stage=contact: checkpoint of a stage=train run, loaded whole."""
     contact_codes: int = 1
@@ -86,8 +89,8 @@ class NdcfRunConfig:
         out = cls(**kwargs)
         if out.stage not in STAGES:
             raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
-        if min(out.n_query, out.n_surface, out.n_nominal) < 1:
-            raise ContactkitError("model.n_query, n_surface and n_nominal must be >= 1")
+        if min(out.n_query, out.n_surface, out.n_nominal, out.n_cloud) < 1:
+            raise ContactkitError("model.n_query, n_surface, n_nominal and n_cloud must be >= 1")
         if out.contact_codes < 1 or out.contact_partial < 1 or not out.contact_band >= 0:
             raise ContactkitError("model.contact_codes and contact_partial must be >= 1 and contact_band >= 0 (m)")
         return out
@@ -159,6 +162,8 @@ class NdcfModule(L.LightningModule):
             out["nominal_points"].append(t["nominal_points"][kn])
             out["nominal_surface"].append(np.ones(len(kn), bool))
             out["wrench"].append(t["wrench"])
+            if self.model.cfg.contact_cloud:
+                out.setdefault("partial_points", []).append(partial_cloud(t, r.n_cloud, rng=rng))
         return {k: torch.as_tensor(np.stack(v)) for k, v in out.items()}
 
     def _contact_batch(self, trials: list[dict], rng: np.random.Generator) -> dict[str, torch.Tensor]:
@@ -341,6 +346,9 @@ def _trained_model_config(cfg: Mapping[str, Any], run: NdcfRunConfig,
         raise ContactkitError(f"model.trained={path} is not an ndcf stage=train checkpoint "
                               f"(family {ck['family']!r}, stage {mc.get('stage')!r})")
     mcfg, trained_on = _checkpoint_model_config(mc)
+    if mcfg.contact_cloud:
+        raise ContactkitError(f"model.trained={path}: stage=contact does not train a T that reads the partial "
+                              "cloud (model.contact_cloud=true); its T already trains on the observation")
     if trained_on != n_trials:
         raise ContactkitError(f"model.trained={path} was trained on {trained_on} train trials; "
                               f"data={cfg['data']} has {n_trials}: stage=contact needs the same dataset")
@@ -366,7 +374,8 @@ def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tens
 def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule):
     fields = {"pretrain": ["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"],
               "train": ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
-                        "nominal_points", "nominal_surface", "wrench"],
+                        "nominal_points", "nominal_surface", "wrench",
+                        *(["partial_points", "partial_camera"] if module.model.cfg.contact_cloud else [])],
               "contact": ["query_points", "query_sdf", "surface_points", "surface_contact", "partial_points",
                           "partial_camera", "wrench"]}[module.run.stage]
     return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
@@ -442,8 +451,10 @@ def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | 
     t1 = time.perf_counter()
     lo, hi = mesh_box(model, icfg.pad)
     verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
+    with torch.no_grad():  # T reads the same partial cloud the code was inferred from
+        cloud_code = model.encode_cloud(partial)[0] if model.cfg.contact_cloud else None
     patch, prob, samples = contact_patch(model, phi[0], wrench[0], verts, faces, n_samples=icfg.patch_samples,
-                                         eps=icfg.eps, rng=rng, return_samples=True)
+                                         eps=icfg.eps, rng=rng, return_samples=True, cloud_code=cloud_code)
     t2 = time.perf_counter()
     return {"mesh": (verts, faces) if len(faces) else None, "patch": patch, "phi": phi[0].numpy(),
             "surface_samples": samples, "surface_prob": prob, "infer_s": t1 - t0, "mesh_s": t2 - t1}

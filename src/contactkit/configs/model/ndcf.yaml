@@ -40,3 +40,5 @@ contact_inputs: point    # point (thesis): T(q); ours: geometry, wrench_line, wr
 contact_reads_code: true  # false (ours): T reads the wrench code psi alone
 contact_code_dropout: 0.0 # ours: probability that T reads phi = 0 for a trial of a training batch
 contact_detach: false    # true (ours): the contact BCE does not train the codes phi
+contact_cloud: false     # true (ours): T's hypernetwork also reads a PointNet code of the partial cloud
+n_cloud: 1024            # contact_cloud: partial points per trial per step (evaluation's n_partial)
