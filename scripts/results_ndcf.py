@@ -63,6 +63,8 @@ TRAIN_VARIANTS = {
     # T also reads the indentation O(q) (docs/ndcf.md), twice: seeds 0 and 1.
     "wrenchline_indent": ["model.contact_inputs=wrench_line_indent"],
     "wrenchline_indent_seed1": ["model.contact_inputs=wrench_line_indent", "seed=1"],
+    # T also reads a PointNet code of the partial cloud (docs/ndcf.md).
+    "cloud": ["model.contact_cloud=true"],
 }
 EXTRAS = ("baseline_template", "ndcf_band", *(f"ndcf_train_{n}" for n in TRAIN_VARIANTS))
 # NDCF's inference settings, picked on the val presses for each run's kept weights (4.4.2: η of Eq. 4.6, ε

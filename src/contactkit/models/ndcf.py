@@ -117,7 +117,7 @@ class NdcfConfig:
     """T's hypernetwork also reads a PointNet encoding c of the partial cloud (ours; the thesis's T reads
     (φ, ψ)): T(q | φ, ψ, c). The cloud is what latent inference fits φ to, but φ is found by the geometry
     terms alone, and the encoder C gives T the observation directly, as the 4.5.1 baseline's encoder has
-    it. C trains by the contact loss only; evaluation encodes the same partial cloud the code is inferred
+    it. C trains by T's terms only (contact BCE, ζ); evaluation encodes the same partial cloud the code is inferred
     from (:meth:`NdcfModel.encode_cloud`)."""
     contact_detach: bool = False
     """Training: the contact BCE does not shape the trial codes φ (ours; the thesis trains φ with every
