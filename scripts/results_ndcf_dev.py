@@ -34,8 +34,9 @@ from results_ndcf_heldout import (BIG, _column, _eval_at_picked, _fmt_settings, 
                                   _runs, _val_figure)
 from results_ndcf_mirror import DEV_PRESSES, DEV_START, make_dev_set  # noqa: E402
 
-# The variants scored by default: the lowest held-out mean of ndcf_heldout.md and T reading the indentation too.
-DEV_VARIANTS = ("wrenchline", "wrenchline_indent", "wrenchline_indent_seed1")
+# The variants scored by default (those trained): the lowest held-out mean of ndcf_heldout.md, T reading the
+# indentation too, and T reading the partial cloud.
+DEV_VARIANTS = ("wrenchline", "wrenchline_indent", "wrenchline_indent_seed1", "cloud")
 
 
 def main(argv=None) -> int:
