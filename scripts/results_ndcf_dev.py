@@ -70,12 +70,13 @@ def main(argv=None) -> int:
             times[f"dev eval ({key})"] = seconds
         cds = [np.nan if r["patch_cd_mm2"] is None else r["patch_cd_mm2"] for r in rows]
         print(f"{key}: dev patch CD {np.nanmean(cds):.2f}", flush=True)
-    _write_doc(Path(args.doc), work, dev, per, times, args.all)
+    own_doc = Path(args.doc).resolve() != Path(ap.get_default("doc")).resolve()
+    _write_doc(Path(args.doc), work, dev, per, times, args.all, own_doc)
     print(f"wrote {args.doc}")
     return 0
 
 
-def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool) -> None:
+def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool, own_doc: bool = False) -> None:
     man = json.loads((dev / "manifest.json").read_text())
     keys = sorted(per["baseline"]["rows"])
     quarantined = _quarantined(work / "dev" / "raw")
@@ -136,7 +137,8 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
         lines += [f"Wall time of each step (s): {slow} (steps reused from an earlier run are not listed).", ""]
     lines += ["## Reproduce", "", "```",
               "python scripts/results_ndcf.py --preset cpu --extras   # the runs (reused if present)",
-              "python scripts/results_ndcf_dev.py" + (" --all" if every else ""), "```",
+              "python scripts/results_ndcf_dev.py" + (" --all" if every else "")
+              + (f" --doc docs/results/{path.name}" if own_doc else ""), "```",
               "", "which runs:", "", "```",
               f"contactkit sim press --out DEV/raw --episodes {DEV_PRESSES} --terrain all --seed 0 "
               f"generate.start={DEV_START}",
