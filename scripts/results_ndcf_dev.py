@@ -87,7 +87,8 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
     base = col("baseline", "patch_cd_mm2")
     summary = {}
     lines = ["# NDCF and the baseline on the dev presses", "",
-             f"_Written by `python scripts/results_ndcf_dev.py` at git revision `{_git_rev()}`, "
+             "_Written by `python scripts/results_ndcf_dev.py" + (" --all" if every else "")
+             + (f" --doc docs/results/{path.name}" if own_doc else "") + f"` at git revision `{_git_rev()}`, "
              f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._", "",
              f"{DEV_PRESSES} presses drawn after the held-out ones (indices {DEV_START}–{DEV_START + DEV_PRESSES - 1}, "
              f"the generator and seed of the preset; {quarantined} quarantined, {len(man['ndcf']['pruned'])} pruned, "
