@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from results_ndcf import _git_rev  # noqa: E402
-from results_ndcf_heldout import (BIG, _column, _eval_at_picked, _fmt_settings, _paired_ci, _quarantined,  # noqa: E402
-                                  _runs, _val_figure)
+from results_ndcf_heldout import (BIG, _column, _doc_arg, _eval_at_picked, _fmt_settings, _paired_ci,  # noqa: E402
+                                  _quarantined, _runs, _val_figure)
 from results_ndcf_mirror import DEV_PRESSES, DEV_START, make_dev_set  # noqa: E402
 
 # The variants scored by default (those trained): the lowest held-out mean of ndcf_heldout.md, T reading the
@@ -70,13 +70,12 @@ def main(argv=None) -> int:
             times[f"dev eval ({key})"] = seconds
         cds = [np.nan if r["patch_cd_mm2"] is None else r["patch_cd_mm2"] for r in rows]
         print(f"{key}: dev patch CD {np.nanmean(cds):.2f}", flush=True)
-    own_doc = Path(args.doc).resolve() != Path(ap.get_default("doc")).resolve()
-    _write_doc(Path(args.doc), work, dev, per, times, args.all, own_doc)
+    _write_doc(Path(args.doc), work, dev, per, times, args.all)
     print(f"wrote {args.doc}")
     return 0
 
 
-def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool, own_doc: bool = False) -> None:
+def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every: bool) -> None:
     man = json.loads((dev / "manifest.json").read_text())
     keys = sorted(per["baseline"]["rows"])
     quarantined = _quarantined(work / "dev" / "raw")
@@ -88,7 +87,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
     summary = {}
     lines = ["# NDCF and the baseline on the dev presses", "",
              "_Written by `python scripts/results_ndcf_dev.py" + (" --all" if every else "")
-             + (f" --doc docs/results/{path.name}" if own_doc else "") + f"` at git revision `{_git_rev()}`, "
+             + _doc_arg(path, "ndcf_dev.md") + f"` at git revision `{_git_rev()}`, "
              f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._", "",
              f"{DEV_PRESSES} presses drawn after the held-out ones (indices {DEV_START}–{DEV_START + DEV_PRESSES - 1}, "
              f"the generator and seed of the preset; {quarantined} quarantined, {len(man['ndcf']['pruned'])} pruned, "
@@ -138,8 +137,8 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
         lines += [f"Wall time of each step (s): {slow} (steps reused from an earlier run are not listed).", ""]
     lines += ["## Reproduce", "", "```",
               "python scripts/results_ndcf.py --preset cpu --extras   # the runs (reused if present)",
-              "python scripts/results_ndcf_dev.py" + (" --all" if every else "")
-              + (f" --doc docs/results/{path.name}" if own_doc else ""), "```",
+              "python scripts/results_ndcf_dev.py" + (" --all" if every else "") + _doc_arg(path, "ndcf_dev.md"),
+              "```",
               "", "which runs:", "", "```",
               f"contactkit sim press --out DEV/raw --episodes {DEV_PRESSES} --terrain all --seed 0 "
               f"generate.start={DEV_START}",
