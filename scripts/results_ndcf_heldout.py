@@ -162,7 +162,8 @@ def main(argv=None) -> int:
 def _doc_arg(path: Path, default: str = "ndcf_heldout.md") -> str:
     """`` --doc docs/results/NAME`` for a page written elsewhere than the script's default page ``default``
     (in docs/results); "" for the default: what the page's command lines add."""
-    return "" if path.resolve() == (ROOT / "docs" / "results" / default).resolve() else f" --doc docs/results/{path.name}"
+    own = path.resolve() != (ROOT / "docs" / "results" / default).resolve()
+    return f" --doc docs/results/{path.name}" if own else ""
 
 
 def _write_doc(path: Path, args, start: int, manifest: dict, found, per, settings, times, work: Path) -> None:
@@ -273,7 +274,8 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
               *([f"Wall time of each step (s): {slow} (steps reused from an earlier run, or under a minute, are "
                  "not listed).", ""] if slow else []),
               "## Reproduce", "", "```", "python scripts/results_ndcf.py --preset cpu   # the runs (reused if present)",
-              f"python scripts/results_ndcf_heldout.py --presses {n_gen}{_doc_arg(path)}", "```", "", "which runs:", "", "```",
+              f"python scripts/results_ndcf_heldout.py --presses {n_gen}{_doc_arg(path)}", "```",
+              "", "which runs:", "", "```",
               f"contactkit sim press --out HELD/raw --episodes {n_gen} --terrain all --seed {args.seed} "
               f"generate.start={start}",
               "contactkit pipeline run ndcf raw=HELD/raw out=HELD/out samples.rotations=1 "
