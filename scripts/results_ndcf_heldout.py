@@ -182,7 +182,8 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
         f"_Written by `python scripts/results_ndcf_heldout.py{_doc_arg(path)}` at git revision `{_git_rev()}`, "
         f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
         "",
-        "The kept weights of [ndcf.md](ndcf.md), each run with the training length and the inference settings "
+        "The kept weights of the runs of `scripts/results_ndcf.py` in the work folder (for ndcf_heldout.md: those of "
+        "[ndcf.md](ndcf.md)), each run with the training length and the inference settings "
         f"(ε, η, latent steps) it picked on the preset's 17 val presses, on {n_press} new presses: {n_gen} drawn "
         "from the same generator and seed as the preset's presses, with "
         f"indices {start} to {start + n_gen - 1} (the preset used 0 to {start - 1}), so none was trained on or "
