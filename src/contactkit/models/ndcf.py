@@ -235,7 +235,7 @@ class NdcfModel(nn.Module):
         self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
         self.contact = HyperMLP((3 if cfg.contact_cloud else 2) * L,
                                 [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden)
-        # contact_cloud: C, the partial cloud's encoder for T (the 4.5.1 baseline's PointNet shape).
+        # contact_cloud: C, the partial cloud's encoder for T (the 4.5.1 baseline's per-point widths).
         self.cloud_encoder = PointNetEncoder(L, widths=(64, 128, 256), head=(128,)) if cfg.contact_cloud else None
         self.codes = nn.Embedding(max(n_trials, 1), L)
         nn.init.normal_(self.codes.weight, std=cfg.code_init_std)
@@ -334,7 +334,7 @@ class NdcfModel(nn.Module):
             if cloud_code is None:
                 raise ContactkitError("ndcf: this model's T reads the partial cloud (contact_cloud=true); "
                                       "pass cloud_code=model.encode_cloud(partial)")
-            code = torch.cat([code, cloud_code.expand(code.shape[0], -1)], dim=-1)
+            code = torch.cat([code, cloud_code], dim=-1)
         return code
 
 

@@ -375,7 +375,7 @@ def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule):
     fields = {"pretrain": ["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"],
               "train": ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
                         "nominal_points", "nominal_surface", "wrench",
-                        *(["partial_points", "partial_camera"] if module.model.cfg.contact_cloud else [])],
+                        *(["partial_points"] if module.model.cfg.contact_cloud else [])],
               "contact": ["query_points", "query_sdf", "surface_points", "surface_contact", "partial_points",
                           "partial_camera", "wrench"]}[module.run.stage]
     return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
