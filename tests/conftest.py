@@ -23,3 +23,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("gpu") is not None and not has_gpu:
             item.add_marker(skip_gpu)
+
+
+@pytest.fixture(autouse=True)
+def _faulthandler_survives_each_test():
+    """A test that runs a Lightning Trainer of its own would leave SIGSEGV at SIG_DFL (see
+    contactkit.train.fit.keep_fatal_signal_handlers): a later crash of the run would print no traceback."""
+    from contactkit.train.fit import keep_fatal_signal_handlers
+
+    with keep_fatal_signal_handlers():
+        yield

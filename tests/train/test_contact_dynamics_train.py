@@ -260,6 +260,25 @@ def test_ddp_two_cpu_processes_with_gloo(dataset, tmp_path):
     assert "world_size=2" in run.stderr or "distributed_backend=gloo" in run.stderr
 
 
+def test_a_crash_after_a_fit_still_prints_faulthandlers_traceback(dataset, tmp_path):
+    # Lightning's teardown would put SIGSEGV back to SIG_DFL: a crash later in the process printed nothing.
+    # faulthandler is enabled at run time, as pytest does: Python then records SIG_DFL for SIGSEGV.
+    code = ("import ctypes, faulthandler, sys\n"
+            "faulthandler.enable()\n"
+            "from contactkit.train.fit import compose, fit\n"
+            "fit(compose('train', sys.argv[1:]))\n"
+            "def crash_after_fit():\n"
+            "    ctypes.string_at(0)\n"
+            "crash_after_fit()\n")
+    cmd = [sys.executable, "-c", code, f"data={dataset}", f"run_dir={tmp_path / 'run'}",
+           "eval_after_fit=false", *TINY]
+    run = subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert (tmp_path / "run" / "checkpoint.pt").is_file(), run.stderr[-3000:]
+    assert run.returncode != 0 and "Fatal Python error: Segmentation fault" in run.stderr, run.stderr[-3000:]
+    assert "crash_after_fit" in run.stderr
+
+
 def test_bad_scans_are_quarantined_in_the_job(tmp_path):
     raw = tmp_path / "raw"
     eps = generate_spatula_episodes(raw, episodes=3, seed=5, steps=6, tools=["spatula_a"])

@@ -16,9 +16,12 @@ Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -120,6 +123,37 @@ def flush_denormals() -> None:
     torch.set_flush_denormal(True)
 
 
+@contextlib.contextmanager
+def keep_fatal_signal_handlers() -> Iterator[None]:
+    """Put back the C-level handlers of faulthandler's signals once the block is done.
+
+    Lightning's teardown restores every signal's handler as Python records it. For SIGSEGV and the other
+    fatal signals Python records SIG_DFL even when :mod:`faulthandler` has installed its own handler, so
+    after ``trainer.fit`` a crash of the process would print no traceback. The handlers are saved as the C
+    library's ``struct sigaction``, an opaque buffer here, and put back unchanged. Only where faulthandler
+    is on, on Linux and macOS.
+    """
+    import faulthandler
+    import signal
+
+    if not faulthandler.is_enabled() or not sys.platform.startswith(("linux", "darwin")):
+        yield
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    saved = {}
+    for name in ("SIGSEGV", "SIGFPE", "SIGABRT", "SIGBUS", "SIGILL"):
+        buf = ctypes.create_string_buffer(512)  # larger than any libc's struct sigaction
+        if libc.sigaction(int(getattr(signal, name)), None, buf) == 0:
+            saved[int(getattr(signal, name))] = buf
+    try:
+        yield
+    finally:
+        for signum, buf in saved.items():
+            libc.sigaction(signum, buf, None)
+
+
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
@@ -188,7 +222,8 @@ def fit(cfg: dict) -> dict[str, Any]:
     trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
                         callbacks=callbacks, enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("resume"))
+    with keep_fatal_signal_handlers():
+        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("resume"))
     seconds = time.perf_counter() - t0
 
     result: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": None, "metrics": None}
