@@ -17,6 +17,7 @@ Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import sys
@@ -123,6 +124,13 @@ def flush_denormals() -> None:
     torch.set_flush_denormal(True)
 
 
+@functools.cache
+def _libc():
+    import ctypes
+
+    return ctypes.CDLL(None)
+
+
 @contextlib.contextmanager
 def keep_fatal_signal_handlers() -> Iterator[None]:
     """Put back the C-level handlers of faulthandler's signals once the block is done.
@@ -141,12 +149,12 @@ def keep_fatal_signal_handlers() -> Iterator[None]:
         return
     import ctypes
 
-    libc = ctypes.CDLL(None, use_errno=True)
+    libc = _libc()
     saved = {}
-    for name in ("SIGSEGV", "SIGFPE", "SIGABRT", "SIGBUS", "SIGILL"):
+    for signum in (signal.SIGSEGV, signal.SIGFPE, signal.SIGABRT, signal.SIGBUS, signal.SIGILL):
         buf = ctypes.create_string_buffer(512)  # larger than any libc's struct sigaction
-        if libc.sigaction(int(getattr(signal, name)), None, buf) == 0:
-            saved[int(getattr(signal, name))] = buf
+        if libc.sigaction(int(signum), None, buf) == 0:
+            saved[int(signum)] = buf
     try:
         yield
     finally:
