@@ -296,3 +296,35 @@ def test_bad_scans_are_quarantined_in_the_job(tmp_path):
     # the good episode went all the way to shards
     man = json.loads((tmp_path / "out" / "datasets" / "contact_dynamics" / "manifest.json").read_text())
     assert sum(s["episodes"] for s in man["splits"].values()) == 1
+
+
+class _RunsCode:
+    """Unpickled with weights_only=False, this creates the file it names: a checkpoint that runs code."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_resume_never_runs_code_from_a_checkpoint(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    marker = tmp_path / "code-ran"
+    (run / "lightning").mkdir(parents=True)
+    torch.save({"state_dict": _RunsCode(marker), "epoch": 0}, run / "lightning" / "last.ckpt")
+    assert cli(["train", "fit", f"data={dataset}", f"run_dir={run}", "resume=last", *TINY]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "without running code" in err and len(err.splitlines()) == 1
+    assert not marker.exists()
+    assert not (run / "checkpoint.pt").exists()  # refused before training
+
+
+def test_resume_last_continues_the_run(dataset, tmp_path):
+    run = tmp_path / "run"
+    fit(compose("train", [f"data={dataset}", f"run_dir={run}", "eval_after_fit=false", *TINY]))
+    first = torch.load(run / "checkpoint.pt", weights_only=True)["train"]["epochs"]
+    over = [x for x in TINY if not x.startswith("trainer.max_epochs")]
+    assert cli(["train", "fit", f"data={dataset}", f"run_dir={run}", "resume=last", "eval_after_fit=false",
+                "trainer.max_epochs=2", *over]) == 0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["train"]["epochs"] > first

@@ -13,7 +13,7 @@ seed: 0
 batch_size: 64
 num_workers: 0
 cache_samples: false   # keep decoded samples in memory after the first epoch: the same batches, faster epochs
-resume: null           # a Lightning checkpoint (run_dir/lightning/last.ckpt) to resume from
+resume: null           # last (run_dir/lightning/last.ckpt) or a checkpoint file under run_dir; never a URL
 eval_after_fit: true
 snapshot_minutes: null  # keep the weights every N minutes of training in run_dir/snapshots/ (all of them)
 eval_split: test

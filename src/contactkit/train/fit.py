@@ -7,7 +7,7 @@ Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
     config.yaml          the resolved config
     csv/                 CSV logs (always)
     wandb/               Weights & Biases run (offline unless WANDB_API_KEY is set)
-    lightning/           Lightning checkpoints for resuming (resume=PATH)
+    lightning/           Lightning checkpoints for resuming (resume=last or resume=PATH under run_dir)
     eval/metrics.json    written by eval (and by fit with eval_after_fit=true)
     eval/*.png           plots
     snapshots/           weights every ``snapshot_minutes`` of training (optional; all kept)
@@ -84,6 +84,45 @@ def default_run_dir(cfg: dict, stage: str | None = None) -> Path:
     exp = str(cfg.get("experiment_name") or cfg["model"].get("variant") or "default")
     stage = stage or cfg["model"].get("stage")
     return Path("runs") / fam / (f"{exp}_{stage}" if stage else exp)
+
+
+def resume_checkpoint(value: Any, run_dir: Path) -> str | None:
+    """The Lightning checkpoint a fit resumes from: None, or a regular file under ``run_dir``.
+
+    ``resume`` is ``last`` (``run_dir/lightning/last.ckpt``) or a path inside the run directory. A URL or
+    a file elsewhere is refused: Lightning would fetch a URL itself, and a checkpoint from elsewhere is
+    not ours to trust. The file is then read with ``weights_only=True`` (no pickled code runs).
+    """
+    if value is None or value == "":
+        return None
+    text = str(value)
+    run_dir = Path(run_dir)
+    if "://" in text or text.startswith(("http:", "https:")):
+        raise ContactkitError(f"resume={text}: only a local checkpoint under run_dir (or resume=last) is "
+                              "accepted, never a URL; download and check it yourself")
+    if text == "last":
+        path = run_dir / "lightning" / "last.ckpt"
+        if not path.exists() and not path.is_symlink():
+            raise ContactkitError(f"resume=last: {path} does not exist; pass run_dir= of the run to resume")
+    else:
+        path = Path(text).expanduser()
+    real, root = path.resolve(), run_dir.resolve()
+    if not real.is_relative_to(root):
+        raise ContactkitError(f"resume={text}: not under run_dir={run_dir}; resume only a checkpoint of this "
+                              "run (resume=last, or pass the run's run_dir=)")
+    if not real.is_file():
+        raise ContactkitError(f"resume={text}: no such checkpoint file")
+    import pickle
+
+    import torch
+
+    try:  # read once here, so a refused file is a one-line error rather than Lightning's traceback
+        torch.load(real, map_location="cpu", weights_only=True, mmap=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
+        reason = " ".join(str(exc).split())[:200]
+        raise ContactkitError(f"resume={text}: not a checkpoint that loads without running code "
+                              f"(weights_only): {reason}") from exc
+    return str(real)
 
 
 def _ema_decay(cfg: dict) -> float | None:
@@ -178,6 +217,8 @@ def fit(cfg: dict) -> dict[str, Any]:
     from contactkit.train.registry import get_family
 
     family = get_family(cfg["model"]["family"])
+    run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
+    resume = resume_checkpoint(cfg.get("resume"), run_dir)  # before the data is read or anything written
     data_dir = Path(cfg["data"]).expanduser()
     manifest, stats, mhash = read_dataset(data_dir)
     if manifest.get("kind") != family.kind:
@@ -185,7 +226,6 @@ def fit(cfg: dict) -> dict[str, Any]:
                               f"but data={data_dir} holds {manifest.get('kind')!r}")
     ema_decay = _ema_decay(cfg)  # checked before anything is written
     cache = _cache_samples(cfg)
-    run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
 
@@ -231,7 +271,7 @@ def fit(cfg: dict) -> dict[str, Any]:
                         callbacks=callbacks, enable_model_summary=False, **tcfg)
     t0 = time.perf_counter()
     with keep_fatal_signal_handlers():
-        trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("resume"))
+        trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
     seconds = time.perf_counter() - t0
 
     result: dict[str, Any] = {"run_dir": str(run_dir), "checkpoint": None, "metrics": None}
