@@ -95,6 +95,7 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
         }
         (stage / S.CONFIG_FILE).write_text(json.dumps(config, indent=1, sort_keys=True, default=_jsonable))
         (stage / S.CARD_FILE).write_text(model_card(config, family.intended_use))
+        S.read_config(stage)  # a closed tree: every path config.json names is inside it
         if out_dir.exists():
             shutil.rmtree(out_dir)
         stage.rename(out_dir)

@@ -32,6 +32,8 @@ names and aliases match ``[a-z0-9][a-z0-9_-]*`` (at most 64 characters).
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import getpass
 import hashlib
 import io
@@ -41,6 +43,8 @@ import os
 import re
 import shutil
 import socket
+import stat
+import sys
 import tarfile
 import tempfile
 import time
@@ -57,8 +61,19 @@ log = logging.getLogger(__name__)
 
 MANIFEST_FILE = "MANIFEST.json"
 MANIFEST_FORMAT = "contactkit.registry.version"
+PULL_MARKER = "pulled"
+"""Key of the record that ``pull --to`` adds to the MANIFEST.json it writes: only a directory with that
+marker (and nothing else but the pulled files) is ever replaced by a later pull."""
+PULL_MARKER_FORMAT = "contactkit.pull"
 NAME_RE = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}\Z")
+FILE_MODE = 0o644
+"""Mode of every file the registry writes (store, cache, pull destination), whatever the source's mode."""
+MAX_PUSH_MEMBERS = 10_000
+STALE_AGE_S = 24 * 3600.0
+"""A staging directory written from another host is removed once it is this old."""
 _CHUNK = 1 << 20
+_HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+_SHA_RE = re.compile(r"[0-9a-f]{64}\Z")
 
 
 class RegistryError(ContactkitError):
@@ -71,6 +86,10 @@ class IntegrityError(RegistryError):
 
 class StoreUnavailable(RegistryError):
     """The store cannot be reached (network down, mount missing)."""
+
+
+class PushTooLarge(RegistryError):
+    """A pushed model would write more bytes than the push limit allows."""
 
 
 # --------------------------------------------------------------------------- names and references
@@ -148,19 +167,26 @@ def model_files(src: Path) -> list[str]:
     src = Path(src)
     if not src.is_dir():
         raise RegistryError(f"{src}: not a directory")
-    S.read_config(src)
+    refs = S.check_closed(src, S.read_config(src))
     files = []
     for path in sorted(src.rglob("*")):
         rel = path.relative_to(src).as_posix()
-        if path.is_symlink():
+        mode = path.lstat().st_mode
+        if stat.S_ISLNK(mode):
             raise RegistryError(f"{src}: {rel} is a symlink; push real files only")
-        if path.is_dir():
+        if stat.S_ISDIR(mode):
             continue
-        if rel == MANIFEST_FILE:
-            raise RegistryError(f"{src}: {MANIFEST_FILE} is reserved for the registry; remove it before pushing")
         if "/." in "/" + rel:
             continue  # hidden files (editor swap files, staging leftovers) are not part of the model
+        if not stat.S_ISREG(mode):
+            raise RegistryError(f"{src}: {rel} is not a regular file (a device, FIFO or socket); push real files only")
+        if rel == MANIFEST_FILE:
+            raise RegistryError(f"{src}: {MANIFEST_FILE} is reserved for the registry; remove it before pushing")
         files.append(rel)
+    missing = [r for r in refs if r not in files]
+    if missing:
+        raise RegistryError(f"{src}: {S.CONFIG_FILE} names {missing[0]}, which is not a file of the model; "
+                            "re-export it")
     return files
 
 
@@ -171,15 +197,136 @@ def _safe_rel(rel: str) -> str:
     return rel
 
 
+def open_regular(root: Path, rel: str, *, what: str = "", size: int | None = None,
+                 label: str | None = None) -> io.BufferedReader:
+    """Open ``root/rel`` for reading: a regular file reached without following any link below ``root``.
+
+    IntegrityError when it is missing, when ``rel`` or any directory on the
+    way is a symlink (so a store or model tree can never hand out a file from
+    elsewhere on the host), when it is not a regular file (device, FIFO), or
+    when ``size`` is given and differs.
+    """
+    parts = PurePosixPath(_safe_rel(rel)).parts
+    what = what or str(root)
+    rel = label or rel  # what messages call the file
+    nofollow = getattr(os, "O_NOFOLLOW", 0)
+    try:
+        if os.open in os.supports_dir_fd:
+            dfd = os.open(root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+            try:
+                for part in parts[:-1]:
+                    nxt = os.open(part, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | nofollow, dir_fd=dfd)
+                    os.close(dfd)
+                    dfd = nxt
+                fd = os.open(parts[-1], os.O_RDONLY | nofollow | getattr(os, "O_NONBLOCK", 0), dir_fd=dfd)
+            finally:
+                os.close(dfd)
+        else:  # pragma: no cover - no dir_fd (Windows): check each component, then open
+            for i in range(1, len(parts) + 1):
+                if os.path.islink(Path(root, *parts[:i])):
+                    raise OSError(errno.ELOOP, "symlink")
+            fd = os.open(Path(root, *parts), os.O_RDONLY | getattr(os, "O_BINARY", 0))
+    except FileNotFoundError:
+        raise IntegrityError(f"{what}: {rel} is missing") from None
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.ENOTDIR, errno.EMLINK):
+            raise IntegrityError(f"{what}: {rel} is a symlink (or under one); refusing to follow it") from None
+        raise
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise IntegrityError(f"{what}: {rel} is not a regular file; refusing it")
+    if size is not None and st.st_size != size:
+        os.close(fd)
+        raise IntegrityError(f"{what}: {rel} has {st.st_size} bytes, its manifest says {size} "
+                             "(tampered or corrupt); refusing it")
+    if hasattr(os, "O_NONBLOCK"):
+        os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
+
+
+def write_file(dest: Path, fin: io.RawIOBase | io.BufferedIOBase, limit: int | None = None) -> tuple[str, int]:
+    """Create ``dest`` (it must not exist; links are not followed) at :data:`FILE_MODE` from ``fin``.
+
+    Returns (sha256, size). With ``limit``, stops with PushTooLarge once more
+    than ``limit`` bytes have been written.
+    """
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    fd = os.open(dest, flags, FILE_MODE)
+    h, size = hashlib.sha256(), 0
+    with os.fdopen(fd, "wb") as fout:
+        if hasattr(os, "fchmod"):
+            os.fchmod(fd, FILE_MODE)  # the umask does not decide what a pulled model's modes are
+        while block := fin.read(_CHUNK):
+            size += len(block)
+            if limit is not None and size > limit:
+                raise PushTooLarge(f"{dest.name}: more than {limit} bytes")
+            h.update(block)
+            fout.write(block)
+    return h.hexdigest(), size
+
+
+def check_manifest(manifest: Any, name: str, version: int) -> dict:
+    """``manifest`` if it is a well-formed version record of name:version; IntegrityError otherwise."""
+    what = f"{name}:{version}"
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
+        raise IntegrityError(f"{what}: its {MANIFEST_FILE} is corrupt (no files table); that version is broken")
+    if manifest.get("name") != name or manifest.get("version") != int(version):
+        raise IntegrityError(f"{what}: the store's manifest names {manifest.get('name')}:{manifest.get('version')}")
+    for rel, meta in manifest["files"].items():
+        _safe_rel(rel)
+        if (not isinstance(meta, dict) or not isinstance(meta.get("sha256"), str)
+                or not _SHA_RE.match(meta["sha256"]) or not isinstance(meta.get("size"), int)
+                or isinstance(meta["size"], bool) or meta["size"] < 0):
+            raise IntegrityError(f"{what}: its {MANIFEST_FILE} has a corrupt entry for {rel!r}; that version is broken")
+    return manifest
+
+
+def _parse_manifest(data: bytes, name: str, version: int) -> dict:
+    try:
+        manifest = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise IntegrityError(f"{name}:{version}: its {MANIFEST_FILE} is not valid JSON; that version is broken") from None
+    return check_manifest(manifest, name, version)
+
+
+def _alias_version(data: bytes, what: str) -> int:
+    try:
+        record = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        record = None
+    version = record.get("version") if isinstance(record, dict) else None
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise IntegrityError(f"{what}: its alias record is corrupt; point it again with "
+                             "`contactkit registry alias NAME VERSION ALIAS`")
+    return version
+
+
 def verify_tree(root: Path, manifest: dict) -> None:
-    """Check every file of ``manifest`` in ``root`` (sha256 and size); IntegrityError naming the first bad one."""
+    """Check every file of ``manifest`` in ``root`` (sha256 and size); IntegrityError naming the first bad one.
+
+    Files are opened without following links and must be regular files.
+    """
+    what = f"{manifest['name']}:{manifest['version']}"
     for rel, meta in sorted(manifest["files"].items()):
-        path = Path(root) / _safe_rel(rel)
-        if not path.is_file():
-            raise IntegrityError(f"{manifest['name']}:{manifest['version']}: {rel} is missing")
-        if path.stat().st_size != meta["size"] or S.sha256_file(path) != meta["sha256"]:
-            raise IntegrityError(f"{manifest['name']}:{manifest['version']}: {rel} does not match its "
-                                 "sha256 from push (tampered or corrupt); refusing it")
+        with open_regular(Path(root), rel, what=what) as f:
+            if os.fstat(f.fileno()).st_size != meta["size"] or hashlib.file_digest(f, "sha256").hexdigest() != meta["sha256"]:
+                raise IntegrityError(f"{what}: {rel} does not match its sha256 from push (tampered or corrupt); "
+                                     "refusing it")
+
+
+def check_export(root: Path, manifest: dict) -> dict:
+    """config.json of a pulled tree: valid, every path it names inside ``root`` and listed in the manifest."""
+    what = f"{manifest['name']}:{manifest['version']}"
+    try:
+        cfg = S.read_config(root)
+    except ContactkitError as exc:
+        raise IntegrityError(f"{what}: {exc}") from None
+    for rel in S.config_file_refs(cfg).values():
+        if rel not in manifest["files"]:
+            raise IntegrityError(f"{what}: {S.CONFIG_FILE} names {rel}, which its manifest does not list; refusing it")
+    return cfg
 
 
 # --------------------------------------------------------------------------- stores
@@ -205,8 +352,16 @@ class Store:
     def download(self, name: str, version: int, rel: str, dest: Path) -> None:
         raise NotImplementedError
 
+    def open_file(self, name: str, version: int, rel: str, size: int | None = None) -> io.BufferedIOBase:
+        """A stored file of name:version for reading (a regular file, never through a link)."""
+        raise NotImplementedError
+
     def push(self, src: Path, name: str) -> dict:
         raise NotImplementedError
+
+    def broken(self, name: str) -> dict[str, dict[str | int, str]]:
+        """{"aliases": {alias: why}, "versions": {n: why}}: the records of ``name`` that cannot be read."""
+        return {"aliases": {}, "versions": {}}
 
     def set_alias(self, name: str, alias: str, version: int) -> dict:
         raise NotImplementedError
@@ -299,26 +454,46 @@ class FsspecStore(Store):
         self._check_root()
         return [v for v in self._claimed(name) if self._exists(self._p(name, "versions", v, MANIFEST_FILE))]
 
-    def aliases(self, name: str) -> dict[str, int]:
+    def _alias_records(self, name: str) -> tuple[dict[str, int], dict[str, str]]:
         validate_name(name)
         self._check_root()
-        out = {}
+        good, bad = {}, {}
         for fname in self._listdir(self._p(name, "aliases")):
             if fname.endswith(".json") and NAME_RE.match(fname[:-5]):
-                out[fname[:-5]] = int(json.loads(self._read(self._p(name, "aliases", fname)))["version"])
-        return out
+                alias = fname[:-5]
+                try:
+                    good[alias] = _alias_version(self._read(self._p(name, "aliases", fname)), f"{name}@{alias}")
+                except StoreUnavailable:
+                    raise
+                except RegistryError as exc:  # one corrupt record is that alias's problem only
+                    bad[alias] = str(exc)
+        return good, bad
+
+    def aliases(self, name: str) -> dict[str, int]:
+        """{alias: version} of the readable alias records (a corrupt one is listed by :meth:`broken`)."""
+        return self._alias_records(name)[0]
+
+    def broken(self, name: str) -> dict[str, dict[str | int, str]]:
+        versions = {}
+        for v in self.versions(name):
+            try:
+                self.manifest(name, v)
+            except StoreUnavailable:
+                raise
+            except RegistryError as exc:
+                versions[v] = str(exc)
+        return {"aliases": self._alias_records(name)[1], "versions": versions}
 
     def has_version(self, name: str, version: int) -> bool:
         return self._exists(self._p(validate_name(name), "versions", int(version), MANIFEST_FILE))
 
     def resolve_alias(self, name: str, alias: str) -> int:
         path = self._p(validate_name(name), "aliases", f"{validate_name(alias, 'alias')}.json")
-        try:
-            return int(json.loads(self.fs.cat_file(path))["version"])
-        except FileNotFoundError:
+        if not self._exists(path):
             self._check_root()
             raise RegistryError(f"{name}@{alias}: no such alias; aliases of {name}: "
-                                f"{sorted(self.aliases(name)) or 'none'}") from None
+                                f"{sorted(self.aliases(name)) or 'none'}")
+        return _alias_version(self._read(path), f"{name}@{alias}")
 
     def manifest(self, name: str, version: int) -> dict:
         validate_name(name)
@@ -327,22 +502,24 @@ class FsspecStore(Store):
         if not self._exists(path):
             known = self.versions(name)
             raise RegistryError(f"{name}:{version} does not exist in {self.url}; versions: {known or 'none'}")
-        return json.loads(self._read(path))
+        return _parse_manifest(self._read(path), name, int(version))
+
+    def open_file(self, name: str, version: int, rel: str, size: int | None = None) -> io.BufferedIOBase:
+        src = self._p(validate_name(name), "versions", int(version), _safe_rel(rel))
+        try:
+            return self.fs.open(src, "rb")
+        except FileNotFoundError:
+            raise IntegrityError(f"{name}:{version}: {rel} is missing from the store") from None
 
     def download(self, name: str, version: int, rel: str, dest: Path) -> None:
-        src = self._p(name, "versions", int(version), _safe_rel(rel))
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            with self.fs.open(src, "rb") as fin, open(dest, "wb") as fout:
-                shutil.copyfileobj(fin, fout, _CHUNK)
-        except FileNotFoundError as exc:
-            raise IntegrityError(f"{name}:{version}: {rel} is missing from the store") from exc
+        with self.open_file(name, version, rel) as fin:
+            write_file(dest, fin)
 
     def _put(self, src: Path, dest: str) -> tuple[str, int]:
         """Copy a local file into the store, hashing the bytes as they are written."""
         h, size = hashlib.sha256(), 0
         self.fs.makedirs(str(PurePosixPath(dest).parent), exist_ok=True)
-        with open(src, "rb") as fin, self.fs.open(dest, "wb") as fout:
+        with open_regular(src.parent, src.name, what="push") as fin, self.fs.open(dest, "wb") as fout:
             while block := fin.read(_CHUNK):
                 h.update(block)
                 size += len(block)
@@ -413,6 +590,27 @@ class LocalStore(FsspecStore):
         if not Path(self.root).is_dir():
             raise StoreUnavailable(f"registry {self.root} does not exist; create it or check the mount")
 
+    def _rel(self, path: str) -> str:
+        return PurePosixPath(path).relative_to(PurePosixPath(self.root)).as_posix()
+
+    def _read(self, path: str) -> bytes:
+        # Records (manifests, aliases) are read without following links out of the store.
+        try:
+            with open_regular(Path(self.root), self._rel(path), what=f"registry {self.root}") as f:
+                return f.read()
+        except IntegrityError as exc:
+            if "is missing" in str(exc):
+                raise RegistryError(f"registry {self.url}: {path} not found") from None
+            raise
+
+    def open_file(self, name: str, version: int, rel: str, size: int | None = None) -> io.BufferedIOBase:
+        path = f"{validate_name(name)}/versions/{int(version)}/{_safe_rel(rel)}"
+        return open_regular(Path(self.root), path, what=f"{name}:{version}", size=size, label=rel)
+
+    def _put(self, src: Path, dest: str) -> tuple[str, int]:
+        with open_regular(src.parent, src.name, what="push") as fin:
+            return write_file(Path(dest), fin)
+
     def ensure(self) -> LocalStore:
         """Create the root directory (a new, empty registry)."""
         Path(self.root).mkdir(parents=True, exist_ok=True)
@@ -452,8 +650,12 @@ class HttpStore(Store):
             raise RegistryError(f"registry {self.url}: unauthorized ({detail}); pass --token or set CONTACTKIT_TOKEN")
         raise RegistryError(f"registry {self.url}: {detail} (HTTP {resp.status_code})")
 
+    def list_rows(self) -> list[dict]:
+        """The service's list (with any ``broken`` records it reports)."""
+        return self._request("GET", "/v1/registry/models").json()["models"]
+
     def names(self) -> list[str]:
-        return [m["name"] for m in self._request("GET", "/v1/registry/models").json()["models"]]
+        return [m["name"] for m in self.list_rows()]
 
     def _model(self, name: str) -> dict:
         return self._request("GET", f"/v1/registry/models/{validate_name(name)}").json()
@@ -473,13 +675,17 @@ class HttpStore(Store):
         try:
             with self._client.stream("GET", url) as resp:
                 if resp.status_code == 404:
-                    raise IntegrityError(f"{name}:{version}: {rel} is missing from the store")
+                    resp.read()
+                    try:
+                        detail = resp.json().get("detail")
+                    except ValueError:
+                        detail = None
+                    raise IntegrityError(detail if isinstance(detail, str) and rel in detail
+                                         else f"{name}:{version}: {rel} is missing from the store")
                 if resp.status_code >= 400:
                     resp.read()
                     self._raise_for(resp)
-                with open(dest, "wb") as f:
-                    for block in resp.iter_bytes(_CHUNK):
-                        f.write(block)
+                write_file(dest, _Chunks(resp.iter_bytes(_CHUNK)))
         except self._httpx.TransportError as exc:
             raise StoreUnavailable(f"registry {self.url} is unreachable ({type(exc).__name__})") from exc
 
@@ -519,6 +725,19 @@ class HttpStore(Store):
                              json={"version": int(version)}).json()
 
 
+class _Chunks:
+    """An iterator of byte blocks as a minimal ``read()`` file for :func:`write_file`."""
+
+    def __init__(self, blocks: Iterator[bytes]):
+        self._blocks = iter(blocks)
+
+    def read(self, n: int = -1) -> bytes:
+        for block in self._blocks:
+            if block:
+                return block
+        return b""
+
+
 def open_store(url: str | Path | None = None, token: str | None = None) -> Store:
     """The store for ``url`` (default :func:`default_registry_url`): http(s) service, fsspec URL or path."""
     url = str(url or default_registry_url())
@@ -534,8 +753,127 @@ def open_store(url: str | Path | None = None, token: str | None = None) -> Store
 
 def _copy_tree(src: Path, dest: Path, rels: Iterator[str]) -> None:
     for rel in rels:
-        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src / rel, dest / rel)
+        with open_regular(src, rel) as fin:
+            write_file(dest / rel, fin)
+
+
+def _tag() -> str:
+    """host, pid and a random part: names a staging directory so a later run can tell whether its writer is gone."""
+    return f"{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+_TAG_RE = r"(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}"
+
+
+def _writer_gone(path: Path, host: str, pid: int) -> bool:
+    if host != _HOST:  # another machine's (a shared mount): only by age
+        try:
+            return time.time() - path.lstat().st_mtime > STALE_AGE_S
+        except FileNotFoundError:
+            return False
+    if pid == os.getpid():
+        return False  # this process: maybe another thread's pull in flight
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False  # alive, someone else's
+    return False
+
+
+def _clean_stale(parent: Path, pattern: str, restore_to: Path | None = None) -> None:
+    """Remove staging directories in ``parent`` matching ``pattern`` (a regex with the tag) whose writer is gone.
+
+    With ``restore_to``: a stale ``old`` copy (a pull killed between its two
+    renames, where no atomic exchange exists) is renamed back to
+    ``restore_to`` when that is absent, so the destination holds the previous
+    model again.
+    """
+    try:
+        entries = list(parent.iterdir())
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    for entry in entries:
+        m = re.fullmatch(pattern, entry.name)
+        if m is None or entry.is_symlink() or not entry.is_dir() or not _writer_gone(entry, m["host"], int(m["pid"])):
+            continue
+        if (restore_to is not None and m.groupdict().get("kind") == "old" and not os.path.lexists(restore_to)
+                and _read_pulled_manifest(entry) is not None):
+            try:
+                entry.rename(restore_to)
+                log.warning("restored %s from an interrupted pull's previous copy", restore_to)
+                continue
+            except OSError:
+                pass
+        log.info("removing %s, left by an interrupted pull", entry)
+        shutil.rmtree(entry, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where that is unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # an old libc
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, getattr(errno, "ENOTSUP", errno.EOPNOTSUPP)):
+        return False  # the kernel or this filesystem has no exchange: the caller falls back
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _read_pulled_manifest(path: Path) -> dict | None:
+    """MANIFEST.json of a directory a pull wrote (it carries our marker), else None."""
+    try:
+        with open_regular(path, MANIFEST_FILE) as f:
+            manifest = json.loads(f.read())
+    except (IntegrityError, OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
+        return None
+    marker = manifest.get(PULL_MARKER)
+    return manifest if isinstance(marker, dict) and marker.get("format") == PULL_MARKER_FORMAT else None
+
+
+def check_pull_dest(dest: Path) -> bool:
+    """Whether ``dest`` holds a previous pull (False: absent or empty); RegistryError when it may not be replaced.
+
+    A previous pull is a directory whose MANIFEST.json carries our marker
+    (:data:`PULL_MARKER`) and which holds nothing but the files that manifest
+    lists: anything else (a file someone added, a link) makes the pull refuse
+    rather than delete it.
+    """
+    refuse = f"--to {dest}: exists and is not a pulled model; choose an empty directory"
+    if dest.is_symlink():
+        raise RegistryError(f"--to {dest}: is a symlink; pass the directory it points to")
+    if not dest.exists():
+        return False
+    if not dest.is_dir():
+        raise RegistryError(refuse)
+    if not any(dest.iterdir()):
+        return False
+    manifest = _read_pulled_manifest(dest)
+    if manifest is None:
+        raise RegistryError(refuse)
+    ours = {*manifest["files"], MANIFEST_FILE}
+    for top, dirs, files in os.walk(dest):
+        for entry in [*dirs, *files]:
+            path = Path(top, entry)
+            rel = path.relative_to(dest).as_posix()
+            mode = path.lstat().st_mode
+            if stat.S_ISDIR(mode):
+                continue
+            if rel not in ours or not stat.S_ISREG(mode):
+                raise RegistryError(f"--to {dest}: holds {rel}, which no pull wrote; move it away or choose "
+                                    "an empty directory")
+    return True
 
 
 class Registry:
@@ -569,9 +907,23 @@ class Registry:
     # -- reads -----------------------------------------------------------------
 
     def list(self) -> list[dict]:
-        """[{name, versions, aliases}] for every model in the store."""
-        return [{"name": n, "versions": self.store.versions(n), "aliases": self.store.aliases(n)}
-                for n in self.store.names()]
+        """[{name, versions, aliases}] for every model in the store.
+
+        A model with unreadable records also has ``broken``: {"aliases": {alias:
+        why}, "versions": {n: why}}; the rest of it (and every other model) is
+        listed as usual.
+        """
+        if isinstance(self.store, HttpStore):
+            return self.store.list_rows()
+        rows = []
+        for n in self.store.names():
+            row = {"name": n, "versions": self.store.versions(n), "aliases": self.store.aliases(n)}
+            broken = self.store.broken(n)
+            if broken["aliases"] or broken["versions"]:
+                row["broken"] = {"aliases": broken["aliases"], "versions": {str(v): why for v, why in
+                                                                           broken["versions"].items()}}
+            rows.append(row)
+        return rows
 
     def resolve(self, ref: str | ModelRef) -> int:
         """The version a reference names; an alias is looked up now (cached resolution if offline).
@@ -592,7 +944,11 @@ class Registry:
         except StoreUnavailable:
             if ref.alias is None or not record.is_file():
                 raise
-            version = int(json.loads(record.read_text())["version"])
+            try:
+                version = _alias_version(record.read_bytes(), f"cached resolution of {ref}")
+            except IntegrityError:
+                raise StoreUnavailable(f"registry {self.url} is unreachable and the cached resolution of {ref} "
+                                       "is corrupt; pull it again once the registry is back") from None
             log.warning("registry %s unreachable: using the cached resolution %s -> %d", self.url, ref, version)
             return version
         if ref.alias not in aliases:
@@ -620,11 +976,14 @@ class Registry:
     def cached(self, name: str, version: int) -> Path | None:
         """The verified cache directory of name:version, or None (a corrupt entry is removed)."""
         path = self.cache / validate_name(name) / str(int(version))
-        if not (path / MANIFEST_FILE).is_file():
+        if path.is_symlink() or not (path / MANIFEST_FILE).is_file():
             return None
         try:
-            verify_tree(path, json.loads((path / MANIFEST_FILE).read_text()))
-        except (IntegrityError, json.JSONDecodeError, KeyError) as exc:
+            with open_regular(path, MANIFEST_FILE) as f:
+                manifest = _parse_manifest(f.read(), name, int(version))
+            verify_tree(path, manifest)
+            check_export(path, manifest)
+        except (RegistryError, OSError) as exc:
             log.warning("cache entry %s is corrupt (%s): dropping it", path, exc)
             shutil.rmtree(path, ignore_errors=True)
             return None
@@ -632,24 +991,17 @@ class Registry:
 
     def _fetch(self, name: str, version: int) -> Path:
         """Download name:version into the cache through a verified staging directory."""
-        manifest = self.store.manifest(name, version)
-        if manifest.get("name") != name or int(manifest.get("version", -1)) != int(version):
-            raise IntegrityError(f"{name}:{version}: the store's manifest names "
-                                 f"{manifest.get('name')}:{manifest.get('version')}")
+        manifest = check_manifest(self.store.manifest(name, version), name, int(version))
         final = self.cache / name / str(version)
         final.parent.mkdir(parents=True, exist_ok=True)
-        stage = final.parent / f".partial-{version}-{uuid.uuid4().hex[:8]}"
+        _clean_stale(final.parent, r"\.partial-\d+-" + _TAG_RE)
+        stage = final.parent / f".partial-{version}-{_tag()}"
         try:
-            local = self.store.local_version_dir(name, version)
+            stage.mkdir()
             for rel in sorted(manifest["files"]):
-                _safe_rel(rel)
-                if local is not None:
-                    if not (local / rel).is_file():
-                        raise IntegrityError(f"{name}:{version}: {rel} is missing from the store")
-                    _copy_tree(local, stage, iter([rel]))
-                else:
-                    self.store.download(name, version, rel, stage / rel)
+                self.store.download(name, version, rel, stage / rel)
             verify_tree(stage, manifest)
+            check_export(stage, manifest)
             (stage / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1, sort_keys=True))
             try:
                 stage.rename(final)
@@ -666,48 +1018,116 @@ class Registry:
         """Fetch a version (verified) into the cache and, with ``to``, copy it there; returns the directory.
 
         A cached version is used without contacting the store. ``to`` must be
-        absent, empty, or a previous pull (it is then replaced); on any failure
-        it is left exactly as it was.
+        absent, empty, or a previous pull (our marker file, and nothing but
+        the files that pull wrote); it is then replaced by one atomic exchange
+        (or, where the filesystem has none, two renames that a later pull
+        repairs if interrupted), so it always holds the old or the new model.
+        On any failure it is left exactly as it was. Staging directories left
+        by interrupted pulls are removed once their process is gone.
         """
         ref = parse_ref(ref)
-        dest = Path(to) if to is not None else None
-        if dest is not None and dest.exists():
-            if not dest.is_dir() or (any(dest.iterdir()) and not (dest / MANIFEST_FILE).is_file()):
-                raise RegistryError(f"--to {dest}: exists and is not a pulled model; choose an empty directory")
+        dest = Path(to).absolute() if to is not None else None
+        if dest is not None:
+            _clean_stale(dest.parent, re.escape(f".{dest.name}.") + r"(?P<kind>partial|old)-" + _TAG_RE,
+                         restore_to=dest)
+            check_pull_dest(dest)
         version = self.resolve(ref)
         path = self.cached(ref.name, version) or self._fetch(ref.name, version)
         if dest is None:
             return path
-        manifest = json.loads((path / MANIFEST_FILE).read_text())
+        with open_regular(path, MANIFEST_FILE) as f:
+            manifest = _parse_manifest(f.read(), ref.name, version)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        stage = dest.parent / f".{dest.name}.partial-{uuid.uuid4().hex[:8]}"
-        old = dest.parent / f".{dest.name}.old-{uuid.uuid4().hex[:8]}"
+        stage = dest.parent / f".{dest.name}.partial-{_tag()}"
+        old = dest.parent / f".{dest.name}.old-{_tag()}"
+        marker = {"format": PULL_MARKER_FORMAT, "registry": self.url, "pulled_at": _now()}
         try:
-            _copy_tree(path, stage, iter([*manifest["files"], MANIFEST_FILE]))
+            stage.mkdir()
+            _copy_tree(path, stage, iter(manifest["files"]))
             verify_tree(stage, manifest)
-            if dest.exists():
-                dest.rename(old)
-            stage.rename(dest)
+            write_file(stage / MANIFEST_FILE, io.BytesIO(json.dumps({**manifest, PULL_MARKER: marker}, indent=1,
+                                                                    sort_keys=True).encode()))
+            if check_pull_dest(dest):  # again, just before replacing it
+                if _exchange(stage, dest):
+                    stage, old = old, stage  # the previous copy is now at the staging name
+                else:
+                    dest.rename(old)
+                    stage.rename(dest)
+            else:
+                stage.rename(dest)  # onto an absent or empty directory: one rename
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
-            if old.exists() and not dest.exists():
+            if old.exists() and not os.path.lexists(dest):
                 old.rename(dest)
             raise
-        shutil.rmtree(old, ignore_errors=True)
+        if old.exists():
+            try:
+                check_pull_dest(old)  # someone wrote into it while we copied: keep their files
+                shutil.rmtree(old, ignore_errors=True)
+            except RegistryError:
+                log.warning("kept the previous copy at %s: files appeared in it during the pull", old)
         return dest
 
 
 def read_manifest(model_dir: Path) -> dict | None:
     """MANIFEST.json of a pulled directory, or None for a directory that was never pushed."""
     path = Path(model_dir) / MANIFEST_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
+    if not os.path.lexists(path):
+        return None
+    with open_regular(Path(model_dir), MANIFEST_FILE) as f:
+        data = f.read()
+    try:
+        manifest = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        manifest = None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
+        raise IntegrityError(f"{path}: not a readable registry manifest; pull the model again")
+    return check_manifest(manifest, manifest.get("name"), manifest.get("version"))
 
 
-def extract_push_tar(data: io.BufferedIOBase, dest: Path) -> None:
-    """Unpack an uploaded push tar into ``dest`` (regular files only; no links, no escaping paths)."""
+def extract_push_tar(data: io.BufferedIOBase, dest: Path, max_bytes: int | None = None,
+                     max_members: int = MAX_PUSH_MEMBERS) -> None:
+    """Unpack an uploaded push tar into ``dest``, bounded by what it writes.
+
+    Only plain regular files and directories with safe relative names are
+    accepted: sparse members (a few KB that expand to GBs), hard or symbolic
+    links, devices, FIFOs and duplicate names are refused (RegistryError)
+    before anything is written. ``max_bytes`` bounds the sum of the files'
+    extracted sizes (PushTooLarge), both as declared and as written; files
+    are created at :data:`FILE_MODE`.
+    """
+    dest = Path(dest)
     with tarfile.open(fileobj=data, mode="r:") as tar:
-        for member in tar.getmembers():
-            if not (member.isfile() or member.isdir()):
-                raise RegistryError(f"push: {member.name} is not a regular file")
-            _safe_rel(member.name)
-        tar.extractall(dest, filter="data")
+        members, seen, total = [], set(), 0
+        for member in tar:
+            if len(members) >= max_members:
+                raise RegistryError(f"push: more than {max_members} entries; a model is a few files")
+            if member.issparse():
+                raise RegistryError(f"push: {member.name} is a sparse file; push plain files")
+            if not (member.isdir() or member.type in (tarfile.REGTYPE, tarfile.AREGTYPE)):
+                raise RegistryError(f"push: {member.name} is not a regular file (a link, device or FIFO); "
+                                    "push plain files")
+            try:
+                rel = _safe_rel(member.name)
+            except IntegrityError:
+                raise RegistryError(f"push: {member.name!r} is not a safe relative path") from None
+            if rel in seen:
+                raise RegistryError(f"push: {rel} appears twice in the tar")
+            seen.add(rel)
+            if member.isfile():
+                total += member.size
+                if max_bytes is not None and total > max_bytes:
+                    raise PushTooLarge(f"push: the model's files add up to more than the limit of {max_bytes} "
+                                       "bytes")
+            members.append(member)
+        files = {m.name for m in members if m.isfile()}
+        for member in members:
+            if any(p.as_posix() in files for p in PurePosixPath(member.name).parents):
+                raise RegistryError(f"push: {member.name} is under a file of the same tar")
+            if member.isdir():
+                (dest / member.name).mkdir(parents=True, exist_ok=True)
+                continue
+            fin = tar.extractfile(member)
+            _, size = write_file(dest / member.name, fin, limit=member.size)
+            if size != member.size:
+                raise RegistryError(f"push: {member.name} is truncated in the tar")

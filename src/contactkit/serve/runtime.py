@@ -36,14 +36,15 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    from contactkit.serve.registry import read_manifest, verify_tree
+    from contactkit.serve.registry import check_export, read_manifest, verify_tree
 
     model_dir = Path(model_dir)
-    config = S.read_config(model_dir)
+    config = S.read_config(model_dir)  # refuses a config.json naming a path outside model_dir
     manifest = read_manifest(model_dir)
     if manifest is not None:
         if verify:
             verify_tree(model_dir, manifest)
+            check_export(model_dir, manifest)
         name = name or manifest.get("name")
         version = version if version is not None else manifest.get("version")
     weights = model_dir / S.WEIGHTS_FILE

@@ -84,10 +84,60 @@ def read_config(model_dir: Path) -> dict[str, Any]:
                           f"({FORMAT_VERSION}); upgrade contactkit on this machine")
     if not isinstance(cfg.get("family"), str):
         raise SchemaError(f"{path}: no family field")
+    check_closed(model_dir, cfg)
     return cfg
 
 
+def config_file_refs(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """{field: value} of every config.json field that names a file of the model (``modules.<m>.onnx``)."""
+    refs: dict[str, Any] = {}
+    modules = cfg.get("modules")
+    if modules is None:
+        return refs
+    if not isinstance(modules, Mapping):
+        raise SchemaError(f"{CONFIG_FILE}: modules must be an object {{module: {{inputs, outputs, onnx}}}}")
+    for name, mod in modules.items():
+        if not isinstance(mod, Mapping):
+            raise SchemaError(f"{CONFIG_FILE}: modules.{name} must be an object")
+        if "onnx" in mod and mod["onnx"] is not None:
+            refs[f"modules.{name}.onnx"] = mod["onnx"]
+    return refs
+
+
+def check_closed(model_dir: Path, cfg: Mapping[str, Any]) -> list[str]:
+    """The relative paths config.json names, each checked to stay inside ``model_dir``; SchemaError if not.
+
+    An exported model is a closed tree: a path field must be a plain relative
+    posix path (no ``..``, no absolute path, no backslash) and, where it
+    exists, resolve (symlinks followed) inside ``model_dir``. Every loader
+    reads config.json through :func:`read_config`, which calls this.
+    """
+    root = Path(model_dir).resolve()
+    rels = []
+    for field_name, rel in config_file_refs(cfg).items():
+        bad = (not isinstance(rel, str) or not rel or "\\" in rel or "\x00" in rel or rel.startswith("/")
+               or any(part in ("", ".", "..") for part in rel.split("/")))
+        if not bad:
+            try:
+                (root / rel).resolve().relative_to(root)
+            except ValueError:
+                bad = True
+        if bad:
+            raise SchemaError(f"{Path(model_dir) / CONFIG_FILE}: {field_name} = {rel!r} points outside the "
+                              "model directory; an export may only name its own files (re-export it)")
+        rels.append(rel)
+    return rels
+
+
 # --------------------------------------------------------------------------- request decoding
+
+
+class RequestTooLarge(SchemaError):
+    """A request within the schema but over a size limit (the service answers 413)."""
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
 
 
 def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
