@@ -43,8 +43,8 @@ from typing import Any
 from contactkit.errors import ContactkitError, SchemaError
 from contactkit.serve.batching import MAX_BATCH
 from contactkit.serve import spec as S
-from contactkit.serve.registry import (HttpStore, IntegrityError, Registry, RegistryError, StoreUnavailable,
-                                       extract_push_tar, parse_ref, validate_name)
+from contactkit.serve.registry import (HttpStore, IntegrityError, PushTooLarge, Registry, RegistryError,
+                                       StoreUnavailable, extract_push_tar, parse_ref, validate_name)
 
 log = logging.getLogger(__name__)
 
@@ -288,12 +288,12 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             raise http_error(exc) from exc
         if rel not in manifest["files"]:  # only what the manifest lists: never .claim or temp files
             raise HTTPException(404, f"{name}:{version} has no file {rel!r}")
-        local = store.local_version_dir(name, version)
-        if local is not None:
-            if not (local / rel).is_file():
-                raise HTTPException(404, f"{name}:{version}: {rel} is missing from the store")
-            return FileResponse(local / rel, media_type="application/octet-stream")
-        fobj = store.fs.open(f"{store.root}/{name}/versions/{version}/{rel}", "rb")
+        try:  # a regular file of the store, never through a link, of the size the manifest records
+            fobj = store.open_file(name, version, rel, size=manifest["files"][rel]["size"])
+        except IntegrityError as exc:
+            raise HTTPException(404, str(exc)) from exc
+        except ContactkitError as exc:
+            raise http_error(exc) from exc
 
         def chunks():
             with fobj:
@@ -327,10 +327,12 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                 raise HTTPException(400, "push body does not match its X-Content-SHA256 (corrupted upload)")
         try:
             model_dir.mkdir()
-            with open(tar_path, "rb") as f:
-                extract_push_tar(f, model_dir)
+            with open(tar_path, "rb") as f:  # bounded by what it writes, not by the archive's size
+                extract_push_tar(f, model_dir, max_bytes=max_push)
         except tarfile.TarError as exc:
             raise HTTPException(400, f"push body is not a readable tar ({exc})") from exc
+        except PushTooLarge as exc:
+            raise HTTPException(413, str(exc)) from exc
         except ContactkitError as exc:
             raise HTTPException(422, str(exc)) from exc
         try:
