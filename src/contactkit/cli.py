@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="contactkit",
         description="Contact-rich manipulation data pipeline and training platform.")
-    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument("--version", dest="show_version", action="store_true", help="print the version and exit")
     groups = parser.add_subparsers(dest="group", metavar="<group>")
 
     g = groups.add_parser("pipeline", help="run and inspect pipeline jobs").add_subparsers(
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv[:2] + ["--"] + argv[2:]) if len(argv) > 2 else parser.parse_args(argv)
     else:
         args = parser.parse_args(argv)
-    if args.version:
+    if args.show_version:
         from contactkit import __version__
 
         print(__version__)

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 from serve_fixtures import make_checkpoint
 
-from contactkit.cli_serve import add_serve_parsers
+from contactkit.cli import main
 from contactkit.serve import demo_roundtrip
 
 
@@ -22,10 +21,8 @@ def test_demo_roundtrip_on_an_untrained_checkpoint(tmp_path):
 
 
 def run_cli(*argv) -> int:
-    parser = argparse.ArgumentParser(prog="contactkit")
-    add_serve_parsers(parser.add_subparsers(dest="group"))
-    args = parser.parse_args([str(a) for a in argv])
-    return args.fn(args)
+    """The real entry point, as a user runs it (a parser built here once hid a broken alias verb)."""
+    return main([str(a) for a in argv])
 
 
 def test_cli_export_push_alias_show_pull(tmp_path, checkpoint, capsys):
@@ -37,6 +34,7 @@ def test_cli_export_push_alias_show_pull(tmp_path, checkpoint, capsys):
     assert run_cli("registry", "push", tmp_path / "exp", "spatula", *common) == 0
     assert "pushed spatula:2" in capsys.readouterr().out
     assert run_cli("registry", "alias", "spatula", 2, "production", *common) == 0
+    assert capsys.readouterr().out.strip() == "spatula@production -> 2"
     assert run_cli("registry", "list", "--json", *common) == 0
     out = capsys.readouterr().out
     assert json.loads(out[out.index("["):]) == [{"name": "spatula", "versions": [1, 2],
@@ -45,3 +43,10 @@ def test_cli_export_push_alias_show_pull(tmp_path, checkpoint, capsys):
     assert json.loads(capsys.readouterr().out)["version"] == 2
     assert run_cli("registry", "pull", "spatula@production", "--to", tmp_path / "robot", *common) == 0
     assert (tmp_path / "robot" / "MANIFEST.json").is_file()
+
+
+def test_top_level_version_flag_still_prints_the_version(capsys):
+    from contactkit import __version__
+
+    assert run_cli("--version") == 0
+    assert capsys.readouterr().out.strip() == __version__
