@@ -7,18 +7,28 @@ follows committed). The runner
 * computes each unit's key (sha256 of stage name + version, the stage config
   and the keys or file hashes of its inputs) and skips units whose commit
   record carries the same key and whose outputs exist;
-* runs the rest on an executor: ``local`` (a process pool, or inline with
-  ``workers=0``) or ``ray`` (one Ray task per unit) — stages never know which;
+* checks every unit id against the id contract (at most :data:`MAX_ID_LEN`
+  characters of ``[A-Za-z0-9_-]``) when the stage lists its units, and
+  quarantines a unit whose id breaks it without running it: every name the
+  runner writes under an id (records, staging) is bounded;
+* runs the rest on an executor: ``local`` (one forked child process per unit,
+  at most ``workers`` at a time, each under a memory limit; inline only with
+  ``workers=0``, for tests and debugging) or ``ray`` (one Ray task per unit) —
+  stages never know which. A child that dies (OOM kill, segfault, abort) costs
+  its unit, quarantined as ``worker died (signal N)``, never the run;
 * commits each unit atomically: the stage writes under ``.contactkit/tmp``,
   the runner renames the result into place, then writes the commit record
   (also by rename). A run killed at any moment leaves no half output and no
   second copy (see docs/data-layout.md, "Run state");
 * quarantines a unit whose input is bad (:class:`contactkit.errors.EpisodeError`)
-  or whose stage crashed, with a one-line reason, and goes on with the others.
+  or whose stage crashed, with a one-line reason, and goes on with the others
+  (a failure while recording a failure is logged, never raised).
   Bad input stays bad: a later run keeps such a unit quarantined without running
   it again while its key is unchanged (``retry_quarantined=true`` runs it
-  anyway); a crash, or an EpisodeError raised with ``retry=True`` or from an
-  OSError or MemoryError, is tried again;
+  anyway); a crash, a worker killed from outside, a MemoryError, or an
+  EpisodeError raised with ``retry=True`` or from an OSError or MemoryError, is
+  tried again (a worker killed by SIGSEGV, SIGABRT, SIGBUS, SIGILL or SIGFPE is
+  not: the same input crashes the same way);
 * shows progress: a bar on a terminal, plain log lines otherwise.
 """
 
@@ -30,7 +40,10 @@ import hashlib
 import json
 import logging
 import os
+import pickle
+import re
 import shutil
+import signal
 import sys
 import time
 import traceback
@@ -44,6 +57,34 @@ log = logging.getLogger("contactkit.pipeline")
 
 STATE_DIR = ".contactkit"
 REDUCE_UNIT = "_all"
+
+MAX_ID_LEN = 64
+"""The longest unit (episode) id, in characters of ``[A-Za-z0-9_-]`` (docs/raw-format.md). Everything written
+under an id then has a bounded name: records, staging, zarr groups, shard member names (USTAR's 100 bytes hold
+``<id>__<step>.<field>.npy``)."""
+_ID = re.compile(r"[A-Za-z0-9_-]+")
+_SHOWN_ID = 48  # characters of a bad id shown in its one-line reason
+
+
+def id_problem(uid: Any) -> str | None:
+    """The one-line reason ``uid`` breaks the id contract, or None when it keeps it."""
+    if not isinstance(uid, str):
+        return f"unit id {uid!r:.{_SHOWN_ID}} is not a string"
+    shown = ascii(uid[:_SHOWN_ID])[1:-1] + ("..." if len(uid) > _SHOWN_ID else "")
+    if len(uid) > MAX_ID_LEN:
+        return (f"{shown}: id is {len(uid)} characters long; ids are at most {MAX_ID_LEN} characters "
+                "of [A-Za-z0-9_-]")
+    if not _ID.fullmatch(uid):
+        return f"{shown}: ids must match [A-Za-z0-9_-]+ (at most {MAX_ID_LEN} characters)"
+    return None
+
+
+def record_name(uid: str) -> str:
+    """The file stem of a unit's records: the id itself when it keeps the contract, else ``~`` and a hash of
+    it (no valid id starts with ``~``), so a hostile id never becomes a file name."""
+    if isinstance(uid, str) and id_problem(uid) is None:
+        return uid
+    return "~" + hashlib.sha256(str(uid).encode("utf-8", "surrogatepass")).hexdigest()[:32]
 
 
 # --------------------------------------------------------------------------- units
@@ -75,10 +116,10 @@ class RunContext:
         return self.out / STATE_DIR
 
     def commit_path(self, stage: str, unit: str) -> Path:
-        return self.state / "commits" / stage / f"{unit}.json"
+        return self.state / "commits" / stage / f"{record_name(unit)}.json"
 
     def error_path(self, stage: str, unit: str) -> Path:
-        return self.state / "errors" / stage / f"{unit}.json"
+        return self.state / "errors" / stage / f"{record_name(unit)}.json"
 
     def committed_units(self, stage: str) -> dict[str, dict]:
         """Commit records of ``stage`` whose outputs still exist, by unit id."""
@@ -151,8 +192,15 @@ def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
 def _atomic_write_json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
 
 
 def _remove(path: Path) -> None:
@@ -192,19 +240,68 @@ def kept_quarantined(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> boo
     return rec.get("key") == key and rec.get("retry") is False
 
 
-def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
-    """Run one unit and commit it; never raises for bad input (returns a failure record).
+_WORKER_MEMORY_MB: int | None = None
+"""The memory limit this process runs units under (set in a local executor's child), named in MemoryError reasons."""
 
-    This is the function executors ship to workers.
+
+def _one_line(text: str, limit: int = 500) -> str:
+    return " ".join(str(text).split())[:limit]
+
+
+def staging_path(ctx: RunContext, stage: Stage, unit: Unit, dest: Path, token: str) -> Path:
+    """Where ``run_unit`` stages the unit's output: a bounded name (stage and id are bounded by the contract,
+    the suffix is cut) that the driver can find again from ``token`` when the worker dies."""
+    suffix = dest.suffix if len(dest.suffix) <= 16 else ""
+    return ctx.state / "tmp" / f"{record_name(stage.name)}-{record_name(unit.id)}-{token}{suffix}"
+
+
+def record_failure(ctx: RunContext, stage: Stage, unit: Unit, key: str, reason: str, error: str,
+                   retry: bool, tb: str | None = None, dest: Path | None = None) -> dict:
+    """Quarantine ``unit``: retract an older output of it, write its error record, return the failure result.
+
+    Never raises: a failure while recording a failure (a full disk, a name the filesystem refuses) is logged
+    and the record travels in the result (``record``) so that the driver still lists it in errors.jsonl.
+    """
+    reason = _one_line(reason)
+    record = {"episode": unit.id[:255] if isinstance(unit.id, str) else str(unit.id)[:255],
+              "stage": stage.name, "reason": reason, "error": error, "key": key, "retry": bool(retry)}
+    if tb:
+        record["traceback"] = tb
+    result = {"unit": record["episode"], "ok": False, "reason": reason}
+    try:
+        # An older output of this unit no longer reflects its inputs: retract it.
+        stale = ctx.commit_path(stage.name, unit.id)
+        if stale.exists():
+            stale.unlink()
+            _remove(dest if dest is not None else stage.dest(ctx, unit))
+    except Exception as exc:  # noqa: BLE001 - never let recording a failure fail the run
+        log.error("%s: %s: could not retract the older output: %s", stage.name, record["episode"][:80],
+                  _one_line(f"{type(exc).__name__}: {exc}", 200))
+    try:
+        _atomic_write_json(ctx.error_path(stage.name, unit.id), record)
+    except Exception as exc:  # noqa: BLE001
+        log.error("%s: %s: could not write its error record: %s", stage.name, record["episode"][:80],
+                  _one_line(f"{type(exc).__name__}: {exc}", 200))
+        result["record"] = record
+    return result
+
+
+def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str | None = None) -> dict:
+    """Run one unit and commit it; never raises for bad input or a crash of the stage (returns a failure
+    record instead).
+
+    This is the function executors run in workers. ``token`` names its staging (see :func:`staging_path`).
     """
     t0 = time.perf_counter()
-    dest = stage.dest(ctx, unit)
-    rel = str(dest.relative_to(ctx.out))
-    tmp_root = ctx.state / "tmp"
-    tmp_root.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_root / f"{stage.name}-{unit.id}-{uuid.uuid4().hex[:12]}{dest.suffix}"
-    err_path = ctx.error_path(stage.name, unit.id)
+    tmp: Path | None = None
+    dest: Path | None = None
     try:
+        dest = stage.dest(ctx, unit)
+        rel = str(dest.relative_to(ctx.out))
+        tmp_root = ctx.state / "tmp"
+        tmp_root.mkdir(parents=True, exist_ok=True)
+        tmp = staging_path(ctx, stage, unit, dest, token or uuid.uuid4().hex[:12])
+        err_path = ctx.error_path(stage.name, unit.id)
         info = stage.execute(ctx, unit, tmp) or {}
         if not tmp.exists():
             raise ContactkitError(f"stage {stage.name} wrote no output for {unit.id}")
@@ -229,54 +326,255 @@ def run_unit(stage: Stage, ctx: RunContext, unit: Unit, key: str) -> dict:
         return {"unit": unit.id, "ok": True, "info": info,
                 "seconds": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001 - quarantine, then go on
-        _remove(tmp)
-        # An older output of this unit no longer reflects its inputs: retract it.
-        stale = ctx.commit_path(stage.name, unit.id)
-        if stale.exists():
-            stale.unlink()
-            _remove(dest)
-        if isinstance(exc, EpisodeError):
+        tb = None
+        if isinstance(exc, MemoryError):
+            # Free what the failed allocation's frames still hold before recording anything.
+            traceback.clear_frames(exc.__traceback__)
+            limit = f" (worker_memory_mb={_WORKER_MEMORY_MB})" if _WORKER_MEMORY_MB else ""
+            reason = f"MemoryError in stage {stage.name}: out of memory{limit}"
+        elif isinstance(exc, EpisodeError):
             reason = str(exc)
         else:
-            reason = f"{type(exc).__name__} in stage {stage.name}: {exc}".replace("\n", " ")
-        reason = " ".join(reason.split())[:500]
-        record = {"episode": unit.id, "stage": stage.name, "reason": reason,
-                  "error": type(exc).__name__, "key": key, "retry": _may_pass(exc)}
+            reason = f"{type(exc).__name__} in stage {stage.name}: {exc}"
         if not isinstance(exc, EpisodeError):
-            record["traceback"] = traceback.format_exc(limit=8)
-        _atomic_write_json(err_path, record)
-        return {"unit": unit.id, "ok": False, "reason": reason,
-                "seconds": time.perf_counter() - t0}
+            try:
+                tb = traceback.format_exc(limit=8)
+            except Exception:  # noqa: BLE001 - no memory left to format it
+                tb = None
+        try:
+            if tmp is not None:
+                _remove(tmp)
+        except Exception:  # noqa: BLE001 - tmp/ is swept at the start of every run
+            pass
+        result = record_failure(ctx, stage, unit, key, reason, type(exc).__name__, _may_pass(exc), tb, dest)
+        result["seconds"] = time.perf_counter() - t0
+        return result
 
 
 # --------------------------------------------------------------------------- executors
 
 
+_CRASH_SIGNALS = frozenset(int(getattr(signal, n)) for n in ("SIGSEGV", "SIGABRT", "SIGBUS", "SIGILL", "SIGFPE")
+                           if hasattr(signal, n))
+"""A worker killed by one of these crashed on its input: the same input crashes the same way (no retry). A
+SIGKILL (the OOM killer, a person) or any other signal may not repeat."""
+
+MEMORY_FRACTION = 0.75
+"""The share of the machine's memory (RAM, or the cgroup's limit when lower) that the local executor's
+workers may use together when ``worker_memory_mb`` is not set."""
+
+
+def machine_memory_mb() -> int | None:
+    """Physical memory, or this cgroup's memory limit when that is lower, in MiB (None when unknown)."""
+    total = None
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        pass
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(path).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit() and (total is None or int(text) < total):
+            total = int(text)
+    return None if total is None else int(total >> 20)
+
+
+def default_worker_memory_mb(workers: int) -> int | None:
+    total = machine_memory_mb()
+    if total is None:
+        return None
+    return max(256, int(total * MEMORY_FRACTION / max(1, workers)))
+
+
+def _vm_data_bytes() -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmData:"):
+                return int(line.split()[1]) << 10
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def limit_memory(memory_mb: int | None) -> None:
+    """Let this process's data segment (heap and private mappings: what numpy and malloc allocate) grow by at
+    most ``memory_mb`` MiB past what it holds now, so an allocation beyond it raises MemoryError here instead
+    of exhausting the host. The inherited pages a forked child shares with its parent are not counted twice."""
+    global _WORKER_MEMORY_MB
+    if not memory_mb:
+        return
+    import resource
+
+    base = _vm_data_bytes()
+    if base is None:  # not Linux: the limit would count from zero
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_DATA)
+    want = base + (int(memory_mb) << 20)
+    if hard != resource.RLIM_INFINITY:
+        want = min(want, hard)
+    if soft != resource.RLIM_INFINITY:
+        want = min(want, soft)
+    resource.setrlimit(resource.RLIMIT_DATA, (want, hard))
+    _WORKER_MEMORY_MB = int(memory_mb)
+
+
+def _die_with_parent() -> None:
+    """Linux: the child gets SIGKILL when the driver dies, so no orphan keeps committing (or holds the lock)."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _child_main(send, parent: int, stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str,
+                memory_mb: int | None) -> None:
+    """The body of a local executor's child: one unit, its result pickled down ``send``."""
+    _die_with_parent()
+    if os.getppid() != parent:  # the driver died before the line above took effect
+        os._exit(1)
+    try:
+        limit_memory(memory_mb)
+        result = run_unit(stage, ctx, unit, key, token)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # noqa: BLE001 - SystemExit from a stage, a MemoryError while recording
+        result = {"unit": unit.id, "ok": False, "escaped": _one_line(f"{type(exc).__name__}: {exc}", 300),
+                  "error": type(exc).__name__}
+    try:
+        data = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception as exc:  # noqa: BLE001 - an info dict that does not pickle
+        data = pickle.dumps({"unit": unit.id, "ok": bool(result.get("ok")), "reason": result.get("reason", ""),
+                             "info": {"unpicklable": _one_line(str(exc), 200)}})
+    send.send_bytes(data)
+    send.close()
+
+
 class LocalExecutor:
-    """A process pool (``workers >= 1``) or inline execution (``workers == 0``)."""
+    """One forked child process per unit, at most ``workers`` at a time (``None``: one per core), each under a
+    memory limit of ``memory_mb`` MiB (``None``: :data:`MEMORY_FRACTION` of the machine's memory shared by
+    the workers); or inline execution in this process with ``workers == 0`` (tests and debugging only: a unit
+    that crashes or exhausts memory then takes the driver with it).
+
+    A child per unit means the driver always knows which unit a dead worker ran: it quarantines that unit as
+    ``worker died (signal N)`` and starts the next unit in a fresh child. Forking keeps start-up cheap (the
+    child inherits the imported modules) and needs no pickling of the stage or the context.
+    """
 
     name = "local"
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None, memory_mb: int | None = None):
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+            raise ContactkitError(f"workers={workers!r}: give a number of processes >= 0 (0 = inline) or null")
+        if memory_mb is not None and (isinstance(memory_mb, bool) or not isinstance(memory_mb, (int, float))
+                                      or memory_mb <= 0):
+            raise ContactkitError(f"worker_memory_mb={memory_mb!r}: give MiB > 0, or null (sized to the machine)")
         self.workers = workers
+        self.memory_mb = None if memory_mb is None else int(memory_mb)
 
     def map(self, stage: Stage, ctx: RunContext, todo: list[tuple[Unit, str]]) -> Iterable[dict]:
-        workers = self.workers
-        if workers is None:
-            workers = min(os.cpu_count() or 1, len(todo))
-        if workers <= 1 or len(todo) <= 1 or stage.kind == "reduce":
+        if self.workers == 0:
             for unit, key in todo:
                 yield run_unit(stage, ctx, unit, key)
             return
-        import concurrent.futures as cf
-        import multiprocessing as mp
+        if not todo:
+            return
+        workers = self.workers or (os.cpu_count() or 1)
+        workers = max(1, min(workers, len(todo)))
+        memory_mb = self.memory_mb or default_worker_memory_mb(workers)
+        yield from self._fork_map(stage, ctx, todo, workers, memory_mb)
 
-        # fork: workers inherit the imported modules, so start-up is cheap; the
-        # runner itself holds no threads or GPU state that forking would break.
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as pool:
-            futures = [pool.submit(run_unit, stage, ctx, unit, key) for unit, key in todo]
-            for fut in cf.as_completed(futures):
-                yield fut.result()
+    def _fork_map(self, stage: Stage, ctx: RunContext, todo: list[tuple[Unit, str]], workers: int,
+                  memory_mb: int | None) -> Iterable[dict]:
+        import multiprocessing as mp
+        from multiprocessing.connection import wait
+
+        fork = mp.get_context("fork")
+        queue = list(reversed(todo))
+        running: dict[Any, tuple[Any, Any, Unit, str, str]] = {}  # sentinel -> (process, conn, unit, key, token)
+        try:
+            while queue or running:
+                while queue and len(running) < workers:
+                    unit, key = queue.pop()
+                    token = uuid.uuid4().hex[:12]
+                    recv, send = fork.Pipe(duplex=False)
+                    try:
+                        proc = fork.Process(target=_child_main, name=f"contactkit-{stage.name}",
+                                            args=(send, os.getpid(), stage, ctx, unit, key, token, memory_mb))
+                        proc.start()
+                    except Exception as exc:  # noqa: BLE001 - no process left (EAGAIN) or memory to fork
+                        recv.close()
+                        yield record_failure(ctx, stage, unit, key,
+                                             f"could not start a worker: {type(exc).__name__}: {exc}",
+                                             type(exc).__name__, True)
+                        continue
+                    finally:
+                        send.close()
+                    running[proc.sentinel] = (proc, recv, unit, key, token)
+                # A child's result arrives before it exits; waiting on the pipes as well as the sentinels
+                # lets a child whose result is larger than the pipe's buffer finish writing it.
+                ready = set(wait([*running, *(r[1] for r in running.values())]))
+                for sentinel in list(running):
+                    proc, recv, unit, key, token = running[sentinel]
+                    if sentinel not in ready and recv not in ready:
+                        continue
+                    result = None
+                    try:
+                        if recv in ready or recv.poll(0):
+                            result = pickle.loads(recv.recv_bytes())
+                    except Exception:  # noqa: BLE001 - EOF (it died), a torn or unreadable message
+                        result = None
+                    del running[sentinel]
+                    recv.close()
+                    if result is None:
+                        proc.join()  # the pipe closed without a result: the child is on its way out
+                    proc.join(30)
+                    if proc.exitcode is None:  # sent its result, then hung on the way out
+                        proc.kill()
+                        proc.join()
+                    yield self._settle(stage, ctx, unit, key, token, proc.exitcode, result)
+        finally:
+            # The consumer stopped (an exception, Ctrl-C): the children go too, at once. A killed child leaves
+            # at worst staging in tmp/, swept by the next run.
+            for proc, recv, *_ in running.values():
+                try:
+                    proc.kill()
+                    proc.join()
+                    recv.close()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    @staticmethod
+    def _settle(stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str, exitcode: int | None,
+                result: dict | None) -> dict:
+        if result is not None and "escaped" not in result:
+            return result
+        # The child left no result of its own: the driver records the failure.
+        try:
+            dest = stage.dest(ctx, unit)
+            _remove(staging_path(ctx, stage, unit, dest, token))
+        except Exception:  # noqa: BLE001 - tmp/ is swept at the start of every run
+            pass
+        if result is not None:
+            return record_failure(ctx, stage, unit, key, f"{result['escaped']} in stage {stage.name}",
+                                  result.get("error", "WorkerError"), True)
+        if exitcode is not None and exitcode < 0:
+            sig = -exitcode
+            try:
+                name = signal.Signals(sig).name
+            except ValueError:
+                name = f"signal {sig}"
+            return record_failure(ctx, stage, unit, key, f"worker died (signal {sig}, {name}) in stage {stage.name}",
+                                  "WorkerDied", sig not in _CRASH_SIGNALS)
+        return record_failure(ctx, stage, unit, key,
+                              f"worker died (exit code {exitcode}) in stage {stage.name} without a result",
+                              "WorkerDied", True)
 
     def close(self) -> None:
         pass
@@ -316,11 +614,22 @@ class RayExecutor:
         # Units are idempotent under the commit protocol, so retrying a task
         # whose worker died is safe.
         opts = self._remote.options(num_cpus=self.num_cpus_per_task, max_retries=self.max_retries)
-        pending = [opts.remote(stage, ctx, unit, key) for unit, key in todo]
+        units = {}
+        for unit, key in todo:
+            units[opts.remote(stage, ctx, unit, key)] = (unit, key)
+        pending = list(units)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                yield ray.get(ref)
+                unit, key = units.pop(ref)
+                try:
+                    yield ray.get(ref)
+                except Exception as exc:  # noqa: BLE001 - a worker died on every try: the unit, not the run
+                    # WorkerCrashedError, OutOfMemoryError (Ray's memory monitor), NodeDiedError, ...
+                    yield record_failure(
+                        ctx, stage, unit, key,
+                        f"worker died ({type(exc).__name__}, after {self.max_retries} retries) in stage "
+                        f"{stage.name}", "WorkerDied", True)
 
     def close(self) -> None:
         if self._started:
@@ -330,7 +639,7 @@ class RayExecutor:
 def make_executor(config: dict):
     name = config.get("executor", "local")
     if name == "local":
-        return LocalExecutor(config.get("workers"))
+        return LocalExecutor(config.get("workers"), memory_mb=config.get("worker_memory_mb"))
     if name == "ray":
         rcfg = config.get("ray") or {}
         return RayExecutor(address=str(rcfg.get("address", "auto")),
@@ -444,38 +753,56 @@ class _Lock:
         os.close(self.fd)
 
 
-def rebuild_errors(ctx: RunContext, stage_order: list[str]) -> list[dict]:
-    """Rewrite ``errors.jsonl`` from the per-unit error records (no duplicates)."""
-    records = []
+def rebuild_errors(ctx: RunContext, stage_order: list[str], extra: Iterable[dict] = ()) -> list[dict]:
+    """Rewrite ``errors.jsonl`` from the per-unit error records (no duplicates), plus ``extra``: failures
+    whose record could not be written. Never raises: a failure to write the file is logged."""
+    records = {}
     order = {s: i for i, s in enumerate(stage_order)}
     root = ctx.state / "errors"
-    if root.is_dir():
-        for path in root.glob("*/*.json"):
-            try:
-                records.append(json.loads(path.read_text()))
-            except (OSError, json.JSONDecodeError):
-                continue
-    records.sort(key=lambda r: (order.get(r["stage"], 99), r["episode"]))
+    try:
+        paths = sorted(root.glob("*/*.json")) if root.is_dir() else []
+    except OSError:
+        paths = []
+    for path in paths:
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(rec, dict):
+            records[(str(rec.get("stage")), str(rec.get("episode")))] = rec
+    for rec in extra:
+        records.setdefault((str(rec.get("stage")), str(rec.get("episode"))), rec)
+    out = sorted(records.values(), key=lambda r: (order.get(r.get("stage"), 99), str(r.get("episode"))))
     tmp = ctx.out / f".errors.jsonl.{uuid.uuid4().hex}.tmp"
-    with open(tmp, "w") as f:
-        for r in records:
-            # A record from before ``retry`` existed has no key either: the next run tries it again.
-            line = {**{k: r[k] for k in ("episode", "stage", "reason", "error")}, "retry": r.get("retry", True)}
-            f.write(json.dumps(line) + "\n")
-    os.replace(tmp, ctx.out / "errors.jsonl")
-    return records
+    try:
+        with open(tmp, "w") as f:
+            for r in out:
+                # A record from before ``retry`` existed has no key either: the next run tries it again.
+                line = {**{k: r.get(k) for k in ("episode", "stage", "reason", "error")},
+                        "retry": r.get("retry", True)}
+                f.write(json.dumps(line) + "\n")
+        os.replace(tmp, ctx.out / "errors.jsonl")
+    except OSError as exc:
+        log.error("could not write %s: %s", ctx.out / "errors.jsonl", exc)
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+    return out
 
 
 def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) -> JobReport:
     """Run ``stages`` in order on ``executor`` (built from ``ctx.config`` if None)."""
     ctx.out.mkdir(parents=True, exist_ok=True)
     reports: list[StageReport] = []
+    unrecorded: list[dict] = []  # failures whose error record could not be written
+    errors: list[dict] = []
     with _Lock(ctx.state):
         # Anything left in tmp/ belongs to a run that died: it is garbage.
         _remove(ctx.state / "tmp")
         own_executor = executor is None
-        executor = executor or make_executor(ctx.config)
         try:
+            executor = executor or make_executor(ctx.config)
             plan: dict[str, list[str]] = {}
             _atomic_write_json(ctx.state / "job.json", {
                 "job": ctx.config.get("job"), "stages": [s.name for s in stages],
@@ -485,10 +812,17 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                 units = stage.units(ctx)
                 plan[stage.name] = [u.id for u in units]
                 _atomic_write_json(ctx.state / "plan" / f"{stage.name}.json", plan[stage.name])
-                todo, skipped, kept = [], 0, 0
+                todo, skipped, kept, refused = [], 0, 0, []
                 for u in units:
                     key = unit_key(stage, u)
-                    if is_committed(ctx, stage, u, key):
+                    problem = id_problem(u.id)
+                    if problem is not None:
+                        # Checked before anything is written under the id: the unit never runs.
+                        if kept_quarantined(ctx, stage, u, key):
+                            kept += 1
+                        else:
+                            refused.append(record_failure(ctx, stage, u, key, problem, "InvalidId", False))
+                    elif is_committed(ctx, stage, u, key):
                         skipped += 1
                         err = ctx.error_path(stage.name, u.id)
                         if err.exists():
@@ -502,27 +836,36 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                              "retry_quarantined=true runs them again)", stage.name, kept)
                 # Units of this stage that are no longer planned (an episode removed
                 # from raw/) keep neither an error record nor a stale claim.
-                planned = set(plan[stage.name])
+                planned = {record_name(u) for u in plan[stage.name]}
                 err_dir = ctx.state / "errors" / stage.name
                 if err_dir.is_dir():
                     for p in err_dir.glob("*.json"):
                         if p.stem not in planned:
                             p.unlink()
                 progress = Progress(stage.name, len(todo), skipped, stream)
-                ok = failed = 0
+                ok, failed = 0, len(refused)
+                for result in refused:
+                    log.warning("%s: unit quarantined: %s", stage.name, result["reason"])
+                    unrecorded.extend([result["record"]] if "record" in result else [])
                 for result in executor.map(stage, ctx, todo):
                     ok += result["ok"]
                     failed += not result["ok"]
                     if not result["ok"]:
-                        log.warning("%s: %s quarantined: %s", stage.name, result["unit"], result["reason"])
+                        log.warning("%s: %s quarantined: %s", stage.name, str(result["unit"])[:80],
+                                    result["reason"])
+                        if "record" in result:
+                            unrecorded.append(result["record"])
                     progress.update(result["ok"])
                 progress.close()
                 reports.append(StageReport(stage.name, len(units), skipped, ok, failed + kept,
                                            time.perf_counter() - t0, kept))
         finally:
-            if own_executor:
-                executor.close()
-        errors = rebuild_errors(ctx, [s.name for s in stages])
+            try:
+                if own_executor and executor is not None:
+                    executor.close()
+            finally:
+                # Also when a stage raised: what was quarantined so far is listed.
+                errors = rebuild_errors(ctx, [s.name for s in stages], unrecorded)
     return JobReport(reports, errors, ctx.out)
 
 
@@ -540,8 +883,8 @@ def job_status(out: Path) -> list[dict]:
         done = set(ctx.committed_units(name))
         failed = {p.stem for p in (ctx.state / "errors" / name).glob("*.json")} \
             if (ctx.state / "errors" / name).is_dir() else set()
-        failed -= done
-        pending = [u for u in planned if u not in done and u not in failed]
+        failed -= {record_name(u) for u in done}
+        pending = [u for u in planned if u not in done and record_name(u) not in failed]
         rows.append({"stage": name, "done": len(done & set(planned)) if planned else len(done),
                      "failed": len(failed), "pending": len(pending)})
     return rows

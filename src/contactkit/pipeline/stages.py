@@ -243,7 +243,7 @@ def provenance_config(config: dict) -> dict:
     Provenance must not depend on where or how a job ran, so the same inputs
     give the same manifest with ``executor=local`` and ``executor=ray``.
     """
-    drop = {"executor", "workers", "ray", "strict", "retry_quarantined", "raw", "out", "verbose"}
+    drop = {"executor", "workers", "worker_memory_mb", "ray", "strict", "retry_quarantined", "raw", "out", "verbose"}
     return {k: v for k, v in config.items() if k not in drop}
 
 

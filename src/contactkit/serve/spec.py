@@ -148,23 +148,31 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         missing = [k for k in ("dtype", "shape", "b64") if k not in value]
         if missing:
             raise SchemaError(f"{name}: a tensor object needs dtype, shape and b64 (missing {missing})")
-        if value["dtype"] != want:
+        if not isinstance(value["dtype"], str) or value["dtype"] != want:
             raise SchemaError(f"{name}: dtype {value['dtype']!r}, expected {want!r}")
         shape = value["shape"]
-        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-            raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}")
+        if not isinstance(shape, list) or len(shape) > 32 or not all(_is_int(s) and s >= 0 for s in shape):
+            raise SchemaError(f"{name}: shape must be a list of non-negative ints, got {shape!r}"[:300])
+        if not isinstance(value["b64"], str):
+            raise SchemaError(f"{name}: b64 must be a string, got {type(value['b64']).__name__}")
         try:
             raw = base64.b64decode(value["b64"], validate=True)
         except (ValueError, TypeError) as exc:
             raise SchemaError(f"{name}: b64 is not valid base64") from exc
         dt = np.dtype(want).newbyteorder("<")
-        if len(raw) != int(np.prod(shape, dtype=np.int64)) * dt.itemsize:
+        n = 1
+        for s in shape:  # Python ints: a product that overflows int64 must not wrap to a match
+            n *= s
+        if len(raw) != n * dt.itemsize:
             raise SchemaError(f"{name}: {len(raw)} bytes do not fill shape {shape} of {want}")
         return np.frombuffer(raw, dtype=dt).reshape(shape).astype(want)
+    if not isinstance(value, (list, int, float)) or isinstance(value, bool) and want != "bool":
+        raise SchemaError(f"{name}: expected a nested list of numbers or a tensor object "
+                          f"{{dtype, shape, b64}}, got {type(value).__name__}")
     try:
         arr = np.asarray(value)
-    except ValueError as exc:  # numpy 2 refuses ragged nesting
-        raise SchemaError(f"{name}: not a rectangular nested list ({exc})") from exc
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:  # ragged nesting, odd leaves
+        raise SchemaError(f"{name}: not a rectangular nested list of numbers ({type(exc).__name__})") from exc
     if want == "bool":
         ok = arr.dtype.kind == "b"
     elif want.startswith("int"):
@@ -173,23 +181,61 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         ok = arr.dtype.kind in "iuf"  # JSON has no float type for 1.0 written as 1
     if not ok:
         raise SchemaError(f"{name}: expected {want} numbers, got {arr.dtype.name} values")
-    return arr.astype(want)
+    try:
+        return arr.astype(want)
+    except OverflowError as exc:  # pragma: no cover - numpy raises for ints beyond the dtype
+        raise SchemaError(f"{name}: values out of range for {want}") from exc
 
 
-def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any) -> dict[str, np.ndarray]:
+def _dim_size(dim: int | str, bound: Mapping[str, int]) -> int | None:
+    """A spec dimension's size: an int, a bound symbol, or ``SYMBOL+n`` / ``SYMBOL-n``; None if unknown."""
+    if _is_int(dim):
+        return dim
+    if not isinstance(dim, str):
+        return None
+    if dim in bound:
+        return bound[dim]
+    for op in ("+", "-"):
+        sym, sep, off = dim.partition(op)
+        if sep and sym.strip() in bound and off.strip().isdigit():
+            n = int(off)
+            return bound[sym.strip()] + (n if op == "+" else -n)
+    return None
+
+
+def output_elements(outputs: Sequence[Mapping[str, Any]], bound: Mapping[str, int]) -> int:
+    """Elements a call's outputs will hold, from their specs and the sizes its inputs bound."""
+    total = 0
+    for spec in outputs:
+        n = 1
+        for dim in spec.get("shape", []):
+            size = _dim_size(dim, bound)
+            n *= max(size, 0) if size is not None else 1
+        total += n
+    return total
+
+
+def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any, *, limits: Mapping[str, int] | None = None,
+                    outputs: Sequence[Mapping[str, Any]] | None = None,
+                    max_output_elements: int | None = None) -> dict[str, np.ndarray]:
     """Check a request's inputs against the specs; returns {name: array of the spec dtype}.
 
     Raises SchemaError naming the field for: a missing required input, an
     unknown input, a wrong rank, a fixed dimension that differs, a symbolic
     dimension that disagrees with another input's, a wrong dtype, or
-    non-finite floats.
+    non-finite floats. With ``limits`` ({symbol: largest size}, e.g. B, T, P),
+    a symbolic dimension above its limit raises :class:`RequestTooLarge`;
+    with ``outputs`` and ``max_output_elements``, so does a call whose outputs
+    (sized from the output specs) would hold more elements. Both are checked
+    before any model runs.
     """
     if not isinstance(payload, Mapping):
         raise SchemaError("inputs: expected a JSON object {name: value}")
     known = {s["name"] for s in specs}
     unknown = sorted(set(payload) - known)
     if unknown:
-        raise SchemaError(f"{unknown[0]}: unknown input; expected {sorted(known)}")
+        raise SchemaError(f"{unknown[0]}: unknown input; expected {sorted(known)}"[:300])
+    limits = limits or {}
     bound: dict[str, tuple[int, str]] = {}
     out: dict[str, np.ndarray] = {}
     for spec in specs:
@@ -198,11 +244,15 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any) -> dict[st
             if spec.get("optional"):
                 continue
             raise SchemaError(f"{name}: missing input (shape {fmt_shape(spec['shape'])}, {spec['dtype']})")
-        arr = _decode_value(spec, payload[name])
+        value = payload[name]
         want = spec["shape"]
+        if isinstance(value, Mapping) and isinstance(value.get("shape"), list):
+            _check_limits(name, value["shape"], want, limits)  # before decoding the bytes
+        arr = _decode_value(spec, value)
         if arr.ndim != len(want):
             raise SchemaError(f"{name}: shape {list(arr.shape)} has rank {arr.ndim}, expected "
                               f"{fmt_shape(want)}")
+        _check_limits(name, list(arr.shape), want, limits)
         for axis, (got, dim) in enumerate(zip(arr.shape, want)):
             if isinstance(dim, int):
                 if got != dim:
@@ -218,18 +268,38 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any) -> dict[st
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise SchemaError(f"{name}: contains non-finite values")
         out[name] = arr
+    if outputs is not None and max_output_elements is not None:
+        n_out = output_elements(outputs, {k: v[0] for k, v in bound.items()})
+        if n_out > max_output_elements:
+            sizes = ", ".join(f"{k}={v[0]}" for k, v in bound.items())
+            raise RequestTooLarge(f"outputs: {n_out:,} elements for {sizes}, over the limit of "
+                                  f"{max_output_elements:,} per request; send fewer samples or steps")
     return out
+
+
+def _check_limits(name: str, shape: Sequence[Any], want: Sequence[Any], limits: Mapping[str, int]) -> None:
+    for axis, (got, dim) in enumerate(zip(shape, want)):
+        if isinstance(dim, str) and dim in limits and _is_int(got) and got > limits[dim]:
+            raise RequestTooLarge(f"{name}: dim {axis} ({dim}) is {got}, over the limit of {limits[dim]} "
+                                  f"per request")
 
 
 def fmt_shape(shape: Sequence[int | str]) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
 
-def encode_outputs(outputs: Mapping[str, Any], fmt: str = "json") -> dict[str, Any]:
-    """Arrays -> JSON-able values: nested lists (``json``) or base64 tensor objects (``b64``)."""
+def encode_outputs(outputs: Mapping[str, Any], fmt: str = "json", *, check_finite: bool = False) -> dict[str, Any]:
+    """Arrays -> JSON-able values: nested lists (``json``) or base64 tensor objects (``b64``).
+
+    check_finite: SchemaError naming the first output with NaN or infinity (JSON has no such
+    numbers, so it would be written as null); the service answers that as an error.
+    """
     result = {}
     for name, value in outputs.items():
         arr = np.asarray(value)
+        if check_finite and arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+            raise SchemaError(f"outputs.{name}: non-finite values; the inputs are outside the range the "
+                              "model computes in (check their units and magnitudes)")
         if fmt == "b64":
             arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
             result[name] = {"dtype": arr.dtype.name, "shape": list(arr.shape),

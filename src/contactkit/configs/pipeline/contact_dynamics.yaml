@@ -7,6 +7,7 @@ raw: ???
 out: ???
 executor: local
 workers: null
+worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
 strict: false
 retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
 ray:

@@ -5,7 +5,8 @@ job: ingest
 raw: ???              # folder of raw episode directories (docs/raw-format.md)
 out: ???              # output root (docs/data-layout.md)
 executor: local       # local (process pool, no services) | ray (one task per episode)
-workers: null         # local: processes (null = one per core, 0 = run inline)
+workers: null         # local: processes at a time, one per unit (null = one per core; 0 = inline in the driver, for tests and debugging only)
+worker_memory_mb: null  # local: MiB a worker may allocate (null = 3/4 of RAM / workers); past it its unit fails alone
 strict: false         # exit non-zero if any episode is quarantined
 retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
 ray:
