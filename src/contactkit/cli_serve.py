@@ -29,11 +29,13 @@ def serve_export(args) -> int:
 
 
 def serve_run(args) -> int:
-    """Run the inference service: contactkit serve run --registry URL [--host --port --token]"""
+    """Run the inference service: contactkit serve run --registry URL [--host --port --token-file]"""
     from contactkit.serve.service import serve
 
+    if args.token and args.token_file:
+        raise SystemExit("serve run: give --token or --token-file, not both")
     serve(args.registry or _default_registry(), host=args.host, port=args.port, token=args.token,
-          max_batch=args.max_batch,
+          token_file=args.token_file, max_batch=args.max_batch, docs=args.docs,
           cache_dir=args.cache, max_body=args.max_body)
     return 0
 
@@ -121,8 +123,13 @@ def add_serve_parsers(groups) -> None:
     p.add_argument("--registry", default=None, help="store to serve: a path or fsspec URL")
     p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0 for the robot network)")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--token", default=os.environ.get("CONTACTKIT_TOKEN"),
-                   help="require this bearer token (default $CONTACTKIT_TOKEN)")
+    p.add_argument("--token", default=None,
+                   help="require this bearer token (visible in the process list: prefer --token-file or "
+                        "$CONTACTKIT_TOKEN)")
+    p.add_argument("--token-file", default=None,
+                   help="require the bearer token in this file's first line (default $CONTACTKIT_TOKEN_FILE, "
+                        "then $CONTACTKIT_TOKEN)")
+    p.add_argument("--docs", action="store_true", help="serve /docs and /openapi.json (behind the token)")
     p.add_argument("--cache", default=None, help="the service's model cache directory")
     p.add_argument("--max-body", type=int, default=4 << 20, help="largest predict body, bytes")
     p.add_argument("--max-batch", type=int, default=64,

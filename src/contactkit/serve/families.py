@@ -22,10 +22,23 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, SchemaError
+
+MAX_PARAMETERS = 64_000_000
+"""Most weights (elements, all tensors together) a served model may declare: 256 MB of float32."""
+MAX_WIDTH = 8192
+"""Widest layer (or latent) a family's ``check_model`` accepts."""
+MAX_DEPTH = 32
+"""Most layers in one MLP of a ``model_config``."""
+REQUEST_LIMITS = {"B": 1024, "T": 256, "P": 32768}
+"""Default largest symbolic sizes of one predict request (batch, horizon, points); a spec's ``limits``
+may only lower them."""
+MAX_OUTPUT_ELEMENTS = 1 << 21
+"""Most output elements one predict request may ask for (2M: 16 MiB of float64), checked before compute."""
 
 # name -> module that registers it on import. ndcf: see the module docstring.
 _LAZY: dict[str, str] = {
@@ -61,8 +74,35 @@ class ServeFamily:
     """Markdown paragraph for card.md: what the model is for and where it is not to be trusted."""
 
     def build(self, model_config: Mapping[str, Any], state_dict: Mapping[str, Any]):
-        """Plain nn.Module in eval mode from config.json's ``model_config`` and the weights."""
+        """Plain nn.Module in eval mode from config.json's ``model_config`` and the weights.
+
+        Implementations call :meth:`check_model` first, so a config that declares more than the
+        limits (or other shapes than the weights) fails before anything is allocated."""
         raise NotImplementedError
+
+    def check_model(self, model_config: Mapping[str, Any], weight_shapes: Mapping[str, Sequence[int]]) -> None:
+        """SchemaError unless ``model_config`` is within the limits and declares exactly ``weight_shapes``.
+
+        ``weight_shapes``: {tensor name: shape} as the safetensors header lists them. Must not
+        allocate the model (build it on the ``meta`` device, or count from the config). This base
+        check bounds only the weights' total size; families override it with their config check.
+        """
+        check_weight_total(weight_shapes)
+
+    def request_limits(self, config: Mapping[str, Any], module: str) -> dict[str, int]:
+        """Largest symbolic sizes of one predict call of ``module`` (``rollout`` or a module name).
+
+        :data:`REQUEST_LIMITS`, lowered by a ``limits`` object in that call's spec in config.json
+        (``predict.limits`` / ``modules.<m>.limits``); a declared limit never raises the default.
+        """
+        limits = dict(REQUEST_LIMITS)
+        spec = config.get("predict") if module == "rollout" else (config.get("modules") or {}).get(module)
+        declared = spec.get("limits") if isinstance(spec, Mapping) else None
+        if isinstance(declared, Mapping):
+            for dim, value in declared.items():
+                if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
+                    limits[dim] = min(value, limits.get(dim, value))
+        return limits
 
     def modules(self, model) -> list[ExportModule]:
         """The modules exported to ONNX (in the order the online algorithm calls them)."""
@@ -84,6 +124,44 @@ class ServeFamily:
         without one are served by :meth:`predictor`'s ``run``.
         """
         raise NotImplementedError
+
+
+def check_weight_total(weight_shapes: Mapping[str, Sequence[int]], limit: int = MAX_PARAMETERS) -> int:
+    """Total elements of the weights; SchemaError over ``limit``."""
+    total = 0
+    for shape in weight_shapes.values():
+        n = 1
+        for d in shape:
+            n *= int(d)
+        total += n
+    if total > limit:
+        raise SchemaError(f"model.safetensors holds {total:,} weights, over the serving limit of {limit:,}")
+    return total
+
+
+def weight_shapes(weights: str | Path) -> dict[str, list[int]]:
+    """{tensor name: shape} from a safetensors file's header only (no tensor is read)."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(weights), framework="numpy") as f:
+            return {k: list(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise SchemaError(f"{Path(weights).name}: not a readable safetensors header ({exc})") from exc
+
+
+def check_export(model_dir: str | Path, config: Mapping[str, Any]) -> None:
+    """Before loading an exported model: its family's :meth:`~ServeFamily.check_model` against the
+    safetensors header. SchemaError (or ContactkitError for an unknown family) naming why."""
+    family = config.get("family")
+    if not isinstance(family, str):
+        raise SchemaError("config.json: family must be a string")
+    model_config = config.get("model_config")
+    if not isinstance(model_config, Mapping):
+        raise SchemaError("config.json: model_config must be an object")
+    from contactkit.serve.spec import WEIGHTS_FILE
+
+    get_serve_family(family).check_model(model_config, weight_shapes(Path(model_dir) / WEIGHTS_FILE))
 
 
 def register_serve_family(family: ServeFamily) -> ServeFamily:

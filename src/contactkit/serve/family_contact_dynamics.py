@@ -25,7 +25,8 @@ from torch import nn
 
 from contactkit.errors import SchemaError
 from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
-from contactkit.serve.families import ExportModule, ServeFamily, register_serve_family
+from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_weight_total,
+                                       register_serve_family)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "contact_dynamics"
@@ -280,8 +281,51 @@ class ContactDynamicsServe(ServeFamily):
         "seen other tools, and its contact line is meaningful only when the contact likelihood is "
         "above the planner's threshold.")
 
+    # Sizes a served config may declare (far above the thesis model: widths 256, 512 points, latent 128).
+    MAX_SIZES = {"n_points": 65536, "n_wrench_hist": 1024, "latent": MAX_WIDTH, "wrench_embed": MAX_WIDTH,
+                 "action_embed": MAX_WIDTH, "tool_keypoints": 1024}
+
+    def _config(self, model_config) -> ContactDynamicsConfig:
+        """The typed config, every width and size checked against the serving limits first."""
+        if not isinstance(model_config, Mapping):
+            raise SchemaError("model_config: must be an object")
+        for key, value in model_config.items():
+            if isinstance(value, list):
+                if len(value) > MAX_DEPTH:
+                    raise SchemaError(f"model_config.{key}: {len(value)} layers, over the limit of {MAX_DEPTH}")
+                for i, w in enumerate(value):
+                    if isinstance(w, int) and w > MAX_WIDTH:
+                        raise SchemaError(f"model_config.{key}[{i}] = {w} is over the width limit of {MAX_WIDTH}")
+            elif key in self.MAX_SIZES and isinstance(value, int) and value > self.MAX_SIZES[key]:
+                raise SchemaError(f"model_config.{key} = {value} is over the limit of {self.MAX_SIZES[key]}")
+        try:
+            return ContactDynamicsConfig.from_dict(dict(model_config))
+        except SchemaError as exc:
+            raise SchemaError(f"model_config: {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            raise SchemaError(f"model_config: not a ContactDynamicsConfig ({exc})") from exc
+
+    def check_model(self, model_config, weight_shapes) -> None:
+        """Limits, then the shapes of the model the config declares (built on the meta device: no
+        memory) against the weights' header: names and shapes must match exactly."""
+        check_weight_total(weight_shapes)
+        cfg = self._config(model_config)
+        with torch.device("meta"):
+            declared = {k: list(v.shape) for k, v in ContactDynamicsModel(cfg).state_dict().items()}
+        check_weight_total(declared)
+        missing = sorted(set(declared) - set(weight_shapes))
+        unexpected = sorted(set(weight_shapes) - set(declared))
+        if missing or unexpected:
+            raise SchemaError(f"model.safetensors does not match model_config: missing {missing[:3]}, "
+                              f"unexpected {unexpected[:3]}")
+        for k, shape in declared.items():
+            if list(weight_shapes[k]) != shape:
+                raise SchemaError(f"model.safetensors does not match model_config: {k} is "
+                                  f"{list(weight_shapes[k])} in the weights, {shape} in model_config")
+
     def build(self, model_config, state_dict):
-        model = ContactDynamicsModel(ContactDynamicsConfig.from_dict(dict(model_config)))
+        self.check_model(model_config, {k: tuple(v.shape) for k, v in dict(state_dict).items()})
+        model = ContactDynamicsModel(self._config(model_config))
         missing, unexpected = model.load_state_dict(dict(state_dict), strict=False)
         if missing or unexpected:
             raise SchemaError(f"model.safetensors does not match model_config: missing {sorted(missing)[:3]}, "

@@ -26,6 +26,7 @@ name get distinct versions on every store the service fronts.
 """
 
 # No `from __future__ import annotations`: FastAPI reads the handlers' annotations at runtime.
+import asyncio
 import gc
 import hashlib
 import hmac
@@ -36,12 +37,14 @@ import tarfile
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from contactkit.errors import ContactkitError, SchemaError
 from contactkit.serve.batching import MAX_BATCH
+from contactkit.serve import families as F
 from contactkit.serve import spec as S
 from contactkit.serve.registry import (HttpStore, IntegrityError, PushTooLarge, Registry, RegistryError,
                                        StoreUnavailable, extract_push_tar, parse_ref, validate_name)
@@ -54,6 +57,19 @@ MAX_PUSH_BODY = 2 << 30
 """Default limit of a pushed model tar, bytes."""
 LOAD_RETRY_S = 30.0
 """A model that failed to load is not retried for this long (its requests get the cached error)."""
+HEADER_TIMEOUT_S = 10.0
+"""A connection that has not sent a complete request head this long after connecting (or after its
+last response) is closed."""
+BODY_TIMEOUT_S = 30.0
+"""A request body that stalls (no bytes) this long is answered 408."""
+INLINE_BODY = 256 << 10
+"""Predict bodies up to this size are parsed on the event loop; larger ones in the compute thread."""
+INLINE_WORK = 1 << 18
+"""Predict calls whose inputs and outputs hold at most this many elements (a batch of small requests:
+about 1 ms of model time) run on the event loop through the micro-batcher; larger ones run one at a
+time in a low-priority compute thread, so they never hold up /healthz or the small requests."""
+HEAVY_QUEUE = 4
+"""Most large predict requests waiting for or in the compute thread; more get 503 (retry later)."""
 
 
 @dataclass
@@ -80,6 +96,9 @@ class ModelCache:
         # onnxruntime when the export has graphs and the family a runner: about 2x less time per
         # request than torch eager for one observation; otherwise the torch predictor.
         config = json.loads((path / S.CONFIG_FILE).read_text())
+        # The declared model checked against the limits and the weights' header before anything is
+        # built: a config that declares a huge network fails here, for this model alone.
+        F.check_export(path, config)
         has_onnx = all("onnx" in m for m in config.get("modules", {}).values()) and config.get("modules")
         if has_onnx:
             try:
@@ -113,12 +132,49 @@ class ModelCache:
         return entry.predictor
 
 
+class _ComputeThread:
+    """One low-priority thread for the large predict calls, with a bounded queue.
+
+    The thread runs at the lowest CPU priority (nice 19, Linux) so that on a busy core the event
+    loop and the small requests it computes go first; a large request only uses what they leave.
+    """
+
+    def __init__(self, queue: int = HEAVY_QUEUE):
+        self.limit, self.pending = queue, 0
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contactkit-compute",
+                                       initializer=_lower_priority)
+
+    def try_enter(self) -> bool:
+        if self.pending >= self.limit:
+            return False
+        self.pending += 1
+        return True
+
+    def leave(self) -> None:
+        self.pending -= 1
+
+    async def run(self, fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
+
+
+def _lower_priority() -> None:
+    try:  # per thread on Linux: the thread id as the "process" of setpriority
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        pass
+
+
 def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str | Path | None = None,
-               max_body: int = MAX_PREDICT_BODY, max_push: int = MAX_PUSH_BODY, max_batch: int = MAX_BATCH):
+               max_body: int = MAX_PREDICT_BODY, max_push: int = MAX_PUSH_BODY, max_batch: int = MAX_BATCH,
+               max_output: int = F.MAX_OUTPUT_ELEMENTS, body_timeout: float = BODY_TIMEOUT_S,
+               docs: bool = False):
     """The FastAPI application serving the store at ``registry`` (a path or fsspec URL).
 
     ``max_batch``: most samples that concurrent predict requests for one model are run with as one
-    batch (:mod:`contactkit.serve.batching`); 1 runs every request alone.
+    batch (:mod:`contactkit.serve.batching`); 1 runs every request alone. ``max_output``: most
+    output elements one predict may ask for (413 before the model runs). ``body_timeout``: seconds
+    a request body may stall (408). ``docs``: serve ``/docs`` and ``/openapi.json`` (behind the
+    token); off by default.
     """
     from fastapi import Depends, FastAPI, HTTPException, Request
     from fastapi.responses import FileResponse, Response, StreamingResponse
@@ -137,10 +193,13 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     if max_batch < 1:
         raise ContactkitError(f"max_batch must be >= 1, got {max_batch}")
     batcher = MicroBatcher(max_batch=max_batch)
+    compute = _ComputeThread()
     push_lock = threading.Lock()
     token = token or None
 
-    app = FastAPI(title="contactkit inference service", version=__version__)
+    # No /docs, /redoc or /openapi.json unless asked for (then behind the token, below).
+    app = FastAPI(title="contactkit inference service", version=__version__, docs_url=None, redoc_url=None,
+                  openapi_url=None)
 
     async def check_token(request: Request) -> None:  # async: no thread-pool hop per request
         if token is None:
@@ -170,7 +229,14 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
         if declared is not None and declared.isdigit() and int(declared) > limit:
             raise HTTPException(413, f"body of {declared} bytes exceeds the limit of {limit} bytes")
         chunks, n = [], 0
-        async for chunk in request.stream():
+        stream = request.stream().__aiter__()
+        while True:
+            try:  # a client that stops sending mid-body gets 408, not a connection held forever
+                chunk = await asyncio.wait_for(stream.__anext__(), body_timeout)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                raise HTTPException(408, f"request body stalled for {body_timeout:g} s") from None
             n += len(chunk)
             if n > limit:
                 raise HTTPException(413, f"body exceeds the limit of {limit} bytes")
@@ -213,9 +279,10 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     @app.post("/v1/models/{ref}/predict", dependencies=auth)
     async def predict(ref: str, request: Request):
-        # Async and computed inline on the event loop (a hop to the thread pool costs more than a
-        # small model call, and the service is pinned to few cores anyway); concurrent requests
-        # for one model are run as one batch (contactkit.serve.batching).
+        # Small calls are computed inline on the event loop (a hop to a thread costs more than a
+        # small model call, and the service is pinned to few cores anyway), concurrent requests for
+        # one model as one batch (contactkit.serve.batching). Large bodies and calls go to the
+        # low-priority compute thread, bounded by HEAVY_QUEUE.
         ticket = batcher.started()
         try:
             return await _predict(ref, request, ticket)
@@ -224,37 +291,75 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     async def _predict(ref: str, request: Request, ticket):
         body = await read_limited(request, max_body)
+        heavy = False
         try:
-            req = _loads(body)
-        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError and orjson's error are ValueErrors
-            raise HTTPException(400, f"body is not JSON ({exc.__class__.__name__}: {exc})") from exc
-        if not isinstance(req, dict) or "inputs" not in req:
-            raise HTTPException(422, "inputs: missing; send {\"inputs\": {name: value}, \"module\": ...}")
-        name, version = resolve(ref)
-        try:
-            predictor = models.get(name, version)
-        except ContactkitError as exc:
-            raise HTTPException(500, str(exc)) from exc
-        module = req.get("module") or "rollout"
-        config = predictor.config
-        if module == "rollout":
-            specs = config["predict"]["inputs"]
-        elif module in config.get("modules", {}):
-            specs = config["modules"][module]["inputs"]
-        else:
-            known = ", ".join(["rollout", *config.get("modules", {})])
-            raise HTTPException(422, f"module: {module!r} is not one of {known}")
-        fmt = req.get("format", "json")
-        if fmt not in ("json", "b64"):
-            raise HTTPException(422, f"format: {fmt!r} is not json | b64")
-        try:
-            inputs = S.validate_inputs(specs, req["inputs"])
-            outputs = await batcher.run(predictor, module, inputs, ticket)
-        except SchemaError as exc:
-            raise HTTPException(422, str(exc)) from exc
-        return Response(_dumps({"model": name, "version": version, "module": module,
-                                "outputs": S.encode_outputs(outputs, fmt)}),
-                        media_type="application/json", headers={"X-Contactkit-Version": str(version)})
+            if len(body) > INLINE_BODY:  # parsing and validating it would hold the loop for tens of ms
+                batcher.leave(ticket)
+                if not compute.try_enter():
+                    raise HTTPException(503, "busy with large requests; retry shortly", headers={"Retry-After": "1"})
+                heavy = True
+                req = await compute.run(_parse, body)
+            else:
+                req = _parse(body)
+            module, fmt = _call_fields(req)
+            name, version = resolve(ref)
+            if models.loaded(name, version):
+                predictor = models.get(name, version)
+            else:  # loading reads files and builds sessions: not on the event loop
+                from starlette.concurrency import run_in_threadpool
+
+                try:
+                    predictor = await run_in_threadpool(models.get, name, version)
+                except ContactkitError as exc:
+                    raise HTTPException(500, str(exc)) from exc
+            config = predictor.config
+            try:
+                spec = config["predict"] if module == "rollout" else config.get("modules", {}).get(module)
+                if spec is None:
+                    known = ", ".join(["rollout", *config.get("modules", {})])
+                    raise HTTPException(422, f"module: {module!r} is not one of {known}")
+                limits = F.get_serve_family(config["family"]).request_limits(config, module)
+                specs, out_specs = spec["inputs"], spec.get("outputs")
+            except (KeyError, TypeError, AttributeError, ContactkitError) as exc:
+                raise HTTPException(500, f"model {name}:{version}: config.json has no usable spec for {module!r} "
+                                         f"({type(exc).__name__}: {exc})") from exc
+
+            def prepare():
+                inputs = S.validate_inputs(specs, req["inputs"], limits=limits, outputs=out_specs,
+                                           max_output_elements=max_output)
+                return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
+                    out_specs or [], _bound(specs, inputs))
+
+            def finish(outputs) -> Response:
+                return Response(_dumps({"model": name, "version": version, "module": module,
+                                        "outputs": S.encode_outputs(outputs, fmt, check_finite=True)}),
+                                media_type="application/json", headers={"X-Contactkit-Version": str(version)})
+
+            def compute_alone(inputs):
+                return finish(predictor.run(module, inputs))
+
+            try:
+                if heavy:
+                    inputs, work = await compute.run(prepare)
+                else:
+                    inputs, work = prepare()
+                if not heavy and work > INLINE_WORK:
+                    batcher.leave(ticket)
+                    if not compute.try_enter():
+                        raise HTTPException(503, "busy with large requests; retry shortly",
+                                            headers={"Retry-After": "1"})
+                    heavy = True
+                if heavy:
+                    return await compute.run(compute_alone, inputs)
+                outputs = await batcher.run(predictor, module, inputs, ticket)
+                return finish(outputs)
+            except S.RequestTooLarge as exc:
+                raise HTTPException(413, str(exc)) from exc
+            except SchemaError as exc:
+                raise HTTPException(422, str(exc)) from exc
+        finally:
+            if heavy:
+                compute.leave()
 
     # -- registry ---------------------------------------------------------------
 
@@ -355,8 +460,20 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
         except ContactkitError as exc:
             raise http_error(exc) from exc
 
+    if docs:  # the API description names every endpoint: only for token holders
+        from fastapi.openapi.docs import get_swagger_ui_html
+
+        @app.get("/openapi.json", dependencies=auth, include_in_schema=False)
+        async def openapi_json():
+            return app.openapi()
+
+        @app.get("/docs", dependencies=auth, include_in_schema=False)
+        async def docs_page():
+            return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
+
     app.state.registry = reg
     app.state.models = models
+    app.state.compute = compute
     app.state.batcher = batcher
     return app
 
@@ -379,6 +496,47 @@ except ImportError:  # pragma: no cover - the standard library does the same, sl
         return json.dumps(obj).encode()
 
 
+def _parse(body: bytes) -> Any:
+    """A predict body as JSON; 400 naming the error otherwise."""
+    from fastapi import HTTPException
+
+    try:
+        return _loads(body)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError, orjson's, deep nesting
+        raise HTTPException(400, f"body is not JSON ({exc.__class__.__name__}: {exc})"[:500]) from exc
+
+
+def _call_fields(req: Any) -> tuple[str, str]:
+    """(module, format) of a parsed predict body; 422 naming the field for a wrong type."""
+    from fastapi import HTTPException
+
+    if not isinstance(req, dict) or "inputs" not in req:
+        raise HTTPException(422, "inputs: missing; send {\"inputs\": {name: value}, \"module\": ...}")
+    if not isinstance(req["inputs"], dict):
+        raise HTTPException(422, f"inputs: expected a JSON object {{name: value}}, got {type(req['inputs']).__name__}")
+    module = req.get("module")
+    if module is None or module == "":
+        module = "rollout"
+    if not isinstance(module, str):
+        raise HTTPException(422, f"module: expected a string, got {type(module).__name__}")
+    fmt = req.get("format", "json")
+    if not isinstance(fmt, str) or fmt not in ("json", "b64"):
+        raise HTTPException(422, f"format: {fmt!r} is not json | b64"[:300])
+    return module, fmt
+
+
+def _bound(specs, inputs) -> dict[str, int]:
+    """{symbol: size} the validated inputs bind."""
+    bound: dict[str, int] = {}
+    for spec in specs:
+        arr = inputs.get(spec["name"])
+        if arr is not None:
+            for dim, got in zip(spec["shape"], arr.shape):
+                if isinstance(dim, str):
+                    bound.setdefault(dim, int(got))
+    return bound
+
+
 # --------------------------------------------------------------------------- running it
 
 
@@ -392,19 +550,83 @@ def _set_threads() -> None:
         pass
 
 
+def read_token(token: str | None = None, token_file: str | Path | None = None) -> str | None:
+    """The service token: ``token``, else the first line of ``token_file``, else the file named by
+    ``$CONTACTKIT_TOKEN_FILE``, else ``$CONTACTKIT_TOKEN``; None when none is set.
+
+    A file (or the environment) keeps the token out of the process list, where ``--token`` shows it.
+    """
+    token_file = token_file or os.environ.get("CONTACTKIT_TOKEN_FILE") or None
+    if not token and token_file:
+        path = Path(token_file)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ContactkitError(f"--token-file {path}: cannot read it ({exc})") from exc
+        token = text.strip().splitlines()[0].strip() if text.strip() else ""
+        if not token:
+            raise ContactkitError(f"--token-file {path}: the file is empty")
+        try:
+            if path.stat().st_mode & 0o077:
+                log.warning("token file %s is readable by other users (chmod 600 it)", path)
+        except OSError:  # pragma: no cover - it was just read
+            pass
+    return token or os.environ.get("CONTACTKIT_TOKEN") or None
+
+
+def _http_protocol():
+    """uvicorn's HTTP protocol with a request-head timeout (uvicorn has none: a client that never
+    finishes its headers would hold the connection forever)."""
+    from uvicorn.protocols.http.auto import AutoHTTPProtocol
+
+    class HeadTimeoutProtocol(AutoHTTPProtocol):  # type: ignore[valid-type, misc]
+        _head_timer = None
+        _head_cycle = None
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm_head_timer()
+
+        def _arm_head_timer(self) -> None:
+            self._head_cycle = getattr(self, "cycle", None)
+            self._head_timer = self.loop.call_later(HEADER_TIMEOUT_S, self._head_timeout)
+
+        def _head_timeout(self) -> None:
+            self._head_timer = None
+            cycle = getattr(self, "cycle", None)
+            if cycle is self._head_cycle and (cycle is None or cycle.response_complete):
+                self.transport.close()  # no new request began since the timer was armed
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            cycle = getattr(self, "cycle", None)
+            if self._head_timer is None and (cycle is None or cycle.response_complete):
+                self._arm_head_timer()
+
+        def connection_lost(self, exc) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+            super().connection_lost(exc)
+
+    return HeadTimeoutProtocol
+
+
 def serve(registry: str | Path, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
-          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY, max_batch: int = MAX_BATCH) -> None:
+          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY, max_batch: int = MAX_BATCH,
+          token_file: str | Path | None = None, docs: bool = False) -> None:
     """Run the service in the foreground until interrupted."""
     import uvicorn
 
-    token = token or os.environ.get("CONTACTKIT_TOKEN") or None
+    token = read_token(token, token_file)
     if token is None and host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("serving on %s without a token: anyone on the network can push and move aliases", host)
     _set_threads()
-    app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body, max_batch=max_batch)
+    app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body, max_batch=max_batch, docs=docs)
     gc.collect()
     gc.freeze()  # the imports' objects out of the collector's sight: shorter gen-2 pauses under load
-    uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
+    uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False, http=_http_protocol(),
+                timeout_keep_alive=5)
 
 
 class BackgroundServer:
@@ -417,7 +639,7 @@ class BackgroundServer:
         import uvicorn
 
         self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
-                                                    access_log=False, lifespan="off"))
+                                                    access_log=False, lifespan="off", http=_http_protocol()))
         self.thread = threading.Thread(target=self.server.run, daemon=True, name="contactkit-serve")
         self.url = ""
 
