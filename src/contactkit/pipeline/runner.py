@@ -210,6 +210,14 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
+def _discard(path: Path) -> None:
+    """Remove a stale record (whatever sits at its path); a failure is logged, never raised."""
+    try:
+        _remove(path)
+    except OSError as exc:
+        log.error("could not remove %s: %s", path, exc)
+
+
 def is_committed(ctx: RunContext, stage: Stage, unit: Unit, key: str) -> bool:
     path = ctx.commit_path(stage.name, unit.id)
     try:
@@ -824,9 +832,7 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                             refused.append(record_failure(ctx, stage, u, key, problem, "InvalidId", False))
                     elif is_committed(ctx, stage, u, key):
                         skipped += 1
-                        err = ctx.error_path(stage.name, u.id)
-                        if err.exists():
-                            err.unlink()
+                        _discard(ctx.error_path(stage.name, u.id))
                     elif kept_quarantined(ctx, stage, u, key):
                         kept += 1
                     else:
@@ -841,7 +847,7 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                 if err_dir.is_dir():
                     for p in err_dir.glob("*.json"):
                         if p.stem not in planned:
-                            p.unlink()
+                            _discard(p)
                 progress = Progress(stage.name, len(todo), skipped, stream)
                 ok, failed = 0, len(refused)
                 for result in refused:
