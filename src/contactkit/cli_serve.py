@@ -69,6 +69,10 @@ def registry_list(args) -> int:
         aliases = ", ".join(f"@{a}={v}" for a, v in sorted(r["aliases"].items()))
         print(f"{r['name']}: versions {r['versions'][0]}..{r['versions'][-1]} ({len(r['versions'])})"
               + (f"  {aliases}" if aliases else ""))
+        broken = r.get("broken") or {}
+        for what, why in [*((f"@{a}", w) for a, w in sorted(broken.get("aliases", {}).items())),
+                          *((f":{v}", w) for v, w in sorted(broken.get("versions", {}).items()))]:
+            print(f"  broken {r['name']}{what}: {why}")
     if not rows:
         print("(no models)")
     return 0

@@ -657,6 +657,16 @@ class HttpStore(Store):
     def names(self) -> list[str]:
         return [m["name"] for m in self.list_rows()]
 
+    def resolve_alias(self, name: str, alias: str) -> int:
+        aliases = self.aliases(name)
+        if alias in aliases:
+            return aliases[alias]
+        for row in self.list_rows():
+            why = (row.get("broken") or {}).get("aliases", {}).get(alias) if row.get("name") == name else None
+            if why:
+                raise IntegrityError(why)
+        raise RegistryError(f"{name}@{alias}: no such alias; aliases of {name}: {sorted(aliases) or 'none'}")
+
     def _model(self, name: str) -> dict:
         return self._request("GET", f"/v1/registry/models/{validate_name(name)}").json()
 
@@ -952,6 +962,7 @@ class Registry:
             log.warning("registry %s unreachable: using the cached resolution %s -> %d", self.url, ref, version)
             return version
         if ref.alias not in aliases:
+            self.store.resolve_alias(ref.name, ref.alias)  # names a corrupt record as such
             raise RegistryError(f"{ref}: no such alias; aliases of {ref.name}: {sorted(aliases) or 'none'}")
         record.parent.mkdir(parents=True, exist_ok=True)
         tmp = record.with_name(f".{record.name}.{uuid.uuid4().hex[:8]}")
