@@ -39,17 +39,15 @@ def _read_pose(path: str, name: str) -> np.ndarray:
 
 
 def _parse_set(items: list[str]) -> dict:
-    import yaml
+    from contactkit.pipeline.sources.limits import load_yaml
 
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ContactkitError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            out[key] = yaml.safe_load(value)
-        except yaml.YAMLError:
-            raise ContactkitError(f"--set {item!r}: value is not valid YAML") from None
+        # The one input-YAML loader: no anchors/aliases, capped size, nodes and depth.
+        out[key] = load_yaml(value, f"--set {key}")
     return out
 
 

@@ -21,7 +21,9 @@ reason; the runner quarantines the episode and goes on.
 from __future__ import annotations
 
 import hashlib
+import os
 import re
+import stat
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +52,7 @@ from contactkit.pipeline.sources.mcap_log import (
     stamp_ns,
     wrench_from_msg,
 )
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, check_dir, open_episode_file
 from contactkit.pipeline.sources.meta import SCHEMA_VERSION, load_episode_meta, meta_pose, time_offset_ns
 from contactkit.pipeline.sources.ply import read_scan
 
@@ -71,6 +74,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # how far (ms) a wrist-camera cloud may lie outside the ee_pose time range
     # before it is rejected rather than given the end pose
     "pose_tolerance_ms": 50,
+    # overrides of the read budget (contactkit.pipeline.sources.limits.ReadBudget:
+    # max_points, max_image_pixels, max_cells, max_csv_rows, max_file_mb, ...;
+    # docs/raw-format.md, "Limits"); empty: the defaults
+    "budget": {},
 }
 
 _POINTS_CHUNK = 1 << 16  # rows per chunk of ragged point arrays (768 KiB of float32 xyz)
@@ -89,6 +96,7 @@ class IngestContext:
     meta: dict
     group: Any  # zarr.Group
     config: dict
+    budget: ReadBudget = DEFAULT_BUDGET  # limits on what the raw files may make a reader allocate
     counts: dict[str, int] = field(default_factory=dict)  # stream group -> samples
     dropped: dict[str, int] = field(default_factory=dict)  # stream group -> non-finite points dropped
 
@@ -126,20 +134,40 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
     files are not inputs. Never raises for a broken episode: ingest reports that.
     """
     raw_dir = Path(raw_dir)
-    out = [p for p in (raw_dir / "episode.yaml", raw_dir / "log.mcap") if p.is_file()]
-    if (raw_dir / "log").is_dir():
-        out += [p for p in (raw_dir / "log").iterdir() if p.is_file()]
-    out += [p for p in (raw_dir / "scans").glob("*.ply") if p.is_file()]
-    out += [p for p in (raw_dir / "gelsight").glob("*") if p.is_file() and p.suffix in (".mp4", ".csv")]
+    root = os.path.realpath(raw_dir)
+
+    def ok(p: Path) -> bool:
+        # Only regular files that stay inside the episode: hashing a FIFO would block
+        # the driver, and a link leaving the episode is not the episode's input
+        # (ingest reports both; see contactkit.pipeline.sources.limits).
+        real = os.path.realpath(p)
+        if not (real.startswith(root.rstrip(os.sep) + os.sep)):
+            return False
+        try:
+            return stat.S_ISREG(os.stat(real).st_mode)
+        except OSError:
+            return False
+
+    def folder(name: str) -> bool:
+        p = raw_dir / name
+        return p.is_dir() and os.path.realpath(p).startswith(root.rstrip(os.sep) + os.sep)
+
+    out = [p for p in (raw_dir / "episode.yaml", raw_dir / "log.mcap") if ok(p)]
+    if folder("log"):
+        out += [p for p in (raw_dir / "log").iterdir() if ok(p)]
+    if folder("scans"):
+        out += [p for p in (raw_dir / "scans").glob("*.ply") if ok(p)]
+    if folder("gelsight"):
+        out += [p for p in (raw_dir / "gelsight").glob("*") if p.suffix in (".mp4", ".csv") and ok(p)]
     # FEM outputs of simulated presses (kind fem_press, docs/ndcf.md)
-    if (raw_dir / "fem").is_dir():
-        out += [p for p in (raw_dir / "fem").rglob("*") if p.is_file()]
+    if folder("fem"):
+        out += [p for p in (raw_dir / "fem").rglob("*") if ok(p)]
     return sorted(out, key=lambda p: p.relative_to(raw_dir).as_posix())
 
 
-def _sha256(path: Path) -> str:
+def _sha256(path: Path, root: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_episode_file(root, path.relative_to(root)) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -158,6 +186,10 @@ def resolve_config(config: dict | None) -> dict:
         value = out[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise ContactkitError(f"ingest config {key} must be a positive number, got {value!r}")
+    if not isinstance(out["budget"], (dict, ReadBudget)) and out["budget"] is not None:
+        raise ContactkitError(f"ingest config budget must be a mapping of read-budget limits, got {out['budget']!r}")
+    budget = ReadBudget.from_config(out["budget"])  # validates the keys and values
+    out["budget"] = {k: v for k, v in budget.as_dict().items() if v != getattr(DEFAULT_BUDGET, k)}
     return out
 
 
@@ -182,13 +214,14 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict,
 
     raw_dir, dest = Path(raw_dir), Path(dest)
     cfg = resolve_config(config)
-    meta = load_episode_meta(raw_dir)
+    budget = ReadBudget.from_config(cfg["budget"])
+    meta = load_episode_meta(raw_dir, budget)
     fn = _INGESTERS.get(meta["kind"])
     if fn is None:
         raise EpisodeError(f"episode.yaml: kind {meta['kind']!r} has no ingester (known: {ingesters()})")
     inputs = raw_inputs(raw_dir)
     provenance = {
-        "inputs": {rel: (input_sha256 or {}).get(rel) or _sha256(p)
+        "inputs": {rel: (input_sha256 or {}).get(rel) or _sha256(p, raw_dir)
                    for p, rel in ((p, p.relative_to(raw_dir).as_posix()) for p in inputs)},
         "contactkit": contactkit.__version__,
         "config": cfg,
@@ -198,7 +231,7 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict,
     group = zarr.open_group(dest, mode="w-", zarr_format=3)
     try:
         group.attrs.update({"schema_version": SCHEMA_VERSION, "episode": meta, "provenance": provenance})
-        ctx = IngestContext(raw_dir, meta, group, cfg)
+        ctx = IngestContext(raw_dir, meta, group, cfg, budget)
         fn(ctx)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
@@ -408,7 +441,7 @@ class _RobotIngest:
         self.meta = ctx.meta
         self.cal = ctx.meta["calibration"]
         self.budget = _Budget(int(ctx.config["image_batch_mb"] * (1 << 20)))
-        self.log = McapLog(ctx.raw_dir)
+        self.log = McapLog(ctx.raw_dir, ctx.budget)
         self.sinks: dict[str, Any] = {}  # store group -> sink, for streams from the log
         self.handlers: dict[str, Callable[[LogMessage], None]] = {}  # topic -> handler
         self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
@@ -612,7 +645,7 @@ class _RobotIngest:
         def on_points(m):
             ts = stamp_ns(m.msg) + off
             try:
-                p_C = points_from_msg(m.msg)
+                p_C = points_from_msg(m.msg, self.ctx.budget)
             except ValueError as exc:
                 raise EpisodeError(f"{label}: {exc} at t={ts} ns") from exc
             keep = np.all(np.isfinite(p_C), axis=1)
@@ -632,7 +665,7 @@ class _RobotIngest:
         def on_image(m):
             ts = stamp_ns(m.msg) + off
             try:
-                img = decode(m.msg)
+                img = decode(m.msg, self.ctx.budget)
             except ValueError as exc:
                 raise EpisodeError(f"{label}: {exc} at t={ts} ns") from exc
             sink.add(ts, data=img)
@@ -646,6 +679,9 @@ class _RobotIngest:
     # -- files beside the log --------------------------------------------------------------
 
     def scans(self) -> None:
+        if not os.path.lexists(self.ctx.raw_dir / "scans"):
+            return
+        check_dir(self.ctx.raw_dir / "scans", self.ctx.raw_dir, "scans/")
         files = sorted((self.ctx.raw_dir / "scans").glob("*.ply"))
         if not files:
             return
@@ -664,7 +700,7 @@ class _RobotIngest:
                            {"units": "m", "frame": "W", "source": "scans/", "interpolation": "nearest",
                             "units_on_disk": units}, self.budget, "scans/")
         for t, p in stamped:
-            scan = read_scan(p, units, label=f"scans/{p.name}")
+            scan = read_scan(p, units, label=f"scans/{p.name}", budget=self.ctx.budget, root=self.ctx.raw_dir)
             normals = None if scan.normals is None else transform_vectors(X_WS, scan.normals)
             sink.add(t + off, transform_points(X_WS, scan.points), normals, scan.colors, scan.dropped)
         self.ctx.counts["scans"] = sink.finish()
@@ -672,6 +708,9 @@ class _RobotIngest:
 
     def gelsight_videos(self) -> None:
         folder = self.ctx.raw_dir / "gelsight"
+        if not os.path.lexists(folder):
+            return
+        check_dir(folder, self.ctx.raw_dir, "gelsight/")
         videos = sorted(folder.glob("*.mp4"))
         off = time_offset_ns(self.meta, "gelsight")
         chunk = self.ctx.config["image_chunk"]
@@ -680,15 +719,16 @@ class _RobotIngest:
             if side not in ("left", "right"):
                 raise EpisodeError(f"gelsight/{video.name}: side must be left or right")
             csv_path = folder / f"{side}.csv"
-            if not csv_path.is_file():
+            if not os.path.lexists(csv_path):
                 raise EpisodeError(f"gelsight/{video.name}: frame times gelsight/{side}.csv are missing")
-            t = read_frame_times(csv_path, label=f"gelsight/{side}.csv") + off
+            t = read_frame_times(csv_path, label=f"gelsight/{side}.csv", budget=self.ctx.budget,
+                                 root=self.ctx.raw_dir) + off
             label = f"gelsight/{video.name}"
             sink = _Sink(self.ctx.group, f"gelsight_{side}", {"data": (np.uint8, None, chunk)},
                          {"units": "", "frame": f"gelsight_{side}", "source": label, "interpolation": "nearest"},
                          self.budget, f"gelsight/{side}.csv", empty_shapes={"data": (0, 0, 3)})
             n = 0
-            for frame in iter_video_frames(video, label=label):
+            for frame in iter_video_frames(video, label=label, budget=self.ctx.budget, root=self.ctx.raw_dir):
                 if n >= len(t):
                     raise EpisodeError(f"gelsight/{side}.csv has {len(t)} rows but {label} has more frames")
                 sink.add(int(t[n]), data=frame)

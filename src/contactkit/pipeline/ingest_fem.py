@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ import numpy as np
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
 from contactkit.pipeline.ingest import IngestContext, register_ingester
+from contactkit.pipeline.sources.limits import ReadBudget, check_dir, open_episode_file, read_episode_bytes
 from contactkit.sim.fem_mesh import read_vtk
 
 __all__ = ["ingest_fem_press", "FEM_FILES"]
@@ -30,10 +32,10 @@ FEM_FILES = ("sponge_nominal.vtk", "sponge_deformed.vtk", "terrain.vtk", "contac
              "contact.json", "wrench.json")
 
 
-def _json(path: Path) -> dict:
+def _json(path: Path, root: Path, budget: ReadBudget) -> dict:
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        doc = json.loads(read_episode_bytes(root, path.relative_to(root), budget.max_file_bytes, f"fem/{path.name}"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise EpisodeError(f"fem/{path.name}: not valid JSON ({exc})") from exc
     if not isinstance(doc, dict):
         raise EpisodeError(f"fem/{path.name}: must hold a JSON object")
@@ -50,8 +52,12 @@ def _finite(a, where: str, shape_tail: tuple) -> np.ndarray:
     return arr
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def _sha256(path: Path, root: Path) -> str:
+    h = hashlib.sha256()
+    with open_episode_file(root, path.relative_to(root)) as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _stream(group, name: str, t_ns: int, arrays: dict, attrs: dict) -> None:
@@ -70,25 +76,28 @@ def ingest_fem_press(ctx: IngestContext) -> None:
     """Write the groups of a press (docs/ndcf.md, "Episode store"): ``ee_pose``,
     ``wrench``, ``fem_nominal``, ``fem_deformed``, ``terrain``, ``contact``."""
     fem = ctx.raw_dir / "fem"
-    missing = [f for f in FEM_FILES if not (fem / f).is_file()]
+    root, budget = ctx.raw_dir, ctx.budget
+    if os.path.lexists(fem):
+        check_dir(fem, root, "fem/")
+    missing = [f for f in FEM_FILES if not os.path.lexists(fem / f)]
     if missing:
         raise EpisodeError(f"fem/: missing {', '.join(missing)} (a fem_press episode needs {', '.join(FEM_FILES)})")
     # The ingest unit's provenance lists episode.yaml; add the fem/ files it was built from.
     prov = dict(ctx.group.attrs.get("provenance", {}))
     prov["inputs"] = {**prov.get("inputs", {}),
-                      **{f"fem/{f}": _sha256(fem / f) for f in FEM_FILES}}
+                      **{f"fem/{f}": _sha256(fem / f, root) for f in FEM_FILES}}
     ctx.group.attrs["provenance"] = prov
 
-    nominal = read_vtk(fem / "sponge_nominal.vtk")
-    deformed = read_vtk(fem / "sponge_deformed.vtk")
+    nominal = read_vtk(fem / "sponge_nominal.vtk", budget, root)
+    deformed = read_vtk(fem / "sponge_deformed.vtk", budget, root)
     if nominal.cell_type != "tet" or deformed.cell_type != "tet":
         raise EpisodeError("fem/sponge_*.vtk: the sponge meshes must be tetrahedral UNSTRUCTURED_GRIDs")
     if nominal.points.shape != deformed.points.shape or not np.array_equal(nominal.cells, deformed.cells):
         raise EpisodeError("fem/sponge_deformed.vtk: connectivity differs from sponge_nominal.vtk")
-    terrain = read_vtk(fem / "terrain.vtk")
-    contact_mesh = read_vtk(fem / "contact_surfaces.vtk")
-    wrench = _json(fem / "wrench.json")
-    contact = _json(fem / "contact.json")
+    terrain = read_vtk(fem / "terrain.vtk", budget, root)
+    contact_mesh = read_vtk(fem / "contact_surfaces.vtk", budget, root)
+    wrench = _json(fem / "wrench.json", root, budget)
+    contact = _json(fem / "contact.json", root, budget)
 
     if wrench.get("frame") != "E":
         raise EpisodeError(f"fem/wrench.json: frame must be E, got {wrench.get('frame')!r}")

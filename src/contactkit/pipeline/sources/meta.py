@@ -9,6 +9,7 @@ episode group's ``episode`` attribute unchanged, and later stages never guess.
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from contactkit.errors import EpisodeError
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, load_yaml, read_episode_bytes
 from contactkit.geometry.transforms import is_rigid_transform
 
 __all__ = [
@@ -177,7 +179,7 @@ def _calibration(cal: Any) -> dict:
     return {"cameras": cameras, "scanner": scanner, "ft": ft, "gelsight": gelsight, "time_offset_ns": offsets}
 
 
-def load_episode_meta(raw_dir: Path) -> dict:
+def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
     """Parse and validate ``<raw_dir>/episode.yaml``; fill the defaults.
 
     Returns a plain dict: ``schema_version``, ``episode_id``, ``kind``,
@@ -185,20 +187,18 @@ def load_episode_meta(raw_dir: Path) -> dict:
     ``scanner`` with ``units``, ``ft`` with ``bias``, ``gelsight``,
     ``time_offset_ns`` with every sensor key) and ``topics`` (every stream
     key, defaults filled). Extra top-level keys are kept as they are.
+    The file is read as :func:`~contactkit.pipeline.sources.limits.load_yaml`
+    reads inputs (regular file inside the episode, no anchors/aliases, capped
+    size, nodes and depth; ``budget`` default: the default read budget).
     Raises EpisodeError naming the offending key.
     """
-    import yaml
-
     raw_dir = Path(raw_dir)
+    budget = budget or DEFAULT_BUDGET
     path = raw_dir / "episode.yaml"
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise EpisodeError(f"{raw_dir.name}: episode.yaml is missing")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise EpisodeError(f"episode.yaml: not valid YAML{where}") from exc
+    data = read_episode_bytes(raw_dir, "episode.yaml", int(budget.max_yaml_kb * 1024), label="episode.yaml")
+    doc = load_yaml(data, "episode.yaml", budget)
     if not isinstance(doc, dict):
         _fail("must be a mapping of keys")
 
