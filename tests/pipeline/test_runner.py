@@ -4,6 +4,8 @@ defined here (the real stages are exercised in test_jobs.py)."""
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 
 import pytest
@@ -178,3 +180,92 @@ def test_second_concurrent_run_is_refused(tmp_path):
     with _Lock(ctx.state):
         with pytest.raises(ContactkitError, match="another pipeline run"):
             run_job([WriteStage({"ids": ["a"]})], ctx, LocalExecutor(0))
+
+
+class PidStage(Stage):
+    """Writes the pid of the process that ran the unit (a map, or the reduce ``_all``); ids starting with
+    'slow' write their pid first, then sleep."""
+
+    name = "pid"
+    kind = "map"
+
+    def units(self, ctx):
+        return [Unit(id=i, inputs=(("id", i),)) for i in self.config["ids"]]
+
+    def dest(self, ctx, unit):
+        return ctx.out / "pids" / f"{unit.id}.txt"
+
+    def execute(self, ctx, unit, tmp):
+        if unit.id.startswith("slow"):
+            (ctx.out / "started").mkdir(parents=True, exist_ok=True)
+            (ctx.out / "started" / unit.id).write_text(str(os.getpid()))
+            time.sleep(120)
+        tmp.write_text(str(os.getpid()))
+        return {}
+
+
+class PidReduce(PidStage):
+    name = "pid_all"
+    kind = "reduce"
+
+    def units(self, ctx):
+        return [Unit(id="_all")]
+
+
+def _pids(ctx):
+    return {p.stem: int(p.read_text()) for p in (ctx.out / "pids").iterdir()}
+
+
+def test_untrusted_units_run_in_a_child_unless_workers_is_0(tmp_path):
+    # One unit left, workers=1, a reduce: each still runs in a child, so a crash there cannot take the driver.
+    for workers in (None, 1):
+        ctx = RunContext(out=tmp_path / f"out{workers}", raw=None, config={})
+        rep = run_job([PidStage({"ids": ["a"]}), PidReduce({})], ctx, LocalExecutor(workers))
+        assert [s.succeeded for s in rep.stages] == [1, 1]
+        assert os.getpid() not in _pids(ctx).values()
+    ctx = RunContext(out=tmp_path / "inline", raw=None, config={})
+    run_job([PidStage({"ids": ["a", "b"]}), PidReduce({})], ctx, LocalExecutor(0))
+    assert set(_pids(ctx).values()) == {os.getpid()}
+
+
+def test_each_unit_gets_a_fresh_worker(tmp_path):
+    ctx = _ctx(tmp_path)
+    run_job([PidStage({"ids": ["a", "b", "c", "d"]})], ctx, LocalExecutor(2))
+    assert len(set(_pids(ctx).values())) == 4
+
+
+def test_abandoning_a_map_kills_its_workers(tmp_path):
+    """What Ctrl-C (or any exception in the driver) does to a running stage: its workers go at once, they do
+    not go on committing."""
+    ctx = _ctx(tmp_path)
+    ctx.out.mkdir(parents=True)
+    stage = PidStage({"ids": ["fast", "slow1", "slow2"]})
+    todo = [(u, "k") for u in stage.units(ctx)]
+    results = LocalExecutor(3).map(stage, ctx, todo)
+    assert next(results)["unit"] == "fast"
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list((ctx.out / "started").glob("slow*"))) < 2:
+        time.sleep(0.05)
+    pids = [int(p.read_text()) for p in (ctx.out / "started").iterdir()]
+    assert len(pids) == 2
+    results.close()
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert sorted(p.name for p in (ctx.out / "pids").iterdir()) == ["fast.txt"]
+
+
+def test_executor_settings_are_checked_and_the_memory_limit_is_sized_to_the_machine():
+    from contactkit.errors import ContactkitError
+    from contactkit.pipeline.jobs import load_job_config
+    from contactkit.pipeline.runner import (MEMORY_FRACTION, default_worker_memory_mb, machine_memory_mb,
+                                            make_executor)
+
+    for bad in ({"workers": -1}, {"workers": "2"}, {"worker_memory_mb": 0}, {"worker_memory_mb": "lots"}):
+        with pytest.raises(ContactkitError):
+            make_executor(bad)
+    assert make_executor({"workers": 2, "worker_memory_mb": 512}).memory_mb == 512
+    total = machine_memory_mb()
+    assert total and default_worker_memory_mb(4) == max(256, int(total * MEMORY_FRACTION / 4))
+    cfg = load_job_config("ingest", ["raw=r", "out=o", "worker_memory_mb=512"])
+    assert cfg["worker_memory_mb"] == 512 and load_job_config("ingest", ["raw=r", "out=o"])["worker_memory_mb"] is None
