@@ -261,7 +261,9 @@ class OnnxContactDynamicsRunner:
         for t in range(T):
             poses.append(poses[-1] @ step[:, t])
         X_WE = np.stack(poses, 1)
-        out = {"contact_prob": 1.0 / (1.0 + np.exp(-logit)), "contact_logit": logit, "line": line,
+        with np.errstate(over="ignore"):  # a logit of -1e30 is probability 0, not a warning per request
+            prob = 1.0 / (1.0 + np.exp(-logit))
+        out = {"contact_prob": prob, "contact_logit": logit, "line": line,
                "wrench": wrench, "delta_a": delta_a, "X_WE": X_WE,
                "line_W": transform_points(X_WE[:, :, None], line.astype(np.float64))}
         keys = [s["name"] for s in self.config["predict"]["outputs"]]
