@@ -257,7 +257,8 @@ def _header(t_ns: int, frame: str) -> dict:
     return {"stamp": {"sec": t_ns // 1_000_000_000, "nanosec": t_ns % 1_000_000_000}, "frame_id": frame}
 
 
-def lying_cloud_header(ep: Path, camera: str = "scene") -> Path:
+def lying_cloud_header(ep: Path, camera: str = "scene", height: int = 1 << 30, width: int = 4,
+                       point_step: int = 12, row_step: int = 0, data_bytes: int = 48) -> Path:
     """Add a ``/camera/<camera>/points`` PointCloud2 whose header lies, first in ``log.mcap``.
 
     It declares ``height=2**30`` rows of ``width=4`` points (4 G points) with
@@ -267,17 +268,19 @@ def lying_cloud_header(ep: Path, camera: str = "scene") -> Path:
     ``point_step`` to hold the x, y, z fields, ``row_step >= width*point_step``,
     ``len(data) >= height*row_step`` and ``height*width <= max_points``.
     ``camera`` must have a ``calibration.cameras`` entry (the helpers' metas
-    have ``scene``, a fixed camera).
+    have ``scene``, a fixed camera). The other arguments make other lies
+    (e.g. ``height=1000, row_step=0``: within ``max_points`` but rows that
+    overlap; ``point_step=0``; ``width=1000, row_step=12000``: rows past the data).
     """
     msg = {
         "header": _header(T_HOSTILE, camera),
-        "height": 1 << 30,
-        "width": 4,
+        "height": height,
+        "width": width,
         "fields": [{"name": c, "offset": 4 * i, "datatype": 7, "count": 1} for i, c in enumerate("xyz")],
         "is_bigendian": False,
-        "point_step": 12,
-        "row_step": 0,
-        "data": bytes(48),
+        "point_step": point_step,
+        "row_step": row_step,
+        "data": bytes(data_bytes),
         "is_dense": True,
     }
     return _prepend_message(ep, f"/camera/{camera}/points", "sensor_msgs/msg/PointCloud2", msg)

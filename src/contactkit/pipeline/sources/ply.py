@@ -95,7 +95,7 @@ def check_ply_header(f, label: str, budget: ReadBudget) -> None:
                                f"{budget.max_points} (max_points)")
         need += count * max(row, 1)
     if need > body:
-        counts = ", ".join(f"{c} {n}" for n, c, _ in elements)
+        counts = ", ".join(f"element {n} {c}" for n, c, _ in elements)
         raise EpisodeError(f"{label}: unreadable or truncated PLY (its header declares {counts}, needing at least "
                            f"{need} bytes, but {max(body, 0)} follow it)")
     f.seek(0)
