@@ -18,11 +18,56 @@ from contactkit.errors import ContactkitError
 # --------------------------------------------------------------------------- pipeline
 
 
+def _hydra_flags(rest: list[str], allowed: tuple[str, ...] = ("cfg", "multirun", "info")) -> tuple[list[str], dict]:
+    """Hydra's command-line flags among ``key=value`` overrides: ``--cfg|-c job|hydra|all``,
+    ``-m|--multirun`` and ``--info``, in any position."""
+    flags: dict = {"cfg": None, "multirun": False, "info": False}
+    overrides, i = [], 0
+    rest = rest[1:] if rest[:1] == ["--"] else rest
+    while i < len(rest):
+        a = rest[i]
+        if a in ("--cfg", "-c") or a.startswith("--cfg="):
+            value = a.partition("=")[2] if "=" in a else (rest[i + 1] if i + 1 < len(rest) else "")
+            i += 1 if "=" in a else 2
+            if value not in ("job", "hydra", "all"):
+                raise ContactkitError(f"--cfg {value or '(nothing)'}: expected job | hydra | all")
+            flags["cfg"] = value
+            continue
+        if a in ("-m", "--multirun"):
+            flags["multirun"] = True
+        elif a == "--info":
+            flags["info"] = True
+        elif a.startswith("-") and "=" not in a:
+            raise ContactkitError(f"unknown option {a}; Hydra's flags here: "
+                                  + ", ".join({"cfg": "--cfg job|hydra|all", "multirun": "-m/--multirun",
+                                               "info": "--info"}[k] for k in allowed))
+        else:
+            overrides.append(a)
+        i += 1
+    for k in ("multirun", "info"):
+        if flags[k] and k not in allowed:
+            raise ContactkitError(f"--{k} is not available for this verb")
+    return overrides, flags
+
+
 def pipeline_run(args) -> int:
-    """Run a pipeline job: contactkit pipeline run <job> key=value …"""
+    """Run a pipeline job: contactkit pipeline run <job> key=value … [--cfg job|hydra|all] [--info]"""
     from contactkit.pipeline import jobs
 
-    report = jobs.run(args.job, args.overrides)
+    rest = list(args.rest[1:] if args.rest[:1] == ["--"] else args.rest)
+    job = rest.pop(0) if rest and not rest[0].startswith("-") else None
+    overrides, flags = _hydra_flags(rest, ("cfg", "info"))
+    if flags["info"]:
+        print("\n".join(jobs.list_jobs()))
+        return 0
+    if job is None:
+        raise ContactkitError("usage: contactkit pipeline run JOB key=value … (contactkit pipeline jobs lists them)")
+    if flags["cfg"]:
+        from contactkit.train.fit import print_config
+
+        print_config(jobs.load_job_config(job, overrides), "job")
+        return 0
+    report = jobs.run(job, overrides)
     for s in report.stages:
         kept = f" ({s.kept} kept from an earlier run)" if s.kept else ""
         print(f"{s.stage:>10}: {s.succeeded} done, {s.skipped} skipped, {s.failed} failed{kept} "
@@ -94,17 +139,31 @@ def label_contact_line(args) -> int:
 
 
 def train_fit(args) -> int:
-    """Train a model family: contactkit train fit model=<family> data=DIR trainer=cpu …"""
+    """Train a model family: contactkit train fit model=<family> data=DIR trainer=cpu …
+
+    Hydra's flags: --cfg job|hydra|all prints the resolved config and trains nothing; -m/--multirun
+    sweeps comma-separated values (optim.lr=1e-3,1e-4), one run directory per job; --info lists the presets.
+    """
     from contactkit.train.fit import fit_main
 
-    return fit_main(args.overrides)
+    overrides, flags = _hydra_flags(args.rest)
+    return fit_main(overrides, cfg_mode=flags["cfg"], multirun=flags["multirun"], info=flags["info"])
 
 
 def train_eval(args) -> int:
-    """Evaluate a checkpoint: contactkit train eval ckpt=FILE data=DIR"""
+    """Evaluate a checkpoint: contactkit train eval ckpt=FILE data=DIR [split=test] [--cfg job]"""
     from contactkit.train.fit import eval_main
 
-    return eval_main(args.overrides)
+    overrides, flags = _hydra_flags(args.rest, ("cfg",))
+    return eval_main(overrides, cfg_mode=flags["cfg"])
+
+
+def train_presets(args) -> int:
+    """List the config groups of train fit and their presets (model=, trainer=, logger=, experiment=)."""
+    from contactkit.train.fit import print_presets
+
+    print_presets()
+    return 0
 
 
 def train_select(args) -> int:
@@ -142,8 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = groups.add_parser("pipeline", help="run and inspect pipeline jobs").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
     p = _add(g, "run", pipeline_run)
-    p.add_argument("job", help="job name (configs/pipeline/<job>.yaml)")
-    p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. raw=DIR out=DIR")
+    p.add_argument("rest", nargs=argparse.REMAINDER, metavar="JOB [key=value …]",
+                   help="job name (configs/pipeline/<job>.yaml, see pipeline jobs) and key=value overrides, "
+                        "e.g. raw=DIR out=DIR; --cfg job prints the resolved job config and runs nothing")
     p = _add(g, "status", pipeline_status)
     p.add_argument("out", help="the job's output directory")
     _add(g, "jobs", pipeline_jobs)
@@ -173,12 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
     g = groups.add_parser("train", help="fit and evaluate model families").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
     p = _add(g, "fit", train_fit)
-    p.add_argument("overrides", nargs="*", help="model=<family> data=DIR trainer=cpu …")
+    p.add_argument("rest", nargs=argparse.REMAINDER, metavar="key=value …",
+                   help="model=<family> data=DIR trainer=cpu experiment=<preset> …; "
+                        "--cfg job|hydra|all, -m/--multirun, --info")
     p = _add(g, "eval", train_eval)
-    p.add_argument("overrides", nargs="*", help="ckpt=FILE data=DIR")
+    p.add_argument("rest", nargs=argparse.REMAINDER, metavar="key=value …",
+                   help="ckpt=FILE data=DIR [split=test] [out=DIR] [eval.KEY=VALUE …]; --cfg job")
     p = _add(g, "select", train_select)
     p.add_argument("overrides", nargs="*", help="run=RUN_DIR data=DIR metric=NAME [mode=min|max] [split=val]")
     _add(g, "families", train_families)
+    _add(g, "presets", train_presets)
 
     from contactkit.cli_tactile import add_tactile_parsers
 
@@ -188,13 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Verbs that parse their own arguments (their options may come before positionals).
-_PASSTHROUGH = {("label", "contact-line")}
+_PASSTHROUGH = {("label", "contact-line"), ("pipeline", "run"), ("train", "fit"), ("train", "eval")}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if tuple(argv[:2]) in _PASSTHROUGH:
+    if tuple(argv[:2]) in _PASSTHROUGH and not {"-h", "--help"} & set(argv[2:]):
         args = parser.parse_args(argv[:2] + ["--"] + argv[2:]) if len(argv) > 2 else parser.parse_args(argv)
     else:
         args = parser.parse_args(argv)

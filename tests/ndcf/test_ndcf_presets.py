@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from contactkit.train.fit import compose, default_run_dir
+from contactkit.train.fit import compose
+from contactkit.train.runs import run_base
 from contactkit.train.ndcf import InferenceConfig, NdcfRunConfig, model_config_from
 
 
@@ -17,8 +18,8 @@ def test_ndcf_presets_compose(experiment, stage):
     model_config_from(cfg["model"])  # raises on a key NdcfConfig does not know
     InferenceConfig.from_mapping(cfg.get("eval"))
     # The two stages of one experiment get their own run directories; train finds pretrain's.
-    assert default_run_dir(cfg).name == f"{cfg['experiment_name']}_{stage}"
-    assert default_run_dir(cfg, "pretrain").name == f"{cfg['experiment_name']}_pretrain"
+    assert run_base(cfg).name == f"{cfg['experiment_name']}_{stage}"
+    assert run_base(cfg, "pretrain").name == f"{cfg['experiment_name']}_pretrain"
 
 
 def test_cpu_preset_sizes_match_the_issue():

@@ -7,13 +7,14 @@ defaults:
   - optional experiment: null
 
 data: ???              # a shard dataset directory: <out>/datasets/<kind>
-run_dir: null          # default runs/<family>/<experiment_name or variant>
+run_dir: null          # default: a new runs/<family>/<experiment_name or variant>/<date>_<time>, linked as latest
 experiment_name: null
 seed: 0
 batch_size: 64
 num_workers: 0
 cache_samples: false   # keep decoded samples in memory after the first epoch: the same batches, faster epochs
-resume: null           # last (run_dir/lightning/last.ckpt) or a checkpoint file under run_dir; never a URL
+resume: null           # last (the preset's latest run, or run_dir's) or a checkpoint file under the run; never a URL
+ckpt_path: null        # Lightning's name for resume
 eval_after_fit: true
 snapshot_minutes: null  # keep the weights every N minutes of training in run_dir/snapshots/ (all of them)
 eval_split: test

@@ -1,12 +1,13 @@
 """``contactkit train fit`` and ``contactkit train eval``: thin Hydra entry
 points over plain :func:`fit` and :func:`evaluate` functions that tests call.
 
-Run directory (``run_dir``, default ``runs/<family>/<experiment>``)::
+Run directory (``run_dir``; by default a new ``runs/<family>/<preset>/<date>_<time>`` per fit with a
+``latest`` link beside it, see :mod:`contactkit.train.runs`)::
 
     checkpoint.pt        the contactkit checkpoint (contactkit.train.checkpoint)
     config.yaml          the resolved config
-    csv/                 CSV logs (always)
-    wandb/               Weights & Biases run (offline unless WANDB_API_KEY is set)
+    csv/                 CSV logs (always; a resumed fit appends to metrics.csv), hparams.yaml
+    wandb/               Weights & Biases run (WANDB_MODE, else online when wandb has credentials)
     lightning/           Lightning checkpoints for resuming (resume=last or resume=PATH under run_dir)
     eval/metrics.json    written by eval (and by fit with eval_after_fit=true)
     eval/*.png           plots
@@ -22,7 +23,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,23 +32,139 @@ from contactkit.errors import ContactkitError
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
-def compose(config_name: str, overrides: list[str] | None = None) -> dict:
-    """Resolve a Hydra config from ``configs/`` into a plain dict."""
+GROUPS = ("model", "trainer", "logger", "experiment")  # config groups of train.yaml
+
+
+def config_presets(groups: tuple[str, ...] = GROUPS) -> dict[str, list[tuple[str, str]]]:
+    """``{group: [(preset, its first comment line)]}`` from ``configs/<group>/*.yaml``."""
+    out = {}
+    for group in groups:
+        rows = []
+        for path in sorted((CONFIG_DIR / group).glob("*.yaml")):
+            first = next((ln.lstrip("# ").strip() for ln in path.read_text().splitlines()
+                          if ln.startswith("#")), "")
+            first = first.split(". ")[0].rstrip(".")
+            rows.append((path.stem, first))
+        out[group] = rows
+    return out
+
+
+def _check_group_choices(overrides: list[str], groups: tuple[str, ...]) -> None:
+    """``group=preset`` names a preset that exists (Hydra drops an unknown optional ``experiment=``)."""
+    import difflib
+
+    for ov in overrides:
+        key, sep, value = ov.partition("=")
+        key = key.lstrip("+~")
+        if not sep or key not in groups or value in ("", "null"):
+            continue
+        names = [name for name, _ in config_presets((key,))[key]]
+        if value not in names:
+            near = difflib.get_close_matches(value, names, n=1)
+            hint = f" (did you mean {key}={near[0]}?)" if near else ""
+            raise ContactkitError(f"{key}={value}: no such preset{hint}; {key} presets: {', '.join(names)} "
+                                  f"(contactkit train presets lists them)")
+
+
+def _flat_keys(tree: Any, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            out[f"{prefix}{k}"] = v
+            out.update(_flat_keys(v, f"{prefix}{k}."))
+    return out
+
+
+def _check_override_types(overrides: list[str], base: dict, cfg: dict) -> None:
+    """A value override of a number or a bool gives a number or a bool (Hydra passes ``abc`` through)."""
+    before, after = _flat_keys(base), _flat_keys(cfg)
+    for ov in overrides:
+        key, sep, value = ov.partition("=")
+        if not sep or key.startswith(("+", "~")) or key not in before or key not in after:
+            continue
+        old, new = before[key], after[key]
+        if old is None or new is None:
+            continue
+        want = bool if isinstance(old, bool) else (int, float) if isinstance(old, (int, float)) else None
+        if want is not None and (not isinstance(new, want) or (want is not bool and isinstance(new, bool))):
+            kind = "true | false" if want is bool else "a number"
+            raise ContactkitError(f"{key}={value}: expected {kind} (the default is {old!r})")
+
+
+def _hydra_message(exc: BaseException) -> str:
+    """Hydra's whole message, and its causes', on one line."""
+    parts, seen = [], set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        for line in str(exc).splitlines():
+            line = line.strip()
+            if line and line != "None" and not line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
+                                              "provider=", "reference_type=")) and line not in parts:
+                parts.append(line)
+        exc = exc.__cause__ or exc.__context__
+    return " ".join(parts).replace("Available options in", "; available options in").replace(":  ", ": ")
+
+
+def _nearest_key(key: str, cfg: dict) -> str | None:
+    import difflib
+
+    near = difflib.get_close_matches(key, list(_flat_keys(cfg)), n=1, cutoff=0.75)
+    return near[0] if near else None
+
+
+def compose(config_name: str, overrides: list[str] | None = None, *, hydra: bool = False,
+            groups: tuple[str, ...] | None = None) -> dict:
+    """Resolve a Hydra config from ``configs/`` into a plain dict.
+
+    Unknown presets (``experiment=cd_tiny``) are errors naming the presets; an override of a missing key
+    keeps Hydra's message and names the nearest key; a number or bool given a word is a one-line error.
+    ``hydra=True`` keeps Hydra's own ``hydra:`` section (``--cfg hydra``).
+    """
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
     from hydra.errors import HydraException
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf, open_dict
     from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
-    try:
+    overrides = [str(o) for o in (overrides or [])]
+    groups = GROUPS if groups is None else groups
+    _check_group_choices(overrides, groups)
+
+    def run(ovs: list[str], resolve: bool = True) -> dict:
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3", job_name=config_name):
-            cfg = hcompose(config_name=config_name, overrides=list(overrides or []))
-        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+            cfg = hcompose(config_name=config_name, overrides=ovs, return_hydra_config=hydra)
+        hydra_part = None
+        if hydra:  # Hydra's own section holds run-time values (job.num) that compose leaves unset
+            hydra_part = OmegaConf.to_container(cfg.hydra, resolve=False)
+            with open_dict(cfg):
+                del cfg["hydra"]
+        out = OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=resolve)
+        if hydra_part is not None:
+            out["hydra"] = hydra_part
+        return out
+
+    group_overrides = [o for o in overrides if o.partition("=")[0].lstrip("+~") in groups]
+    try:
+        cfg = run(overrides)
     except MissingMandatoryValue as exc:
         key = getattr(exc, "full_key", None) or "a value"
         raise ContactkitError(f"{key}=… is required") from exc
     except (HydraException, OmegaConfBaseException) as exc:
-        raise ContactkitError(f"bad override: {str(exc).splitlines()[0]}") from exc
+        message = _hydra_message(exc)
+        bad = next((o.partition("=")[0] for o in overrides if f"'{o.partition('=')[0]}'" in message), None)
+        if bad is not None:
+            try:
+                near = _nearest_key(bad.lstrip("+~"), run(group_overrides, resolve=False))
+            except (HydraException, OmegaConfBaseException):
+                near = None
+            if near and near != bad:
+                message += f" (did you mean {near}?)"
+        raise ContactkitError(f"bad override: {message}") from exc
+    try:
+        _check_override_types(overrides, run(group_overrides, resolve=False), cfg)
+    except (HydraException, OmegaConfBaseException):
+        pass
+    return cfg
 
 
 def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
@@ -59,70 +176,81 @@ def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
     return read_manifest(data_dir), load_stats(data_dir), manifest_hash(data_dir)
 
 
-def _loggers(cfg: dict, run_dir: Path):
-    from lightning.pytorch.loggers import CSVLogger
+def wandb_credentials(env: Mapping[str, str] | None = None) -> bool:
+    """Whether wandb would find credentials: ``WANDB_API_KEY``, an identity token file, or the netrc entry
+    that ``wandb login`` writes for ``WANDB_BASE_URL``'s host (default api.wandb.ai)."""
+    import netrc
+    from urllib.parse import urlparse
 
-    loggers = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
+    env = os.environ if env is None else env
+    if env.get("WANDB_API_KEY") or env.get("WANDB_IDENTITY_TOKEN_FILE"):
+        return True
+    host = urlparse(env.get("WANDB_BASE_URL") or "https://api.wandb.ai").hostname or "api.wandb.ai"
+    home = Path(env.get("HOME") or Path.home())
+    for path in [env.get("NETRC"), home / ".netrc", home / "_netrc"]:
+        if path and Path(path).is_file():
+            try:
+                if netrc.netrc(str(path)).authenticators(host):
+                    return True
+            except (netrc.NetrcParseError, OSError):
+                continue
+    return False
+
+
+def wandb_mode(lcfg: Mapping[str, Any], env: Mapping[str, str] | None = None) -> str:
+    """The W&B mode of a run: ``logger.wandb_mode`` if set, else wandb's own ``WANDB_MODE``, else online
+    when wandb has credentials (:func:`wandb_credentials`) and offline otherwise (sync later with
+    ``wandb sync``)."""
+    env = os.environ if env is None else env
+    if lcfg.get("wandb_mode"):
+        return str(lcfg["wandb_mode"])
+    if env.get("WANDB_MODE"):
+        return str(env["WANDB_MODE"])
+    return "online" if wandb_credentials(env) else "offline"
+
+
+def _loggers(cfg: dict, run_dir: Path):
+    from contactkit.train.runs import appending_csv_logger
+
+    loggers = [appending_csv_logger(run_dir)]
     lcfg = cfg.get("logger") or {}
     if lcfg.get("wandb", True):
         try:
             from lightning.pytorch.loggers import WandbLogger
 
-            # Offline unless a key is configured: runs sync later with `wandb sync`.
-            mode = lcfg.get("wandb_mode") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
-            loggers.append(WandbLogger(project=lcfg.get("project", "contactkit"),
-                                       save_dir=str(run_dir), offline=(mode == "offline"),
-                                       name=cfg.get("experiment_name") or None))
+            mode = wandb_mode(lcfg)
+            if mode != "disabled":
+                loggers.append(WandbLogger(project=lcfg.get("project", "contactkit"),
+                                           save_dir=str(run_dir), offline=(mode == "offline"),
+                                           name=cfg.get("experiment_name") or None))
         except ImportError:
             pass
     return loggers
 
 
 def default_run_dir(cfg: dict, stage: str | None = None) -> Path:
-    """``runs/<family>/<experiment_name or variant>``, with ``_<stage>`` for families trained in stages."""
-    fam = cfg["model"]["family"]
-    exp = str(cfg.get("experiment_name") or cfg["model"].get("variant") or "default")
-    stage = stage or cfg["model"].get("stage")
-    return Path("runs") / fam / (f"{exp}_{stage}" if stage else exp)
+    """The newest run of a preset (``runs/<family>/<preset>/latest``; see :mod:`contactkit.train.runs`)."""
+    from contactkit.train.runs import latest_run, run_base
+
+    return latest_run(run_base(cfg, stage))
 
 
-def resume_checkpoint(value: Any, run_dir: Path) -> str | None:
-    """The Lightning checkpoint a fit resumes from: None, or a regular file under ``run_dir``.
+def _hparams(cfg: dict, run_dir: Path) -> dict:
+    """The resolved config as hyperparameters, with the run directory."""
+    return {**cfg, "run_dir": str(run_dir)}
 
-    ``resume`` is ``last`` (``run_dir/lightning/last.ckpt``) or a path inside the run directory. A URL or
-    a file elsewhere is refused: Lightning would fetch a URL itself, and a checkpoint from elsewhere is
-    not ours to trust. The file is then read with ``weights_only=True`` (no pickled code runs).
-    """
-    if value is None or value == "":
-        return None
-    text = str(value)
-    run_dir = Path(run_dir)
-    if "://" in text or text.startswith(("http:", "https:")):
-        raise ContactkitError(f"resume={text}: only a local checkpoint under run_dir (or resume=last) is "
-                              "accepted, never a URL; download and check it yourself")
-    if text == "last":
-        path = run_dir / "lightning" / "last.ckpt"
-        if not path.exists() and not path.is_symlink():
-            raise ContactkitError(f"resume=last: {path} does not exist; pass run_dir= of the run to resume")
-    else:
-        path = Path(text).expanduser()
-    real, root = path.resolve(), run_dir.resolve()
-    if not real.is_relative_to(root):
-        raise ContactkitError(f"resume={text}: not under run_dir={run_dir}; resume only a checkpoint of this "
-                              "run (resume=last, or pass the run's run_dir=)")
-    if not real.is_file():
-        raise ContactkitError(f"resume={text}: no such checkpoint file")
-    import pickle
 
-    import torch
+def _check_accelerator(cfg: dict, tcfg: dict) -> str:
+    """The trainer preset's accelerator, refused in one line when this machine has none of it."""
+    acc = str(tcfg.get("accelerator", "auto"))
+    if acc in ("gpu", "cuda"):
+        import torch
 
-    try:  # read once here, so a refused file is a one-line error rather than Lightning's traceback
-        torch.load(real, map_location="cpu", weights_only=True, mmap=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
-        reason = " ".join(str(exc).split())[:200]
-        raise ContactkitError(f"resume={text}: not a checkpoint that loads without running code "
-                              f"(weights_only): {reason}") from exc
-    return str(real)
+        if not torch.cuda.is_available():
+            name = (cfg.get("trainer") or {}).get("name") or acc
+            raise ContactkitError(f"trainer={name} needs a CUDA GPU and this machine has none "
+                                  "(torch.cuda.is_available() is False); use trainer=cpu")
+    return acc
 
 
 def _ema_decay(cfg: dict) -> float | None:
@@ -216,9 +344,13 @@ def fit(cfg: dict) -> dict[str, Any]:
     from contactkit.train.datamodule import ShardDataModule
     from contactkit.train.registry import get_family
 
+    from contactkit.train.runs import claim_run_dir, resolve_run
+
     family = get_family(cfg["model"]["family"])
-    run_dir = Path(cfg.get("run_dir") or default_run_dir(cfg))
-    resume = resume_checkpoint(cfg.get("resume"), run_dir)  # before the data is read or anything written
+    run_dir, resume, claim = resolve_run(cfg)  # before the data is read or anything written
+    tcfg = dict(cfg.get("trainer") or {})
+    tcfg.pop("name", None)
+    _check_accelerator(cfg, tcfg)
     data_dir = Path(cfg["data"]).expanduser()
     manifest, stats, mhash = read_dataset(data_dir)
     if manifest.get("kind") != family.kind:
@@ -226,7 +358,9 @@ def fit(cfg: dict) -> dict[str, Any]:
                               f"but data={data_dir} holds {manifest.get('kind')!r}")
     ema_decay = _ema_decay(cfg)  # checked before anything is written
     cache = _cache_samples(cfg)
+    run_dir = claim_run_dir(run_dir) if claim else run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
+    print(f"[contactkit] run directory: {run_dir}" + (f" (resuming {resume})" if resume else ""))
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
 
     module = family.build(cfg, stats)
@@ -236,13 +370,14 @@ def fit(cfg: dict) -> dict[str, Any]:
         dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
                              num_workers=int(cfg.get("num_workers", 0)),
                              seed=int(cfg.get("seed", 0)), cache=cache)
-    tcfg = dict(cfg.get("trainer") or {})
-    tcfg.pop("name", None)
     # Select on validation loss; a dataset without a val split falls back to train loss.
     has_val = manifest.get("splits", {}).get("val", {}).get("samples", 0) > 0
     # A family that validates nothing (monitor "last", e.g. auto-decoded codes of train trials only)
     # keeps its last weights: a "best train loss" would favour a short final epoch cut by max_time.
     monitor = family.monitor or ("val/loss" if has_val else "train/loss")
+    if not has_val and monitor == "train/loss":
+        print(f"[contactkit] warning: data={data_dir} has an empty val split: the best checkpoint is chosen "
+              "on train loss (give the job more episodes or a larger samples.split val fraction)")
     if monitor == "last":
         ckpt_cb = ModelCheckpoint(dirpath=str(run_dir / "lightning"), monitor=None, save_last=True,
                                   save_top_k=0)
@@ -267,8 +402,15 @@ def fit(cfg: dict) -> dict[str, Any]:
         from lightning.pytorch.callbacks import EMAWeightAveraging
 
         callbacks.append(EMAWeightAveraging(decay=ema_decay, use_buffers=False))
-    trainer = L.Trainer(default_root_dir=str(run_dir), logger=_loggers(cfg, run_dir),
+    if tcfg.get("enable_progress_bar", True) and not sys.stdout.isatty():
+        from contactkit.train.progress import LineProgress
+
+        callbacks.append(LineProgress())  # a log file gets one line per interval, not a carriage-return flood
+    loggers = _loggers(cfg, run_dir)
+    trainer = L.Trainer(default_root_dir=str(run_dir), logger=loggers,
                         callbacks=callbacks, enable_model_summary=False, **tcfg)
+    for lg in loggers:  # the resolved config as every logger's hyperparameters (W&B's config, hparams.yaml)
+        lg.log_hyperparams(_hparams(cfg, run_dir))
     t0 = time.perf_counter()
     with keep_fatal_signal_handlers():
         trainer.fit(module, datamodule=dm, ckpt_path=resume, weights_only=True)
@@ -354,8 +496,13 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
     manifest, _, mhash = read_dataset(Path(data_dir))
     if manifest.get("kind") != ckpt["data"]["kind"]:
         raise ContactkitError(f"checkpoint trained on kind {ckpt['data']['kind']!r}, data holds {manifest.get('kind')!r}")
-    if split not in manifest.get("splits", {}):
-        raise ContactkitError(f"data={data_dir} has no split {split!r}; splits: {', '.join(manifest.get('splits', {}))}")
+    splits = manifest.get("splits", {})
+    held = ", ".join(f"{n} ({s.get('samples', 0)} samples)" for n, s in splits.items() if s.get("samples", 0) > 0)
+    if split not in splits:
+        raise ContactkitError(f"data={data_dir} has no split {split!r}; non-empty splits: {held or 'none'}")
+    if splits[split].get("samples", 0) == 0:
+        raise ContactkitError(f"data={data_dir}: split {split!r} holds no samples; non-empty splits: "
+                              f"{held or 'none'} (split=… picks one)")
     out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     family = get_family(ckpt["family"])
@@ -371,24 +518,90 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
 # --------------------------------------------------------------------------- CLI
 
 
-def fit_main(overrides: list[str]) -> int:
-    cfg = compose("train", overrides)
+def print_config(cfg: dict, mode: str, stream=None) -> None:
+    """``--cfg job|hydra|all``: the resolved config as YAML (job: without Hydra's section)."""
+    from omegaconf import OmegaConf
+
+    hydra_part = cfg.get("hydra")
+    job = {k: v for k, v in cfg.items() if k != "hydra"}
+    shown = {"job": job, "hydra": {"hydra": hydra_part}, "all": cfg}[mode]
+    print(OmegaConf.to_yaml(OmegaConf.create(shown)), end="", file=stream or sys.stdout)
+
+
+def print_presets(stream=None) -> None:
+    """``contactkit train presets`` / ``train fit --info``: config groups and their presets."""
+    out = stream or sys.stdout
+    for group, rows in config_presets().items():
+        print(f"{group}:", file=out)
+        width = max((len(n) for n, _ in rows), default=0)
+        for name, about in rows:
+            print(f"  {name:<{width}}  {about}".rstrip(), file=out)
+
+
+def _fit_one(overrides: list[str]) -> dict:
+    return fit(compose("train", overrides))
+
+
+def fit_main(overrides: list[str], cfg_mode: str | None = None, multirun: bool = False,
+             info: bool = False) -> int:
+    """``contactkit train fit``: one fit, ``--cfg`` (print, run nothing), ``--info`` or a ``-m`` sweep."""
+    if info:
+        print_presets()
+        return 0
+    if multirun:
+        from contactkit.train.sweep import sweep_main
+
+        return sweep_main(overrides, cfg_mode=cfg_mode)
+    cfg = compose("train", overrides, hydra=cfg_mode in ("hydra", "all"))
+    if cfg_mode:
+        print_config(cfg, cfg_mode)
+        return 0
     res = fit(cfg)
     if res["checkpoint"]:
         print(f"checkpoint: {res['checkpoint']}")
         if res["metrics"]:
             print(f"metrics: {Path(res['checkpoint']).parent / 'eval' / 'metrics.json'}")
+            print_metrics(res["metrics"])
     return 0
 
 
-def eval_main(overrides: list[str]) -> int:
+def print_metrics(metrics: Mapping[str, Any], stream=None) -> None:
+    """The metrics of an evaluation as a console table: its scalars, then each list of per-row records."""
+    out = stream or sys.stdout
+    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    for k, v in sorted(scalars.items()):
+        print(f"  {k:<28} {v:.6g}" if isinstance(v, float) else f"  {k:<28} {v}", file=out)
+    for key, rows in sorted(metrics.items()):
+        if not (isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows)):
+            continue
+        cols = [c for c in rows[0] if isinstance(rows[0][c], (int, float, str)) and not isinstance(rows[0][c], bool)]
+        if not cols:
+            continue
+        cells = [[f"{r.get(c):.4g}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
+                 for r in rows]
+        widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+        print(f"{key}:", file=out)
+        print("  " + "  ".join(c.rjust(w) for c, w in zip(cols, widths)), file=out)
+        for row in cells:
+            print("  " + "  ".join(v.rjust(w) for v, w in zip(row, widths)), file=out)
+
+
+def eval_main(overrides: list[str], cfg_mode: str | None = None) -> int:
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))
+    try:
+        cfg = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)))
+    except Exception as exc:  # noqa: BLE001 - omegaconf's grammar errors have several types
+        raise ContactkitError(f"bad override: {' '.join(str(exc).split())}") from exc
     if "ckpt" not in cfg or "data" not in cfg:
         raise ContactkitError("usage: contactkit train eval ckpt=FILE data=DIR [split=test] [out=DIR] "
                               "[eval.KEY=VALUE …]")
-    metrics = evaluate(Path(cfg["ckpt"]), Path(cfg["data"]), split=cfg.get("split", "test"),
+    cfg.setdefault("split", "test")
+    if cfg_mode:
+        print_config(cfg, "job" if cfg_mode == "hydra" else cfg_mode)
+        return 0
+    metrics = evaluate(Path(cfg["ckpt"]), Path(cfg["data"]), split=cfg["split"],
                        out_dir=cfg.get("out"), eval_overrides=cfg.get("eval"))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}, indent=1))
+    print_metrics(metrics)
     return 0
