@@ -28,6 +28,15 @@ Protocol (all in one run, same model, same machine):
   closed-loop clients on one server core, latency is about 16 service times
   divided by the batch that forms: the p99 reported is what a 16th client in
   the queue waits.
+- Hostile stream (issue 26): the paced robot load again while, from another
+  process, ``HOSTILE_CLIENTS`` clients send maximal-but-valid requests back to
+  back (``HOSTILE``: JSON lists near the 4 MiB body limit, B = 64 clouds of
+  512 points, T = 128 actions, about 350k output elements) and a probe asks
+  ``/healthz`` every 20 ms. Reported: the paced clients' p99 against the paced
+  row without the stream (``hostile_p99_ratio``, target under 2x), the
+  probe's worst ``/healthz`` latency (target under 100 ms) and how many
+  maximal requests were answered (200) or turned away (503 while the compute
+  queue is full).
 """
 
 from __future__ import annotations
@@ -51,6 +60,38 @@ TITLE = "Inference service: contact-dynamics predict, 16 concurrent clients, ser
 CLIENTS = 16
 PREDICT = "/v1/models/bench@production/predict"
 P99_TARGET_MS = 50.0
+HOSTILE = {"B": 64, "P": 512, "T": 128}
+"""The maximal-but-valid request of the hostile stream (JSON lists, near the body limit)."""
+HOSTILE_CLIENTS = 2
+HEALTHZ_PROBE_S = 0.02
+HEALTHZ_TARGET_MS = 100.0
+P99_RATIO_TARGET = 2.0
+
+HOSTILE_CLIENT = r"""
+import json, pathlib, sys, threading, time
+import httpx
+url, body_path, n_clients, stop_path, out_path = sys.argv[1:6]
+body = pathlib.Path(body_path).read_bytes()
+stats = {"ok": 0, "busy": 0, "other": 0, "ms": []}
+lock = threading.Lock()
+def client():
+    with httpx.Client(timeout=120) as c:
+        while not pathlib.Path(stop_path).exists():
+            t0 = time.perf_counter()
+            try:
+                r = c.post(url, content=body, headers={"Content-Type": "application/json"})
+                key = "ok" if r.status_code == 200 else "busy" if r.status_code == 503 else "other"
+            except httpx.HTTPError:
+                key = "other"
+            with lock:
+                stats[key] += 1
+                stats["ms"].append((time.perf_counter() - t0) * 1e3)
+            pathlib.Path(out_path + ".ready").touch()  # the stream is under way
+threads = [threading.Thread(target=client) for _ in range(int(n_clients))]
+for t in threads: t.start()
+for t in threads: t.join()
+pathlib.Path(out_path).write_text(json.dumps(stats))
+"""
 
 SERVER = r"""
 import os, sys
@@ -144,6 +185,75 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
     return {"requests": len(ms), "failed": failures, "req_per_s": len(ms) / wall,
             "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
             "max_ms": float(ms.max())}
+
+
+def _hostile_body(sizes: dict | None = None) -> bytes:
+    """A maximal-but-valid rollout request: JSON lists (the costliest format to parse) at ``HOSTILE``."""
+    s = HOSTILE if sizes is None else sizes
+    rng = np.random.default_rng(1)
+    arrays = {"points": (rng.normal(size=(s["B"], s["P"], 3)) * 0.05).astype(np.float32),
+              "wrench_hist": rng.normal(size=(s["B"], 4, 6)).astype(np.float32),
+              "actions": (rng.normal(size=(s["B"], s["T"], 6)) * 0.01).astype(np.float32)}
+    return json.dumps({"inputs": {k: v.tolist() for k, v in arrays.items()}}).encode()
+
+
+async def _probe_healthz(url: str, stop: asyncio.Event, every_s: float = HEALTHZ_PROBE_S) -> dict:
+    """GET /healthz every ``every_s`` until ``stop``; latency quantiles and the worst (ms)."""
+    import aiohttp
+
+    ms, failed = [], 0
+    async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=30)) as client:
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                async with client.get(url) as resp:
+                    await resp.read()
+                    failed += resp.status != 200
+            except (aiohttp.ClientError, asyncio.TimeoutError):
+                failed += 1
+            ms.append((time.perf_counter() - t0) * 1e3)
+            await asyncio.sleep(every_s)
+    arr = np.array(ms or [0.0])
+    return {"probes": len(ms), "failed": failed, "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max())}
+
+
+def _paced_with_hostile(base: str, body: bytes, rate: float, n: int, cap: float, workdir: Path,
+                        hostile_body: bytes, hostile_clients: int = HOSTILE_CLIENTS) -> tuple[dict, dict, dict]:
+    """The paced load while another process streams maximal requests and /healthz is probed.
+
+    Returns (paced figures, healthz probe figures, hostile stream counts)."""
+    body_path, stop_path, out_path = workdir / "hostile.json", workdir / "hostile.stop", workdir / "hostile.out"
+    body_path.write_bytes(hostile_body)
+    ready_path = Path(str(out_path) + ".ready")
+    for path in (stop_path, out_path, ready_path):
+        path.unlink(missing_ok=True)
+    proc = subprocess.Popen([sys.executable, "-c", HOSTILE_CLIENT, base + PREDICT, str(body_path),
+                             str(hostile_clients), str(stop_path), str(out_path)], stderr=subprocess.PIPE)
+
+    async def both():
+        stop = asyncio.Event()
+        probe = asyncio.create_task(_probe_healthz(f"{base}/healthz", stop))
+        deadline = time.monotonic() + 120
+        while not ready_path.exists() and proc.poll() is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)  # the stream is under way before the paced clients start
+        paced = await _load(base + PREDICT, "POST", body, n, cap, rate_per_client=rate)
+        stop.set()
+        return paced, await probe
+
+    try:
+        paced, health = asyncio.run(both())
+    finally:
+        stop_path.touch()
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    if not out_path.is_file():
+        raise RuntimeError(f"hostile client failed: {proc.stderr.read().decode()[-2000:]}")
+    stream = json.loads(out_path.read_text())
+    ms = np.array(stream.pop("ms") or [0.0])
+    stream["p50_ms"] = float(np.percentile(ms, 50))
+    return paced, health, stream
 
 
 def _in_process(store: Path, workdir: Path, n: int) -> dict:
@@ -249,6 +359,15 @@ def run(quick: bool, workdir: Path) -> dict:
             r = _measure(base, _load(base + PREDICT, "POST", body_b64, n, cap, rate_per_client=rate))
             rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
                          "offered_req_per_s": round(rate * CLIENTS, 1), **r})
+            # The same paced load beside a stream of maximal-but-valid requests (issue 26).
+            paced_h, health, stream = _paced_with_hostile(base, body_b64, rate, n, cap, workdir, _hostile_body())
+            rows.append({"scenario": f"same paced load + {HOSTILE_CLIENTS} clients of maximal requests "
+                                     f"(B={HOSTILE['B']}, P={HOSTILE['P']}, T={HOSTILE['T']}, JSON)",
+                         "clients": CLIENTS, "offered_req_per_s": round(rate * CLIENTS, 1), **paced_h,
+                         "mean_batch": "", "healthz_p99_ms": health["p99_ms"], "healthz_max_ms": health["max_ms"],
+                         "healthz_failed": health["failed"], "maximal_answered": stream["ok"],
+                         "maximal_busy_503": stream["busy"], "maximal_other": stream["other"],
+                         "maximal_p50_ms": stream["p50_ms"]})
         finally:
             os.sched_setaffinity(0, saved_affinity)
             _stop(server)
@@ -269,10 +388,11 @@ def run(quick: bool, workdir: Path) -> dict:
                  **_in_process(store, workdir, 200 if quick else 1000), "mean_batch": 1.0})
 
     for r in rows:
-        for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms", "mean_batch"):
-            if isinstance(r[k], float):
+        for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms", "mean_batch", "healthz_p99_ms", "healthz_max_ms",
+                  "maximal_p50_ms"):
+            if isinstance(r.get(k), float):
                 r[k] = round(r[k], 2)
-    health, b64, _json_lists, paced, unbatched, alone = rows
+    health, b64, _json_lists, paced, hostile, unbatched, alone = rows
     figures = {"predict_req_per_s": b64["req_per_s"], "predict_p50_ms": b64["p50_ms"],
                "predict_p99_ms": b64["p99_ms"], "paced_p50_ms": paced["p50_ms"], "paced_p99_ms": paced["p99_ms"],
                "predict_failed": sum(r["failed"] for r in rows),
@@ -282,7 +402,13 @@ def run(quick: bool, workdir: Path) -> dict:
                "mean_batch": b64["mean_batch"],
                "batching_throughput_gain": round(b64["req_per_s"] / unbatched["req_per_s"], 3),
                "predict_vs_healthz_throughput": round(b64["req_per_s"] / health["req_per_s"], 3),
-               "http_overhead_ms": round(1e3 / b64["req_per_s"] - alone["p50_ms"], 2)}
+               "http_overhead_ms": round(1e3 / b64["req_per_s"] - alone["p50_ms"], 2),
+               "hostile_paced_p99_ms": hostile["p99_ms"],
+               "hostile_p99_ratio": round(hostile["p99_ms"] / paced["p99_ms"], 3),
+               "hostile_healthz_max_ms": hostile["healthz_max_ms"],
+               "hostile_maximal_answered": hostile["maximal_answered"],
+               "hostile_p99_ratio_under_2x": float(hostile["p99_ms"] < P99_RATIO_TARGET * paced["p99_ms"]),
+               "hostile_healthz_under_100ms": float(hostile["healthz_max_ms"] < HEALTHZ_TARGET_MS)}
     notes = (__doc__.split("Protocol", 1)[1].split("\n", 1)[1].strip() + "\n\n"
              f"Server on core {server_core}, clients on cores {sorted(client_affinity)}; "
              f"{'quick' if quick else 'full'} mode: up to {n} requests or {cap:.0f} s per scenario. "
@@ -295,7 +421,12 @@ def run(quick: bool, workdir: Path) -> dict:
              "(`batching_throughput_gain`: batched over --max-batch 1 throughput). The paced row "
              "is the robot-like load (controllers at a fixed rate). "
              "`http_overhead_ms` is the server time per request beyond the model itself "
-             "(1 / throughput minus the in-process p50).")
+             "(1 / throughput minus the in-process p50). Hostile stream: paced p99 "
+             f"{figures['hostile_p99_ratio']}x the paced row's (target under {P99_RATIO_TARGET:g}x: "
+             f"{'met' if figures['hostile_p99_ratio_under_2x'] else 'NOT met'}), worst /healthz "
+             f"{figures['hostile_healthz_max_ms']} ms (target under {HEALTHZ_TARGET_MS:.0f} ms: "
+             f"{'met' if figures['hostile_healthz_under_100ms'] else 'NOT met'}), "
+             f"{figures['hostile_maximal_answered']} maximal requests answered meanwhile.")
     return {"table": rows, "notes": notes, "figures": figures}
 
 

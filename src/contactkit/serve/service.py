@@ -330,13 +330,17 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                 return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
                     out_specs or [], _bound(specs, inputs))
 
-            def finish(outputs) -> Response:
-                return Response(_dumps({"model": name, "version": version, "module": module,
-                                        "outputs": S.encode_outputs(outputs, fmt, check_finite=True)}),
-                                media_type="application/json", headers={"X-Contactkit-Version": str(version)})
+            def finish(outputs, chunked: bool = False) -> Response:
+                head = {"model": name, "version": version, "module": module}
+                if chunked:  # pieces: the compute thread lets the GIL go between them
+                    content = _dumps_outputs_chunked(head, outputs, fmt)
+                else:
+                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True)})
+                return Response(content, media_type="application/json",
+                                headers={"X-Contactkit-Version": str(version)})
 
             def compute_alone(inputs):
-                return finish(predictor.run(module, inputs))
+                return finish(predictor.run(module, inputs), chunked=True)
 
             try:
                 if heavy:
@@ -523,6 +527,26 @@ def _call_fields(req: Any) -> tuple[str, str]:
     if not isinstance(fmt, str) or fmt not in ("json", "b64"):
         raise HTTPException(422, f"format: {fmt!r} is not json | b64"[:300])
     return module, fmt
+
+
+def _dumps_outputs_chunked(head: dict, outputs, fmt: str) -> bytes:
+    """The predict response as :func:`_dumps` writes it, output by output and row by row, so no
+    single call holds the GIL for long. Non-finite outputs raise SchemaError as encode_outputs does."""
+    import numpy as np
+
+    parts = [_dumps(head)[:-1], b',"outputs":{']
+    for i, (key, value) in enumerate(outputs.items()):
+        arr = np.asarray(value)
+        if arr.ndim == 0 or fmt == "b64" or arr.size <= S.CHUNK_ELEMENTS:
+            enc = _dumps(S.encode_outputs({key: arr}, fmt, check_finite=True)[key])
+        else:
+            for row in arr:
+                if row.dtype.kind == "f" and not np.isfinite(row).all():
+                    S.encode_outputs({key: row}, fmt, check_finite=True)  # raises naming the output
+            enc = b"[" + b",".join(_dumps(row.tolist()) for row in arr) + b"]"
+        parts += [b"," if i else b"", _dumps(key), b":", enc]
+    parts.append(b"}}")
+    return b"".join(parts)
 
 
 def _bound(specs, inputs) -> dict[str, int]:

@@ -170,7 +170,7 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         raise SchemaError(f"{name}: expected a nested list of numbers or a tensor object "
                           f"{{dtype, shape, b64}}, got {type(value).__name__}")
     try:
-        arr = np.asarray(value)
+        arr = _as_array(value)
     except (ValueError, TypeError, OverflowError, RecursionError) as exc:  # ragged nesting, odd leaves
         raise SchemaError(f"{name}: not a rectangular nested list of numbers ({type(exc).__name__})") from exc
     if want == "bool":
@@ -185,6 +185,27 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         return arr.astype(want)
     except OverflowError as exc:  # pragma: no cover - numpy raises for ints beyond the dtype
         raise SchemaError(f"{name}: values out of range for {want}") from exc
+
+
+CHUNK_ELEMENTS = 1 << 15
+"""Nested lists larger than this are converted in pieces along their first axes, so a thread that
+decodes a large request lets the GIL go between pieces (the event loop keeps answering)."""
+
+
+def _as_array(value: Any) -> np.ndarray:
+    """np.asarray of a nested list; large ones piece by piece along the first axis (same result)."""
+    n, v = 1, value
+    while isinstance(v, list) and v:
+        n *= len(v)
+        v = v[0]
+    if n <= CHUNK_ELEMENTS or not isinstance(value, list):
+        return np.asarray(value)
+    if len(value) == 1:
+        return _as_array(value[0])[None]
+    parts = [_as_array(v) for v in value]
+    if any(p.shape != parts[0].shape for p in parts):
+        raise ValueError("ragged nesting")
+    return np.stack(parts)
 
 
 def _dim_size(dim: int | str, bound: Mapping[str, int]) -> int | None:
