@@ -13,8 +13,12 @@ store (a local path or an fsspec URL). Endpoints (details in docs/serving.md):
     POST /v1/registry/models/{name}/versions                 push (a tar of the model directory)
     PUT  /v1/registry/models/{name}/aliases/{alias}          {"version": n}
 
-With a token (``--token`` or ``$CONTACTKIT_TOKEN``) every endpoint but
-``/healthz`` needs ``Authorization: Bearer <token>``. An alias is resolved on
+With a token (``--token-file``, ``$CONTACTKIT_TOKEN_FILE``, ``$CONTACTKIT_TOKEN``
+or ``--token``) every endpoint but ``/healthz`` needs ``Authorization: Bearer
+<token>``; ``/docs`` and ``/openapi.json`` are off unless asked for. Every
+predict is bounded before the model runs (sizes per module, output elements,
+body, head and body timeouts) and large calls run in a low-priority compute
+thread, so ``/healthz`` and small requests keep answering. An alias is resolved on
 every request and each response names the version that answered. Models load
 lazily on first use (pulled into the service's verified cache) and stay
 loaded; a model that fails to load answers 500 for that model only, the rest
