@@ -123,7 +123,7 @@ def test_one_yaml_loader_everywhere(tmp_path, capsys):
         load_yaml("[" * 200 + "]" * 200, "t")
     with pytest.raises(EpisodeError, match="more than 10 YAML nodes"):
         load_yaml(str(list(range(20))), "t", ReadBudget(max_yaml_nodes=10))
-    with pytest.raises(EpisodeError, match="over the read budget's 1 KiB"):
+    with pytest.raises(EpisodeError, match="t: 2.0 KiB of YAML is over the read budget's 1.0 KiB"):
         load_yaml("x" * 2000, "t", ReadBudget(max_yaml_kb=1))
     # rosbag2 metadata.yaml goes through it
     w = RawEpisodeWriter(tmp_path / "bag", "ep_000000", basic_meta(), log_format="rosbag2", split_bytes=500)
@@ -353,6 +353,13 @@ def test_cli_quarantines_hostile_episodes_and_completes_the_good_one(tmp_path, c
     store = zarr.open_group(out / "episodes.zarr", mode="r")
     assert sorted(store.group_keys()) == ["good_0"]
     assert store["good_0/wrench/data"].shape == (40, 6)
+    # the budget reaches the readers through the job config
+    out2 = tmp_path / "out2"
+    main(["pipeline", "run", "ingest", f"raw={raw}", f"out={out2}", "workers=0", "+ingest.budget.max_yaml_kb=0.5"])
+    reason = {json.loads(line)["episode"]: json.loads(line)["reason"]
+              for line in (out2 / "errors.jsonl").read_text().splitlines()}["good_0"]
+    assert reason.startswith("episode.yaml: ") and reason.endswith("over the read budget's 512 B (max_yaml_kb)")
+    capsys.readouterr()
     assert main(["pipeline", "status", str(out)]) == 0
     status = capsys.readouterr().out.splitlines()
     ingest_row = next(line.split() for line in status if line.split()[:1] == ["ingest"])

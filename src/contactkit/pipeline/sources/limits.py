@@ -110,18 +110,27 @@ def _label(path: Path, root: Path | None, label: str | None) -> str:
     return str(path)
 
 
+def _size(n: float) -> str:
+    if n < 1024:
+        return f"{n:.0f} B"
+    if n < 1 << 20:
+        return f"{n / 1024:.1f} KiB"
+    return f"{n / (1 << 20):.1f} MiB"
+
+
 def _inside(real: str, root: Path) -> bool:
     real_root = os.path.realpath(root)
     return real == real_root or real.startswith(real_root.rstrip(os.sep) + os.sep)
 
 
 def check_regular(path: Path, root: Path | None = None, label: str | None = None,
-                  max_bytes: int | None = None) -> Path:
+                  max_bytes: int | None = None, field: str = "max_file_mb") -> Path:
     """The resolved path of ``path`` when it is a regular file (inside ``root`` when given).
 
     Nothing is opened: FIFOs, devices, sockets and directories are refused by
     their ``stat``; a path whose symlinks lead outside ``root`` is refused as
-    well (links that stay inside are fine). max_bytes: refuse larger files.
+    well (links that stay inside are fine). max_bytes: refuse larger files
+    (``field``: the budget field named in the error).
     Raises EpisodeError naming ``label`` (default: the path relative to root).
     """
     path = Path(path)
@@ -139,8 +148,7 @@ def check_regular(path: Path, root: Path | None = None, label: str | None = None
         what = _KINDS.get(stat.S_IFMT(st.st_mode), "not a regular file")
         raise EpisodeError(f"{name}: is {what}, not a regular file; refusing to read it")
     if max_bytes is not None and st.st_size > max_bytes:
-        raise EpisodeError(f"{name}: {st.st_size / (1 << 20):.1f} MiB is over the read budget's "
-                           f"{max_bytes / (1 << 20):.0f} MiB (max_file_mb)")
+        raise EpisodeError(f"{name}: {_size(st.st_size)} is over the read budget's {_size(max_bytes)} ({field})")
     return Path(real)
 
 
@@ -156,7 +164,7 @@ def check_dir(path: Path, root: Path, label: str | None = None) -> Path:
 
 
 def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *, label: str | None = None,
-                      max_bytes: int | None = None, buffering: int = -1):
+                      max_bytes: int | None = None, buffering: int = -1, field: str = "max_file_mb"):
     """Open ``root / rel`` for reading after :func:`check_regular`; returns a file object.
 
     root None: ``rel`` is a path of its own (a file named on the command
@@ -169,7 +177,7 @@ def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *,
         raise ValueError(f"open_episode_file reads only ('rb' or 'r'), got {mode!r}")
     path = Path(rel) if root is None else Path(root) / rel
     name = _label(path, root, label)
-    real = check_regular(path, root, name, max_bytes)
+    real = check_regular(path, root, name, max_bytes, field)
     try:
         fd = os.open(real, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
@@ -186,9 +194,10 @@ def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *,
         raise
 
 
-def read_episode_bytes(root: Path | None, rel: "str | Path", max_bytes: int, label: str | None = None) -> bytes:
+def read_episode_bytes(root: Path | None, rel: "str | Path", max_bytes: int, label: str | None = None,
+                       field: str = "max_file_mb") -> bytes:
     """The whole content of a small file (checked as :func:`open_episode_file`), at most ``max_bytes``."""
-    with open_episode_file(root, rel, "rb", label=label, max_bytes=max_bytes) as f:
+    with open_episode_file(root, rel, "rb", label=label, max_bytes=max_bytes, field=field) as f:
         data = f.read(max_bytes + 1)
     if len(data) > max_bytes:  # it grew after the check
         raise EpisodeError(f"{label or rel}: larger than the read budget allows")
@@ -246,8 +255,8 @@ def load_yaml(text: "str | bytes", label: str, budget: ReadBudget | None = None)
         except UnicodeDecodeError as exc:
             raise EpisodeError(f"{label}: not valid YAML (not UTF-8)") from exc
     if len(text) > budget.max_yaml_kb * 1024:
-        raise EpisodeError(f"{label}: {len(text) / 1024:.0f} KiB of YAML is over the read budget's "
-                           f"{budget.max_yaml_kb:g} KiB (max_yaml_kb)")
+        raise EpisodeError(f"{label}: {_size(len(text))} of YAML is over the read budget's "
+                           f"{_size(budget.max_yaml_kb * 1024)} (max_yaml_kb)")
     loader = _safe_loader(label, budget)(text)
     try:
         return loader.get_single_data()

@@ -218,7 +218,8 @@ def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> list[Path]:
     meta_path = bag / "metadata.yaml"
     if not os.path.lexists(meta_path):
         raise EpisodeError("log/: rosbag2 directory without metadata.yaml")
-    data = read_episode_bytes(raw_dir, "log/metadata.yaml", int(budget.max_yaml_kb * 1024), "log/metadata.yaml")
+    data = read_episode_bytes(raw_dir, "log/metadata.yaml", int(budget.max_yaml_kb * 1024), "log/metadata.yaml",
+                              "max_yaml_kb")
     doc = load_yaml(data, "log/metadata.yaml", budget)
     try:
         info = doc["rosbag2_bagfile_information"]

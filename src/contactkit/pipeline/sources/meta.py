@@ -197,7 +197,8 @@ def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
     path = raw_dir / "episode.yaml"
     if not os.path.lexists(path):
         raise EpisodeError(f"{raw_dir.name}: episode.yaml is missing")
-    data = read_episode_bytes(raw_dir, "episode.yaml", int(budget.max_yaml_kb * 1024), label="episode.yaml")
+    data = read_episode_bytes(raw_dir, "episode.yaml", int(budget.max_yaml_kb * 1024), label="episode.yaml",
+                              field="max_yaml_kb")
     doc = load_yaml(data, "episode.yaml", budget)
     if not isinstance(doc, dict):
         _fail("must be a mapping of keys")
