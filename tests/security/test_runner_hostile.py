@@ -154,3 +154,40 @@ def test_a_failure_while_recording_a_failure_never_escapes(tmp_path, workers):
     if workers:
         assert err["segv1"]["reason"].startswith("worker died (signal 11")
     assert sorted(p.name for p in (ctx.out / "items").iterdir()) == ["ok1.txt", "ok2.txt"]
+
+
+RAY_RUN = """
+import json, sys
+from pathlib import Path
+import ray
+import test_runner_hostile as m
+from contactkit.pipeline.runner import RayExecutor, RunContext, run_job
+ray.cloudpickle.register_pickle_by_value(m)  # the workers cannot import a test module
+ex = RayExecutor(address="local", max_retries=1)
+try:
+    rep = run_job([m.HostileStage({"ids": ["ok1", "segv1", "ok2"]})], RunContext(Path(sys.argv[1]), None, {}), ex)
+finally:
+    ex.close()
+print("SUCCEEDED", rep.stages[0].succeeded)
+"""
+
+
+@pytest.mark.slow
+def test_ray_quarantines_a_unit_whose_worker_died_on_every_try(tmp_path):
+    """Ray retries a task whose worker died; after max_retries the unit is quarantined, the run goes on."""
+    pytest.importorskip("ray")
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_UV_RUN_RUNTIME_ENV="0",
+               PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
+    run = subprocess.run([sys.executable, "-c", RAY_RUN, str(out)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "SUCCEEDED 2" in run.stdout
+    err = _errors(RunContext(out=out, raw=None, config={}))
+    assert list(err) == ["segv1"]
+    assert err["segv1"]["reason"] == "worker died (WorkerCrashedError, after 1 retries) in stage hostile"
+    assert err["segv1"]["retry"] is True
+    assert sorted(p.name for p in (out / "items").iterdir()) == ["ok1.txt", "ok2.txt"]
