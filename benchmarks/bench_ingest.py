@@ -249,11 +249,17 @@ def _zarr_codecs(out: Path, episode: str) -> str:
     return ", ".join(repr(c) for c in codecs) + f"; chunks {list(arr.chunks)}"
 
 
+def _sig(x: float, digits: int = 3) -> float:
+    """``x`` to ``digits`` significant figures: a small positive rate on tiny data stays positive (a fixed
+    number of decimals rounded 0.04 MB/s to 0.0 on a loaded machine)."""
+    return float(f"{x:.{digits}g}")
+
+
 def _row(what: str, includes: str, seconds: list[float], nbytes: int, per: str, n: int) -> dict:
     s = statistics.median(seconds)
-    r = {"run": what, "includes": includes, "s": round(s, 3), "MB/s": round(nbytes / 1e6 / s, 1),
+    r = {"run": what, "includes": includes, "s": _sig(s), "MB/s": _sig(nbytes / 1e6 / s),
          "msg/s": None, "episodes/s": None, "vs decode": None}
-    r[per] = round(n / s, 2 if n / s < 10 else 1)
+    r[per] = _sig(n / s)
     return r
 
 

@@ -131,3 +131,10 @@ def test_runner_quick_ingest_writes_doc_and_json(tmp_path):
     assert "<!-- bench:ingest:start -->" in text and "executor=ray" in text
     saved = json.loads((tmp_path / "w" / "ingest.json").read_text())
     assert saved["figures"]["local_MBps"] > 0 and not (tmp_path / "w" / "ingest").exists()
+
+
+def test_rows_keep_small_rates_positive():
+    # 40 kB in 1 s on a loaded machine: a fixed one-decimal rounding reported 0.0 MB/s (a flaky failure).
+    r = bench_ingest._row("local", "x", [1.0], 40_000, "episodes/s", 1)
+    assert r["MB/s"] == 0.04 and r["episodes/s"] == 1.0 and r["s"] == 1.0
+    assert bench_ingest._row("big", "x", [2.0], 1_234_567_890, "msg/s", 10_000)["MB/s"] == 617.0

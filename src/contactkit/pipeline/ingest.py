@@ -20,7 +20,6 @@ reason; the runner quarantines the episode and goes on.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import stat
@@ -52,7 +51,8 @@ from contactkit.pipeline.sources.mcap_log import (
     stamp_ns,
     wrench_from_msg,
 )
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, check_dir, open_episode_file
+from contactkit.pipeline.sources.limits import (DEFAULT_BUDGET, ReadBudget, check_dir, open_episode_file,
+                                               sha256_episode_file)
 from contactkit.pipeline.sources.meta import SCHEMA_VERSION, load_episode_meta, meta_pose, time_offset_ns
 from contactkit.pipeline.sources.ply import read_scan
 
@@ -165,14 +165,6 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
     return sorted(out, key=lambda p: p.relative_to(raw_dir).as_posix())
 
 
-def _sha256(path: Path, root: Path) -> str:
-    h = hashlib.sha256()
-    with open_episode_file(root, path.relative_to(root)) as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def resolve_config(config: dict | None) -> dict:
     """DEFAULT_CONFIG updated with ``config``; unknown keys are an error (typos)."""
     config = dict(config or {})
@@ -221,7 +213,7 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict,
         raise EpisodeError(f"episode.yaml: kind {meta['kind']!r} has no ingester (known: {ingesters()})")
     inputs = raw_inputs(raw_dir)
     provenance = {
-        "inputs": {rel: (input_sha256 or {}).get(rel) or _sha256(p, raw_dir)
+        "inputs": {rel: (input_sha256 or {}).get(rel) or sha256_episode_file(p, raw_dir)
                    for p, rel in ((p, p.relative_to(raw_dir).as_posix()) for p in inputs)},
         "contactkit": contactkit.__version__,
         "config": cfg,

@@ -12,7 +12,6 @@ mesh and the wrench); the labeling stages move everything into E.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -22,7 +21,8 @@ import numpy as np
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
 from contactkit.pipeline.ingest import IngestContext, register_ingester
-from contactkit.pipeline.sources.limits import ReadBudget, check_dir, open_episode_file, read_episode_bytes
+from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, open_episode_file, read_episode_bytes,
+                                               sha256_episode_file)
 from contactkit.sim.fem_mesh import read_vtk
 
 __all__ = ["ingest_fem_press", "FEM_FILES"]
@@ -52,14 +52,6 @@ def _finite(a, where: str, shape_tail: tuple) -> np.ndarray:
     return arr
 
 
-def _sha256(path: Path, root: Path) -> str:
-    h = hashlib.sha256()
-    with open_episode_file(root, path.relative_to(root)) as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _stream(group, name: str, t_ns: int, arrays: dict, attrs: dict) -> None:
     g = group.create_group(name)
     g.attrs.update({"interpolation": "nearest", **attrs})
@@ -85,7 +77,7 @@ def ingest_fem_press(ctx: IngestContext) -> None:
     # The ingest unit's provenance lists episode.yaml; add the fem/ files it was built from.
     prov = dict(ctx.group.attrs.get("provenance", {}))
     prov["inputs"] = {**prov.get("inputs", {}),
-                      **{f"fem/{f}": _sha256(fem / f, root) for f in FEM_FILES}}
+                      **{f"fem/{f}": sha256_episode_file(fem / f, root) for f in FEM_FILES}}
     ctx.group.attrs["provenance"] = prov
 
     nominal = read_vtk(fem / "sponge_nominal.vtk", budget, root)

@@ -194,6 +194,17 @@ def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *,
         raise
 
 
+def sha256_episode_file(path: Path, root: Path) -> str:
+    """sha256 of ``path`` (a file inside the episode ``root``), read through :func:`open_episode_file`."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open_episode_file(root, Path(path).relative_to(root)) as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def read_episode_bytes(root: Path | None, rel: "str | Path", max_bytes: int, label: str | None = None,
                        field: str = "max_file_mb") -> bytes:
     """The whole content of a small file (checked as :func:`open_episode_file`), at most ``max_bytes``."""
