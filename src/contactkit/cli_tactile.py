@@ -1,7 +1,8 @@
 """CLI verbs of the tactile (TaVLA, thesis chapter VII) tools.
 
 ``contactkit sim gelsight``, ``contactkit label shear``,
-``contactkit datasets export-lerobot`` and ``contactkit datasets viz``.
+``contactkit datasets export-lerobot``, ``contactkit datasets viz`` and
+``contactkit datasets info``.
 :func:`add_tactile_parsers` adds them to the top-level ``groups``
 subparsers: to the existing ``sim`` and ``label`` groups, and a
 ``datasets`` group (created if missing). Every verb returns an exit code;
@@ -17,7 +18,7 @@ from pathlib import Path
 from contactkit.errors import ContactkitError
 
 __all__ = ["add_tactile_parsers", "sim_gelsight", "label_shear", "datasets_export_lerobot", "datasets_viz",
-           "label_shear_main"]
+           "datasets_info", "label_shear_main"]
 
 
 def _verbs(groups, name: str, help_: str):
@@ -150,6 +151,20 @@ def datasets_viz(args) -> int:
     return 0
 
 
+def datasets_info(args) -> int:
+    """Kind, splits, field stats, manifest hash and the job that made a dataset directory."""
+    from contactkit.datasets.info import dataset_info, format_info
+
+    info = dataset_info(Path(args.dataset))
+    if args.json:
+        import json
+
+        print(json.dumps(info, indent=2, sort_keys=False))
+    else:
+        print(format_info(info))
+    return 0
+
+
 def add_tactile_parsers(groups) -> None:
     """Add the tactile verbs to the top-level subparsers object of ``contactkit``."""
     sim = _verbs(groups, "sim", "simulated data sources")
@@ -177,3 +192,6 @@ def add_tactile_parsers(groups) -> None:
     p.add_argument("--episode", required=True)
     p.add_argument("--step", type=int, default=0)
     p.add_argument("--out", required=True, help="PNG path")
+    p = _add(ds, "info", datasets_info)
+    p.add_argument("dataset", metavar="DIR", help="a dataset directory (manifest.json, stats.json, shards/)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
