@@ -53,6 +53,7 @@ __all__ = [
     "pack_shards",
     "read_manifest",
     "manifest_hash",
+    "empty_split_warning",
     "sample_key",
     "encode_field",
     "decode_member",
@@ -444,3 +445,40 @@ def manifest_hash(dataset_dir: str | Path) -> str:
     if not path.is_file():
         raise ContactkitError(f"{path}: no manifest.json to hash")
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+#: Splits that evaluation and checkpoint selection read: an empty one is worth a warning at pack time.
+EVAL_SPLITS = ("val", "test")
+
+
+def _flow(mapping: Mapping[str, float]) -> str:
+    return "{" + ", ".join(f"{k}: {v:g}" for k, v in mapping.items()) + "}"
+
+
+def empty_split_warning(manifest: Mapping[str, Any], setting: str = "split.fractions") -> str | None:
+    """One line saying which of ``val``/``test`` came out empty and what to change; None if neither.
+
+    A split whose fraction is 0 was left empty on purpose and is not reported; holdout
+    splits are not either (their groups are named). ``setting`` is the override
+    that sets the fractions (e.g. ``samples.split.fractions`` for a pipeline job).
+    Reads the manifest only: nothing is written.
+    """
+    split = manifest.get("split") or {}
+    fractions = {str(k): float(v) for k, v in (split.get("fractions") or {}).items()}
+    splits = manifest.get("splits") or {}
+    empty = [name for name in EVAL_SPLITS
+             if fractions.get(name, 0.0) > 0 and name in splits and not splits[name].get("samples")]
+    if not empty:
+        return None
+    episodes = sum(int(s.get("episodes", 0)) for s in splits.values())
+    by = split.get("by", "episode_id")
+    suggested = dict(fractions)
+    for name in empty:
+        suggested[name] = max(suggested[name], 0.2)
+    if "train" in suggested:
+        suggested["train"] = round(max(0.0, 1.0 - sum(v for k, v in suggested.items() if k != "train")), 6)
+    what = f"split {empty[0]} is" if len(empty) == 1 else f"splits {' and '.join(empty)} are"
+    unit = "episodes" if by == "episode_id" else f"distinct {by} values"
+    return (f"{what} empty: {episodes} episode(s) split by {by} with fractions {_flow(fractions)}; "
+            f"record more {unit}, or give {' and '.join(empty)} a larger share, "
+            f"e.g. {setting}='{_flow(suggested)}'")

@@ -9,6 +9,7 @@ issues register more stages (labelers, FEM generation) with
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 from pathlib import Path
@@ -17,6 +18,8 @@ from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
 
 EPISODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
+
+log = logging.getLogger("contactkit.pipeline")
 
 STAGES: dict[str, type[Stage]] = {}
 
@@ -269,7 +272,7 @@ class PackStage(Stage):
     def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
         from contactkit import __version__
         from contactkit.datasets.kinds import get_kind
-        from contactkit.datasets.shards import pack_shards
+        from contactkit.datasets.shards import empty_split_warning, pack_shards
 
         kind = get_kind(_kind_name(self.config))
         up = self.config.get("after", "samples")
@@ -287,7 +290,25 @@ class PackStage(Stage):
                                max_samples_per_shard=int(self.config.get("max_samples_per_shard", 1000)),
                                max_shard_bytes=int(self.config.get("max_shard_bytes", 256 << 20)),
                                provenance=provenance)
+        warning = empty_split_warning(manifest, self._split_setting(ctx))
+        if warning:  # read from the manifest just written: its bytes stay as pack_shards wrote them
+            log.warning("%s: warning: %s", self.name, warning)
         return {"splits": {k: v.get("samples") for k, v in manifest.get("splits", {}).items()}}
+
+    def _split_setting(self, ctx: RunContext) -> str:
+        """The override that sets this pack's split fractions: the section its ``split`` comes from.
+
+        Job configs point ``pack.split`` at another section's (``${samples.split}``); that section
+        is the one to override. Its upstream (``after``) is tried first.
+        """
+        split = self.config.get("split")
+        after = self.config.get("after", "samples")
+        names = ([after] if isinstance(after, str) else list(after or [])) + list(ctx.config)
+        for name in names:
+            section = ctx.config.get(name)
+            if name != self.name and split and isinstance(section, dict) and section.get("split") == split:
+                return f"{name}.split.fractions"
+        return f"{self.name}.split.fractions"
 
 
 # --------------------------------------------------------------------------- labels
