@@ -132,7 +132,7 @@ def label_shear_main(argv: list[str]) -> int:
 
 
 def datasets_export_lerobot(args) -> int:
-    """Export a shear shard dataset to LeRobot's format (v2.1 default, or v3.0)."""
+    """Export a shear shard dataset to LeRobot's format (v3.0 default, or v2.1 for lerobot <= 0.3 / openpi)."""
     from contactkit.datasets.lerobot_export import export_lerobot
 
     info = export_lerobot(Path(args.shards_dir), Path(args.out_dir), format=args.format, fps=args.fps,
@@ -183,7 +183,8 @@ def add_tactile_parsers(groups) -> None:
     p = _add(ds, "export-lerobot", datasets_export_lerobot)
     p.add_argument("shards_dir", metavar="SHARDS_DIR", help="a datasets/shear directory")
     p.add_argument("out_dir", metavar="OUT_DIR")
-    p.add_argument("--format", default="v2.1", choices=("v2.1", "v3.0"))
+    p.add_argument("--format", default="v3.0", choices=("v2.1", "v3.0"),
+                   help="v3.0 (default; lerobot >= 0.4) or v2.1 (lerobot <= 0.3.3, openpi)")
     p.add_argument("--fps", type=int, default=None, help="default: from the step times")
     p.add_argument("--tactile-views", action="store_true", help="also export the raw tactile frames as views")
     p.add_argument("--overwrite", action="store_true")

@@ -78,7 +78,8 @@ def test_export_lerobot_v21_schema(run, tmp_path):
 
     _, out, _ = run
     dest = tmp_path / "lr"
-    assert cli_main(["datasets", "export-lerobot", str(out / "datasets" / "shear"), str(dest)]) == 0
+    assert cli_main(["datasets", "export-lerobot", str(out / "datasets" / "shear"), str(dest),
+                     "--format", "v2.1"]) == 0
     info = json.loads((dest / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v2.1" and info["total_episodes"] == 2 and info["fps"] == 10
     assert info["contactkit"]["shear"]["p95_px"]["medicine"] > 0
@@ -130,6 +131,17 @@ def test_export_lerobot_v30_schema(run, tmp_path):
     assert set(json.loads((dest / "meta" / "stats.json").read_text())) >= {"observation.state", "action"}
     # a non-empty destination is refused with a one-line error
     assert cli_main(["datasets", "export-lerobot", str(out / "datasets" / "shear"), str(dest)]) == 2
+
+
+def test_export_lerobot_defaults_to_v30(run, tmp_path, capsys):
+    _, out, _ = run
+    dest = tmp_path / "lr_default"
+    assert cli_main(["datasets", "export-lerobot", str(out / "datasets" / "shear"), str(dest)]) == 0
+    info = json.loads((dest / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert (dest / "data" / "chunk-000" / "file-000.parquet").is_file()
+    assert not (dest / "meta" / "episodes.jsonl").exists()  # the v2.1 per-episode index is not written
+    assert "wrote LeRobot v3.0 dataset" in capsys.readouterr().out
 
 
 def test_viz_writes_a_picture(run, tmp_path):

@@ -14,15 +14,17 @@ One LeRobot episode per raw episode, frames in step order:
   ``episode_index``, ``index``, ``task_index``; the task is the episode's
   language instruction.
 
-Format **v2.1** (the default; the openpi fine-tuning code reads it):
-``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``,
-``meta/episodes_stats.jsonl``, ``data/chunk-000/episode_000000.parquet``
-per episode and ``videos/chunk-000/<video key>/episode_000000.mp4`` per
-episode and camera. Format **v3.0** (LeRobot >= 0.4) packs episodes into
+Format **v3.0** (the default; what LeRobot >= 0.4 reads, and lerobot 0.4.4, the
+newest release for Python 3.11, reads nothing older) packs episodes into
 shared files: ``data/chunk-000/file-000.parquet``,
 ``videos/<video key>/chunk-000/file-000.mp4`` (episodes back to back, each
 with its ``from_timestamp``/``to_timestamp``), ``meta/episodes/chunk-000/file-000.parquet``,
-``meta/tasks.parquet`` and ``meta/stats.json``.
+``meta/tasks.parquet`` and ``meta/stats.json``. Format **v2.1**
+(``--format v2.1``; what lerobot <= 0.3.3 and the openpi fine-tuning code
+read): ``meta/info.json``, ``meta/episodes.jsonl``, ``meta/tasks.jsonl``,
+``meta/episodes_stats.jsonl``, ``data/chunk-000/episode_000000.parquet``
+per episode and ``videos/chunk-000/<video key>/episode_000000.mp4`` per
+episode and camera.
 
 ``meta/info.json`` also carries a ``contactkit`` section: the source
 manifest's sha256 and its ``shear`` section (per-task p95, α, clip), so the
@@ -44,9 +46,10 @@ import numpy as np
 from contactkit.datasets.shards import decode_member, manifest_hash, read_manifest
 from contactkit.errors import ContactkitError
 
-__all__ = ["export_lerobot", "iter_episodes", "FORMATS"]
+__all__ = ["export_lerobot", "iter_episodes", "FORMATS", "DEFAULT_FORMAT"]
 
 FORMATS = ("v2.1", "v3.0")
+DEFAULT_FORMAT = "v3.0"
 CHUNK_SIZE = 1000
 VIDEO_CODEC_FOURCC = "mp4v"
 VIDEO_CODEC_NAME = "mpeg4"  # FFmpeg's name of what mp4v writes (LeRobot's info field)
@@ -147,7 +150,7 @@ def _features(views: dict[str, tuple[int, int]], n_state: int, fps: int, v3: boo
     return feats
 
 
-def export_lerobot(dataset_dir: Path, out_dir: Path, format: str = "v2.1", fps: int | None = None,
+def export_lerobot(dataset_dir: Path, out_dir: Path, format: str = DEFAULT_FORMAT, fps: int | None = None,
                    tactile_views: bool = False, robot_type: str = "panda_gelsight",
                    splits: list[str] | None = None, overwrite: bool = False) -> dict:
     """Write a ``shear`` shard dataset as a LeRobot dataset; returns ``meta/info.json``'s content.
@@ -155,7 +158,7 @@ def export_lerobot(dataset_dir: Path, out_dir: Path, format: str = "v2.1", fps: 
     Args:
         dataset_dir: a ``datasets/shear`` directory (manifest.json + shards/).
         out_dir: the LeRobot dataset root; must be empty or absent (or ``overwrite``).
-        format: ``v2.1`` (per-episode files) or ``v3.0`` (shared files).
+        format: ``v3.0`` (shared files, the default) or ``v2.1`` (per-episode files).
         fps: frames per second; default the median step interval of the first episode, rounded.
         tactile_views: also export the raw GelSight frames as video features.
         splits: the shard splits to export (default all; LeRobot's ``splits``
