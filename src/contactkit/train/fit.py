@@ -354,8 +354,11 @@ def fit(cfg: dict) -> dict[str, Any]:
     data_dir = Path(cfg["data"]).expanduser()
     manifest, stats, mhash = read_dataset(data_dir)
     if manifest.get("kind") != family.kind:
+        from contactkit.pipeline.jobs import job_hint_for_kind
+
         raise ContactkitError(f"model={family.name} trains on dataset kind {family.kind!r}, "
-                              f"but data={data_dir} holds {manifest.get('kind')!r}")
+                              f"but data={data_dir} holds {manifest.get('kind')!r}; "
+                              f"{job_hint_for_kind(family.kind)}")
     ema_decay = _ema_decay(cfg)  # checked before anything is written
     cache = _cache_samples(cfg)
     run_dir = claim_run_dir(run_dir) if claim else run_dir
