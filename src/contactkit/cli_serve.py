@@ -29,14 +29,14 @@ def serve_export(args) -> int:
 
 
 def serve_run(args) -> int:
-    """Run the inference service: contactkit serve run --registry URL [--host --port --token-file]"""
+    """Run the inference service: contactkit serve run --registry URL [--host --port --token-file --log-level]"""
     from contactkit.serve.service import serve
 
     if args.token and args.token_file:
         raise SystemExit("serve run: give --token or --token-file, not both")
     serve(args.registry or _default_registry(), host=args.host, port=args.port, token=args.token,
           token_file=args.token_file, max_batch=args.max_batch, docs=args.docs,
-          cache_dir=args.cache, max_body=args.max_body)
+          cache_dir=args.cache, max_body=args.max_body, log_level=args.log_level)
     return 0
 
 
@@ -138,6 +138,9 @@ def add_serve_parsers(groups) -> None:
     p.add_argument("--max-body", type=int, default=4 << 20, help="largest predict body, bytes")
     p.add_argument("--max-batch", type=int, default=64,
                    help="most samples run as one batch from concurrent predict requests (1: no batching)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                   help="stderr log: the address, registry and models at start, then one access line per "
+                        "request (warning: warnings and errors only, no access log; default info)")
 
     g = groups.add_parser("registry", help="push, list, show, alias and pull models").add_subparsers(
         dest="verb", metavar="<verb>", required=True)

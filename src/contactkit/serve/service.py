@@ -36,7 +36,10 @@ import hashlib
 import hmac
 import json
 import logging
+import logging.handlers
 import os
+import queue
+import sys
 import tarfile
 import tempfile
 import threading
@@ -54,6 +57,8 @@ from contactkit.serve.registry import (HttpStore, IntegrityError, PushTooLarge, 
                                        StoreUnavailable, extract_push_tar, parse_ref, validate_name)
 
 log = logging.getLogger(__name__)
+access_log = logging.getLogger("contactkit.serve.access")
+"""One INFO record per request (see :class:`_AccessLog`); below INFO it costs one level check."""
 
 MAX_PREDICT_BODY = 4 << 20
 """Default limit of a predict request body, bytes (a 16k-point cloud as JSON is about 1 MB)."""
@@ -204,6 +209,7 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     # No /docs, /redoc or /openapi.json unless asked for (then behind the token, below).
     app = FastAPI(title="contactkit inference service", version=__version__, docs_url=None, redoc_url=None,
                   openapi_url=None)
+    app.add_middleware(_AccessLog)
 
     async def check_token(request: Request) -> None:  # async: no thread-pool hop per request
         if token is None:
@@ -480,10 +486,66 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
 
     app.state.registry = reg
+    app.state.token_required = token is not None
     app.state.models = models
     app.state.compute = compute
     app.state.batcher = batcher
     return app
+
+
+_ACCESS = "%s %s %s %d %.2f ms"
+_ACCESS_PREDICT = _ACCESS + " model=%s version=%s"
+_PREDICT_PREFIX, _PREDICT_SUFFIX = "/v1/models/", "/predict"
+
+
+class _AccessLog:
+    """ASGI middleware: one ``contactkit.serve.access`` INFO record per HTTP request (client, method,
+    path, status, milliseconds; for a predict also the model ref as sent and the version that answered).
+
+    When the logger does not take INFO the request goes straight through: no clock read, no record.
+    The record's fields are also attributes (``method``, ``path``, ``status``, ``duration_ms``,
+    ``model``, ``version``) for structured handlers. Its message is formatted by the handler, which
+    :func:`configure_logging` runs on its own thread.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or not access_log.isEnabledFor(logging.INFO):
+            return await self.app(scope, receive, send)
+        t0 = time.perf_counter()
+        raw = scope.get("raw_path")  # as sent: no decoded newlines or other controls reach the log
+        path = raw.decode("latin-1") if raw else scope["path"]
+        predict = path.startswith(_PREDICT_PREFIX) and path.endswith(_PREDICT_SUFFIX)
+        seen = [500, None]  # status, X-Contactkit-Version (500 if the app raises before answering)
+
+        async def send_seen(message):
+            if message["type"] == "http.response.start":
+                seen[0] = message["status"]
+                if predict:
+                    for key, value in message.get("headers", ()):
+                        if key == b"x-contactkit-version":
+                            seen[1] = value.decode("latin-1")
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_seen)
+        finally:
+            ms = (time.perf_counter() - t0) * 1e3
+            client = scope.get("client")
+            host = client[0] if client else "-"
+            fields = {"method": scope["method"], "path": path, "status": seen[0], "duration_ms": ms,
+                      "model": None, "version": seen[1]}
+            if predict:
+                fields["model"] = ref = path[len(_PREDICT_PREFIX):-len(_PREDICT_SUFFIX)]
+                msg, args = _ACCESS_PREDICT, (host, scope["method"], path, seen[0], ms, ref, seen[1] or "-")
+            else:
+                msg, args = _ACCESS, (host, scope["method"], path, seen[0], ms)
+            # makeRecord + handle is log.info without its caller lookup (a stack walk per record);
+            # filters and handlers apply as usual.
+            access_log.handle(access_log.makeRecord(access_log.name, logging.INFO, "", 0, msg, args, None,
+                                                    extra=fields))
 
 
 try:  # orjson (the serve extra) parses and writes the tensor payloads several times faster
@@ -640,21 +702,166 @@ def _http_protocol():
     return HeadTimeoutProtocol
 
 
-def serve(registry: str | Path, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
-          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY, max_batch: int = MAX_BATCH,
-          token_file: str | Path | None = None, docs: bool = False) -> None:
-    """Run the service in the foreground until interrupted."""
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class _QueueHandler(logging.handlers.QueueHandler):
+    """Hands records to the writer thread as they are: the event loop neither formats nor writes.
+
+    A record whose arguments are not plain values is formatted here (they could change before the
+    writer gets to it); when the queue is full (stderr not being read) records are dropped, so a
+    stalled reader never holds up a request.
+    """
+
+    _PLAIN = frozenset({str, int, float, bool, type(None), bytes})
+
+    def __init__(self, q, max_queued: int):
+        super().__init__(q)
+        self.max_queued, self.dropped = max_queued, 0
+
+    def prepare(self, record):
+        if record.args and not all(type(a) in self._PLAIN for a in
+                                   (record.args if isinstance(record.args, tuple) else (record.args,))):
+            record.msg, record.args = record.getMessage(), None
+        return record
+
+    def enqueue(self, record) -> None:
+        if self.queue.qsize() < self.max_queued:
+            self.queue.put_nowait(record)
+        else:
+            self.dropped += 1
+
+
+class LogSetup:
+    """What :func:`configure_logging` installed: the handler on the ``contactkit`` logger and its
+    writer thread. :meth:`close` writes what is queued and removes both."""
+
+    def __init__(self, logger: logging.Logger, handler: _QueueHandler, out: logging.Handler, old_level: int):
+        self.logger, self.handler, self.out, self._old_level = logger, handler, out, old_level
+        self.thread = threading.Thread(target=self._write, daemon=True, name="contactkit-log")
+        self.thread.start()
+
+    def _write(self) -> None:
+        q = self.handler.queue
+        while (record := q.get()) is not None:
+            self.out.handle(record)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop logging here; waits up to ``timeout`` s for the queued lines (a reader that stopped
+        reading stderr cannot hold up the exit)."""
+        self.logger.removeHandler(self.handler)
+        self.logger.setLevel(self._old_level)
+        if self.handler.dropped:
+            self.handler.queue.put(logging.makeLogRecord({
+                "name": log.name, "levelno": logging.WARNING, "levelname": "WARNING",
+                "msg": f"{self.handler.dropped} log records dropped (stderr was not read fast enough)"}))
+        self.handler.queue.put(None)
+        self.thread.join(timeout)
+
+
+def configure_logging(level: str = "info", stream=None, max_queued: int = 10_000) -> LogSetup:
+    """Log the ``contactkit`` loggers at ``level`` (debug | info | warning | error) to ``stream``
+    (default stderr), one ``time LEVEL logger: message`` line each; :meth:`LogSetup.close` undoes it.
+
+    Records go through a queue (at most ``max_queued``; more are dropped and counted) to a writer
+    thread, so a request that logs pays for the record only: the line is formatted and written off
+    the event loop.
+    """
+    if level not in LOG_LEVELS:
+        raise ContactkitError(f"log level {level!r}: expected one of {' | '.join(LOG_LEVELS)}")
+    out = logging.StreamHandler(stream if stream is not None else sys.stderr)
+    out.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler = _QueueHandler(queue.SimpleQueue(), max_queued)  # SimpleQueue: a lock-free put
+    logger = logging.getLogger("contactkit")
+    old = logger.level
+    logger.setLevel(level.upper())
+    logger.addHandler(handler)
+    return LogSetup(logger, handler, out, old)
+
+
+def _versions_text(versions: list[int]) -> str:
+    if len(versions) <= 6:
+        return ", ".join(map(str, versions)) or "none"
+    return f"{versions[0]}..{versions[-1]} ({len(versions)})"
+
+
+def log_startup(app, addresses: list[str]) -> None:
+    """The startup lines: where the service listens, the registry, and the models it serves (names,
+    versions and aliases as the registry lists them now; aliases are still resolved per request)."""
+    from contactkit import __version__
+
+    reg = app.state.registry
+    log.info("contactkit %s inference service listening on %s (%s)", __version__, ", ".join(addresses),
+             "bearer token required" if app.state.token_required else "no token")
+    log.info("registry: %s", reg.url)
+    try:
+        rows = reg.list()
+    except ContactkitError as exc:
+        log.warning("registry: cannot list its models now (%s)", exc)
+        return
+    if not rows:
+        log.info("no models in the registry yet (push one: contactkit registry push DIR NAME)")
+    for r in rows:
+        aliases = ", ".join(f"@{a} -> {v}" for a, v in sorted(r["aliases"].items()))
+        log.info("model %s: versions %s%s", r["name"], _versions_text(r["versions"]),
+                 f"; aliases {aliases}" if aliases else "")
+        broken = r.get("broken") or {}
+        for what, why in [*((f"@{a}", w) for a, w in sorted(broken.get("aliases", {}).items())),
+                          *((f":{v}", w) for v, w in sorted(broken.get("versions", {}).items()))]:
+            log.warning("model %s%s is broken: %s", r["name"], what, why)
+
+
+def build_server(app, host: str = "127.0.0.1", port: int = 8080, log_level: str = "info"):
+    """The uvicorn server :func:`serve` runs for ``app`` (``server.run()`` blocks); it logs
+    :func:`log_startup` once its sockets are bound (``port=0``: the port the system picked).
+    ``log_level`` is the service's: uvicorn's own loggers stay at warning unless it is higher."""
     import uvicorn
 
-    token = read_token(token, token_file)
-    if token is None and host not in ("127.0.0.1", "localhost", "::1"):
-        log.warning("serving on %s without a token: anyone on the network can push and move aliases", host)
-    _set_threads()
-    app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body, max_batch=max_batch, docs=docs)
-    gc.collect()
-    gc.freeze()  # the imports' objects out of the collector's sight: shorter gen-2 pauses under load
-    uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False, http=_http_protocol(),
-                timeout_keep_alive=5)
+    class _Server(uvicorn.Server):
+        async def startup(self, sockets=None) -> None:
+            await super().startup(sockets=sockets)
+            if self.started:
+                addresses = []
+                for server in self.servers:
+                    for sock in server.sockets or ():
+                        host_, port_ = sock.getsockname()[:2]
+                        addresses.append(f"http://[{host_}]:{port_}" if ":" in host_ else f"http://{host_}:{port_}")
+                log_startup(self.config.app, addresses)
+
+    uv_level = log_level if log_level in ("warning", "error") else "warning"
+    return _Server(uvicorn.Config(app, host=host, port=port, log_level=uv_level, access_log=False,
+                                  http=_http_protocol(), timeout_keep_alive=5))
+
+
+def serve(registry: str | Path, host: str = "127.0.0.1", port: int = 8080, token: str | None = None,
+          cache_dir: str | Path | None = None, max_body: int = MAX_PREDICT_BODY, max_batch: int = MAX_BATCH,
+          token_file: str | Path | None = None, docs: bool = False, log_level: str | None = None) -> None:
+    """Run the service in the foreground until interrupted.
+
+    ``log_level`` (debug | info | warning | error): log the startup lines and, at info or below, one
+    access line per request to stderr (:func:`configure_logging`). None (the default for callers
+    of this function) leaves logging as the process set it up; ``contactkit serve run`` passes info.
+    """
+    setup = configure_logging(log_level) if log_level is not None else None
+    try:
+        token = read_token(token, token_file)
+        if token is None and host not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("serving on %s without a token: anyone on the network can push and move aliases", host)
+        _set_threads()
+        app = create_app(registry, token=token, cache_dir=cache_dir, max_body=max_body, max_batch=max_batch,
+                         docs=docs)
+        server = build_server(app, host, port, log_level=log_level or "warning")
+        gc.collect()
+        gc.freeze()  # the imports' objects out of the collector's sight: shorter gen-2 pauses under load
+        try:
+            server.run()
+        except KeyboardInterrupt:  # Ctrl+C: uvicorn has shut down already
+            pass
+        if not server.started:  # it could not bind (uvicorn logged why)
+            raise SystemExit(3)
+    finally:
+        if setup is not None:
+            setup.close()
 
 
 class BackgroundServer:
