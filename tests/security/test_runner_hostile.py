@@ -100,16 +100,26 @@ def test_a_dead_worker_costs_its_unit_not_the_run(tmp_path, workers):
     assert job_status(ctx.out) == [{"stage": "hostile", "done": 3, "failed": 4, "pending": 0}]
 
 
+def _mapped_unused_mb() -> int:
+    """MiB this process has mapped for data but not touched or since freed (VmData - RssAnon): a forked
+    child may reuse it before the data-segment limit, counted from its VmData at fork, stops it."""
+    status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    kb = lambda k: int(status[k].split()[0])  # noqa: E731
+    return max(0, kb("VmData") - kb("RssAnon")) >> 10
+
+
 def test_a_unit_that_exhausts_memory_fails_alone_at_the_limit(tmp_path):
     ctx = _ctx(tmp_path)
+    reusable = _mapped_unused_mb()
     rep = run_job([HostileStage({"ids": ["hog1", "ok1"]})], ctx, LocalExecutor(1, memory_mb=256))
     assert (rep.stages[0].succeeded, rep.stages[0].failed) == (1, 1)
     err = _errors(ctx)["hog1"]
     assert err["reason"] == "MemoryError in stage hostile: out of memory (worker_memory_mb=256)"
     assert err["retry"] is True  # errors.py: a MemoryError may not repeat
-    # It allocated up to the limit, not past it (nor into the host's memory).
+    # It allocated up to the limit, not past it (nor into the host's memory): 256 MiB past what the child
+    # held at fork, plus at most the space the driver had mapped and freed (a full test session's heap).
     allocated = [int(x) for x in (ctx.out / "hog.log").read_text().split()]
-    assert 64 <= max(allocated) <= 256
+    assert 64 <= max(allocated) <= 256 + reusable + 16, (max(allocated), reusable)
     assert (ctx.out / "items" / "ok1.txt").read_text() == "ok1"
 
 

@@ -409,7 +409,8 @@ def _vm_data_bytes() -> int | None:
 def limit_memory(memory_mb: int | None) -> None:
     """Let this process's data segment (heap and private mappings: what numpy and malloc allocate) grow by at
     most ``memory_mb`` MiB past what it holds now, so an allocation beyond it raises MemoryError here instead
-    of exhausting the host. The inherited pages a forked child shares with its parent are not counted twice."""
+    of exhausting the host. The inherited pages a forked child shares with its parent are not counted twice;
+    heap space the parent had mapped and freed counts as held, so a child may reuse that much more."""
     global _WORKER_MEMORY_MB
     if not memory_mb:
         return
