@@ -104,7 +104,8 @@ def _span(r: list[float] | None) -> str:
 
 
 def _shape(shape: list | None) -> str:
-    return "(" + ", ".join("N" if d is None else str(d) for d in (shape or [])) + ("," if len(shape or []) == 1 else "") + ")"
+    dims = ["N" if d is None else str(d) for d in (shape or [])]
+    return f"({dims[0]},)" if len(dims) == 1 else "(" + ", ".join(dims) + ")"
 
 
 def format_info(info: dict[str, Any]) -> str:
