@@ -119,7 +119,7 @@ def sim_spatula(args) -> int:
     from contactkit.sim.spatula import generate_spatula_episodes
 
     paths = generate_spatula_episodes(Path(args.out), episodes=args.episodes, seed=args.seed,
-                                      steps=args.steps)
+                                      steps=args.steps, progress=True)
     print(f"wrote {len(paths)} raw spatula episodes to {args.out}")
     return 0
 

@@ -44,7 +44,8 @@ def sim_gelsight(args) -> int:
     from contactkit.sim.gelsight import GelsightSceneConfig, generate_gelsight_episodes
 
     cfg = GelsightSceneConfig(duration_s=args.duration)
-    paths = generate_gelsight_episodes(Path(args.out), episodes=args.episodes, seed=args.seed, config=cfg)
+    paths = generate_gelsight_episodes(Path(args.out), episodes=args.episodes, seed=args.seed, config=cfg,
+                                       progress=True)
     print(f"wrote {len(paths)} raw tactile episodes to {args.out}")
     return 0
 

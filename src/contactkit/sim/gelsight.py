@@ -49,6 +49,7 @@ from contactkit.sim.gelsight_render import (
     relative_displacement,
     render_frame,
 )
+from contactkit.sim.progress import EpisodeProgress
 
 __all__ = [
     "GelsightSceneConfig",
@@ -434,8 +435,11 @@ def _write_episode(root: Path, index: int, rng: np.random.Generator, cfg: Gelsig
 
 
 def generate_gelsight_episodes(out: Path, episodes: int = 4, seed: int = 0,
-                               config: GelsightSceneConfig | None = None) -> list[Path]:
-    """Write ``episodes`` raw tactile episodes ``gs_000000 …`` under ``out``; returns their directories."""
+                               config: GelsightSceneConfig | None = None, progress: bool = False) -> list[Path]:
+    """Write ``episodes`` raw tactile episodes ``gs_000000 …`` under ``out``; returns their directories.
+
+    ``progress``: a line per episode on stderr (:class:`contactkit.sim.progress.EpisodeProgress`).
+    """
     if episodes < 1:
         raise ContactkitError(f"--episodes must be >= 1, got {episodes}")
     cfg = config or GelsightSceneConfig()
@@ -444,7 +448,13 @@ def generate_gelsight_episodes(out: Path, episodes: int = 4, seed: int = 0,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rngs = np.random.default_rng(seed).spawn(episodes)
-    return [_write_episode(out, i, rngs[i], cfg) for i in range(episodes)]
+    shown = EpisodeProgress("sim gelsight", episodes) if progress else None
+    paths = []
+    for i in range(episodes):
+        paths.append(_write_episode(out, i, rngs[i], cfg))
+        if shown is not None:
+            shown.update()
+    return paths
 
 
 if __name__ == "__main__":  # pragma: no cover

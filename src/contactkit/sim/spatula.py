@@ -42,6 +42,7 @@ from contactkit.geometry.transforms import (
     pose_inverse,
     transform_points,
 )
+from contactkit.sim.progress import EpisodeProgress
 from contactkit.sim.spatula_physics import (
     HOLDOUT_TOOLS,
     TOOLS,
@@ -560,7 +561,8 @@ def generate_spatula_episodes(
     Tools cycle through ``tools`` (default: every tool in TOOLS, the
     hold-out ``spatula_d`` included, so the unseen split has data); episode
     ``i`` is ``spatula_s<seed>_<i:05d>`` with its own seed derived from
-    (seed, i), so any episode can be regenerated alone.
+    (seed, i), so any episode can be regenerated alone. ``progress``: a line per
+    episode on stderr (:class:`contactkit.sim.progress.EpisodeProgress`).
     """
     out = Path(out)
     names = list(tools) if tools else list(TOOLS)
@@ -571,6 +573,7 @@ def generate_spatula_episodes(
         raise ContactkitError(f"episodes must be >= 1, got {episodes}")
     timing = EpisodeTiming()
     paths = []
+    shown = EpisodeProgress("sim spatula", episodes) if progress else None
     for i in range(episodes):
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         path = write_spatula_episode(
@@ -578,8 +581,8 @@ def generate_spatula_episodes(
             start_ns=timing.start_ns + i * 100_000_000_000, scans=scans,
         )
         paths.append(path)
-        if progress:
-            print(f"[{i + 1}/{episodes}] {path}", flush=True)
+        if shown is not None:
+            shown.update()
     return paths
 
 
@@ -643,8 +646,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.out is None:
         parser.error("--out is required")
-    generate_spatula_episodes(args.out, args.episodes, args.seed, tools=tools, steps=args.steps,
-                              scans=not args.no_scans, progress=True)
+    paths = generate_spatula_episodes(args.out, args.episodes, args.seed, tools=tools, steps=args.steps,
+                                      scans=not args.no_scans, progress=True)
+    print("\n".join(map(str, paths)))  # stdout: the episode directories; the progress went to stderr
     return 0
 
 
