@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, require
 
 __all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_terms_mm2", "chamfer_mm2", "downsample", "volumetric_iou",
            "mesh_inside_fn"]
@@ -27,7 +27,7 @@ __all__ = ["nearest_sq_dist", "chamfer_distance", "chamfer_terms_mm2", "chamfer_
 
 def nearest_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a),) squared distance of each point of ``a`` to its nearest point of ``b``, m²."""
-    import open3d as o3d
+    o3d = require("open3d", "ndcf")
 
     a = np.asarray(a, np.float64).reshape(-1, 3)
     b = np.asarray(b, np.float64).reshape(-1, 3)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, require
 
 __all__ = ["box_sdf", "MeshSDF", "sample_surface", "points_in_tets", "triangle_normals"]
 
@@ -79,7 +79,7 @@ class MeshSDF:
     """
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, nsamples: int = 3):
-        import open3d as o3d
+        o3d = require("open3d", "ndcf")
 
         self._o3d = o3d
         self.scene = o3d.t.geometry.RaycastingScene()

@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.errors import ContactkitError, EpisodeError, require
 from contactkit.pipeline.runner import RunContext, Stage, Unit
 from contactkit.pipeline.stages import PackStage, register_stage, upstream_units
 
@@ -116,7 +116,7 @@ def _render_partial(cfg: NdcfLabelConfig, X_EC: np.ndarray, sponge_v, sponge_f, 
 
     Returns points (P, 3) float32 in E and camera (P,) int8.
     """
-    import open3d as o3d
+    o3d = require("open3d", "ndcf")
 
     scene = o3d.t.geometry.RaycastingScene()
     sid = scene.add_triangles(o3d.core.Tensor(sponge_v.astype(np.float32)), o3d.core.Tensor(sponge_f.astype(np.uint32)))

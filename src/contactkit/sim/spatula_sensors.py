@@ -230,7 +230,7 @@ def scene_triangles(tool: ToolSpec, state: ContactState, table_size=(1.2, 1.2), 
 
 def cast_rays(triangles, origins_W: np.ndarray, dirs_W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ray cast with open3d: (t_hit (N,) m or inf, unit normals (N, 3) in W, NaN where missed)."""
-    o3d = require("open3d", "pipeline")
+    o3d = require("open3d", "sim")
     V, F = triangles
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),

@@ -37,7 +37,7 @@ import lightning as L
 import numpy as np
 import torch
 
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, require
 from contactkit.models.ndcf_baseline import NdcfBaselineConfig, NdcfBaselineModel, baseline_loss
 from contactkit.train.ndcf_data import NdcfDataModule, partial_cloud, pick_indices
 from contactkit.train.registry import Family, register_family
@@ -188,7 +188,7 @@ def mesh_from_points(points: np.ndarray, depth: int = 6, knn: int = 20,
     holes where the surface meets that cube). Returns vertices (V, 3) float64
     and faces (F, 3) int64 wound outwards.
     """
-    import open3d as o3d
+    o3d = require("open3d", "ndcf")
 
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(1)]
