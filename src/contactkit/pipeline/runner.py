@@ -445,6 +445,9 @@ def _die_with_parent() -> None:
 def _child_main(send, parent: int, stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str,
                 memory_mb: int | None) -> None:
     """The body of a local executor's child: one unit, its result pickled down ``send``."""
+    # Ctrl-C reaches the whole process group: the driver stops and kills its children at once, so a child
+    # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent()
     if os.getppid() != parent:  # the driver died before the line above took effect
         os._exit(1)
