@@ -166,6 +166,18 @@ def datasets_info(args) -> int:
     return 0
 
 
+def datasets_view(args) -> int:
+    """One episode of a dataset in the rerun viewer (spawned), or saved as an .rrd with --out."""
+    from contactkit.datasets.view import view_episode
+
+    out = Path(args.out) if args.out else None
+    ep = view_episode(Path(args.dataset), args.episode, split=args.split, out=out,
+                      ckpt=Path(args.ckpt) if args.ckpt else None)
+    where = f"wrote {out}" if out is not None else "sent to the viewer"
+    print(f"{where}: {ep.kind} episode {ep.episode_id} (split {ep.split}), {len(ep.samples)} samples")
+    return 0
+
+
 def add_tactile_parsers(groups) -> None:
     """Add the tactile verbs to the top-level subparsers object of ``contactkit``."""
     sim = _verbs(groups, "sim", "simulated data sources")
@@ -197,3 +209,10 @@ def add_tactile_parsers(groups) -> None:
     p = _add(ds, "info", datasets_info)
     p.add_argument("dataset", metavar="DIR", help="a dataset directory (manifest.json, stats.json, shards/)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
+    p = _add(ds, "view", datasets_view)
+    p.add_argument("dataset", metavar="DIR", help="a dataset directory (manifest.json, shards/)")
+    p.add_argument("--episode", required=True, metavar="ID")
+    p.add_argument("--split", default=None, help="look only in this split (default: the one holding the episode)")
+    p.add_argument("--out", default=None, metavar="FILE.rrd", help="save the recording instead of spawning the viewer")
+    p.add_argument("--ckpt", default=None, metavar="CKPT",
+                   help="a contact_dynamics checkpoint: its predicted contact line beside the label")
