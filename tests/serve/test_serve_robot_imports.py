@@ -4,6 +4,12 @@ A subprocess installs an import blocker (a ``sys.meta_path`` finder that raises
 ImportError for the pipeline/training/simulation packages), then pulls a model
 over HTTP from a real service, loads it, runs encode/step/decode and one MPPI
 command, and checks the pulled ONNX graph with onnxruntime.
+
+The ``serve`` extra has no torch: a second subprocess blocks torch as well and
+runs the ONNX path (CLI pull, ``load_dir(backend="onnx")``, the default
+backend, a rollout, the service's predict), checking it against torch here and
+that torch was never imported. ``test_robot_install.py`` (slow) does the same
+in fresh Python 3.10 and 3.12 venvs with ``pip install '.[serve]'``.
 """
 
 from __future__ import annotations
@@ -74,3 +80,135 @@ def test_robot_path_runs_without_the_training_stack(tmp_path, exported):
     assert out["z"] == [1, 16] and out["line"] == [1, 2, 3] and out["delta_a"] == [1, 6]
     assert out["onnx_err"] < 1e-4 and len(out["action"]) == 6 and out["version"] == 1
     assert out["leaked"] == []
+
+
+# --------------------------------------------------------------------------- the ONNX path without torch
+
+NO_TORCH = r"""
+import importlib.abc, json, sys
+BLOCKED = set(json.loads(sys.argv[1])) | {"torch", "torchvision", "safetensors.torch"}
+
+class Blocker(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name in BLOCKED or name.split(".")[0] in BLOCKED:
+            raise ImportError(f"not installed on the robot PC: {name}")
+        return None
+
+sys.meta_path.insert(0, Blocker())
+try:
+    import torch  # noqa: F401
+    raise SystemExit("the blocker does not block torch")
+except ImportError:
+    pass
+
+import httpx
+import numpy as np
+from contactkit.cli import main
+from contactkit.errors import MissingExtraError
+from contactkit.serve import load, load_dir
+from contactkit.serve.service import BackgroundServer, create_app
+
+store, cache, dest, inputs_file = sys.argv[2:6]
+inputs = dict(np.load(inputs_file))
+rc = main(["registry", "pull", "spatula@production", "--to", dest, "--registry", store, "--cache", cache])
+assert rc == 0, rc
+runner = load_dir(dest, backend="onnx")
+auto = load_dir(dest)  # auto: no torch here, so the onnxruntime runner
+by_ref = load("spatula@production", registry=store, cache_dir=cache)
+out = runner.run("rollout", inputs)
+try:
+    load_dir(dest, backend="torch")
+    torch_error = ""
+except MissingExtraError as exc:
+    torch_error = str(exc)
+with BackgroundServer(create_app(store, cache_dir=cache + "-service")) as url:
+    body = {"inputs": {k: v.tolist() for k, v in inputs.items()}}
+    resp = httpx.post(f"{url}/v1/models/spatula@production/predict", json=body, timeout=60)
+    served = resp.json()
+leaked = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED or m == "safetensors.torch")
+print(json.dumps({
+    "runner": type(runner).__name__, "auto": type(auto).__name__, "by_ref": type(by_ref).__name__,
+    "version": by_ref.version, "out": {k: v.tolist() for k, v in out.items()},
+    "by_ref_equal": all(np.array_equal(by_ref.run("rollout", inputs)[k], v) for k, v in out.items()),
+    "torch_error": torch_error, "status": resp.status_code, "served": served, "leaked": leaked}))
+"""
+
+
+def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, exported):
+    """With torch (and the training stack) unimportable: the CLI pull, load_dir(backend="onnx"), the
+    default backend, load("name@alias"), a rollout and the service's predict all work and agree with
+    torch; the torch backend says which extra it needs; torch was never imported."""
+    import numpy as np
+    from serve_fixtures import observation
+
+    from contactkit.serve.runtime import load_dir
+
+    reg = Registry(tmp_path / "store", cache_dir=tmp_path / "c")
+    reg.push(exported, "spatula")
+    reg.alias("spatula", 1, "production")
+    points, wrench, actions, X = observation(B=2, P=40, T=3, seed=5)
+    inputs = {"points": points.numpy(), "wrench_hist": wrench.numpy(), "actions": actions.numpy(),
+              "X_WE0": X.numpy()}
+    np.savez(tmp_path / "inputs.npz", **inputs)
+    ref = load_dir(exported, backend="torch").run("rollout", inputs)  # the torch module, in this process
+
+    proc = subprocess.run([sys.executable, "-c", NO_TORCH, json.dumps(BLOCKED), str(tmp_path / "store"),
+                           str(tmp_path / "robot-cache"), str(tmp_path / "robot-model"), str(tmp_path / "inputs.npz")],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["leaked"] == []
+    assert got["runner"] == got["auto"] == got["by_ref"] == "OnnxContactDynamicsRunner"
+    assert got["version"] == 1 and got["by_ref_equal"]
+    assert (tmp_path / "robot-model" / "MANIFEST.json").is_file()
+    assert set(got["out"]) == set(ref)
+    for k, v in ref.items():
+        assert np.allclose(np.asarray(got["out"][k]), v, atol=1e-4), k
+    assert "contactkit[export]" in got["torch_error"]
+    assert got["status"] == 200, got["served"]
+    assert got["served"]["version"] == 1
+    for k, v in ref.items():
+        assert np.allclose(np.asarray(got["served"]["outputs"][k]), v, atol=1e-4), k
+
+
+def test_family_modules_import_without_torch():
+    """The serve modules the robot imports (families, the family's ONNX half, runtime, registry, service,
+    the CLI) import with torch unimportable; the torch half and the export path say which extra."""
+    code = r"""
+import importlib.abc, sys
+class Blocker(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "torch":
+            raise ImportError(name)
+sys.meta_path.insert(0, Blocker())
+import contactkit.cli, contactkit.cli_serve
+import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics as CD
+import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
+from contactkit.errors import MissingExtraError
+assert not F.torch_available()
+assert F.get_serve_family("contact_dynamics") is F._FAMILIES["contact_dynamics"]
+for call in (lambda: CD.ContactDynamicsPredictor, lambda: F.get_serve_family("contact_dynamics").build({}, {})):
+    try:
+        call()
+        raise SystemExit("no MissingExtraError")
+    except MissingExtraError as exc:
+        assert "contactkit[export]" in str(exc), exc
+from contactkit.serve.export import export_model
+try:
+    export_model("x.pt", "out")
+    raise SystemExit("export ran without torch")
+except MissingExtraError as exc:
+    assert "contactkit[export]" in str(exc), exc
+assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+
+
+def test_variants_match_the_model_config():
+    """The torch-free variant list of the family module is the typed config's."""
+    from contactkit.models.contact_dynamics import VARIANTS
+    from contactkit.serve import family_contact_dynamics as CD
+
+    assert CD.VARIANTS == VARIANTS

@@ -1,7 +1,8 @@
 """``contactkit serve export CKPT OUT_DIR``: a training checkpoint -> an exported model directory.
 
-Runs on the training machine. The checkpoint is read with
-``torch.load(weights_only=True)`` (:func:`contactkit.train.checkpoint.load_checkpoint`,
+Runs on the training machine (the ``export`` extra: ``serve`` plus torch and
+onnx). The checkpoint is read with ``torch.load(weights_only=True)``
+(:func:`contactkit.train.checkpoint.load_checkpoint`,
 which imports torch only), the plain module is rebuilt by the family's serving
 adapter (:mod:`contactkit.serve.families`, no Lightning), and the directory
 described in :mod:`contactkit.serve.spec` is written to a temporary sibling
@@ -43,8 +44,9 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
     skips the ONNX graphs (the torch runtime does not need them). Raises
     ContactkitError when out_dir exists (unless overwrite), the family cannot
     be served, or an ONNX graph differs from torch by more than parity_atol.
+    Needs the ``export`` extra (``serve`` plus torch and onnx).
     """
-    import torch
+    torch = require("torch", "export")
     from safetensors.torch import save_file
 
     from contactkit import __version__
@@ -115,7 +117,7 @@ def _jsonable(obj: Any) -> Any:
 def _export_onnx(m: ExportModule, path: Path) -> None:
     import torch
 
-    require("onnx", "serve")  # torch.onnx writes the graph with it; say which extra, not torch's message
+    require("onnx", "export")  # torch.onnx writes the graph with it; say which extra, not torch's message
     require("onnxruntime", "serve")
 
     inputs = m.example(TRACE_SIZES)

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.util
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -121,9 +123,23 @@ class ServeFamily:
         """Optional: an object with ``config`` and ``run(module, inputs)`` over the ONNX graphs.
 
         The service prefers it when the export has ONNX files (faster per request); families
-        without one are served by :meth:`predictor`'s ``run``.
+        without one are served by :meth:`predictor`'s ``run``. It must not import torch: it is
+        what the robot PC and the service run with the ``serve`` extra alone.
         """
         raise NotImplementedError
+
+
+def torch_available() -> bool:
+    """Whether torch can be imported here, found without importing it.
+
+    The robot PC installs the ``serve`` extra, which has no torch: there a family loads its ONNX
+    runner and checks what it can without building the torch module."""
+    if "torch" in sys.modules:
+        return True
+    try:
+        return importlib.util.find_spec("torch") is not None
+    except (ImportError, ValueError):  # an import hook that refuses torch counts as absent
+        return False
 
 
 def check_weight_total(weight_shapes: Mapping[str, Sequence[int]], limit: int = MAX_PARAMETERS) -> int:

@@ -9,9 +9,15 @@ family exports three modules, each to its own ONNX graph with a dynamic batch:
 - ``dynamics``: (z, a) -> (z_next, delta_a)          f(z_t, a_t), offset included
 - ``decoder``: z -> (contact_logit, line, wrench)    d(z)
 
-All in SI (normalisation is inside the graphs). :class:`ContactDynamicsPredictor`
-is the robot-side runtime: the ``encode`` / ``step`` / ``decode`` / ``unroll``
-interface the controller plans with, over the plain torch module.
+All in SI (normalisation is inside the graphs). Two runtimes answer the same
+``run(module, inputs)``: :class:`OnnxContactDynamicsRunner` (onnxruntime and
+numpy only: what the robot PC and the service run with the ``serve`` extra) and
+:class:`ContactDynamicsPredictor`, the ``encode`` / ``step`` / ``decode`` /
+``unroll`` interface the MPPI controller plans with, over the plain torch module
+(:mod:`contactkit.serve.family_contact_dynamics_torch`, the ``export`` extra).
+
+This module imports no torch: everything that needs it imports the torch half
+when called (build, export, the torch predictor, the full model check).
 """
 
 from __future__ import annotations
@@ -20,174 +26,32 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import torch
-from torch import nn
 
-from contactkit.errors import SchemaError
-from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
+from contactkit.errors import SchemaError, require
 from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_weight_total,
-                                       register_serve_family)
+                                       register_serve_family, torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "contact_dynamics"
 MODULES = ("encoder", "dynamics", "decoder")
+VARIANTS = ("full", "no_offset", "vision_only")
+"""``ContactDynamicsConfig.variant`` values (repeated here: the config lives in a torch module)."""
 
 
-class _Encoder(nn.Module):
-    def __init__(self, model: ContactDynamicsModel):
-        super().__init__()
-        self.model = model
+def _torch_half():
+    """:mod:`contactkit.serve.family_contact_dynamics_torch`, or MissingExtraError naming the extra."""
+    require("torch", "export")
+    from contactkit.serve import family_contact_dynamics_torch
 
-    def forward(self, points, wrench_hist=None, prev_wrench=None, prev_action=None):
-        return self.model.encode(points, wrench_hist, prev_wrench, prev_action)
-
-
-class _Dynamics(nn.Module):
-    def __init__(self, model: ContactDynamicsModel):
-        super().__init__()
-        self.model = model
-
-    def forward(self, z, a):
-        return self.model.step(z, a)
+    return family_contact_dynamics_torch
 
 
-class _Decoder(nn.Module):
-    def __init__(self, model: ContactDynamicsModel):
-        super().__init__()
-        self.model = model
+def __getattr__(name: str) -> Any:
+    # ContactDynamicsPredictor moved to the torch half; importing it from here still works (with torch).
+    if name == "ContactDynamicsPredictor":
+        return _torch_half().ContactDynamicsPredictor
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-    def forward(self, z):
-        return self.model.decode(z)
-
-
-def _as_tensor(x: Any, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x.to(device=device, dtype=dtype)
-    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
-
-
-class ContactDynamicsPredictor:
-    """Robot-side runtime of an exported contact-dynamics model.
-
-    Implements the planning interface of :class:`contactkit.models.mppi.PlanningModel`
-    (so ``MPPIController(load("spatula@production"))`` works) plus the three
-    exported modules one by one. Inputs may be torch tensors or array-likes;
-    results are torch tensors on the model's device. Everything runs under
-    ``torch.no_grad``.
-
-    Attributes: ``model`` (the plain nn.Module, eval mode), ``config`` (config.json),
-    ``name`` / ``version`` (registry identity, None for a bare directory).
-    """
-
-    family = FAMILY
-    batchable = True
-    """Samples are independent along the batch axis: the service may run concurrent requests as one batch."""
-
-    def __init__(self, model: ContactDynamicsModel, config: Mapping[str, Any],
-                 name: str | None = None, version: int | None = None):
-        self.model = model.eval()
-        self.config = dict(config)
-        self.name, self.version = name, version
-        self.cfg: ContactDynamicsConfig = model.cfg
-
-    # -- what MPPIController touches -------------------------------------------
-
-    def eval(self) -> ContactDynamicsPredictor:
-        self.model.eval()
-        return self
-
-    def parameters(self):
-        return self.model.parameters()
-
-    def buffers(self):
-        return self.model.buffers()
-
-    def to(self, device: str | torch.device) -> ContactDynamicsPredictor:
-        self.model.to(device)
-        return self
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.model.parameters()).device
-
-    # -- e, f, d -----------------------------------------------------------------
-
-    @torch.no_grad()
-    def encode(self, points: Any, wrench_hist: Any = None, prev_wrench: Any = None,
-               prev_action: Any = None) -> torch.Tensor:
-        """z = e(v, h). points (B, P, 3) m in E; wrench_hist (B, H, 6) N, N·m in E -> (B, latent).
-
-        prev_wrench, prev_action (B, 6): the step before, for a model with ``prev_step`` (None: held still)."""
-        dev = self.device
-        wh = None if wrench_hist is None or not self.cfg.uses_wrench else _as_tensor(wrench_hist, torch.float32, dev)
-        return self.model.encode(_as_tensor(points, torch.float32, dev), wh, *self._prev(prev_wrench, prev_action))
-
-    def _prev(self, prev_wrench: Any, prev_action: Any) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        dev = self.device
-        return tuple(None if v is None else _as_tensor(v, torch.float32, dev) for v in (prev_wrench, prev_action))
-
-    @torch.no_grad()
-    def step(self, z: Any, a: Any) -> tuple[torch.Tensor, torch.Tensor]:
-        """z_next, delta_a = f(z, a). z (B, latent); a (B, 6) [m, rad] in E_t -> (B, latent), (B, 6)."""
-        dev = self.device
-        return self.model.step(_as_tensor(z, torch.float32, dev), _as_tensor(a, torch.float32, dev))
-
-    @torch.no_grad()
-    def decode(self, z: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """contact_logit (...), line (..., 2, 3) m in E_t, wrench (..., 6) N, N·m = d(z)."""
-        return self.model.decode(_as_tensor(z, torch.float32, self.device))
-
-    @staticmethod
-    def contact_prob(contact_logit: torch.Tensor) -> torch.Tensor:
-        """Likelihood of contact from a :meth:`decode` logit."""
-        return torch.sigmoid(contact_logit)
-
-    @torch.no_grad()
-    def unroll(self, state: Any, actions: Any, X_WE0: Any = None) -> dict[str, torch.Tensor]:
-        """Planning-interface unroll; see :meth:`ContactDynamicsModel.unroll` for the keys."""
-        dev = self.device
-        X = None if X_WE0 is None else _as_tensor(X_WE0, torch.float64, dev)
-        return self.model.unroll(_as_tensor(state, torch.float32, dev), _as_tensor(actions, torch.float32, dev), X)
-
-    @torch.no_grad()
-    def rollout(self, points: Any, wrench_hist: Any, actions: Any, X_WE0: Any = None,
-                prev_wrench: Any = None, prev_action: Any = None) -> dict[str, torch.Tensor]:
-        """``unroll(encode(points, wrench_hist, prev_wrench, prev_action), actions, X_WE0)``; poses from
-        identity without X_WE0."""
-        dev = self.device
-        wh = None if wrench_hist is None or not self.cfg.uses_wrench else _as_tensor(wrench_hist, torch.float32, dev)
-        X = None if X_WE0 is None else _as_tensor(X_WE0, torch.float64, dev)
-        return self.model.rollout(_as_tensor(points, torch.float32, dev), wh,
-                                  _as_tensor(actions, torch.float32, dev), X, *self._prev(prev_wrench, prev_action))
-
-    # -- the service's predict ---------------------------------------------------
-
-    def run(self, module: str, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """One service call: ``module`` in rollout | encoder | dynamics | decoder, validated inputs.
-
-        Returns numpy arrays named as the module's output spec in config.json.
-        """
-        if module == "rollout":
-            out = self.rollout(inputs["points"], inputs.get("wrench_hist"), inputs["actions"], inputs.get("X_WE0"),
-                               inputs.get("prev_wrench"), inputs.get("prev_action"))
-            keys = [s["name"] for s in self.config["predict"]["outputs"]]
-            return {k: out[k].cpu().numpy() for k in keys}
-        if module == "encoder":
-            z = self.encode(inputs["points"], inputs.get("wrench_hist"), inputs.get("prev_wrench"),
-                            inputs.get("prev_action"))
-            return {"z": z.cpu().numpy()}
-        if module == "dynamics":
-            z_next, delta_a = self.step(inputs["z"], inputs["a"])
-            return {"z_next": z_next.cpu().numpy(), "delta_a": delta_a.cpu().numpy()}
-        if module == "decoder":
-            logit, line, wrench = self.decode(inputs["z"])
-            return {"contact_logit": logit.cpu().numpy(), "line": line.cpu().numpy(),
-                    "wrench": wrench.cpu().numpy()}
-        raise SchemaError(f"module: {module!r} is not one of rollout, {', '.join(MODULES)}")
-
-    def __repr__(self) -> str:
-        ident = f"{self.name}:{self.version}" if self.name else "(directory)"
-        return f"ContactDynamicsPredictor({ident}, variant={self.cfg.variant}, latent={self.cfg.latent})"
 
 
 class OnnxContactDynamicsRunner:
@@ -198,6 +62,7 @@ class OnnxContactDynamicsRunner:
     Same ``run(module, inputs)`` contract and ``config`` / ``name`` /
     ``version`` attributes as :class:`ContactDynamicsPredictor`; poses are
     propagated in float64 numpy (:mod:`contactkit.geometry.transforms`).
+    Needs onnxruntime and numpy only: it never imports torch.
     """
 
     family = FAMILY
@@ -209,7 +74,12 @@ class OnnxContactDynamicsRunner:
         import onnxruntime as ort
 
         self.config, self.name, self.version = dict(config), name, version
-        self.cfg = ContactDynamicsConfig.from_dict(self.config["model_config"])
+        # The typed ContactDynamicsConfig lives in a torch module; the rollout needs only the variant.
+        variant = (self.config.get("model_config") or {}).get("variant", "full")
+        if variant not in VARIANTS:
+            raise SchemaError(f"model_config.variant: {variant!r} is not one of {VARIANTS}")
+        self.variant = variant
+        self.has_offset = variant != "no_offset"
         opts = ort.SessionOptions()
         opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
         self.sessions = {}
@@ -254,7 +124,7 @@ class OnnxContactDynamicsRunner:
             return X
 
         step = T_of(actions.astype(np.float64))
-        if self.cfg.has_offset:
+        if self.has_offset:
             step = step @ T_of(delta_a.astype(np.float64))
         X_WE0 = inputs.get("X_WE0")
         poses = [np.broadcast_to(np.eye(4), (B, 4, 4)) if X_WE0 is None else X_WE0.astype(np.float64)]
@@ -287,8 +157,9 @@ class ContactDynamicsServe(ServeFamily):
     MAX_SIZES = {"n_points": 65536, "n_wrench_hist": 1024, "latent": MAX_WIDTH, "wrench_embed": MAX_WIDTH,
                  "action_embed": MAX_WIDTH, "tool_keypoints": 1024}
 
-    def _config(self, model_config) -> ContactDynamicsConfig:
-        """The typed config, every width and size checked against the serving limits first."""
+    def _check_limits(self, model_config) -> None:
+        """Every width, depth and size of config.json's ``model_config`` against the serving limits
+        (plain dict checks: no torch)."""
         if not isinstance(model_config, Mapping):
             raise SchemaError("model_config: must be an object")
         for key, value in model_config.items():
@@ -300,20 +171,29 @@ class ContactDynamicsServe(ServeFamily):
                         raise SchemaError(f"model_config.{key}[{i}] = {w} is over the width limit of {MAX_WIDTH}")
             elif key in self.MAX_SIZES and isinstance(value, int) and value > self.MAX_SIZES[key]:
                 raise SchemaError(f"model_config.{key} = {value} is over the limit of {self.MAX_SIZES[key]}")
-        try:
-            return ContactDynamicsConfig.from_dict(dict(model_config))
-        except SchemaError as exc:
-            raise SchemaError(f"model_config: {exc}") from exc
-        except (TypeError, ValueError) as exc:
-            raise SchemaError(f"model_config: not a ContactDynamicsConfig ({exc})") from exc
+        variant = model_config.get("variant", "full")
+        if variant not in VARIANTS:
+            raise SchemaError(f"model_config.variant: {variant!r} is not one of {VARIANTS}")
+
+    def _config(self, model_config):
+        """The typed ``ContactDynamicsConfig`` (needs torch), every width and size checked against the
+        serving limits first."""
+        self._check_limits(model_config)
+        return _torch_half().typed_config(model_config)
 
     def check_model(self, model_config, weight_shapes) -> None:
         """Limits, then the shapes of the model the config declares (built on the meta device: no
-        memory) against the weights' header: names and shapes must match exactly."""
+        memory) against the weights' header: names and shapes must match exactly.
+
+        Without torch (the ``serve`` extra alone) only the limits and the weights' total are checked:
+        nothing is then built from ``model_config`` (the ONNX graphs hold their own weights), and the
+        declared shapes come from building the torch module."""
         check_weight_total(weight_shapes)
-        cfg = self._config(model_config)
-        with torch.device("meta"):
-            declared = {k: list(v.shape) for k, v in ContactDynamicsModel(cfg).state_dict().items()}
+        if not torch_available():
+            self._check_limits(model_config)
+            return
+        half = _torch_half()
+        declared = half.declared_shapes(self._config(model_config))
         check_weight_total(declared)
         missing = sorted(set(declared) - set(weight_shapes))
         unexpected = sorted(set(weight_shapes) - set(declared))
@@ -326,15 +206,11 @@ class ContactDynamicsServe(ServeFamily):
                                   f"{list(weight_shapes[k])} in the weights, {shape} in model_config")
 
     def build(self, model_config, state_dict):
+        half = _torch_half()
         self.check_model(model_config, {k: tuple(v.shape) for k, v in dict(state_dict).items()})
-        model = ContactDynamicsModel(self._config(model_config))
-        missing, unexpected = model.load_state_dict(dict(state_dict), strict=False)
-        if missing or unexpected:
-            raise SchemaError(f"model.safetensors does not match model_config: missing {sorted(missing)[:3]}, "
-                              f"unexpected {sorted(unexpected)[:3]}")
-        return model.eval()
+        return half.build_model(self._config(model_config), state_dict)
 
-    def _obs_specs(self, cfg: ContactDynamicsConfig) -> list[dict]:
+    def _obs_specs(self, cfg) -> list[dict]:
         specs = [tensor_spec("points", ["B", "P", 3], units="m", frame="E",
                              doc="tool point cloud in the current end-effector frame (clipped around E)")]
         if cfg.uses_wrench:
@@ -348,51 +224,10 @@ class ContactDynamicsServe(ServeFamily):
                                          doc="the previous commanded motion a_{t-1} (at rest: zeros)"))
         return specs
 
-    def modules(self, model: ContactDynamicsModel) -> list[ExportModule]:
-        cfg = model.cfg
-        L = cfg.state_dim  # the state z: the latent, and the table plane with table_state
-        obs = self._obs_specs(cfg)
-        z_spec = lambda name, doc: tensor_spec(name, ["B", L], doc=doc)  # noqa: E731
+    def modules(self, model) -> list[ExportModule]:
+        return _torch_half().export_modules(self._obs_specs(model.cfg), model)
 
-        def obs_example(s):
-            g = torch.Generator().manual_seed(int(s.get("seed", 0)))
-            points = torch.randn(s["B"], s["P"], 3, generator=g) * 0.05
-            if not cfg.uses_wrench:
-                return (points,)
-            hist = torch.randn(s["B"], cfg.n_wrench_hist, 6, generator=g) * 2.0
-            if not cfg.prev_step:
-                return points, hist
-            return points, hist, hist[:, -1] + 0.5, torch.randn(s["B"], 6, generator=g) * 0.005
-
-        def z_example(s):
-            g = torch.Generator().manual_seed(int(s.get("seed", 0)) + 1)
-            return (torch.randn(s["B"], L, generator=g),)
-
-        def step_example(s):
-            g = torch.Generator().manual_seed(int(s.get("seed", 0)) + 2)
-            return torch.randn(s["B"], L, generator=g), torch.randn(s["B"], 6, generator=g) * 0.01
-
-        return [
-            ExportModule("encoder", _Encoder(model), obs, [z_spec("z", "latent state z_0")], obs_example),
-            ExportModule(
-                "dynamics", _Dynamics(model),
-                [z_spec("z", "latent state z_t"),
-                 tensor_spec("a", ["B", 6], units="m, rad", frame="E_t",
-                             doc="commanded action [translation, axis-angle]; X_WE(t) · T(a) is the command")],
-                [z_spec("z_next", "latent state z_{t+1}"),
-                 tensor_spec("delta_a", ["B", 6], units="m, rad", frame="E_t · T(a_t)",
-                             doc="predicted realised-motion offset Δa_{t+1} (zeros for no_offset)")],
-                step_example),
-            ExportModule(
-                "decoder", _Decoder(model), [z_spec("z", "latent state")],
-                [tensor_spec("contact_logit", ["B"], doc="logit of binary contact c_b (sigmoid = likelihood)"),
-                 tensor_spec("line", ["B", 2, 3], units="m", frame="E",
-                             doc="contact line endpoints c_l in the step's end-effector frame"),
-                 tensor_spec("wrench", ["B", 6], units="N, N·m", frame="E", doc="contact wrench c_w")],
-                z_example),
-        ]
-
-    def predict_spec(self, model: ContactDynamicsModel) -> dict[str, list[dict]]:
+    def predict_spec(self, model) -> dict[str, list[dict]]:
         cfg = model.cfg
         inputs = self._obs_specs(cfg) + [
             tensor_spec("actions", ["B", "T", 6], units="m, rad", frame="E_t",
@@ -412,8 +247,8 @@ class ContactDynamicsServe(ServeFamily):
         ]
         return {"inputs": inputs, "outputs": outputs}
 
-    def predictor(self, model, config, name=None, version=None) -> ContactDynamicsPredictor:
-        return ContactDynamicsPredictor(model, config, name=name, version=version)
+    def predictor(self, model, config, name=None, version=None):
+        return _torch_half().ContactDynamicsPredictor(model, config, name=name, version=version)
 
     def onnx_runner(self, model_dir, config, name=None, version=None) -> OnnxContactDynamicsRunner:
         return OnnxContactDynamicsRunner(model_dir, config, name=name, version=version)

@@ -103,18 +103,20 @@ class ModelCache:
     @staticmethod
     def _load(load_dir, path: Path, name: str, version: int) -> Any:
         # onnxruntime when the export has graphs and the family a runner: about 2x less time per
-        # request than torch eager for one observation; otherwise the torch predictor.
+        # request than torch eager for one observation, and no torch needed (the `serve` extra alone);
+        # otherwise the torch predictor, which needs torch (the `export` extra).
+        from contactkit.serve.runtime import has_onnx
+
         config = json.loads((path / S.CONFIG_FILE).read_text())
         # The declared model checked against the limits and the weights' header before anything is
         # built: a config that declares a huge network fails here, for this model alone.
         F.check_export(path, config)
-        has_onnx = all("onnx" in m for m in config.get("modules", {}).values()) and config.get("modules")
-        if has_onnx:
+        if has_onnx(config):
             try:
                 return load_dir(path, verify=False, name=name, version=version, backend="onnx")
             except NotImplementedError:
                 pass
-        return load_dir(path, verify=False, name=name, version=version)
+        return load_dir(path, verify=False, name=name, version=version, backend="torch")
 
     def loaded(self, name: str, version: int) -> bool:
         """Whether name:version is loaded (versions are immutable, so it needs no store check)."""
@@ -631,7 +633,10 @@ def _bound(specs, inputs) -> dict[str, int]:
 
 
 def _set_threads() -> None:
-    """One torch thread per core this process may run on (the service is often pinned)."""
+    """One torch thread per core this process may run on (the service is often pinned); nothing
+    without torch (onnxruntime sessions set their own threads)."""
+    if not F.torch_available():
+        return
     try:
         import torch
 
