@@ -5,6 +5,7 @@ while recording a failure. Each costs its unit, never the run, and never the dri
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import json
 import os
 import signal
@@ -36,6 +37,7 @@ class HostileStage(Stage):
         tmp.write_text("half")  # staging exists when the worker dies
         uid = unit.id
         if uid.startswith("segv"):
+            faulthandler.disable()  # this crash is the test's: no traceback in the suite's output
             ctypes.string_at(0)  # a real segfault: a NULL read
         if uid.startswith("abort"):
             os.abort()
