@@ -65,11 +65,13 @@ def _contact_line_parser() -> argparse.ArgumentParser:
                    help="end-effector pose in world, JSON 4x4; default: box centred on the points above the table")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="labeler config override, e.g. --set band_max=0.005 (see docs/labelers.md)")
+    p.add_argument("--png", metavar="OUT.png",
+                   help="also draw the scan (subsampled), the table plane and the line found into a PNG")
     return p
 
 
 def contact_line_main(argv: list[str]) -> int:
-    """``contactkit label contact-line SCAN.ply [--units mm|m] [--X-WS FILE] [--X-WE FILE]``.
+    """``contactkit label contact-line SCAN.ply [--units mm|m] [--X-WS FILE] [--X-WE FILE] [--png OUT]``.
 
     Returns 0 after printing the label, 2 on a usage error or an unreadable,
     missing or empty scan (one line on stderr).
@@ -95,6 +97,10 @@ def contact_line_main(argv: list[str]) -> int:
         if X_WS is not None:
             points_W = transform_points(X_WS, points_W)
         label = label_contact_line(points_W, X_WE, None, cfg)
+        if args.png:
+            from contactkit.datasets.viz import plot_contact_line
+
+            plot_contact_line(points_W, label, Path(args.png))
     except ContactkitError as exc:
         print(f"contactkit: error: {exc}", file=sys.stderr)
         return 2

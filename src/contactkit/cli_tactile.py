@@ -144,7 +144,7 @@ def datasets_export_lerobot(args) -> int:
 
 
 def datasets_viz(args) -> int:
-    """Picture of one step of a shear dataset: annotated views + tactile frames with arrows (PNG)."""
+    """Picture of one sample of a dataset of any kind (PNG): shear views + tactile arrows, poses, clouds, meshes."""
     from contactkit.datasets.viz import render_step
 
     out = render_step(Path(args.dataset), args.episode, args.step, Path(args.out))

@@ -285,3 +285,61 @@ def test_view_without_rerun_names_the_viz_extra(ndcf, tmp_path, capsys, monkeypa
     assert cli_main(["datasets", "view", str(ndcf), "--episode", "press_0", "--out", str(tmp_path / "x.rrd")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "contactkit[viz]" in err
+
+
+# --------------------------------------------------------------------------- datasets viz, label contact-line --png
+
+
+def _png(path: Path) -> np.ndarray:
+    from matplotlib.image import imread
+
+    assert path.stat().st_size > 20_000
+    return imread(path)
+
+
+def _red_pixels(img: np.ndarray) -> int:
+    """Pixels of matplotlib's tab:red (the contact lines)."""
+    rgb = img[..., :3].astype(np.float64)
+    return int((np.abs(rgb - np.array([0.839, 0.153, 0.157])).max(-1) < 0.06).sum())
+
+
+@pytest.mark.parametrize("kind", ["ft_pose", "contact_dynamics", "ndcf", "shear"])
+def test_viz_writes_a_png_of_one_sample_of_every_kind(kind, request, tmp_path):
+    ds = {"ft_pose": lambda: request.getfixturevalue("spatula")["ft_pose"],
+          "contact_dynamics": lambda: request.getfixturevalue("spatula")["contact_dynamics"],
+          "ndcf": lambda: request.getfixturevalue("ndcf"),
+          "shear": lambda: request.getfixturevalue("shear")}[kind]()
+    ep, n = _episode(ds)
+    png = tmp_path / f"{kind}.png"
+    assert cli_main(["datasets", "viz", str(ds), "--episode", ep, "--step", str(n - 1), "--out", str(png)]) == 0
+    img = _png(png)
+    assert img.ndim == 3 and img.shape[0] >= 400 and img.shape[1] >= 600 and img[..., :3].std() > 0.05
+    if kind == "ndcf":  # the contact faces and patch are drawn red
+        assert _red_pixels(img) > 200
+
+
+def test_viz_refuses_a_step_the_episode_does_not_have(spatula, tmp_path, capsys):
+    ds = spatula["ft_pose"]
+    ep, n = _episode(ds)
+    assert cli_main(["datasets", "viz", str(ds), "--episode", ep, "--step", str(n + 5),
+                     "--out", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"no step {n + 5}" in err
+
+
+def test_label_contact_line_png_draws_the_line_when_there_is_one(spatula, tmp_path, capsys):
+    import json
+
+    drawn = {}
+    for scan in spatula["scans"]:
+        png = tmp_path / f"{scan.stem}.png"
+        assert cli_main(["label", "contact-line", str(scan), "--png", str(png)]) == 0
+        out = capsys.readouterr().out.strip().splitlines()
+        assert len(out) == 1  # stdout is still the one JSON line
+        drawn.setdefault(json.loads(out[0])["contact"], png)
+        if len(drawn) == 2:
+            break
+    assert set(drawn) == {True, False}, "the fixture episode should have scans in and out of contact"
+    with_line, without = _png(drawn[True]), _png(drawn[False])
+    assert with_line.shape[0] >= 400 and with_line.shape[1] >= 800
+    assert _red_pixels(with_line) > 100 and _red_pixels(without) < 10

@@ -1,24 +1,53 @@
-"""Pictures of a ``shear`` dataset: one step's annotated views and tactile frames (``contactkit datasets viz``).
+"""Pictures of one sample of a dataset, one renderer per kind (``contactkit datasets viz``), and of one labelled scan.
 
-For looking at what a VLA will be fine-tuned on (thesis Fig. 7.2): the top
-row holds the step's annotated camera views side by side, the bottom row
-each GelSight frame with its pooled shear drawn as arrows from the cell
-centres (colour graded on the same scale as the views: 0 .. clip x p95).
+Static PNGs for the docs and for a quick look without a viewer
+(``contactkit datasets view`` is the interactive counterpart). Each kind
+has one renderer in :data:`RENDERERS` (filled by :func:`renderer`):
+
+- ``shear`` (thesis Fig. 7.2): the top row holds the step's annotated camera
+  views side by side, the bottom row each GelSight frame with its pooled
+  shear drawn as arrows from the cell centres (colour graded on the same
+  scale as the views: 0 .. clip x p95);
+- ``ft_pose``: the episode's end-effector path with the step's pose (axes)
+  and force, beside the episode's wrench with the step marked;
+- ``contact_dynamics``: the window's first cloud in E_t with its contact
+  line label, beside that step's wrench;
+- ``ndcf``: the deformed mesh with its contact faces, the contact patch seen
+  from below, and the partial cloud coloured by camera.
+
+:func:`plot_contact_line` draws a scan, its table plane and the contact line
+the labeler found (``contactkit label contact-line --png``).
+
 Reads the shards directly (tar members), so it needs nothing but the
-dataset directory.
+dataset directory; the matplotlib pictures use the headless Agg canvas.
 """
 
 from __future__ import annotations
 
 import tarfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from contactkit.datasets.shards import decode_member, read_manifest, sample_key
-from contactkit.errors import ContactkitError
+from contactkit.errors import ContactkitError, require
 
-__all__ = ["read_sample", "render_step", "compose_step"]
+__all__ = ["read_sample", "render_step", "compose_step", "RENDERERS", "renderer", "plot_contact_line"]
+
+#: ``fn(dataset_dir, manifest, episode_id, step, out_png)`` per kind: write the PNG of one sample.
+RenderFn = Callable[[Path, dict, str, int, Path], None]
+RENDERERS: dict[str, RenderFn] = {}
+
+
+def renderer(kind: str) -> Callable[[RenderFn], RenderFn]:
+    """Register the PNG renderer of dataset kind ``kind``."""
+
+    def register(fn: RenderFn) -> RenderFn:
+        RENDERERS[kind] = fn
+        return fn
+
+    return register
 
 
 def read_sample(dataset_dir: Path, episode_id: str, step: int) -> tuple[dict[str, np.ndarray], str]:
@@ -86,14 +115,11 @@ def compose_step(sample: dict[str, np.ndarray], p95_px: float, clip_factor: floa
     return np.concatenate(rows, axis=0)
 
 
-def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) -> Path:
-    """Write the picture of one step of a ``shear`` dataset as a PNG; returns its path."""
+@renderer("shear")
+def render_shear(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """Annotated views on top, tactile frames with shear arrows below (cv2)."""
     import cv2
 
-    dataset_dir = Path(dataset_dir)
-    manifest = read_manifest(dataset_dir)
-    if manifest.get("kind") != "shear":
-        raise ContactkitError(f"{dataset_dir}: dataset kind is {manifest.get('kind')!r}; viz draws kind shear")
     sample, _ = read_sample(dataset_dir, episode_id, step)
     sec = manifest.get("shear") or {}
     task = (sec.get("episodes") or {}).get(episode_id, {}).get("task")
@@ -102,8 +128,260 @@ def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) ->
         mags = [np.linalg.norm(sample[f"shear_{s}"], axis=-1) for s in ("left", "right") if f"shear_{s}" in sample]
         p95 = float(np.percentile(np.concatenate([m.ravel() for m in mags]), 95)) if mags else 1.0
     img = compose_step(sample, max(float(p95), 1e-3), float(sec.get("clip_factor", 2.0)))
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_png), np.ascontiguousarray(img[..., ::-1])):
         raise ContactkitError(f"{out_png}: could not write the PNG")
+
+
+# --------------------------------------------------------------------------- matplotlib pictures
+
+
+def _figure(width: float, height: float):
+    """A matplotlib Figure on the headless Agg canvas (no pyplot, no global backend)."""
+    require("matplotlib", "train")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, out_png: Path) -> None:
+    try:
+        fig.savefig(out_png, format="png")
+    except OSError as exc:
+        raise ContactkitError(f"{out_png}: could not write the PNG ({exc.strerror or exc})") from None
+
+
+def _subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most n points, evenly strided (deterministic)."""
+    points = np.asarray(points)
+    if len(points) <= n:
+        return np.arange(len(points))
+    return np.linspace(0, len(points) - 1, n).astype(np.int64)
+
+
+def _equal_3d(ax, points: np.ndarray) -> None:
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not len(pts):
+        return
+    lo, hi = pts.min(0), pts.max(0)
+    c, r = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3)
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
+
+
+def _axes_triad(ax, X: np.ndarray, length: float) -> None:
+    for i, color in enumerate(("tab:red", "tab:green", "tab:blue")):
+        o, d = X[:3, 3], X[:3, i] * length
+        ax.plot([o[0], o[0] + d[0]], [o[1], o[1] + d[1]], [o[2], o[2] + d[2]], color=color, lw=2)
+
+
+def _index_of(steps: list[int], step: int, episode_id: str, dataset_dir: Path) -> int:
+    if step not in steps:
+        raise ContactkitError(f"{dataset_dir}: episode {episode_id!r} has no step {step}; steps 0..{len(steps) - 1}")
+    return steps.index(step)
+
+
+@renderer("ft_pose")
+def render_ft_pose(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """The episode's path with the step's pose and force; the episode's wrench with the step marked."""
+    from contactkit.datasets.view import WRENCH_NAMES, read_episode
+
+    ep = read_episode(dataset_dir, episode_id)
+    k = _index_of(ep.steps, step, episode_id, dataset_dir)
+    X = np.stack([s["X_WE"] for s in ep.samples])
+    w = np.stack([s["wrench"] for s in ep.samples]).astype(np.float64)
+    t = (np.array([int(s["t_ns"]) for s in ep.samples]) - int(ep.samples[0]["t_ns"])) / 1e9
+    fig = _figure(10, 4.2)
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    p = X[:, :3, 3]
+    ax.plot(p[:, 0], p[:, 1], p[:, 2], color="tab:gray", lw=1)
+    span = max(float(np.ptp(p, axis=0).max()), 0.05)
+    _axes_triad(ax, X[k], 0.25 * span)
+    f = w[k, :3]
+    fn = float(np.linalg.norm(f))
+    if fn > 0:
+        d = f / fn * 0.4 * span  # direction in F, drawn at E (the F/T frame sits at the wrist)
+        ax.quiver(*p[k], *(X[k, :3, :3] @ d), color="tab:orange", lw=2)
+    _equal_3d(ax, np.r_[p, p[k:k + 1] + span * 0.4])
+    ax.set_title(f"X_WE at step {step}; force |f| = {fn:.2f} N (orange)", fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax2 = fig.add_subplot(1, 2, 2)
+    for i, name in enumerate(WRENCH_NAMES[:3]):
+        ax2.plot(t, w[:, i], label=f"{name} [N]")
+    ax3 = ax2.twinx()
+    for i, name in enumerate(WRENCH_NAMES[3:], start=3):
+        ax3.plot(t, w[:, i], ls="--", label=f"{name} [N*m]")
+    ax2.axvline(t[k], color="k", lw=1)
+    ax2.set_xlabel("time since the episode's first sample [s]")
+    ax2.set_title(f"{episode_id}: wrench (forces solid, torques dashed)", fontsize=9)
+    h1, l1 = ax2.get_legend_handles_labels()
+    h2, l2 = ax3.get_legend_handles_labels()
+    ax2.legend(h1 + h2, l1 + l2, fontsize=7, ncol=2, loc="best")
+    fig.tight_layout()
+    _save(fig, out_png)
+
+
+@renderer("contact_dynamics")
+def render_contact_dynamics(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """The window's first cloud in E_t with the label line; that step's wrench."""
+    from contactkit.datasets.view import WRENCH_NAMES
+
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    pts = np.asarray(s["points"][0], np.float64)
+    pts = pts[_subsample(pts, 3000)]
+    fig = _figure(10, 4.2)
+    ax = fig.add_subplot(1, 2, 1, projection="3d", computed_zorder=False)  # the line on top
+    ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], cmap="viridis", s=2, depthshade=False)
+    _axes_triad(ax, np.eye(4), 0.03)
+    contact = bool(s["contact"][0])
+    if contact:
+        line = np.asarray(s["line"][0], np.float64)
+        ax.plot(line[:, 0], line[:, 1], line[:, 2], color="tab:red", lw=4, label="contact line (label)", zorder=5)
+        ax.legend(fontsize=8, loc="upper left")
+    _equal_3d(ax, pts)
+    ax.set_title(f"window {int(s['step'])}: cloud in E_t ({len(s['points'][0])} points), "
+                 f"{'contact' if contact else 'no contact'}", fontsize=9)
+    ax.set_xlabel("x_E [m]")
+    ax.set_ylabel("y_E [m]")
+    ax.set_zlabel("z_E [m]")
+    ax2 = fig.add_subplot(1, 2, 2)
+    w = np.asarray(s["wrench"][0], np.float64)
+    ax2.bar(range(6), w, color=["tab:blue"] * 3 + ["tab:purple"] * 3)
+    ax2.set_xticks(range(6), [f"{n}\n[{'N' if n[0] == 'f' else 'N*m'}]" for n in WRENCH_NAMES])
+    ax2.axhline(0, color="k", lw=0.5)
+    T = len(s["contact"])
+    ax2.set_title(f"wrench c_w in E_t; window of {T} steps, contact " + "".join("1" if c else "0" for c in s["contact"]),
+                  fontsize=9)
+    fig.tight_layout()
+    _save(fig, out_png)
+
+
+@renderer("ndcf")
+def render_ndcf(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """Deformed mesh with contact faces, the contact patch from below, the partial cloud by camera."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from contactkit.datasets.view import CAMERA_PALETTE, CONTACT_RGB, _mesh_contact_colors
+
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    verts = np.asarray(s["mesh_vertices"], np.float64)
+    tris = np.asarray(s["mesh_triangles"], np.int64)
+    surface, contact = np.asarray(s["surface_points"], np.float64), np.asarray(s["surface_contact"], bool)
+    # a face is in contact when the surface point nearest its centre is
+    centres = verts[tris].mean(1)
+    face_contact = np.all(_mesh_contact_colors(centres, surface, contact) == np.array(CONTACT_RGB, np.uint8), axis=1)
+    # the quarter of the sponge along z_E that holds the contact: the pressed face
+    z = surface[:, 2]
+    top = bool(contact.any() and z[contact].mean() > 0.5 * (z.min() + z.max()))
+    if len(z):
+        near = np.flatnonzero(z >= z.max() - 0.25 * np.ptp(z) if top else z <= z.min() + 0.25 * np.ptp(z))
+    else:
+        near = np.zeros(0, np.int64)
+    i = near[_subsample(near, 6000)]
+    fig = _figure(13, 4.4)
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    colors = np.where(face_contact[:, None], np.array([0.9, 0.25, 0.15, 1.0]), np.array([0.75, 0.78, 0.85, 1.0]))
+    ax.add_collection3d(Poly3DCollection(verts[tris], facecolors=colors, edgecolors=(0, 0, 0, 0.08), linewidths=0.2))
+    _equal_3d(ax, verts)
+    ax.view_init(elev=35 if top else -35, azim=-60)  # looking at the pressed face
+    ax.set_title(f"deformed mesh ({len(tris)} faces), contact in red", fontsize=9)
+    ax2 = fig.add_subplot(1, 3, 2)
+    ax2.scatter(surface[i, 0], surface[i, 1], c=np.where(contact[i], "tab:red", "lightgray"), s=2)
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("x_E [m]")
+    ax2.set_ylabel("y_E [m]")
+    ax2.set_title(f"pressed face ({'top' if top else 'bottom'} quarter along z_E): {int(contact.sum())} of "
+                  f"{len(contact)} points in contact\ncontact area {float(s['contact_area']) * 1e4:.2f} cm^2",
+                  fontsize=9)
+    ax3 = fig.add_subplot(1, 3, 3, projection="3d")
+    partial = np.asarray(s["partial_points"], np.float64)
+    j = _subsample(partial, 4000)
+    cams = np.asarray(s["partial_camera"], np.int64)[j] % len(CAMERA_PALETTE)
+    ax3.scatter(partial[j, 0], partial[j, 1], partial[j, 2], c=CAMERA_PALETTE[cams] / 255.0, s=2, depthshade=False)
+    _equal_3d(ax3, verts)
+    f = np.asarray(s["wrench"], np.float64)[:3]
+    ax3.set_title(f"partial cloud by camera; |f| = {np.linalg.norm(f):.1f} N", fontsize=9)
+    fig.suptitle(f"{episode_id} copy {step} (rotation {int(s['rotation'])}"
+                 f"{', mirrored' if bool(s['mirrored']) else ''})", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _save(fig, out_png)
+
+
+def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) -> Path:
+    """Write the picture of one sample of a dataset (any kind in :data:`RENDERERS`) as a PNG; returns its path."""
+    dataset_dir = Path(dataset_dir)
+    manifest = read_manifest(dataset_dir)
+    kind = manifest.get("kind")
+    fn = RENDERERS.get(kind)
+    if fn is None:
+        raise ContactkitError(f"{dataset_dir}: no picture for dataset kind {kind!r}; kinds: {', '.join(sorted(RENDERERS))}")
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fn(dataset_dir, manifest, episode_id, int(step), out_png)
+    return out_png
+
+
+# --------------------------------------------------------------------------- a labelled scan
+
+
+def plot_contact_line(points_W: np.ndarray, label, out_png: Path, max_points: int = 6000) -> Path:
+    """PNG of a scan (subsampled), its fitted table plane and the contact line (``label contact-line --png``).
+
+    label: the :class:`~contactkit.pipeline.labelers.contact_line.ContactLineLabel` of the scan.
+    Drawn in the table's frame (u, v in the plane, height along its normal), whatever the scan's
+    frame: a 3D view with the plane as a grey rectangle, and the view along the normal. Points are
+    coloured by their height above the table, the line is red.
+    """
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from contactkit.geometry.planes import plane_basis
+
+    pts = np.asarray(points_W, np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    R = plane_basis(label.plane)  # columns u, v, n
+    origin = pts.mean(0) - (pts.mean(0) @ R[:, 2] + float(label.plane[3])) * R[:, 2]  # on the plane
+    q = (pts - origin) @ R  # (u, v, height above the table)
+    near = np.flatnonzero(q[:, 2] < 0.03)  # the table and what is within 3 cm of it: walls and arms are off
+    sub = near[_subsample(near, max_points)]
+    Q = q[sub]
+    line = None if label.line_W is None else (np.asarray(label.line_W, np.float64) - origin) @ R
+    hmax = max(10.0, float(np.percentile(Q[:, 2] * 1e3, 99)) if len(Q) else 10.0)
+    fig = _figure(11, 4.6)
+    ax = fig.add_subplot(1, 2, 1, projection="3d", computed_zorder=False)  # the line on top
+    if len(Q):
+        lo, hi = Q[:, :2].min(0), Q[:, :2].max(0)
+        ax.add_collection3d(Poly3DCollection([[(lo[0], lo[1], 0), (hi[0], lo[1], 0), (hi[0], hi[1], 0),
+                                               (lo[0], hi[1], 0)]], facecolors=(0.5, 0.5, 0.5, 0.2),
+                                             edgecolors="gray"))
+    sc = ax.scatter(Q[:, 0], Q[:, 1], Q[:, 2], c=Q[:, 2] * 1e3, cmap="viridis", s=1.5, depthshade=False,
+                    vmin=-2, vmax=hmax)
+    fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.12, label="height above the table [mm]")
+    if line is not None:
+        ax.plot(line[:, 0], line[:, 1], line[:, 2], color="tab:red", lw=4, label="contact line", zorder=5)
+        ax.legend(fontsize=8, loc="upper left")
+    _equal_3d(ax, Q if len(Q) else q)
+    ax.set_xlabel("u [m]")
+    ax.set_ylabel("v [m]")
+    ax.set_zlabel("height [m]")
+    ax.set_title(f"scan ({len(sub)} of {len(pts)} points), table plane (grey), line", fontsize=9)
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.scatter(Q[:, 0], Q[:, 1], c=Q[:, 2] * 1e3, cmap="viridis", s=1.5, vmin=-2, vmax=hmax)
+    if line is not None:
+        ax2.plot(line[:, 0], line[:, 1], color="tab:red", lw=3)
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("u (table) [m]")
+    ax2.set_ylabel("v (table) [m]")
+    state = "contact" if label.contact else "no contact"
+    ax2.set_title(f"along the table normal: {state}, {label.n_points} points in the line's cluster", fontsize=9)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    _save(fig, out_png)
     return out_png
