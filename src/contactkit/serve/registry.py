@@ -311,7 +311,7 @@ def verify_tree(root: Path, manifest: dict) -> None:
     what = f"{manifest['name']}:{manifest['version']}"
     for rel, meta in sorted(manifest["files"].items()):
         with open_regular(Path(root), rel, what=what) as f:
-            if os.fstat(f.fileno()).st_size != meta["size"] or hashlib.file_digest(f, "sha256").hexdigest() != meta["sha256"]:
+            if os.fstat(f.fileno()).st_size != meta["size"] or S.sha256_fileobj(f) != meta["sha256"]:
                 raise IntegrityError(f"{what}: {rel} does not match its sha256 from push (tampered or corrupt); "
                                      "refusing it")
 

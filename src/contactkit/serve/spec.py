@@ -60,10 +60,16 @@ def tensor_spec(name: str, shape: Sequence[int | str], dtype: str = "float32", u
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     """Hex sha256 of a file, read in chunks."""
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
+        return sha256_fileobj(f, chunk)
+
+
+def sha256_fileobj(f: Any, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of what is left to read in binary file object ``f``, in chunks (``hashlib.file_digest``
+    is Python 3.11+; the robot PC may run 3.10)."""
+    h = hashlib.sha256()
+    while block := f.read(chunk):
+        h.update(block)
     return h.hexdigest()
 
 
