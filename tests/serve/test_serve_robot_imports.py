@@ -171,9 +171,45 @@ def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, expor
         assert np.allclose(np.asarray(got["served"]["outputs"][k]), v, atol=1e-4), k
 
 
-def test_family_modules_import_without_torch():
-    """The serve modules the robot imports (families, the family's ONNX half, runtime, registry, service,
-    the CLI) import with torch unimportable; the torch half and the export path say which extra."""
+# Names whose use needs Python 3.11+ (the robot PC may run 3.10: ROS 2 Humble).
+NEW_IN_311 = {("hashlib", "file_digest"), ("datetime", "UTC"), ("asyncio", "TaskGroup"), ("asyncio", "timeout"),
+              ("asyncio", "Runner"), ("contextlib", "chdir"), ("itertools", "batched"), ("enum", "StrEnum"),
+              ("typing", "Self"), ("typing", "LiteralString"), ("typing", "Never"), ("typing", "assert_never"),
+              ("typing", "reveal_type"), ("typing", "Required"), ("typing", "NotRequired"), ("typing", "override"),
+              ("typing", "Unpack"), ("typing", "TypeVarTuple"), ("logging", "getLevelNamesMapping")}
+NEW_MODULES_311 = {"tomllib", "wsgiref.types"}
+
+
+def py311_uses(path: str) -> list[str]:
+    """Uses of 3.11+ syntax or names in one source file (what Python 3.10 cannot run)."""
+    import ast
+
+    src = open(path, encoding="utf-8").read()
+    found = []
+    try:
+        tree = ast.parse(src, path, feature_version=(3, 10))
+    except SyntaxError as exc:
+        return [f"{path}:{exc.lineno}: {exc.msg}"]
+    for node in ast.walk(tree):
+        if type(node).__name__ == "TryStar":
+            found.append(f"{path}:{node.lineno}: except*")
+        elif isinstance(node, ast.Import):
+            found += [f"{path}:{node.lineno}: import {a.name}" for a in node.names if a.name in NEW_MODULES_311]
+        elif isinstance(node, ast.ImportFrom):
+            if node.module in NEW_MODULES_311:
+                found.append(f"{path}:{node.lineno}: from {node.module}")
+            found += [f"{path}:{node.lineno}: from {node.module} import {a.name}" for a in node.names
+                      if (node.module, a.name) in NEW_IN_311]
+        elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+            if (node.value.id, node.attr) in NEW_IN_311:
+                found.append(f"{path}:{node.lineno}: {node.value.id}.{node.attr}")
+    return found
+
+
+def test_robot_modules_import_without_torch_and_run_on_python_310():
+    """The modules the robot imports (families, the family's ONNX half, runtime, registry, service, the
+    CLI and what its parser loads) import with torch unimportable; the torch half and the export path
+    say which extra; and none of them uses 3.11+ syntax or names (test_robot_install.py runs them on 3.10)."""
     code = r"""
 import importlib.abc, sys
 class Blocker(importlib.abc.MetaPathFinder):
@@ -200,10 +236,28 @@ try:
 except MissingExtraError as exc:
     assert "contactkit[export]" in str(exc), exc
 assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
-print("ok")
+contactkit.cli.build_parser()
+import json
+print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items()
+                        if n.split(".")[0] == "contactkit" and getattr(m, "__file__", None))))
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    files = json.loads(proc.stdout.strip().splitlines()[-1])
+    names = {f.replace("\\", "/").split("/contactkit/", 1)[-1] for f in files}
+    assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli_serve.py"} <= names
+    assert "serve/family_contact_dynamics_torch.py" not in names
+    assert [u for f in files for u in py311_uses(f)] == []
+
+
+def test_the_311_check_finds_what_310_cannot_run(tmp_path):
+    bad = tmp_path / "bad.py"
+    bad.write_text("import hashlib, tomllib\nfrom typing import Self\nhashlib.file_digest\n"
+                   "try:\n    pass\nexcept* ValueError:\n    pass\n")
+    assert py311_uses(str(bad))  # except* is a syntax error for the 3.10 grammar
+    bad.write_text("import hashlib, tomllib\nfrom typing import Self\nx = hashlib.file_digest\n")
+    assert [u.split(": ", 1)[1] for u in py311_uses(str(bad))] == [
+        "import tomllib", "from typing import Self", "hashlib.file_digest"]
 
 
 def test_variants_match_the_model_config():
