@@ -1,7 +1,7 @@
 # contactkit — set-up, tests, demo and benchmarks in one place.
 #   make demo        create .venv, install everything, run the main job
 #   make test        install what the tests need, run the default suite (< 10 min on 2 cores)
-#   make test-slow   the slow tests (1 GB MCAP, reduced training runs)
+#   make test-slow   the slow tests (1 GB MCAP, reduced training runs, '.[serve]' installs on Python 3.10 and 3.12)
 #   make bench       the benchmarks; figures go to docs/benchmarks.md
 #   make verify-lerobot  load a LeRobot export back with lerobot itself (separate venv, large download)
 # Pick another torch build with TORCH, e.g.
@@ -34,7 +34,7 @@ sysdeps:
 	fi
 
 $(PY):
-	@command -v $(PYTHON) >/dev/null || { echo "needs $(PYTHON) (drake 1.51 is the last release for 3.11); set PYTHON=…" >&2; exit 1; }
+	@command -v $(PYTHON) >/dev/null || { echo "needs $(PYTHON) (the suite's Python; the package runs on 3.10+, the robot's serve extra is tested on 3.10 and 3.12); set PYTHON=…" >&2; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 
