@@ -125,19 +125,22 @@ with BackgroundServer(create_app(store, cache_dir=cache + "-service")) as url:
     body = {"inputs": {k: v.tolist() for k, v in inputs.items()}}
     resp = httpx.post(f"{url}/v1/models/spatula@production/predict", json=body, timeout=60)
     served = resp.json()
+    plain = httpx.post(f"{url}/v1/models/plain@production/predict", json=body, timeout=60)
 leaked = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED or m == "safetensors.torch")
 print(json.dumps({
     "runner": type(runner).__name__, "auto": type(auto).__name__, "by_ref": type(by_ref).__name__,
     "version": by_ref.version, "out": {k: v.tolist() for k, v in out.items()},
     "by_ref_equal": all(np.array_equal(by_ref.run("rollout", inputs)[k], v) for k, v in out.items()),
-    "torch_error": torch_error, "status": resp.status_code, "served": served, "leaked": leaked}))
+    "torch_error": torch_error, "status": resp.status_code, "served": served,
+    "plain": [plain.status_code, plain.json().get("detail", "")], "leaked": leaked}))
 """
 
 
-def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, exported):
+def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, exported, exported_v2):
     """With torch (and the training stack) unimportable: the CLI pull, load_dir(backend="onnx"), the
     default backend, load("name@alias"), a rollout and the service's predict all work and agree with
-    torch; the torch backend says which extra it needs; torch was never imported."""
+    torch; the torch backend, and the service for an export without ONNX graphs, say which extra they
+    need; torch was never imported."""
     import numpy as np
     from serve_fixtures import observation
 
@@ -146,6 +149,8 @@ def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, expor
     reg = Registry(tmp_path / "store", cache_dir=tmp_path / "c")
     reg.push(exported, "spatula")
     reg.alias("spatula", 1, "production")
+    reg.push(exported_v2, "plain")  # exported with --no-onnx: only torch runs it
+    reg.alias("plain", 1, "production")
     points, wrench, actions, X = observation(B=2, P=40, T=3, seed=5)
     inputs = {"points": points.numpy(), "wrench_hist": wrench.numpy(), "actions": actions.numpy(),
               "X_WE0": X.numpy()}
@@ -169,6 +174,8 @@ def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, expor
     assert got["served"]["version"] == 1
     for k, v in ref.items():
         assert np.allclose(np.asarray(got["served"]["outputs"][k]), v, atol=1e-4), k
+    status, detail = got["plain"]
+    assert status == 500 and "plain:1" in detail and "contactkit[export]" in detail and "no ONNX" in detail
 
 
 # Names whose use needs Python 3.11+ (the robot PC may run 3.10: ROS 2 Humble).

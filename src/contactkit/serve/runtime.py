@@ -89,8 +89,9 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
         family.check_model(config["model_config"], weight_shapes(weights))
         return family.onnx_runner(model_dir, config, name=name, version=version)
     if not torch_available():
+        hint = "or load it with backend='onnx'" if has_onnx(config) else "this export has no ONNX graphs (--no-onnx)"
         raise MissingExtraError(f"{model_dir}: the torch backend needs torch, which is not installed: "
-                                "pip install 'contactkit[export]' (or load it with backend='onnx')")
+                                f"pip install 'contactkit[export]' ({hint})")
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
