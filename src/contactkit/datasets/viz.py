@@ -257,8 +257,8 @@ def render_contact_dynamics(dataset_dir: Path, manifest: dict, episode_id: str, 
     ax2.set_xticks(range(6), [f"{n}\n[{'N' if n[0] == 'f' else 'N*m'}]" for n in WRENCH_NAMES])
     ax2.axhline(0, color="k", lw=0.5)
     T = len(s["contact"])
-    ax2.set_title(f"wrench c_w in E_t; window of {T} steps, contact " + "".join("1" if c else "0" for c in s["contact"]),
-                  fontsize=9)
+    labels = "".join("1" if c else "0" for c in s["contact"])
+    ax2.set_title(f"wrench c_w in E_t; window of {T} steps, contact {labels}", fontsize=9)
     fig.tight_layout()
     _save(fig, out_png)
 
@@ -321,7 +321,8 @@ def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) ->
     kind = manifest.get("kind")
     fn = RENDERERS.get(kind)
     if fn is None:
-        raise ContactkitError(f"{dataset_dir}: no picture for dataset kind {kind!r}; kinds: {', '.join(sorted(RENDERERS))}")
+        raise ContactkitError(f"{dataset_dir}: no picture for dataset kind {kind!r}; "
+                              f"kinds: {', '.join(sorted(RENDERERS))}")
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fn(dataset_dir, manifest, episode_id, int(step), out_png)
