@@ -129,7 +129,7 @@ with BackgroundServer(create_app(store, cache_dir=cache + "-service")) as url:
 leaked = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED or m == "safetensors.torch")
 print(json.dumps({
     "runner": type(runner).__name__, "auto": type(auto).__name__, "by_ref": type(by_ref).__name__,
-    "version": by_ref.version, "out": {k: v.tolist() for k, v in out.items()},
+    "version": by_ref.version, "repr": repr(by_ref), "out": {k: v.tolist() for k, v in out.items()},
     "by_ref_equal": all(np.array_equal(by_ref.run("rollout", inputs)[k], v) for k, v in out.items()),
     "torch_error": torch_error, "status": resp.status_code, "served": served,
     "plain": [plain.status_code, plain.json().get("detail", "")], "leaked": leaked}))
@@ -165,6 +165,7 @@ def test_onnx_path_pulls_loads_predicts_and_serves_without_torch(tmp_path, expor
     assert got["leaked"] == []
     assert got["runner"] == got["auto"] == got["by_ref"] == "OnnxContactDynamicsRunner"
     assert got["version"] == 1 and got["by_ref_equal"]
+    assert got["repr"] == "OnnxContactDynamicsRunner(spatula:1, variant=full)"
     assert (tmp_path / "robot-model" / "MANIFEST.json").is_file()
     assert set(got["out"]) == set(ref)
     for k, v in ref.items():

@@ -139,6 +139,10 @@ class OnnxContactDynamicsRunner:
         keys = [s["name"] for s in self.config["predict"]["outputs"]]
         return {k: out[k] for k in keys}
 
+    def __repr__(self) -> str:
+        ident = f"{self.name}:{self.version}" if self.name else "(directory)"
+        return f"OnnxContactDynamicsRunner({ident}, variant={self.variant})"
+
 
 class ContactDynamicsServe(ServeFamily):
     """Serving adapter of the chapter III contact-feature dynamics family."""
