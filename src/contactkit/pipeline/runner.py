@@ -612,6 +612,10 @@ class RayExecutor:
             # "local" must start an embedded Ray: with no address, ray.init joins
             # whatever cluster was started last on this machine.
             kwargs["address"] = "local" if address in (None, "", "local") else address
+            host = str(kwargs["address"]).rpartition("://")[2].rpartition(":")[0]
+            if kwargs["address"] == "local" or host in ("127.0.0.1", "localhost"):
+                # a cluster on this machine: the driver's node stays on loopback too, not the first interface
+                kwargs["_node_ip_address"] = "127.0.0.1"
             try:
                 self.ray.init(**kwargs)
             except ConnectionError as exc:
