@@ -5,7 +5,8 @@ it finds into a one-line :class:`~contactkit.errors.EpisodeError` naming the
 file, the stream and what is wrong.
 
 - :mod:`.meta`: ``episode.yaml`` (validation, defaults, calibration access).
-- :mod:`.mcap_log`: streaming ROS 2 MCAP / rosbag2 reader and message decoders.
+- :mod:`.mcap_log`: streaming ROS 2 log reader (MCAP, rosbag2 with mcap or sqlite3
+  storage) and message decoders.
 - :mod:`.ply`: Photoneo PLY scans (ASCII or binary, mm or m, NaN drop).
 - :mod:`.gelsight`: GelSight MP4 videos and their CSV frame times.
 """

@@ -59,7 +59,7 @@ class ReadBudget:
     max_cell_size: int = 64
     #: rows of one GelSight CSV (frames of its video)
     max_csv_rows: int = 1_000_000
-    #: one MCAP record (a chunk, a message, a summary record)
+    #: one MCAP record (a chunk, a message, a summary record) or one row of a rosbag2 .db3
     max_record_mb: float = 1024.0
 
     @classmethod

@@ -1,17 +1,30 @@
 """Streaming reader of a raw episode's ROS 2 log, plus message decoders.
 
 The log is ``log.mcap`` or a rosbag2 directory ``log/`` (``metadata.yaml``
-and split ``*.mcap`` files, read in the order it lists them); see
-docs/raw-format.md. Messages are decoded with ``mcap`` and
-``mcap-ros2-support`` one at a time in file order, so a log of any size is
-read in bounded memory. Every failure (truncated file, bad chunk, undecodable
-message) becomes an EpisodeError naming the file.
+and its storage files, read in the order it lists them) with the ``mcap`` or
+the ``sqlite3`` storage plugin; see docs/raw-format.md. Reading has two
+layers:
+
+- the storage layer yields each message's topic, log time, type name and
+  raw CDR bytes (:class:`RawMessage`): ``mcap`` streams MCAP files chunk by
+  chunk, every record's length checked against the bytes left and the read
+  budget; ``sqlite3`` reads ``.db3`` files through ``rosbags``, read-only, one
+  row at a time, no blob over the budget;
+- one decoder for both (:func:`decode_cdr`): CDR through the ``rosbags``
+  typestore (ROS 2 Humble definitions; the message types contactkit reads
+  are the same in every ROS 2 release since), so the two storages give the
+  same messages and the same checks downstream.
+
+A log of any size is read in bounded memory. Every failure (truncated or
+corrupt file, bad chunk, undecodable message) becomes an EpisodeError naming
+the file.
 
 The ``*_from_msg`` helpers turn decoded messages into SI numpy arrays.
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 from dataclasses import dataclass
@@ -23,6 +36,7 @@ import numpy as np
 from contactkit.errors import EpisodeError
 from contactkit.pipeline.sources.limits import (
     DEFAULT_BUDGET,
+    _size,
     ReadBudget,
     check_dir,
     check_regular,
@@ -34,6 +48,8 @@ from contactkit.pipeline.sources.limits import (
 __all__ = [
     "McapLog",
     "LogMessage",
+    "RawMessage",
+    "decode_cdr",
     "stamp_ns",
     "wrench_from_msg",
     "pose_from_msg",
@@ -42,6 +58,17 @@ __all__ = [
     "rgb_from_compressed_msg",
     "depth_from_msg",
 ]
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One message as the storage holds it: topic, type name, log time (ns), CDR bytes."""
+
+    topic: str
+    datatype: str
+    log_time_ns: int
+    data: bytes | memoryview  # CDR, with its 4-byte encapsulation header
+    file: str  # path relative to the episode dir, for error messages
 
 
 @dataclass(frozen=True)
@@ -56,11 +83,12 @@ class LogMessage:
 
 
 class McapLog:
-    """A raw episode's log: ``log.mcap`` or a rosbag2 ``log/`` directory.
+    """A raw episode's log: ``log.mcap`` or a rosbag2 ``log/`` directory (mcap or sqlite3 storage).
 
     raw_dir: the episode directory. Construction checks that the files exist
-    (and reads ``metadata.yaml``); :meth:`channels` reads each file's summary,
-    which also detects truncation (the footer is missing).
+    (and reads ``metadata.yaml``); :meth:`channels` reads each file's topics,
+    which also detects truncation (an MCAP's footer is missing, a ``.db3`` is
+    not a database).
     """
 
     def __init__(self, raw_dir: Path, budget: ReadBudget | None = None) -> None:
@@ -74,13 +102,15 @@ class McapLog:
         if has_single:
             check_regular(single, self.raw_dir, "log.mcap")
             self.label = "log.mcap"
+            self.storage = "mcap"
             self.files = [single]
         elif has_bag:
             check_dir(bag, self.raw_dir, "log/")
             self.label = "log/"
-            self.files = _rosbag2_files(self.raw_dir, bag, self.budget)
+            self.storage, self.files = _rosbag2_files(self.raw_dir, bag, self.budget)
         else:
             raise EpisodeError("no log.mcap or log/ (rosbag2 directory) in the episode")
+        self._store = (_McapStorage if self.storage == "mcap" else _Sqlite3Storage)(self.raw_dir, self.budget)
         self._channels: dict[str, str] | None = None
 
     def rel(self, path: Path) -> str:
@@ -90,64 +120,118 @@ class McapLog:
         """topic -> schema name (e.g. ``geometry_msgs/msg/WrenchStamped``) over all files."""
         if self._channels is not None:
             return self._channels
-        from mcap.reader import make_reader
-
         out: dict[str, str] = {}
         for path in self.files:
-            try:
-                with open_episode_file(self.raw_dir, self.rel(path)) as f:
-                    bounded = _Bounded(f, self.rel(path), self.budget.max_record_bytes, seekable=True)
-                    summary = make_reader(bounded).get_summary()
-            except EpisodeError:
-                raise
-            except Exception as exc:  # the mcap library raises many types for bad bytes
-                raise EpisodeError(f"{self.rel(path)}: unreadable or truncated MCAP ({_why(exc)})") from exc
-            if summary is None:
-                # A valid MCAP may omit the summary; a ros2 bag never does, and
-                # without it we cannot know the topics before streaming.
-                raise EpisodeError(f"{self.rel(path)}: MCAP has no summary section (truncated or not closed)")
-            for ch in summary.channels.values():
-                schema = summary.schemas.get(ch.schema_id)
-                name = schema.name if schema is not None else ""
-                if ch.topic in out and out[ch.topic] != name:
-                    raise EpisodeError(
-                        f"{self.label}: topic {ch.topic} has two types ({out[ch.topic]} and {name})"
-                    )
-                out[ch.topic] = name
+            for topic, name in self._store.topics(self.rel(path)):
+                if topic in out and out[topic] != name:
+                    raise EpisodeError(f"{self.label}: topic {topic} has two types ({out[topic]} and {name})")
+                out[topic] = name
         self._channels = out
         return out
 
-    def iter_messages(self, topics: set[str] | None = None) -> Iterator[LogMessage]:
-        """Decoded messages of ``topics`` (all when None), in file order.
+    def iter_raw(self, topics: set[str] | None = None) -> Iterator[RawMessage]:
+        """Undecoded messages of ``topics`` (all when None), file by file in the listed order.
 
-        File order is write order, so each topic's messages come in the order
-        the recorder wrote them; the caller checks stamps are increasing.
+        Within a file, MCAP gives write order and sqlite3 log-time order (as
+        ``ros2 bag play`` does); either way each topic's messages come in the
+        order the recorder wrote them, and the caller checks stamps increase.
         """
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
-
         for path in self.files:
-            rel = self.rel(path)
-            try:
-                with open_episode_file(self.raw_dir, rel, buffering=0) as raw:
-                    # A forward-only stream makes make_reader return its NonSeekingReader,
-                    # which decodes chunk by chunk. The SeekingReader (mcap 1.6) queues
-                    # every chunk's messages before yielding the first when
-                    # log_time_order=False, and by time otherwise: neither is bounded.
-                    # _Bounded checks each record's declared length against the bytes
-                    # left in the file and the budget before the library reads it.
-                    stream = _Bounded(io.BufferedReader(_ForwardOnly(raw), buffer_size=1 << 20), rel,
-                                      self.budget.max_record_bytes, seekable=False, size=os.fstat(raw.fileno()).st_size)
-                    reader = make_reader(stream, validate_crcs=True, decoder_factories=[DecoderFactory()])
-                    it = reader.iter_decoded_messages(
-                        topics=None if topics is None else sorted(topics), log_time_order=False
-                    )
-                    for schema, channel, message, decoded in it:
-                        yield LogMessage(channel.topic, schema.name if schema else "", message.log_time, decoded, rel)
-            except EpisodeError:
-                raise
-            except Exception as exc:
-                raise EpisodeError(f"{rel}: unreadable or truncated MCAP ({_why(exc)})") from exc
+            yield from self._store.messages(self.rel(path), topics)
+
+    def iter_messages(self, topics: set[str] | None = None) -> Iterator[LogMessage]:
+        """Decoded messages of ``topics`` (all when None), in the order of :meth:`iter_raw`."""
+        for raw in self.iter_raw(topics):
+            yield LogMessage(raw.topic, raw.datatype, raw.log_time_ns, decode_cdr(raw), raw.file)
+
+
+# ---------------------------------------------------------------------------
+# Decoding: one path for every storage
+
+
+@functools.cache
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def decode_cdr(raw: RawMessage) -> Any:
+    """The ROS message in ``raw.data`` (CDR) decoded as ``raw.datatype``.
+
+    Raises EpisodeError (naming the file and topic) for a type contactkit
+    does not know and for bytes that do not decode as the type: the decoder
+    checks every sequence length against the bytes left before reading it.
+    Arrays of numbers (``uint8[] data`` of clouds and images) are numpy views
+    of ``raw.data``, not copies.
+    """
+    where = f"{raw.file}: {raw.topic}"
+    store = _typestore()
+    if raw.datatype not in store.types:
+        raise EpisodeError(f"{where}: type {raw.datatype!r} is not a ROS 2 message type contactkit decodes")
+    try:
+        return store.deserialize_cdr(raw.data, raw.datatype)
+    except Exception as exc:  # SerdeError mostly; generated decoders may raise others for forged bytes
+        raise EpisodeError(f"{where}: a {raw.datatype} message (log time {raw.log_time_ns} ns) does not decode "
+                           f"({_why(exc)})") from exc
+
+
+# ---------------------------------------------------------------------------
+# Storage: MCAP
+
+
+class _McapStorage:
+    """MCAP files: topics from each file's summary, messages streamed chunk by chunk."""
+
+    def __init__(self, raw_dir: Path, budget: ReadBudget) -> None:
+        self.raw_dir, self.budget = raw_dir, budget
+
+    def topics(self, rel: str) -> list[tuple[str, str]]:
+        from mcap.reader import make_reader
+
+        try:
+            with open_episode_file(self.raw_dir, rel) as f:
+                bounded = _Bounded(f, rel, self.budget.max_record_bytes, seekable=True)
+                summary = make_reader(bounded).get_summary()
+        except EpisodeError:
+            raise
+        except Exception as exc:  # the mcap library raises many types for bad bytes
+            raise EpisodeError(f"{rel}: unreadable or truncated MCAP ({_why(exc)})") from exc
+        if summary is None:
+            # A valid MCAP may omit the summary; a ros2 bag never does, and
+            # without it we cannot know the topics before streaming.
+            raise EpisodeError(f"{rel}: MCAP has no summary section (truncated or not closed)")
+        out = []
+        for ch in summary.channels.values():
+            schema = summary.schemas.get(ch.schema_id)
+            out.append((ch.topic, schema.name if schema is not None else ""))
+        return out
+
+    def messages(self, rel: str, topics: set[str] | None) -> Iterator[RawMessage]:
+        from mcap.reader import make_reader
+
+        try:
+            with open_episode_file(self.raw_dir, rel, buffering=0) as raw:
+                # A forward-only stream makes make_reader return its NonSeekingReader,
+                # which decodes chunk by chunk. The SeekingReader (mcap 1.6) queues
+                # every chunk's messages before yielding the first when
+                # log_time_order=False, and by time otherwise: neither is bounded.
+                # _Bounded checks each record's declared length against the bytes
+                # left in the file and the budget before the library reads it.
+                stream = _Bounded(io.BufferedReader(_ForwardOnly(raw), buffer_size=1 << 20), rel,
+                                  self.budget.max_record_bytes, seekable=False, size=os.fstat(raw.fileno()).st_size)
+                reader = make_reader(stream, validate_crcs=True)
+                it = reader.iter_messages(topics=None if topics is None else sorted(topics), log_time_order=False)
+                for schema, channel, message in it:
+                    if channel.message_encoding != "cdr":
+                        raise EpisodeError(f"{rel}: {channel.topic} has message encoding "
+                                           f"{channel.message_encoding!r}, not cdr")
+                    yield RawMessage(channel.topic, schema.name if schema else "", message.log_time,
+                                     memoryview(message.data), rel)
+        except EpisodeError:
+            raise
+        except Exception as exc:
+            raise EpisodeError(f"{rel}: unreadable or truncated MCAP ({_why(exc)})") from exc
 
 
 class _ForwardOnly(io.RawIOBase):
@@ -209,12 +293,94 @@ class _Bounded:
         return data
 
 
-def _why(exc: Exception) -> str:
+# ---------------------------------------------------------------------------
+# Storage: sqlite3 (ROS 2 Humble's default)
+
+#: characters rosbags would pass on as part of the sqlite URI it builds from the path
+_URI_CHARS = ("?", "#", "%")
+
+
+class _Sqlite3Storage:
+    """rosbag2 ``.db3`` files, read through ``rosbags``.
+
+    ``rosbags`` opens each file read-only (``file:<path>?immutable=1`` with
+    ``SQLITE_OPEN_READONLY``: no journal, no locks, nothing written) and
+    streams rows of the ``messages`` table one at a time in log-time order.
+    The file is opened by the path :func:`check_regular` resolved inside the
+    episode; the connection's blob length limit is the read budget's
+    ``max_record_mb``, so sqlite refuses a larger message before allocating it.
+    """
+
+    def __init__(self, raw_dir: Path, budget: ReadBudget) -> None:
+        self.raw_dir, self.budget = raw_dir, budget
+
+    def _open(self, rel: str):
+        from rosbags.rosbag2 import Reader
+
+        real = check_regular(self.raw_dir / rel, self.raw_dir, rel)
+        if any(c in str(real) for c in _URI_CHARS):
+            raise EpisodeError(f"{rel}: its path contains ?, # or %, which sqlite would read as part of a URI; "
+                               f"rename the directories or the file")
+        wal = Path(f"{real}-wal")
+        if os.path.lexists(wal) and (not wal.is_file() or wal.stat().st_size > 0):
+            raise EpisodeError(f"{rel}-wal: the bag was not closed (its sqlite write-ahead log holds messages "
+                               f"a read-only reader does not see); checkpoint it first (open the .db3 once "
+                               f"with sqlite3)")
+        try:
+            reader = Reader(real)
+            reader.open()
+        except Exception as exc:
+            raise EpisodeError(f"{rel}: unreadable or corrupt sqlite3 bag ({_why(exc, real, rel)})") from exc
+        try:
+            import apsw
+
+            reader.storage.dbconn.limit(apsw.SQLITE_LIMIT_LENGTH, max(1, self.budget.max_record_bytes))
+        except BaseException:
+            reader.close()
+            raise
+        return reader, real
+
+    def topics(self, rel: str) -> list[tuple[str, str]]:
+        reader, _ = self._open(rel)
+        try:
+            return [(c.topic, c.msgtype) for c in reader.connections]
+        finally:
+            reader.close()
+
+    def messages(self, rel: str, topics: set[str] | None) -> Iterator[RawMessage]:
+        import apsw
+
+        reader, real = self._open(rel)
+        try:
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            for c in conns:
+                fmt = c.ext.serialization_format
+                if fmt != "cdr":
+                    raise EpisodeError(f"{rel}: {c.topic} has serialization format {fmt!r}, not cdr")
+            if not conns:  # rosbags reads every topic when given none
+                return
+            try:
+                for conn, t_ns, data in reader.messages(conns):
+                    yield RawMessage(conn.topic, conn.msgtype, int(t_ns), memoryview(data), rel)
+            except apsw.TooBigError as exc:
+                raise EpisodeError(f"{rel}: a row is over the read budget's "
+                                   f"{_size(self.budget.max_record_bytes)} (max_record_mb)") from exc
+            except Exception as exc:
+                raise EpisodeError(f"{rel}: unreadable or corrupt sqlite3 bag ({_why(exc, real, rel)})") from exc
+        finally:
+            reader.close()
+
+
+def _why(exc: Exception, path: Path | None = None, rel: str | None = None) -> str:
+    """One line: the exception's type and first line (``path`` written as ``rel``), at most 200 characters."""
     text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if path is not None and rel is not None:
+        text = text.replace(str(path), rel)
     return f"{type(exc).__name__}: {text}"[:200] if text else type(exc).__name__
 
 
-def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> list[Path]:
+def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> tuple[str, list[Path]]:
+    """(storage plugin, storage files in the listed order) of the rosbag2 directory ``bag``."""
     meta_path = bag / "metadata.yaml"
     if not os.path.lexists(meta_path):
         raise EpisodeError("log/: rosbag2 directory without metadata.yaml")
@@ -227,10 +393,12 @@ def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> list[Path]:
         names = info.get("relative_file_paths") or [f["path"] for f in info.get("files", [])]
     except Exception as exc:
         raise EpisodeError(f"log/metadata.yaml: not a rosbag2 metadata file ({_why(exc)})") from exc
-    if storage != "mcap":
-        raise EpisodeError(f"log/metadata.yaml: storage_identifier is {storage!r}; only mcap is supported")
+    if storage not in ("mcap", "sqlite3"):
+        raise EpisodeError(f"log/metadata.yaml: storage_identifier is {storage!r}; only mcap and sqlite3 are "
+                           f"supported")
     if info.get("compression_format"):
-        raise EpisodeError("log/metadata.yaml: file-level bag compression is not supported; use MCAP chunk compression")
+        raise EpisodeError("log/metadata.yaml: rosbag2 compression (of files or messages) is not supported; "
+                           "use MCAP chunk compression")
     if not names:
         raise EpisodeError("log/metadata.yaml: lists no files")
     files = []
@@ -239,6 +407,8 @@ def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> list[Path]:
         # prefixed the bag's own name); accept both.
         if not isinstance(name, str):
             raise EpisodeError(f"log/metadata.yaml lists {name!r}, which is not a file name")
+        if storage == "sqlite3" and not name.endswith(".db3"):
+            raise EpisodeError(f"log/metadata.yaml lists {name}; sqlite3 storage files end in .db3")
         p = bag / name
         if not os.path.lexists(p):
             p = bag / Path(name).name
@@ -246,7 +416,7 @@ def _rosbag2_files(raw_dir: Path, bag: Path, budget: ReadBudget) -> list[Path]:
             raise EpisodeError(f"log/metadata.yaml lists {name}, which is missing")
         check_regular(p, raw_dir, f"log/{name}")
         files.append(p)
-    return files
+    return storage, files
 
 
 # ---------------------------------------------------------------------------

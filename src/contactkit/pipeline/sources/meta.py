@@ -35,7 +35,7 @@ EPISODE_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 CAMERA_NAME_RE = re.compile(r"^[A-Za-z0-9_]+$")
 GELSIGHT_SIDES = ("left", "right")
 
-#: stream key -> default topic (the "MCAP log" table of docs/raw-format.md).
+#: stream key -> default topic (the "ROS 2 log" table of docs/raw-format.md).
 DEFAULT_TOPICS: dict[str, str] = {
     "wrench": "/ft/wrench",
     "ee_pose": "/robot/ee_pose",
