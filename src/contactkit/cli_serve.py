@@ -1,9 +1,10 @@
 """``contactkit serve export|run`` and ``contactkit registry push|list|show|alias|pull``.
 
 Wired into :mod:`contactkit.cli` by :func:`add_serve_parsers`. Every verb
-imports its implementation lazily, and none imports the training stack except
-``serve export`` (which reads a checkpoint, torch only), so the robot PC runs
-``contactkit registry pull`` with the ``serve`` extra alone.
+imports its implementation lazily, and none imports torch or the training stack
+except ``serve export`` (which reads a checkpoint: the ``export`` extra), so the
+robot PC runs ``contactkit registry pull`` and ``serve run`` with the ``serve``
+extra alone (no torch).
 """
 
 from __future__ import annotations

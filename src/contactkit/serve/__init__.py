@@ -1,5 +1,7 @@
 """Serving: export, registry, inference service and robot-side runtime. Runs
-with the core install plus the ``serve`` extra.
+with the core install plus the ``serve`` extra (no torch: the ONNX runtime);
+``export_model`` and the torch runtime need the ``export`` extra (``serve``
+plus torch).
 
 - :func:`export_model` (``contactkit serve export``): checkpoint -> exported
   model directory (config.json, model.safetensors, stats.json, onnx/, card.md);
