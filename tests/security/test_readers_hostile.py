@@ -170,6 +170,7 @@ def test_vtk_budget_is_configurable_through_ingest(tmp_path):
 # --------------------------------------------------------------------------- GelSight CSV
 
 
+@pytest.mark.slow  # 1 M rows parsed under tracemalloc: 15-50 s here; the 6 MB case below stays in the default run
 def test_big_csv_stops_at_the_row_cap_in_bounded_memory(tmp_path):
     ep = basic_episode(tmp_path / "raw")
     path = big_csv(ep, mb=46)
