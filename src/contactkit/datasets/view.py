@@ -39,6 +39,7 @@ import numpy as np
 
 from contactkit.datasets.shards import decode_member, read_manifest
 from contactkit.errors import ContactkitError, require
+from contactkit.registry import Table, decorator
 
 __all__ = ["VIEWERS", "Episode", "viewer", "list_episodes", "read_episode", "view_episode", "TIMELINE",
            "PREDICTION_KINDS"]
@@ -75,17 +76,8 @@ class Episode:
 
 #: ``fn(rec, episode, predictions | None)`` per kind: log the episode into the recording stream.
 ViewFn = Callable[[Any, Episode, Any], None]
-VIEWERS: dict[str, ViewFn] = {}
-
-
-def viewer(kind: str) -> Callable[[ViewFn], ViewFn]:
-    """Register the schema → entities mapping of dataset kind ``kind``."""
-
-    def register(fn: ViewFn) -> ViewFn:
-        VIEWERS[kind] = fn
-        return fn
-
-    return register
+VIEWERS: Table[ViewFn] = Table("viewer", "dataset kind")
+viewer = decorator(VIEWERS)  # @viewer("kind") registers the schema -> entities mapping of a dataset kind
 
 
 # --------------------------------------------------------------------------- reading
@@ -396,10 +388,10 @@ def view_episode(dataset_dir: Path, episode_id: str, *, split: str | None = None
     dataset_dir = Path(dataset_dir)
     manifest = read_manifest(dataset_dir)
     kind = manifest.get("kind")
-    fn = VIEWERS.get(kind)
-    if fn is None:
-        raise ContactkitError(f"{dataset_dir}: no viewer for dataset kind {kind!r}; viewers: "
-                              f"{', '.join(sorted(VIEWERS))}")
+    try:
+        fn = VIEWERS.get(kind)
+    except ContactkitError as exc:
+        raise ContactkitError(f"{dataset_dir}: {exc}") from None
     if ckpt is not None and kind not in PREDICTION_KINDS:
         raise ContactkitError(f"--ckpt: predictions are drawn for {', '.join(PREDICTION_KINDS)} datasets only, "
                               f"this one is {kind}")

@@ -32,22 +32,14 @@ import numpy as np
 
 from contactkit.datasets.shards import decode_member, read_manifest, sample_key
 from contactkit.errors import ContactkitError, require
+from contactkit.registry import Table, decorator
 
 __all__ = ["read_sample", "render_step", "compose_step", "RENDERERS", "renderer", "plot_contact_line"]
 
 #: ``fn(dataset_dir, manifest, episode_id, step, out_png)`` per kind: write the PNG of one sample.
 RenderFn = Callable[[Path, dict, str, int, Path], None]
-RENDERERS: dict[str, RenderFn] = {}
-
-
-def renderer(kind: str) -> Callable[[RenderFn], RenderFn]:
-    """Register the PNG renderer of dataset kind ``kind``."""
-
-    def register(fn: RenderFn) -> RenderFn:
-        RENDERERS[kind] = fn
-        return fn
-
-    return register
+RENDERERS: Table[RenderFn] = Table("picture", "dataset kind")
+renderer = decorator(RENDERERS)  # @renderer("kind") registers the PNG renderer of a dataset kind
 
 
 def read_sample(dataset_dir: Path, episode_id: str, step: int) -> tuple[dict[str, np.ndarray], str]:
@@ -319,10 +311,10 @@ def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) ->
     dataset_dir = Path(dataset_dir)
     manifest = read_manifest(dataset_dir)
     kind = manifest.get("kind")
-    fn = RENDERERS.get(kind)
-    if fn is None:
-        raise ContactkitError(f"{dataset_dir}: no picture for dataset kind {kind!r}; "
-                              f"kinds: {', '.join(sorted(RENDERERS))}")
+    try:
+        fn = RENDERERS.get(kind)
+    except ContactkitError as exc:
+        raise ContactkitError(f"{dataset_dir}: {exc}") from None
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fn(dataset_dir, manifest, episode_id, int(step), out_png)
