@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from contactkit.errors import ContactkitError
+from contactkit.cli_verbs import add_verb
 
 
 # --------------------------------------------------------------------------- pipeline
@@ -184,11 +185,7 @@ def train_families(args) -> int:
 # --------------------------------------------------------------------------- parser
 
 
-def _add(sub, name, fn, help_=None):
-    p = sub.add_parser(name, help=help_ or (fn.__doc__ or "").strip().splitlines()[0],
-                       description=(fn.__doc__ or "").strip())
-    p.set_defaults(fn=fn)
-    return p
+_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,14 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     g = groups.add_parser("sim", help="simulated data sources").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
     p = _add(g, "synth-raw", sim_synth_raw)
-    p.add_argument("--out", required=True)
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="the raw directory to write (one folder per episode)")
+    p.add_argument("--episodes", type=int, default=4, help="how many episodes")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same episodes)")
     p.add_argument("--duration", type=float, default=3.0, help="seconds per episode")
     p = _add(g, "spatula", sim_spatula)
-    p.add_argument("--out", required=True)
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="the raw directory to write (one folder per episode)")
+    p.add_argument("--episodes", type=int, default=8, help="how many episodes")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same episodes)")
     p.add_argument("--steps", type=int, default=40, help="actions per episode")
     from contactkit.sim.fem_press import add_press_parser  # light: pydrake loads when a press runs
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+from contactkit.cli_verbs import add_verb
 
 
 def serve_export(args) -> int:
@@ -99,11 +100,7 @@ def registry_pull(args) -> int:
     return 0
 
 
-def _add(sub, name, fn):
-    doc = (fn.__doc__ or "").strip()
-    p = sub.add_parser(name, help=doc.splitlines()[0], description=doc)
-    p.set_defaults(fn=fn)
-    return p
+_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def _store_args(p: argparse.ArgumentParser) -> None:

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from contactkit.errors import ContactkitError
+from contactkit.cli_verbs import add_verb
 
 __all__ = ["add_tactile_parsers", "sim_gelsight", "label_shear", "datasets_export_lerobot", "datasets_viz",
            "datasets_info", "label_shear_main"]
@@ -32,11 +33,7 @@ def _verbs(groups, name: str, help_: str):
     return parser.add_subparsers(dest="verb", metavar="<verb>", required=True)
 
 
-def _add(sub, name, fn):
-    doc = (fn.__doc__ or "").strip()
-    p = sub.add_parser(name, help=doc.splitlines()[0] if doc else None, description=doc)
-    p.set_defaults(fn=fn)
-    return p
+_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def sim_gelsight(args) -> int:

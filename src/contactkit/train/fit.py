@@ -98,8 +98,9 @@ def _hydra_message(exc: BaseException) -> str:
         seen.add(id(exc))
         for line in str(exc).splitlines():
             line = line.strip()
-            if line and line != "None" and not line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
-                                              "provider=", "reference_type=")) and line not in parts:
+            noise = line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
+                                     "provider=", "reference_type="))
+            if line and line != "None" and not noise and line not in parts:
                 parts.append(line)
         exc = exc.__cause__ or exc.__context__
     return " ".join(parts).replace("Available options in", "; available options in").replace(":  ", ": ")
