@@ -62,8 +62,6 @@ KNOWN_DEBT: dict[tuple[str, str], str] = {
         "to_plain (numpy -> YAML-safe) lives in sim's raw writer",
     ("contactkit.pipeline.ndcf_stages", "contactkit.sim.fem_press"):
         "the ndcf job's generate stage runs the FEM presses (sim) from inside the pipeline",
-    ("contactkit.serve.export", "contactkit.train.checkpoint"):
-        "export reads checkpoints through train",
     ("contactkit.train.fit", "contactkit.pipeline.jobs"):
         "a wrong-kind error names the pipeline job that writes the kind (reads the job configs)",
 }

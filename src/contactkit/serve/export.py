@@ -2,7 +2,7 @@
 
 Runs on the training machine (the ``export`` extra: ``serve`` plus torch and
 onnx). The checkpoint is read with ``torch.load(weights_only=True)``
-(:func:`contactkit.train.checkpoint.load_checkpoint`,
+(:func:`contactkit.checkpoint.load_checkpoint`, the ground-floor format module,
 which imports torch only), the plain module is rebuilt by the family's serving
 adapter (:mod:`contactkit.serve.families`, no Lightning), and the directory
 described in :mod:`contactkit.serve.spec` is written to a temporary sibling
@@ -50,7 +50,7 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
     from safetensors.torch import save_file
 
     from contactkit import __version__
-    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.checkpoint import load_checkpoint
 
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
     if out_dir.exists() and not overwrite:

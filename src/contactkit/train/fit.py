@@ -4,7 +4,7 @@ points over plain :func:`fit` and :func:`evaluate` functions that tests call.
 Run directory (``run_dir``; by default a new ``runs/<family>/<preset>/<date>_<time>`` per fit with a
 ``latest`` link beside it, see :mod:`contactkit.train.runs`)::
 
-    checkpoint.pt        the contactkit checkpoint (contactkit.train.checkpoint)
+    checkpoint.pt        the contactkit checkpoint (contactkit.checkpoint)
     config.yaml          the resolved config
     csv/                 CSV logs (always; a resumed fit appends to metrics.csv), hparams.yaml
     wandb/               Weights & Biases run (WANDB_MODE, else online when wandb has credentials)
@@ -341,7 +341,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     from lightning.pytorch.callbacks import ModelCheckpoint
     from omegaconf import OmegaConf
 
-    from contactkit.train.checkpoint import save_checkpoint
+    from contactkit.checkpoint import save_checkpoint
     from contactkit.train.datamodule import ShardDataModule
     from contactkit.train.registry import get_family
 

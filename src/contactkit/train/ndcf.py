@@ -296,7 +296,7 @@ def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch
 
 def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
     from contactkit.datasets.shards import read_manifest
-    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.checkpoint import load_checkpoint
 
     section = dict(cfg["model"])
     run = NdcfRunConfig.from_model_section(section)
@@ -333,7 +333,7 @@ def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
 def _trained_model_config(cfg: Mapping[str, Any], run: NdcfRunConfig,
                           n_trials: int) -> tuple[NdcfConfig, Mapping[str, torch.Tensor]]:
     """stage=contact: the model config and weights of the stage=train checkpoint it starts from."""
-    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.checkpoint import load_checkpoint
     from contactkit.train.fit import default_run_dir
 
     path = Path(run.trained).expanduser() if run.trained else default_run_dir(cfg, "train") / "checkpoint.pt"

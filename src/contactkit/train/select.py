@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from contactkit.errors import ContactkitError
-from contactkit.train.checkpoint import load_checkpoint, save_checkpoint
+from contactkit.checkpoint import load_checkpoint, save_checkpoint
 
 __all__ = ["select_snapshot", "select_main"]
 
