@@ -54,8 +54,6 @@ KNOWN_DEBT: dict[tuple[str, str], str] = {
         "datasets view builds the model through train's family registry (load_model)",
     ("contactkit.datasets.viz", "contactkit.pipeline.annotate"):
         "the shear picture draws arrows with pipeline.annotate's drawing helpers",
-    ("contactkit.pipeline.ingest_fem", "contactkit.sim.fem_mesh"):
-        "read_vtk lives with the FEM writers in sim",
     ("contactkit.pipeline.ndcf_stages", "contactkit.sim.fem_mesh"):
         "the NDCF labeler takes boundary_triangles from the FEM scene",
     ("contactkit.pipeline.ndcf_stages", "contactkit.sim.raw_writer"):

@@ -23,7 +23,7 @@ from contactkit.geometry.transforms import is_rigid_transform
 from contactkit.pipeline.ingest import IngestContext, register_ingester
 from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, open_episode_file, read_episode_bytes,
                                                sha256_episode_file)
-from contactkit.sim.fem_mesh import read_vtk
+from contactkit.pipeline.sources.vtk import read_vtk
 
 __all__ = ["ingest_fem_press", "FEM_FILES"]
 
