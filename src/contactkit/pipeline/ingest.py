@@ -14,7 +14,7 @@ held in memory (128 bytes a sample) because wrist-camera clouds need
 ``X_WE`` at their stamps wherever they sit in the log.
 
 Ingesters are registered by episode ``kind`` (``@register_ingester("robot")``);
-later issues add ``fem_press``. Bad input raises EpisodeError with a one-line
+``fem_press`` (:mod:`.ingest_fem`) is a lazy entry, imported on its first episode. Bad input raises EpisodeError with a one-line
 reason; the runner quarantines the episode and goes on.
 """
 
@@ -32,6 +32,7 @@ import numpy as np
 
 import contactkit
 from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.registry import Table
 from contactkit.geometry.transforms import (
     make_pose,
     quat_to_matrix,
@@ -102,16 +103,18 @@ class IngestContext:
 
 
 IngestFn = Callable[[IngestContext], None]
-_INGESTERS: dict[str, IngestFn] = {}
+_INGESTERS: Table[IngestFn] = Table("ingester", "episode kind")
+# kind: fem_press (FEM presses, docs/ndcf.md), imported on first use.
+_INGESTERS.register_lazy("fem_press", "contactkit.pipeline.ingest_fem:ingest_fem_press")
 
 
 def register_ingester(kind: str) -> Callable[[IngestFn], IngestFn]:
     """Register ``fn(ctx: IngestContext) -> None`` as the ingester of episodes of ``kind``."""
 
     def deco(fn: IngestFn) -> IngestFn:
-        if kind in _INGESTERS and _INGESTERS[kind] is not fn:
+        if kind in _INGESTERS and _INGESTERS.get(kind) is not fn:
             raise ContactkitError(f"an ingester for kind {kind!r} is already registered")
-        _INGESTERS[kind] = fn
+        _INGESTERS.register(kind, fn)
         return fn
 
     return deco
@@ -119,7 +122,7 @@ def register_ingester(kind: str) -> Callable[[IngestFn], IngestFn]:
 
 def ingesters() -> list[str]:
     """Registered episode kinds."""
-    return sorted(_INGESTERS)
+    return _INGESTERS.names()
 
 
 # ---------------------------------------------------------------------------
@@ -208,9 +211,9 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict,
     cfg = resolve_config(config)
     budget = ReadBudget.from_config(cfg["budget"])
     meta = load_episode_meta(raw_dir, budget)
-    fn = _INGESTERS.get(meta["kind"])
-    if fn is None:
+    if meta["kind"] not in _INGESTERS:
         raise EpisodeError(f"episode.yaml: kind {meta['kind']!r} has no ingester (known: {ingesters()})")
+    fn = _INGESTERS.get(meta["kind"])
     inputs = raw_inputs(raw_dir)
     provenance = {
         "inputs": {rel: (input_sha256 or {}).get(rel) or sha256_episode_file(p, raw_dir)
@@ -749,6 +752,3 @@ def ingest_robot(ctx: IngestContext) -> None:
     """Ingest a ``kind: robot`` episode (docs/raw-format.md)."""
     _RobotIngest(ctx).run()
 
-
-# kind: fem_press (FEM presses, docs/ndcf.md) registers itself on import.
-import contactkit.pipeline.ingest_fem  # noqa: E402,F401
