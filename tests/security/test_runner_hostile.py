@@ -36,8 +36,9 @@ class HostileStage(Stage):
             f.write(unit.id + "\n")
         tmp.write_text("half")  # staging exists when the worker dies
         uid = unit.id
+        if uid.startswith(("segv", "abort")):
+            faulthandler.disable()  # these crashes are the test's: no traceback in the suite's output
         if uid.startswith("segv"):
-            faulthandler.disable()  # this crash is the test's: no traceback in the suite's output
             ctypes.string_at(0)  # a real segfault: a NULL read
         if uid.startswith("abort"):
             os.abort()
