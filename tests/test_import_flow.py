@@ -54,10 +54,6 @@ KNOWN_DEBT: dict[tuple[str, str], str] = {
         "datasets view builds the model through train's family registry (load_model)",
     ("contactkit.datasets.viz", "contactkit.pipeline.annotate"):
         "the shear picture draws arrows with pipeline.annotate's drawing helpers",
-    ("contactkit.pipeline.ndcf_stages", "contactkit.sim.fem_mesh"):
-        "the NDCF labeler takes boundary_triangles from the FEM scene",
-    ("contactkit.pipeline.ndcf_stages", "contactkit.sim.raw_writer"):
-        "to_plain (numpy -> YAML-safe) lives in sim's raw writer",
     ("contactkit.pipeline.ndcf_stages", "contactkit.sim.fem_press"):
         "the ndcf job's generate stage runs the FEM presses (sim) from inside the pipeline",
     ("contactkit.train.fit", "contactkit.pipeline.jobs"):

@@ -1,1 +1,1 @@
-"""Geometry: SE(3) and axis-angle, point clouds, planes, SDF queries, metrics."""
+"""Geometry: SE(3) and axis-angle, point clouds, planes, SDF queries, tet-mesh surfaces, metrics."""

@@ -151,7 +151,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
 
     from contactkit.geometry.sdf import MeshSDF, box_sdf, sample_surface, triangle_normals
     from contactkit.geometry.transforms import pose_inverse, transform_points
-    from contactkit.sim.fem_mesh import boundary_triangles
+    from contactkit.geometry.tetmesh import boundary_triangles
 
     cfg = NdcfLabelConfig.from_mapping(config)
     meta = dict(group.attrs.get("episode", {}))
@@ -247,7 +247,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
 
 
 def _plain(x):
-    from contactkit.sim.raw_writer import to_plain
+    from contactkit.pipeline.sources.meta import to_plain
 
     return to_plain(x)
 

@@ -14,8 +14,8 @@ Geometry:
 
 - :func:`cube_tet_mesh`: an axis-aligned cube split into a regular grid of
   hexahedra, six tetrahedra each (Kuhn split, consistent across faces, so
-  the mesh is conforming); :func:`boundary_triangles` is its outer surface
-  with outward winding.
+  the mesh is conforming); :func:`boundary_triangles` (from
+  :mod:`contactkit.geometry.tetmesh`) is its outer surface with outward winding.
 - :func:`terrain_heightfield` / :func:`heightfield_solid`: the three terrains
   of Fig. 4.4 (box, random curves, random ridges) as height functions on a
   square patch and as closed triangle solids (top = the heightfield) that
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from contactkit.errors import EpisodeError
+from contactkit.geometry.tetmesh import boundary_triangles  # used by the NDCF labeler too
 from contactkit.pipeline.sources.vtk import VtkMesh, read_vtk  # the reader: the pipeline ingests these files
 
 __all__ = [
@@ -85,26 +86,6 @@ def cube_tet_mesh(size: float, n: int, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarr
 def _signed_volumes(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
     a, b, c, d = (vertices[tets[:, i]] for i in range(4))
     return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
-
-
-def boundary_triangles(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """The outer surface of a tet mesh: (F, 3) int64 triangles wound outwards.
-
-    A face is on the boundary when exactly one tet has it. Works for the
-    deformed mesh too (connectivity does not change), as long as no tet
-    inverts.
-    """
-    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
-    key = np.sort(faces, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    tri = faces[counts[inv.ravel()] == 1]
-    # Each face above is wound with the tet's 4th vertex on its negative side
-    # for a positive tet; check and fix orientation against the opposite vertex.
-    opp = np.concatenate([tets[:, 0], tets[:, 1], tets[:, 2], tets[:, 3]])[counts[inv.ravel()] == 1]
-    n = np.cross(vertices[tri[:, 1]] - vertices[tri[:, 0]], vertices[tri[:, 2]] - vertices[tri[:, 0]])
-    inward = np.einsum("ij,ij->i", n, vertices[opp] - vertices[tri[:, 0]]) > 0
-    tri[inward] = tri[inward][:, [0, 2, 1]]
-    return tri.astype(np.int64)
 
 
 # --------------------------------------------------------------------------- VTK

@@ -24,27 +24,12 @@ import numpy as np
 
 from contactkit.errors import ContactkitError
 from contactkit.geometry.transforms import matrix_to_quat
-from contactkit.pipeline.sources.meta import DEFAULT_TOPICS, EPISODE_ID_RE, SCHEMA_VERSION
+from contactkit.pipeline.sources.meta import DEFAULT_TOPICS, EPISODE_ID_RE, SCHEMA_VERSION, to_plain
 from contactkit.sim.ros2_msgs import POINTFIELD_FLOAT32, msgdef
 
 __all__ = ["RawEpisodeWriter", "DEFAULT_TOPICS", "SCHEMA_VERSION", "to_plain"]
 
 _SCAN_SCALE = {"mm": 1000.0, "m": 1.0}  # metres -> file units
-
-
-def to_plain(obj: Any) -> Any:
-    """Numpy arrays/scalars inside ``obj`` as plain lists/numbers (YAML/JSON safe)."""
-    if isinstance(obj, dict):
-        return {str(k): to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_plain(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _yaml_dumper():

@@ -28,6 +28,7 @@ __all__ = [
     "load_episode_meta",
     "meta_pose",
     "time_offset_ns",
+    "to_plain",
 ]
 
 SCHEMA_VERSION = 1
@@ -270,3 +271,18 @@ def meta_pose(meta: dict, *keys: str) -> np.ndarray | None:
 def time_offset_ns(meta: dict, sensor: str) -> int:
     """The clock offset (ns) to add to ``sensor``'s stamps (0 when absent)."""
     return int(meta["calibration"]["time_offset_ns"].get(sensor, 0))
+
+
+def to_plain(obj: Any) -> Any:
+    """Numpy arrays/scalars inside ``obj`` as plain lists/numbers (YAML/JSON safe)."""
+    if isinstance(obj, dict):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
