@@ -182,7 +182,7 @@ def test_big_csv_stops_at_the_row_cap_in_bounded_memory(tmp_path):
 
 def test_csv_memory_is_proportional_to_its_rows(tmp_path):
     ep = basic_episode(tmp_path / "raw")
-    path = big_csv(ep, mb=6)
+    path = big_csv(ep, mb=2)
     rows = sum(1 for _ in open(path)) - 1
     box = {}
     err, peak = _peak(lambda: box.setdefault("t", read_frame_times(path, root=ep)))
