@@ -14,6 +14,7 @@ longer occurs fails the test (delete it), and a new violation that is not listed
 from __future__ import annotations
 
 import ast
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,3 +204,5 @@ def test_the_docs_mirror_the_table():
         assert {w.strip(" `") for w in cell.split(",") if w.strip(" `—-")} == allowed, row
     for module, target in KNOWN_DEBT:
         assert f"`{module}` → `{target}`" in doc, f"docs/architecture.md does not list the debt {module} -> {target}"
+    listed = re.findall(r"^- `([\w.]+)` → `([\w.]+)`", doc.split("## Remaining debt", 1)[-1], re.M)
+    assert set(listed) == set(KNOWN_DEBT), "docs/architecture.md's remaining debt differs from KNOWN_DEBT"
