@@ -208,3 +208,23 @@ def test_a_model_reading_the_step_before_exports_it_as_inputs(tmp_path):
                                    atol=1e-5)
     # the step before matters: the held-still rollout differs
     assert not np.allclose(pred.run("rollout", inputs)["line"], rollout_ref["line"].numpy(), atol=1e-6)
+
+
+def test_two_exports_of_one_checkpoint_have_the_same_weights_file(checkpoint, tmp_path):
+    """safetensors writes its metadata in a per-process hash order: each export sorts it, so the file (and its
+    sha256 in the registry) is the same in every process."""
+    import struct
+    import subprocess
+    import sys
+
+    outs = []
+    for i in range(2):  # two processes: the hash order differs between them
+        out = tmp_path / f"exp{i}"
+        run = subprocess.run([sys.executable, "-m", "contactkit", "serve", "export", str(checkpoint), str(out),
+                              "--no-onnx"], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        outs.append((out / "model.safetensors").read_bytes())
+    assert outs[0] == outs[1]
+    (n,) = struct.unpack("<Q", outs[0][:8])
+    meta = json.loads(outs[0][8:8 + n])["__metadata__"]
+    assert list(meta) == sorted(meta) and meta["format"] == "contactkit.model"

@@ -69,6 +69,7 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
     try:
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(stage / S.WEIGHTS_FILE), metadata={"format": S.FORMAT, "family": family.name})
+        sort_safetensors_metadata(stage / S.WEIGHTS_FILE)
         (stage / S.STATS_FILE).write_text(json.dumps(ckpt.get("stats") or {}, indent=1, sort_keys=True))
         modules = {}
         for m in family.modules(model):
@@ -105,6 +106,30 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
         shutil.rmtree(stage, ignore_errors=True)
         raise
     return out_dir
+
+
+def sort_safetensors_metadata(path: Path) -> None:
+    """Rewrite a safetensors header's ``__metadata__`` with sorted keys, in place and at the same length.
+
+    safetensors writes the metadata from a hash map whose order changes from process to process, so two
+    exports of one checkpoint differed in their bytes (and their sha256 in the registry). The header is
+    compact JSON padded with spaces to its declared length; only the order of the metadata keys changes.
+    """
+    import struct
+
+    with open(path, "r+b") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        header = f.read(n)
+        obj = json.loads(header)
+        meta = obj.get("__metadata__")
+        if not isinstance(meta, dict) or list(meta) == sorted(meta):
+            return
+        obj["__metadata__"] = dict(sorted(meta.items()))
+        text = json.dumps(obj, separators=(",", ":"), ensure_ascii=False).encode()
+        if len(text) > n or json.loads(text) != json.loads(header):
+            return  # not the compact form we expect: leave the file as safetensors wrote it
+        f.seek(8)
+        f.write(text + b" " * (n - len(text)))
 
 
 def _jsonable(obj: Any) -> Any:
