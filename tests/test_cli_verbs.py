@@ -44,3 +44,11 @@ def test_help_shows_the_defaults(capsys):
         main(["sim", "spatula", "--help"])
     out = capsys.readouterr().out
     assert "(default: 8)" in out and "(default: 40)" in out
+
+
+def test_bad_pipeline_settings_are_one_line_errors(tmp_path, capsys):
+    for setting, said in [("workers=two", "workers='two'"), ("executor=nope", "executor='nope'"),
+                          ("samples.nope=1", "Could not override 'samples.nope'")]:
+        assert main(["pipeline", "run", "ingest", f"raw={tmp_path}", f"out={tmp_path / 'out'}", setting]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and said in err, err
