@@ -188,7 +188,7 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     token); off by default.
     """
     from fastapi import Depends, FastAPI, HTTPException, Request
-    from fastapi.responses import FileResponse, Response, StreamingResponse
+    from fastapi.responses import Response, StreamingResponse
 
     from contactkit.serve.batching import MicroBatcher
 
