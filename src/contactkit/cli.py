@@ -241,9 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add(g, "families", train_families)
     _add(g, "presets", train_presets)
 
-    from contactkit.cli_tactile import add_tactile_parsers
+    from contactkit.cli_shear import add_shear_parsers
 
-    add_tactile_parsers(groups)
+    add_shear_parsers(groups)
     __import__("contactkit.cli_serve", fromlist=["add_serve_parsers"]).add_serve_parsers(groups)
     return parser
 
