@@ -40,6 +40,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.datasets.kinds import DatasetKind, Field, register_kind
 from contactkit.errors import ContactkitError, EpisodeError
 
@@ -81,10 +82,7 @@ class ContactDynamicsDataConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "ContactDynamicsDataConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items() if k in names}
-        out = cls(**kwargs)
+        out = _from_mapping(cls, cfg, what="contact_dynamics", tuples=True, ignore_unknown=True)
         if out.horizon < 1 or out.n_points < 1 or out.n_wrench_hist < 1 or out.window_stride < 1:
             raise ContactkitError("contact_dynamics: horizon, n_points, n_wrench_hist and window_stride must be >= 1")
         return out

@@ -29,6 +29,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.datasets.kinds import DatasetKind, Field, register_kind
 from contactkit.errors import ContactkitError, EpisodeError
 
@@ -51,9 +52,7 @@ class NdcfDataConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfDataConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        out = cls(**{k: v for k, v in cfg.items() if k in names})
+        out = _from_mapping(cls, cfg, what="ndcf", ignore_unknown=True)
         if out.rotations not in (1, 2, 4):
             raise ContactkitError(f"ndcf: rotations must be 1, 2 or 4 (the cube's z symmetries), got {out.rotations}")
         if not isinstance(out.mirror, bool):

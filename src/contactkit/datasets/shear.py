@@ -32,6 +32,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.datasets.kinds import DatasetKind, Field, register_kind
 from contactkit.errors import ContactkitError, EpisodeError
 
@@ -63,9 +64,7 @@ class ShearDataConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "ShearDataConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        out = cls(**{k: v for k, v in cfg.items() if k in names})
+        out = _from_mapping(cls, cfg, what="shear", ignore_unknown=True)
         if set(out.cameras) != set(VIEW_SLOTS):
             raise ContactkitError(f"shear: cameras must map exactly the slots {VIEW_SLOTS}, got {dict(out.cameras)}")
         if out.reference not in VIEW_SLOTS:

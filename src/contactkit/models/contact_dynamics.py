@@ -56,6 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, SchemaError
 from contactkit.geometry.so3_torch import action_to_pose, exp_so3, invert_pose, pose_to_action, transform_points
 from contactkit.models.pointnet import PointNetEncoder, mlp
@@ -286,11 +287,7 @@ class ContactDynamicsConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ContactDynamicsConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise SchemaError."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SchemaError(f"ContactDynamicsConfig: unknown keys {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return _from_mapping(cls, d, what="ContactDynamicsConfig", error=SchemaError, tuples=True)
 
 
 # --------------------------------------------------------------------------- geometry helpers

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError
 from contactkit.models.pointnet import PointNetEncoder
 
@@ -130,12 +131,7 @@ class NdcfConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"ndcf model config: unknown keys {unknown} (known: {sorted(names)})")
-        out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+        out = _from_mapping(cls, cfg, what="ndcf model config", tuples=True)
         if out.latent_dim < 1 or out.scale <= 0:
             raise ContactkitError("ndcf model config: latent_dim >= 1 and scale > 0 are required")
         if not 0.0 <= out.contact_code_dropout <= 1.0:

@@ -54,6 +54,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError
 from contactkit.models.pointnet import PointNetEncoder, mlp
 
@@ -117,12 +118,7 @@ class NdcfBaselineConfig:
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfBaselineConfig":
         """From a config mapping (lists become tuples); unknown keys raise ContactkitError."""
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"ndcf_baseline model config: unknown keys {unknown} (known: {sorted(names)})")
-        out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+        out = _from_mapping(cls, cfg, what="ndcf_baseline model config", tuples=True)
         out.validate()
         return out
 

@@ -31,6 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 
 __all__ = [
@@ -71,12 +72,7 @@ class AnnotateConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "AnnotateConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"annotate config: unknown keys {unknown} (known: {sorted(names)})")
-        return cls(**cfg)
+        return _from_mapping(cls, cfg, what="annotate config")
 
 
 def scale_for(p95_px: float, config: AnnotateConfig) -> float:

@@ -23,7 +23,6 @@ a given ``numpy.random.Generator`` state.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError
 from contactkit.geometry.pointcloud import hidden_point_removal
 
@@ -110,15 +110,8 @@ class OcclusionConfig:
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None) -> OcclusionConfig:
         """Build from a plain or OmegaConf mapping; unknown keys are an error."""
-        cfg = dict(cfg or {})
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - known)
-        if unknown:
-            raise ContactkitError(f"occlusion config: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        for key in ("n_ellipsoids", "radii", "standoff"):
-            if key in cfg:
-                cfg[key] = tuple(cfg[key])
-        return cls(**cfg)
+        return _from_mapping(cls, cfg, what="occlusion config",
+                             convert=dict.fromkeys(("n_ellipsoids", "radii", "standoff"), tuple))
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError, require
 from contactkit.pipeline.runner import RunContext, Stage, Unit
 from contactkit.pipeline.stages import PackStage, register_stage, upstream_units
@@ -74,12 +75,7 @@ class NdcfLabelConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "NdcfLabelConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"ndcf_label params: unknown keys {unknown} (known: {sorted(names)})")
-        out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+        out = _from_mapping(cls, cfg, what="ndcf_label params", tuples=True)
         if min(out.n_query, out.n_surface, out.n_nominal, out.cameras) < 1:
             raise ContactkitError("ndcf_label params: n_query, n_surface, n_nominal and cameras must be >= 1")
         return out

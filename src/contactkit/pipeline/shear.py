@@ -28,6 +28,7 @@ from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 
 __all__ = [
@@ -83,14 +84,8 @@ class ShearConfig:
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "ShearConfig":
         """Build from a config dict; unknown keys are errors (they are usually typos)."""
-        cfg = dict(cfg or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"shear config: unknown keys {unknown} (known: {sorted(names)})")
-        if isinstance(cfg.get("grid"), str):
-            cfg["grid"] = parse_grid(cfg["grid"])
-        return cls(**cfg)
+        return _from_mapping(cls, cfg, what="shear config",
+                             convert={"grid": lambda g: parse_grid(g) if isinstance(g, str) else g})
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}

@@ -40,12 +40,13 @@ import argparse
 import hashlib
 import math
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.sim.fem_mesh import (
     TERRAINS,
@@ -129,12 +130,7 @@ class PressConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "PressConfig":
-        cfg = dict(cfg or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(cfg) - names)
-        if unknown:
-            raise ContactkitError(f"press config has unknown keys {unknown} (known: {sorted(names)})")
-        out = cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items()})
+        out = _from_mapping(cls, cfg, what="press config", tuples=True)
         out.validate()
         return out
 

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError
 from contactkit.models.ndcf import (NdcfConfig, NdcfModel, contact_patch, extract_mesh, infer_latent,
                                     pretrain_loss, train_loss)
@@ -85,8 +86,7 @@ class NdcfRunConfig:
 
     @classmethod
     def from_model_section(cls, section: Mapping[str, Any]) -> "NdcfRunConfig":
-        kwargs = {f.name: section[f.name] for f in dataclasses.fields(cls) if f.name in section}
-        out = cls(**kwargs)
+        out = _from_mapping(cls, section, what="model", ignore_unknown=True)
         if out.stage not in STAGES:
             raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
         if min(out.n_query, out.n_surface, out.n_nominal, out.n_cloud) < 1:
@@ -419,12 +419,13 @@ class InferenceConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "InferenceConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {k: v for k, v in dict(cfg or {}).items() if k in names}
-        for key, kind in (("select_eps", float), ("select_eta", float), ("select_steps", int)):
-            if key in kwargs:
-                kwargs[key] = tuple(kind(e) for e in kwargs[key] or ())
-        return cls(**kwargs)
+        return _from_mapping(cls, cfg, what="inference", ignore_unknown=True,
+                             convert={"select_eps": _tuple_of(float), "select_eta": _tuple_of(float),
+                                      "select_steps": _tuple_of(int)})
+
+
+def _tuple_of(kind: type) -> Any:
+    return lambda v: tuple(kind(e) for e in v or ())
 
 
 def mesh_box(model: NdcfModel, pad: float) -> tuple[np.ndarray, np.ndarray]:

@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.geometry.planes import fit_plane_ransac, orient_plane, plane_basis, signed_distance
 from contactkit.geometry.pointcloud import furthest_pair, in_box, radius_clusters
@@ -161,22 +162,17 @@ class ContactLineConfig:
     @classmethod
     def from_dict(cls, cfg: Mapping[str, Any] | None) -> ContactLineConfig:
         """Build from a plain or OmegaConf mapping; unknown keys are an error."""
-        cfg = dict(cfg or {})
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(cfg) - known)
-        if unknown:
-            raise ContactkitError(
-                f"contact_line config: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
-            )
-        for key in ("box_size", "box_center_E", "table_plane"):
-            if cfg.get(key) is not None:
-                cfg[key] = tuple(float(v) for v in cfg[key])
-        return cls(**cfg)
+        return _from_mapping(cls, cfg, what="contact_line config",
+                             convert=dict.fromkeys(("box_size", "box_center_E", "table_plane"), _float_tuple))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict (tuples as lists), as stored in the label attrs."""
         out = dataclasses.asdict(self)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+def _float_tuple(v: Any) -> tuple[float, ...] | None:
+    return None if v is None else tuple(float(x) for x in v)
 
 
 @dataclass(frozen=True)
