@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 from pathlib import Path
 
+from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
 
@@ -33,7 +33,7 @@ def build_stages(config: dict) -> list[Stage]:
     """Instantiate the stages a job config lists, each with its own section."""
     import importlib
 
-    # Stages registered outside this module (e.g. the tactile stages) are
+    # Stages registered outside this module (e.g. the shear stages) are
     # named by the job's ``stage_modules`` list and registered on import.
     for module in config.get("stage_modules") or []:
         importlib.import_module(module)
@@ -80,10 +80,7 @@ class HashCache:
 
     def save(self) -> None:
         if self.dirty:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.data))
-            os.replace(tmp, self.path)
+            write_json_atomic(self.path, self.data, indent=None, sort_keys=False, default=None)
 
 
 def upstream_units(ctx: RunContext, upstream: str) -> list[tuple[str, str]]:
