@@ -13,7 +13,7 @@ from contactkit.datasets.kinds import get_kind
 from contactkit.datasets.loader import ShardDataset
 from contactkit.datasets.shards import read_manifest
 from contactkit.pipeline import jobs
-from tactile_helpers import copy_episode, drop_csv_row, make_raw, truncate_video
+from shear_helpers import copy_episode, drop_csv_row, make_raw, truncate_video
 
 
 @pytest.fixture(scope="module")

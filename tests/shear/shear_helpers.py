@@ -1,4 +1,4 @@
-"""Small tactile episodes for the tests in this folder (written by the simulator, read by the pipeline)."""
+"""Small GelSight episodes for the shear tests in this folder (written by the simulator, read by the pipeline)."""
 
 from __future__ import annotations
 

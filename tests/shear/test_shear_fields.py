@@ -17,7 +17,7 @@ from contactkit.pipeline.shear import (
 )
 from contactkit.pipeline.sources.gelsight import iter_video_frames, read_frame_times
 from contactkit.sim.gelsight_render import FieldParams, displacement, inverse_rest_positions, pixel_grid, pool_mean
-from tactile_helpers import make_raw
+from shear_helpers import make_raw
 
 
 @pytest.fixture(scope="module")
