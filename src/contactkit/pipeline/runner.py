@@ -51,6 +51,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterable
 
+from contactkit import config as _config
 from contactkit.errors import ContactkitError, EpisodeError
 
 log = logging.getLogger("contactkit.pipeline")
@@ -178,29 +179,15 @@ def unit_key(stage: Stage, unit: Unit) -> str:
     return h.hexdigest()
 
 
-def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(bufsize):
-            h.update(chunk)
-    return h.hexdigest()
+#: kept for importers (pipeline.stages): the one in contactkit.config
+sha256_file = _config.sha256_file
 
 
 # --------------------------------------------------------------------------- commit protocol
 
 
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+#: unit records, commits and plans: indent=1, sorted keys, str() for what JSON cannot encode
+_atomic_write_json = _config.write_json_atomic
 
 
 def _remove(path: Path) -> None:

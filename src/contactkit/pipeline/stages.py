@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 from pathlib import Path
 
+from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
 
@@ -80,10 +80,7 @@ class HashCache:
 
     def save(self) -> None:
         if self.dirty:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = self.path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.data))
-            os.replace(tmp, self.path)
+            write_json_atomic(self.path, self.data, indent=None, sort_keys=False, default=None)
 
 
 def upstream_units(ctx: RunContext, upstream: str) -> list[tuple[str, str]]:

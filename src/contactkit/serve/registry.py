@@ -54,6 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError
 from contactkit.serve import spec as S
 
@@ -709,10 +710,9 @@ class HttpStore(Store):
             with tarfile.open(fileobj=buf, mode="w") as tar:
                 for rel in files:
                     tar.add(src / rel, arcname=rel, recursive=False)
-            size, h = buf.tell(), hashlib.sha256()
+            size = buf.tell()
             buf.seek(0)
-            while block := buf.read(_CHUNK):
-                h.update(block)
+            digest = S.sha256_fileobj(buf, _CHUNK)
             buf.seek(0)
 
             def body() -> Iterator[bytes]:  # streamed: a model of several GB never sits in memory
@@ -720,7 +720,7 @@ class HttpStore(Store):
                     yield block
 
             headers = {"Content-Type": "application/x-tar", "Content-Length": str(size),
-                       "X-Content-SHA256": h.hexdigest()}
+                       "X-Content-SHA256": digest}
             manifest = self._request("POST", f"/v1/registry/models/{name}/versions", content=body(),
                                      headers=headers).json()
         stored = {rel: meta["sha256"] for rel, meta in manifest["files"].items()}
@@ -964,10 +964,8 @@ class Registry:
         if ref.alias not in aliases:
             self.store.resolve_alias(ref.name, ref.alias)  # names a corrupt record as such
             raise RegistryError(f"{ref}: no such alias; aliases of {ref.name}: {sorted(aliases) or 'none'}")
-        record.parent.mkdir(parents=True, exist_ok=True)
-        tmp = record.with_name(f".{record.name}.{uuid.uuid4().hex[:8]}")
-        tmp.write_text(json.dumps({"version": aliases[ref.alias], "resolved_at": _now()}))
-        os.replace(tmp, record)
+        write_json_atomic(record, {"version": aliases[ref.alias], "resolved_at": _now()},
+                          indent=None, sort_keys=False, default=None)
         return aliases[ref.alias]
 
     def show(self, ref: str | ModelRef) -> dict:

@@ -32,7 +32,6 @@ name get distinct versions on every store the service fronts.
 # No `from __future__ import annotations`: FastAPI reads the handlers' annotations at runtime.
 import asyncio
 import gc
-import hashlib
 import hmac
 import json
 import logging
@@ -49,6 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from contactkit.config import sha256_file
 from contactkit.errors import ContactkitError, SchemaError
 from contactkit.serve.batching import MAX_BATCH
 from contactkit.serve import families as F
@@ -440,11 +440,7 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     def _store_push(tar_path: Path, model_dir: Path, name: str, want_sha: str | None) -> dict:
         if want_sha is not None:
-            h = hashlib.sha256()
-            with open(tar_path, "rb") as f:
-                while block := f.read(1 << 20):
-                    h.update(block)
-            if h.hexdigest() != want_sha.lower():
+            if sha256_file(tar_path) != want_sha.lower():
                 raise HTTPException(400, "push body does not match its X-Content-SHA256 (corrupted upload)")
         try:
             model_dir.mkdir()

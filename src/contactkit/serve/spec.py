@@ -28,7 +28,6 @@ numpy, so the service can validate requests before touching torch.
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from contactkit import config as _config
 from contactkit.errors import SchemaError
 
 FORMAT = "contactkit.model"
@@ -58,19 +58,9 @@ def tensor_spec(name: str, shape: Sequence[int | str], dtype: str = "float32", u
             "doc": doc, "optional": bool(optional)}
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    with open(path, "rb") as f:
-        return sha256_fileobj(f, chunk)
-
-
-def sha256_fileobj(f: Any, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of what is left to read in binary file object ``f``, in chunks (``hashlib.file_digest``
-    is Python 3.11+; the robot PC may run 3.10)."""
-    h = hashlib.sha256()
-    while block := f.read(chunk):
-        h.update(block)
-    return h.hexdigest()
+#: ``sha256_file(path, chunk)`` / ``sha256_fileobj(f, chunk)``: contactkit.config's (ground floor, no extras)
+sha256_file = _config.sha256_file
+sha256_fileobj = _config.sha256_fileobj
 
 
 def read_config(model_dir: Path) -> dict[str, Any]:

@@ -10,12 +10,11 @@ Overrides are parsed with Hydra's own override grammar, so ``optim.lr=1e-3,1e-4`
 from __future__ import annotations
 
 import itertools
-import json
-import os
 import sys
 import time
 from pathlib import Path
 
+from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError
 
 
@@ -74,9 +73,7 @@ def sweep_main(overrides: list[str], cfg_mode: str | None = None, stream=None) -
             rec.update(status="failed", error=str(exc))
             print(f"[contactkit] job {n} failed: {exc}", file=out, flush=True)
         summary["jobs"].append(rec)
-        tmp = root / f".sweep.json.{os.getpid()}"
-        tmp.write_text(json.dumps(summary, indent=1))
-        os.replace(tmp, root / "sweep.json")
+        write_json_atomic(root / "sweep.json", summary, indent=1, sort_keys=False, default=None)
     print(f"sweep: {len(jobs) - failed} done, {failed} failed; summary in {root / 'sweep.json'}", file=out)
     for rec in summary["jobs"]:
         print(f"  {rec['job']:>3}  {rec['status']:<6}  {' '.join(rec['overrides'])}  -> {rec['run_dir']}", file=out)

@@ -196,13 +196,10 @@ def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *,
 
 def sha256_episode_file(path: Path, root: Path) -> str:
     """sha256 of ``path`` (a file inside the episode ``root``), read through :func:`open_episode_file`."""
-    import hashlib
+    from contactkit.config import sha256_fileobj
 
-    h = hashlib.sha256()
     with open_episode_file(root, Path(path).relative_to(root)) as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return sha256_fileobj(f)
 
 
 def read_episode_bytes(root: Path | None, rel: "str | Path", max_bytes: int, label: str | None = None,
