@@ -74,7 +74,7 @@ def test_resolve_split_config():
         "holdout": {"test_unseen": ["a", "b"]},
         "seed": 2,
     }
-    with pytest.raises(ContactkitError, match="unknown split config keys"):
+    with pytest.raises(ContactkitError, match="split config: unknown keys"):
         resolve_split_config({"fraction": {}})
     with pytest.raises(ContactkitError, match="split name"):
         resolve_split_config({"holdout": {"../x": ["a"]}})

@@ -43,7 +43,7 @@ def test_meta_defaults_filled(tmp_path):
         (lambda d: d["calibration"]["cameras"]["wrist"].pop("X_EC"), "cameras.wrist needs X_WC"),
         (lambda d: d["calibration"]["cameras"]["scene"].pop("K"), "cameras.scene.K is required"),
         (lambda d: d["calibration"].update(time_offset_ns={"lidar": 5}), "time_offset_ns.lidar"),
-        (lambda d: d.update(topics={"wrenches": "/x"}), "unknown stream keys"),
+        (lambda d: d.update(topics={"wrenches": "/x"}), r"topics \(stream keys\): unknown keys"),
         (lambda d: d.update(topics={"wrench": "ft"}), "topics.wrench"),
     ],
 )

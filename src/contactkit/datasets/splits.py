@@ -17,6 +17,7 @@ import math
 import re
 from typing import Any, Mapping
 
+from contactkit.config import check_keys
 from contactkit.errors import ContactkitError
 
 __all__ = ["DEFAULT_FRACTIONS", "assign_split", "hash_unit", "resolve_split_config"]
@@ -110,9 +111,7 @@ def resolve_split_config(split_cfg: Mapping[str, Any] | None, default_by: str = 
     records it (holdout lists sorted, so that equal configs give equal bytes).
     """
     cfg = dict(split_cfg or {})
-    unknown = sorted(set(cfg) - {"by", "holdout_by", "fractions", "holdout", "seed"})
-    if unknown:
-        raise ContactkitError(f"unknown split config keys {unknown}; allowed: by, holdout_by, fractions, holdout, seed")
+    check_keys(cfg, ("by", "holdout_by", "fractions", "holdout", "seed"), what="split config")
     fractions = {str(k): float(v) for k, v in dict(cfg.get("fractions") or DEFAULT_FRACTIONS).items()}
     _check_fractions(fractions)
     _holdout_lookup(cfg.get("holdout"))

@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 import contactkit
+from contactkit.config import check_keys
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.registry import Table
 from contactkit.geometry.transforms import (
@@ -171,9 +172,7 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
 def resolve_config(config: dict | None) -> dict:
     """DEFAULT_CONFIG updated with ``config``; unknown keys are an error (typos)."""
     config = dict(config or {})
-    unknown = sorted(set(config) - set(DEFAULT_CONFIG))
-    if unknown:
-        raise ContactkitError(f"ingest config has unknown keys {unknown} (known: {sorted(DEFAULT_CONFIG)})")
+    check_keys(config, DEFAULT_CONFIG, what="ingest config")
     out = {**DEFAULT_CONFIG, **config}
     if isinstance(out["image_chunk"], bool) or not isinstance(out["image_chunk"], int) or out["image_chunk"] < 1:
         raise ContactkitError(f"ingest config image_chunk must be a positive integer, got {out['image_chunk']!r}")

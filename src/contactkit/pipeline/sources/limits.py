@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from contactkit.config import check_keys, sha256_fileobj
 from contactkit.errors import ContactkitError, EpisodeError
 
 __all__ = ["ReadBudget", "DEFAULT_BUDGET", "check_regular", "check_dir", "open_episode_file",
@@ -69,9 +70,7 @@ class ReadBudget:
             return config
         config = dict(config or {})
         known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(config) - set(known))
-        if unknown:
-            raise ContactkitError(f"read budget has unknown keys {unknown} (known: {sorted(known)})")
+        check_keys(config, known, what="read budget")
         for key, value in config.items():
             want_int = known[key].type in (int, "int")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 \
@@ -196,8 +195,6 @@ def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *,
 
 def sha256_episode_file(path: Path, root: Path) -> str:
     """sha256 of ``path`` (a file inside the episode ``root``), read through :func:`open_episode_file`."""
-    from contactkit.config import sha256_fileobj
-
     with open_episode_file(root, Path(path).relative_to(root)) as f:
         return sha256_fileobj(f)
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from contactkit.config import check_keys
 from contactkit.errors import EpisodeError
 from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, load_yaml, read_episode_bytes
 from contactkit.geometry.transforms import is_rigid_transform
@@ -141,9 +142,7 @@ def _camera(name: str, cam: Any) -> dict:
 def _calibration(cal: Any) -> dict:
     cal = _mapping(cal, "calibration")
     known = {"cameras", "scanner", "ft", "gelsight", "time_offset_ns"}
-    unknown = sorted(set(cal) - known)
-    if unknown:
-        _fail(f"calibration has unknown keys {unknown} (known: {sorted(known)})")
+    check_keys(cal, known, what="episode.yaml: calibration", error=EpisodeError)
 
     cameras = {str(n): _camera(str(n), c) for n, c in _mapping(cal.get("cameras"), "calibration.cameras").items()}
 
@@ -214,9 +213,7 @@ def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
     kind = _text(doc, "kind", required=True)
 
     topics_in = _mapping(doc.get("topics"), "topics")
-    unknown = sorted(set(topics_in) - set(DEFAULT_TOPICS))
-    if unknown:
-        _fail(f"topics has unknown stream keys {unknown} (known: {sorted(DEFAULT_TOPICS)})")
+    check_keys(topics_in, DEFAULT_TOPICS, what="episode.yaml: topics (stream keys)", error=EpisodeError)
     topics = dict(DEFAULT_TOPICS)
     for key, topic in topics_in.items():
         if not isinstance(topic, str) or not topic.startswith("/"):
