@@ -22,7 +22,7 @@ about 10 Hz (7.4.2). At a step's time ``t``:
   step and yields no sample.
 
 The annotation scale needs the task's 95th-percentile shear ``p95_px``; the
-``annotate`` stage passes it from the ``shear_p95`` reduce (docs/tactile.md).
+``annotate`` stage passes it from the ``shear_p95`` reduce (docs/shear.md).
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def build_shear_samples(group: Any, labels: Any, config: Mapping[str, Any]) -> I
 
     cfg = ShearDataConfig.from_mapping(config)
     if cfg.annotate and cfg.p95_px is None:
-        raise ContactkitError("shear: p95_px is not set; run the annotate stage after shear_p95 (docs/tactile.md)")
+        raise ContactkitError("shear: p95_px is not set; run the annotate stage after shear_p95 (docs/shear.md)")
     draw = AnnotateConfig.from_mapping(cfg.draw)
     meta = dict(group.attrs.get("episode", {}))
     if labels is None:
