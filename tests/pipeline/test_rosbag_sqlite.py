@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -215,20 +214,11 @@ def test_sqlite3_and_mcap_bags_give_the_same_store_and_a_corrupt_db3_is_quaranti
     assert "1 quarantined" in capsys.readouterr().out
 
 
+
 def _finishes(fn, timeout: float = 60.0):
-    box: dict = {}
+    from tests.security.hostile_raw import finishes
 
-    def run():
-        try:
-            box["value"] = fn()
-        except BaseException as exc:  # noqa: BLE001 - the test inspects it
-            box["error"] = exc
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(timeout)
-    assert not t.is_alive(), "the reader blocked"
-    return box
+    return finishes(fn, timeout)
 
 
 def _refused(fn, match: str) -> str:

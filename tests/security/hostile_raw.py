@@ -361,3 +361,25 @@ ROBOT_KINDS = {
     "lying_image_header": lying_image_header,
     "lying_ply_count": lying_ply_count,
 }
+
+
+# --------------------------------------------------------------------------- test helper
+
+
+def finishes(fn, timeout: float = 120.0) -> dict:
+    """Run ``fn`` in a thread: ``{"value"}`` or ``{"error"}``; the test fails (rather than hangs) if it blocks."""
+    import threading
+
+    box: dict = {}
+
+    def run():
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - the test inspects it
+            box["error"] = exc
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert not t.is_alive(), "the reader blocked"
+    return box

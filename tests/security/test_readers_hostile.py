@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 import tracemalloc
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import pytest
 import zarr
 from helpers_raw import T0, basic_episode, basic_meta, write_basic
 from hostile_raw import (
+    finishes,
     big_csv,
     fifo_in_episode,
     lying_cloud_header,
@@ -68,21 +68,9 @@ def _ingest(ep: Path, tmp: Path, config: dict | None = None):
     return lambda: ingest_episode(ep, dest, config or {})
 
 
+
 def _finishes(fn, timeout: float = 120.0):
-    """Run fn in a thread; the test fails (rather than hangs) if it blocks."""
-    box: dict = {}
-
-    def run():
-        try:
-            box["value"] = fn()
-        except BaseException as exc:  # noqa: BLE001
-            box["error"] = exc
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(timeout)
-    assert not t.is_alive(), "the reader blocked"
-    return box
+    return finishes(fn, timeout)
 
 
 def _press_episode(root: Path) -> Path:
