@@ -38,3 +38,14 @@ def test_the_dataset_pictures_and_viewers_cover_every_builtin_kind():
 
     kinds = ["contact_dynamics", "ft_pose", "ndcf", "shear"]
     assert RENDERERS.names() == kinds and VIEWERS.names() == kinds
+
+
+def test_loaded_imports_nothing_and_sees_only_imported_entries():
+    t: Table = Table("function")
+    t.register_lazy("dumps", "json:dumps")
+    t.register("one", 1)
+    assert t.loaded("dumps") is None and t.loaded("one") == 1 and t.loaded("none") is None
+    import json
+
+    t.get("dumps")
+    assert t.loaded("dumps") is json.dumps

@@ -63,6 +63,14 @@ class Table(Generic[T]):
             self._entries[str(name)] = entry
         return entry
 
+    def loaded(self, name: str) -> T | None:
+        """The entry of ``name`` if it is registered and already imported; None otherwise (imports nothing).
+
+        For a ``register`` that checks what it would replace: a lazy entry's module registering its own
+        entry on import finds nothing there yet."""
+        entry = self._entries.get(str(name))
+        return None if entry is None or isinstance(entry, str) else entry
+
     def names(self) -> list[str]:
         return sorted(self._entries)
 

@@ -88,7 +88,7 @@ def test_kind_rejects_duplicate_fields():
 def test_registry_lookup_and_errors():
     assert "ft_pose" in list_kinds()
     assert get_kind("ft_pose").version == 1
-    with pytest.raises(ContactkitError, match="known kinds: .*ft_pose"):
+    with pytest.raises(ContactkitError, match="known: .*ft_pose"):
         get_kind("no_such_kind")
     k = register_kind(DatasetKind("registry_test", 1, (Field("a", "float32", ()),)))
     assert get_kind("registry_test") is k

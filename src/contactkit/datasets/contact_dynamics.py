@@ -296,4 +296,4 @@ def _camera_position(meta: Mapping[str, Any], camera: str) -> np.ndarray | None:
     return np.asarray(cam["X_WC"], np.float64)[:3, 3]
 
 
-register_kind(make_kind())
+KIND = register_kind(make_kind())

@@ -8,7 +8,7 @@ family of the thesis (chapters III-VII, see ``docs/data-layout.md``) declares
 one kind and registers it by name.
 
 Registering or looking up a kind imports only numpy: the modules that declare
-the shipped kinds are imported on first lookup (``KIND_MODULES``), and the
+the shipped kinds are imported on first lookup (``KINDS``' lazy entries), and the
 ``build`` callable a kind carries imports its heavy dependencies (zarr, torch,
 ...) only when it runs.
 """
@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterator, Mapping
 import numpy as np
 
 from contactkit.errors import ContactkitError, SchemaError
+from contactkit.registry import Table
 
 __all__ = [
     "Field",
@@ -32,7 +33,7 @@ __all__ = [
     "list_kinds",
     "validate_sample",
     "ENCODINGS",
-    "KIND_MODULES",
+    "KINDS",
 ]
 
 #: On-disk encodings of a field inside a shard: ``<key>.<field>.<encoding>``.
@@ -183,25 +184,14 @@ class DatasetKind:
         return {f.name: f.to_json() for f in self.fields}
 
 
-_REGISTRY: dict[str, DatasetKind] = {}
-
-#: Where the kinds that ship with contactkit are declared: kind name -> module
-#: that registers it on import. Looked up lazily so that naming one kind does
-#: not import every family's module. A new family adds its line here.
-KIND_MODULES: dict[str, str] = {
-    "ft_pose": "contactkit.datasets.kinds_builtin",
-    "contact_dynamics": "contactkit.datasets.contact_dynamics",
-    "shear": "contactkit.datasets.shear",
-    "ndcf": "contactkit.datasets.ndcf",
-}
-
-
-def _load_module_of(name: str) -> None:
-    import importlib
-
-    module = KIND_MODULES.get(name)
-    if module is not None and name not in _REGISTRY:
-        importlib.import_module(module)  # registers the kind on import
+#: The registered kinds, by name. The kinds that ship with contactkit are lazy entries
+#: (``"module:attribute"``): the module registers its kind on import, so naming one kind does not
+#: import every family's module. A new family adds its line here.
+KINDS: Table[DatasetKind] = Table("dataset kind", "name")
+KINDS.register_lazy("ft_pose", "contactkit.datasets.kinds_builtin:FT_POSE")
+KINDS.register_lazy("contact_dynamics", "contactkit.datasets.contact_dynamics:KIND")
+KINDS.register_lazy("shear", "contactkit.datasets.shear:SHEAR_KIND")
+KINDS.register_lazy("ndcf", "contactkit.datasets.ndcf:KIND")
 
 
 def register_kind(kind: DatasetKind, *, replace: bool = False) -> DatasetKind:
@@ -212,31 +202,26 @@ def register_kind(kind: DatasetKind, *, replace: bool = False) -> DatasetKind:
     """
     if not isinstance(kind, DatasetKind):
         raise SchemaError(f"register_kind expects a DatasetKind, got {type(kind).__name__}")
-    old = _REGISTRY.get(kind.name)
+    old = KINDS.loaded(kind.name)
     if old is not None and old != kind and not replace:
         raise ContactkitError(
             f"dataset kind {kind.name!r} is already registered (version {old.version}); "
             "pass replace=True to override it"
         )
-    _REGISTRY[kind.name] = kind
+    KINDS.register(kind.name, kind)
     return kind
 
 
 def get_kind(name: str) -> DatasetKind:
     """The registered kind called ``name``; the error lists the known kinds."""
-    _load_module_of(name)
-    try:
-        return _REGISTRY[name]
-    except KeyError:
-        known = ", ".join(sorted(set(_REGISTRY) | set(KIND_MODULES))) or "none"
-        raise ContactkitError(f"unknown dataset kind {name!r}; known kinds: {known}") from None
+    return KINDS.get(name)
 
 
 def list_kinds() -> list[str]:
-    """Names of all registered kinds (the shipped ones included), sorted."""
-    for name in KIND_MODULES:
-        _load_module_of(name)
-    return sorted(_REGISTRY)
+    """Names of all registered kinds (the shipped ones included, imported), sorted."""
+    for name in KINDS.names():
+        KINDS.get(name)
+    return KINDS.names()
 
 
 def validate_sample(kind: DatasetKind, sample: Mapping[str, Any]) -> None:
