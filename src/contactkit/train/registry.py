@@ -8,10 +8,9 @@ no family code; :func:`get_family` imports the one asked for.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from typing import Any, Callable
 
-from contactkit.errors import ContactkitError
+from contactkit.registry import Table
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,28 +36,21 @@ class Family:
     monitor: str | None = None
 
 
-_FAMILIES: dict[str, Family] = {}
-
-# name -> module that registers it on import (heavy imports stay lazy)
-_LAZY: dict[str, str] = {
-    "contact_dynamics": "contactkit.train.contact_dynamics",
-    "ndcf": "contactkit.train.ndcf",
-    "ndcf_baseline": "contactkit.train.ndcf_baseline",
-}
+#: The model families, by name. The shipped ones are lazy entries: their module registers the family on
+#: import (heavy imports stay lazy).
+FAMILIES: Table[Family] = Table("model family", "name")
+FAMILIES.register_lazy("contact_dynamics", "contactkit.train.contact_dynamics:TRAIN_FAMILY")
+FAMILIES.register_lazy("ndcf", "contactkit.train.ndcf:TRAIN_FAMILY")
+FAMILIES.register_lazy("ndcf_baseline", "contactkit.train.ndcf_baseline:TRAIN_FAMILY")
 
 
 def register_family(family: Family) -> Family:
-    _FAMILIES[family.name] = family
-    return family
+    return FAMILIES.register(family.name, family)
 
 
 def get_family(name: str) -> Family:
-    if name not in _FAMILIES and name in _LAZY:
-        importlib.import_module(_LAZY[name])
-    if name not in _FAMILIES:
-        raise ContactkitError(f"unknown model family {name!r}; known: {', '.join(list_families())}")
-    return _FAMILIES[name]
+    return FAMILIES.get(name)
 
 
 def list_families() -> list[str]:
-    return sorted(set(_FAMILIES) | set(_LAZY))
+    return FAMILIES.names()
