@@ -86,7 +86,7 @@ def test_loaded_predictor_equals_original_model(exported):
 def test_export_refusals(checkpoint, exported, tmp_path):
     with pytest.raises(ContactkitError, match="exists"):
         export_model(checkpoint, exported)
-    with pytest.raises(ContactkitError, match="cannot be served yet"):
+    with pytest.raises(ContactkitError, match="no serving adapter for model family .ndcf.; known: contact_dynamics"):
         export_model(make_checkpoint(tmp_path / "n.pt", family="ndcf"), tmp_path / "ndcf")
     assert not (tmp_path / "ndcf").exists()
     assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]  # no staging left behind

@@ -230,7 +230,7 @@ import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics 
 import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
 from contactkit.errors import MissingExtraError
 assert not F.torch_available()
-assert F.get_serve_family("contact_dynamics") is F._FAMILIES["contact_dynamics"]
+assert F.get_serve_family("contact_dynamics") is F.SERVE_FAMILIES.get("contact_dynamics") is CD.SERVE_FAMILY
 for call in (lambda: CD.ContactDynamicsPredictor, lambda: F.get_serve_family("contact_dynamics").build({}, {})):
     try:
         call()

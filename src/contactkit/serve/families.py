@@ -14,7 +14,7 @@ Adding a family (``ndcf``, thesis ch. IV, is the next one): write
 :meth:`~ServeFamily.modules` returns the field networks (decoder of the
 deformation field and of the contact field, each with its inputs) and whose
 predictor offers what the estimator calls (latent inference, field queries);
-then add ``"ndcf": "contactkit.serve.family_ndcf"`` to ``_LAZY`` below. Export,
+then add ``SERVE_FAMILIES.register_lazy("ndcf", "contactkit.serve.family_ndcf:SERVE_FAMILY")`` below. Export,
 registry, service and :func:`contactkit.serve.load` need no change.
 """
 
@@ -28,7 +28,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from contactkit.errors import ContactkitError, SchemaError
+from contactkit.errors import SchemaError
+from contactkit.registry import Table
 
 MAX_PARAMETERS = 64_000_000
 """Most weights (elements, all tensors together) a served model may declare: 256 MB of float32."""
@@ -42,11 +43,10 @@ may only lower them."""
 MAX_OUTPUT_ELEMENTS = 1 << 21
 """Most output elements one predict request may ask for (2M: 16 MiB of float64), checked before compute."""
 
-# name -> module that registers it on import. ndcf: see the module docstring.
-_LAZY: dict[str, str] = {
-    "contact_dynamics": "contactkit.serve.family_contact_dynamics",
-}
-_FAMILIES: dict[str, ServeFamily] = {}
+#: The servable families, by name: lazy entries only (the module registers its family on import, and
+#: none is imported before it is asked for: the robot PC has no torch). ndcf: see the module docstring.
+SERVE_FAMILIES: Table[ServeFamily] = Table("serving adapter", "model family")
+SERVE_FAMILIES.register_lazy("contact_dynamics", "contactkit.serve.family_contact_dynamics:SERVE_FAMILY")
 
 
 @dataclasses.dataclass
@@ -182,20 +182,14 @@ def check_export(model_dir: str | Path, config: Mapping[str, Any]) -> None:
 
 def register_serve_family(family: ServeFamily) -> ServeFamily:
     """Make ``family`` known under ``family.name``."""
-    _FAMILIES[family.name] = family
-    return family
+    return SERVE_FAMILIES.register(family.name, family)
 
 
 def get_serve_family(name: str) -> ServeFamily:
-    """The serving adapter of family ``name``; ContactkitError if none is registered."""
-    if name not in _FAMILIES and name in _LAZY:
-        importlib.import_module(_LAZY[name])
-    if name not in _FAMILIES:
-        raise ContactkitError(f"model family {name!r} cannot be served yet; servable: "
-                              f"{', '.join(list_serve_families())}")
-    return _FAMILIES[name]
+    """The serving adapter of family ``name``; ContactkitError naming the servable ones if none is registered."""
+    return SERVE_FAMILIES.get(name)
 
 
 def list_serve_families() -> list[str]:
     """Names of the families that can be exported and served."""
-    return sorted(set(_FAMILIES) | set(_LAZY))
+    return SERVE_FAMILIES.names()

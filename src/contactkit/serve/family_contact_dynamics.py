@@ -258,4 +258,4 @@ class ContactDynamicsServe(ServeFamily):
         return OnnxContactDynamicsRunner(model_dir, config, name=name, version=version)
 
 
-register_serve_family(ContactDynamicsServe())
+SERVE_FAMILY = register_serve_family(ContactDynamicsServe())
