@@ -12,21 +12,25 @@ import json
 import logging
 import re
 from pathlib import Path
+from typing import Any, Callable
 
 from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
+from contactkit.registry import Table
 
 EPISODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
 log = logging.getLogger("contactkit.pipeline")
 
-STAGES: dict[str, type[Stage]] = {}
+#: The stage classes, by the name job configs list. Stages of other modules register on import
+#: (:func:`register_stage`); a job names those modules in its ``stage_modules``.
+STAGES: Table[type[Stage]] = Table("pipeline stage", "name")
 
 
 def register_stage(cls: type[Stage]) -> type[Stage]:
-    STAGES[cls.name] = cls
-    return cls
+    """Class decorator: register ``cls`` under ``cls.name``."""
+    return STAGES.register(cls.name, cls)
 
 
 def build_stages(config: dict) -> list[Stage]:
@@ -44,9 +48,7 @@ def build_stages(config: dict) -> list[Stage]:
     for name in names:
         # Stage names may carry a suffix to run a stage twice: "samples@cd".
         base = name.split("@")[0]
-        if base not in STAGES:
-            raise ContactkitError(f"unknown stage {base!r}; known: {', '.join(sorted(STAGES))}")
-        stage = STAGES[base](dict(config.get(name) or {}))
+        stage = STAGES.get(base)(dict(config.get(name) or {}))
         stage.name = name
         out.append(stage)
     return out
@@ -310,17 +312,10 @@ class PackStage(Stage):
 
 # --------------------------------------------------------------------------- labels
 
-#: labeler name -> "module:function(episode_group, dest, config) -> dict"
-LABELERS: dict[str, str] = {
-    "contact_line": "contactkit.pipeline.labelers.contact_line:label_episode_contact_lines",
-}
-
-
-def _import(ref: str):
-    import importlib
-
-    mod, fn = ref.split(":")
-    return getattr(importlib.import_module(mod), fn)
+#: The labelers, by name: ``function(episode_group, dest, config) -> dict``, lazy entries (the module
+#: is imported when the label stage runs).
+LABELERS: Table[Callable[[Any, Path, dict], dict]] = Table("labeler", "name")
+LABELERS.register_lazy("contact_line", "contactkit.pipeline.labelers.contact_line:label_episode_contact_lines")
 
 
 def _ensure_group(path: Path, attributes: dict | None = None) -> None:
@@ -348,8 +343,8 @@ class LabelStage(Stage):
 
     def units(self, ctx: RunContext) -> list[Unit]:
         labeler = self.config.get("labeler")
-        if labeler not in LABELERS:
-            raise ContactkitError(f"label stage: labeler={labeler!r} unknown; known: {', '.join(LABELERS)}")
+        if labeler not in LABELERS:  # checked without importing the labeler (execute does)
+            LABELERS.get(labeler)  # ContactkitError naming the known labelers
         _ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
         up = self.config.get("after", "ingest")
         return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
@@ -362,5 +357,5 @@ class LabelStage(Stage):
 
         group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
         _ensure_group(ctx.out / "labels.zarr" / unit.id)
-        fn = _import(LABELERS[self.config["labeler"]])
+        fn = LABELERS.get(self.config["labeler"])
         return fn(group, tmp, dict(self.config.get("params") or {}))
