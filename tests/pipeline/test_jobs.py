@@ -223,10 +223,14 @@ def test_ray_executor_gives_the_same_shards(raw, reference, tmp_path):
     # and the driver one test-local token so nothing depends on ~/.ray/auth_token.
     env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_UV_RUN_RUNTIME_ENV="0",
                RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=uuid.uuid4().hex + uuid.uuid4().hex)
-    start = subprocess.run([str(ray_bin), "start", "--head", "--node-ip-address=127.0.0.1",
-                            f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
-                            "--disable-usage-stats"],
-                           env=env, capture_output=True, text=True, timeout=180)
+    for attempt in range(2):  # on a loaded machine the head's GCS can miss its start-up deadline once
+        start = subprocess.run([str(ray_bin), "start", "--head", "--node-ip-address=127.0.0.1",
+                                f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+                                "--disable-usage-stats"],
+                               env=env, capture_output=True, text=True, timeout=180)
+        if start.returncode == 0 or "Timed out while waiting for GCS" not in start.stderr + start.stdout:
+            break
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
     assert start.returncode == 0, start.stderr[-2000:]
     try:
         out = tmp_path / "out"
