@@ -29,8 +29,7 @@ import contactkit
 from contactkit.config import check_keys
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.registry import Table
-from contactkit.pipeline.sources.limits import (DEFAULT_BUDGET, ReadBudget, check_dir, open_episode_file,
-                                               sha256_episode_file)
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, sha256_episode_file
 from contactkit.pipeline.sources.meta import SCHEMA_VERSION, load_episode_meta
 
 __all__ = [

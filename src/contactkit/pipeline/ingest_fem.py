@@ -21,7 +21,7 @@ import numpy as np
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
 from contactkit.pipeline.ingest import IngestContext
-from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, open_episode_file, read_episode_bytes,
+from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, read_episode_bytes,
                                                sha256_episode_file)
 from contactkit.pipeline.sources.vtk import read_vtk
 
