@@ -241,7 +241,7 @@ def _hparams(cfg: dict, run_dir: Path) -> dict:
     return {**cfg, "run_dir": str(run_dir)}
 
 
-def _check_accelerator(cfg: dict, tcfg: dict) -> str:
+def _check_accelerator(cfg: dict, tcfg: dict) -> None:
     """The trainer preset's accelerator, refused in one line when this machine has none of it."""
     acc = str(tcfg.get("accelerator", "auto"))
     if acc in ("gpu", "cuda"):
@@ -251,7 +251,6 @@ def _check_accelerator(cfg: dict, tcfg: dict) -> str:
             name = (cfg.get("trainer") or {}).get("name") or acc
             raise ContactkitError(f"trainer={name} needs a CUDA GPU and this machine has none "
                                   "(torch.cuda.is_available() is False); use trainer=cpu")
-    return acc
 
 
 def _ema_decay(cfg: dict) -> float | None:
@@ -542,10 +541,6 @@ def print_presets(stream=None) -> None:
             print(f"  {name:<{width}}  {about}".rstrip(), file=out)
 
 
-def _fit_one(overrides: list[str]) -> dict:
-    return fit(compose("train", overrides))
-
-
 def fit_main(overrides: list[str], cfg_mode: str | None = None, multirun: bool = False,
              info: bool = False) -> int:
     """``contactkit train fit``: one fit, ``--cfg`` (print, run nothing), ``--info`` or a ``-m`` sweep."""
@@ -569,11 +564,12 @@ def fit_main(overrides: list[str], cfg_mode: str | None = None, multirun: bool =
     return 0
 
 
-def print_metrics(metrics: Mapping[str, Any], stream=None) -> None:
-    """The metrics of an evaluation as a console table: its scalars, then each list of per-row records."""
+def print_metrics(metrics: Mapping[str, Any], stream=None, scalars: bool = True) -> None:
+    """The metrics of an evaluation as a console table: its scalars (unless ``scalars=False``, where they
+    were printed already), then each list of per-row records."""
     out = stream or sys.stdout
-    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    for k, v in sorted(scalars.items()):
+    shown = {k: v for k, v in metrics.items() if scalars and isinstance(v, (int, float)) and not isinstance(v, bool)}
+    for k, v in sorted(shown.items()):
         print(f"  {k:<28} {v:.6g}" if isinstance(v, float) else f"  {k:<28} {v}", file=out)
     for key, rows in sorted(metrics.items()):
         if not (isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows)):
@@ -607,5 +603,5 @@ def eval_main(overrides: list[str], cfg_mode: str | None = None) -> int:
     metrics = evaluate(Path(cfg["ckpt"]), Path(cfg["data"]), split=cfg["split"],
                        out_dir=cfg.get("out"), eval_overrides=cfg.get("eval"))
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (dict, list))}, indent=1))
-    print_metrics(metrics)
+    print_metrics(metrics, scalars=False)  # the scalars are in the JSON above: the per-row tables only
     return 0

@@ -42,11 +42,10 @@ def sweep_main(overrides: list[str], cfg_mode: str | None = None, stream=None) -
     from contactkit.train.runs import STAMP, run_base
 
     out = stream or sys.stdout
-    jobs = expand(overrides)
-    fixed = [o for o in overrides if not o.startswith("run_dir=")]
-    first = compose("train", [o for o in jobs[0] if not o.startswith("run_dir=")])
     given = next((o.partition("=")[2] for o in overrides if o.startswith("run_dir=")), None)
-    root = Path(given) if given else run_base(first) / "multirun" / time.strftime(STAMP)
+    overrides = [o for o in overrides if not o.startswith("run_dir=")]  # each job gets its own
+    jobs = expand(overrides)
+    root = Path(given) if given else run_base(compose("train", jobs[0])) / "multirun" / time.strftime(STAMP)
     if cfg_mode:
         for n, job in enumerate(jobs):
             print(f"# job {n}: {' '.join(job)}", file=out)
@@ -55,11 +54,10 @@ def sweep_main(overrides: list[str], cfg_mode: str | None = None, stream=None) -
         return 0
     root.mkdir(parents=True, exist_ok=True)
     print(f"[contactkit] sweep of {len(jobs)} jobs in {root}", file=out, flush=True)
-    summary = {"overrides": fixed, "jobs": []}
+    summary = {"overrides": overrides, "jobs": []}
     failed = 0
     for n, job in enumerate(jobs):
         run_dir = root / str(n)
-        job = [o for o in job if not o.startswith("run_dir=")]
         print(f"[contactkit] job {n}: {' '.join(job)}", file=out, flush=True)
         rec = {"job": n, "overrides": job, "run_dir": str(run_dir)}
         try:
