@@ -74,10 +74,12 @@ def ingest_fem_press(ctx: IngestContext) -> None:
     missing = [f for f in FEM_FILES if not os.path.lexists(fem / f)]
     if missing:
         raise EpisodeError(f"fem/: missing {', '.join(missing)} (a fem_press episode needs {', '.join(FEM_FILES)})")
-    # The ingest unit's provenance lists episode.yaml; add the fem/ files it was built from.
+    # The ingest unit's provenance lists the raw inputs (fem/ included, hashed once by the runner or ingest);
+    # a fem/ file missing there (not a regular file inside the episode) is hashed here, which refuses it.
     prov = dict(ctx.group.attrs.get("provenance", {}))
-    prov["inputs"] = {**prov.get("inputs", {}),
-                      **{f"fem/{f}": sha256_episode_file(fem / f, root) for f in FEM_FILES}}
+    inputs = prov.get("inputs", {})
+    prov["inputs"] = {**inputs, **{f"fem/{f}": inputs.get(f"fem/{f}") or sha256_episode_file(fem / f, root)
+                                   for f in FEM_FILES}}
     ctx.group.attrs["provenance"] = prov
 
     nominal = read_vtk(fem / "sponge_nominal.vtk", budget, root)
