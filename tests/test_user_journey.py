@@ -14,13 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from contactkit.cli import main
+from tests.train.cd_data import TINY
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SMALL = {"--episodes": "4", "--steps": "6"}
-TINY_FIT = ["model.pointnet_widths=[8,16]", "model.latent=16", "model.wrench_embed=8", "model.action_embed=8",
-            "model.dynamics_hidden=[16]", "model.offset_hidden=[16]", "model.contact_hidden=[8]",
-            "model.line_hidden=[16]", "model.wrench_head_hidden=[16]", "batch_size=8", "logger=csv",
-            "trainer.max_epochs=1", "trainer.enable_progress_bar=false", "eval_after_fit=false"]
+TINY_FIT = [*TINY, "eval_after_fit=false"]  # the train tests' tiny networks, one epoch
 
 
 def journey_lines() -> list[str]:
