@@ -32,7 +32,8 @@ from typing import Any
 
 from contactkit.errors import ContactkitError, MissingExtraError
 from contactkit.serve import spec as S
-from contactkit.serve.families import get_serve_family, torch_available, weight_shapes
+from contactkit.serve.families import check_export as check_declared
+from contactkit.serve.families import get_serve_family, torch_available
 
 BACKENDS = ("auto", "torch", "onnx")
 
@@ -81,17 +82,19 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
     if not weights.is_file():
         raise ContactkitError(f"{model_dir}: no {S.WEIGHTS_FILE}")
     family = get_serve_family(config["family"])
-    if backend == "onnx":
-        if not has_onnx(config):
-            raise ContactkitError(f"{model_dir}: exported without ONNX graphs (--no-onnx), so only the torch "
-                                  "backend runs it" + ("" if torch_available() else
-                                                       "; torch is not installed: pip install 'contactkit[export]'"))
-        family.check_model(config["model_config"], weight_shapes(weights))
-        return family.onnx_runner(model_dir, config, name=name, version=version)
-    if not torch_available():
+    if backend == "onnx" and not has_onnx(config):
+        raise ContactkitError(f"{model_dir}: exported without ONNX graphs (--no-onnx), so only the torch "
+                              "backend runs it" + ("" if torch_available() else
+                                                   "; torch is not installed: pip install 'contactkit[export]'"))
+    if backend == "torch" and not torch_available():
         hint = "or load it with backend='onnx'" if has_onnx(config) else "this export has no ONNX graphs (--no-onnx)"
         raise MissingExtraError(f"{model_dir}: the torch backend needs torch, which is not installed: "
                                 f"pip install 'contactkit[export]' ({hint})")
+    # The declared model against the limits and the weights' header before anything is loaded or built:
+    # a config that declares a huge network fails here, whichever backend and caller.
+    check_declared(model_dir, config)
+    if backend == "onnx":
+        return family.onnx_runner(model_dir, config, name=name, version=version)
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 

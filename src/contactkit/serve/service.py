@@ -107,10 +107,9 @@ class ModelCache:
         # otherwise the torch predictor, which needs torch (the `export` extra).
         from contactkit.serve.runtime import has_onnx
 
+        # load_dir checks the declared model against the limits and the weights' header before
+        # anything is built: a config that declares a huge network fails there, for this model alone.
         config = json.loads((path / S.CONFIG_FILE).read_text())
-        # The declared model checked against the limits and the weights' header before anything is
-        # built: a config that declares a huge network fails here, for this model alone.
-        F.check_export(path, config)
         if has_onnx(config):
             try:
                 return load_dir(path, verify=False, name=name, version=version, backend="onnx")
