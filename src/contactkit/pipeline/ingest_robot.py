@@ -239,6 +239,14 @@ def _pose_matrix(v: np.ndarray, label: str, t_ns: int) -> np.ndarray:
     return make_pose(quat_to_matrix(v[3:] / n), v[:3])
 
 
+def _decoded(decode, msg, budget, label: str, t_ns: int) -> np.ndarray:
+    """``decode(msg, budget)``; a message the decoder refuses (ValueError) is an EpisodeError at ``t_ns``."""
+    try:
+        return decode(msg, budget)
+    except ValueError as exc:
+        raise EpisodeError(f"{label}: {exc} at t={t_ns} ns") from exc
+
+
 class _RobotIngest:
     """The ``robot`` ingester: MCAP streams, Photoneo scans, GelSight videos."""
 
@@ -450,10 +458,7 @@ class _RobotIngest:
 
         def on_points(m):
             ts = stamp_ns(m.msg) + off
-            try:
-                p_C = points_from_msg(m.msg, self.ctx.budget)
-            except ValueError as exc:
-                raise EpisodeError(f"{label}: {exc} at t={ts} ns") from exc
+            p_C = _decoded(points_from_msg, m.msg, self.ctx.budget, label, ts)
             keep = np.all(np.isfinite(p_C), axis=1)
             X = X_WC if X_WC is not None else self.X_WE_at(ts, label) @ X_EC
             sink.add(ts, transform_points(X, p_C[keep]), dropped=int((~keep).sum()))
@@ -470,11 +475,7 @@ class _RobotIngest:
 
         def on_image(m):
             ts = stamp_ns(m.msg) + off
-            try:
-                img = decode(m.msg, self.ctx.budget)
-            except ValueError as exc:
-                raise EpisodeError(f"{label}: {exc} at t={ts} ns") from exc
-            sink.add(ts, data=img)
+            sink.add(ts, data=_decoded(decode, m.msg, self.ctx.budget, label, ts))
 
         self._add(group, topic, sink, on_image)
 
