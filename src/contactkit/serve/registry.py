@@ -168,7 +168,7 @@ def model_files(src: Path) -> list[str]:
     src = Path(src)
     if not src.is_dir():
         raise RegistryError(f"{src}: not a directory")
-    refs = S.check_closed(src, S.read_config(src))
+    refs = list(S.config_file_refs(S.read_config(src)).values())  # read_config has checked they stay inside
     files = []
     for path in sorted(src.rglob("*")):
         rel = path.relative_to(src).as_posix()
