@@ -317,13 +317,17 @@ def verify_tree(root: Path, manifest: dict) -> None:
                                      "refusing it")
 
 
-def check_export(root: Path, manifest: dict) -> dict:
-    """config.json of a pulled tree: valid, every path it names inside ``root`` and listed in the manifest."""
+def check_export(root: Path, manifest: dict, cfg: dict | None = None) -> dict:
+    """config.json of a pulled tree: valid, every path it names inside ``root`` and listed in the manifest.
+
+    ``cfg``: the tree's config.json as :func:`~contactkit.serve.spec.read_config` returned it (not read again).
+    """
     what = f"{manifest['name']}:{manifest['version']}"
-    try:
-        cfg = S.read_config(root)
-    except ContactkitError as exc:
-        raise IntegrityError(f"{what}: {exc}") from None
+    if cfg is None:
+        try:
+            cfg = S.read_config(root)
+        except ContactkitError as exc:
+            raise IntegrityError(f"{what}: {exc}") from None
     for rel in S.config_file_refs(cfg).values():
         if rel not in manifest["files"]:
             raise IntegrityError(f"{what}: {S.CONFIG_FILE} names {rel}, which its manifest does not list; refusing it")

@@ -75,7 +75,7 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
     if manifest is not None:
         if verify:
             verify_tree(model_dir, manifest)
-            check_export(model_dir, manifest)
+            check_export(model_dir, manifest, config)
         name = name or manifest.get("name")
         version = version if version is not None else manifest.get("version")
     weights = model_dir / S.WEIGHTS_FILE
