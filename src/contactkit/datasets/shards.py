@@ -52,6 +52,7 @@ __all__ = [
     "stage_episode_samples",
     "pack_shards",
     "read_manifest",
+    "read_manifest_entry",
     "manifest_hash",
     "empty_split_warning",
     "sample_key",
@@ -437,6 +438,16 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
             f"this contactkit reads {MANIFEST_SCHEMA_VERSION}"
         )
     return manifest
+
+
+def read_manifest_entry(dataset_dir: str | Path, table) -> tuple[dict[str, Any], Any]:
+    """The manifest of ``dataset_dir`` and ``table``'s entry for its kind (a
+    :class:`contactkit.registry.Table` by dataset kind); an unknown kind's error names the dataset."""
+    manifest = read_manifest(dataset_dir)
+    try:
+        return manifest, table.get(manifest.get("kind"))
+    except ContactkitError as exc:
+        raise ContactkitError(f"{dataset_dir}: {exc}") from None
 
 
 def manifest_hash(dataset_dir: str | Path) -> str:

@@ -37,7 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from contactkit.datasets.shards import decode_member, read_manifest
+from contactkit.datasets.shards import decode_member, read_manifest, read_manifest_entry
 from contactkit.errors import ContactkitError, require
 from contactkit.registry import Table, decorator
 
@@ -386,12 +386,8 @@ def view_episode(dataset_dir: Path, episode_id: str, *, split: str | None = None
                  ckpt: Path | None = None) -> Episode:
     """Log one episode into a rerun recording: saved to ``out`` (.rrd), else shown in a spawned viewer."""
     dataset_dir = Path(dataset_dir)
-    manifest = read_manifest(dataset_dir)
+    manifest, fn = read_manifest_entry(dataset_dir, VIEWERS)
     kind = manifest.get("kind")
-    try:
-        fn = VIEWERS.get(kind)
-    except ContactkitError as exc:
-        raise ContactkitError(f"{dataset_dir}: {exc}") from None
     if ckpt is not None and kind not in PREDICTION_KINDS:
         raise ContactkitError(f"--ckpt: predictions are drawn for {', '.join(PREDICTION_KINDS)} datasets only, "
                               f"this one is {kind}")

@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from contactkit.datasets.shards import decode_member, read_manifest, sample_key
+from contactkit.datasets.shards import decode_member, read_manifest, read_manifest_entry, sample_key
 from contactkit.errors import ContactkitError, require
 from contactkit.registry import Table, decorator
 
@@ -309,12 +309,7 @@ def render_ndcf(dataset_dir: Path, manifest: dict, episode_id: str, step: int, o
 def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) -> Path:
     """Write the picture of one sample of a dataset (any kind in :data:`RENDERERS`) as a PNG; returns its path."""
     dataset_dir = Path(dataset_dir)
-    manifest = read_manifest(dataset_dir)
-    kind = manifest.get("kind")
-    try:
-        fn = RENDERERS.get(kind)
-    except ContactkitError as exc:
-        raise ContactkitError(f"{dataset_dir}: {exc}") from None
+    manifest, fn = read_manifest_entry(dataset_dir, RENDERERS)
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fn(dataset_dir, manifest, episode_id, int(step), out_png)
