@@ -63,6 +63,8 @@ def registry_push(args) -> int:
 
 def registry_list(args) -> int:
     """List the models in the registry with their versions and aliases."""
+    from contactkit.serve.registry import broken_records
+
     rows = _registry(args).list()
     if args.json:
         print(json.dumps(rows, indent=1))
@@ -71,9 +73,7 @@ def registry_list(args) -> int:
         aliases = ", ".join(f"@{a}={v}" for a, v in sorted(r["aliases"].items()))
         print(f"{r['name']}: versions {r['versions'][0]}..{r['versions'][-1]} ({len(r['versions'])})"
               + (f"  {aliases}" if aliases else ""))
-        broken = r.get("broken") or {}
-        for what, why in [*((f"@{a}", w) for a, w in sorted(broken.get("aliases", {}).items())),
-                          *((f":{v}", w) for v, w in sorted(broken.get("versions", {}).items()))]:
+        for what, why in broken_records(r):
             print(f"  broken {r['name']}{what}: {why}")
     if not rows:
         print("(no models)")

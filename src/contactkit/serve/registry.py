@@ -1082,6 +1082,13 @@ class Registry:
         return dest
 
 
+def broken_records(row: dict) -> list[tuple[str, str]]:
+    """[(``@alias`` or ``:version``, why)] of a :meth:`Registry.list` row's ``broken`` records, aliases first."""
+    broken = row.get("broken") or {}
+    return [*((f"@{a}", w) for a, w in sorted(broken.get("aliases", {}).items())),
+            *((f":{v}", w) for v, w in sorted(broken.get("versions", {}).items()))]
+
+
 def read_manifest(model_dir: Path) -> dict | None:
     """MANIFEST.json of a pulled directory, or None for a directory that was never pushed."""
     path = Path(model_dir) / MANIFEST_FILE

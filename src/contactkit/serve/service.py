@@ -54,7 +54,8 @@ from contactkit.serve.batching import MAX_BATCH
 from contactkit.serve import families as F
 from contactkit.serve import spec as S
 from contactkit.serve.registry import (HttpStore, IntegrityError, PushTooLarge, Registry, RegistryError,
-                                       StoreUnavailable, extract_push_tar, parse_ref, validate_name)
+                                       StoreUnavailable, broken_records, extract_push_tar, parse_ref,
+                                       validate_name)
 
 log = logging.getLogger(__name__)
 access_log = logging.getLogger("contactkit.serve.access")
@@ -805,9 +806,7 @@ def log_startup(app, addresses: list[str]) -> None:
         aliases = ", ".join(f"@{a} -> {v}" for a, v in sorted(r["aliases"].items()))
         log.info("model %s: versions %s%s", r["name"], _versions_text(r["versions"]),
                  f"; aliases {aliases}" if aliases else "")
-        broken = r.get("broken") or {}
-        for what, why in [*((f"@{a}", w) for a, w in sorted(broken.get("aliases", {}).items())),
-                          *((f":{v}", w) for v, w in sorted(broken.get("versions", {}).items()))]:
+        for what, why in broken_records(r):
             log.warning("model %s%s is broken: %s", r["name"], what, why)
 
 
