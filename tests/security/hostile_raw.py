@@ -2,8 +2,8 @@
 
 Every generator takes the directory of a *good* episode made by the usual
 helpers (``helpers_raw.basic_episode``, ``contactkit.sim.synth_raw.synth_raw``,
-or a ``kind: fem_press`` episode from ``contactkit.sim.fem_press.write_press_episode``
-for :func:`vtk_cells_bomb`), changes it in place and returns the path of the
+or a ``kind: fem_press`` episode from :func:`press_episode` for
+:func:`vtk_cells_bomb`), changes it in place and returns the path of the
 hostile file (or link) it wrote. Everything else of the episode stays valid, so
 the attack is the only reason ingest can have to quarantine it.
 
@@ -36,6 +36,8 @@ __all__ = [
     "lying_image_header",
     "lying_ply_count",
     "ROBOT_KINDS",
+    "press_episode",
+    "finishes",
 ]
 
 T_HOSTILE = 1_600_000_000_000_000_000  # a stamp before any helper's first sample (they start at 1.7e18)
@@ -363,7 +365,26 @@ ROBOT_KINDS = {
 }
 
 
-# --------------------------------------------------------------------------- test helper
+# --------------------------------------------------------------------------- test helpers
+
+
+def press_episode(root: Path) -> Path:
+    """A valid ``kind: fem_press`` episode under ``root`` without Drake: the nominal mesh carried rigidly to
+    the final wrist pose (as tests/ndcf/test_ndcf_ingest.py)."""
+    from contactkit.sim.fem_mesh import cube_tet_mesh
+    from contactkit.sim.fem_press import PressConfig, PressResult, sample_press, write_press_episode
+
+    cfg = PressConfig(cells=2)
+    spec = sample_press(cfg, "box", seed=0, index=0)
+    X_WE = spec.X_WE0.copy()
+    X_WE[2, 3] -= spec.gap + spec.depth
+    v_E, _ = cube_tet_mesh(cfg.sponge_size, cfg.cells, center=(0, 0, cfg.sponge_size / 2))
+    contact = {"vertices": np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0.0]]), "polygons": [[0, 1, 2]],
+               "F_Ac_W": np.array([0, 0, 2.0, 0, 0, 0]), "p_WC": np.zeros(3), "area": 5e-5}
+    res = PressResult(vertices_W=v_E @ X_WE[:3, :3].T + X_WE[:3, 3], vertex_speed=np.zeros(len(v_E)), X_WE=X_WE,
+                      w_E=np.array([0.0, 0.0, -2.0, 0.0, 0.0, 0.0]), contacts=[contact], t_rest=0.5, wall_s=0.0,
+                      steps=50, wrist_tracking_error=0.0)
+    return write_press_episode(root, cfg, spec, res)
 
 
 def finishes(fn, timeout: float = 120.0) -> dict:

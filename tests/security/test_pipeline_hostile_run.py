@@ -51,24 +51,6 @@ class HostileIngest(IngestStage):
         return super().execute(ctx, unit, tmp)
 
 
-def _fem_press_episode(raw: Path) -> Path:
-    """A ``kind: fem_press`` episode without Drake: the nominal mesh carried rigidly to the final wrist pose."""
-    from contactkit.sim.fem_mesh import cube_tet_mesh
-    from contactkit.sim.fem_press import PressConfig, PressResult, sample_press, write_press_episode
-
-    cfg = PressConfig(cells=2)
-    spec = sample_press(cfg, "box", seed=0, index=0)
-    X_WE = spec.X_WE0.copy()
-    X_WE[2, 3] -= spec.gap + spec.depth
-    v_E, _ = cube_tet_mesh(cfg.sponge_size, cfg.cells, center=(0, 0, cfg.sponge_size / 2))
-    contact = {"vertices": np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0.0]]), "polygons": [[0, 1, 2]],
-               "F_Ac_W": np.array([0, 0, 2.0, 0, 0, 0]), "p_WC": np.zeros(3), "area": 5e-5}
-    res = PressResult(vertices_W=v_E @ X_WE[:3, :3].T + X_WE[:3, 3], vertex_speed=np.zeros(len(v_E)), X_WE=X_WE,
-                      w_E=np.array([0.0, 0.0, -2.0, 0.0, 0.0, 0.0]), contacts=[contact], t_rest=0.5, wall_s=0.0,
-                      steps=50, wrist_tracking_error=0.0)
-    return write_press_episode(raw, cfg, spec, res)
-
-
 def _rename(ep: Path, new_id: str) -> Path:
     """Move an episode to a new id (directory and episode.yaml agree, as the contract asks)."""
     import yaml
@@ -96,7 +78,7 @@ def _raw_folder(root: Path) -> tuple[Path, list[str], dict[str, str]]:
         uid = f"hostile_{kind}"
         make(basic_episode(raw, uid))
         hostile[uid] = kind
-    fem = _rename(_fem_press_episode(raw), "hostile_vtk_cells_bomb")
+    fem = _rename(hostile_raw.press_episode(raw), "hostile_vtk_cells_bomb")
     hostile_raw.vtk_cells_bomb(fem)
     hostile[fem.name] = "vtk_cells_bomb"
     for how in ("oom", "segv", "kill"):

@@ -25,6 +25,7 @@ from hostile_raw import (
     lying_cloud_header,
     lying_image_header,
     lying_ply_count,
+    press_episode,
     symlink_out_of_episode,
     vtk_cells_bomb,
     yaml_bomb,
@@ -73,25 +74,6 @@ def _finishes(fn, timeout: float = 120.0):
     return finishes(fn, timeout)
 
 
-def _press_episode(root: Path) -> Path:
-    """A valid kind: fem_press episode, no Drake needed (as tests/ndcf/test_ndcf_ingest.py)."""
-    from contactkit.sim.fem_mesh import cube_tet_mesh
-    from contactkit.sim.fem_press import PressConfig, PressResult, sample_press, write_press_episode
-
-    cfg = PressConfig(cells=2)
-    spec = sample_press(cfg, "box", seed=0, index=0)
-    X = spec.X_WE0.copy()
-    X[2, 3] -= spec.gap + spec.depth
-    v, _ = cube_tet_mesh(cfg.sponge_size, cfg.cells, center=(0, 0, cfg.sponge_size / 2))
-    res = PressResult(vertices_W=v @ X[:3, :3].T + X[:3, 3], vertex_speed=np.zeros(len(v)), X_WE=X,
-                      w_E=np.array([0.0, 0.0, -2.0, 0.0, 0.0, 0.0]),
-                      contacts=[{"vertices": np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0.0]]),
-                                 "polygons": [[0, 1, 2]], "F_Ac_W": np.array([0, 0, 2.0, 0, 0, 0]),
-                                 "p_WC": np.zeros(3), "area": 5e-5}],
-                      t_rest=0.5, wall_s=0.0, steps=50, wrist_tracking_error=0.0)
-    return write_press_episode(root, cfg, spec, res)
-
-
 # --------------------------------------------------------------------------- YAML
 
 
@@ -135,7 +117,7 @@ def test_one_yaml_loader_everywhere(tmp_path, capsys):
 
 
 def test_vtk_cells_bomb(tmp_path):
-    ep = _press_episode(tmp_path / "raw")
+    ep = press_episode(tmp_path / "raw")
     ingest_episode(ep, tmp_path / "good", {})  # the press is fine before the attack
     path = vtk_cells_bomb(ep)
     _refused(_ingest(ep, tmp_path), "fem/sponge_nominal.vtk: 1000000000000 cells are over the read budget", 16)
@@ -150,7 +132,7 @@ def test_vtk_cells_bomb(tmp_path):
 
 
 def test_vtk_budget_is_configurable_through_ingest(tmp_path):
-    ep = _press_episode(tmp_path / "raw")
+    ep = press_episode(tmp_path / "raw")
     # the 2-cell cube has 27 points and 48 tets; a budget of 20 cells refuses it
     _refused(_ingest(ep, tmp_path, {"budget": {"max_cells": 20}}), "over the read budget's 20 (max_cells)", 16)
 
@@ -204,7 +186,7 @@ def test_fifo_is_refused_without_blocking(tmp_path, rel):
 
 
 def test_fifo_in_a_fem_press_is_refused(tmp_path):
-    ep = _press_episode(tmp_path / "raw")
+    ep = press_episode(tmp_path / "raw")
     fifo_in_episode(ep, "fem/terrain.vtk")
     err = _finishes(_ingest(ep, tmp_path)).get("error")
     assert isinstance(err, EpisodeError) and "fem/terrain.vtk: is a FIFO" in str(err)
