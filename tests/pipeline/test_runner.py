@@ -15,17 +15,23 @@ from contactkit.pipeline.runner import (LocalExecutor, RunContext, Stage, Unit, 
                                         run_job)
 
 
-class WriteStage(Stage):
-    """Writes <out>/items/<id>.txt; ids containing 'bad' are bad input, 'boom' crash."""
+class IdsStage(Stage):
+    """A map over the ids in ``config["ids"]``; a unit's output is <out>/<folder>/<id>.txt."""
 
-    name = "write"
     kind = "map"
+    folder = "items"
 
     def units(self, ctx):
         return [Unit(id=i, inputs=(("id", i),)) for i in self.config["ids"]]
 
     def dest(self, ctx, unit):
-        return ctx.out / "items" / f"{unit.id}.txt"
+        return ctx.out / self.folder / f"{unit.id}.txt"
+
+
+class WriteStage(IdsStage):
+    """Writes <out>/items/<id>.txt; ids containing 'bad' are bad input, 'boom' crash."""
+
+    name = "write"
 
     def execute(self, ctx, unit, tmp):
         with open(ctx.out / "attempts.log", "a") as f:
@@ -182,18 +188,12 @@ def test_second_concurrent_run_is_refused(tmp_path):
             run_job([WriteStage({"ids": ["a"]})], ctx, LocalExecutor(0))
 
 
-class PidStage(Stage):
+class PidStage(IdsStage):
     """Writes the pid of the process that ran the unit (a map, or the reduce ``_all``); ids starting with
     'slow' write their pid first, then sleep."""
 
     name = "pid"
-    kind = "map"
-
-    def units(self, ctx):
-        return [Unit(id=i, inputs=(("id", i),)) for i in self.config["ids"]]
-
-    def dest(self, ctx, unit):
-        return ctx.out / "pids" / f"{unit.id}.txt"
+    folder = "pids"
 
     def execute(self, ctx, unit, tmp):
         if unit.id.startswith("slow"):
