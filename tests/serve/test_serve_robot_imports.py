@@ -25,17 +25,21 @@ BLOCKED = ["lightning", "pytorch_lightning", "lightning_fabric", "hydra", "omega
            "open3d", "ray", "pydrake", "wandb", "mcap", "mcap_ros2", "cv2", "trimesh", "plyfile",
            "matplotlib", "pytorch_mppi", "skimage"]
 
-ROBOT = r"""
+BLOCKER = r"""
 import importlib.abc, json, sys
 BLOCKED = set(json.loads(sys.argv[1]))
 
 class Blocker(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"blocked on the robot PC: {name}")
+        if name in BLOCKED or name.split(".")[0] in BLOCKED:
+            raise ImportError(f"not installed on the robot PC: {name}")
         return None
 
 sys.meta_path.insert(0, Blocker())
+"""
+"""The start of each robot-side script: an import blocker for the names in argv[1] (a JSON list)."""
+
+ROBOT = BLOCKER + r"""
 try:
     import lightning  # noqa: F401
     raise SystemExit("the blocker does not block")
@@ -84,17 +88,8 @@ def test_robot_path_runs_without_the_training_stack(tmp_path, exported):
 
 # --------------------------------------------------------------------------- the ONNX path without torch
 
-NO_TORCH = r"""
-import importlib.abc, json, sys
-BLOCKED = set(json.loads(sys.argv[1])) | {"torch", "torchvision", "safetensors.torch"}
-
-class Blocker(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name in BLOCKED or name.split(".")[0] in BLOCKED:
-            raise ImportError(f"not installed on the robot PC: {name}")
-        return None
-
-sys.meta_path.insert(0, Blocker())
+NO_TORCH = BLOCKER + r"""
+BLOCKED |= {"torch", "torchvision", "safetensors.torch"}
 try:
     import torch  # noqa: F401
     raise SystemExit("the blocker does not block torch")
@@ -218,13 +213,7 @@ def test_robot_modules_import_without_torch_and_run_on_python_310():
     """The modules the robot imports (families, the family's ONNX half, runtime, registry, service, the
     CLI and what its parser loads) import with torch unimportable; the torch half and the export path
     say which extra; and none of them uses 3.11+ syntax or names (test_robot_install.py runs them on 3.10)."""
-    code = r"""
-import importlib.abc, sys
-class Blocker(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] == "torch":
-            raise ImportError(name)
-sys.meta_path.insert(0, Blocker())
+    code = BLOCKER + r"""
 import contactkit.cli, contactkit.cli_serve
 import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics as CD
 import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
@@ -249,7 +238,8 @@ import json
 print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items()
                         if n.split(".")[0] == "contactkit" and getattr(m, "__file__", None))))
 """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(["torch"])], capture_output=True, text=True,
+                          timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     files = json.loads(proc.stdout.strip().splitlines()[-1])
     names = {f.replace("\\", "/").split("/contactkit/", 1)[-1] for f in files}
