@@ -16,16 +16,13 @@ from typing import Iterator
 import numpy as np
 
 from contactkit.errors import EpisodeError
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, check_regular, open_episode_file
+from contactkit.pipeline.sources.limits import (DEFAULT_BUDGET, ReadBudget, check_regular, episode_rel,
+                                               open_episode_file)
 
 __all__ = ["read_frame_times", "iter_video_frames"]
 
 
 _MAX_ROW_CHARS = 256  # a row is two int64s: anything longer is not a frame-times row
-
-
-def _rel(path: Path, root: Path | None) -> Path:
-    return Path(path) if root is None else Path(path).relative_to(root)
 
 
 def read_frame_times(path: Path, label: str | None = None, budget: ReadBudget | None = None,
@@ -43,7 +40,7 @@ def read_frame_times(path: Path, label: str | None = None, budget: ReadBudget | 
     cap = budget.max_csv_rows
     out = array("q")
     try:
-        with open_episode_file(root, _rel(path, root), "r", label=label, max_bytes=budget.max_file_bytes) as f:
+        with open_episode_file(root, episode_rel(path, root), "r", label=label, max_bytes=budget.max_file_bytes) as f:
             header = f.readline(_MAX_ROW_CHARS)
             if [c.strip() for c in header.strip().split(",")] != ["frame", "t_ns"]:
                 raise EpisodeError(f"{label}: header must be 'frame,t_ns'")

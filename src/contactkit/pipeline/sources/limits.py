@@ -31,7 +31,7 @@ from typing import Any
 from contactkit.config import check_keys, sha256_fileobj
 from contactkit.errors import ContactkitError, EpisodeError
 
-__all__ = ["ReadBudget", "DEFAULT_BUDGET", "check_regular", "check_dir", "open_episode_file",
+__all__ = ["ReadBudget", "DEFAULT_BUDGET", "check_regular", "check_dir", "open_episode_file", "episode_rel",
            "read_episode_bytes", "load_yaml"]
 
 
@@ -160,6 +160,12 @@ def check_dir(path: Path, root: Path, label: str | None = None) -> Path:
     if not os.path.isdir(real):
         raise EpisodeError(f"{name}: not a directory")
     return Path(real)
+
+
+def episode_rel(path: "str | Path", root: Path | None) -> Path:
+    """``path`` (a file inside ``root``) as :func:`open_episode_file` takes it: relative to ``root``, or
+    ``path`` itself when ``root`` is None."""
+    return Path(path) if root is None else Path(path).relative_to(root)
 
 
 def open_episode_file(root: Path | None, rel: "str | Path", mode: str = "rb", *, label: str | None = None,

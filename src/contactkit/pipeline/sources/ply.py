@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from contactkit.errors import EpisodeError
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, open_episode_file
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, episode_rel, open_episode_file
 
 __all__ = ["Scan", "read_scan", "UNIT_SCALE", "BBOX_DIAGONAL_RANGE_M"]
 
@@ -121,8 +121,7 @@ def read_scan(path: Path, units: str, label: str | None = None, budget: ReadBudg
     budget = budget or DEFAULT_BUDGET
     if units not in UNIT_SCALE:
         raise EpisodeError(f"{label}: scanner units {units!r} are not mm or m")
-    with open_episode_file(root, Path(path) if root is None else Path(path).relative_to(root), label=label,
-                           max_bytes=budget.max_file_bytes) as f:
+    with open_episode_file(root, episode_rel(path, root), label=label, max_bytes=budget.max_file_bytes) as f:
         check_ply_header(f, label, budget)
         try:
             ply = PlyData.read(f)

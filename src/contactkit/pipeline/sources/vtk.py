@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from contactkit.errors import EpisodeError
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, open_episode_file
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, episode_rel, open_episode_file
 
 __all__ = ["VtkMesh", "read_vtk"]
 
@@ -53,9 +53,8 @@ def read_vtk(path: Path, budget=None, root: Path | None = None, label: str | Non
     path = Path(path)
     name = path.name
     label = label or f"fem/{name}"
-    rel = path if root is None else path.relative_to(root)
     try:
-        with open_episode_file(root, rel, "r", label=label, max_bytes=budget.max_file_bytes) as f:
+        with open_episode_file(root, episode_rel(path, root), "r", label=label, max_bytes=budget.max_file_bytes) as f:
             tokens = f.read().split("\n")
     except UnicodeDecodeError as exc:
         raise EpisodeError(f"{label}: unreadable ({exc})") from exc
