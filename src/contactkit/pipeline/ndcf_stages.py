@@ -34,7 +34,7 @@ import numpy as np
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError, require
 from contactkit.pipeline.runner import RunContext, Stage, Unit
-from contactkit.pipeline.stages import PackStage, register_stage, upstream_units
+from contactkit.pipeline.stages import PackStage, ensure_group, register_stage, upstream_units
 
 __all__ = ["NdcfLabelConfig", "label_press", "camera_poses", "GenerateStage", "NdcfLabelStage",
            "NdcfPackStage", "LABEL"]
@@ -248,13 +248,6 @@ def _plain(x):
     return to_plain(x)
 
 
-def _ensure_group(path: Path, attributes: dict | None = None) -> None:
-    if not (path / "zarr.json").exists():
-        import zarr
-
-        zarr.open_group(path, mode="a", zarr_format=3, attributes=attributes or {})
-
-
 # --------------------------------------------------------------------------- stages
 
 
@@ -349,7 +342,7 @@ class NdcfLabelStage(Stage):
 
     def units(self, ctx: RunContext) -> list[Unit]:
         NdcfLabelConfig.from_mapping(self.config.get("params"))
-        _ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
+        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
         up = self.config.get("after", "ingest")
         return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
 
@@ -360,7 +353,7 @@ class NdcfLabelStage(Stage):
         import zarr
 
         group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        _ensure_group(ctx.out / "labels.zarr" / unit.id)
+        ensure_group(ctx.out / "labels.zarr" / unit.id)
         return label_press(group, tmp, self.config.get("params"))
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit
-from contactkit.pipeline.stages import PackStage, SamplesStage, register_stage, upstream_units
+from contactkit.pipeline.stages import PackStage, SamplesStage, ensure_group, register_stage, upstream_units
 
 __all__ = ["ShearStage", "ShearP95Stage", "AnnotateStage", "ShearPackStage", "P95_FILE",
            "compute_p95", "HIST_BIN_PX"]
@@ -44,13 +44,6 @@ __all__ = ["ShearStage", "ShearP95Stage", "AnnotateStage", "ShearPackStage", "P9
 P95_FILE = "shear_p95.json"
 HIST_BIN_PX = 1e-3  # shear magnitude histogram bin: p95 is exact to a thousandth of a pixel
 HIST_MAX_PX = 200.0
-
-
-def _ensure_group(path: Path, attributes: dict | None = None) -> None:
-    if not (path / "zarr.json").exists():
-        import zarr
-
-        zarr.open_group(path, mode="a", zarr_format=3, attributes=attributes or {})
 
 
 def _side(stage: Stage) -> str:
@@ -77,7 +70,7 @@ class ShearStage(Stage):
 
         _side(self)
         ShearConfig.from_mapping(self.config.get("params"))  # fail early on a bad config
-        _ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
+        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
         up = self.config.get("after", "ingest")
         return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
 
@@ -90,7 +83,7 @@ class ShearStage(Stage):
         from contactkit.pipeline.shear import shear_episode
 
         group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        _ensure_group(ctx.out / "labels.zarr" / unit.id)
+        ensure_group(ctx.out / "labels.zarr" / unit.id)
         return shear_episode(group, tmp, _side(self), dict(self.config.get("params") or {}))
 
 

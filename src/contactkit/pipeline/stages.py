@@ -318,7 +318,8 @@ LABELERS: Table[Callable[[Any, Path, dict], dict]] = Table("labeler", "name")
 LABELERS.register_lazy("contact_line", "contactkit.pipeline.labelers.contact_line:label_episode_contact_lines")
 
 
-def _ensure_group(path: Path, attributes: dict | None = None) -> None:
+def ensure_group(path: Path, attributes: dict | None = None) -> None:
+    """Create the zarr v3 group at ``path`` (with ``attributes``) unless it exists."""
     if not (path / "zarr.json").exists():
         import zarr
 
@@ -345,7 +346,7 @@ class LabelStage(Stage):
         labeler = self.config.get("labeler")
         if labeler not in LABELERS:  # checked without importing the labeler (execute does)
             LABELERS.get(labeler)  # ContactkitError naming the known labelers
-        _ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
+        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
         up = self.config.get("after", "ingest")
         return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
 
@@ -356,6 +357,6 @@ class LabelStage(Stage):
         import zarr
 
         group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        _ensure_group(ctx.out / "labels.zarr" / unit.id)
+        ensure_group(ctx.out / "labels.zarr" / unit.id)
         fn = LABELERS.get(self.config["labeler"])
         return fn(group, tmp, dict(self.config.get("params") or {}))
