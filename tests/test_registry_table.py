@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 
 from contactkit.errors import ContactkitError
-from contactkit.registry import Table, decorator
+from contactkit.registry import Table
 
 
 def test_register_get_names_and_the_error_naming_the_known_entries():
     t: Table[int] = Table("picture", "dataset kind")
-    add = decorator(t)
+    add = t.register
 
     @add("b")
     def two():

@@ -185,7 +185,6 @@ def train_families(args) -> int:
 # --------------------------------------------------------------------------- parser
 
 
-_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,22 +196,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = groups.add_parser("pipeline", help="run and inspect pipeline jobs").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "run", pipeline_run)
+    p = add_verb(g, "run", pipeline_run)
     p.add_argument("rest", nargs=argparse.REMAINDER, metavar="JOB [key=value …]",
                    help="job name (configs/pipeline/<job>.yaml, see pipeline jobs) and key=value overrides, "
                         "e.g. raw=DIR out=DIR; --cfg job prints the resolved job config and runs nothing")
-    p = _add(g, "status", pipeline_status)
+    p = add_verb(g, "status", pipeline_status)
     p.add_argument("out", help="the job's output directory")
-    _add(g, "jobs", pipeline_jobs)
+    add_verb(g, "jobs", pipeline_jobs)
 
     g = groups.add_parser("sim", help="simulated data sources").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "synth-raw", sim_synth_raw)
+    p = add_verb(g, "synth-raw", sim_synth_raw)
     p.add_argument("--out", required=True, help="the raw directory to write (one folder per episode)")
     p.add_argument("--episodes", type=int, default=4, help="how many episodes")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same episodes)")
     p.add_argument("--duration", type=float, default=3.0, help="seconds per episode")
-    p = _add(g, "spatula", sim_spatula)
+    p = add_verb(g, "spatula", sim_spatula)
     p.add_argument("--out", required=True, help="the raw directory to write (one folder per episode)")
     p.add_argument("--episodes", type=int, default=8, help="how many episodes")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same episodes)")
@@ -223,23 +222,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = groups.add_parser("label", help="run a labeler on one file").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "contact-line", label_contact_line)
+    p = add_verb(g, "contact-line", label_contact_line)
     p.add_argument("rest", nargs=argparse.REMAINDER,
                    help="SCAN.ply [--units mm|m] [--X-WS FILE] [--X-WE FILE]")
 
     g = groups.add_parser("train", help="fit and evaluate model families").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "fit", train_fit)
+    p = add_verb(g, "fit", train_fit)
     p.add_argument("rest", nargs=argparse.REMAINDER, metavar="key=value …",
                    help="model=<family> data=DIR trainer=cpu experiment=<preset> …; "
                         "--cfg job|hydra|all, -m/--multirun, --info")
-    p = _add(g, "eval", train_eval)
+    p = add_verb(g, "eval", train_eval)
     p.add_argument("rest", nargs=argparse.REMAINDER, metavar="key=value …",
                    help="ckpt=FILE data=DIR [split=test] [out=DIR] [eval.KEY=VALUE …]; --cfg job")
-    p = _add(g, "select", train_select)
+    p = add_verb(g, "select", train_select)
     p.add_argument("overrides", nargs="*", help="run=RUN_DIR data=DIR metric=NAME [mode=min|max] [split=val]")
-    _add(g, "families", train_families)
-    _add(g, "presets", train_presets)
+    add_verb(g, "families", train_families)
+    add_verb(g, "presets", train_presets)
 
     from contactkit.cli_shear import add_shear_parsers
 

@@ -100,7 +100,6 @@ def registry_pull(args) -> int:
     return 0
 
 
-_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def _store_args(p: argparse.ArgumentParser) -> None:
@@ -115,13 +114,13 @@ def add_serve_parsers(groups) -> None:
     """Add the ``serve`` and ``registry`` groups to the ``contactkit`` subparsers object."""
     g = groups.add_parser("serve", help="export models and run the inference service").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "export", serve_export)
+    p = add_verb(g, "export", serve_export)
     p.add_argument("checkpoint", help="checkpoint.pt written by contactkit train fit")
     p.add_argument("out_dir", help="directory to create")
     p.add_argument("--metrics", default=None, help="eval metrics.json (default: eval/ beside the checkpoint)")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX graphs")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists")
-    p = _add(g, "run", serve_run)
+    p = add_verb(g, "run", serve_run)
     p.add_argument("--registry", default=None, help="store to serve: a path or fsspec URL")
     p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0 for the robot network)")
     p.add_argument("--port", type=int, default=8080)
@@ -142,22 +141,22 @@ def add_serve_parsers(groups) -> None:
 
     g = groups.add_parser("registry", help="push, list, show, alias and pull models").add_subparsers(
         dest="verb", metavar="<verb>", required=True)
-    p = _add(g, "push", registry_push)
+    p = add_verb(g, "push", registry_push)
     p.add_argument("dir", help="exported model directory")
     p.add_argument("name", help="model name, [a-z0-9][a-z0-9_-]*")
     _store_args(p)
-    p = _add(g, "list", registry_list)
+    p = add_verb(g, "list", registry_list)
     p.add_argument("--json", action="store_true", help="machine-readable output")
     _store_args(p)
-    p = _add(g, "show", registry_show)
+    p = add_verb(g, "show", registry_show)
     p.add_argument("ref", help="NAME, NAME:VERSION or NAME@ALIAS")
     _store_args(p)
-    p = _add(g, "alias", registry_alias)
+    p = add_verb(g, "alias", registry_alias)
     p.add_argument("name")
     p.add_argument("version", type=int)
     p.add_argument("alias", help="e.g. production, staging")
     _store_args(p)
-    p = _add(g, "pull", registry_pull)
+    p = add_verb(g, "pull", registry_pull)
     p.add_argument("ref", help="NAME@ALIAS or NAME:VERSION")
     p.add_argument("--to", default=None, help="copy the verified version here (default: cache only)")
     _store_args(p)

@@ -33,7 +33,6 @@ def _verbs(groups, name: str, help_: str):
     return parser.add_subparsers(dest="verb", metavar="<verb>", required=True)
 
 
-_add = add_verb  # one way to declare a verb (contactkit.cli_verbs)
 
 
 def sim_gelsight(args) -> int:
@@ -178,19 +177,19 @@ def datasets_view(args) -> int:
 def add_shear_parsers(groups) -> None:
     """Add the shear verbs to the top-level subparsers object of ``contactkit``."""
     sim = _verbs(groups, "sim", "simulated data sources")
-    p = _add(sim, "gelsight", sim_gelsight)
+    p = add_verb(sim, "gelsight", sim_gelsight)
     p.add_argument("--out", required=True)
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=3.2, help="seconds per episode (>= 1)")
 
     label = _verbs(groups, "label", "run a labeler on one file")
-    p = _add(label, "shear", label_shear)
+    p = add_verb(label, "shear", label_shear)
     p.add_argument("rest", nargs=argparse.REMAINDER,
                    help="VIDEO.mp4 [--csv FILE] [--grasped CSV] [--grid 13x18] [--method farneback|dis] [--out FILE.npz]")
 
     ds = _verbs(groups, "datasets", "inspect and export shard datasets")
-    p = _add(ds, "export-lerobot", datasets_export_lerobot)
+    p = add_verb(ds, "export-lerobot", datasets_export_lerobot)
     p.add_argument("shards_dir", metavar="SHARDS_DIR", help="a datasets/shear directory")
     p.add_argument("out_dir", metavar="OUT_DIR")
     p.add_argument("--format", default="v3.0", choices=("v2.1", "v3.0"),
@@ -198,15 +197,15 @@ def add_shear_parsers(groups) -> None:
     p.add_argument("--fps", type=int, default=None, help="default: from the step times")
     p.add_argument("--tactile-views", action="store_true", help="also export the raw tactile frames as views")
     p.add_argument("--overwrite", action="store_true")
-    p = _add(ds, "viz", datasets_viz)
+    p = add_verb(ds, "viz", datasets_viz)
     p.add_argument("dataset", metavar="DATASET_DIR")
     p.add_argument("--episode", required=True)
     p.add_argument("--step", type=int, default=0)
     p.add_argument("--out", required=True, help="PNG path")
-    p = _add(ds, "info", datasets_info)
+    p = add_verb(ds, "info", datasets_info)
     p.add_argument("dataset", metavar="DIR", help="a dataset directory (manifest.json, stats.json, shards/)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
-    p = _add(ds, "view", datasets_view)
+    p = add_verb(ds, "view", datasets_view)
     p.add_argument("dataset", metavar="DIR", help="a dataset directory (manifest.json, shards/)")
     p.add_argument("--episode", required=True, metavar="ID")
     p.add_argument("--split", default=None, help="look only in this split (default: the one holding the episode)")

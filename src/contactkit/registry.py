@@ -17,7 +17,7 @@ imports nothing of contactkit's but its errors.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Generic, TypeVar
 
 from contactkit.errors import ContactkitError
@@ -83,7 +83,3 @@ class Table(Generic[T]):
     def __len__(self) -> int:
         return len(self._entries)
 
-
-def decorator(table: Table[T]) -> Callable[[str], Callable[[T], T]]:
-    """``table.register`` as a module-level decorator factory (``@renderer("shear")``)."""
-    return lambda name: table.register(name)

@@ -39,7 +39,7 @@ import numpy as np
 
 from contactkit.datasets.shards import decode_member, read_manifest, read_manifest_entry
 from contactkit.errors import ContactkitError, require
-from contactkit.registry import Table, decorator
+from contactkit.registry import Table
 
 __all__ = ["VIEWERS", "Episode", "viewer", "list_episodes", "read_episode", "view_episode", "TIMELINE",
            "PREDICTION_KINDS"]
@@ -77,7 +77,7 @@ class Episode:
 #: ``fn(rec, episode, predictions | None)`` per kind: log the episode into the recording stream.
 ViewFn = Callable[[Any, Episode, Any], None]
 VIEWERS: Table[ViewFn] = Table("viewer", "dataset kind")
-viewer = decorator(VIEWERS)  # @viewer("kind") registers the schema -> entities mapping of a dataset kind
+viewer = VIEWERS.register  # @viewer("kind") registers the schema -> entities mapping of a dataset kind
 
 
 # --------------------------------------------------------------------------- reading

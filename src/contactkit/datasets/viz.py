@@ -32,14 +32,14 @@ import numpy as np
 
 from contactkit.datasets.shards import decode_member, read_manifest, read_manifest_entry, sample_key
 from contactkit.errors import ContactkitError, require
-from contactkit.registry import Table, decorator
+from contactkit.registry import Table
 
 __all__ = ["read_sample", "render_step", "compose_step", "RENDERERS", "renderer", "plot_contact_line"]
 
 #: ``fn(dataset_dir, manifest, episode_id, step, out_png)`` per kind: write the PNG of one sample.
 RenderFn = Callable[[Path, dict, str, int, Path], None]
 RENDERERS: Table[RenderFn] = Table("picture", "dataset kind")
-renderer = decorator(RENDERERS)  # @renderer("kind") registers the PNG renderer of a dataset kind
+renderer = RENDERERS.register  # @renderer("kind") registers the PNG renderer of a dataset kind
 
 
 def read_sample(dataset_dir: Path, episode_id: str, step: int) -> tuple[dict[str, np.ndarray], str]:
