@@ -215,6 +215,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # 26-110 s with a Ray head that can miss its start-up deadline under load; make test-slow
 def test_ray_executor_gives_the_same_shards(raw, reference, tmp_path):
     pytest.importorskip("ray")
     ray_bin = Path(sys.executable).with_name("ray")

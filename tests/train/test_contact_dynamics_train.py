@@ -235,6 +235,7 @@ def test_trainer_presets_compose(trainer, dataset):
     assert cfg["trainer"]["name"] == trainer and cfg["model"]["family"] == "contact_dynamics"
 
 
+@pytest.mark.slow  # 17-21 s: two Lightning processes; make test-slow runs it
 def test_ddp_two_cpu_processes_with_gloo(dataset, tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "contactkit.cli", "train", "fit", f"data={dataset}", f"run_dir={tmp_path / 'ddp'}",
