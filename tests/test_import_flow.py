@@ -3,7 +3,7 @@
 Static: every module under src/contactkit is parsed with ``ast`` (nothing is imported). Each
 ``import`` / ``from … import`` (module level, inside functions, under ``if TYPE_CHECKING``), each
 ``importlib.import_module("contactkit…")`` / ``__import__("contactkit…")`` and each
-``register_lazy(name, "contactkit…:attr")`` with a literal target is an edge from the module's part to
+``register_lazy(name, "contactkit…")`` with a literal target is an edge from the module's part to
 the target's part; an edge the table does not allow is a violation, reported as
 ``path:line: part imports part (module)``.
 
@@ -36,30 +36,14 @@ ALLOWED: dict[str, set[str]] = {
 }
 
 #: The ground floor: modules every part may import and that import nothing of the parts.
-GROUND = {"contactkit", "contactkit.errors", "contactkit.registry", "contactkit.config", "contactkit.checkpoint"}
+GROUND = {"contactkit", "contactkit.errors", "contactkit.registry", "contactkit.config", "contactkit.checkpoint",
+          "contactkit.catalog"}
 #: The command line: may import anything.
 CLI = {"contactkit.cli", "contactkit.demo", "contactkit.__main__"}
 CLI_PREFIX = "contactkit.cli_"
 
 #: (importing module, imported module) -> why it is still there. Only shrinks.
-KNOWN_DEBT: dict[tuple[str, str], str] = {
-    ("contactkit.datasets.contact_dynamics", "contactkit.pipeline.augment"):
-        "the kind's sample builder (a pipeline stage's work) occludes clouds with pipeline.augment",
-    ("contactkit.datasets.shear", "contactkit.pipeline.annotate"):
-        "the shear kind's sample builder annotates views (build functions belong in pipeline)",
-    ("contactkit.datasets.shear", "contactkit.pipeline.shear"):
-        "the shear kind's sample builder reads the grasp state from pipeline.shear",
-    ("contactkit.datasets.view", "contactkit.models.contact_dynamics"):
-        "datasets view overlays a checkpoint's predictions (belongs with the CLI or train)",
-    ("contactkit.datasets.view", "contactkit.train.checkpoint"):
-        "datasets view builds the model through train's family registry (load_model)",
-    ("contactkit.datasets.viz", "contactkit.pipeline.annotate"):
-        "the shear picture draws arrows with pipeline.annotate's drawing helpers",
-    ("contactkit.pipeline.ndcf_stages", "contactkit.sim.fem_press"):
-        "the ndcf job's generate stage runs the FEM presses (sim) from inside the pipeline",
-    ("contactkit.train.fit", "contactkit.pipeline.jobs"):
-        "a wrong-kind error names the pipeline job that writes the kind (reads the job configs)",
-}
+KNOWN_DEBT: dict[tuple[str, str], str] = {}
 
 
 @dataclass(frozen=True)
@@ -125,8 +109,8 @@ def imports_of(text: str, module: str, is_package: bool = False) -> list[tuple[i
                     out.append((node.lineno, target))
             elif fname == "register_lazy" and len(node.args) > 1:
                 target = _literal(node.args[1])
-                if target and ":" in target:
-                    out.append((node.lineno, target.partition(":")[0]))
+                if target:
+                    out.append((node.lineno, target))
     return sorted({(line, t) for line, t in out if t == "contactkit" or t.startswith("contactkit.")})
 
 

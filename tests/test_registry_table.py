@@ -1,6 +1,8 @@
-"""contactkit.registry.Table: the one name -> entry table (register, get, names, lazy entries)."""
+"""contactkit.registry.Table: the one name -> entry table (register, get, names, modules behind names)."""
 
 from __future__ import annotations
+
+import sys
 
 import pytest
 
@@ -22,30 +24,26 @@ def test_register_get_names_and_the_error_naming_the_known_entries():
         t.get("c")
 
 
-def test_lazy_entries_are_imported_on_first_get():
-    t: Table = Table("function")
-    t.register_lazy("dumps", "json:dumps")
-    import json
-
-    assert t.names() == ["dumps"] and t.get("dumps") is json.dumps
+def test_a_declared_module_is_imported_on_first_get_and_registers_its_entry(tmp_path, monkeypatch):
+    (tmp_path / "ck_plugin_demo.py").write_text(
+        "from ck_plugin_table import T\n@T.register('demo')\ndef demo():\n    return 42\n")
+    (tmp_path / "ck_plugin_silent.py").write_text("X = 1\n")
+    t: Table = Table("plug-in", "name", {"demo": "ck_plugin_demo", "silent": "ck_plugin_silent"})
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(sys.modules, "ck_plugin_table", type(sys)("ck_plugin_table"))
+    sys.modules["ck_plugin_table"].T = t
+    assert t.names() == ["demo", "silent"] and "ck_plugin_demo" not in sys.modules
+    assert t.module_of("demo") == "ck_plugin_demo" and t.loaded("demo") is None
+    assert t.get("demo")() == 42 and t.loaded("demo") is t.get("demo")
+    with pytest.raises(ContactkitError, match=r"ck_plugin_silent is declared for plug-in 'silent' but registers none"):
+        t.get("silent")
     with pytest.raises(ValueError):
-        t.register_lazy("x", "no-colon")
+        t.register_lazy("x", "module:attr")
 
 
 def test_the_dataset_pictures_and_viewers_cover_every_builtin_kind():
+    from contactkit.catalog import KINDS
     from contactkit.datasets.view import VIEWERS
     from contactkit.datasets.viz import RENDERERS
 
-    kinds = ["contact_dynamics", "ft_pose", "ndcf", "shear"]
-    assert RENDERERS.names() == kinds and VIEWERS.names() == kinds
-
-
-def test_loaded_imports_nothing_and_sees_only_imported_entries():
-    t: Table = Table("function")
-    t.register_lazy("dumps", "json:dumps")
-    t.register("one", 1)
-    assert t.loaded("dumps") is None and t.loaded("one") == 1 and t.loaded("none") is None
-    import json
-
-    t.get("dumps")
-    assert t.loaded("dumps") is json.dumps
+    assert RENDERERS.names() == KINDS.names() and VIEWERS.names() == KINDS.names()

@@ -167,8 +167,14 @@ def datasets_view(args) -> int:
     from contactkit.datasets.view import view_episode
 
     out = Path(args.out) if args.out else None
-    ep = view_episode(Path(args.dataset), args.episode, split=args.split, out=out,
-                      ckpt=Path(args.ckpt) if args.ckpt else None)
+    predict = None
+    if args.ckpt:
+        from functools import partial
+
+        from contactkit.train.view_predictions import contact_dynamics_predictions
+
+        predict = partial(contact_dynamics_predictions, Path(args.ckpt))
+    ep = view_episode(Path(args.dataset), args.episode, split=args.split, out=out, predict=predict)
     where = f"wrote {out}" if out is not None else "sent to the viewer"
     print(f"{where}: {ep.kind} episode {ep.episode_id} (split {ep.split}), {len(ep.samples)} samples")
     return 0

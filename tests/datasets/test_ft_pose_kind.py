@@ -10,6 +10,7 @@ from contactkit.datasets.kinds import get_kind
 from contactkit.datasets.loader import ShardDataset
 from contactkit.datasets.shards import pack_shards, stage_episode_samples
 from contactkit.errors import EpisodeError
+from contactkit.pipeline.samples.ft_pose import build_ft_pose
 
 T0 = 1_700_000_000_000_000_000  # epoch ns: checks that interpolation keeps ns precision
 
@@ -48,9 +49,9 @@ def write_episode(path, commands=True, wrench=True):
 
 
 def test_one_sample_per_command_inside_the_streams(tmp_path):
-    kind = get_kind("ft_pose")
+
     g = write_episode(tmp_path / "ep.zarr")
-    samples = list(kind.build(g, None, {}))
+    samples = list(build_ft_pose(g, None, {}))
     # Commands at 0 and 1.95 s lie outside the wrench span [5 ms, 1.904 s]: skipped.
     want_t = T0 + np.array([7_000_000, 333_333_333, 1_000_000_001], dtype=np.int64)
     assert [int(s["t_ns"]) for s in samples] == want_t.tolist()
@@ -61,9 +62,9 @@ def test_one_sample_per_command_inside_the_streams(tmp_path):
 
 
 def test_strided_poses_without_commands(tmp_path):
-    kind = get_kind("ft_pose")
+
     g = write_episode(tmp_path / "ep.zarr", commands=False)
-    samples = list(kind.build(g, None, {"pose_stride": 10}))
+    samples = list(build_ft_pose(g, None, {"pose_stride": 10}))
     t = [int(s["t_ns"]) - T0 for s in samples]
     # Every 10th pose stamp (100 ms), minus those outside the wrench span.
     assert t == list(range(100_000_000, 1_900_000_001, 100_000_000))
@@ -73,7 +74,7 @@ def test_strided_poses_without_commands(tmp_path):
 def test_missing_wrench_is_an_episode_error(tmp_path):
     g = write_episode(tmp_path / "ep.zarr", wrench=False)
     with pytest.raises(EpisodeError, match="'wrench' is missing"):
-        list(get_kind("ft_pose").build(g, None, {}))
+        list(build_ft_pose(g, None, {}))
 
 
 def test_end_to_end_build_stage_pack_load(tmp_path):
@@ -82,7 +83,7 @@ def test_end_to_end_build_stage_pack_load(tmp_path):
     for e in range(3):
         g = write_episode(tmp_path / f"ep{e}.zarr")
         staged.append(tmp_path / "st" / f"ep{e}")
-        n = stage_episode_samples(kind, f"ep{e}", f"ep{e}", kind.build(g, None, {}), staged[-1])
+        n = stage_episode_samples(kind, f"ep{e}", f"ep{e}", build_ft_pose(g, None, {}), staged[-1])
         assert n == 3
     pack_shards(kind, staged, tmp_path / "out", split_cfg={"fractions": {"train": 1.0}})
     loaded = list(ShardDataset(tmp_path / "out", "train"))

@@ -146,7 +146,7 @@ def test_ndcf_mirrored_copies_are_the_same_press_reflected(press_job):
     # samples.mirror=true: copy 4+k is copy k reflected in E's y-z plane. Its SDF labels still agree with its
     # own (reversed-triangle) mesh, its world points are the press's own, and its torque about the contact
     # centroid keeps its size (a torque is an axial vector: with the polar sign rule it would not).
-    from contactkit.datasets.ndcf import build_samples
+    from contactkit.pipeline.samples.ndcf import build_samples
     from contactkit.geometry.sdf import MeshSDF
     from contactkit.geometry.transforms import transform_points
 

@@ -93,6 +93,7 @@ def _raw_folder(root: Path) -> tuple[Path, list[str], dict[str, str]]:
 
 RUN = """
 import json, resource, sys
+import test_pipeline_hostile_run  # registers the ingest_hostile stage (a lab's own stage, at run time)
 from contactkit.cli import main
 code = main(sys.argv[1:])
 kb = {who: resource.getrusage(getattr(resource, who)).ru_maxrss for who in ("RUSAGE_SELF", "RUSAGE_CHILDREN")}
@@ -108,7 +109,7 @@ def test_hostile_episodes_are_quarantined_and_the_good_ones_complete(tmp_path):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parent),
                                                        os.environ.get("PYTHONPATH", "")]))
     argv = ["pipeline", "run", "ingest", f"raw={raw}", f"out={out}", "workers=2",
-            f"worker_memory_mb={WORKER_MEMORY_MB}", "+stage_modules=[test_pipeline_hostile_run]",
+            f"worker_memory_mb={WORKER_MEMORY_MB}",
             "stages=[ingest_hostile,samples,pack]", "samples.after=[ingest_hostile]"]
     t0 = time.perf_counter()
     run = subprocess.run([sys.executable, "-c", RUN, *argv], env=env, capture_output=True, text=True,

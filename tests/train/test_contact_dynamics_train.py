@@ -20,6 +20,7 @@ import torch
 from contactkit.cli import main as cli
 from contactkit.errors import ContactkitError
 from contactkit.pipeline import jobs
+from contactkit.pipeline.samples.contact_dynamics import build_samples
 from contactkit.sim.spatula import generate_spatula_episodes
 from contactkit.train.fit import CONFIG_DIR, compose, evaluate, fit
 
@@ -77,22 +78,19 @@ def test_shards_hold_the_step_before_each_step(dataset):
 def test_window_stride_keeps_every_other_window_unchanged(dataset):
     import zarr
 
-    from contactkit.datasets.kinds import get_kind
-
     out = dataset.parent.parent
-    kind = get_kind("contact_dynamics")
     ep = sorted(p.name for p in (out / "episodes.zarr").iterdir() if p.is_dir())[0]
     group = zarr.open_group(out / "episodes.zarr" / ep, mode="r")
     labels = zarr.open_group(out / "labels.zarr" / ep, mode="r")
-    every = {int(w["step"]): w for w in kind.build(group, labels, {"n_points": 64})}
-    second = {int(w["step"]): w for w in kind.build(group, labels, {"n_points": 64, "window_stride": 2})}
+    every = {int(w["step"]): w for w in build_samples(group, labels, {"n_points": 64})}
+    second = {int(w["step"]): w for w in build_samples(group, labels, {"n_points": 64, "window_stride": 2})}
     assert len(every) >= 4
     assert sorted(second) == [s for s in sorted(every) if s % 2 == 0]  # the same windows, every other start
     for s, w in second.items():
         for name in ("points", "action", "delta_a", "line", "wrench_hist", "prev_action"):
             np.testing.assert_array_equal(w[name], every[s][name], err_msg=f"{name} at step {s}")
     with pytest.raises(ContactkitError, match="window_stride"):
-        list(kind.build(group, labels, {"n_points": 64, "window_stride": 0}))
+        list(build_samples(group, labels, {"n_points": 64, "window_stride": 0}))
 
 
 def test_fit_checkpoint_and_eval(dataset, tmp_path):

@@ -7,23 +7,23 @@ every sample against its kind and writes the field table into
 family of the thesis (chapters III-VII, see ``docs/data-layout.md``) declares
 one kind and registers it by name.
 
-Registering or looking up a kind imports only numpy: the modules that declare
-the shipped kinds are imported on first lookup (``KINDS``' lazy entries), and the
-``build`` callable a kind carries imports its heavy dependencies (zarr, torch,
-...) only when it runs.
+A kind is a schema: it builds nothing. What turns an episode into samples of a
+kind is the pipeline's sample builder of that kind
+(:data:`contactkit.catalog.SAMPLE_BUILDERS`). Registering or looking up a kind
+imports only numpy: the modules that declare the shipped kinds are named in
+:data:`contactkit.catalog.KINDS` and imported on first lookup.
 """
 
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from dataclasses import field as dc_field
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
 from contactkit.errors import ContactkitError, SchemaError
-from contactkit.registry import Table
+from contactkit.catalog import KINDS
 
 __all__ = [
     "Field",
@@ -127,21 +127,15 @@ class Field:
         }
 
 
-#: ``build(episode_group, labels_group, config) -> Iterator[sample dict]``.
-BuildFn = Callable[[Any, Any, Mapping[str, Any]], Iterator[dict]]
-
-
 @dataclass(frozen=True)
 class DatasetKind:
     """A named, versioned schema of training samples.
 
     Args:
         name: registry name, ``[a-z][a-z0-9_]*`` (configs and the CLI use it).
-        version: bump it whenever a field or the ``build`` semantics change.
+        version: bump it whenever a field or what its sample builder writes changes.
         fields: the sample's fields, in the order the manifest lists them.
         group_key: what splits group by (``"episode_id"`` or e.g. ``"tool"``).
-        build: turns one episode (its ``episodes.zarr`` group and its
-            ``labels.zarr`` group or None) and a config dict into samples.
         doc: one paragraph: what the samples are for (thesis section).
     """
 
@@ -149,7 +143,6 @@ class DatasetKind:
     version: int
     fields: tuple[Field, ...]
     group_key: str = "episode_id"
-    build: BuildFn | None = dc_field(default=None, compare=False)
     doc: str = ""
 
     def __post_init__(self) -> None:
@@ -182,16 +175,6 @@ class DatasetKind:
     def fields_json(self) -> dict:
         """``{name: {dtype, shape, units, frame, doc, encoding}}`` for ``manifest.json``."""
         return {f.name: f.to_json() for f in self.fields}
-
-
-#: The registered kinds, by name. The kinds that ship with contactkit are lazy entries
-#: (``"module:attribute"``): the module registers its kind on import, so naming one kind does not
-#: import every family's module. A new family adds its line here.
-KINDS: Table[DatasetKind] = Table("dataset kind", "name")
-KINDS.register_lazy("ft_pose", "contactkit.datasets.kinds_builtin:FT_POSE")
-KINDS.register_lazy("contact_dynamics", "contactkit.datasets.contact_dynamics:KIND")
-KINDS.register_lazy("shear", "contactkit.datasets.shear:SHEAR_KIND")
-KINDS.register_lazy("ndcf", "contactkit.datasets.ndcf:KIND")
 
 
 def register_kind(kind: DatasetKind, *, replace: bool = False) -> DatasetKind:

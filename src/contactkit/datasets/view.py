@@ -349,51 +349,25 @@ def view_shear(rec, ep: Episode, predictions=None) -> None:
         _scalar(rec, "gripper/grasped", bool(s["grasped"]))
 
 
-# --------------------------------------------------------------------------- predictions
-
-
-def contact_dynamics_predictions(ckpt: Path, ep: Episode) -> dict[str, np.ndarray]:
-    """A contact_dynamics checkpoint's prediction for each window of the episode.
-
-    Returns ``line_W`` (N, T+1, 2, 3) in W and ``contact_prob`` (N, T+1): the
-    state encoded from the window's first observation, unrolled over its actions.
-    """
-    require("torch", "train")
-    import torch
-
-    from contactkit.models.contact_dynamics import ContactDynamicsModel, encoder_inputs
-    from contactkit.train.checkpoint import load_model
-
-    model, meta = load_model(Path(ckpt))
-    if meta.get("family") != "contact_dynamics" or not isinstance(model, ContactDynamicsModel):
-        raise ContactkitError(f"--ckpt {ckpt}: family {meta.get('family')!r}; datasets view draws the "
-                              "predictions of contact_dynamics checkpoints")
-    keys = ("points", "wrench_hist", "action", "X_WE", "prev_wrench", "prev_action")
-    b = {k: torch.as_tensor(np.stack([s[k] for s in ep.samples])) for k in keys if k in ep.samples[0]}
-    if model.cfg.prev_step and model.cfg.uses_wrench and "prev_wrench" not in b:
-        raise ContactkitError(f"--ckpt {ckpt}: the model reads prev_wrench, which this dataset lacks "
-                              "(kind version < 3)")
-    with torch.no_grad():
-        state = model.encode(b["points"][:, 0], **encoder_inputs(model.cfg, b, 0))
-        pred = model.unroll(state, b["action"], b["X_WE"][:, 0])
-    return {"line_W": pred["line_W"].double().numpy(), "contact_prob": pred["contact_prob"].double().numpy()}
-
-
 # --------------------------------------------------------------------------- entry point
 
 
 def view_episode(dataset_dir: Path, episode_id: str, *, split: str | None = None, out: Path | None = None,
-                 ckpt: Path | None = None) -> Episode:
-    """Log one episode into a rerun recording: saved to ``out`` (.rrd), else shown in a spawned viewer."""
+                 predict: Callable[[Episode], dict[str, np.ndarray]] | None = None) -> Episode:
+    """Log one episode into a rerun recording: saved to ``out`` (.rrd), else shown in a spawned viewer.
+
+    ``predict(episode)`` gives a model's predictions to draw beside the labels (``--ckpt``: the command
+    line passes :func:`contactkit.train.view_predictions.contact_dynamics_predictions`); this module
+    reads shards only and imports no model."""
     dataset_dir = Path(dataset_dir)
     manifest, fn = read_manifest_entry(dataset_dir, VIEWERS)
     kind = manifest.get("kind")
-    if ckpt is not None and kind not in PREDICTION_KINDS:
+    if predict is not None and kind not in PREDICTION_KINDS:
         raise ContactkitError(f"--ckpt: predictions are drawn for {', '.join(PREDICTION_KINDS)} datasets only, "
                               f"this one is {kind}")
     rr = _rr()
     ep = read_episode(dataset_dir, episode_id, split)
-    predictions = contact_dynamics_predictions(Path(ckpt), ep) if ckpt is not None else None
+    predictions = predict(ep) if predict is not None else None
     rec = rr.RecordingStream("contactkit", recording_id=f"{kind}-{episode_id}")
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)

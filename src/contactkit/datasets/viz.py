@@ -85,7 +85,7 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 def compose_step(sample: dict[str, np.ndarray], p95_px: float, clip_factor: float = 2.0,
                  height: int = 240) -> np.ndarray:
     """(H, W, 3) uint8 RGB picture of one ``shear`` sample (views on top, tactile frames below)."""
-    from contactkit.pipeline.annotate import draw_tactile_arrows
+    from contactkit.datasets.draw import draw_tactile_arrows
 
     views = [_label(_fit_height(sample[k], height), k.removeprefix("image_"))
              for k in sorted(sample) if k.startswith("image_")]

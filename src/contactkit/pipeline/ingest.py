@@ -28,7 +28,7 @@ from typing import Any, Callable
 import contactkit
 from contactkit.config import check_keys
 from contactkit.errors import ContactkitError, EpisodeError
-from contactkit.registry import Table
+from contactkit.catalog import INGESTERS
 from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, sha256_episode_file
 from contactkit.pipeline.sources.meta import SCHEMA_VERSION, load_episode_meta
 
@@ -76,18 +76,17 @@ class IngestContext:
 
 
 IngestFn = Callable[[IngestContext], None]
-_INGESTERS: Table[IngestFn] = Table("ingester", "episode kind")
-# kind: robot (MCAP log, scans, GelSight videos, docs/raw-format.md) and kind: fem_press (FEM presses,
-# docs/ndcf.md), each imported on first use.
-_INGESTERS.register_lazy("robot", "contactkit.pipeline.ingest_robot:ingest_robot")
-_INGESTERS.register_lazy("fem_press", "contactkit.pipeline.ingest_fem:ingest_fem_press")
+#: The ingesters (:data:`contactkit.catalog.INGESTERS`), by the ``kind:`` of ``episode.yaml``: ``robot``
+#: (MCAP log, scans, GelSight videos, docs/raw-format.md) and ``fem_press`` (FEM presses, docs/ndcf.md),
+#: each module imported on first use.
+_INGESTERS = INGESTERS
 
 
 def register_ingester(kind: str) -> Callable[[IngestFn], IngestFn]:
     """Register ``fn(ctx: IngestContext) -> None`` as the ingester of episodes of ``kind``."""
 
     def deco(fn: IngestFn) -> IngestFn:
-        if kind in _INGESTERS and _INGESTERS.get(kind) is not fn:
+        if _INGESTERS.loaded(kind) not in (None, fn):
             raise ContactkitError(f"an ingester for kind {kind!r} is already registered")
         _INGESTERS.register(kind, fn)
         return fn

@@ -20,7 +20,7 @@ import numpy as np
 
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
-from contactkit.pipeline.ingest import IngestContext
+from contactkit.pipeline.ingest import IngestContext, register_ingester
 from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, read_episode_bytes,
                                                sha256_episode_file)
 from contactkit.pipeline.sources.vtk import read_vtk
@@ -63,7 +63,7 @@ def _stream(group, name: str, t_ns: int, arrays: dict, attrs: dict) -> None:
                        chunks=value.shape if value.size else None)[...] = value
 
 
-# Registered lazily in ingest.py (``_INGESTERS``): ingest.py imports nothing of this module.
+@register_ingester("fem_press")
 def ingest_fem_press(ctx: IngestContext) -> None:
     """Write the groups of a press (docs/ndcf.md, "Episode store"): ``ee_pose``,
     ``wrench``, ``fem_nominal``, ``fem_deformed``, ``terrain``, ``contact``."""

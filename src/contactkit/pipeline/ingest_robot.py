@@ -28,7 +28,7 @@ from contactkit.geometry.transforms import (
     transform_points,
     transform_vectors,
 )
-from contactkit.pipeline.ingest import IngestContext
+from contactkit.pipeline.ingest import IngestContext, register_ingester
 from contactkit.pipeline.sources.gelsight import iter_video_frames, read_frame_times
 from contactkit.pipeline.sources.mcap_log import (
     LogMessage,
@@ -559,6 +559,7 @@ class _RobotIngest:
         self.gelsight_videos()
 
 
+@register_ingester("robot")
 def ingest_robot(ctx: IngestContext) -> None:
     """Ingest a ``kind: robot`` episode (docs/raw-format.md)."""
     _RobotIngest(ctx).run()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from contactkit.catalog import job_hint_for_kind, job_output_kinds  # noqa: F401 (where they were)
 from contactkit.errors import ContactkitError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -45,38 +46,3 @@ def run(job: str, overrides: list[str] | None = None, stream=None):
     report = run_job(build_stages(cfg), ctx, stream=stream)
     report.strict = bool(cfg.get("strict"))
     return report
-
-
-def job_output_kinds() -> dict[str, list[str]]:
-    """Dataset kind -> the jobs that write a dataset of that kind, from the job configs themselves.
-
-    A job's output kind is the ``kind`` its stage sections declare (``pack.kind: ${samples.kind}``,
-    ``pack_shear.kind: shear``), read without composing the config: nothing is required, no override
-    is applied. A job with no ``kind`` in any stage section (``fem_generate``) writes raw episodes.
-    """
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    kinds: dict[str, list[str]] = {}
-    for job in list_jobs():
-        try:
-            cfg = OmegaConf.load(CONFIG_DIR / "pipeline" / f"{job}.yaml")
-            declared = []
-            for stage in cfg.get("stages") or []:
-                kind = OmegaConf.select(cfg, f"{stage}.kind", default=None) if stage in cfg else None
-                if isinstance(kind, str) and kind not in declared:
-                    declared.append(kind)
-        except (OSError, OmegaConfBaseException):
-            continue  # an unreadable job config names no kind here; `pipeline run` reports it
-        for kind in declared:
-            kinds.setdefault(kind, []).append(job)
-    return kinds
-
-
-def job_hint_for_kind(kind: str) -> str:
-    """What to run to get a dataset of ``kind``, as a clause for an error message."""
-    makers = job_output_kinds().get(kind, [])
-    if not makers:
-        return f"no pipeline job writes kind {kind!r} (contactkit pipeline jobs lists them)"
-    runs = " or ".join(f"`contactkit pipeline run {job} raw=RAW out=OUT`" for job in makers)
-    return f"{runs} makes one, in OUT/datasets/{kind}"

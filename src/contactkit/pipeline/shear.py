@@ -29,6 +29,7 @@ from typing import Any, Iterable, Iterator, Mapping
 import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
+from contactkit.datasets.shear import cell_edges
 from contactkit.errors import ContactkitError, EpisodeError
 
 __all__ = [
@@ -103,13 +104,6 @@ def parse_grid(text: str) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------- pooling
-
-
-def cell_edges(n: int, cells: int) -> np.ndarray:
-    """(cells + 1,) int64 edges ``round(linspace(0, n, cells + 1))`` of a pooling axis."""
-    if cells > n:
-        raise ContactkitError(f"cannot pool {n} pixels into {cells} cells")
-    return np.round(np.linspace(0, n, cells + 1)).astype(np.int64)
 
 
 def pool_grid(flow: np.ndarray, grid: tuple[int, int]) -> np.ndarray:

@@ -17,13 +17,8 @@
   settings, and each episode's task and language instruction (what the
   LeRobot export needs).
 
-The job config names this module under ``stage_modules`` so the stages are
-registered before :func:`contactkit.pipeline.stages.build_stages` looks them up.
-``configs/pipeline/shear.yaml`` still names it by its old path,
-``contactkit.pipeline.tactile_stages`` (a module that imports this one): the job
-config is recorded in ``manifest.json``'s provenance, so naming this module
-there would change the bytes of every shear manifest (and its hash, which a
-LeRobot export records).
+The stages are declared in :data:`contactkit.catalog.STAGES`, so a job names them
+and :func:`contactkit.pipeline.stages.build_stages` finds this module by itself.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
-"""The platform's stages and the registry jobs name them by.
+"""The platform's stages: ingest, sync, label, samples and pack.
 
 A job config lists stage names in order (``stages: [ingest, samples, pack]``)
-and gives each one its section of the config under the same name. Later
-issues register more stages (labelers, FEM generation) with
-:func:`register_stage`.
+and gives each one its section of the config under the same name. Every stage
+a job may name, here or in another module (the FEM generation in ``sim/``, the
+ndcf and shear stages), is declared in :data:`contactkit.catalog.STAGES`; its
+module registers the class with :func:`register_stage` when imported.
 """
 
 from __future__ import annotations
@@ -12,35 +13,25 @@ import json
 import logging
 import re
 from pathlib import Path
-from typing import Any, Callable
 
 from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import REDUCE_UNIT, RunContext, Stage, Unit, sha256_file
-from contactkit.registry import Table
+from contactkit.catalog import LABELERS, SAMPLE_BUILDERS, STAGES
 
 EPISODE_ID = re.compile(r"^[A-Za-z0-9_-]+$")
 
 log = logging.getLogger("contactkit.pipeline")
 
-#: The stage classes, by the name job configs list. Stages of other modules register on import
-#: (:func:`register_stage`); a job names those modules in its ``stage_modules``.
-STAGES: Table[type[Stage]] = Table("pipeline stage", "name")
 
 
 def register_stage(cls: type[Stage]) -> type[Stage]:
-    """Class decorator: register ``cls`` under ``cls.name``."""
+    """Class decorator: register ``cls`` under ``cls.name`` in :data:`~contactkit.catalog.STAGES`."""
     return STAGES.register(cls.name, cls)
 
 
 def build_stages(config: dict) -> list[Stage]:
     """Instantiate the stages a job config lists, each with its own section."""
-    import importlib
-
-    # Stages registered outside this module (e.g. the shear stages) are
-    # named by the job's ``stage_modules`` list and registered on import.
-    for module in config.get("stage_modules") or []:
-        importlib.import_module(module)
     names = config.get("stages") or []
     if not names:
         raise ContactkitError("job config lists no stages")
@@ -233,7 +224,7 @@ class SamplesStage(Stage):
                 raise EpisodeError(f"{unit.id}: episode.yaml has no {key!r} to split by")
             return str(v)
 
-        samples = kind.build(group, labels, self.config)
+        samples = SAMPLE_BUILDERS.get(kind.name)(group, labels, self.config)
         n = stage_episode_samples(kind, unit.id, value(by), samples, tmp,
                                   holdout_key_value=value(split.get("holdout_by") or by))
         return {"samples": n}
@@ -312,10 +303,8 @@ class PackStage(Stage):
 
 # --------------------------------------------------------------------------- labels
 
-#: The labelers, by name: ``function(episode_group, dest, config) -> dict``, lazy entries (the module
-#: is imported when the label stage runs).
-LABELERS: Table[Callable[[Any, Path, dict], dict]] = Table("labeler", "name")
-LABELERS.register_lazy("contact_line", "contactkit.pipeline.labelers.contact_line:label_episode_contact_lines")
+#: The labelers (:data:`contactkit.catalog.LABELERS`) are ``function(episode_group, dest, config) -> dict``;
+#: a labeler's module is imported when the label stage runs.
 
 
 def ensure_group(path: Path, attributes: dict | None = None) -> None:

@@ -6,16 +6,15 @@ family here says how to rebuild its plain ``nn.Module`` from config.json and
 safetensors, which modules its online algorithm calls (each exported to ONNX
 and parity-checked), and how to answer a service ``predict`` call.
 
-Families register lazily by name; :func:`get_serve_family` imports the module
-that registers the one asked for.
-
-Adding a family (``ndcf``, thesis ch. IV, is the next one): write
-``contactkit/serve/family_ndcf.py`` with a :class:`ServeFamily` subclass whose
-:meth:`~ServeFamily.modules` returns the field networks (decoder of the
-deformation field and of the contact field, each with its inputs) and whose
-predictor offers what the estimator calls (latent inference, field queries);
-then add ``SERVE_FAMILIES.register_lazy("ndcf", "contactkit.serve.family_ndcf:SERVE_FAMILY")`` below. Export,
-registry, service and :func:`contactkit.serve.load` need no change.
+Each family is declared once, in :data:`contactkit.catalog.FAMILIES`; its
+``serve`` module registers its :class:`ServeFamily` here when imported, and
+:func:`get_serve_family` imports the one asked for. Adding one: write
+``contactkit/serve/family_<name>.py`` with a :class:`ServeFamily` subclass
+whose :meth:`~ServeFamily.modules` returns the networks the online algorithm
+calls and whose predictor answers ``predict``; register it with
+:func:`register_serve_family` and name the module in the family's catalog row
+(docs/adding-a-family.md). Export, registry, service and
+:func:`contactkit.serve.load` need no change.
 """
 
 from __future__ import annotations
@@ -29,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from contactkit.errors import SchemaError
-from contactkit.registry import Table
+from contactkit.catalog import SERVE_FAMILIES as CATALOG_SERVE_FAMILIES
 
 MAX_PARAMETERS = 64_000_000
 """Most weights (elements, all tensors together) a served model may declare: 256 MB of float32."""
@@ -43,10 +42,10 @@ may only lower them."""
 MAX_OUTPUT_ELEMENTS = 1 << 21
 """Most output elements one predict request may ask for (2M: 16 MiB of float64), checked before compute."""
 
-#: The servable families, by name: lazy entries only (the module registers its family on import, and
-#: none is imported before it is asked for: the robot PC has no torch). ndcf: see the module docstring.
-SERVE_FAMILIES: Table[ServeFamily] = Table("serving adapter", "model family")
-SERVE_FAMILIES.register_lazy("contact_dynamics", "contactkit.serve.family_contact_dynamics:SERVE_FAMILY")
+#: The servable families, by name (:data:`contactkit.catalog.SERVE_FAMILIES`, the ``serve`` module of
+#: each family the catalog declares): each module registers its adapter on import, and none is imported
+#: before it is asked for (the robot PC has no torch).
+SERVE_FAMILIES = CATALOG_SERVE_FAMILIES
 
 
 @dataclasses.dataclass

@@ -277,6 +277,6 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     return metrics
 
 
-TRAIN_FAMILY = register_family(Family(name=FAMILY, kind="contact_dynamics", version=VERSION, build=build,
+TRAIN_FAMILY = register_family(Family(name=FAMILY, version=VERSION, build=build,
                                       evaluate=evaluate, load_model=load_model,
                                       doc="Contact-feature dynamics (thesis ch. III) with MPPI contact servoing."))

@@ -354,7 +354,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     data_dir = Path(cfg["data"]).expanduser()
     manifest, stats, mhash = read_dataset(data_dir)
     if manifest.get("kind") != family.kind:
-        from contactkit.pipeline.jobs import job_hint_for_kind
+        from contactkit.catalog import job_hint_for_kind
 
         raise ContactkitError(f"model={family.name} trains on dataset kind {family.kind!r}, "
                               f"but data={data_dir} holds {manifest.get('kind')!r}; "

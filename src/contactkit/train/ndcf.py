@@ -578,7 +578,7 @@ def evaluate_nominal(model: NdcfModel, data_dir: Path, split: str) -> dict:
             "nominal_surface_mae_mm": float(err[t["nominal_surface"]].mean())}
 
 
-TRAIN_FAMILY = register_family(Family(name=FAMILY, kind="ndcf", version=VERSION, build=build, evaluate=evaluate,
+TRAIN_FAMILY = register_family(Family(name=FAMILY, version=VERSION, build=build, evaluate=evaluate,
                                       load_model=load_model, make_datamodule=make_datamodule, monitor="last",
                                       doc="Neural Deforming Contact Fields (thesis ch. IV): implicit deformed "
                                           "geometry and contact patch from a partial cloud and the wrench."))

@@ -272,7 +272,7 @@ def evaluate(model: NdcfBaselineModel, data_dir: Path, out_dir: Path, opts: Mapp
                            data_dir, out_dir, {**dict(opts), **picks}, label="baseline")
 
 
-TRAIN_FAMILY = register_family(Family(name=FAMILY, kind="ndcf", version=VERSION, build=build, evaluate=evaluate,
+TRAIN_FAMILY = register_family(Family(name=FAMILY, version=VERSION, build=build, evaluate=evaluate,
                                       load_model=load_model, make_datamodule=make_datamodule, monitor="last",
                                       doc="Point-cloud encoder-decoder baseline of NDCF (thesis 4.5.1): the deformed "
                                           "surface and the contact patch as point clouds from a partial cloud and the "

@@ -1,8 +1,10 @@
 """Model families registered by name: the name configs and the CLI use.
 
-A family ties together its dataset kind, a builder of its LightningModule
-and its evaluation. Families register lazily: importing this module imports
-no family code; :func:`get_family` imports the one asked for.
+Each family is declared once, in :data:`contactkit.catalog.FAMILIES` (its
+model, dataset kind, this training side and its serving); its training module
+registers a :class:`Family` here (the LightningModule builder and its
+evaluation) when imported. Importing this module imports no family code;
+:func:`get_family` imports the one asked for. See docs/adding-a-family.md.
 """
 
 from __future__ import annotations
@@ -10,7 +12,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-from contactkit.registry import Table
+from contactkit.catalog import FAMILIES as DECLARED, TRAIN_FAMILIES, family as declared_family
+from contactkit.errors import ContactkitError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -26,25 +29,31 @@ class Family:
     """
 
     name: str
-    kind: str
     version: str
     build: Callable[..., Any]
     evaluate: Callable[..., dict]
     load_model: Callable[..., Any]
+    kind: str = ""
     doc: str = ""
     make_datamodule: Callable[..., Any] | None = None
     monitor: str | None = None
 
 
-#: The model families, by name. The shipped ones are lazy entries: their module registers the family on
-#: import (heavy imports stay lazy).
-FAMILIES: Table[Family] = Table("model family", "name")
-FAMILIES.register_lazy("contact_dynamics", "contactkit.train.contact_dynamics:TRAIN_FAMILY")
-FAMILIES.register_lazy("ndcf", "contactkit.train.ndcf:TRAIN_FAMILY")
-FAMILIES.register_lazy("ndcf_baseline", "contactkit.train.ndcf_baseline:TRAIN_FAMILY")
+#: The training side of the families, by name (:data:`contactkit.catalog.TRAIN_FAMILIES`).
+FAMILIES = TRAIN_FAMILIES
 
 
 def register_family(family: Family) -> Family:
+    """Register ``family``'s training side. A family the catalog declares takes its dataset kind from
+    there (one place says it); one registered at run time (a lab's own, a test's) must name its kind."""
+    if any(f.name == family.name for f in DECLARED):
+        kind = declared_family(family.name).kind
+        if family.kind and family.kind != kind:
+            raise ContactkitError(f"family {family.name!r} trains on kind {kind!r} (contactkit.catalog), "
+                                  f"not {family.kind!r}")
+        family = dataclasses.replace(family, kind=kind)
+    elif not family.kind:
+        raise ContactkitError(f"family {family.name!r}: name its dataset kind (kind=...)")
     return FAMILIES.register(family.name, family)
 
 

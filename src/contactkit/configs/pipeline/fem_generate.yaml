@@ -16,7 +16,6 @@ ray:
   num_cpus_per_task: 1
   max_retries: 2
 
-stage_modules: [contactkit.pipeline.ndcf_stages]
 stages: [generate]
 
 generate:

@@ -15,7 +15,6 @@ ray:
   num_cpus_per_task: 1
   max_retries: 2
 
-stage_modules: [contactkit.pipeline.ndcf_stages]
 stages: [ingest, ndcf_label, samples, pack_ndcf]
 
 ingest: {}

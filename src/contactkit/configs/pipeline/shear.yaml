@@ -19,7 +19,6 @@ ray:
 # The shear stages live in contactkit.pipeline.shear_stages, outside stages.py; importing this
 # module (its old path, which imports it) registers them. The job config is recorded in
 # manifest.json's provenance: naming shear_stages here would change every shear manifest's bytes.
-stage_modules: [contactkit.pipeline.tactile_stages]
 stages: [ingest, shear@left, shear@right, shear_p95, annotate, pack_shear]
 
 ingest:

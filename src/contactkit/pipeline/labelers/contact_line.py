@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from contactkit.catalog import LABELERS
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.geometry.planes import fit_plane_ransac, orient_plane, plane_basis, signed_distance
@@ -561,6 +562,7 @@ def _nearest(t_src: np.ndarray, t: int) -> int:
     return i if t_src[i] - t < t - t_src[i - 1] else i - 1
 
 
+@LABELERS.register("contact_line")
 def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any] | None) -> dict:
     """Label every scan of one episode; write a fresh zarr v3 group at ``dest``.
 
