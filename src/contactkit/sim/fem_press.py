@@ -48,6 +48,7 @@ import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.sim.fem_common import add_pd_chain, add_welded_sponge, run_isolated
 from contactkit.sim.fem_mesh import (
     TERRAINS,
     Terrain,
@@ -298,13 +299,10 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
     import time
 
     from pydrake.common import MemoryFile
-    from pydrake.geometry import (AddContactMaterial, Box, Convex, GeometryInstance, IllustrationProperties,
-                                  InMemoryMesh, Mesh, ProximityProperties)
+    from pydrake.geometry import AddContactMaterial, Box, Convex, InMemoryMesh, ProximityProperties
     from pydrake.math import RigidTransform
-    from pydrake.multibody.fem import DeformableBodyConfig
     from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
-    from pydrake.multibody.tree import (JacobianWrtVariable, PdControllerGains, PrismaticJoint, RevoluteJoint,
-                                        SpatialInertia)
+    from pydrake.multibody.tree import JacobianWrtVariable
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
@@ -333,41 +331,17 @@ def simulate_press(cfg: PressConfig, spec: PressSpec, workdir: Path) -> PressRes
             shape = Convex(InMemoryMesh(mesh_file=MemoryFile(prism_obj(prism), ".obj", f"terrain_{k}.obj")))
             plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(), shape, f"terrain_{k}", tprops)
 
-    parent = plant.world_body()
-    for i, name in enumerate(_JOINTS):
-        # The five links between world and wrist carry a little mass so the
-        # mass matrix stays well conditioned; their weight is in τ_g.
-        mass = cfg.wrist_mass if i == 5 else 0.01
-        body = plant.AddRigidBody("wrist" if i == 5 else f"link_{name}",
-                                  SpatialInertia.SolidBoxWithMass(mass, 0.02, 0.02, 0.02))
-        if i < 3:
-            joint = plant.AddJoint(PrismaticJoint(name, parent.body_frame(), body.body_frame(), np.eye(3)[i]))
-            kp, kd = cfg.gains_translation
-        else:
-            joint = plant.AddJoint(RevoluteJoint(name, parent.body_frame(), body.body_frame(),
-                                                 np.eye(3)[{"rz": 2, "ry": 1, "rx": 0}[name]]))
-            kp, kd = cfg.gains_rotation
-        plant.AddJointActuator(f"{name}_actuator", joint).set_controller_gains(PdControllerGains(p=kp, d=kd))
-        parent = body
-    wrist = parent
-
+    # x, y, z prismatic, then z, y, x revolute: X_WE = p · Rz·Ry·Rx.
+    joints = [(name, "prismatic", np.eye(3)[i], cfg.gains_translation) for i, name in enumerate(_JOINTS[:3])]
+    joints += [(name, "revolute", np.eye(3)[{"rz": 2, "ry": 1, "rx": 0}[name]], cfg.gains_rotation)
+               for name in _JOINTS[3:]]
+    wrist = add_pd_chain(plant, joints, cfg.wrist_mass)
     dm = plant.mutable_deformable_model()
-    body_cfg = DeformableBodyConfig()
-    body_cfg.set_youngs_modulus(cfg.youngs_modulus)
-    body_cfg.set_poissons_ratio(cfg.poissons_ratio)
-    body_cfg.set_mass_density(cfg.mass_density)
-    body_cfg.set_stiffness_damping_coefficient(cfg.stiffness_damping)
-    X_WE0 = RigidTransform(np.asarray(spec.X_WE0))
-    geom = GeometryInstance(X_WE0, Mesh(str(sponge_vtk)), "sponge")
-    sprops = ProximityProperties()
-    AddContactMaterial(friction=friction, properties=sprops)
-    geom.set_proximity_properties(sprops)
-    geom.set_illustration_properties(IllustrationProperties())
     try:
-        body_id = dm.RegisterDeformableBody(geom, body_cfg, 1.0)
-        # Weld the mount face (z = 0 in E) to the wrist; the reference mesh is written in E.
-        dm.AddFixedConstraint(body_id, wrist, RigidTransform(), Box(2 * s, 2 * s, 0.1 * s / cfg.cells),
-                              RigidTransform())
+        body_id = add_welded_sponge(plant, sponge_vtk, spec.X_WE0, wrist, youngs_modulus=cfg.youngs_modulus,
+                                    poissons_ratio=cfg.poissons_ratio, mass_density=cfg.mass_density,
+                                    stiffness_damping=cfg.stiffness_damping, friction=friction,
+                                    size=s, cells=cfg.cells)
         plant.Finalize()
         diagram = builder.Build()
         sim = Simulator(diagram)
@@ -443,52 +417,10 @@ def simulate_press_isolated(cfg: PressConfig, spec: PressSpec, workdir: Path,
 
     Drake reports some failures by aborting the process (C++ assertions);
     running each press in its own process turns a crash or a hang into an
-    EpisodeError for that press instead of killing the whole generation.
+    EpisodeError for that press instead of killing the whole generation
+    (:func:`contactkit.sim.fem_common.run_isolated`).
     """
-    import multiprocessing as mp
-    import pickle
-    import signal
-    import traceback
-
-    ctx = mp.get_context("fork")
-    recv, send = ctx.Pipe(duplex=False)
-
-    def child() -> None:
-        try:
-            payload = ("ok", simulate_press(cfg, spec, workdir))
-        except EpisodeError as exc:
-            payload = ("episode", str(exc), exc.retry)
-        except BaseException as exc:  # noqa: BLE001 - reported to the parent
-            payload = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=4))
-        send.send_bytes(pickle.dumps(payload))
-        send.close()
-
-    proc = ctx.Process(target=child, daemon=True)
-    proc.start()
-    send.close()
-    try:
-        if not recv.poll(timeout_s):
-            proc.kill()
-            raise EpisodeError(f"{spec.episode_id}: simulation timed out after {timeout_s:g} s", retry=True)
-        try:
-            payload = pickle.loads(recv.recv_bytes())
-        except EOFError:
-            proc.join(5)
-            if proc.exitcode is None:
-                proc.kill()
-            # An abort (a Drake assertion) or a segfault repeats with the same press; anything else (a kill
-            # from outside, out of memory, the child failing to send its result) may not.
-            crash = proc.exitcode in (-signal.SIGABRT, -signal.SIGSEGV)
-            raise EpisodeError(f"{spec.episode_id}: Drake simulation crashed (exit code {proc.exitcode})",
-                               retry=not crash) from None
-    finally:
-        proc.join(5)
-        recv.close()
-    if payload[0] == "ok":
-        return payload[1]
-    if payload[0] == "episode":
-        raise EpisodeError(payload[1], retry=payload[2])
-    raise ContactkitError(f"{spec.episode_id}: {payload[1]}")
+    return run_isolated(lambda: simulate_press(cfg, spec, workdir), spec.episode_id, timeout_s)
 
 
 def check_press_result(cfg: PressConfig, spec: PressSpec, res: PressResult) -> None:
