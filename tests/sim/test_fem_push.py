@@ -21,7 +21,7 @@ from contactkit.errors import ContactkitError, EpisodeError  # noqa: E402
 from contactkit.sim.fem_push import (STEP_FIELDS, PushConfig, generate_push_episode, generate_push_episode_isolated,  # noqa: E402
                                      sample_push, simulate_push_isolated)
 
-TINY = {"cells": 2, "settle": 0.3, "shapes": ["rectangle"]}
+TINY = {"cells": 2, "shapes": ["rectangle"]}
 # A tall, narrow block on a grippy table, so that the pivot turns it rather than sliding it.
 PIVOT = {**TINY, "primitive": "pivot", "max_actions": 3, "friction_range": [0.75, 0.8],
          "height_range": [0.14, 0.15], "width_range": [0.05, 0.055]}

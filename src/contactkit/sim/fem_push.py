@@ -8,7 +8,7 @@ episode (``kind: fem_push``, docs/deformable-rigid.md): ``episode.yaml`` plus ``
 nominal tet mesh, the block's surface and ``steps.npz`` (wrist, block, sponge vertices, commanded actions,
 tool and table contact forces, one row per step at rest).
 
-Scene (traps in shared/LIBRARIES.md):
+Scene:
 
 - gravity −z of W; the table top is z = 0 (a rigid ``Box``: a ``HalfSpace`` is ignored by deformable
   contact);
@@ -139,7 +139,7 @@ class PushConfig:
     """Wrist speed during an action, m/s (slow: near quasi-static)."""
     turn_speed: float = 0.2
     """Wrist turning speed during an action, rad/s."""
-    settle: float = 0.2
+    settle: float = 0.3
     """Hold after each action (and after the press) before the step is recorded, s."""
     block_settle: float = 0.1
     """Time the block rests on the table before the wrist moves, s."""
