@@ -148,3 +148,18 @@ def test_bad_settings_refused_before_drake(tmp_path, override, message):
     with pytest.raises(ContactkitError, match=message):
         generate_push_episode(tmp_path, 0, 0, PushConfig(**{**{"cells": 2}, **override})
                               if "gripper" not in override else override)
+
+
+def test_free_body_option_balances_in_3d(tmp_path):
+    d = generate_push_episode(tmp_path, 0, 7, {**PUSH, "planar": False, "max_actions": 1})
+    meta = yaml.safe_load((d / "episode.yaml").read_text())
+    steps = np.load(d / "fem" / "steps.npz")
+    assert meta["simulator"]["block_joint"] == "free"
+    X = steps["X_WB"]
+    assert np.all(np.abs(X[:, 1, 3]) < 2e-3)  # drifts out of plane a little, not away
+    mg = meta["object"]["mass"] * 9.81
+    for k in np.flatnonzero(steps["at_rest"]):
+        net = steps["F_Bc_W"][k, :3] + steps["f_env_W"][k].sum(axis=0) + [0.0, 0.0, -mg]
+        assert np.linalg.norm(net) <= 0.02 * mg + 0.02
+        assert steps["balance_residual_N"][k] == pytest.approx(np.linalg.norm(net), abs=1e-9)
+    assert steps["at_rest"][0]

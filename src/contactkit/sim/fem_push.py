@@ -214,7 +214,7 @@ class PushConfig:
             kp, kd = getattr(self, name)
             if not (kp > 0 and kd >= 0):
                 p.append(f"{name} must be (kp > 0, kd >= 0), got {getattr(self, name)}")
-        if self.friction_range[1] > 0 and self.height_range[0] <= self.sponge_size / 2 + self.clearance:
+        if self.height_range[0] <= self.sponge_size / 2 + self.clearance:
             p.append(f"height_range {self.height_range} leaves no room for the sponge (size {self.sponge_size} m "
                      f"above clearance {self.clearance} m)")
         if p:
