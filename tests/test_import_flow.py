@@ -32,7 +32,9 @@ ALLOWED: dict[str, set[str]] = {
     "models": {"geometry"},
     "train": {"models", "datasets", "geometry", "sim"},  # sim: closed-loop evaluation only
     "serve": {"models", "geometry"},
-    "cli": {"ground", "geometry", "datasets", "pipeline", "sim", "models", "train", "serve"},
+    # results: the code behind docs/results (runs the experiments, reads run folders, writes the pages)
+    "results": {"train", "models", "datasets", "geometry", "sim", "pipeline"},
+    "cli": {"ground", "geometry", "datasets", "pipeline", "sim", "models", "train", "serve", "results"},
 }
 
 #: The ground floor: modules every part may import and that import nothing of the parts.

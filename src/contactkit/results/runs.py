@@ -1,0 +1,89 @@
+"""Running the experiments of a results page: fits in child processes two at a time, the val-picked
+test evaluation, and the revision and paths a page records."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from .plans import INFERENCE_GRID
+
+#: The checkout (a page's commands run here; paths under it are written relative to it).
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def git_rev() -> str:
+    """The checkout's short revision (``+dirty`` with uncommitted changes), ``unknown`` outside git."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return out + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def fit_in_subprocess(run_dir: Path, overrides: list[str]) -> int:
+    """``contactkit train fit … run_dir=RUN`` in a child process on one thread (two run at a time, one per
+    core), its output appended to ``RUN/fit.log``; the return code."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(run_dir / "fit.log", "a") as log:
+        return subprocess.run([sys.executable, "-m", "contactkit", "train", "fit", *overrides, f"run_dir={run_dir}"],
+                              env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+
+
+def in_parallel(slots) -> None:
+    """Run each callable in its own thread and wait for all; re-raise the first error one raised."""
+    errors: list[BaseException] = []
+
+    def guard(fn):
+        try:
+            fn()
+        except BaseException as e:  # noqa: BLE001 (re-raised below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=guard, args=(fn,)) for fn in slots]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    if errors:
+        raise errors[0]
+
+
+def test_eval(run_dir: Path, data: Path, p: dict) -> None:
+    """Pick the run's training length on val (if not done), then evaluate its kept weights on test; an NDCF
+    run's test evaluation first picks its inference settings on val (INFERENCE_GRID). Reused when done."""
+    from contactkit.train.checkpoint import load_checkpoint
+    from contactkit.train.fit import evaluate
+    from contactkit.train.select import select_snapshot
+
+    if not (run_dir / "selected" / "selection.json").is_file():
+        select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
+                        eval_overrides={"limit": p["limit"]} if p["limit"] else None)
+    grid = INFERENCE_GRID if load_checkpoint(run_dir / "checkpoint.pt")["family"] == "ndcf" else None
+    test_file = run_dir / "selected" / "eval" / "metrics.json"
+    done = json.loads(test_file.read_text()) if test_file.is_file() else None
+    if done is None or (grid and "grid" not in (done.get("eps_selection") or {})):
+        over = {**(grid or {}), **({"limit": p["limit"]} if p["limit"] else {})}
+        evaluate(run_dir / "selected" / "checkpoint.pt", data, split="test", eval_overrides=over or None)
+
+
+test_eval.__test__ = False  # not a pytest test
+
+
+def relative(obj, root: Path = ROOT):
+    """Paths under the checkout written relative to it (the JSON is committed; this machine's paths are not)."""
+    if isinstance(obj, dict):
+        return {k: relative(v, root) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [relative(v, root) for v in obj]
+    if isinstance(obj, str) and obj.startswith(f"{root}/"):
+        return obj[len(str(root)) + 1:]
+    return obj
