@@ -27,6 +27,7 @@ from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
 from .ndcf_heldout import _doc_arg
 from .ndcf_mirror import make_dev_set
+from .pages import HAND_END, HAND_START, template_path, write_page
 from .plans import BIG, DEV_PRESSES, DEV_START, DEV_VARIANTS
 from .runs import ROOT
 from .runs import git_rev as _git_rev
@@ -121,7 +122,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
     nd = [k for k in per if k != "baseline"]
     best = min(nd, key=lambda k: summary[k]["patch_cd_mm2"])
     b = summary[best]["minus_baseline"]
-    lines += ["", "Reading:", "",
+    lines += ["", HAND_START, "Reading:", "",
               f"- The lowest dev mean of the NDCF runs: {per[best]['label']}, {summary[best]['patch_cd_mm2']:.2f} "
               f"mm² against the baseline's {summary['baseline']['patch_cd_mm2']:.2f} "
               f"({b['diff']:+.2f}, interval [{b['ci95'][0]:+.2f}, {b['ci95'][1]:+.2f}]): "
@@ -131,7 +132,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
               "- Val against dev: " + "; ".join(
                   f"{per[k]['label']} {summary[k]['val_patch_cd_mm2']:.1f} on val, "
                   f"{summary[k]['patch_cd_mm2']:.1f} on dev" for k in per if summary[k]["val_patch_cd_mm2"]) + ".",
-              ""]
+              HAND_END, ""]
     slow = ", ".join(f"{k} {v:.0f}" for k, v in times.items() if v >= 60)
     if slow:
         lines += [f"Wall time of each step (s): {slow} (steps reused from an earlier run are not listed).", ""]
@@ -148,7 +149,8 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
               "eval.select_eps=[] eval.select_eta=[] eval.select_steps=[] eval.eps=E eval.eta=H eval.steps=S "
               "out=RUNS/<run>/selected/eval_dev", "```", "",
               "with E, H, S the ε, η and steps the run picked on the preset's val presses.", ""]
-    path.write_text("\n".join(lines))
+    own = template_path(path.stem)
+    write_page(path.stem, "\n".join(lines), path.parent, own if own.is_file() else template_path("ndcf_dev"))
     path.with_suffix(".json").write_text(json.dumps({"revision": _git_rev(), "dev_presses": len(keys),
                                                      "summary": summary, "times": times}, indent=1))
 
