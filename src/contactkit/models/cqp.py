@@ -321,21 +321,32 @@ def solve_exact(step: CqpStep, tol: float = 1e-9) -> CqpSolution:
     n = step.P.shape[0]
     m = step.G.shape[0]
     best: tuple[float, np.ndarray] | None = None
+    # All active sets of one size at once: stacked rank checks and KKT solves.
     for size in range(0, min(m, n - r) + 1):
-        for W in itertools.combinations(range(m), size):
-            M = np.vstack([E, step.G[list(W)]])
-            if np.linalg.matrix_rank(M, tol=1e-10 * scale) < M.shape[0]:
-                continue
-            kkt = np.block([[step.P, M.T], [M, np.zeros((M.shape[0], M.shape[0]))]])
-            sol = np.linalg.solve(kkt, np.concatenate([-step.q, e, step.h[list(W)]]))
-            x, lam = sol[:n], sol[n + r:]
-            if np.any(step.G @ x - step.h > tol * max(1.0, float(np.abs(x).max()))):
-                continue
-            if np.any(lam < -tol * rhs_scale):
-                continue
-            obj = 0.5 * x @ step.P @ x + step.q @ x
+        combos = list(itertools.combinations(range(m), size))
+        sets = np.array(combos, dtype=np.intp).reshape(len(combos), size)
+        rows = r + size
+        M = np.concatenate([np.broadcast_to(E, (len(sets), r, n)), step.G[sets]], axis=1)
+        sv = np.linalg.svd(M, compute_uv=False)
+        independent = sv[:, -1] > 1e-10 * scale if rows else np.ones(len(sets), dtype=bool)
+        sets, M = sets[independent], M[independent]
+        if not len(sets):
+            continue
+        kkt = np.zeros((len(sets), n + rows, n + rows))
+        kkt[:, :n, :n] = step.P
+        kkt[:, :n, n:] = M.transpose(0, 2, 1)
+        kkt[:, n:, :n] = M
+        rhs = np.concatenate([np.broadcast_to(-step.q, (len(sets), n)), np.broadcast_to(e, (len(sets), r)),
+                              step.h[sets]], axis=1)
+        sol = np.linalg.solve(kkt, rhs[..., None])[..., 0]
+        x, lam = sol[:, :n], sol[:, n + r:]
+        x_scale = np.maximum(1.0, np.abs(x).max(axis=1))
+        ok = np.all(x @ step.G.T - step.h <= tol * x_scale[:, None], axis=1)
+        ok &= np.all(lam >= -tol * rhs_scale, axis=1)
+        for xi in x[ok]:
+            obj = 0.5 * xi @ step.P @ xi + step.q @ xi
             if best is None or obj < best[0]:
-                best = (obj, x)
+                best = (obj, xi)
     if best is None:
         return _nan_solution(CqpStatus.INFEASIBLE, K)
     x = best[1]
