@@ -40,9 +40,9 @@ Solving: :class:`ContactQP` builds one Clarabel solver per contact count K
 (presolve off, so its data can be overwritten) and for every further step of
 that K only updates ``q``, ``A`` and ``b`` and re-solves. Because rho makes
 the objective nearly flat in the table forces, Clarabel's default tolerances
-(1e-8) leave errors of about 6e-4 N in them; :class:`CqpConfig` tightens the
-gap and feasibility tolerances to 1e-11, which brings them under 1e-6 N of
-the exact optimum (see docs/deformable-rigid.md). :func:`solve_exact` is an
+(1e-8) leave errors of up to about 1e-3 N in them; :class:`CqpConfig`
+tightens the gap and feasibility tolerances to 1e-11, which brings them under
+1e-6 N of the exact optimum (see docs/deformable-rigid.md). :func:`solve_exact` is an
 exact reference solver (active-set enumeration on the KKT system) for small K.
 
 A step that cannot balance (no table contact, or no cone force that closes
@@ -113,7 +113,7 @@ class CqpConfig:
     table_z: float = 0.0
     """Height of the table line in W [m]."""
     tol: float = 1e-11
-    """Clarabel tol_gap_abs, tol_gap_rel and tol_feas (its default 1e-8 leaves ~6e-4 N error here)."""
+    """Clarabel tol_gap_abs, tol_gap_rel and tol_feas (its default 1e-8 leaves up to ~1e-3 N error here)."""
     max_iter: int = 200
     """Clarabel iteration limit per solve."""
     reuse: bool = True
