@@ -41,8 +41,9 @@ Solving: :class:`ContactQP` builds one Clarabel solver per contact count K
 that K only updates ``q``, ``A`` and ``b`` and re-solves. Because rho makes
 the objective nearly flat in the table forces, Clarabel's default tolerances
 (1e-8) leave errors of up to about 1e-3 N in them; :class:`CqpConfig`
-tightens the gap and feasibility tolerances to 1e-11, which brings them under
-1e-6 N of the exact optimum (see docs/deformable-rigid.md). :func:`solve_exact` is an
+tightens the gap and feasibility tolerances to 1e-11, which brings them to
+about 1e-6 N of the exact optimum (1e-12 is tighter still but a freshly
+built solver then sometimes stops short) (see docs/deformable-rigid.md). :func:`solve_exact` is an
 exact reference solver (active-set enumeration on the KKT system) for small K.
 
 A step that cannot balance (no table contact, or no cone force that closes
