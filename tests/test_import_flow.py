@@ -37,9 +37,9 @@ ALLOWED: dict[str, set[str]] = {
 
 #: The ground floor: modules every part may import and that import nothing of the parts.
 GROUND = {"contactkit", "contactkit.errors", "contactkit.registry", "contactkit.config", "contactkit.checkpoint"}
-#: The command line: may import anything.
+#: The command line: may import anything. The package contactkit.cli and its submodules (one per group).
 CLI = {"contactkit.cli", "contactkit.demo", "contactkit.__main__"}
-CLI_PREFIX = "contactkit.cli_"
+CLI_PREFIX = "contactkit.cli."
 
 #: (importing module, imported module) -> why it is still there. Only shrinks.
 KNOWN_DEBT: dict[tuple[str, str], str] = {
@@ -190,7 +190,7 @@ def test_a_planted_upward_import_is_reported():
     assert [v.target for v in check_source("from ..sim import fem_press\n", "contactkit.pipeline.planted")] == [
         "contactkit.sim.fem_press"]
     # The command line may import anything.
-    assert check_source("from contactkit.train.fit import fit\nimport contactkit.serve\n", "contactkit.cli_planted") == []
+    assert check_source("from contactkit.train.fit import fit\nimport contactkit.serve\n", "contactkit.cli.planted") == []
 
 
 def test_the_docs_mirror_the_table():

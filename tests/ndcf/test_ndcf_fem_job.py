@@ -204,15 +204,13 @@ def test_ndcf_job_with_mirror_lists_twice_the_trials(press_job, tmp_path):
     assert flags == {0: False, 1: False, 2: True, 3: True}
 
 
-def test_press_cli_and_parser(tmp_path):
-    import argparse
+def test_press_cli_and_parser(tmp_path, capsys):
+    from contactkit.cli import build_parser, main
 
-    from contactkit.sim.fem_press import add_press_parser, press_main
-
-    assert press_main(["--out", str(tmp_path / "raw"), "--episodes", "1", "--terrain", "box",
-                       "--workers", "0"]) == 0
+    assert main(["sim", "press", "--out", str(tmp_path / "raw"), "--episodes", "1", "--terrain", "box",
+                 "--workers", "0"]) == 0
+    assert capsys.readouterr().out.startswith(f"wrote 1 presses to {tmp_path / 'raw'}; 0 quarantined")
     assert (tmp_path / "raw" / "press_00000" / "fem" / "wrench.json").is_file()
-    parser = argparse.ArgumentParser()
-    add_press_parser(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["press", "--out", "X", "--episodes", "7", "--terrain", "ridges", "--seed", "3"])
+    args = build_parser().parse_args(["sim", "press", "--out", "X", "--episodes", "7", "--terrain", "ridges",
+                                      "--seed", "3"])
     assert (args.episodes, args.terrain, args.seed) == (7, "ridges", 3) and callable(args.fn)

@@ -444,7 +444,7 @@ def _write_ply(path: Path, points_mm: np.ndarray, text: bool) -> None:
 
 @pytest.mark.parametrize("text", [True, False], ids=["ascii", "binary"])
 def test_cli_labels_a_ply_in_mm_in_the_scanner_frame(tmp_path, capsys, text):
-    from contactkit.cli_label import contact_line_main
+    from contactkit.cli.label import contact_line_main
 
     rng = np.random.default_rng(8)
     scene = make_scene(rng, contact=True)
@@ -474,7 +474,7 @@ def test_cli_labels_a_ply_in_mm_in_the_scanner_frame(tmp_path, capsys, text):
 
 
 def test_cli_no_contact_prints_null_line(tmp_path, capsys):
-    from contactkit.cli_label import contact_line_main
+    from contactkit.cli.label import contact_line_main
 
     scene = make_scene(np.random.default_rng(9), contact=False)
     _write_ply(tmp_path / "scan.ply", scene.points_W, text=False)
@@ -485,7 +485,7 @@ def test_cli_no_contact_prints_null_line(tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    from contactkit.cli_label import contact_line_main
+    from contactkit.cli.label import contact_line_main
 
     (tmp_path / "garbage.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nthis is not a ply")
     nan = np.full((10, 3), np.nan)

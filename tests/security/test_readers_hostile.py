@@ -102,8 +102,8 @@ def test_one_yaml_loader_everywhere(tmp_path, capsys):
     meta = ep / "log" / "metadata.yaml"
     meta.write_text(meta.read_text() + "extra: &e [1, 2]\nmore: *e\n")
     _refused(lambda: McapLog(ep), "log/metadata.yaml: YAML anchors and aliases", 8)
-    # ... and cli_label's --set values (exit 2, one line, no traceback)
-    from contactkit.cli_label import contact_line_main
+    # ... and label contact-line's --set values (exit 2, one line, no traceback)
+    from contactkit.cli.label import contact_line_main
 
     w = RawEpisodeWriter(tmp_path / "scan", "ep_000000", basic_meta())
     scan = w.scan(T0, np.random.default_rng(0).uniform(0, 0.3, (300, 3)))

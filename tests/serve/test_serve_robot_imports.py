@@ -214,7 +214,7 @@ def test_robot_modules_import_without_torch_and_run_on_python_310():
     CLI and what its parser loads) import with torch unimportable; the torch half and the export path
     say which extra; and none of them uses 3.11+ syntax or names (test_robot_install.py runs them on 3.10)."""
     code = BLOCKER + r"""
-import contactkit.cli, contactkit.cli_serve
+import contactkit.cli, contactkit.cli.serve
 import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics as CD
 import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
 from contactkit.errors import MissingExtraError
@@ -243,7 +243,7 @@ print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items()
     assert proc.returncode == 0, proc.stderr[-3000:]
     files = json.loads(proc.stdout.strip().splitlines()[-1])
     names = {f.replace("\\", "/").split("/contactkit/", 1)[-1] for f in files}
-    assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli_serve.py"} <= names
+    assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli/serve.py"} <= names
     assert "serve/family_contact_dynamics_torch.py" not in names
     assert [u for f in files for u in py311_uses(f)] == []
 

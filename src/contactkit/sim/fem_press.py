@@ -31,12 +31,11 @@ checks it against the total contact force Drake reports.
 
 Generation runs through the pipeline runner (job ``fem_generate``, stage
 ``generate``: one press per unit), so a long generation resumes after a
-crash and scales out on Ray; :func:`press_main` is ``contactkit sim press``.
+crash and scales out on Ray; :func:`generate_presses` runs it (``contactkit sim press``).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import math
 import tempfile
@@ -73,9 +72,7 @@ __all__ = [
     "press_episode_id",
     "run_press",
     "terrain_of",
-    "press_from_args",
-    "press_main",
-    "add_press_parser",
+    "generate_presses",
     "GRAVITY",
 ]
 
@@ -609,55 +606,21 @@ def terrain_of(terrain: str, index: int) -> str:
     return terrain
 
 
-# --------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------- generation
 
 
-def add_press_parser(sim_subparsers) -> argparse.ArgumentParser:
-    """Add ``press`` to the ``contactkit sim`` verbs; the parsed args go to :func:`press_from_args`."""
-    p = sim_subparsers.add_parser("press", help="FEM presses of a sponge into terrain (Drake, thesis 4.4.3.1)",
-                                  description=press_main.__doc__)
-    _press_arguments(p)
-    p.set_defaults(fn=press_from_args)
-    return p
+def generate_presses(out: Path | str, episodes: int = 3, terrain: str = "all", seed: int = 0,
+                     executor: str = "local", workers: int | None = None, overrides: Sequence[str] = ()):
+    """Run the ``fem_generate`` pipeline job: ``episodes`` presses into ``out`` (``contactkit sim press``).
 
-
-def _press_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, type=Path, help="folder of raw episode directories to write")
-    p.add_argument("--episodes", type=int, default=3, help="number of presses")
-    p.add_argument("--terrain", default="all", choices=[*TERRAINS, "all"], help="terrain (all: cycle the three)")
-    p.add_argument("--seed", type=int, default=0, help="base seed; press i uses (seed, i)")
-    p.add_argument("--executor", default="local", choices=["local", "ray"], help="pipeline executor")
-    p.add_argument("--workers", type=int, default=None, help="local processes (0: inline)")
-    p.add_argument("overrides", nargs="*", help="job overrides, e.g. generate.press.cells=4")
-
-
-def press_from_args(args) -> int:
-    overrides = [f"out={args.out}", f"generate.episodes={args.episodes}", f"generate.terrain={args.terrain}",
-                 f"generate.seed={args.seed}", f"executor={args.executor}", *args.overrides]
-    if args.workers is not None:
-        overrides.append(f"workers={args.workers}")
+    One press per unit, so a killed run resumes and ``executor="ray"`` scales out; a press whose
+    simulation fails or diverges is quarantined in ``out/errors.jsonl`` while the others complete.
+    Returns the job's report.
+    """
+    job_overrides = [f"out={out}", f"generate.episodes={episodes}", f"generate.terrain={terrain}",
+                     f"generate.seed={seed}", f"executor={executor}", *overrides]
+    if workers is not None:
+        job_overrides.append(f"workers={workers}")
     from contactkit.pipeline import jobs
 
-    report = jobs.run("fem_generate", overrides)
-    done = sum(s.succeeded + s.skipped for s in report.stages)
-    kept = sum(s.kept for s in report.stages)
-    again = f", {kept} of them from an earlier run and not simulated again" if kept else ""
-    print(f"wrote {done} presses to {args.out}; {len(report.errors)} quarantined{again}: see {args.out}/errors.jsonl"
-          + (" (retry_quarantined=true simulates them again)" if kept else ""))
-    return report.exit_code(report.strict)
-
-
-def press_main(argv: Sequence[str] | None = None) -> int:
-    """``contactkit sim press --out DIR --episodes N --terrain box|curves|ridges|all --seed S``.
-
-    Runs the ``fem_generate`` pipeline job (one press per unit: a killed run
-    resumes; ``--executor ray`` scales out). A press whose simulation fails or
-    diverges is quarantined in ``DIR/errors.jsonl``; the others complete.
-    """
-    p = argparse.ArgumentParser(prog="contactkit sim press", description=press_main.__doc__)
-    _press_arguments(p)
-    return press_from_args(p.parse_args(argv))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(press_main())
+    return jobs.run("fem_generate", job_overrides)
