@@ -31,6 +31,17 @@ which does, in this order:
 :func:`mapping_kwargs` is steps 1-4 alone, and :func:`check_keys` step 2 alone, for configs that are
 plain dicts rather than dataclasses.
 
+Hydra compose
+-------------
+:func:`hydra_compose` is the one Hydra compose of contactkit: ``contactkit train fit`` (its config
+``train.yaml``) and ``contactkit pipeline run`` (``pipeline/<job>.yaml``) both resolve their configs
+with it. It returns a plain dict; a mandatory value left unset is ``ContactkitError("<key>=… is
+required<hint>")``, and any other composition error one line, ``"<prefix>: <Hydra's message>"``, with
+Hydra's whole message and its causes' (``Could not override 'x'.`` and why: ``Key 'x' is not in
+struct``, the ``+x=…`` hint, the available options of a group) and the nearest existing key (``did
+you mean trainer.max_epochs?``). An override names a config group when a folder of that name is in
+the config directory (Hydra's own rule), so ``data=DIR`` must never meet a ``configs/data/`` folder.
+
 Files
 -----
 :func:`sha256_file` / :func:`sha256_fileobj` hash in 1 MiB chunks (``hashlib.file_digest`` is Python 3.11+;
@@ -52,7 +63,7 @@ from typing import Any, TypeVar
 
 from contactkit.errors import ContactkitError
 
-__all__ = ["check_keys", "from_mapping", "mapping_kwargs", "sha256_file", "sha256_fileobj", "write_json_atomic"]
+__all__ = ["check_keys", "from_mapping", "hydra_compose", "mapping_kwargs", "sha256_file", "sha256_fileobj", "write_json_atomic"]
 
 T = TypeVar("T")
 
@@ -95,6 +106,99 @@ def from_mapping(cls: type[T], cfg: Mapping[str, Any] | None, *, what: str,
     """A ``cls`` (a dataclass) from a config mapping; see the module doc for the steps and options."""
     return cls(**mapping_kwargs(cls, cfg, what=what, error=error, tuples=tuples,
                                 ignore_unknown=ignore_unknown, convert=convert))
+
+
+# --------------------------------------------------------------------------- Hydra compose
+
+
+def flat_keys(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """Every key path of a nested dict (``"a"``, ``"a.b"``, …) and its value."""
+    out = {}
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            out[f"{prefix}{k}"] = v
+            out.update(flat_keys(v, f"{prefix}{k}."))
+    return out
+
+
+def hydra_message(exc: BaseException) -> str:
+    """Hydra's whole message, and its causes', on one line."""
+    parts: list[str] = []
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        for line in str(exc).splitlines():
+            line = line.strip()
+            noise = line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
+                                     "provider=", "reference_type="))
+            if line and line != "None" and not noise and line not in parts:
+                parts.append(line)
+        exc = exc.__cause__ or exc.__context__
+    return " ".join(parts).replace("Available options in", "; available options in").replace(":  ", ": ")
+
+
+def _nearest_key(key: str, cfg: dict) -> str | None:
+    import difflib
+
+    near = difflib.get_close_matches(key, list(flat_keys(cfg)), n=1, cutoff=0.75)
+    return near[0] if near else None
+
+
+def group_overrides(config_dir: str | os.PathLike, overrides: Iterable[str]) -> list[str]:
+    """The overrides of ``overrides`` that choose a config group option (``trainer=cpu``,
+    ``executor=ray``, ``split@samples.split=…``): those whose key is a folder of ``config_dir``."""
+    root = Path(config_dir)
+    out = []
+    for ov in overrides:
+        key = ov.partition("=")[0].lstrip("+~").split("@")[0]
+        if key and (root / key).is_dir():
+            out.append(ov)
+    return out
+
+
+def hydra_compose(config_dir: str | os.PathLike, config_name: str, overrides: Iterable[str] | None = None, *,
+                  hydra: bool = False, resolve: bool = True, prefix: str = "bad override",
+                  required_hint: str = "") -> dict:
+    """Compose ``config_name`` from ``config_dir`` with ``overrides`` into a plain dict (see the module
+    doc for the errors). ``hydra=True`` keeps Hydra's own ``hydra:`` section, unresolved;
+    ``resolve=False`` leaves interpolations and ``???`` as they are (no error for a missing value)."""
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf, open_dict
+    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+
+    overrides = [str(o) for o in (overrides or [])]
+
+    def run(ovs: list[str], resolve: bool) -> dict:
+        with initialize_config_dir(config_dir=str(config_dir), version_base="1.3", job_name=config_name):
+            cfg = hcompose(config_name=config_name, overrides=ovs, return_hydra_config=hydra)
+        hydra_part = None
+        if hydra:  # Hydra's own section holds run-time values (job.num) that compose leaves unset
+            hydra_part = OmegaConf.to_container(cfg.hydra, resolve=False)
+            with open_dict(cfg):
+                del cfg["hydra"]
+        out = OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=resolve)
+        if hydra_part is not None:
+            out["hydra"] = hydra_part
+        return out
+
+    try:
+        return run(overrides, resolve)
+    except MissingMandatoryValue as exc:
+        key = getattr(exc, "full_key", None) or "a value"
+        raise ContactkitError(f"{key}=… is required{required_hint}") from exc
+    except (HydraException, OmegaConfBaseException) as exc:
+        message = hydra_message(exc)
+        bad = next((o.partition("=")[0] for o in overrides if f"'{o.partition('=')[0]}'" in message), None)
+        if bad is not None:
+            try:
+                near = _nearest_key(bad.lstrip("+~"), run(group_overrides(config_dir, overrides), False))
+            except (HydraException, OmegaConfBaseException):
+                near = None
+            if near and near != bad:
+                message += f" (did you mean {near}?)"
+        raise ContactkitError(f"{prefix}: {message}") from exc
 
 
 # --------------------------------------------------------------------------- files

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from contactkit.config import hydra_compose
 from contactkit.errors import ContactkitError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -14,23 +15,19 @@ def list_jobs() -> list[str]:
 
 
 def load_job_config(job: str, overrides: list[str] | None = None) -> dict:
-    """Resolve a job config to a plain dict, with a one-line error on bad input."""
-    from hydra import compose, initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+    """Resolve a job config to a plain dict (:func:`contactkit.config.hydra_compose`), with a one-line
+    error on bad input.
 
+    ``executor=local|ray`` chooses an option of ``configs/executor/``. Hydra merges that group before the
+    job's own keys; ``job``, ``raw`` and ``out`` are moved back in front, so the keys come in the order
+    the job configs had when each held its executor block (``--cfg job`` prints the same).
+    """
     if job not in list_jobs():
         raise ContactkitError(f"unknown job {job!r}; jobs: {', '.join(list_jobs())}")
-    try:
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3", job_name=job):
-            cfg = compose(config_name=f"pipeline/{job}", overrides=list(overrides or []))
-        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
-    except MissingMandatoryValue as exc:
-        key = getattr(exc, "full_key", None) or str(exc).split("\n")[0]
-        raise ContactkitError(f"{key}=… is required (e.g. contactkit pipeline run {job} raw=DIR out=DIR)") from exc
-    except (HydraException, OmegaConfBaseException) as exc:
-        raise ContactkitError(f"bad override for job {job}: {str(exc).splitlines()[0]}") from exc
+    cfg = hydra_compose(CONFIG_DIR, f"pipeline/{job}", overrides, prefix=f"bad override for job {job}",
+                        required_hint=f" (e.g. contactkit pipeline run {job} raw=DIR out=DIR)")
+    head = {k: cfg.pop(k) for k in ("job", "raw", "out") if k in cfg}
+    return {**head, **cfg}
 
 
 def run(job: str, overrides: list[str] | None = None, stream=None):

@@ -27,6 +27,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from contactkit.config import flat_keys, group_overrides, hydra_compose
 from contactkit.errors import ContactkitError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -66,18 +67,9 @@ def _check_group_choices(overrides: list[str], groups: tuple[str, ...]) -> None:
                                   f"(contactkit train presets lists them)")
 
 
-def _flat_keys(tree: Any, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            out[f"{prefix}{k}"] = v
-            out.update(_flat_keys(v, f"{prefix}{k}."))
-    return out
-
-
 def _check_override_types(overrides: list[str], base: dict, cfg: dict) -> None:
     """A value override of a number or a bool gives a number or a bool (Hydra passes ``abc`` through)."""
-    before, after = _flat_keys(base), _flat_keys(cfg)
+    before, after = flat_keys(base), flat_keys(cfg)
     for ov in overrides:
         key, sep, value = ov.partition("=")
         if not sep or key.startswith(("+", "~")) or key not in before or key not in after:
@@ -91,80 +83,22 @@ def _check_override_types(overrides: list[str], base: dict, cfg: dict) -> None:
             raise ContactkitError(f"{key}={value}: expected {kind} (the default is {old!r})")
 
 
-def _hydra_message(exc: BaseException) -> str:
-    """Hydra's whole message, and its causes', on one line."""
-    parts, seen = [], set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        for line in str(exc).splitlines():
-            line = line.strip()
-            noise = line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
-                                     "provider=", "reference_type="))
-            if line and line != "None" and not noise and line not in parts:
-                parts.append(line)
-        exc = exc.__cause__ or exc.__context__
-    return " ".join(parts).replace("Available options in", "; available options in").replace(":  ", ": ")
-
-
-def _nearest_key(key: str, cfg: dict) -> str | None:
-    import difflib
-
-    near = difflib.get_close_matches(key, list(_flat_keys(cfg)), n=1, cutoff=0.75)
-    return near[0] if near else None
-
-
 def compose(config_name: str, overrides: list[str] | None = None, *, hydra: bool = False,
             groups: tuple[str, ...] | None = None) -> dict:
-    """Resolve a Hydra config from ``configs/`` into a plain dict.
+    """Resolve a Hydra config from ``configs/`` into a plain dict (:func:`contactkit.config.hydra_compose`).
 
     Unknown presets (``experiment=cd_tiny``) are errors naming the presets; an override of a missing key
     keeps Hydra's message and names the nearest key; a number or bool given a word is a one-line error.
     ``hydra=True`` keeps Hydra's own ``hydra:`` section (``--cfg hydra``).
     """
-    from hydra import compose as hcompose
-    from hydra import initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf import OmegaConf, open_dict
-    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
-
     overrides = [str(o) for o in (overrides or [])]
-    groups = GROUPS if groups is None else groups
-    _check_group_choices(overrides, groups)
-
-    def run(ovs: list[str], resolve: bool = True) -> dict:
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3", job_name=config_name):
-            cfg = hcompose(config_name=config_name, overrides=ovs, return_hydra_config=hydra)
-        hydra_part = None
-        if hydra:  # Hydra's own section holds run-time values (job.num) that compose leaves unset
-            hydra_part = OmegaConf.to_container(cfg.hydra, resolve=False)
-            with open_dict(cfg):
-                del cfg["hydra"]
-        out = OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=resolve)
-        if hydra_part is not None:
-            out["hydra"] = hydra_part
-        return out
-
-    group_overrides = [o for o in overrides if o.partition("=")[0].lstrip("+~") in groups]
-    try:
-        cfg = run(overrides)
-    except MissingMandatoryValue as exc:
-        key = getattr(exc, "full_key", None) or "a value"
-        raise ContactkitError(f"{key}=… is required") from exc
-    except (HydraException, OmegaConfBaseException) as exc:
-        message = _hydra_message(exc)
-        bad = next((o.partition("=")[0] for o in overrides if f"'{o.partition('=')[0]}'" in message), None)
-        if bad is not None:
-            try:
-                near = _nearest_key(bad.lstrip("+~"), run(group_overrides, resolve=False))
-            except (HydraException, OmegaConfBaseException):
-                near = None
-            if near and near != bad:
-                message += f" (did you mean {near}?)"
-        raise ContactkitError(f"bad override: {message}") from exc
-    try:
-        _check_override_types(overrides, run(group_overrides, resolve=False), cfg)
-    except (HydraException, OmegaConfBaseException):
-        pass
+    _check_group_choices(overrides, GROUPS if groups is None else groups)
+    cfg = hydra_compose(CONFIG_DIR, config_name, overrides, hydra=hydra)
+    try:  # the config before the value overrides, for their types
+        base = hydra_compose(CONFIG_DIR, config_name, group_overrides(CONFIG_DIR, overrides), resolve=False)
+    except ContactkitError:
+        return cfg
+    _check_override_types(overrides, base, cfg)
     return cfg
 
 

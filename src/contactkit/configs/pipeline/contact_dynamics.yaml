@@ -2,18 +2,13 @@
 # Thesis ch. III: spatula episodes → episode store → contact-line labels → contact_dynamics shards.
 #   contactkit sim spatula --out RAW --episodes 40 --seed 0
 #   contactkit pipeline run contact_dynamics raw=RAW out=OUT
+defaults:
+  - /executor: local   # executor=ray: configs/executor/ray.yaml
+  - _self_
+
 job: contact_dynamics
 raw: ???
 out: ???
-executor: local
-workers: null
-worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
-strict: false
-retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
-ray:
-  address: auto
-  num_cpus_per_task: 1
-  max_retries: 2
 
 stages: [ingest, label, samples, pack]
 

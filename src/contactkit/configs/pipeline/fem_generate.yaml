@@ -3,18 +3,13 @@
 #   contactkit sim press --out RAW --episodes 200 --terrain all --seed 0
 #   (= contactkit pipeline run fem_generate out=RAW generate.episodes=200)
 # A killed run resumes; executor=ray scales out; a failed press is quarantined in RAW/errors.jsonl.
+defaults:
+  - /executor: local   # executor=ray: configs/executor/ray.yaml
+  - _self_
+
 job: fem_generate
 raw: null
 out: ???              # the raw folder: <out>/<press_id>/ are the raw episodes
-executor: local
-workers: null
-worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
-strict: false
-retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
-ray:
-  address: auto
-  num_cpus_per_task: 1
-  max_retries: 2
 
 stage_modules: [contactkit.pipeline.ndcf_stages]
 stages: [generate]

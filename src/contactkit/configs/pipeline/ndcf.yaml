@@ -2,18 +2,14 @@
 # Thesis ch. IV (NDCF): FEM presses → episode store → ndcf labels → ndcf shards (docs/ndcf.md).
 #   contactkit sim press --out RAW --episodes 200 --terrain all --seed 0
 #   contactkit pipeline run ndcf raw=RAW out=OUT [samples.rotations=4] [samples.mirror=true]
+defaults:
+  - /executor: local   # executor=ray: configs/executor/ray.yaml
+  - _self_
+  - /split@samples.split: by_episode
+
 job: ndcf
 raw: ???
 out: ???
-executor: local
-workers: null
-worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
-strict: false
-retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
-ray:
-  address: auto
-  num_cpus_per_task: 1
-  max_retries: 2
 
 stage_modules: [contactkit.pipeline.ndcf_stages]
 stages: [ingest, ndcf_label, samples, pack_ndcf]
@@ -43,11 +39,7 @@ samples:
   rotations: 1                # 1 | 2 | 4 copies rotated about z_E (each its own trial)
   mirror: false               # true: each copy also mirrored (x -> -x in E): twice the trials (ours)
   min_contact_area: 1.0e-5    # presses with less contact area are pruned (m^2)
-  split:
-    by: episode_id
-    fractions: {train: 0.8, val: 0.1, test: 0.1}
-    holdout: {}
-    seed: 0
+  # split: configs/split/by_episode.yaml (defaults list above)
 
 pack_ndcf:
   kind: ndcf

@@ -3,18 +3,14 @@
 #   contactkit sim gelsight --out RAW --episodes 8 --seed 0
 #   contactkit pipeline run shear raw=RAW out=OUT [shear.params.method=dis]
 #   contactkit datasets export-lerobot OUT/datasets/shear LEROBOT_DIR
+defaults:
+  - /executor: local   # executor=ray: configs/executor/ray.yaml
+  - _self_
+  - /split@annotate.split: by_episode
+
 job: shear
 raw: ???
 out: ???
-executor: local
-workers: null
-worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
-strict: false
-retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
-ray:
-  address: auto
-  num_cpus_per_task: 1
-  max_retries: 2
 
 # The shear stages live in contactkit.pipeline.shear_stages, outside stages.py; importing this
 # module (its old path, which imports it) registers them. The job config is recorded in
@@ -65,11 +61,7 @@ annotate:
     thickness: 2
     tip_length: 0.0         # 0: plain lines
     colormap: turbo
-  split:
-    by: episode_id
-    fractions: {train: 0.8, val: 0.1, test: 0.1}
-    holdout: {}
-    seed: 0
+  # split: configs/split/by_episode.yaml (defaults list above)
 
 pack_shear:
   kind: shear
