@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,14 +214,15 @@ def test_predict_meshes_a_watertight_cube():
 
 
 def test_build_load_model_and_registration():
+    from contactkit.datasets.handle import DatasetHandle
     from contactkit.train.registry import Family, get_family
 
     stats = {"fields": {"wrench": {"mean": [0, 0, -1.5, 0, 0, -2e-4], "std": [0.3, 0.3, 1.3, 7e-4, 7e-4, 0.0]}}}
     cfg = {"model": {"family": "ndcf_baseline", "stage": "train", **SMALL}, "optim": {"lr": 3e-4}, "data": "unused"}
-    module = nb.build(cfg, stats)
+    module = nb.build(cfg, DatasetHandle(Path("unused"), Path("unused"), {}, stats, ""))
     assert module.lr == 3e-4 and module.model.wrench_std[-1].item() == 1.0  # a zero std is stored as 1
     with pytest.raises(ContactkitError, match="unknown keys"):
-        nb.build({"model": {"family": "ndcf_baseline", "latent": 3}}, {})
+        nb.build({"model": {"family": "ndcf_baseline", "latent": 3}}, DatasetHandle(Path("u"), Path("u"), {}, {}, ""))
     model = nb.load_model(module.model_config_dict(), module.model.state_dict(), stats)
     assert not model.training
     x, w = torch.rand(2, 50, 3) * 0.04, torch.randn(2, 6)

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from contactkit.datasets.handle import DatasetHandle
 from contactkit.datasets.shards import decode_member, read_manifest
 from contactkit.errors import ContactkitError, SchemaError
 
@@ -115,7 +116,8 @@ class ShardDataset(IterableDataset):
     """One split of a dataset directory written by ``pack_shards``.
 
     Args:
-        dataset_dir: directory holding ``manifest.json`` and ``shards/``.
+        dataset_dir: directory holding ``manifest.json`` and ``shards/``, or a
+            :class:`~contactkit.datasets.handle.DatasetHandle` of one (its manifest is used as read).
         split: split name, e.g. ``"train"``, ``"val"``, ``"test"``.
         shuffle: permute shard order per epoch and shuffle within a buffer.
         seed: shuffling seed (all ranks must use the same one).
@@ -138,7 +140,7 @@ class ShardDataset(IterableDataset):
 
     def __init__(
         self,
-        dataset_dir: str | Path,
+        dataset_dir: str | Path | DatasetHandle,
         split: str,
         *,
         shuffle: bool = False,
@@ -155,8 +157,11 @@ class ShardDataset(IterableDataset):
         cache: bool = False,
     ) -> None:
         super().__init__()
-        self.dataset_dir = Path(dataset_dir)
-        self.manifest = read_manifest(self.dataset_dir)
+        if isinstance(dataset_dir, DatasetHandle):
+            self.dataset_dir, self.manifest = dataset_dir.path, dataset_dir.manifest
+        else:
+            self.dataset_dir = Path(dataset_dir)
+            self.manifest = read_manifest(self.dataset_dir)
         splits = self.manifest["splits"]
         if split not in splits:
             raise ContactkitError(

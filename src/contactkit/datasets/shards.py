@@ -396,7 +396,8 @@ def pack_shards(
         by_split[name].append(ep)
 
     stats = DatasetStats(kind, "train")
-    encodings = {f"{f.name}.{f.encoding}": (f.name, f.encoding) for f in kind.fields if f.numeric}
+    needed = set(stats.needed)
+    encodings = {f"{f.name}.{f.encoding}": (f.name, f.encoding) for f in kind.fields if f.name in needed}
     splits_json: dict[str, Any] = {}
     for name in split_names:
         split_dir = out_dir / "shards" / name

@@ -18,6 +18,14 @@ an unmeasured label) are left out. Per channel:
   they come from a reservoir subsample of ``max_exact_rows`` rows drawn with a
   fixed seed, so still deterministic. ``"quantiles"`` says which
   (``"exact"`` or ``"subsample"``).
+
+Masked statistics: a kind named in :data:`MASKED_STATS` also gets, under ``"masked"``, the per-channel
+``mean`` and ``std`` of a field over the rows where a bool field of the same sample is true (the
+``contact_dynamics`` contact line over in-contact steps: out of contact the line is stored as zeros, so
+its plain statistics mix two populations, and the line head is normalised with these instead). They
+are the training family's numbers, computed as it computed them on every fit before they were packed
+(float64 sums and sums of squares, in the split's sample order), so a model gets bit-identical
+normalisation either way: ``{"mask", "count", "mean", "std"}``, ``mean``/``std`` ``None`` under two rows.
 """
 
 from __future__ import annotations
@@ -31,10 +39,13 @@ import numpy as np
 from contactkit.datasets.kinds import DatasetKind, Field
 from contactkit.errors import ContactkitError
 
-__all__ = ["FieldStats", "DatasetStats", "load_stats", "STATS_SCHEMA_VERSION"]
+__all__ = ["FieldStats", "DatasetStats", "MaskedStats", "MASKED_STATS", "load_stats", "STATS_SCHEMA_VERSION"]
 
 STATS_SCHEMA_VERSION = 1
 QUANTILES = {"q01": 0.01, "q50": 0.50, "q99": 0.99}
+
+#: Dataset kind -> ``(field, bool mask field)`` pairs whose masked statistics ``stats.json`` carries.
+MASKED_STATS: dict[str, tuple[tuple[str, str], ...]] = {"contact_dynamics": (("line", "contact"),)}
 
 
 def _channels(f: Field) -> int:
@@ -124,6 +135,28 @@ class FieldStats:
         return out
 
 
+class MaskedStats:
+    """Mean and std per channel (the field's last axis) of a field's rows where ``mask`` is true."""
+
+    def __init__(self, field: str, mask: str, channels: int) -> None:
+        self.field, self.mask = field, mask
+        self.total, self.sq, self.n = np.zeros(channels), np.zeros(channels), 0
+
+    def update(self, value: np.ndarray, mask: np.ndarray) -> None:
+        rows = value[mask].reshape(-1, self.total.shape[0]).astype(np.float64)
+        self.total += rows.sum(0)
+        self.sq += (rows ** 2).sum(0)
+        self.n += len(rows)
+
+    def result(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"mask": self.mask, "count": int(self.n), "mean": None, "std": None}
+        if self.n >= 2:
+            mean = self.total / self.n
+            out["mean"] = mean.tolist()
+            out["std"] = np.sqrt(np.maximum(self.sq / self.n - mean ** 2, 0.0)).tolist()
+        return out
+
+
 class DatasetStats:
     """Statistics of every numeric field of a kind, fed one sample at a time."""
 
@@ -131,11 +164,24 @@ class DatasetStats:
         self.kind = kind
         self.split = split
         self.fields = {f.name: FieldStats(f, max_exact_rows) for f in kind.fields if f.numeric}
+        by_name = {f.name: f for f in kind.fields}
+        self.masked = {name: MaskedStats(name, mask, _channels(by_name[name]))
+                       for name, mask in MASKED_STATS.get(kind.name, ())}
+
+    @property
+    def needed(self) -> list[str]:
+        """The fields :meth:`update` reads."""
+        names = list(self.fields)
+        for acc in self.masked.values():
+            names += [n for n in (acc.field, acc.mask) if n not in names]
+        return names
 
     def update(self, sample: dict[str, np.ndarray]) -> None:
-        """Add one decoded sample (field name -> array)."""
+        """Add one decoded sample (field name -> array; at least the fields in :attr:`needed`)."""
         for name, acc in self.fields.items():
             acc.update(sample[name])
+        for acc in self.masked.values():
+            acc.update(sample[acc.field], sample[acc.mask])
 
     def result(self) -> dict[str, Any]:
         """The ``stats.json`` document."""
@@ -145,6 +191,7 @@ class DatasetStats:
             "kind_version": self.kind.version,
             "split": self.split,
             "fields": {name: acc.result() for name, acc in self.fields.items()},
+            **({"masked": {name: acc.result() for name, acc in self.masked.items()}} if self.masked else {}),
         }
 
 

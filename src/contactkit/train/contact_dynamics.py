@@ -85,12 +85,15 @@ class ContactDynamicsModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
 
-def contact_line_stats(data_dir: Path, split: str = "train") -> dict[str, list[float]]:
-    """Per-coordinate mean/std of contact-line endpoints over in-contact steps only.
+def contact_line_stats(data_dir, split: str = "train") -> dict[str, list[float]]:
+    """Per-coordinate mean/std of contact-line endpoints over in-contact steps only, by a pass over the
+    split (``data_dir``: a dataset directory or its handle).
 
     ``stats.json`` averages the line over every step, and out of contact the
     line is stored as zeros, so its mean and std mix two populations; the
-    line head is normalised with the in-contact statistics instead.
+    line head is normalised with the in-contact statistics instead. Datasets packed since ``stats.json``
+    has a ``masked`` section carry these numbers (:func:`in_contact_line_stats`), computed at pack time
+    the same way; this pass is for datasets packed before.
     """
     from contactkit.datasets.loader import ShardDataset
 
@@ -107,10 +110,24 @@ def contact_line_stats(data_dir: Path, split: str = "train") -> dict[str, list[f
     return {"mean": mean.tolist(), "std": std.tolist()}
 
 
-def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> ContactDynamicsModule:
+def in_contact_line_stats(data) -> dict[str, list[float]]:
+    """The in-contact line mean/std of a dataset handle: its ``stats.json``'s (``masked.line``, written at
+    pack time), else one pass over the train split (a dataset packed before), said in one log line."""
+    packed = (data.stats.get("masked") or {}).get("line")
+    if packed is not None and packed.get("mask") == "contact":
+        return {"mean": packed["mean"], "std": packed["std"]} if packed.get("mean") is not None else {}
+    print(f"[contactkit] data={data.path}: stats.json has no in-contact line statistics (packed before they "
+          "were); computing them from the train split (re-pack the dataset to skip this pass)")
+    return contact_line_stats(data)
+
+
+def build(cfg: Mapping[str, Any], data) -> ContactDynamicsModule:
+    """The LightningModule of a training config on ``data``, the fit's dataset handle
+    (:func:`contactkit.datasets.handle.open_dataset`): its stats normalise the model."""
     optim = dict(cfg.get("optim") or {})
+    stats = data.stats
     fields = dict(stats.get("fields", stats))
-    line = contact_line_stats(Path(cfg["data"]))
+    line = in_contact_line_stats(data)
     if line:
         fields["line"] = {**fields.get("line", {}), **line}
     return ContactDynamicsModule(model_config_from(cfg["model"]), fields,

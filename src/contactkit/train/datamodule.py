@@ -19,9 +19,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from contactkit.datasets.handle import DatasetHandle, open_dataset
 from contactkit.datasets.loader import ShardDataset
-from contactkit.datasets.shards import manifest_hash, read_manifest
-from contactkit.datasets.stats import load_stats
 
 __all__ = ["ShardDataModule", "collate_samples"]
 
@@ -69,7 +68,8 @@ class ShardDataModule(L.LightningDataModule):
 
     Args:
         data_dir: a dataset directory from ``pack_shards`` (manifest.json,
-            stats.json, shards/).
+            stats.json, shards/), or the handle :func:`~contactkit.datasets.handle.open_dataset`
+            gave for one (its manifest and stats are not read again).
         batch_size: per-rank batch size.
         num_workers: DataLoader workers per rank.
         fields: field names to load (default: all of the kind's fields).
@@ -82,12 +82,12 @@ class ShardDataModule(L.LightningDataModule):
 
     Batches are dicts: field name -> ``(B, *shape)`` tensor, ``"__key__"`` ->
     list of sample keys. ``manifest``, ``manifest_hash`` and ``stats`` are
-    read at construction for the model and the checkpoint.
+    the handle's (read at construction from a directory).
     """
 
     def __init__(
         self,
-        data_dir: str | Path,
+        data_dir: str | Path | DatasetHandle,
         batch_size: int = 32,
         num_workers: int = 0,
         fields: Sequence[str] | None = None,
@@ -101,7 +101,8 @@ class ShardDataModule(L.LightningDataModule):
         # several workers; ShardDataset assigns each worker its own range and
         # its len() is exact (see contactkit.datasets.loader).
         warnings.filterwarnings("ignore", message="Your `IterableDataset` has `__len__` defined")
-        self.data_dir = Path(data_dir)
+        self.data = open_dataset(data_dir)
+        self.data_dir = self.data.path
         self.batch_size = int(batch_size)
         self.num_workers = int(num_workers)
         self.fields = None if fields is None else list(fields)
@@ -109,9 +110,9 @@ class ShardDataModule(L.LightningDataModule):
         self.shuffle_buffer = int(shuffle_buffer)
         self.train_split, self.val_split, self.test_split = splits
         self.cache = bool(cache)
-        self.manifest = read_manifest(self.data_dir)
-        self.manifest_hash = manifest_hash(self.data_dir)
-        self.stats = load_stats(self.data_dir)
+        self.manifest = self.data.manifest
+        self.manifest_hash = self.data.manifest_hash
+        self.stats = self.data.stats
 
     def _world(self) -> tuple[int | None, int | None]:
         trainer = self.trainer
@@ -125,7 +126,7 @@ class ShardDataModule(L.LightningDataModule):
     def _dataset(self, split: str, train: bool) -> ShardDataset:
         rank, world = self._world()
         return ShardDataset(
-            self.data_dir,
+            self.data,
             split,
             shuffle=train,
             seed=self.seed,

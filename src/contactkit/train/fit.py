@@ -103,12 +103,11 @@ def compose(config_name: str, overrides: list[str] | None = None, *, hydra: bool
 
 
 def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
-    """(manifest, stats, manifest hash) of a shard dataset directory."""
-    from contactkit.datasets.shards import manifest_hash, read_manifest
-    from contactkit.datasets.stats import load_stats
+    """(manifest, stats, manifest hash) of a shard dataset directory (or handle)."""
+    from contactkit.datasets.handle import open_dataset
 
-    data_dir = Path(data_dir)
-    return read_manifest(data_dir), load_stats(data_dir), manifest_hash(data_dir)
+    data = open_dataset(data_dir)
+    return data.manifest, data.stats, data.manifest_hash
 
 
 def wandb_credentials(env: Mapping[str, str] | None = None) -> bool:
@@ -266,6 +265,8 @@ def keep_fatal_signal_handlers() -> Iterator[None]:
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
+    The dataset is opened once (:func:`contactkit.datasets.handle.open_dataset`); the family's ``build``
+    and ``make_datamodule``, the data module and the evaluation after the fit get that handle.
     Returns ``{"run_dir", "checkpoint", "metrics"}``; writes the run directory
     described in the module docstring (only rank 0 writes in DDP).
     """
@@ -275,6 +276,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     from omegaconf import OmegaConf
 
     from contactkit.checkpoint import save_checkpoint
+    from contactkit.datasets.handle import open_dataset
     from contactkit.train.datamodule import ShardDataModule
     from contactkit.train.registry import get_family
 
@@ -285,8 +287,8 @@ def fit(cfg: dict) -> dict[str, Any]:
     tcfg = dict(cfg.get("trainer") or {})
     tcfg.pop("name", None)
     _check_accelerator(cfg, tcfg)
-    data_dir = Path(cfg["data"]).expanduser()
-    manifest, stats, mhash = read_dataset(data_dir)
+    data = open_dataset(cfg["data"])
+    data_dir, manifest, stats, mhash = data.path, data.manifest, data.stats, data.manifest_hash
     if manifest.get("kind") != family.kind:
         from contactkit.pipeline.jobs import job_hint_for_kind
 
@@ -300,11 +302,11 @@ def fit(cfg: dict) -> dict[str, Any]:
     print(f"[contactkit] run directory: {run_dir}" + (f" (resuming {resume})" if resume else ""))
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
 
-    module = family.build(cfg, stats)
+    module = family.build(cfg, data)
     if family.make_datamodule is not None:
-        dm = family.make_datamodule(cfg, module)
+        dm = family.make_datamodule(cfg, module, data)
     else:
-        dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
+        dm = ShardDataModule(data, batch_size=int(cfg.get("batch_size", 32)),
                              num_workers=int(cfg.get("num_workers", 0)),
                              seed=int(cfg.get("seed", 0)), cache=cache)
     # Select on validation loss; a dataset without a val split falls back to train loss.
@@ -377,7 +379,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     split = cfg.get("eval_split", "test")
     if cfg.get("eval_after_fit", True):
         if manifest.get("splits", {}).get(split, {}).get("samples", 0) > 0:
-            result["metrics"] = evaluate(ckpt, data_dir, split=split)
+            result["metrics"] = evaluate(ckpt, data, split=split)
         else:
             print(f"[contactkit] no eval after fit: split {split!r} is empty (eval_split=… picks another)")
     return result
@@ -417,9 +419,12 @@ def _train_seconds_total(trainer, seconds: float) -> float:
     return float(seconds)
 
 
-def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None,
+def evaluate(ckpt_path: Path, data_dir, split: str = "test", out_dir: Path | None = None,
              eval_overrides: dict | None = None) -> dict:
     """Evaluate a checkpoint on one split; writes ``eval/metrics.json`` and plots.
+
+    ``data_dir``: a dataset directory or a :class:`~contactkit.datasets.handle.DatasetHandle` (a fit passes
+    the one it trained from; the family's evaluation reads its shards through it).
 
     ``eval_overrides``: family evaluation settings over the checkpoint config's ``eval`` section
     (``contactkit train eval … eval.KEY=VALUE``).
@@ -430,7 +435,10 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
 
     ckpt_path = Path(ckpt_path)
     model, ckpt = load_model(ckpt_path)
-    manifest, _, mhash = read_dataset(Path(data_dir))
+    from contactkit.datasets.handle import open_dataset
+
+    data = open_dataset(data_dir)
+    manifest, mhash = data.manifest, data.manifest_hash
     if manifest.get("kind") != ckpt["data"]["kind"]:
         raise ContactkitError(f"checkpoint trained on kind {ckpt['data']['kind']!r}, data holds {manifest.get('kind')!r}")
     splits = manifest.get("splits", {})
@@ -443,7 +451,7 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
     out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     family = get_family(ckpt["family"])
-    metrics = family.evaluate(model, Path(data_dir), out_dir, {"split": split, "checkpoint": ckpt,
+    metrics = family.evaluate(model, data, out_dir, {"split": split, "checkpoint": ckpt,
                                                               "eval_overrides": dict(eval_overrides or {})})
     metrics = {"family": ckpt["family"], "split": split, "checkpoint": str(ckpt_path),
                "data_manifest_hash": mhash,

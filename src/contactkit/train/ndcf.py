@@ -294,15 +294,15 @@ def contact_loss(model: NdcfModel, batch: Mapping[str, torch.Tensor], phi: torch
             "hyper": hyper.detach()}
 
 
-def build(cfg: Mapping[str, Any], stats: Mapping[str, Any]) -> NdcfModule:
-    from contactkit.datasets.shards import read_manifest
+def build(cfg: Mapping[str, Any], data) -> NdcfModule:
+    """The LightningModule of a training config on ``data``, the fit's dataset handle."""
     from contactkit.checkpoint import load_checkpoint
 
     section = dict(cfg["model"])
     run = NdcfRunConfig.from_model_section(section)
-    n_trials = len(trial_keys(read_manifest(Path(cfg["data"])), "train"))
+    n_trials = len(trial_keys(data.manifest, "train"))
     if n_trials == 0:
-        raise ContactkitError(f"data={cfg['data']}: the train split has no trials")
+        raise ContactkitError(f"data={data.path}: the train split has no trials")
     pretrained = None
     if run.stage == "train":
         from contactkit.train.fit import default_run_dir
@@ -371,14 +371,14 @@ def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tens
     return model.eval()
 
 
-def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule):
+def make_datamodule(cfg: Mapping[str, Any], module: NdcfModule, data):
     fields = {"pretrain": ["nominal_points", "nominal_sdf", "nominal_normals", "nominal_surface"],
               "train": ["query_points", "query_sdf", "surface_points", "surface_normals", "surface_contact",
                         "nominal_points", "nominal_surface", "wrench",
                         *(["partial_points"] if module.model.cfg.contact_cloud else [])],
               "contact": ["query_points", "query_sdf", "surface_points", "surface_contact", "partial_points",
                           "partial_camera", "wrench"]}[module.run.stage]
-    return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
+    return NdcfDataModule(data, batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
                           seed=int(cfg.get("seed", 0)), fields=fields)
 
 

@@ -137,12 +137,13 @@ class NdcfBaselineModule(L.LightningModule):
         return torch.optim.Adam(self.model.parameters(), lr=self.lr)
 
 
-def build(cfg: Mapping[str, Any], stats: Mapping[str, Any] | None) -> NdcfBaselineModule:
+def build(cfg: Mapping[str, Any], data) -> NdcfBaselineModule:
     """The LightningModule of a training config: ``cfg['model']`` (NdcfBaselineConfig fields and
     ``family``/``stage``), Adam lr ``cfg['optim']['lr']`` (default 1e-4, the thesis's); the wrench
-    normalisation from ``stats`` (``stats.json``) when it has the ``wrench`` field."""
+    normalisation from the stats of ``data`` (the fit's dataset handle: ``stats.json``) when they have
+    the ``wrench`` field."""
     lr = float((cfg.get("optim") or {}).get("lr", 1e-4))
-    return NdcfBaselineModule(model_config_from(cfg.get("model") or {}), lr=lr, stats=stats)
+    return NdcfBaselineModule(model_config_from(cfg.get("model") or {}), lr=lr, stats=data.stats)
 
 
 def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor],
@@ -160,9 +161,9 @@ def load_model(model_cfg: Mapping[str, Any], state_dict: Mapping[str, torch.Tens
     return model.eval()
 
 
-def make_datamodule(cfg: Mapping[str, Any], module: NdcfBaselineModule):
+def make_datamodule(cfg: Mapping[str, Any], module: NdcfBaselineModule, data):
     """The train-split data module: batches of ``batch_size`` trials made by ``module.make_batch``."""
-    return NdcfDataModule(cfg["data"], batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
+    return NdcfDataModule(data, batch_size=int(cfg.get("batch_size", 8)), make_batch=module.make_batch,
                           seed=int(cfg.get("seed", 0)), fields=list(TRAIN_FIELDS))
 
 

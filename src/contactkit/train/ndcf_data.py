@@ -45,20 +45,26 @@ def trial_keys(manifest: dict, split: str) -> list[str]:
         raise ContactkitError("manifest.json has no ndcf section: pack the data with the pack_ndcf stage") from exc
 
 
-def load_split(data_dir: str | Path, split: str, fields: Sequence[str] | None = None,
+def load_split(data_dir, split: str, fields: Sequence[str] | None = None,
                limit: int | None = None) -> list[dict[str, Any]]:
-    """The trials of one split as numpy dicts in trial order (``trial`` = row index), at most ``limit``."""
+    """The trials of one split as numpy dicts in trial order (``trial`` = row index), at most ``limit``.
+    ``data_dir``: a dataset directory or its :class:`~contactkit.datasets.handle.DatasetHandle`."""
+    from contactkit.datasets.handle import DatasetHandle
     from contactkit.datasets.loader import ShardDataset
     from contactkit.datasets.shards import read_manifest
 
-    data_dir = Path(data_dir)
-    manifest = read_manifest(data_dir)
+    if isinstance(data_dir, DatasetHandle):
+        data, manifest = data_dir, data_dir.manifest
+        data_dir = data.path
+    else:
+        data = data_dir = Path(data_dir)
+        manifest = read_manifest(data_dir)
     if manifest.get("kind") != "ndcf":
         raise ContactkitError(f"{data_dir}: dataset kind {manifest.get('kind')!r}, expected 'ndcf'")
     order = {k: i for i, k in enumerate(trial_keys(manifest, split))}
     if split not in manifest.get("splits", {}) or not manifest["splits"][split].get("samples"):
         return []
-    ds = ShardDataset(data_dir, split, shuffle=False, drop_last_balanced=False,
+    ds = ShardDataset(data, split, shuffle=False, drop_last_balanced=False,
                       fields=list(fields) if fields is not None else None)
     trials = []
     for sample in ds:
@@ -106,13 +112,15 @@ class NdcfDataModule(L.LightningDataModule):
     def __init__(self, data_dir, batch_size: int, make_batch: Callable, seed: int = 0,
                  fields: Sequence[str] | None = None, limit: int | None = None):
         super().__init__()
+        # data_dir: a dataset directory or its handle (contactkit.datasets.handle), read through as given
+        self.data = data_dir
         self.data_dir, self.batch_size, self.make_batch = Path(data_dir), int(batch_size), make_batch
         self.seed, self.fields, self.limit = int(seed), fields, limit
         self.trials: list[dict] | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.trials is None:
-            self.trials = load_split(self.data_dir, "train", self.fields, self.limit)
+            self.trials = load_split(self.data, "train", self.fields, self.limit)
             if not self.trials:
                 raise ContactkitError(f"{self.data_dir}: the train split has no trials")
 

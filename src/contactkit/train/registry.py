@@ -17,10 +17,13 @@ from contactkit.registry import Table
 class Family:
     """A trainable model family.
 
-    build(model_cfg, stats) -> LightningModule with ``.model`` (the plain nn.Module)
-    evaluate(module_or_model, data_dir, out_dir, cfg) -> metrics dict (writes JSON + PNG)
+    build(cfg, data) -> LightningModule with ``.model`` (the plain nn.Module); ``data`` is the fit's
+        :class:`~contactkit.datasets.handle.DatasetHandle` (manifest, stats.json, path), opened once
+    evaluate(module_or_model, data, out_dir, cfg) -> metrics dict (writes JSON + PNG); ``data`` a handle
+        (or a dataset directory, from code outside a fit)
     load_model(model_cfg, state_dict, stats) -> the plain nn.Module, in eval mode
-    make_datamodule(cfg, module) -> a LightningDataModule (default: ShardDataModule over the shards)
+    make_datamodule(cfg, module, data) -> a LightningDataModule over the handle ``data`` (default:
+        ShardDataModule over the shards)
     monitor: the logged metric that selects the kept checkpoint (default: val/loss, else train/loss;
              "last": keep the last weights)
     """
