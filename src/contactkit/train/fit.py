@@ -27,6 +27,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from contactkit.config import flat_keys, group_overrides, hydra_compose
 from contactkit.errors import ContactkitError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -66,18 +67,9 @@ def _check_group_choices(overrides: list[str], groups: tuple[str, ...]) -> None:
                                   f"(contactkit train presets lists them)")
 
 
-def _flat_keys(tree: Any, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            out[f"{prefix}{k}"] = v
-            out.update(_flat_keys(v, f"{prefix}{k}."))
-    return out
-
-
 def _check_override_types(overrides: list[str], base: dict, cfg: dict) -> None:
     """A value override of a number or a bool gives a number or a bool (Hydra passes ``abc`` through)."""
-    before, after = _flat_keys(base), _flat_keys(cfg)
+    before, after = flat_keys(base), flat_keys(cfg)
     for ov in overrides:
         key, sep, value = ov.partition("=")
         if not sep or key.startswith(("+", "~")) or key not in before or key not in after:
@@ -91,90 +83,31 @@ def _check_override_types(overrides: list[str], base: dict, cfg: dict) -> None:
             raise ContactkitError(f"{key}={value}: expected {kind} (the default is {old!r})")
 
 
-def _hydra_message(exc: BaseException) -> str:
-    """Hydra's whole message, and its causes', on one line."""
-    parts, seen = [], set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        for line in str(exc).splitlines():
-            line = line.strip()
-            noise = line.startswith(("full_key:", "object_type=", "See https://", "Config search path",
-                                     "provider=", "reference_type="))
-            if line and line != "None" and not noise and line not in parts:
-                parts.append(line)
-        exc = exc.__cause__ or exc.__context__
-    return " ".join(parts).replace("Available options in", "; available options in").replace(":  ", ": ")
-
-
-def _nearest_key(key: str, cfg: dict) -> str | None:
-    import difflib
-
-    near = difflib.get_close_matches(key, list(_flat_keys(cfg)), n=1, cutoff=0.75)
-    return near[0] if near else None
-
-
 def compose(config_name: str, overrides: list[str] | None = None, *, hydra: bool = False,
             groups: tuple[str, ...] | None = None) -> dict:
-    """Resolve a Hydra config from ``configs/`` into a plain dict.
+    """Resolve a Hydra config from ``configs/`` into a plain dict (:func:`contactkit.config.hydra_compose`).
 
     Unknown presets (``experiment=cd_tiny``) are errors naming the presets; an override of a missing key
     keeps Hydra's message and names the nearest key; a number or bool given a word is a one-line error.
     ``hydra=True`` keeps Hydra's own ``hydra:`` section (``--cfg hydra``).
     """
-    from hydra import compose as hcompose
-    from hydra import initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf import OmegaConf, open_dict
-    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
-
     overrides = [str(o) for o in (overrides or [])]
-    groups = GROUPS if groups is None else groups
-    _check_group_choices(overrides, groups)
-
-    def run(ovs: list[str], resolve: bool = True) -> dict:
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3", job_name=config_name):
-            cfg = hcompose(config_name=config_name, overrides=ovs, return_hydra_config=hydra)
-        hydra_part = None
-        if hydra:  # Hydra's own section holds run-time values (job.num) that compose leaves unset
-            hydra_part = OmegaConf.to_container(cfg.hydra, resolve=False)
-            with open_dict(cfg):
-                del cfg["hydra"]
-        out = OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=resolve)
-        if hydra_part is not None:
-            out["hydra"] = hydra_part
-        return out
-
-    group_overrides = [o for o in overrides if o.partition("=")[0].lstrip("+~") in groups]
-    try:
-        cfg = run(overrides)
-    except MissingMandatoryValue as exc:
-        key = getattr(exc, "full_key", None) or "a value"
-        raise ContactkitError(f"{key}=… is required") from exc
-    except (HydraException, OmegaConfBaseException) as exc:
-        message = _hydra_message(exc)
-        bad = next((o.partition("=")[0] for o in overrides if f"'{o.partition('=')[0]}'" in message), None)
-        if bad is not None:
-            try:
-                near = _nearest_key(bad.lstrip("+~"), run(group_overrides, resolve=False))
-            except (HydraException, OmegaConfBaseException):
-                near = None
-            if near and near != bad:
-                message += f" (did you mean {near}?)"
-        raise ContactkitError(f"bad override: {message}") from exc
-    try:
-        _check_override_types(overrides, run(group_overrides, resolve=False), cfg)
-    except (HydraException, OmegaConfBaseException):
-        pass
+    _check_group_choices(overrides, GROUPS if groups is None else groups)
+    cfg = hydra_compose(CONFIG_DIR, config_name, overrides, hydra=hydra)
+    try:  # the config before the value overrides, for their types
+        base = hydra_compose(CONFIG_DIR, config_name, group_overrides(CONFIG_DIR, overrides), resolve=False)
+    except ContactkitError:
+        return cfg
+    _check_override_types(overrides, base, cfg)
     return cfg
 
 
 def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
-    """(manifest, stats, manifest hash) of a shard dataset directory."""
-    from contactkit.datasets.shards import manifest_hash, read_manifest
-    from contactkit.datasets.stats import load_stats
+    """(manifest, stats, manifest hash) of a shard dataset directory (or handle)."""
+    from contactkit.datasets.handle import open_dataset
 
-    data_dir = Path(data_dir)
-    return read_manifest(data_dir), load_stats(data_dir), manifest_hash(data_dir)
+    data = open_dataset(data_dir)
+    return data.manifest, data.stats, data.manifest_hash
 
 
 def wandb_credentials(env: Mapping[str, str] | None = None) -> bool:
@@ -332,6 +265,8 @@ def keep_fatal_signal_handlers() -> Iterator[None]:
 def fit(cfg: dict) -> dict[str, Any]:
     """Train the family ``cfg['model']['family']`` on ``cfg['data']``.
 
+    The dataset is opened once (:func:`contactkit.datasets.handle.open_dataset`); the family's ``build``
+    and ``make_datamodule``, the data module and the evaluation after the fit get that handle.
     Returns ``{"run_dir", "checkpoint", "metrics"}``; writes the run directory
     described in the module docstring (only rank 0 writes in DDP).
     """
@@ -341,6 +276,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     from omegaconf import OmegaConf
 
     from contactkit.checkpoint import save_checkpoint
+    from contactkit.datasets.handle import open_dataset
     from contactkit.train.datamodule import ShardDataModule
     from contactkit.train.registry import get_family
 
@@ -351,8 +287,8 @@ def fit(cfg: dict) -> dict[str, Any]:
     tcfg = dict(cfg.get("trainer") or {})
     tcfg.pop("name", None)
     _check_accelerator(cfg, tcfg)
-    data_dir = Path(cfg["data"]).expanduser()
-    manifest, stats, mhash = read_dataset(data_dir)
+    data = open_dataset(cfg["data"])
+    data_dir, manifest, stats, mhash = data.path, data.manifest, data.stats, data.manifest_hash
     if manifest.get("kind") != family.kind:
         from contactkit.catalog import job_hint_for_kind
 
@@ -366,11 +302,11 @@ def fit(cfg: dict) -> dict[str, Any]:
     print(f"[contactkit] run directory: {run_dir}" + (f" (resuming {resume})" if resume else ""))
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
 
-    module = family.build(cfg, stats)
+    module = family.build(cfg, data)
     if family.make_datamodule is not None:
-        dm = family.make_datamodule(cfg, module)
+        dm = family.make_datamodule(cfg, module, data)
     else:
-        dm = ShardDataModule(str(data_dir), batch_size=int(cfg.get("batch_size", 32)),
+        dm = ShardDataModule(data, batch_size=int(cfg.get("batch_size", 32)),
                              num_workers=int(cfg.get("num_workers", 0)),
                              seed=int(cfg.get("seed", 0)), cache=cache)
     # Select on validation loss; a dataset without a val split falls back to train loss.
@@ -443,7 +379,7 @@ def fit(cfg: dict) -> dict[str, Any]:
     split = cfg.get("eval_split", "test")
     if cfg.get("eval_after_fit", True):
         if manifest.get("splits", {}).get(split, {}).get("samples", 0) > 0:
-            result["metrics"] = evaluate(ckpt, data_dir, split=split)
+            result["metrics"] = evaluate(ckpt, data, split=split)
         else:
             print(f"[contactkit] no eval after fit: split {split!r} is empty (eval_split=… picks another)")
     return result
@@ -483,9 +419,12 @@ def _train_seconds_total(trainer, seconds: float) -> float:
     return float(seconds)
 
 
-def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path | None = None,
+def evaluate(ckpt_path: Path, data_dir, split: str = "test", out_dir: Path | None = None,
              eval_overrides: dict | None = None) -> dict:
     """Evaluate a checkpoint on one split; writes ``eval/metrics.json`` and plots.
+
+    ``data_dir``: a dataset directory or a :class:`~contactkit.datasets.handle.DatasetHandle` (a fit passes
+    the one it trained from; the family's evaluation reads its shards through it).
 
     ``eval_overrides``: family evaluation settings over the checkpoint config's ``eval`` section
     (``contactkit train eval … eval.KEY=VALUE``).
@@ -496,7 +435,10 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
 
     ckpt_path = Path(ckpt_path)
     model, ckpt = load_model(ckpt_path)
-    manifest, _, mhash = read_dataset(Path(data_dir))
+    from contactkit.datasets.handle import open_dataset
+
+    data = open_dataset(data_dir)
+    manifest, mhash = data.manifest, data.manifest_hash
     if manifest.get("kind") != ckpt["data"]["kind"]:
         raise ContactkitError(f"checkpoint trained on kind {ckpt['data']['kind']!r}, data holds {manifest.get('kind')!r}")
     splits = manifest.get("splits", {})
@@ -509,7 +451,7 @@ def evaluate(ckpt_path: Path, data_dir: Path, split: str = "test", out_dir: Path
     out_dir = Path(out_dir) if out_dir else ckpt_path.parent / "eval"
     out_dir.mkdir(parents=True, exist_ok=True)
     family = get_family(ckpt["family"])
-    metrics = family.evaluate(model, Path(data_dir), out_dir, {"split": split, "checkpoint": ckpt,
+    metrics = family.evaluate(model, data, out_dir, {"split": split, "checkpoint": ckpt,
                                                               "eval_overrides": dict(eval_overrides or {})})
     metrics = {"family": ckpt["family"], "split": split, "checkpoint": str(ckpt_path),
                "data_manifest_hash": mhash,
