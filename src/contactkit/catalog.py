@@ -43,6 +43,8 @@ STAGES: Table = Table("pipeline stage", "name", {
     "shear_p95": "contactkit.pipeline.shear_stages",
     "annotate": "contactkit.pipeline.shear_stages",
     "pack_shear": "contactkit.pipeline.shear_stages",
+    # thesis ch. V (docs/deformable-rigid.md): pushes and pivots of a block by a sponge
+    "dr_label": "contactkit.pipeline.dr_stages",
 })
 
 #: Labelers the ``label`` stage runs, by its ``labeler:`` setting (docs/labelers.md).
@@ -54,6 +56,7 @@ LABELERS: Table = Table("labeler", "name", {
 INGESTERS: Table = Table("ingester", "episode kind", {
     "robot": "contactkit.pipeline.ingest_robot",
     "fem_press": "contactkit.pipeline.ingest_fem",
+    "fem_push": "contactkit.pipeline.ingest_fem_push",
 })
 
 #: Dataset kinds (schemas of training samples), by name (docs/data-layout.md).
@@ -62,6 +65,7 @@ KINDS: Table = Table("dataset kind", "name", {
     "contact_dynamics": "contactkit.datasets.contact_dynamics",
     "shear": "contactkit.datasets.shear",
     "ndcf": "contactkit.datasets.ndcf",
+    "deformable_rigid": "contactkit.datasets.deformable_rigid",
 })
 
 #: What turns one ingested episode (and its labels) into samples of a kind, by kind: the ``samples``
@@ -71,6 +75,7 @@ SAMPLE_BUILDERS: Table = Table("sample builder", "dataset kind", {
     "contact_dynamics": "contactkit.pipeline.samples.contact_dynamics",
     "shear": "contactkit.pipeline.samples.shear",
     "ndcf": "contactkit.pipeline.samples.ndcf",
+    "deformable_rigid": "contactkit.pipeline.samples.deformable_rigid",
 })
 
 
