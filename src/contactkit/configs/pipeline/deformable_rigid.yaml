@@ -1,7 +1,7 @@
 # @package _global_
 # Thesis ch. V (deformable tool, rigid block): fem_push episodes → episode store → dr labels →
 # deformable_rigid shards (docs/deformable-rigid.md).
-#   contactkit pipeline run deformable_rigid raw=RAW out=OUT [split.holdout={test_unseen: [pentagon]}]
+#   contactkit pipeline run deformable_rigid raw=RAW out=OUT [+samples.split.holdout.test_unseen=[pentagon]]
 job: deformable_rigid
 raw: ???
 out: ???
