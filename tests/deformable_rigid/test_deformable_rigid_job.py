@@ -124,3 +124,17 @@ def test_a_second_run_redoes_nothing(dr_job):
     for r in second.stages:
         assert r.succeeded == 0 and r.skipped + r.kept == r.total, r
     assert {e["episode"] for e in second.errors} == set(HOSTILE)
+
+
+def test_a_window_renders_and_views(dr_job, tmp_path):
+    from contactkit.datasets.viz import render_step
+
+    _, out, _, _ = dr_job[:4]
+    ds = out / "datasets" / "deformable_rigid"
+    png = render_step(ds, "push_00001", 0, tmp_path / "w.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    pytest.importorskip("rerun")
+    from contactkit.datasets.view import view_episode
+
+    ep = view_episode(ds, "push_00001", out=tmp_path / "w.rrd")
+    assert ep.steps and (tmp_path / "w.rrd").stat().st_size > 1000

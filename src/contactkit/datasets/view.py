@@ -308,6 +308,34 @@ def view_ndcf(rec, ep: Episode, predictions=None) -> None:
         _scalar(rec, "contact_area", s["contact_area"])
 
 
+@viewer("deformable_rigid")
+def view_deformable_rigid(rec, ep: Episode, predictions=None) -> None:
+    """Each window's first step in the world: the tool's cloud, the block's vertices (on the table in red),
+    the tool's contact point and force, the table's contact forces (1 N drawn 1 cm)."""
+    rr = _rr()
+    _world(rec)
+    _trajectory(rec, np.stack([s["X_WE"][0] for s in ep.samples]))
+    for step, s in zip(ep.steps, ep.samples):
+        rec.set_time(TIMELINE, sequence=step)
+        X = np.asarray(s["X_WE"][0], np.float64)
+        _pose(rec, "world/ee", X)
+        R, p = X[:3, :3], X[:3, 3]
+        n = int(s["n_vertices"])
+        rec.log("world/tool_cloud", rr.Points3D(np.asarray(s["tool_points"][0], np.float64) @ R.T + p,
+                                                colors=[(31, 119, 180)], radii=0.0005))
+        v = np.asarray(s["object_vertices"][0, :n], np.float64)
+        rec.log("world/block_vertices", rr.Points3D(v[:, :3] @ R.T + p, radii=0.002,
+                                                    colors=_contact_colors(v[:, 3] > 0.5)))
+        pt = np.asarray(s["tool_point"][0], np.float64) @ R.T + p
+        rec.log("world/tool_force", rr.Arrows3D(origins=[pt], vectors=[0.01 * (np.asarray(s["tool_force"][0]) @ R.T)],
+                                                colors=[(148, 103, 189)]))
+        act = np.asarray(s["env_active"][0, :n], bool)
+        pe = np.asarray(s["env_points"][0, :n][act], np.float64) @ R.T + p
+        fe = 0.01 * (np.asarray(s["env_forces"][0, :n][act], np.float64) @ R.T)
+        rec.log("world/table_forces", rr.Arrows3D(origins=pe, vectors=fe, colors=[(44, 160, 44)] * len(pe)))
+        _scalar(rec, "tool_force_N", np.linalg.norm(s["tool_force"][0]))
+
+
 @viewer("shear")
 def view_shear(rec, ep: Episode, predictions=None) -> None:
     """Annotated camera views, GelSight frames with their shear arrows, joint state and gripper."""

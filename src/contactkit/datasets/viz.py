@@ -306,6 +306,54 @@ def render_ndcf(dataset_dir: Path, manifest: dict, episode_id: str, step: int, o
     _save(fig, out_png)
 
 
+@renderer("deformable_rigid")
+def render_deformable_rigid(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """The window's first step in E_k, seen along the plane of motion (x–z of W) and in 3-D: the tool's cloud,
+    the block's vertices (on the table in red), the tool's contact point and force, the table's forces."""
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    n = int(s["n_vertices"])
+    X_WE = np.asarray(s["X_WE"][0], np.float64)
+
+    def W(p):
+        p = np.asarray(p, np.float64).reshape(-1, 3)
+        return p @ X_WE[:3, :3].T + X_WE[:3, 3]
+
+    def Wv(v):
+        return np.asarray(v, np.float64).reshape(-1, 3) @ X_WE[:3, :3].T
+
+    tool = W(s["tool_points"][0])
+    verts = np.asarray(s["object_vertices"][0, :n], np.float64)
+    v_W, flag = W(verts[:, :3]), verts[:, 3] > 0.5
+    p_tool, f_tool = W(s["tool_point"][0])[0], Wv(s["tool_force"][0])[0]
+    act = np.asarray(s["env_active"][0, :n], bool)
+    p_env, f_env = W(s["env_points"][0, :n][act]), Wv(s["env_forces"][0, :n][act])
+    scale = 0.02 / max(float(np.linalg.norm(f_tool)), 1e-6)  # the tool force drawn 2 cm long
+    fig = _figure(10, 4.6)
+    ax = fig.add_subplot(1, 2, 1)
+    ax.scatter(tool[:, 0], tool[:, 2], s=1, c="tab:blue", label="tool cloud")
+    ax.scatter(v_W[:, 0], v_W[:, 2], s=18, c=np.where(flag, "tab:red", "gray"), label="block vertices")
+    ax.quiver([p_tool[0]], [p_tool[2]], [f_tool[0] * scale], [f_tool[2] * scale], color="tab:purple",
+              angles="xy", scale_units="xy", scale=1, label="tool force")
+    if len(p_env):
+        ax.quiver(p_env[:, 0], p_env[:, 2], f_env[:, 0] * scale, f_env[:, 2] * scale, color="tab:green",
+                  angles="xy", scale_units="xy", scale=1, label="table forces")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x_W [m]")
+    ax.set_ylabel("z_W [m]")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(f"|f_tool| = {np.linalg.norm(f_tool):.2f} N, {int(act.sum())} table contacts", fontsize=9)
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    j = _subsample(tool, 3000)
+    ax3.scatter(tool[j, 0], tool[j, 1], tool[j, 2], s=1, c="tab:blue", depthshade=False)
+    ax3.scatter(v_W[:, 0], v_W[:, 1], v_W[:, 2], s=18, c=np.where(flag, "tab:red", "gray"), depthshade=False)
+    _axes_triad(ax3, X_WE, 0.03)
+    _equal_3d(ax3, np.concatenate([tool, v_W]))
+    fig.suptitle(f"{episode_id} window {step} (steps {int(s['step'])}..{int(s['step']) + len(s['t_ns']) - 1})",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _save(fig, out_png)
+
+
 def render_step(dataset_dir: Path, episode_id: str, step: int, out_png: Path) -> Path:
     """Write the picture of one sample of a dataset (any kind in :data:`RENDERERS`) as a PNG; returns its path."""
     dataset_dir = Path(dataset_dir)
