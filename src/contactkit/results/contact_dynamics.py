@@ -29,6 +29,7 @@ import sys
 import time
 from pathlib import Path
 
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .runs import ROOT
 from .runs import git_rev as _git_rev
 
@@ -301,9 +302,10 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
         lines.append(f"| {r['model']} | {r['tool']} | {r['trajectory']} | {r['mean_iou']:.3f} | "
                      f"{r['std_iou']:.3f} | {r['runs']} |")
     lines += ["", f"![closed loop]({rel}/closed_loop_iou.png)", "",
-              f"![examples]({rel}/closed_loop_examples.png)", ""]
+              f"![examples]({rel}/closed_loop_examples.png)", "", "", "## Reading these numbers", "",
+              HAND_START, HAND_END]  # the reading is written by hand; a rewrite keeps it
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    write_page(path.stem, "\n".join(lines) + "\n", path.parent, template_for(path, "contact_dynamics"))
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import EXTRAS, PRESETS, TRAIN_VARIANTS
 from .plans import hms as _hms
 from .runs import ROOT
@@ -368,11 +369,11 @@ def _per_press_lines(results: dict) -> list[str]:
         res = results[key]
         trials_file = Path(res.get("eval_dir") or "") / "trials.json"
         if not trials_file.is_file():
-            return []
+            return [HAND_START, HAND_END, ""]
         per[label] = {t["key"]: t["patch_cd_mm2"] for t in json.loads(trials_file.read_text())}
     keys = list(per["baseline"])
     if not keys or any(set(v) != set(keys) for v in per.values()):
-        return []
+        return [HAND_START, HAND_END, ""]
     import numpy as np
 
     def cell(v):
@@ -397,12 +398,12 @@ def _per_press_lines(results: dict) -> list[str]:
     nd_cols = [label for label, _ in cols[1:]]
     med_gap = [float(np.median(stats[label]) - np.median(stats["baseline"])) for label in nd_cols]
     close = sum(abs(g) <= 3 for g in med_gap)
-    lines += ["", f"Reading: the reported NDCF's median press is {med_gap[0]:+.1f} mm² from the baseline's "
+    lines += ["", HAND_START, f"Reading: the reported NDCF's median press is {med_gap[0]:+.1f} mm² from the baseline's "
               f"({np.median(stats['baseline']):.1f}), and {close} of the {len(nd_cols)} NDCF runs have a median within "
               f"3 mm² of it; their means are set by the few presses over 50 mm² "
               f"({min(big[label] for label in nd_cols)} to {max(big[label] for label in nd_cols)} per run; the "
               f"baseline has {big['baseline']}), and which presses those are changes from run to run. A press "
-              "without a patch is left out of the mean, as in the tables above."]
+              "without a patch is left out of the mean, as in the tables above.", HAND_END]
     return lines + [""]
 
 
@@ -530,6 +531,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
         "## Reading the numbers",
         "",
+        HAND_START,
         *_reading(nt, nd, nb, bl, bt),
         f"- On the {nd['eps_selection']['val_presses'] if nd.get('eps_selection') else '?'} val presses, where "
         f"every training length and inference setting was picked, the kept weights score {_val_best(nd)} mm² (NDCF), "
@@ -539,6 +541,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         + f". The test set has {s_nd['trials']} presses and the patch CD's "
         "standard deviation is close to its mean there, so a difference of a few mm² on test alone is within its "
         "noise.",
+        HAND_END,
         "",
         "## Pictures",
         "",
@@ -630,7 +633,7 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
         "",
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    write_page(path.stem, "\n".join(lines), path.parent, template_for(path, "ndcf"))
     (path.parent / f"{path.stem}.json").write_text(json.dumps(_relative({"results": results, "times": times}),
                                                               indent=1, default=str))
 

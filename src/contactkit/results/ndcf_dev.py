@@ -27,7 +27,7 @@ from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
 from .ndcf_heldout import _doc_arg
 from .ndcf_mirror import make_dev_set
-from .pages import HAND_END, HAND_START, template_path, write_page
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import BIG, DEV_PRESSES, DEV_START, DEV_VARIANTS
 from .runs import ROOT
 from .runs import git_rev as _git_rev
@@ -149,8 +149,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
               "eval.select_eps=[] eval.select_eta=[] eval.select_steps=[] eval.eps=E eval.eta=H eval.steps=S "
               "out=RUNS/<run>/selected/eval_dev", "```", "",
               "with E, H, S the ε, η and steps the run picked on the preset's val presses.", ""]
-    own = template_path(path.stem)
-    write_page(path.stem, "\n".join(lines), path.parent, own if own.is_file() else template_path("ndcf_dev"))
+    write_page(path.stem, "\n".join(lines), path.parent, template_for(path, "ndcf_dev"))
     path.with_suffix(".json").write_text(json.dumps({"revision": _git_rev(), "dev_presses": len(keys),
                                                      "summary": summary, "times": times}, indent=1))
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import BIG, LABELS, METRICS, PRESETS
 from .runs import ROOT
 from .runs import git_rev as _git_rev
@@ -175,7 +176,7 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
     best_k, best_label = min(nd_runs, key=lambda kl: summary[kl[0]]["patch_cd_mm2"])
     lines += ["", "Bars of the issue on these presses (reported NDCF): "
               + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in bars.items()) + ".", "",
-              "Reading:", "",
+              HAND_START, "Reading:", "",
               "- NDCF's geometry lead over the baseline holds on these presses (deformed CD and IoU, intervals "
               "above). Its patch Chamfer does not: the reported NDCF's mean is "
               f"{s_nd['patch_cd_mm2'] - s_bl['patch_cd_mm2']:+.1f} mm² from the baseline's, an interval that "
@@ -194,7 +195,7 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
               f"- No NDCF run of the work folder beats the baseline's mean on these presses; the lowest is "
               f"{best_label} at {summary[best_k]['patch_cd_mm2']:.1f} mm² (median "
               f"{summary[best_k]['patch_cd_median']:.1f}). It is listed, not adopted: these presses choose nothing.",
-              "",
+              HAND_END, "",
               *([f"Wall time of each step (s): {slow} (steps reused from an earlier run, or under a minute, are "
                  "not listed).", ""] if slow else []),
               "## Reproduce", "", "```", "python scripts/results_ndcf.py --preset cpu   # the runs (reused if present)",
@@ -209,7 +210,7 @@ def _write_doc(path: Path, args, start: int, manifest: dict, found, per, setting
               "out=RUNS/<run>/selected/eval_heldout", "```", "",
               "with E, H, S the ε, η and steps the run picked on the preset's val presses "
               "(its `selected/eval/metrics.json`, `eps_selection`).", ""]
-    path.write_text("\n".join(lines))
+    write_page(path.stem, "\n".join(lines), path.parent, template_for(path, "ndcf_heldout"))
     record = {"revision": _git_rev(), "presses": n_press, "generated": n_gen, "start": start,
               "quarantined": quarantined, "pruned": len(manifest["ndcf"]["pruned"]), "summary": summary,
               "ndcf_minus_baseline": diffs, "bars": bars, "patch_cd_by_terrain_mean_median": by_t,

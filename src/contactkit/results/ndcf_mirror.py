@@ -32,6 +32,7 @@ from pathlib import Path
 
 from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import BIG, DEV_PRESSES, DEV_START, PRESETS
 from .plans import MIRROR_RUNS as RUNS
 from .plans import hms as _hms
@@ -217,7 +218,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
     gain = {k: s[k]["dev"]["patch_cd_mm2"] - s[k.replace("_mirror", "")]["dev"]["patch_cd_mm2"]
             for k in ("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror", "baseline_mirror")}
     lines += [
-        "", "Reading:", "",
+        "", HAND_START, "Reading:", "",
         f"- Mirroring changes the dev patch CD (negative: better) of NDCF by {gain['ndcf_mirror']:+.1f} mm² "
         f"({s['ndcf']['dev']['patch_cd_mm2']:.1f} → {s['ndcf_mirror']['dev']['patch_cd_mm2']:.1f}), of NDCF with "
         f"EMA by {gain['ndcf_ema_mirror']:+.1f}, of NDCF with the wrench-line T by "
@@ -243,7 +244,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
          "the option does not make NDCF beat the baseline trained on the same data, and the comparison of "
          "ndcf.md stays on the preset's data (both methods on rotation copies only). The option stays in the "
          "dataset kind, off by default."),
-        "",
+        HAND_END, "",
     ]
     slow = ", ".join(f"{k} {v:.0f}" for k, v in times.items() if v >= 60)
     if slow:
@@ -263,7 +264,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
               "model.contact_inputs=wrench_line]",
               "contactkit train fit model=ndcf_baseline experiment=ndcf_baseline_cpu data=MIRROR/datasets/ndcf "
               "trainer.max_time=00:00:45:00 snapshot_minutes=5", "```", ""]
-    path.write_text("\n".join(lines))
+    write_page(path.stem, "\n".join(lines), path.parent, template_for(path, "ndcf_mirror"))
     record = {"revision": _git_rev(), "presses": n, "train_trials": trials, "summary": summary, "diffs": diffs,
               "adopted": bool(adopted)}
     path.with_suffix(".json").write_text(json.dumps(record, indent=1))

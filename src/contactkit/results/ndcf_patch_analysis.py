@@ -37,6 +37,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .runs import ROOT
 from .selection import picked as _picked
 
@@ -184,7 +185,7 @@ def main(argv=None) -> int:
     cd_n = summary("ndcf")[0]
     d_cl, d_rel = summary("ndcf_cluster")[0] - cd_n, summary("ndcf_relative_0.3")[0] - cd_n
     cd_o15 = summary("oracle_1.5mm")[0]
-    lines += ["", "Reading:", "",
+    lines += ["", HAND_START, "Reading:", "",
               f"- The 1 mm oracle labels NDCF's predicted surface perfectly and scores {cd_o:.1f} mm²; the baseline "
               f"scores {cd_b:.1f} mm². Of the oracle's error, {miss_o:.1f} mm² is true contact that the predicted "
               f"surface does not come within 1 mm of (true → predicted). Counting surface within 1.5 mm of the true "
@@ -215,10 +216,11 @@ def main(argv=None) -> int:
               f"{float(ndcf.codes.weight.detach().norm(dim=1).mean()):.2f} for the train trials' auto-decoded codes "
               "(η of "
               f"Eq. 4.6, {eta:g}, holds them near 0). With η = {loose_icfg.eta:g}, ‖φ‖ is "
-              f"{np.mean([n[1] for n in norms]):.2f} and the patch CD {summary('ndcf_eta_small')[0]:.2f} mm².", ""]
+              f"{np.mean([n[1] for n in norms]):.2f} and the patch CD {summary('ndcf_eta_small')[0]:.2f} mm².", HAND_END, ""]
     if sel:
         lines.append(f"Weights: `{sel.get('selected')}` of the NDCF run, picked on val by {sel.get('metric')}.")
-    Path(args.doc).write_text("\n".join(lines) + "\n")
+    doc = Path(args.doc)
+    write_page(doc.stem, "\n".join(lines) + "\n", doc.parent, template_for(doc, "ndcf_patch_analysis"))
     (Path(args.doc).with_suffix(".json")).write_text(json.dumps(rows, indent=1, default=float))
     print(f"wrote {args.doc}")
     return 0

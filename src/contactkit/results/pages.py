@@ -116,6 +116,13 @@ def template_path(name: str, docs: Path = DOCS) -> Path:
     return docs / "templates" / f"{name}.md"
 
 
+def template_for(page: Path, default: str, docs: Path = DOCS) -> Path:
+    """The template of the page a script writes at ``page``: the page's own (``ndcf_heldout_rerun.md`` has one),
+    else that of the script's default page ``default`` (a page written under another folder or name)."""
+    own = template_path(Path(page).stem, docs)
+    return own if own.is_file() else template_path(default, docs)
+
+
 def figures_path(name: str, docs: Path = DOCS) -> Path:
     return docs / "figures" / f"{name}.json"
 
