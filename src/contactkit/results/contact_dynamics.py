@@ -2,6 +2,7 @@
 
     python scripts/results_contact_dynamics.py --preset cpu      # the documented run
     python scripts/results_contact_dynamics.py --preset quick    # minutes; a smoke run
+    python scripts/results_contact_dynamics.py --quick --out DIR # seconds: tiny data and models (the tests' run)
 
 Steps (each timed): generate spatula episodes → ``pipeline run
 contact_dynamics`` → fit the full model and the "no_offset" and
@@ -16,7 +17,13 @@ committed units, and with ``--reuse`` a variant whose run folder already holds
 a ``checkpoint.pt`` is loaded instead of trained again. The seconds of the
 generation and the pipeline are kept in ``<work>/stage_seconds.json`` by the
 run that did them, so a resumed run reports what they cost, not the skip.
-``--until pipeline`` stops after the data is made.
+``--until pipeline`` stops after the data is made; ``--data W`` reads the raw
+episodes and shards of such a work folder W instead of making them (runs and
+the page go to ``--work``). ``--quick`` is the ``tiny`` preset (a few short
+episodes, a narrow model, one epoch, one closed-loop goal of few steps) in a
+temporary work folder unless ``--work`` is given; ``--out DIR`` writes the page
+(``DIR/contact_dynamics.md``, its figures ``DIR/figures/contact_dynamics.json``
+and plots) there instead of ``--doc``.
 """
 
 from __future__ import annotations
@@ -40,6 +47,13 @@ PRESETS = {
             "runs": 5, "max_steps": 20},
     "quick": {"episodes": 24, "steps": 24, "window_stride": 1, "epochs": 2, "n_points": 256, "store_points": 512,
               "runs": 1, "max_steps": 12},
+    # --quick: end to end in seconds (a test runs it); the figures mean nothing
+    "tiny": {"episodes": 6, "steps": 10, "window_stride": 1, "epochs": 1, "n_points": 64, "store_points": 64,
+             "runs": 1, "max_steps": 2, "in_process": True, "tools": ["spatula_a"], "kinds": ["tilted"], "servo": {"goal_steps": 2, "n_samples": 16, "horizon": 2},
+             "model": ["model.pointnet_widths=[8,16]", "model.latent=16", "model.wrench_embed=8",
+                       "model.action_embed=8", "model.dynamics_hidden=[16]", "model.offset_hidden=[16]",
+                       "model.contact_hidden=[8]", "model.line_hidden=[16]", "model.wrench_head_hidden=[16]",
+                       "batch_size=8"]},
 }
 VARIANTS = ("full", "no_offset", "vision_only")
 
@@ -53,11 +67,25 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", action="store_true", help="load a variant's existing run_dir/checkpoint.pt")
     ap.add_argument("--until", choices=("pipeline", "all"), default="all", help="stop after this step")
     ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    ap.add_argument("--quick", action="store_true", help="the tiny preset in a temporary work folder (seconds)")
+    ap.add_argument("--data", default=None, help="a work folder whose raw/ and out/ are made: read, not made again")
+    ap.add_argument("--out", default=None, help="write the page, its figures and plots into this folder")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.preset = "tiny"
+        if args.work == ap.get_default("work"):
+            import tempfile
+
+            args.work = tempfile.mkdtemp(prefix="contact_dynamics_quick_")
+        if args.out is None and args.doc == ap.get_default("doc"):
+            args.out = args.work  # never docs/ unless asked
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "contact_dynamics.md")
     p = dict(PRESETS[args.preset])
     if args.epochs is not None:
         p["epochs"] = args.epochs
     work = Path(args.work).resolve()
+    made = Path(args.data).resolve() if args.data else work  # raw/ and out/
     times: dict[str, float] = {}
 
     import numpy as np
@@ -67,7 +95,7 @@ def main(argv=None) -> int:
     from contactkit.pipeline import jobs
     from contactkit.sim.spatula import generate_spatula_episodes
 
-    stage_file = work / "stage_seconds.json"
+    stage_file = made / "stage_seconds.json"
     done = json.loads(stage_file.read_text()) if stage_file.exists() else {}
 
     def record(stage: str, seconds: float, did_work: bool) -> None:
@@ -75,36 +103,40 @@ def main(argv=None) -> int:
         times[stage] = seconds if did_work or stage not in done else done[stage]
         if did_work:
             done[stage] = seconds
-            work.mkdir(parents=True, exist_ok=True)
+            made.mkdir(parents=True, exist_ok=True)
             stage_file.write_text(json.dumps(done, indent=1))
 
-    t = time.perf_counter()
-    raw = work / "raw"
-    generated = not raw.exists()
-    if generated:
-        generate_spatula_episodes(raw, episodes=p["episodes"], seed=args.seed, steps=p["steps"], progress=True)
-    record("generate", time.perf_counter() - t, generated)
+    raw, out = made / "raw", made / "out"
+    if args.data:  # made by an earlier run (--until pipeline): its seconds, as that run recorded them
+        if not (out / "datasets" / "contact_dynamics" / "manifest.json").is_file():
+            raise SystemExit(f"{out}: no contact_dynamics shards; make them with --until pipeline --work {args.data}")
+        times.update({k: done[k] for k in ("generate", "pipeline") if k in done})
+    else:
+        t = time.perf_counter()
+        generated = not raw.exists()
+        if generated:
+            generate_spatula_episodes(raw, episodes=p["episodes"], seed=args.seed, steps=p["steps"], progress=True)
+        record("generate", time.perf_counter() - t, generated)
 
-    t = time.perf_counter()
-    out = work / "out"
-    rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={out}", f"samples.n_points={p['store_points']}",
-                                          f"samples.window_stride={p['window_stride']}"])
-    if rep.exit_code(False):
-        print("pipeline failed", file=sys.stderr)
-        return 1
-    # Per stage: a rerun that only redoes the last stages (say, shards with other settings) still
-    # reports what ingest and labelling cost the run that did them.
-    ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
-    skipped = [st.stage for st in rep.stages if not st.succeeded]
-    per_stage = dict(done.get("pipeline_stages", {}))
-    if all(name in per_stage for name in skipped):
-        before = sum(per_stage[name] for name in skipped)
-    else:  # a record from before per-stage seconds were kept: its whole total (an upper bound)
-        before = done.get("pipeline", 0.0)
-    if ran:
-        per_stage.update(ran)
-        done["pipeline_stages"] = per_stage
-    record("pipeline", before + sum(ran.values()) if ran else time.perf_counter() - t, bool(ran))
+        t = time.perf_counter()
+        rep = jobs.run("contact_dynamics", [f"raw={raw}", f"out={out}", f"samples.n_points={p['store_points']}",
+                                              f"samples.window_stride={p['window_stride']}"])
+        if rep.exit_code(False):
+            print("pipeline failed", file=sys.stderr)
+            return 1
+        # Per stage: a rerun that only redoes the last stages (say, shards with other settings) still
+        # reports what ingest and labelling cost the run that did them.
+        ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
+        skipped = [st.stage for st in rep.stages if not st.succeeded]
+        per_stage = dict(done.get("pipeline_stages", {}))
+        if all(name in per_stage for name in skipped):
+            before = sum(per_stage[name] for name in skipped)
+        else:  # a record from before per-stage seconds were kept: its whole total (an upper bound)
+            before = done.get("pipeline", 0.0)
+        if ran:
+            per_stage.update(ran)
+            done["pipeline_stages"] = per_stage
+        record("pipeline", before + sum(ran.values()) if ran else time.perf_counter() - t, bool(ran))
     if args.until == "pipeline":
         print(f"data ready in {out} ({times})")
         return 0
@@ -128,7 +160,14 @@ def main(argv=None) -> int:
         cmd = [sys.executable, "-m", "contactkit", "train", "fit", f"data={data}", "experiment=cd_cpu",
                f"model.variant={v}", f"model.n_points={p['n_points']}", f"trainer.max_epochs={p['epochs']}",
                f"run_dir={run_dir}", "logger=csv", f"seed={args.seed}", "eval_after_fit=false",
-               "trainer.enable_progress_bar=false"]
+               "trainer.enable_progress_bar=false", *p.get("model", [])]
+        if p.get("in_process"):  # tiny models: a child process would cost more than the fit
+            from contactkit.train.fit import compose, fit
+
+            t0 = time.perf_counter()
+            fit(compose("train", cmd[5:]))
+            (run_dir / "fit_seconds.json").write_text(json.dumps({"seconds": time.perf_counter() - t0}))
+            continue
         log = open(run_dir / "fit.log", "w")
         procs[v] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                      env={**os.environ, "OMP_NUM_THREADS": "1"}), time.perf_counter(), log)
@@ -175,8 +214,10 @@ def main(argv=None) -> int:
     from contactkit.train.servo_eval import ServoConfig, evaluate_closed_loop
 
     data_cfg = ContactDynamicsDataConfig.from_mapping(manifest["provenance"]["config"]["samples"])
-    closed = evaluate_closed_loop({"full": models["full"], "rigid": "rigid"}, tools=["spatula_a", "spatula_d"],
-                                  runs=p["runs"], seed=args.seed, cfg=ServoConfig(max_steps=p["max_steps"]),
+    closed = evaluate_closed_loop({"full": models["full"], "rigid": "rigid"},
+                                  tools=p.get("tools", ["spatula_a", "spatula_d"]),
+                                  kinds=tuple(p.get("kinds", ("straight", "tilted"))), runs=p["runs"], seed=args.seed,
+                                  cfg=ServoConfig(max_steps=p["max_steps"], **p.get("servo", {})),
                                   data_cfg=data_cfg, out_dir=figs)
     times["closed_loop"] = time.perf_counter() - t
     (figs / "open_loop.json").write_text(json.dumps(evals, indent=1))
@@ -254,7 +295,8 @@ def _write_doc(path: Path, args, p, manifest, evals, closed, times, figs: Path) 
     lines = [
         "# Contact-feature dynamics and contact servoing (thesis ch. III) — CPU results",
         "",
-        f"Reproduce: `python scripts/results_contact_dynamics.py --preset {args.preset}"
+        "Reproduce: `python scripts/results_contact_dynamics.py "
+        + ("--quick" if args.quick else f"--preset {args.preset}") + ""
         f"{f' --epochs {args.epochs}' if args.epochs is not None else ''}` "
         f"(git revision `{_git_rev()}`; 2-core CPU, no GPU).",
         "",
