@@ -49,11 +49,14 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     ap.add_argument("--work", default="results-work/ndcf", help="scratch folder (raw, out, runs)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf.md) and its figures (figures/ndcf.json) into this folder instead of --doc")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--extras", action="store_true",
                     help="also the template baseline, the ablation (stage=contact with a 1.5 mm band) and the "
                          "stage=train variants (TRAIN_VARIANTS)")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf.md")
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
     raw, out, runs = work / "raw", work / "out", work / "runs"

@@ -45,7 +45,10 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=str(ROOT / "results-work" / "ndcf"), help="the results_ndcf.py work folder")
     ap.add_argument("--all", action="store_true", help="every trained stage=train variant, not only DEV_VARIANTS")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_dev.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf_dev.md) and its figures (figures/ndcf_dev.json) into this folder instead of --doc")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf_dev.md")
     work = Path(args.work).resolve()
 
     import torch

@@ -44,7 +44,10 @@ def main(argv=None) -> int:
     ap.add_argument("--presses", type=int, default=150, help="new presses to draw (some are quarantined or pruned)")
     ap.add_argument("--seed", type=int, default=0, help="the generator's seed (the preset's)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_heldout.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf_heldout.md) and its figures (figures/ndcf_heldout.json) into this folder instead of --doc")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf_heldout.md")
     work = Path(args.work).resolve()
     runs, held = work / "runs", work / "heldout"
     raw, out = held / "raw", held / "out"

@@ -85,7 +85,10 @@ def main(argv=None) -> int:
                     help="the work folder of results_ndcf.py and results_ndcf_heldout.py")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_mirror.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf_mirror.md) and its figures (figures/ndcf_mirror.json) into this folder instead of --doc")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf_mirror.md")
     work = Path(args.work).resolve()
     p = PRESETS["cpu"]
     held = work / "heldout" / "out" / "datasets" / "ndcf"

@@ -76,7 +76,10 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--data", default=None, help="the ndcf dataset (default: WORK/out/datasets/ndcf)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_patch_analysis.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf_patch_analysis.md) and its figures (figures/ndcf_patch_analysis.json) into this folder instead of --doc")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf_patch_analysis.md")
     if args.data and args.doc == ap.get_default("doc"):
         ap.error("--data needs its own --doc (the default page is the preset's val presses)")
 
