@@ -27,7 +27,7 @@ from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
 from .ndcf_heldout import _doc_arg
 from .ndcf_mirror import make_dev_set
-from .pages import HAND_END, HAND_START, template_path, write_page
+from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import BIG, DEV_PRESSES, DEV_START, DEV_VARIANTS
 from .runs import ROOT
 from .runs import git_rev as _git_rev
@@ -45,7 +45,10 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=str(ROOT / "results-work" / "ndcf"), help="the results_ndcf.py work folder")
     ap.add_argument("--all", action="store_true", help="every trained stage=train variant, not only DEV_VARIANTS")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_dev.md"))
+    ap.add_argument("--out", default=None, help="write the page (ndcf_dev.md) and its figures (figures/ndcf_dev.json) into this folder instead of --doc")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        args.doc = str(Path(args.out) / "ndcf_dev.md")
     work = Path(args.work).resolve()
 
     import torch
@@ -149,8 +152,7 @@ def _write_doc(path: Path, work: Path, dev: Path, per: dict, times: dict, every:
               "eval.select_eps=[] eval.select_eta=[] eval.select_steps=[] eval.eps=E eval.eta=H eval.steps=S "
               "out=RUNS/<run>/selected/eval_dev", "```", "",
               "with E, H, S the ε, η and steps the run picked on the preset's val presses.", ""]
-    own = template_path(path.stem)
-    write_page(path.stem, "\n".join(lines), path.parent, own if own.is_file() else template_path("ndcf_dev"))
+    write_page(path.stem, "\n".join(lines), path.parent, template_for(path, "ndcf_dev"))
     path.with_suffix(".json").write_text(json.dumps({"revision": _git_rev(), "dev_presses": len(keys),
                                                      "summary": summary, "times": times}, indent=1))
 
