@@ -2,18 +2,13 @@
 # Thesis ch. V (deformable tool, rigid block): fem_push episodes → episode store → dr labels →
 # deformable_rigid shards (docs/deformable-rigid.md).
 #   contactkit pipeline run deformable_rigid raw=RAW out=OUT [+samples.split.holdout.test_unseen=[pentagon]]
+defaults:
+  - /executor: local   # executor=ray: configs/executor/ray.yaml
+  - _self_
+
 job: deformable_rigid
 raw: ???
 out: ???
-executor: local
-workers: null
-worker_memory_mb: null  # local: MiB each worker may allocate (null = 3/4 of RAM / workers)
-strict: false
-retry_quarantined: false   # run units quarantined for bad input again, though their input is unchanged
-ray:
-  address: auto
-  num_cpus_per_task: 1
-  max_retries: 2
 
 stages: [ingest, dr_label, samples, pack]
 
