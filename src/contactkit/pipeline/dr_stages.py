@@ -20,8 +20,8 @@ import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
-from contactkit.pipeline.runner import RunContext, Stage, Unit
-from contactkit.pipeline.stages import ensure_group, register_stage, upstream_units
+from contactkit.pipeline.sources.meta import to_plain
+from contactkit.pipeline.stages import EpisodeLabelStage, register_stage
 
 __all__ = ["DrLabelConfig", "label_push", "camera_poses_W", "face_planes", "DrLabelStage", "LABEL", "GRAVITY"]
 
@@ -240,7 +240,7 @@ def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> di
     agree = float(np.mean(np.all(table_contact == env_active, axis=1)))
     out.attrs.update({
         "units": "m, N, N*m, rad", "frame": "E_k",
-        "labeler": {"name": "dr_label", "version": 1, "config": _plain(dataclasses.asdict(cfg))},
+        "labeler": {"name": "dr_label", "version": 1, "config": to_plain(dataclasses.asdict(cfg))},
         "shape": str(props.get("shape", "")), "mass": mass, "friction": float(props["friction"]),
         "task": str(meta.get("task", "")), "table_contact_agreement": agree,
         "camera_size": list(cfg.camera_size), "camera_fov_deg": cfg.camera_fov_deg,
@@ -249,32 +249,13 @@ def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> di
             "table_contact_agreement": agree}
 
 
-def _plain(x):
-    from contactkit.pipeline.sources.meta import to_plain
-
-    return to_plain(x)
-
-
 @register_stage
-class DrLabelStage(Stage):
+class DrLabelStage(EpisodeLabelStage):
     """Ingested push -> ``labels.zarr/<ep>/dr`` (map). Config: ``after`` (ingest), ``params``."""
 
     name = "dr_label"
-    version = "1"
-    kind = "map"
+    label = LABEL
+    params = DrLabelConfig
 
-    def units(self, ctx: RunContext) -> list[Unit]:
-        DrLabelConfig.from_mapping(self.config.get("params"))
-        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
-        up = self.config.get("after", "ingest")
-        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
-
-    def dest(self, ctx: RunContext, unit: Unit) -> Path:
-        return ctx.out / "labels.zarr" / unit.id / LABEL
-
-    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
-        import zarr
-
-        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        ensure_group(ctx.out / "labels.zarr" / unit.id)
-        return label_push(group, tmp, self.config.get("params"))
+    def label_episode(self, group, dest: Path) -> dict:
+        return label_push(group, dest, self.config.get("params"))

@@ -29,7 +29,7 @@ import contactkit
 from contactkit.config import check_keys
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.catalog import INGESTERS
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, sha256_episode_file
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, check_dir, sha256_episode_file
 from contactkit.pipeline.sources.meta import SCHEMA_VERSION, load_episode_meta
 
 __all__ = [
@@ -97,6 +97,26 @@ def register_ingester(kind: str) -> Callable[[IngestFn], IngestFn]:
 def ingesters() -> list[str]:
     """Registered episode kinds."""
     return _INGESTERS.names()
+
+
+def fem_inputs(ctx: IngestContext, files: tuple[str, ...], kind: str) -> Path:
+    """The episode's ``fem/`` folder, checked (a directory inside the episode holding ``files``), with those
+    files' hashes added to the ingest unit's provenance; returns its path.
+
+    The provenance lists the raw inputs (fem/ included, hashed once by the runner or ingest); a fem/ file
+    missing there (not a regular file inside the episode) is hashed here, which refuses it."""
+    fem, root = ctx.raw_dir / "fem", ctx.raw_dir
+    if os.path.lexists(fem):
+        check_dir(fem, root, "fem/")
+    missing = [f for f in files if not os.path.lexists(fem / f)]
+    if missing:
+        raise EpisodeError(f"fem/: missing {', '.join(missing)} (a {kind} episode needs {', '.join(files)})")
+    prov = dict(ctx.group.attrs.get("provenance", {}))
+    inputs = prov.get("inputs", {})
+    prov["inputs"] = {**inputs, **{f"fem/{f}": inputs.get(f"fem/{f}") or sha256_episode_file(fem / f, root)
+                                   for f in files}}
+    ctx.group.attrs["provenance"] = prov
+    return fem
 
 
 # ---------------------------------------------------------------------------

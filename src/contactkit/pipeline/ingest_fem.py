@@ -13,16 +13,14 @@ mesh and the wrench); the labeling stages move everything into E.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
-from contactkit.pipeline.ingest import IngestContext, register_ingester
-from contactkit.pipeline.sources.limits import (ReadBudget, check_dir, read_episode_bytes,
-                                               sha256_episode_file)
+from contactkit.pipeline.ingest import IngestContext, fem_inputs, register_ingester
+from contactkit.pipeline.sources.limits import ReadBudget, read_episode_bytes
 from contactkit.pipeline.sources.vtk import read_vtk
 
 __all__ = ["ingest_fem_press", "FEM_FILES"]
@@ -67,20 +65,8 @@ def _stream(group, name: str, t_ns: int, arrays: dict, attrs: dict) -> None:
 def ingest_fem_press(ctx: IngestContext) -> None:
     """Write the groups of a press (docs/ndcf.md, "Episode store"): ``ee_pose``,
     ``wrench``, ``fem_nominal``, ``fem_deformed``, ``terrain``, ``contact``."""
-    fem = ctx.raw_dir / "fem"
+    fem = fem_inputs(ctx, FEM_FILES, "fem_press")
     root, budget = ctx.raw_dir, ctx.budget
-    if os.path.lexists(fem):
-        check_dir(fem, root, "fem/")
-    missing = [f for f in FEM_FILES if not os.path.lexists(fem / f)]
-    if missing:
-        raise EpisodeError(f"fem/: missing {', '.join(missing)} (a fem_press episode needs {', '.join(FEM_FILES)})")
-    # The ingest unit's provenance lists the raw inputs (fem/ included, hashed once by the runner or ingest);
-    # a fem/ file missing there (not a regular file inside the episode) is hashed here, which refuses it.
-    prov = dict(ctx.group.attrs.get("provenance", {}))
-    inputs = prov.get("inputs", {})
-    prov["inputs"] = {**inputs, **{f"fem/{f}": inputs.get(f"fem/{f}") or sha256_episode_file(fem / f, root)
-                                   for f in FEM_FILES}}
-    ctx.group.attrs["provenance"] = prov
 
     nominal = read_vtk(fem / "sponge_nominal.vtk", budget, root)
     deformed = read_vtk(fem / "sponge_deformed.vtk", budget, root)

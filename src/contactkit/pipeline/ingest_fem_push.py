@@ -22,8 +22,8 @@ import numpy as np
 
 from contactkit.errors import EpisodeError
 from contactkit.geometry.transforms import is_rigid_transform
-from contactkit.pipeline.ingest import IngestContext, register_ingester
-from contactkit.pipeline.sources.limits import ReadBudget, check_dir, open_episode_file, sha256_episode_file
+from contactkit.pipeline.ingest import IngestContext, fem_inputs, register_ingester
+from contactkit.pipeline.sources.limits import ReadBudget, open_episode_file
 from contactkit.pipeline.sources.vtk import read_vtk
 
 __all__ = ["ingest_fem_push", "FEM_PUSH_FILES", "STEPS", "read_steps"]
@@ -181,18 +181,8 @@ def ingest_fem_push(ctx: IngestContext) -> None:
     """Write the groups of a push (docs/deformable-rigid.md, "Episode store"): ``ee_pose``, ``ee_command``,
     ``object_pose``, ``fem_nominal``, ``fem_deformed``, ``object_mesh``, ``tool_contact``, ``env_contact``,
     ``action``, ``sim_state``."""
-    fem = ctx.raw_dir / "fem"
+    fem = fem_inputs(ctx, FEM_PUSH_FILES, "fem_push")
     root, budget = ctx.raw_dir, ctx.budget
-    if os.path.lexists(fem):
-        check_dir(fem, root, "fem/")
-    missing = [f for f in FEM_PUSH_FILES if not os.path.lexists(fem / f)]
-    if missing:
-        raise EpisodeError(f"fem/: missing {', '.join(missing)} (a fem_push episode needs {', '.join(FEM_PUSH_FILES)})")
-    prov = dict(ctx.group.attrs.get("provenance", {}))
-    inputs = prov.get("inputs", {})
-    prov["inputs"] = {**inputs, **{f"fem/{f}": inputs.get(f"fem/{f}") or sha256_episode_file(fem / f, root)
-                                   for f in FEM_PUSH_FILES}}
-    ctx.group.attrs["provenance"] = prov
 
     nominal = read_vtk(fem / "sponge_nominal.vtk", budget, root)
     if nominal.cell_type != "tet":

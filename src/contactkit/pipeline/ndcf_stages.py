@@ -31,8 +31,9 @@ import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError, require
-from contactkit.pipeline.runner import RunContext, Stage, Unit
-from contactkit.pipeline.stages import PackStage, ensure_group, register_stage, upstream_units
+from contactkit.pipeline.runner import RunContext, Unit
+from contactkit.pipeline.sources.meta import to_plain
+from contactkit.pipeline.stages import EpisodeLabelStage, PackStage, register_stage
 
 __all__ = ["NdcfLabelConfig", "label_press", "camera_poses", "NdcfLabelStage",
            "NdcfPackStage", "LABEL"]
@@ -231,7 +232,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     arr("mesh_triangles", tri.astype(np.int32))
     out.attrs.update({
         "units": "m", "frame": "E",
-        "labeler": {"name": "ndcf_label", "version": 1, "config": _plain(dataclasses.asdict(cfg))},
+        "labeler": {"name": "ndcf_label", "version": 1, "config": to_plain(dataclasses.asdict(cfg))},
         "contact_area_m2": area_drake, "contact_area_label_m2": area_label,
         "terrain": str(meta.get("terrain", {}).get("kind", "")),
         "camera_size": list(cfg.camera_size), "camera_fov_deg": cfg.camera_fov_deg,
@@ -240,38 +241,19 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
             "partial": int(len(p_pts)), "contact_area_m2": area_drake}
 
 
-def _plain(x):
-    from contactkit.pipeline.sources.meta import to_plain
-
-    return to_plain(x)
-
-
 # --------------------------------------------------------------------------- stages
 
 
 @register_stage
-class NdcfLabelStage(Stage):
+class NdcfLabelStage(EpisodeLabelStage):
     """Ingested press -> ``labels.zarr/<ep>/ndcf`` (map). Config: ``after`` (ingest), ``params``."""
 
     name = "ndcf_label"
-    version = "1"
-    kind = "map"
+    label = LABEL
+    params = NdcfLabelConfig
 
-    def units(self, ctx: RunContext) -> list[Unit]:
-        NdcfLabelConfig.from_mapping(self.config.get("params"))
-        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
-        up = self.config.get("after", "ingest")
-        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
-
-    def dest(self, ctx: RunContext, unit: Unit) -> Path:
-        return ctx.out / "labels.zarr" / unit.id / LABEL
-
-    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
-        import zarr
-
-        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        ensure_group(ctx.out / "labels.zarr" / unit.id)
-        return label_press(group, tmp, self.config.get("params"))
+    def label_episode(self, group, dest: Path) -> dict:
+        return label_press(group, dest, self.config.get("params"))
 
 
 @register_stage

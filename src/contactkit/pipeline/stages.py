@@ -13,6 +13,7 @@ import json
 import logging
 import re
 from pathlib import Path
+from typing import Any
 
 from contactkit.config import write_json_atomic
 from contactkit.errors import ContactkitError, EpisodeError
@@ -315,8 +316,49 @@ def ensure_group(path: Path, attributes: dict | None = None) -> None:
         zarr.open_group(path, mode="a", zarr_format=3, attributes=attributes or {})
 
 
+class EpisodeLabelStage(Stage):
+    """Base of the per-episode label stages: an ingested episode → ``<out>/labels.zarr/<episode>/<label>``
+    (map), after ``after`` (default ingest), with the stage's settings under ``params``.
+
+    A subclass sets ``name``, ``label`` (the group name) and ``params`` (its typed settings, whose
+    ``from_mapping`` fails a bad config before any unit runs) and implements :meth:`label_episode`.
+    """
+
+    version = "1"
+    kind = "map"
+    label: str = ""
+    params: Any = None
+
+    def label_name(self) -> str:
+        return self.label
+
+    def check(self) -> None:
+        """Fail the job early on bad settings (before any unit runs)."""
+        if self.params is not None:
+            self.params.from_mapping(self.config.get("params"))
+
+    def label_episode(self, group, dest: Path) -> dict:
+        raise NotImplementedError
+
+    def units(self, ctx: RunContext) -> list[Unit]:
+        self.check()
+        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
+        up = self.config.get("after", "ingest")
+        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
+
+    def dest(self, ctx: RunContext, unit: Unit) -> Path:
+        return ctx.out / "labels.zarr" / unit.id / self.label_name()
+
+    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
+        import zarr
+
+        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
+        ensure_group(ctx.out / "labels.zarr" / unit.id)
+        return self.label_episode(group, tmp)
+
+
 @register_stage
-class LabelStage(Stage):
+class LabelStage(EpisodeLabelStage):
     """Run one labeler per episode → ``<out>/labels.zarr/<episode>/<label>`` (map).
 
     Config: ``labeler`` (a name in :data:`LABELERS`), ``label`` (the group name,
@@ -325,27 +367,15 @@ class LabelStage(Stage):
     """
 
     name = "label"
-    version = "1"
-    kind = "map"
 
-    def _label(self) -> str:
+    def label_name(self) -> str:
         return str(self.config.get("label") or self.config.get("labeler"))
 
-    def units(self, ctx: RunContext) -> list[Unit]:
+    def check(self) -> None:
         labeler = self.config.get("labeler")
         if labeler not in LABELERS:  # checked without importing the labeler (execute does)
             LABELERS.get(labeler)  # ContactkitError naming the known labelers
-        ensure_group(ctx.out / "labels.zarr", {"schema_version": 1})
-        up = self.config.get("after", "ingest")
-        return [Unit(id=uid, inputs=((up, key),)) for uid, key in upstream_units(ctx, up)]
 
-    def dest(self, ctx: RunContext, unit: Unit) -> Path:
-        return ctx.out / "labels.zarr" / unit.id / self._label()
-
-    def execute(self, ctx: RunContext, unit: Unit, tmp: Path) -> dict:
-        import zarr
-
-        group = zarr.open_group(ctx.out / "episodes.zarr" / unit.id, mode="r")
-        ensure_group(ctx.out / "labels.zarr" / unit.id)
+    def label_episode(self, group, dest: Path) -> dict:
         fn = LABELERS.get(self.config["labeler"])
-        return fn(group, tmp, dict(self.config.get("params") or {}))
+        return fn(group, dest, dict(self.config.get("params") or {}))

@@ -51,6 +51,8 @@ import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.pipeline.ingest_fem_push import STEPS
+from contactkit.pipeline.sources.meta import to_plain
 from contactkit.sim.fem_common import add_pd_chain, add_welded_sponge, run_isolated
 from contactkit.sim.fem_mesh import cube_tet_mesh, write_vtk_polydata, write_vtk_tets
 
@@ -659,23 +661,9 @@ def simulate_push_isolated(cfg: PushConfig, spec: PushSpec, workdir: Path,
     return run_isolated(lambda: simulate_push(cfg, spec, workdir), spec.episode_id, timeout_s)
 
 
-def _plain(x: Any) -> Any:
-    from contactkit.sim.raw_writer import to_plain
-
-    return to_plain(x)
-
-
-#: steps.npz: name -> (dtype kind, shape with N+1 steps "S", N actions "N", V sponge vertices, K object vertices).
-STEP_FIELDS = {
-    "t_ns": ("int64", ("S",)), "X_WE": ("float64", ("S", 4, 4)), "X_WE_cmd": ("float64", ("S", 4, 4)),
-    "X_WB": ("float64", ("S", 4, 4)), "sponge_vertices_W": ("float64", ("S", "V", 3)),
-    "action_E": ("float64", ("N", 6)), "F_Bc_W": ("float64", ("S", 6)), "p_WC": ("float64", ("S", 3)),
-    "area": ("float64", ("S",)), "tool_contact": ("bool", ("S",)), "f_env_W": ("float64", ("S", "K", 3)),
-    "p_env_W": ("float64", ("S", "K", 3)), "env_active": ("bool", ("S", "K")),
-    "balance_residual_N": ("float64", ("S",)), "balance_residual_Nm": ("float64", ("S",)),
-    "block_speed": ("float64", ("S",)), "block_rate": ("float64", ("S",)), "sponge_speed_max": ("float64", ("S",)),
-    "at_rest": ("bool", ("S",)),
-}
+#: steps.npz: name -> (dtype, shape with N+1 steps "S", N actions "N", V sponge vertices, K object
+#: vertices). The reader's table is the contract (the ingester checks every member against it).
+STEP_FIELDS = STEPS
 
 
 def write_push_episode(root: Path, cfg: PushConfig, spec: PushSpec, res: PushResult) -> Path:
@@ -727,7 +715,7 @@ def write_push_episode(root: Path, cfg: PushConfig, spec: PushSpec, res: PushRes
                        "max_actions": cfg.max_actions},
         }
         with open(tmp / "episode.yaml", "w") as f:
-            yaml.dump(_plain(meta), f, Dumper=_yaml_dumper(), sort_keys=False)
+            yaml.dump(to_plain(meta), f, Dumper=_yaml_dumper(), sort_keys=False)
         if d.exists():
             d.rmdir()  # empty (checked above)
         os.rename(tmp, d)
