@@ -66,7 +66,7 @@ def test_registry_pull_loads_no_sim_module_and_no_torch(tmp_path):
 #: The positionals and required options of the verbs that have some, to parse each verb once.
 REQUIRED = {
     ("pipeline", "status"): ["OUT"], ("sim", "synth-raw"): ["--out", "R"], ("sim", "spatula"): ["--out", "R"],
-    ("sim", "press"): ["--out", "R"], ("sim", "gelsight"): ["--out", "R"],
+    ("sim", "press"): ["--out", "R"], ("sim", "push"): ["--out", "R"], ("sim", "gelsight"): ["--out", "R"],
     ("datasets", "export-lerobot"): ["S", "O"], ("datasets", "viz"): ["D", "--episode", "e", "--out", "x.png"],
     ("datasets", "info"): ["D"], ("datasets", "view"): ["D", "--episode", "e"],
     ("serve", "export"): ["C", "O"], ("registry", "push"): ["D", "m"], ("registry", "show"): ["m"],
@@ -95,6 +95,13 @@ def test_the_press_terrains_are_the_sims():
     from contactkit.sim.fem_mesh import TERRAINS
 
     assert PRESS_TERRAINS == (*TERRAINS, "all")
+
+
+def test_the_push_shapes_and_primitives_are_the_sims():
+    from contactkit.cli.sim import PUSH_PRIMITIVES, PUSH_SHAPES
+    from contactkit.sim.fem_push import PRIMITIVES, SHAPES
+
+    assert PUSH_SHAPES == (*SHAPES, "all") and PUSH_PRIMITIVES == (*PRIMITIVES, "all")
 
 
 def doc_rows() -> list[tuple[str, str, str, str]]:

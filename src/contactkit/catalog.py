@@ -36,6 +36,8 @@ STAGES: Table = Table("pipeline stage", "name", {
     "pack": "contactkit.pipeline.stages",
     # thesis ch. IV (docs/ndcf.md): FEM presses generated in sim/, labelled and packed in pipeline/
     "generate": "contactkit.sim.fem_stages",
+    # thesis ch. V (docs/deformable-rigid.md): pushes/pivots generated in sim/
+    "generate_push": "contactkit.sim.fem_stages",
     "ndcf_label": "contactkit.pipeline.ndcf_stages",
     "pack_ndcf": "contactkit.pipeline.ndcf_stages",
     # thesis ch. VII (docs/shear.md)

@@ -9,6 +9,9 @@ from contactkit.cli.verbs import Verb, arg
 #: ``sim press --terrain``: contactkit.sim.fem_mesh.TERRAINS and ``all`` (written out: the parser loads no sim
 #: module; a test checks that the two agree).
 PRESS_TERRAINS = ("box", "curves", "ridges", "all")
+#: ``sim push --shape`` / ``--primitive``: contactkit.sim.fem_push.SHAPES / PRIMITIVES and ``all`` (the same test).
+PUSH_SHAPES = ("rectangle", "triangle", "pentagon", "all")
+PUSH_PRIMITIVES = ("push", "pivot", "all")
 
 
 def sim_synth_raw(args) -> int:
@@ -50,6 +53,26 @@ def sim_press(args) -> int:
     return report.exit_code(report.strict)
 
 
+def sim_push(args) -> int:
+    """``contactkit sim push --out DIR --episodes N --shape … --primitive push|pivot|all --seed S``.
+
+    Runs the ``fem_push_generate`` pipeline job (one push or pivot per unit: a
+    killed run resumes; ``--executor ray`` scales out). An episode whose
+    simulation fails, diverges or topples the block is quarantined in
+    ``DIR/errors.jsonl``; the others complete.
+    """
+    from contactkit.sim.fem_push import generate_pushes
+
+    report = generate_pushes(args.out, episodes=args.episodes, shape=args.shape, primitive=args.primitive,
+                             seed=args.seed, executor=args.executor, workers=args.workers, overrides=args.overrides)
+    done = sum(s.succeeded + s.skipped for s in report.stages)
+    kept = sum(s.kept for s in report.stages)
+    again = f", {kept} of them from an earlier run and not simulated again" if kept else ""
+    print(f"wrote {done} push/pivot episodes to {args.out}; {len(report.errors)} quarantined{again}: "
+          f"see {args.out}/errors.jsonl" + (" (retry_quarantined=true simulates them again)" if kept else ""))
+    return report.exit_code(report.strict)
+
+
 def sim_gelsight(args) -> int:
     """GelSight grasp scene (thesis ch. VII) → raw episodes with tactile video, cameras and truth."""
     from contactkit.sim.gelsight import GelsightSceneConfig, generate_gelsight_episodes
@@ -82,6 +105,17 @@ VERBS = [
         arg("--executor", default="local", choices=["local", "ray"], help="pipeline executor"),
         arg("--workers", type=int, default=None, help="local processes (0: inline)"),
         arg("overrides", nargs="*", help="job overrides, e.g. generate.press.cells=4"),
+    )),
+    Verb("sim", "push", sim_push, help="FEM pushes and pivots of a rigid block by a sponge (Drake, thesis 5.4.1)",
+         args=(
+        arg("--out", required=True, type=Path, help="folder of raw episode directories to write"),
+        arg("--episodes", type=int, default=3, help="number of episodes"),
+        arg("--shape", default="all", choices=list(PUSH_SHAPES), help="block shape (all: drawn uniformly)"),
+        arg("--primitive", default="all", choices=list(PUSH_PRIMITIVES), help="push, pivot or all (alternating)"),
+        arg("--seed", type=int, default=0, help="base seed; episode i uses (seed, i)"),
+        arg("--executor", default="local", choices=["local", "ray"], help="pipeline executor"),
+        arg("--workers", type=int, default=None, help="local processes (0: inline)"),
+        arg("overrides", nargs="*", help="job overrides, e.g. +generate_push.push.cells=2"),
     )),
     Verb("sim", "gelsight", sim_gelsight, args=(
         arg("--out", required=True),

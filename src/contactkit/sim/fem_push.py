@@ -45,7 +45,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -747,3 +747,28 @@ def _generate(out_dir, index, seed, cfg, isolated, timeout_s=None) -> Path:
         else:
             res = simulate_push(cfg, spec, Path(work))
     return write_push_episode(Path(out_dir), cfg, spec, res)
+
+
+def generate_pushes(out: Path | str, episodes: int = 3, shape: str = "all", primitive: str = "all", seed: int = 0,
+                    executor: str = "local", workers: int | None = None, overrides: Sequence[str] = ()):
+    """Run the ``fem_push_generate`` pipeline job: ``episodes`` pushes/pivots into ``out``
+    (``contactkit sim push``). ``shape``: rectangle | triangle | pentagon | all; ``primitive``: push |
+    pivot | all (alternating). One episode per unit, so a killed run resumes and ``executor="ray"``
+    scales out; a failed or toppled episode is quarantined in ``out/errors.jsonl`` while the others
+    complete. Returns the job's report.
+    """
+    if shape != "all" and shape not in SHAPES:
+        raise ContactkitError(f"shape {shape!r}: expected one of {', '.join(SHAPES)} or all")
+    if primitive != "all" and primitive not in PRIMITIVES:
+        raise ContactkitError(f"primitive {primitive!r}: expected one of {', '.join(PRIMITIVES)} or all")
+    shapes = list(SHAPES) if shape == "all" else [shape]
+    job_overrides = [f"out={out}", f"generate_push.episodes={episodes}", f"generate_push.seed={seed}",
+                     f"generate_push.push.shapes=[{','.join(shapes)}]",
+                     f"generate_push.push.primitive={'both' if primitive == 'all' else primitive}",
+                     f"executor={executor}", *overrides]
+    if workers is not None:
+        job_overrides.append(f"workers={workers}")
+    from contactkit.pipeline import jobs
+
+    return jobs.run("fem_push_generate", job_overrides)
+
