@@ -47,7 +47,7 @@ def test_help_shows_the_defaults(capsys):
 
 
 def test_bad_pipeline_settings_are_one_line_errors(tmp_path, capsys):
-    for setting, said in [("workers=two", "workers='two'"), ("executor=nope", "executor='nope'"),
+    for setting, said in [("workers=two", "workers='two'"), ("executor=nope", "Could not find 'executor/nope'"),
                           ("samples.nope=1", "Could not override 'samples.nope'")]:
         assert main(["pipeline", "run", "ingest", f"raw={tmp_path}", f"out={tmp_path / 'out'}", setting]) == 2
         err = capsys.readouterr().err.strip()

@@ -20,8 +20,18 @@ from contactkit.pipeline.stages import provenance_config
 BEFORE = json.loads((Path(__file__).parent / "data" / "job_configs_composed.json").read_text())
 
 
+#: Jobs added after the groups (they never had a copy of their own to compare with): they compose with
+#: the shared executor settings.
+NEWER = {"deformable_rigid", "fem_push_generate"}
+
+
 def test_every_job_is_pinned():
-    assert sorted({row["job"] for row in BEFORE}) == list_jobs()
+    assert sorted({row["job"] for row in BEFORE} | NEWER) == list_jobs()
+    ingest = load_job_config("ingest", ["raw=RAW", "out=OUT"])
+    shared = {k: ingest[k] for k in ("executor", "workers", "worker_memory_mb", "strict", "retry_quarantined", "ray")}
+    for job in sorted(NEWER):
+        cfg = load_job_config(job, ["raw=RAW", "out=OUT"])
+        assert list(cfg)[:3] == ["job", "raw", "out"] and {k: cfg[k] for k in shared} == shared, job
 
 
 @pytest.mark.parametrize("row", BEFORE, ids=lambda r: " ".join([r["job"], *r["overrides"]]))

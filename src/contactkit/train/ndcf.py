@@ -322,9 +322,9 @@ def build(cfg: Mapping[str, Any], data) -> NdcfModule:
     mcfg = model_config_from(section)
     if section.get("normalize_wrench"):
         # E's input standardised per channel with the dataset's statistics (kept in the model config).
-        w = dict(stats.get("fields", stats)).get("wrench") or {}
+        w = dict(data.stats.get("fields", data.stats)).get("wrench") or {}
         if "mean" not in w or "std" not in w:
-            raise ContactkitError(f"model.normalize_wrench: data={cfg['data']} has no wrench statistics in stats.json")
+            raise ContactkitError(f"model.normalize_wrench: data={data.path} has no wrench statistics in stats.json")
         mcfg = dataclasses.replace(mcfg, wrench_mean=tuple(float(x) for x in w["mean"]),
                                    wrench_std=tuple(max(float(x), 1e-6) for x in w["std"]))
     return NdcfModule(mcfg, run, n_trials, lr=lr, pretrained_state=pretrained)

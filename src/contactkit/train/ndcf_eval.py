@@ -163,7 +163,7 @@ def plot_trial(pred: Mapping[str, Any], trial: Mapping[str, Any], path: Path, la
         else:
             if len(pts):
                 ax.scatter(*mm(pts).T, s=1, c="0.6")
-            if len(over):
+            if over is not None and len(over):  # no predicted patch: grey only
                 ax.scatter(*mm(over).T, s=1, c="tab:red")
         ax.set_xlim(lim_lo[0] * 1e3, lim_hi[0] * 1e3)
         ax.set_ylim(lim_lo[1] * 1e3, lim_hi[1] * 1e3)
