@@ -3,6 +3,7 @@
     python scripts/results_ndcf.py --preset cpu      # the documented run (about 80 min on 2 cores)
     python scripts/results_ndcf.py --preset cpu --extras   # + template baseline, ablation, variants (4 h more)
     python scripts/results_ndcf.py --preset quick    # minutes; a smoke run
+    python scripts/results_ndcf.py --quick --out DIR [--data W]  # seconds: tiny data and models (the tests' run)
 
 Steps (each timed; a step whose output exists is reused, so a killed run
 resumes): FEM presses with Drake (``contactkit sim press``) → ``pipeline run
@@ -15,6 +16,12 @@ val presses, then (NDCF) its inference settings by grid on the val presses
 (``INFERENCE_GRID``), then evaluation on the held-out test presses (Table 4.1 /
 4.2, pictures) → the markdown. ``scripts/results_ndcf_heldout.py`` then scores
 the same runs on more held-out presses.
+
+``--quick`` is the ``tiny`` preset (three coarse presses, narrow networks
+trained a few steps in this process, a two-setting inference grid) in a
+temporary work folder, its page written into ``--out`` (default: the work
+folder), never into docs/. ``--data W`` labels the presses of ``W/raw``
+instead of generating them. The figures of a quick run mean nothing.
 """
 
 from __future__ import annotations
@@ -54,12 +61,24 @@ def main(argv=None) -> int:
     ap.add_argument("--extras", action="store_true",
                     help="also the template baseline, the ablation (stage=contact with a 1.5 mm band) and the "
                          "stage=train variants (TRAIN_VARIANTS)")
+    ap.add_argument("--quick", action="store_true", help="the tiny preset in a temporary work folder (seconds)")
+    ap.add_argument("--data", default=None, help="a folder whose raw/ holds the presses: labelled, not generated")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.preset = "tiny"
+        if args.work == ap.get_default("work"):
+            import tempfile
+
+            args.work = tempfile.mkdtemp(prefix="ndcf_quick_")
+        if args.out is None and args.doc == ap.get_default("doc"):
+            args.out = args.work  # never docs/ unless asked
     if args.out is not None:
         args.doc = str(Path(args.out) / "ndcf.md")
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
     raw, out, runs = work / "raw", work / "out", work / "runs"
+    if args.data:
+        raw = Path(args.data).resolve() / "raw"
     data = out / "datasets" / "ndcf"
     times: dict[str, float] = {}
 
@@ -68,21 +87,23 @@ def main(argv=None) -> int:
     torch.set_num_threads(2)
     from contactkit.pipeline import jobs
 
+    if not args.data:
+        t = time.perf_counter()
+        jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={p['presses']}", "generate.terrain=all",
+                                  f"generate.seed={args.seed}", *p.get("generate", [])])
+        times["generate"] = time.perf_counter() - t
     t = time.perf_counter()
-    jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={p['presses']}", "generate.terrain=all",
-                              f"generate.seed={args.seed}"])
-    times["generate"] = time.perf_counter() - t
-    t = time.perf_counter()
-    jobs.run("ndcf", [f"raw={raw}", f"out={out}", f"samples.rotations={p['rotations']}"])
+    jobs.run("ndcf", [f"raw={raw}", f"out={out}", f"samples.rotations={p['rotations']}", *p.get("label", [])])
     times["label"] = time.perf_counter() - t
     manifest = json.loads((data / "manifest.json").read_text())
 
     common = [f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={args.seed}"]
-    evals = ["+eval.limit=" + str(p["limit"])] if p["limit"] else []
+    evals = ["++eval.limit=" + str(p["limit"])] if p["limit"] else []
+    tiny = {"ndcf": [*p.get("fit", []), *p.get("ndcf", [])], "ndcf_baseline": [*p.get("fit", []), *p.get("baseline", [])]}
     pre_ckpt = runs / "ndcf_cpu_pretrain" / "checkpoint.pt"
     if not pre_ckpt.is_file():
         t = time.perf_counter()
-        _fit(["model=ndcf", "experiment=ndcf_pretrain_cpu", *common, f"run_dir={pre_ckpt.parent}",
+        _fit(["model=ndcf", "experiment=ndcf_pretrain_cpu", *common, f"run_dir={pre_ckpt.parent}", *tiny["ndcf"],
               f"trainer.max_epochs={p['pretrain_epochs']}"])
         times["pretrain"] = time.perf_counter() - t
     # NDCF and the baselines train two at a time, one core and one thread each, for the same
@@ -119,7 +140,10 @@ def main(argv=None) -> int:
 
     def run_job(name: str) -> None:
         run_dir, minutes, over = jobs_[name]
-        over = [*over, f"++trainer.max_time={_hms(minutes)}"]  # ++: set whether or not the preset has one
+        if p.get("in_process"):  # the tiny preset: a few epochs (its own overrides), not a time budget
+            over = [*over, *tiny[over[0].split("=", 1)[1]]]
+        else:
+            over = [*over, f"++trainer.max_time={_hms(minutes)}"]  # ++: set whether or not the preset has one
         done = (run_dir / "eval" / "metrics.json").is_file()
         last = run_dir / "lightning" / "last.ckpt"
         if done and not trained_to_budget(name):
@@ -134,7 +158,9 @@ def main(argv=None) -> int:
             return
         own_seed = any(o.startswith("seed=") for o in over)  # a variant's own seed wins over --seed
         common_ = [c for c in common if not (own_seed and c.startswith("seed="))]
-        if _fit_in_subprocess(run_dir, [*over, *common_, *evals]) != 0:
+        if p.get("in_process"):
+            _fit([*over, *common_, *evals, f"run_dir={run_dir}"])
+        elif _fit_in_subprocess(run_dir, [*over, *common_, *evals]) != 0:
             failed.append(f"{name} training failed: see {run_dir / 'fit.log'}")
 
     def run_slot(names: tuple[str, ...]) -> None:
@@ -152,7 +178,11 @@ def main(argv=None) -> int:
     else:  # an extra already trained (an earlier --extras run) is still reported
         jobs_ = {k: v for k, v in jobs_.items() if k not in EXTRAS or (v[0] / "eval" / "metrics.json").is_file()}
     for wave in waves:
-        _in_parallel([lambda slot=slot: run_slot(slot) for slot in wave])
+        if p.get("in_process"):  # one fit at a time in this process
+            for slot in wave:
+                run_slot(slot)
+        else:
+            _in_parallel([lambda slot=slot: run_slot(slot) for slot in wave])
         if failed:
             raise SystemExit("; ".join(failed))
     if time.perf_counter() - t > 60:
@@ -459,7 +489,8 @@ def _write_doc(path: Path, args, p, manifest, results, times, figs: Path, code_s
     lines = [
         "# NDCF on FEM presses (thesis ch. IV), CPU preset",
         "",
-        f"_Written by `python scripts/results_ndcf.py --preset {args.preset}` at git revision `{_git_rev()}`, "
+        "_Written by `python scripts/results_ndcf.py "
+        + ("--quick" if args.preset == "tiny" else f"--preset {args.preset}") + f"` at git revision `{_git_rev()}`, "
         f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
         "",
         "## Result",

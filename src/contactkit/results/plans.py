@@ -10,6 +10,25 @@ PRESETS = {
             "snapshot_minutes": 5, "contact_snapshot_minutes": 3, "limit": None},
     "quick": {"presses": 12, "rotations": 2, "pretrain_epochs": 2, "train_minutes": 1.5, "contact_minutes": 0.5,
               "snapshot_minutes": 0.3, "contact_snapshot_minutes": 0.2, "limit": 3},
+    # --quick: end to end in seconds on tiny data (a test runs it); the figures mean nothing. Three coarse presses
+    # (one each in train, val and test, by name; none pruned), one rotation copy, narrow networks trained a few steps in this process,
+    # a weight snapshot after every step, one press per evaluation and a two-setting inference grid.
+    "tiny": {"presses": 3, "rotations": 1, "pretrain_epochs": 4, "train_minutes": 0.0, "contact_minutes": 0.0,
+             "snapshot_minutes": 1e-9, "contact_snapshot_minutes": 1e-9, "limit": 1, "in_process": True,
+             "generate": ["workers=0", "+generate.press.terrain_cell=0.004"],
+             "label": ["workers=0", "ndcf_label.params.n_query=4000", "ndcf_label.params.n_surface=3000",
+                       "ndcf_label.params.n_nominal=2000", "samples.min_contact_area=1e-8",
+                       "+samples.split.holdout.val=[press_00001]", "+samples.split.holdout.test=[press_00002]"],
+             "fit": ["++trainer.max_epochs=1", "batch_size=2", "++trainer.max_time=null", "++trainer.log_every_n_steps=1"],
+             "ndcf": ["++model.n_query=256", "++model.n_surface=128", "++model.n_nominal=256", 
+ "++model.hyper_hidden=[16]",
+                      "++model.contact_partial=128", "++model.normalize_wrench=false", "++eval.limit=1", "++eval.resolution=24", "++eval.steps=5",
+                      "++eval.patch_samples=2000", "++eval.n_partial=256", "++eval.select_eps=[0.0,0.3]"],
+             "baseline": ["++model.n_partial=128", "++model.encoder_widths=[16,32]", "++model.bottleneck=32",
+                          "++model.decoder_hidden=[32]", "++model.n_surface_out=256", "++model.n_patch_out=32",
+                          "++model.n_surface_target=256", "++model.n_patch_target=32", "++eval.limit=1",
+                          "++eval.mesh_depth=4"],
+             "grid": {"select_eps": [0.0, 0.3], "select_eta": [1e-3], "select_steps": [5]}},
 }
 
 # stage=train variants of ours for --extras (docs/ndcf.md): name -> overrides; each is

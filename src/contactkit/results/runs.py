@@ -59,7 +59,8 @@ def in_parallel(slots) -> None:
 
 def test_eval(run_dir: Path, data: Path, p: dict) -> None:
     """Pick the run's training length on val (if not done), then evaluate its kept weights on test; an NDCF
-    run's test evaluation first picks its inference settings on val (INFERENCE_GRID). Reused when done."""
+    run's test evaluation first picks its inference settings on val (the preset's ``grid``, else
+    INFERENCE_GRID). Reused when done."""
     from contactkit.train.checkpoint import load_checkpoint
     from contactkit.train.fit import evaluate
     from contactkit.train.select import select_snapshot
@@ -67,7 +68,7 @@ def test_eval(run_dir: Path, data: Path, p: dict) -> None:
     if not (run_dir / "selected" / "selection.json").is_file():
         select_snapshot(run_dir, data, metric="patch_cd_mm2", mode="min", split="val",
                         eval_overrides={"limit": p["limit"]} if p["limit"] else None)
-    grid = INFERENCE_GRID if load_checkpoint(run_dir / "checkpoint.pt")["family"] == "ndcf" else None
+    grid = p.get("grid", INFERENCE_GRID) if load_checkpoint(run_dir / "checkpoint.pt")["family"] == "ndcf" else None
     test_file = run_dir / "selected" / "eval" / "metrics.json"
     done = json.loads(test_file.read_text()) if test_file.is_file() else None
     if done is None or (grid and "grid" not in (done.get("eps_selection") or {})):
