@@ -13,6 +13,11 @@ interval. Runs: the baseline, the reported NDCF and the ``stage=train``
 variants named in ``DEV_VARIANTS`` (``--all``: every variant of
 ``results_ndcf.TRAIN_VARIANTS`` that has been trained; slower, about 4 min a
 run on 2 cores). Evaluations are reused when done at the same settings.
+
+``--quick --work W`` (W: the work folder of ``results_ndcf.py --quick``) draws
+no dev presses: the runs are scored on the quick dataset's val presses, and the
+page is written into ``--out`` (default: W), never into docs/. The figures of a
+quick run mean nothing.
 """
 
 from __future__ import annotations
@@ -46,7 +51,11 @@ def main(argv=None) -> int:
     ap.add_argument("--all", action="store_true", help="every trained stage=train variant, not only DEV_VARIANTS")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_dev.md"))
     ap.add_argument("--out", default=None, help="write the page (ndcf_dev.md) and its figures (figures/ndcf_dev.json) into this folder instead of --doc")
+    ap.add_argument("--quick", action="store_true",
+                    help="score the runs of a results_ndcf.py --quick work folder on its own val presses (seconds)")
     args = ap.parse_args(argv)
+    if args.quick and args.out is None and args.doc == ap.get_default("doc"):
+        args.out = args.work  # never docs/ unless asked
     if args.out is not None:
         args.doc = str(Path(args.out) / "ndcf_dev.md")
     work = Path(args.work).resolve()
@@ -63,7 +72,8 @@ def main(argv=None) -> int:
     if not runs or runs[0][0] != "baseline":
         raise SystemExit(f"{work / 'runs'}: no kept baseline weights; run scripts/results_ndcf.py --preset cpu first")
     t = time.perf_counter()
-    dev = make_dev_set(work)  # the preset's generator seed: evaluations are reused by settings, not by set
+    # the preset's generator seed: evaluations are reused by settings, not by set
+    dev = work / "out" / "datasets" / "ndcf" if args.quick else make_dev_set(work)
     times = {"dev presses (generate + label)": time.perf_counter() - t}
     per: dict[str, dict] = {}
     for key, label, run_dir in runs:

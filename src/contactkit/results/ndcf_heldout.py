@@ -14,6 +14,11 @@ mean, median, per-press wins against the 4.5.1 baseline and a paired
 bootstrap interval of the difference in means.
 
 Steps are reused when their output exists, so a killed run resumes.
+
+``--quick --work W`` (W: the work folder of ``results_ndcf.py --quick``) draws
+no new presses: its runs are scored on the quick dataset's test presses, and
+the page is written into ``--out`` (default: W), never into docs/. The figures
+of a quick run mean nothing.
 """
 
 from __future__ import annotations
@@ -45,7 +50,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the generator's seed (the preset's)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_heldout.md"))
     ap.add_argument("--out", default=None, help="write the page (ndcf_heldout.md) and its figures (figures/ndcf_heldout.json) into this folder instead of --doc")
+    ap.add_argument("--quick", action="store_true",
+                    help="score the runs of a results_ndcf.py --quick work folder on its own test presses (seconds)")
     args = ap.parse_args(argv)
+    if args.quick and args.out is None and args.doc == ap.get_default("doc"):
+        args.out = args.work  # never docs/ unless asked
     if args.out is not None:
         args.doc = str(Path(args.out) / "ndcf_heldout.md")
     work = Path(args.work).resolve()
@@ -63,14 +72,18 @@ def main(argv=None) -> int:
     found = _runs(runs)
     if not any(k == "baseline" for k, _, _ in found) or not any(k == "ndcf_train" for k, _, _ in found):
         raise SystemExit(f"{runs}: no kept weights of the baseline and NDCF; run scripts/results_ndcf.py first")
-    t = time.perf_counter()
-    jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={args.presses}", f"generate.start={start}",
-                              "generate.terrain=all", f"generate.seed={args.seed}"])
-    times["generate"] = time.perf_counter() - t
-    t = time.perf_counter()
-    jobs.run("ndcf", [f"raw={raw}", f"out={out}", "samples.rotations=1", "samples.split.fractions.train=0",
-                      "samples.split.fractions.val=0", "samples.split.fractions.test=1"])
-    times["label"] = time.perf_counter() - t
+    if args.quick:  # no new presses: the quick dataset's test presses
+        data = work / "out" / "datasets" / "ndcf"
+        args.presses = len(json.loads((data / "manifest.json").read_text())["ndcf"]["trials"].get("test", []))
+    else:
+        t = time.perf_counter()
+        jobs.run("fem_generate", [f"out={raw}", f"generate.episodes={args.presses}", f"generate.start={start}",
+                                  "generate.terrain=all", f"generate.seed={args.seed}"])
+        times["generate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        jobs.run("ndcf", [f"raw={raw}", f"out={out}", "samples.rotations=1", "samples.split.fractions.train=0",
+                          "samples.split.fractions.val=0", "samples.split.fractions.test=1"])
+        times["label"] = time.perf_counter() - t
     manifest = json.loads((data / "manifest.json").read_text())
 
     per: dict[str, dict[str, dict]] = {}

@@ -26,6 +26,10 @@ prediction:
   < 1.5 mm) to the true patch. This is about the best any contact field T
   could do on that geometry, so it separates geometry error from contact
   error.
+
+``--quick --work W`` (W: the work folder of ``results_ndcf.py --quick``) reads
+that quick run's kept weights and writes the page into ``--out`` (default: W),
+never into docs/. The figures of a quick run mean nothing.
 """
 
 from __future__ import annotations
@@ -77,7 +81,11 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=None, help="the ndcf dataset (default: WORK/out/datasets/ndcf)")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_patch_analysis.md"))
     ap.add_argument("--out", default=None, help="write the page (ndcf_patch_analysis.md) and its figures (figures/ndcf_patch_analysis.json) into this folder instead of --doc")
+    ap.add_argument("--quick", action="store_true",
+                    help="the runs of a results_ndcf.py --quick work folder, page into --out (default: --work)")
     args = ap.parse_args(argv)
+    if args.quick and args.out is None and args.doc == ap.get_default("doc"):
+        args.out = args.work  # never docs/ unless asked
     if args.out is not None:
         args.doc = str(Path(args.out) / "ndcf_patch_analysis.md")
     if args.data and args.doc == ap.get_default("doc"):
