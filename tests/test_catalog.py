@@ -43,7 +43,7 @@ def _module_file(module: str) -> Path | None:
 def test_every_declared_module_exists_in_the_part_its_table_allows():
     for tname, table in _tables().items():
         assert len(table), tname
-        for name in table.names():
+        for name in table.declared():
             module = table.module_of(name)
             assert module and _module_file(module), f"{tname}[{name!r}]: no module {module!r} under src/"
             part = module.split(".")[1]
@@ -52,12 +52,12 @@ def test_every_declared_module_exists_in_the_part_its_table_allows():
         assert f.model.split(".")[1] == "models" and _module_file(f.model), f
         assert f.kind in catalog.KINDS and f.kind in catalog.SAMPLE_BUILDERS, f
         assert (SRC / "contactkit" / "configs" / "model" / f"{f.config}.yaml").is_file(), f
-    assert catalog.KINDS.names() == catalog.SAMPLE_BUILDERS.names()
+    assert catalog.KINDS.declared() == catalog.SAMPLE_BUILDERS.declared()
 
 
 def test_each_module_registers_the_names_declared_for_it():
     for tname, table in _tables().items():
-        for name in table.names():
+        for name in table.declared():  # (other tests register entries of their own at run time)
             module = table.module_of(name)
             entry = table.get(name)  # imports the module; ContactkitError if it registers nothing
             if tname == "KINDS":
@@ -97,12 +97,14 @@ def _doc_rows(section: str) -> list[list[str]]:
 
 
 def test_the_architecture_page_lists_the_catalog():
-    assert {r[0]: r[1] for r in _doc_rows("Stages")} == {n: catalog.STAGES.module_of(n) for n in catalog.STAGES}
-    assert {r[0]: r[1] for r in _doc_rows("Labelers")} == {n: catalog.LABELERS.module_of(n) for n in catalog.LABELERS}
-    assert {r[0]: r[1] for r in _doc_rows("Ingesters")} == {n: catalog.INGESTERS.module_of(n)
-                                                           for n in catalog.INGESTERS}
+    def rows(table):
+        return {n: table.module_of(n) for n in table.declared()}
+
+    assert {r[0]: r[1] for r in _doc_rows("Stages")} == rows(catalog.STAGES)
+    assert {r[0]: r[1] for r in _doc_rows("Labelers")} == rows(catalog.LABELERS)
+    assert {r[0]: r[1] for r in _doc_rows("Ingesters")} == rows(catalog.INGESTERS)
     assert {r[0]: (r[1], r[2]) for r in _doc_rows("Dataset kinds")} == {
-        n: (catalog.KINDS.module_of(n), catalog.SAMPLE_BUILDERS.module_of(n)) for n in catalog.KINDS}
+        n: (catalog.KINDS.module_of(n), catalog.SAMPLE_BUILDERS.module_of(n)) for n in catalog.KINDS.declared()}
     want = {f.name: [f.kind, f.model, f.train, f.serve or "—", f"model={f.config}"] for f in catalog.FAMILIES}
     assert {r[0]: r[1:] for r in _doc_rows("Model families")} == want
 

@@ -37,6 +37,9 @@ def test_a_declared_module_is_imported_on_first_get_and_registers_its_entry(tmp_
     assert t.get("demo")() == 42 and t.loaded("demo") is t.get("demo")
     with pytest.raises(ContactkitError, match=r"ck_plugin_silent is declared for plug-in 'silent' but registers none"):
         t.get("silent")
+    t.register("runtime", 7)  # a lab's own entry: listed, not declared
+    assert t.names() == ["demo", "runtime", "silent"] and t.declared() == ["demo", "silent"]
+    assert t.module_of("runtime") is None
     with pytest.raises(ValueError):
         t.register_lazy("x", "module:attr")
 
@@ -46,4 +49,4 @@ def test_the_dataset_pictures_and_viewers_cover_every_builtin_kind():
     from contactkit.datasets.view import VIEWERS
     from contactkit.datasets.viz import RENDERERS
 
-    assert RENDERERS.names() == KINDS.names() and VIEWERS.names() == KINDS.names()
+    assert RENDERERS.names() == KINDS.declared() and VIEWERS.names() == KINDS.declared()

@@ -97,7 +97,12 @@ class Table(Generic[T]):
         return None if entry is None or isinstance(entry, _Lazy) else entry
 
     def names(self) -> list[str]:
+        """Every name, declared or registered at run time, sorted."""
         return sorted(self._entries)
+
+    def declared(self) -> list[str]:
+        """The names declared with a module (what ships), sorted; imports nothing."""
+        return sorted(self._modules)
 
     def __contains__(self, name: object) -> bool:
         return str(name) in self._entries
