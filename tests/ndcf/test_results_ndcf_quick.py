@@ -1,6 +1,7 @@
 """The chapter IV results scripts' ``--quick`` modes end to end on real tiny data: ``results_ndcf --quick`` labels
 the shared fixture's real Drake presses and trains real tiny fits; ``ndcf_heldout``, ``ndcf_dev`` and
-``ndcf_patch_analysis --quick`` read the runs it made. Each writes its figures JSON and page through write_page."""
+``ndcf_patch_analysis --quick`` read the runs it made, ``ndcf_mirror --quick`` relabels the same presses mirrored and
+trains one tiny NDCF and baseline on them. Each writes its figures JSON and page through write_page."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 
 pytest.importorskip("pydrake")
 
-from contactkit.results import ndcf, ndcf_dev, ndcf_heldout, ndcf_patch_analysis, pages  # noqa: E402
+from contactkit.results import ndcf, ndcf_dev, ndcf_heldout, ndcf_mirror, ndcf_patch_analysis, pages, plans  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +102,28 @@ def test_patch_analysis_quick_reads_the_quick_runs(quick, tmp_path):
     assert [r["key"] for r in rows] == ["press_00002__000000"]
     assert rows[0]["baseline"] and math.isfinite(rows[0]["baseline"]["cd"])
     assert rows[0]["oracle_1.5mm"] is None or math.isfinite(rows[0]["oracle_1.5mm"]["cd"])
+
+
+def test_mirror_quick_trains_one_ndcf_and_one_baseline_on_the_mirrored_presses(quick, tmp_path):
+    made, work, _ = quick
+    assert ndcf_mirror.main(["--quick", "--work", str(work), "--data", str(made), "--out", str(tmp_path)]) == 0
+    figures = _page(tmp_path, "ndcf_mirror")
+    assert set(figures) == {"intro_0", "intro_1", "reproduce"} and "--quick" in figures["intro_0"]
+    assert "| NDCF − baseline, both on mirrored data |" in figures["intro_0"]
+    assert all(math.isfinite(x) for x in _numbers(figures["intro_0"]))
+    record = json.loads((tmp_path / "ndcf_mirror.json").read_text())
+    assert record["presses"] == {"test": 1, "heldout": 1, "dev": 1}
+    assert record["train_trials"]["train"] == 2  # the train press, its rotation copy and its mirror image
+    assert set(record["summary"]) == set(plans.MIRROR_QUICK_RUNS)
+    for row in record["summary"].values():
+        for split in ("test", "heldout", "dev"):
+            r = row[split]
+            assert math.isfinite(r["geometry_cd_mm2"]) and math.isfinite(r["iou"])
+            assert (r["patch_cd_mm2"] is None) == (r["no_patch"] == 1)
+            assert r["patch_cd_mm2"] is None or math.isfinite(r["patch_cd_mm2"])
+    assert set(record["diffs"]) == {"ndcf_mirror - baseline_mirror", "ndcf_mirror - ndcf",
+                                    "baseline_mirror - baseline"}
+    assert all(d["diff"] is None or math.isfinite(d["diff"]) for d in record["diffs"].values())
+    assert sorted(p.name for p in (work / "mirror" / "runs").iterdir()) == [
+        "ndcf_baseline_cpu_mirror", "ndcf_cpu_train_mirror"]
+    assert not (work / "dev").exists() and not (work / "heldout").exists()  # --quick draws no presses

@@ -20,6 +20,16 @@ results_ndcf_heldout.py (indices 200–349), and a dev set of new presses
 option is adopted; the test and held-out presses decide nothing.
 
 Steps are reused when their output exists, so a killed run resumes.
+
+``--quick --work W [--data D] --out DIR`` (W: the work folder of
+``results_ndcf.py --quick``; D: the folder whose raw/ holds its presses, W by
+default, as that script's ``--data``) relabels the tiny presses mirrored (the
+``tiny`` preset, one rotation copy and its mirror image), trains one NDCF
+(``stage=train`` from W's pretrained O) and one baseline on them for one epoch
+at the preset's widths, in this process, and scores these and W's two runs on
+the quick dataset's test presses (the test and held-out columns, one evaluation) and its val
+presses (the dev column): no presses are drawn. The page is written into
+``--out`` (default: W), never into docs/. The figures of a quick run mean nothing.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from .bootstrap import column as _column
 from .bootstrap import paired_ci as _paired_ci
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import BIG, DEV_PRESSES, DEV_START, PRESETS
+from .plans import MIRROR_QUICK_RUNS
 from .plans import MIRROR_RUNS as RUNS
 from .plans import hms as _hms
 from .runs import ROOT
@@ -63,18 +74,26 @@ def make_dev_set(work: Path, seed: int = 0) -> Path:
     return work / "dev" / "out" / "datasets" / "ndcf"
 
 
-def _train(work: Path, data: Path, key: str, minutes: float, seed: int) -> None:
-    """Train one mirrored run for its budget (resumed from Lightning's last.ckpt if killed)."""
+def _train(work: Path, data: Path, key: str, minutes: float, seed: int, preset: str = "cpu") -> None:
+    """Train one mirrored run for its budget (resumed from Lightning's last.ckpt if killed); the tiny preset
+    (``--quick``): for its epochs, at its widths, in this process."""
+    p = PRESETS[preset]
     _, rel, over = RUNS[key]
     run_dir = work / rel
     if (run_dir / "eval" / "metrics.json").is_file():
         return
     last = run_dir / "lightning" / "last.ckpt"
-    extra = [f"model.pretrained={work / 'runs' / 'ndcf_cpu_pretrain' / 'checkpoint.pt'}",
-             f"snapshot_minutes={PRESETS['cpu']['snapshot_minutes']}"] if over[0] == "model=ndcf" else \
-        [f"snapshot_minutes={PRESETS['cpu']['snapshot_minutes']}"]
-    over = [*over, *extra, f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={seed}",
-            f"++trainer.max_time={_hms(minutes)}", *([f"resume={last}"] if last.is_file() else [])]
+    nd = over[0] == "model=ndcf"
+    extra = [*([f"model.pretrained={work / 'runs' / 'ndcf_cpu_pretrain' / 'checkpoint.pt'}"] if nd else []),
+             f"snapshot_minutes={p['snapshot_minutes']}"]
+    over = [*over, *extra, f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={seed}"]
+    if p.get("in_process"):  # as results_ndcf.py --quick: its own epochs and widths, not a time budget
+        from .ndcf import _fit
+
+        limit = [f"++eval.limit={p['limit']}"] if p["limit"] else []
+        _fit([*over, *p.get("fit", []), *p.get("ndcf" if nd else "baseline", []), *limit, f"run_dir={run_dir}"])
+        return
+    over = [*over, f"++trainer.max_time={_hms(minutes)}", *([f"resume={last}"] if last.is_file() else [])]
     if _fit_in_subprocess(run_dir, over) != 0:
         raise SystemExit(f"{key}: training failed, see {run_dir / 'fit.log'}")
 
@@ -86,17 +105,33 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / "ndcf_mirror.md"))
     ap.add_argument("--out", default=None, help="write the page (ndcf_mirror.md) and its figures (figures/ndcf_mirror.json) into this folder instead of --doc")
+    ap.add_argument("--quick", action="store_true",
+                    help="mirror the presses of a results_ndcf.py --quick work folder, one tiny NDCF and baseline "
+                         "fit, scored on its test and val presses (seconds)")
+    ap.add_argument("--data", default=None,
+                    help="a folder whose raw/ holds the presses (default: --work; results_ndcf.py's --data)")
     args = ap.parse_args(argv)
+    if args.quick and args.out is None and args.doc == ap.get_default("doc"):
+        args.out = args.work  # never docs/ unless asked
     if args.out is not None:
         args.doc = str(Path(args.out) / "ndcf_mirror.md")
     work = Path(args.work).resolve()
-    p = PRESETS["cpu"]
-    held = work / "heldout" / "out" / "datasets" / "ndcf"
-    for key, (_, rel, over) in RUNS.items():
+    raw = (Path(args.data).resolve() if args.data else work) / "raw"
+    preset = "tiny" if args.quick else "cpu"
+    p = PRESETS[preset]
+    runs = {k: RUNS[k] for k in MIRROR_QUICK_RUNS} if args.quick else RUNS
+    unmirrored = work / "out" / "datasets" / "ndcf"
+    # --quick draws no presses: the quick dataset's test presses stand for the held-out ones (the test column's
+    # rows, not evaluated again), its val presses for the dev set
+    held = unmirrored if args.quick else work / "heldout" / "out" / "datasets" / "ndcf"
+    first = "results_ndcf.py --quick" if args.quick else "results_ndcf.py --preset cpu --extras"
+    for key, (_, rel, over) in runs.items():
         if over is None and not (work / rel / "selected" / "eval" / "metrics.json").is_file():
-            raise SystemExit(f"{work / rel}: no kept weights; run scripts/results_ndcf.py --preset cpu --extras first")
+            raise SystemExit(f"{work / rel}: no kept weights; run scripts/{first} first")
     if not (held / "manifest.json").is_file():
         raise SystemExit(f"{held}: no held-out presses; run scripts/results_ndcf_heldout.py first")
+    if not raw.is_dir():
+        raise SystemExit(f"{raw}: no presses to mirror (--data: the folder whose raw/ holds them)")
     times: dict[str, float] = {}
 
     import torch
@@ -105,36 +140,43 @@ def main(argv=None) -> int:
     from contactkit.pipeline import jobs
 
     t = time.perf_counter()
-    jobs.run("ndcf", [f"raw={work / 'raw'}", f"out={work / 'mirror' / 'out'}", f"samples.rotations={p['rotations']}",
-                      "samples.mirror=true"])
+    jobs.run("ndcf", [f"raw={raw}", f"out={work / 'mirror' / 'out'}", f"samples.rotations={p['rotations']}",
+                      "samples.mirror=true", *p.get("label", [])])
     data = work / "mirror" / "out" / "datasets" / "ndcf"
-    dev = make_dev_set(work, args.seed)
+    dev = unmirrored if args.quick else make_dev_set(work, args.seed)
     times["data (mirrored copies, dev presses)"] = time.perf_counter() - t
 
     # Two at a time, one thread each, as results_ndcf.py: two NDCF runs one after the other, beside the baseline
     # and then the third.
     t = time.perf_counter()
     nd_minutes = p["train_minutes"] - p["contact_minutes"]
-    slots = [lambda: [_train(work, data, k, nd_minutes, args.seed) for k in ("ndcf_mirror", "ndcf_ema_mirror")],
-             lambda: [_train(work, data, "baseline_mirror", p["train_minutes"], args.seed),
-                      _train(work, data, "ndcf_wrenchline_mirror", nd_minutes, args.seed)]]
-    _in_parallel(slots)
+    if args.quick:  # one fit at a time in this process
+        for key in ("ndcf_mirror", "baseline_mirror"):
+            _train(work, data, key, nd_minutes, args.seed, preset)
+    else:
+        slots = [lambda: [_train(work, data, k, nd_minutes, args.seed) for k in ("ndcf_mirror", "ndcf_ema_mirror")],
+                 lambda: [_train(work, data, "baseline_mirror", p["train_minutes"], args.seed),
+                          _train(work, data, "ndcf_wrenchline_mirror", nd_minutes, args.seed)]]
+        _in_parallel(slots)
     if time.perf_counter() - t > 60:
         times["train (two at a time)"] = time.perf_counter() - t
 
     per: dict[str, dict] = {}
-    for key, (_, rel, over) in RUNS.items():
+    for key, (_, rel, over) in runs.items():
         t = time.perf_counter()
         run_dir = work / rel
-        _test_eval(run_dir, data if over else work / "out" / "datasets" / "ndcf", p)
+        _test_eval(run_dir, data if over else unmirrored, p)
+        sets = (("dev", dev, "val"),) if args.quick else (("heldout", held, "test"), ("dev", dev, "val"))
         per[key] = {name: {r["key"]: r for r in _eval_at_picked(run_dir / "selected", d, split, f"eval_{name}")[1]}
-                    for name, d, split in (("heldout", held, "test"), ("dev", dev, "val"))}
+                    for name, d, split in sets}
         per[key]["test"] = {r["key"]: r for r in json.loads((run_dir / "selected" / "eval" / "trials.json")
                                                             .read_text())}
+        if args.quick:  # the held-out presses are the test press, evaluated once (rotation copy 0 of each)
+            per[key]["heldout"] = {k: r for k, r in per[key]["test"].items() if k.endswith("__000000")}
         per[key]["picked"] = _picked(run_dir)
         if time.perf_counter() - t > 60:
             times[f"select + eval ({key})"] = time.perf_counter() - t
-    _write_doc(Path(args.doc), work, data, dev, per, times)
+    _write_doc(Path(args.doc), work, data, dev, per, times, quick=args.quick)
     print(f"wrote {args.doc}")
     return 0
 
@@ -143,21 +185,33 @@ def _col(per: dict, key: str, split: str, metric: str, keys: list[str]) -> np.nd
     return _column(per[key][split], keys, metric)
 
 
-def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: dict) -> None:
+def _mean(v: np.ndarray, how=np.mean) -> float | None:
+    """``how`` of the defined values (None when there are none: a run that predicted no patch anywhere)."""
+    v = v[~np.isnan(v)]
+    return float(how(v)) if len(v) else None
+
+
+def _f(v: float | None, nd: int = 2, sign: str = "") -> str:
+    return "–" if v is None else f"{v:{sign}.{nd}f}"
+
+
+def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: dict, quick: bool = False) -> None:
+    """The page and its record from the per-press rows of the runs in ``per`` (those of MIRROR_RUNS it has)."""
+    runs = {k: v for k, v in RUNS.items() if k in per}
     man = json.loads((data / "manifest.json").read_text())
     dev_man = json.loads((dev / "manifest.json").read_text())
     keys = {s: sorted(per["baseline"][s]) for s in ("test", "heldout", "dev")}
     n = {s: len(v) for s, v in keys.items()}
     summary: dict[str, dict] = {}
-    for key in RUNS:
+    for key in runs:
         row = {}
         for s in ("test", "heldout", "dev"):
             patch = _col(per, key, s, "patch_cd_mm2", keys[s])
             ok = ~np.isnan(patch)
-            row[s] = {"patch_cd_mm2": float(np.mean(patch[ok])), "patch_cd_median": float(np.median(patch[ok])),
+            row[s] = {"patch_cd_mm2": _mean(patch), "patch_cd_median": _mean(patch, np.median),
                       "patch_cd_over_50": int(np.sum(patch[ok] > BIG)), "no_patch": int(np.sum(~ok)),
-                      "geometry_cd_mm2": float(np.nanmean(_col(per, key, s, "geometry_cd_mm2", keys[s]))),
-                      "iou": float(np.nanmean(_col(per, key, s, "iou", keys[s])))}
+                      "geometry_cd_mm2": _mean(_col(per, key, s, "geometry_cd_mm2", keys[s])),
+                      "iou": _mean(_col(per, key, s, "iou", keys[s]))}
         ch = per[key]["picked"]
         row["settings"] = {k: ch.get(k) for k in ("eps", "eta", "steps") if ch.get(k) is not None}
         row["val_patch_cd_mm2"] = _val_figure(work / RUNS[key][1])  # as ndcf.md reports it
@@ -168,9 +222,13 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
     lines = [
         "# NDCF and the baseline on mirrored presses (`samples.mirror=true`)",
         "",
-        f"_Written by `python scripts/results_ndcf_mirror.py` at git revision `{_git_rev()}`, "
-        f"{time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
+        f"_Written by `python scripts/results_ndcf_mirror.py{' --quick' if quick else ''}` at git revision "
+        f"`{_git_rev()}`, {time.strftime('%Y-%m-%d')}; 2-core CPU, no GPU._",
         "",
+        *(["A quick run (`--quick`): the tiny presses of `results_ndcf.py --quick` mirrored, one NDCF and one "
+           "baseline trained one epoch at the tiny preset's widths; the test and held-out columns are the quick "
+           "dataset's test presses, the dev column its val presses (none drawn). Its figures mean nothing; the "
+           "text below is the documented run's.", ""] if quick else []),
         "The preset's presses with each of the 4 rotation copies also mirrored in E's y-z plane "
         f"([ndcf.md](../ndcf.md), dataset kind `ndcf`): {trials.get('train', 0)} train trials from the same "
         "142 presses (the preset has 568). NDCF (`stage=train`, the same pretrained O, 30 min; the thesis's "
@@ -188,14 +246,13 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         f"held-out > {BIG:g} | held-out deformed CD / IoU |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for key, (label, _, over) in RUNS.items():
+    for key, (label, _, over) in runs.items():
         r = summary[key]
+        h = r["heldout"]
         lines.append(f"| {label} | {'mirrored' if over else 'rotations only'} | {_fmt_settings(r['settings'])} | "
-                     f"{r['val_patch_cd_mm2']:.2f} | {r['test']['patch_cd_mm2']:.2f} | "
-                     f"{r['dev']['patch_cd_mm2']:.2f} | "
-                     f"{r['heldout']['patch_cd_mm2']:.2f} ({r['heldout']['patch_cd_median']:.2f}) | "
-                     f"{r['heldout']['patch_cd_over_50']} | {r['heldout']['geometry_cd_mm2']:.3f} / "
-                     f"{r['heldout']['iou']:.3f} |")
+                     f"{_f(r['val_patch_cd_mm2'])} | {_f(r['test']['patch_cd_mm2'])} | "
+                     f"{_f(r['dev']['patch_cd_mm2'])} | {_f(h['patch_cd_mm2'])} ({_f(h['patch_cd_median'])}) | "
+                     f"{h['patch_cd_over_50']} | {_f(h['geometry_cd_mm2'], 3)} / {_f(h['iou'], 3)} |")
     # Paired intervals on the dev + held-out presses together (235 presses, none used for a choice but dev's).
     pairs = [("ndcf_mirror", "baseline_mirror", "NDCF − baseline, both on mirrored data"),
              ("ndcf_ema_mirror", "baseline_mirror", "NDCF (EMA) − baseline, both on mirrored data"),
@@ -203,6 +260,7 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
              ("ndcf_mirror", "ndcf", "NDCF mirrored − NDCF rotations only"),
              ("ndcf_wrenchline_mirror", "ndcf_wrenchline", "NDCF (wrench-line T) mirrored − rotations only"),
              ("baseline_mirror", "baseline", "baseline mirrored − baseline rotations only")]
+    pairs = [(a, b, label) for a, b, label in pairs if a in runs and b in runs]
     lines += ["", "Paired differences in patch CD, mean over the dev and held-out presses together "
               f"({n['dev'] + n['heldout']}), with a 95 % bootstrap interval (10 000 resamples of the presses):", "",
               "| difference | mean | 95 % interval |", "|---|---|---|"]
@@ -211,37 +269,61 @@ def _write_doc(path: Path, work: Path, data: Path, dev: Path, per: dict, times: 
         va = np.concatenate([_col(per, a, s, "patch_cd_mm2", keys[s]) for s in ("dev", "heldout")])
         vb = np.concatenate([_col(per, b, s, "patch_cd_mm2", keys[s]) for s in ("dev", "heldout")])
         m = ~np.isnan(va) & ~np.isnan(vb)
+        if not m.any():  # no press where both predicted a patch (a quick run's tiny fits)
+            diffs[f"{a} - {b}"] = {"diff": None, "ci95": None, "presses": 0}
+            lines.append(f"| {label} | – | – |")
+            continue
         d, lo, hi = _paired_ci(va[m], vb[m])
         diffs[f"{a} - {b}"] = {"diff": d, "ci95": [lo, hi], "presses": int(m.sum())}
         lines.append(f"| {label} | {d:+.2f} | [{lo:+.2f}, {hi:+.2f}] |")
     s = summary
-    best_nd = min(("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror"),
-                  key=lambda k: s[k]["dev"]["patch_cd_mm2"])
-    adopted = s[best_nd]["dev"]["patch_cd_mm2"] < s["baseline_mirror"]["dev"]["patch_cd_mm2"]
-    gain = {k: s[k]["dev"]["patch_cd_mm2"] - s[k.replace("_mirror", "")]["dev"]["patch_cd_mm2"]
-            for k in ("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror", "baseline_mirror")}
+    inf = float("inf")
+
+    def dev_cd(k: str) -> float:
+        v = s[k]["dev"]["patch_cd_mm2"]
+        return inf if v is None else v
+
+    def minus(a: float | None, b: float | None) -> float | None:
+        return None if a is None or b is None else a - b
+
+    best_nd = min((k for k in ("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror") if k in runs), key=dev_cd)
+    adopted = dev_cd(best_nd) < dev_cd("baseline_mirror")
+    gain = {k: minus(s[k]["dev"]["patch_cd_mm2"], s[k.replace("_mirror", "")]["dev"]["patch_cd_mm2"])
+            for k in ("ndcf_mirror", "ndcf_ema_mirror", "ndcf_wrenchline_mirror", "baseline_mirror")
+            if k in runs and k.replace("_mirror", "") in runs}
+    named = {"ndcf_mirror": "NDCF", "ndcf_ema_mirror": "NDCF with EMA",
+             "ndcf_wrenchline_mirror": "NDCF with the wrench-line T", "baseline_mirror": "the baseline"}
+    changes = []
+    for k, g in gain.items():
+        u = k.replace("_mirror", "")
+        shown = k in ("ndcf_mirror", "baseline_mirror")  # the before → after of the reported pair
+        changes.append(f"of {named[k]} by {_f(g, 1, '+')}" + (" mm²" if not changes else "")
+                       + (f" ({_f(s[u]['dev']['patch_cd_mm2'], 1)} → {_f(s[k]['dev']['patch_cd_mm2'], 1)})"
+                          if shown else ""))
+    bm = s["baseline_mirror"]
+    val_dev = []
+    for label, m, u in (("NDCF", "ndcf_mirror", "ndcf"), ("with EMA", "ndcf_ema_mirror", "ndcf_ema"),
+                        ("with the wrench-line T", "ndcf_wrenchline_mirror", "ndcf_wrenchline"),
+                        ("the baseline", "baseline_mirror", "baseline")):
+        if m not in runs or u not in runs:
+            continue
+        vm, vu, dm, du = (s[m]["val_patch_cd_mm2"], s[u]["val_patch_cd_mm2"], s[m]["dev"]["patch_cd_mm2"],
+                          s[u]["dev"]["patch_cd_mm2"])
+        order = "" if None in (vm, vu, dm, du) else \
+            " (" + ("the same order" if (vm < vu) == (dm < du) else "opposite orders") + ")"
+        val_dev.append(f"{label} {_f(vm, 1)} against {_f(vu, 1)} on val, {_f(dm, 1)} against {_f(du, 1)} on dev"
+                       + order)
     lines += [
         "", HAND_START, "Reading:", "",
-        f"- Mirroring changes the dev patch CD (negative: better) of NDCF by {gain['ndcf_mirror']:+.1f} mm² "
-        f"({s['ndcf']['dev']['patch_cd_mm2']:.1f} → {s['ndcf_mirror']['dev']['patch_cd_mm2']:.1f}), of NDCF with "
-        f"EMA by {gain['ndcf_ema_mirror']:+.1f}, of NDCF with the wrench-line T by "
-        f"{gain['ndcf_wrenchline_mirror']:+.1f}, of the baseline by {gain['baseline_mirror']:+.1f} "
-        f"({s['baseline']['dev']['patch_cd_mm2']:.1f} → {s['baseline_mirror']['dev']['patch_cd_mm2']:.1f}).",
+        "- Mirroring changes the dev patch CD (negative: better) " + ", ".join(changes) + ".",
         f"- The gap stays: on dev the best mirrored NDCF run ({RUNS[best_nd][0]}) scores "
-        f"{s[best_nd]['dev']['patch_cd_mm2']:.1f} "
-        f"against the mirrored baseline's {s['baseline_mirror']['dev']['patch_cd_mm2']:.1f}, and on the held-out "
-        f"presses {s[best_nd]['heldout']['patch_cd_mm2']:.1f} against "
-        f"{s['baseline_mirror']['heldout']['patch_cd_mm2']:.1f}, with {s[best_nd]['heldout']['patch_cd_over_50']} "
-        f"presses over {BIG:g} mm² against {s['baseline_mirror']['heldout']['patch_cd_over_50']}. NDCF's geometry "
+        f"{_f(s[best_nd]['dev']['patch_cd_mm2'], 1)} "
+        f"against the mirrored baseline's {_f(bm['dev']['patch_cd_mm2'], 1)}, and on the held-out "
+        f"presses {_f(s[best_nd]['heldout']['patch_cd_mm2'], 1)} against "
+        f"{_f(bm['heldout']['patch_cd_mm2'], 1)}, with {s[best_nd]['heldout']['patch_cd_over_50']} "
+        f"presses over {BIG:g} mm² against {bm['heldout']['patch_cd_over_50']}. NDCF's geometry "
         "lead holds on every set.",
-        "- Val (17 presses) and dev (" + str(n["dev"]) + "), mirrored against unmirrored: " + "; ".join(
-            f"{label} {s[m]['val_patch_cd_mm2']:.1f} against {s[u]['val_patch_cd_mm2']:.1f} on val, "
-            f"{s[m]['dev']['patch_cd_mm2']:.1f} against {s[u]['dev']['patch_cd_mm2']:.1f} on dev ("
-            + ("the same order" if (s[m]['val_patch_cd_mm2'] < s[u]['val_patch_cd_mm2'])
-               == (s[m]['dev']['patch_cd_mm2'] < s[u]['dev']['patch_cd_mm2']) else "opposite orders") + ")"
-            for label, m, u in (("NDCF", "ndcf_mirror", "ndcf"), ("with EMA", "ndcf_ema_mirror", "ndcf_ema"),
-                                ("with the wrench-line T", "ndcf_wrenchline_mirror", "ndcf_wrenchline"),
-                                ("the baseline", "baseline_mirror", "baseline"))) + ".",
+        "- Val (17 presses) and dev (" + str(n["dev"]) + "), mirrored against unmirrored: " + "; ".join(val_dev) + ".",
         "- " + ("Adopted: " if adopted else "Not adopted for the reported run: ") +
         ("the mirrored NDCF beats the mirrored baseline on dev." if adopted else
          "the option does not make NDCF beat the baseline trained on the same data, and the comparison of "

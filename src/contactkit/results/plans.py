@@ -87,6 +87,9 @@ MIRROR_RUNS = {
     "ndcf_wrenchline_mirror": ("NDCF, wrench-line T", "mirror/runs/ndcf_cpu_train_mirror_wrenchline",
                                [*MIRROR_NDCF, "model.contact_inputs=wrench_line"]),
 }
+# What a --quick run of the mirror page trains and reports (the tiny preset's work folder has the reported NDCF
+# and the baseline, no variants): the two unmirrored runs and the same two on the mirrored presses.
+MIRROR_QUICK_RUNS = ("baseline", "ndcf", "baseline_mirror", "ndcf_mirror")
 
 
 def kept_run_candidates(runs):
