@@ -1,6 +1,7 @@
 """Reproduce docs/results/ndcf_mirror.md: NDCF and the 4.5.1 baseline trained on mirrored presses as well.
 
     python scripts/results_ndcf_mirror.py   # after results_ndcf.py --preset cpu and results_ndcf_heldout.py (2.5 h)
+    python scripts/results_ndcf_mirror.py --quick --work W --out DIR   # after results_ndcf.py --quick (seconds)
 
 The dataset option ``samples.mirror=true`` (docs/ndcf.md) adds, to each of
 the preset's 4 rotation copies, its mirror image in E's y-z plane: the same
@@ -80,18 +81,21 @@ def _train(work: Path, data: Path, key: str, minutes: float, seed: int, preset: 
     p = PRESETS[preset]
     _, rel, over = RUNS[key]
     run_dir = work / rel
-    if (run_dir / "eval" / "metrics.json").is_file():
+    quick = p.get("in_process", False)
+    # done: evaluated after the fit; a quick fit is not (only its val-picked weights are scored)
+    if (run_dir / ("checkpoint.pt" if quick else "eval/metrics.json")).is_file():
         return
     last = run_dir / "lightning" / "last.ckpt"
     nd = over[0] == "model=ndcf"
     extra = [*([f"model.pretrained={work / 'runs' / 'ndcf_cpu_pretrain' / 'checkpoint.pt'}"] if nd else []),
              f"snapshot_minutes={p['snapshot_minutes']}"]
     over = [*over, *extra, f"data={data}", "logger=csv", "trainer.enable_progress_bar=false", f"seed={seed}"]
-    if p.get("in_process"):  # as results_ndcf.py --quick: its own epochs and widths, not a time budget
+    if quick:  # as results_ndcf.py --quick: its own epochs and widths, not a time budget
         from .ndcf import _fit
 
         limit = [f"++eval.limit={p['limit']}"] if p["limit"] else []
-        _fit([*over, *p.get("fit", []), *p.get("ndcf" if nd else "baseline", []), *limit, f"run_dir={run_dir}"])
+        _fit([*over, *p.get("fit", []), *p.get("ndcf" if nd else "baseline", []), *limit, "++eval_after_fit=false",
+              f"run_dir={run_dir}"])
         return
     over = [*over, f"++trainer.max_time={_hms(minutes)}", *([f"resume={last}"] if last.is_file() else [])]
     if _fit_in_subprocess(run_dir, over) != 0:
