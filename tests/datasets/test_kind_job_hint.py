@@ -24,10 +24,12 @@ def test_the_job_configs_declare_their_output_kinds():
     assert kinds["ft_pose"] == ["ingest"]
     assert kinds["contact_dynamics"] == ["contact_dynamics"]
     assert kinds["ndcf"] == ["ndcf"] and kinds["shear"] == ["shear"]
+    assert kinds["deformable_rigid"] == ["deformable_rigid"]
     assert not any("fem_generate" in jobs for jobs in kinds.values())  # it writes raw presses
 
 
-@pytest.mark.parametrize("family, job", [("contact_dynamics", "contact_dynamics"), ("ndcf", "ndcf")])
+@pytest.mark.parametrize("family, job", [("contact_dynamics", "contact_dynamics"), ("ndcf", "ndcf"),
+                                         ("deformable_rigid", "deformable_rigid")])
 def test_kind_mismatch_names_the_job_that_makes_the_kind(ft_pose_dataset, tmp_path, capsys, family, job):
     code = cli_main(["train", "fit", f"model={family}", f"data={ft_pose_dataset}", "trainer=cpu",
                      f"run_dir={tmp_path / 'run'}"])

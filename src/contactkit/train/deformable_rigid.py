@@ -163,6 +163,47 @@ def _force_errors(f_pred: np.ndarray, act_pred: np.ndarray, f_true: np.ndarray, 
     return vertex, net
 
 
+def block_geometry(b: Mapping[str, torch.Tensor]):
+    """The block of each window in B, from its step 0: ``real`` (N, V) bool (rows that are not padding),
+    planar vertices ``vxz_B`` (N, V, 2) = (x_B, z_B), centre of mass ``com_B`` (N, 2) and 3-D vertices
+    ``v_B`` (N, V, 3), all m."""
+    X_WE0, X_WB0 = b["X_WE"][:, 0].double(), b["X_WB"][:, 0].double()
+    n_vert = b["n_vertices"].numpy()
+    V = b["object_vertices"].shape[2]
+    real = np.arange(V)[None] < n_vert[:, None]
+    v_W = b["object_vertices"][:, 0, :, :3].double() @ X_WE0[:, :3, :3].transpose(-1, -2) + X_WE0[:, None, :3, 3]
+    v_B = ((v_W - X_WB0[:, None, :3, 3]) @ X_WB0[:, :3, :3]).numpy()
+    vxz_B = v_B[..., [0, 2]]
+    # the prism's first n/2 vertices are its polygon at y = -depth/2 (docs/deformable-rigid.md)
+    com_B = np.stack([_polygon_centroid(vxz_B[i, : max(int(n) // 2, 1)]) for i, n in enumerate(n_vert)])
+    return real, vxz_B, com_B, v_B
+
+
+def cqp_table_forces(qp: ContactQP, X_WB: torch.Tensor, X_WE: torch.Tensor, tool_point_E: torch.Tensor,
+                     tool_force_E: torch.Tensor, b: Mapping[str, torch.Tensor]):
+    """Table forces of the relaxed contact QP at every step of a batch of windows.
+
+    X_WB, X_WE: (N, T+1, 4, 4) block and wrist poses (predicted, or true for a check); tool_point_E (m),
+    tool_force_E (N): (N, T+1, 3) in each step's E; ``b`` the batch (block geometry, mass, friction).
+    Returns forces (N, T+1, V, 3) in W (0 off the table, NaN unless solved), active (N, T+1, V) bool
+    and solved (N, T+1) bool.
+    """
+    B, T1 = X_WB.shape[:2]
+    real, vxz_B, com_B, _ = block_geometry(b)
+    X_WB, X_WE = X_WB.double(), X_WE.double()
+    R = X_WB[..., :3, :3]
+    q_WB = torch.stack([X_WB[..., 0, 3], X_WB[..., 2, 3], torch.atan2(R[..., 0, 2], R[..., 0, 0])], -1).numpy()
+    p_tool = (X_WE[..., :3, :3] @ tool_point_E.double()[..., None]).squeeze(-1) + X_WE[..., :3, 3]
+    f_tool = (X_WE[..., :3, :3] @ tool_force_E.double()[..., None]).squeeze(-1)
+    rep = lambda a: np.broadcast_to(a[:, None], (B, T1) + a.shape[1:])  # noqa: E731
+    sol = qp.solve_batch(q_WB, rep(vxz_B), rep(com_B), rep(b["mass"].double().numpy()),
+                         rep(b["friction"].double().numpy()), p_tool[..., [0, 2]].numpy(),
+                         f_tool[..., [0, 2]].numpy(), vertex_mask=rep(real))
+    f = np.zeros(sol.f_W_contacts.shape[:-1] + (3,))
+    f[..., 0], f[..., 2] = sol.f_W_contacts[..., 0], sol.f_W_contacts[..., 1]
+    return f, sol.active, sol.status == int(CqpStatus.SOLVED)
+
+
 def _to_batch(samples: list[dict]) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(np.stack([s[k] for s in samples])) for k in samples[0] if not k.startswith("__")}
 
@@ -202,38 +243,18 @@ def predict_split(model: DeformableRigidModel, data, split: str, opts: Mapping[s
             1e3 * (base["X_WB"][..., :3, 3] - X_WB_true[..., :3, 3]).norm(dim=-1).numpy())
         put("rigid_block_rotation_error_deg", _rotation_deg(base["X_WB"][..., :3, :3], X_WB_true[..., :3, :3]))
 
-        # the block in B: its vertices at step 0 (E_0 -> W -> B), planar (x_B, z_B), and its centre of mass
-        n_vert = b["n_vertices"].numpy()
-        V = b["object_vertices"].shape[2]
-        real = np.arange(V)[None] < n_vert[:, None]
-        v_E = b["object_vertices"][:, 0, :, :3].double()
-        v_W = v_E @ X_WE_true[:, 0, :3, :3].transpose(-1, -2) + X_WE_true[:, 0, None, :3, 3]
-        v_B = ((v_W - X_WB_true[:, 0, None, :3, 3]) @ X_WB_true[:, 0, :3, :3]).numpy()
-        vxz_B = v_B[..., [0, 2]]
-        # the prism's first n/2 vertices are its polygon at y = -depth/2 (docs/deformable-rigid.md)
-        com_B = np.stack([_polygon_centroid(vxz_B[i, : max(int(n_vert[i]) // 2, 1)]) for i in range(B)])
+        real, vxz_B, com_B, v_B = block_geometry(b)
         # true table forces, E_i -> W with the realised wrist
-        f_true_E = b["env_forces"].double().nan_to_num(0.0)
-        f_true = (f_true_E @ X_WE_true[..., :3, :3].transpose(-1, -2)).numpy()
+        f_true = (b["env_forces"].double().nan_to_num(0.0) @ X_WE_true[..., :3, :3].transpose(-1, -2)).numpy()
         act_true = b["env_active"].numpy() & real[:, None]
-        # predicted: pose (x, z, θ) of the composed block poses, tool point and force in W
-        R = X_WB[..., :3, :3]
-        q_WB = torch.stack([X_WB[..., 0, 3], X_WB[..., 2, 3], torch.atan2(R[..., 0, 2], R[..., 0, 0])], -1).numpy()
-        p_tool = (X_WE[..., :3, :3] @ pred["tool_point"].double()[..., None]).squeeze(-1) + X_WE[..., :3, 3]
-        f_tool = (X_WE[..., :3, :3] @ pred["tool_force"].double()[..., None]).squeeze(-1)
-        rep = lambda a: np.broadcast_to(a[:, None], (B, T1) + a.shape[1:])  # noqa: E731
-        sol = qp.solve_batch(q_WB, rep(vxz_B), rep(com_B), rep(b["mass"].double().numpy()),
-                             rep(b["friction"].double().numpy()), p_tool[..., [0, 2]].numpy(),
-                             f_tool[..., [0, 2]].numpy(), vertex_mask=rep(real))
-        solved = sol.status == int(CqpStatus.SOLVED)
-        f_cqp = np.zeros(sol.f_W_contacts.shape[:-1] + (3,))
-        f_cqp[..., 0], f_cqp[..., 2] = sol.f_W_contacts[..., 0], sol.f_W_contacts[..., 1]
-        vert, net = _force_errors(np.nan_to_num(f_cqp), sol.active, f_true, act_true)
+        f_cqp, act_cqp, solved = cqp_table_forces(qp, X_WB, X_WE, pred["tool_point"], pred["tool_force"], b)
+        vert, net = _force_errors(np.nan_to_num(f_cqp), act_cqp, f_true, act_true)
         put("cqp_table_force_error_N", np.where(solved, vert, np.nan))
         put("cqp_table_net_force_error_N", np.where(solved, net, np.nan))
         put("cqp_solved_share", solved.astype(np.float64))
         if "env_forces" in pred:
             # the head's candidates that the predicted pose puts on the table
+            R = X_WB[..., :3, :3]
             v_W_pred = (torch.as_tensor(v_B)[:, None] @ R.transpose(-1, -2) + X_WB[..., None, :3, 3]).numpy()
             act_pred = (v_W_pred[..., 2] - qp.config.table_z <= threshold) & real[:, None]
             f_mlp = (pred["env_forces"].double() @ X_WE[..., :3, :3].transpose(-1, -2)).numpy()
