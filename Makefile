@@ -53,7 +53,7 @@ $(STAMP): pyproject.toml | $(PY)
 install: sysdeps $(STAMP)
 
 test: install
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 test-slow: install
 	$(PY) -m pytest -q -m slow

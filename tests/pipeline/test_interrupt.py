@@ -46,3 +46,20 @@ def test_ctrl_c_stops_the_run_and_keeps_committed_work(tmp_path, capsys):
     assert cli(["pipeline", "run", "ingest", f"raw={raw}", f"out={out}", "workers=0"]) == 0
     assert f"ingest: {4 - len(kept)} done, {len(kept)} skipped, 0 failed of 4" in capsys.readouterr().out
     assert len(_committed(out, "ingest")) == 4
+
+
+def test_a_ctrl_c_during_a_fork_is_held_and_delivered_after_it():
+    """A SIGINT that lands while the driver forks a worker would raise inside Python's at-fork hooks, which
+    ignore exceptions: the interrupt would be lost. The driver holds SIGINT for the fork; it arrives after."""
+    import pytest
+
+    from contactkit.pipeline.runner import _sigint_held
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with _sigint_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            reached.append("end of the held block")  # not interrupted in here
+        reached.append("after")  # interrupted before this line
+    assert reached == ["end of the held block"]
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())  # unblocked again

@@ -34,6 +34,7 @@ follows committed). The runner
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fcntl
 import hashlib
@@ -45,6 +46,7 @@ import re
 import shutil
 import signal
 import sys
+import threading
 import time
 import traceback
 import uuid
@@ -429,12 +431,32 @@ def _die_with_parent() -> None:
         pass
 
 
+@contextlib.contextmanager
+def _sigint_held():
+    """SIGINT held back while a child is forked, delivered when the block ends.
+
+    A Ctrl-C that lands inside ``fork()`` would raise KeyboardInterrupt in Python's at-fork hooks, which
+    ignore exceptions ("Exception ignored in _releaseLock"): the interrupt would be lost and the run go on.
+    Held, it arrives right after the fork, where the driver stops and kills its children."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _child_main(send, parent: int, stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str,
                 memory_mb: int | None) -> None:
     """The body of a local executor's child: one unit, its result pickled down ``send``."""
     # Ctrl-C reaches the whole process group: the driver stops and kills its children at once, so a child
-    # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was.
+    # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was. (It is forked with
+    # SIGINT blocked, see _sigint_held: ignoring it drops one pending, then it is unblocked.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _die_with_parent()
     if os.getppid() != parent:  # the driver died before the line above took effect
         os._exit(1)
@@ -506,7 +528,8 @@ class LocalExecutor:
                     try:
                         proc = fork.Process(target=_child_main, name=f"contactkit-{stage.name}",
                                             args=(send, os.getpid(), stage, ctx, unit, key, token, memory_mb))
-                        proc.start()
+                        with _sigint_held():
+                            proc.start()
                     except Exception as exc:  # noqa: BLE001 - no process left (EAGAIN) or memory to fork
                         recv.close()
                         yield record_failure(ctx, stage, unit, key,
