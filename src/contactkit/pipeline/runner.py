@@ -437,26 +437,27 @@ def _sigint_held():
 
     A Ctrl-C that lands inside ``fork()`` would raise KeyboardInterrupt in Python's at-fork hooks, which
     ignore exceptions ("Exception ignored in _releaseLock"): the interrupt would be lost and the run go on.
-    Held, it arrives right after the fork, where the driver stops and kills its children."""
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    Here the handler only notes it, and it is raised again after the fork, where the driver stops and kills
+    its children. (A handler rather than a signal mask: another thread would take a masked signal.)"""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    noted: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.signal(signal.SIGINT, previous)
+        if noted:
+            signal.raise_signal(signal.SIGINT)
 
 
 def _child_main(send, parent: int, stage: Stage, ctx: RunContext, unit: Unit, key: str, token: str,
                 memory_mb: int | None) -> None:
     """The body of a local executor's child: one unit, its result pickled down ``send``."""
     # Ctrl-C reaches the whole process group: the driver stops and kills its children at once, so a child
-    # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was. (It is forked with
-    # SIGINT blocked, see _sigint_held: ignoring it drops one pending, then it is unblocked.)
+    # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if hasattr(signal, "pthread_sigmask"):
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _die_with_parent()
     if os.getppid() != parent:  # the driver died before the line above took effect
         os._exit(1)
