@@ -70,6 +70,10 @@ __all__ = [
     "generate_push_episode",
     "generate_push_episode_isolated",
     "push_episode_id",
+    "PushSession",
+    "pivot_frame",
+    "arc_command",
+    "end_reason",
 ]
 
 GRAVITY = 9.81
@@ -401,12 +405,20 @@ def _action(X0: np.ndarray, X1: np.ndarray) -> np.ndarray:
     return np.r_[v, _rotvec(X0[:3, :3].T @ X1[:3, :3])]
 
 
-def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
-    """Run one push or pivot in Drake; returns the recorded steps.
+@dataclass
+class _Scene:
+    """A built episode scene: ``advance(q_from, q_to, hold)`` moves the wrist's command (x, z, angle) from
+    q_from to q_to at ``speed``/``turn_speed`` and holds it ``hold`` s; ``record(q_cmd)`` is the step's row
+    (the fields of steps.npz but ``action_E``); ``q0`` the wrist's start; ``clock['k']`` the steps taken."""
 
-    workdir: where the sponge VTK that Drake reads is written. Raises EpisodeError when Drake fails, the
-    state diverges or the block topples.
-    """
+    advance: Any
+    record: Any
+    q0: np.ndarray
+    clock: dict
+
+
+def _open_scene(cfg: PushConfig, spec: PushSpec, workdir: Path) -> "_Scene":
+    """Build the Drake scene of one episode (block at X_WB0, wrist at X_WE0, nothing simulated yet)."""
     from pydrake.common import MemoryFile
     from pydrake.geometry import (AddContactMaterial, Box, CollisionFilterDeclaration, Convex, GeometrySet,
                                   InMemoryMesh, ProximityProperties, Sphere)
@@ -416,8 +428,6 @@ def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
     from pydrake.systems.analysis import Simulator
     from pydrake.systems.framework import DiagramBuilder
 
-    t_wall = time.perf_counter()
-    eid = spec.episode_id
     s = cfg.sponge_size
     v_E, tets = cube_tet_mesh(s, cfg.cells, center=(0.0, 0.0, s / 2))
     sponge_vtk = write_vtk_tets(Path(workdir) / "sponge_nominal.vtk", v_E, tets)
@@ -461,121 +471,223 @@ def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
               ("pz", "prismatic", [0.0, 0.0, 1.0], cfg.gains_translation),
               ("ry", "revolute", [0.0, 1.0, 0.0], cfg.gains_rotation)]
     wrist = add_pd_chain(plant, joints, cfg.wrist_mass)
-    try:
-        body_id = add_welded_sponge(plant, sponge_vtk, spec.X_WE0, wrist, youngs_modulus=cfg.youngs_modulus,
-                                    poissons_ratio=cfg.poissons_ratio, mass_density=cfg.mass_density,
-                                    stiffness_damping=cfg.stiffness_damping,
-                                    friction=CoulombFriction(cfg.tool_friction, cfg.tool_friction),
-                                    size=s, cells=cfg.cells)
-        dm = plant.mutable_deformable_model()
-        plant.Finalize()
-        sponge_gid = dm.GetGeometryId(body_id)
-        scene_graph.collision_filter_manager().Apply(
-            CollisionFilterDeclaration().ExcludeBetween(GeometrySet(hull_id), GeometrySet(table_id)))
-        scene_graph.collision_filter_manager().Apply(
-            CollisionFilterDeclaration().ExcludeBetween(GeometrySet(sphere_ids), GeometrySet(sponge_gid)))
-        diagram = builder.Build()
-        sim = Simulator(diagram)
-        ctx = sim.get_mutable_context()
-        pc = plant.GetMyMutableContextFromRoot(ctx)
-        if planar is not None:
-            planar.set_translation(pc, spec.X_WB0[[0, 2], 3])
-            planar.set_rotation(pc, 0.0)
-        else:
-            plant.SetFreeBodyPose(pc, block, RigidTransform(spec.X_WB0))
-        q0 = np.array([spec.X_WE0[0, 3], spec.X_WE0[2, 3], math.pi / 2])
-        wi = wrist.model_instance()
-        plant.GetJointByName("px").set_translation(pc, q0[0])
-        plant.GetJointByName("pz").set_translation(pc, q0[1])
-        plant.GetJointByName("ry").set_angle(pc, q0[2])
-        desired = plant.get_desired_state_input_port(wi)
-        # Feed the wrist's, links' and sponge's weight forward on the z joint.
-        m_chain = cfg.wrist_mass + 2 * 0.01 + cfg.mass_density * s ** 3
-        plant.get_actuation_input_port(wi).FixValue(pc, np.array([0.0, m_chain * GRAVITY, 0.0]))
-        desired.FixValue(pc, np.r_[q0, np.zeros(3)])
-        dt = cfg.time_step
-        clock = {"k": 0}
+    body_id = add_welded_sponge(plant, sponge_vtk, spec.X_WE0, wrist, youngs_modulus=cfg.youngs_modulus,
+                                poissons_ratio=cfg.poissons_ratio, mass_density=cfg.mass_density,
+                                stiffness_damping=cfg.stiffness_damping,
+                                friction=CoulombFriction(cfg.tool_friction, cfg.tool_friction),
+                                size=s, cells=cfg.cells)
+    dm = plant.mutable_deformable_model()
+    plant.Finalize()
+    sponge_gid = dm.GetGeometryId(body_id)
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeBetween(GeometrySet(hull_id), GeometrySet(table_id)))
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeBetween(GeometrySet(sphere_ids), GeometrySet(sponge_gid)))
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    pc = plant.GetMyMutableContextFromRoot(ctx)
+    if planar is not None:
+        planar.set_translation(pc, spec.X_WB0[[0, 2], 3])
+        planar.set_rotation(pc, 0.0)
+    else:
+        plant.SetFreeBodyPose(pc, block, RigidTransform(spec.X_WB0))
+    q0 = np.array([spec.X_WE0[0, 3], spec.X_WE0[2, 3], math.pi / 2])
+    wi = wrist.model_instance()
+    plant.GetJointByName("px").set_translation(pc, q0[0])
+    plant.GetJointByName("pz").set_translation(pc, q0[1])
+    plant.GetJointByName("ry").set_angle(pc, q0[2])
+    desired = plant.get_desired_state_input_port(wi)
+    # Feed the wrist's, links' and sponge's weight forward on the z joint.
+    m_chain = cfg.wrist_mass + 2 * 0.01 + cfg.mass_density * s ** 3
+    plant.get_actuation_input_port(wi).FixValue(pc, np.array([0.0, m_chain * GRAVITY, 0.0]))
+    desired.FixValue(pc, np.r_[q0, np.zeros(3)])
+    dt = cfg.time_step
+    clock = {"k": 0}
 
-        def advance(q_from: np.ndarray, q_to: np.ndarray, hold: float) -> None:
-            dq = q_to - q_from
-            T = max(abs(dq[0]) / cfg.speed + abs(dq[1]) / cfg.speed, abs(dq[2]) / cfg.turn_speed)
-            n_move = int(math.ceil(T / dt)) if T > 0 else 0
-            vel = dq / (n_move * dt) if n_move else np.zeros(3)
-            for j in range(1, n_move + int(math.ceil(hold / dt)) + 1):
-                if j <= n_move:
-                    desired.FixValue(pc, np.r_[q_from + dq * (j / n_move), vel])
-                else:
-                    desired.FixValue(pc, np.r_[q_to, np.zeros(3)])
-                clock["k"] += 1
-                sim.AdvanceTo(clock["k"] * dt)
-
-        rows: list[dict] = []
-
-        def record(q_cmd: np.ndarray) -> dict:
-            results = plant.get_contact_results_output_port().Eval(pc)
-            X_WB = plant.EvalBodyPoseInWorld(pc, block).GetAsMatrix4()
-            V_Bd = plant.EvalBodySpatialVelocityInWorld(pc, block)
-            X_WE = plant.EvalBodyPoseInWorld(pc, wrist).GetAsMatrix4()
-            verts = np.asarray(dm.GetPositions(pc, body_id)).T.copy()
-            vspeed = np.linalg.norm(np.asarray(dm.GetVelocities(pc, body_id)).T, axis=1)
-            K = len(V_B)
-            f_env, p_env = np.zeros((K, 3)), np.zeros((K, 3))
-            p_env[:] = V_B @ X_WB[:3, :3].T + X_WB[:3, 3]
-            active = np.zeros(K, bool)
-            for i in range(results.num_point_pair_contacts()):
-                info = results.point_pair_contact_info(i)
-                pair = info.point_pair()
-                for gid, sign in ((pair.id_A, -1.0), (pair.id_B, 1.0)):
-                    if gid in sphere_index:
-                        k = sphere_index[gid]
-                        # contact_force() acts on body B: flip it when the block is A.
-                        f_env[k] += sign * np.asarray(info.contact_force())
-                        p_env[k] = np.asarray(info.contact_point())
-                        active[k] = True
-            surf = []
-            for i in range(results.num_deformable_contacts()):
-                info = results.deformable_contact_info(i)
-                ids = (info.id_A(), info.id_B())
-                if hull_id not in ids:
-                    continue
-                mesh = info.contact_mesh()
-                if not mesh.num_elements():
-                    continue
-                Fc = info.F_Ac_W()
-                # F_Ac_W acts on geometry A at the contact mesh's centroid: report it on the block.
-                sign = 1.0 if info.id_A() == hull_id else -1.0
-                surf.append((sign * np.asarray(Fc.translational()), sign * np.asarray(Fc.rotational()),
-                             np.asarray(mesh.centroid(), np.float64), float(mesh.total_area())))
-            area = sum(a for *_, a in surf)
-            if surf and area > 0:
-                p_WC = sum(p * a for _, _, p, a in surf) / area
-                f_tool = sum(f for f, *_ in surf)
-                tau_tool = sum(t + np.cross(p - p_WC, f) for f, t, p, _ in surf)
+    def advance(q_from: np.ndarray, q_to: np.ndarray, hold: float) -> None:
+        dq = q_to - q_from
+        T = max(abs(dq[0]) / cfg.speed + abs(dq[1]) / cfg.speed, abs(dq[2]) / cfg.turn_speed)
+        n_move = int(math.ceil(T / dt)) if T > 0 else 0
+        vel = dq / (n_move * dt) if n_move else np.zeros(3)
+        for j in range(1, n_move + int(math.ceil(hold / dt)) + 1):
+            if j <= n_move:
+                desired.FixValue(pc, np.r_[q_from + dq * (j / n_move), vel])
             else:
-                p_WC, f_tool, tau_tool, area = np.zeros(3), np.zeros(3), np.zeros(3), 0.0
-            g = np.array([0.0, 0.0, -spec.mass * GRAVITY])
-            p_com = X_WB[:3, :3] @ spec.com_B + X_WB[:3, 3]
-            net = f_tool + f_env.sum(axis=0) + g
-            moment = tau_tool + np.cross(p_WC - p_com, f_tool) + np.cross(p_env - p_com, f_env).sum(axis=0)
-            # A PlanarJoint carries the out-of-plane force (y) and moments (x, z): leave them out.
-            if planar is not None:
-                net, moment = net[[0, 2]], moment[[1]]
-            w_lin = np.asarray(V_Bd.translational()) + np.cross(np.asarray(V_Bd.rotational()),
-                                                                p_com - X_WB[:3, 3])
-            block_speed = float(np.linalg.norm(w_lin))
-            block_rate = float(np.linalg.norm(V_Bd.rotational()))
-            sponge_max = float(vspeed.max()) if len(vspeed) else 0.0
-            return {
-                "t_ns": int(round(clock["k"] * dt * 1e9)), "X_WE": X_WE, "X_WE_cmd": _pose(*q_cmd), "X_WB": X_WB,
-                "sponge_vertices_W": verts, "F_Bc_W": np.r_[f_tool, tau_tool], "p_WC": p_WC, "area": area,
-                "tool_contact": bool(area > 0 and np.linalg.norm(f_tool) >= cfg.contact_force_min),
-                "f_env_W": f_env, "p_env_W": p_env, "env_active": active,
-                "balance_residual_N": float(np.linalg.norm(net)),
-                "balance_residual_Nm": float(np.linalg.norm(moment)),
-                "block_speed": block_speed, "block_rate": block_rate, "sponge_speed_max": sponge_max,
-                "at_rest": bool(block_speed < cfg.rest_speed and sponge_max < cfg.rest_speed),
-            }
+                desired.FixValue(pc, np.r_[q_to, np.zeros(3)])
+            clock["k"] += 1
+            sim.AdvanceTo(clock["k"] * dt)
 
+
+    def record(q_cmd: np.ndarray) -> dict:
+        results = plant.get_contact_results_output_port().Eval(pc)
+        X_WB = plant.EvalBodyPoseInWorld(pc, block).GetAsMatrix4()
+        V_Bd = plant.EvalBodySpatialVelocityInWorld(pc, block)
+        X_WE = plant.EvalBodyPoseInWorld(pc, wrist).GetAsMatrix4()
+        verts = np.asarray(dm.GetPositions(pc, body_id)).T.copy()
+        vspeed = np.linalg.norm(np.asarray(dm.GetVelocities(pc, body_id)).T, axis=1)
+        K = len(V_B)
+        f_env, p_env = np.zeros((K, 3)), np.zeros((K, 3))
+        p_env[:] = V_B @ X_WB[:3, :3].T + X_WB[:3, 3]
+        active = np.zeros(K, bool)
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pair = info.point_pair()
+            for gid, sign in ((pair.id_A, -1.0), (pair.id_B, 1.0)):
+                if gid in sphere_index:
+                    k = sphere_index[gid]
+                    # contact_force() acts on body B: flip it when the block is A.
+                    f_env[k] += sign * np.asarray(info.contact_force())
+                    p_env[k] = np.asarray(info.contact_point())
+                    active[k] = True
+        surf = []
+        for i in range(results.num_deformable_contacts()):
+            info = results.deformable_contact_info(i)
+            ids = (info.id_A(), info.id_B())
+            if hull_id not in ids:
+                continue
+            mesh = info.contact_mesh()
+            if not mesh.num_elements():
+                continue
+            Fc = info.F_Ac_W()
+            # F_Ac_W acts on geometry A at the contact mesh's centroid: report it on the block.
+            sign = 1.0 if info.id_A() == hull_id else -1.0
+            surf.append((sign * np.asarray(Fc.translational()), sign * np.asarray(Fc.rotational()),
+                         np.asarray(mesh.centroid(), np.float64), float(mesh.total_area())))
+        area = sum(a for *_, a in surf)
+        if surf and area > 0:
+            p_WC = sum(p * a for _, _, p, a in surf) / area
+            f_tool = sum(f for f, *_ in surf)
+            tau_tool = sum(t + np.cross(p - p_WC, f) for f, t, p, _ in surf)
+        else:
+            p_WC, f_tool, tau_tool, area = np.zeros(3), np.zeros(3), np.zeros(3), 0.0
+        g = np.array([0.0, 0.0, -spec.mass * GRAVITY])
+        p_com = X_WB[:3, :3] @ spec.com_B + X_WB[:3, 3]
+        net = f_tool + f_env.sum(axis=0) + g
+        moment = tau_tool + np.cross(p_WC - p_com, f_tool) + np.cross(p_env - p_com, f_env).sum(axis=0)
+        # A PlanarJoint carries the out-of-plane force (y) and moments (x, z): leave them out.
+        if planar is not None:
+            net, moment = net[[0, 2]], moment[[1]]
+        w_lin = np.asarray(V_Bd.translational()) + np.cross(np.asarray(V_Bd.rotational()),
+                                                            p_com - X_WB[:3, 3])
+        block_speed = float(np.linalg.norm(w_lin))
+        block_rate = float(np.linalg.norm(V_Bd.rotational()))
+        sponge_max = float(vspeed.max()) if len(vspeed) else 0.0
+        return {
+            "t_ns": int(round(clock["k"] * dt * 1e9)), "X_WE": X_WE, "X_WE_cmd": _pose(*q_cmd), "X_WB": X_WB,
+            "sponge_vertices_W": verts, "F_Bc_W": np.r_[f_tool, tau_tool], "p_WC": p_WC, "area": area,
+            "tool_contact": bool(area > 0 and np.linalg.norm(f_tool) >= cfg.contact_force_min),
+            "f_env_W": f_env, "p_env_W": p_env, "env_active": active,
+            "balance_residual_N": float(np.linalg.norm(net)),
+            "balance_residual_Nm": float(np.linalg.norm(moment)),
+            "block_speed": block_speed, "block_rate": block_rate, "sponge_speed_max": sponge_max,
+            "at_rest": bool(block_speed < cfg.rest_speed and sponge_max < cfg.rest_speed),
+        }
+
+    return _Scene(advance=advance, record=record, q0=q0, clock=clock)
+
+
+def pivot_frame(spec: PushSpec, X_WB: np.ndarray, q_cmd: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """The pivot of a pivot episode at block pose ``X_WB``: its (x, z) in W, the distance of the wrist
+    command ``q_cmd`` (x, z, angle) from it and the unit direction (x, z) from the pivot to the wrist."""
+    P = spec.polygon_B
+    pv = X_WB[:3, :3] @ np.array([P[spec.pivot_vertex, 0], 0.0, P[spec.pivot_vertex, 1]]) + X_WB[:3, 3]
+    pivot = pv[[0, 2]]
+    r0 = q_cmd[:2] - pivot
+    return pivot, float(np.linalg.norm(r0)), r0 / np.linalg.norm(r0)
+
+
+def arc_command(pivot: np.ndarray, u0: np.ndarray, d: float, phi: float) -> np.ndarray:
+    """The wrist command (x, z, angle) at arc angle ``phi`` about ``pivot``, at distance ``d`` along ``u0``
+    turned by ``phi`` (the pivot policy's arc; ``phi = 0`` is the nominal pose after the press)."""
+    # Arc about the pivot (W's y axis through it): a positive angle about +y lifts the near side.
+    cph, sph = math.cos(phi), math.sin(phi)
+    # Ry(phi) acting on (x, z): x' = x cos + z sin, z' = −x sin + z cos.
+    r = d * np.array([u0[0] * cph + u0[1] * sph, -u0[0] * sph + u0[1] * cph])
+    return np.r_[pivot + r, math.pi / 2 + phi]
+
+
+def end_reason(cfg: PushConfig, spec: PushSpec, row: dict) -> str | None:
+    """Why an episode ends after the recorded step ``row`` (contact_lost, left_table, tipping_point), or None."""
+    P = spec.polygon_B
+    com_x = (row["X_WB"][:3, :3] @ spec.com_B + row["X_WB"][:3, 3])[0]
+    if not row["tool_contact"]:
+        return "contact_lost"
+    if abs(com_x) > cfg.table_half_extent:
+        return "left_table"
+    if spec.primitive == "pivot":
+        pv = row["X_WB"][:3, :3] @ np.array([P[spec.pivot_vertex, 0], 0.0, P[spec.pivot_vertex, 1]])
+        if com_x >= pv[0] + row["X_WB"][0, 3] - cfg.tip_margin:
+            return "tipping_point"
+    return None
+
+
+class PushSession:
+    """One episode's Drake scene driven a step at a time (closed loop): the scene, press and step of
+    :func:`simulate_push`, with the wrist commands chosen by the caller.
+
+    ``press()`` lets the block settle, presses the wrist ``spec.gap + spec.press`` along +x and returns
+    step 0's row; ``move(q_next)`` moves the wrist command (x, z, angle in W) from the last one to
+    ``q_next`` at ``speed``/``turn_speed``, holds ``settle`` and returns the step's row. A row holds the
+    fields of steps.npz but ``action_E``, as :func:`simulate_push` records them (tool force ``F_Bc_W``, the
+    table's vertex forces ``f_env_W``, ...). Drake failures, divergence and toppling raise EpisodeError;
+    :func:`end_reason` says when the scripted episode would stop. Rows are kept in ``rows``.
+    """
+
+    def __init__(self, cfg: PushConfig, spec: PushSpec, workdir: Path):
+        self.cfg, self.spec = cfg, spec
+        self.rows: list[dict] = []
+        self.q_cmd: np.ndarray | None = None
+        self._scene = self._drake(lambda: _open_scene(cfg, spec, workdir))
+
+    def _drake(self, fn):
+        try:
+            return fn()
+        except RuntimeError as exc:
+            raise EpisodeError(f"{self.spec.episode_id}: Drake simulation failed: {str(exc).splitlines()[0]}") \
+                from exc
+
+    def press(self) -> dict:
+        if self.rows:
+            raise ContactkitError(f"{self.spec.episode_id}: press() once, before any move()")
+        sc, cfg, spec = self._scene, self.cfg, self.spec
+        q_cmd = sc.q0 + [spec.gap + spec.press, 0.0, 0.0]
+        self._drake(lambda: (sc.advance(sc.q0, sc.q0, cfg.block_settle), sc.advance(sc.q0, q_cmd, cfg.settle)))
+        return self._keep(q_cmd)
+
+    def move(self, q_next) -> dict:
+        if not self.rows:
+            raise ContactkitError(f"{self.spec.episode_id}: press() before move()")
+        q_next = np.asarray(q_next, np.float64).reshape(3)
+        if not np.all(np.isfinite(q_next)):
+            raise ContactkitError(f"{self.spec.episode_id}: wrist command must be finite, got {q_next}")
+        self._drake(lambda: self._scene.advance(self.q_cmd, q_next, self.cfg.settle))
+        return self._keep(q_next)
+
+    def _keep(self, q_cmd: np.ndarray) -> dict:
+        row = self._drake(lambda: self._scene.record(q_cmd))
+        self.q_cmd = q_cmd
+        self.rows.append(row)
+        _check(self.cfg, self.spec, row, len(self.rows) - 1)
+        return row
+
+    @property
+    def sim_steps(self) -> int:
+        return int(self._scene.clock["k"])
+
+
+def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
+    """Run one push or pivot in Drake; returns the recorded steps.
+
+    workdir: where the sponge VTK that Drake reads is written. Raises EpisodeError when Drake fails, the
+    state diverges or the block topples.
+    """
+    t_wall = time.perf_counter()
+    eid = spec.episode_id
+    rows: list[dict] = []
+    try:
+        scene = _open_scene(cfg, spec, workdir)
+        advance, record, q0, clock = scene.advance, scene.record, scene.q0, scene.clock
         # The block settles on its spheres, then the wrist moves in to `press` past first contact.
         advance(q0, q0, cfg.block_settle)
         q_cmd = q0 + [spec.gap + spec.press, 0.0, 0.0]
@@ -589,12 +701,8 @@ def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
         sig_t, sig_r = cfg.noise
         d = 0.0
         if spec.primitive == "pivot":
-            X_WB = rows[0]["X_WB"]
-            pv = X_WB[:3, :3] @ np.array([P[spec.pivot_vertex, 0], 0.0, P[spec.pivot_vertex, 1]]) + X_WB[:3, 3]
-            pivot = pv[[0, 2]]
-            r0 = q_cmd[:2] - pivot
-            d = float(np.linalg.norm(r0)) - spec.d_press
-            u0 = r0 / np.linalg.norm(r0)
+            pivot, reach, u0 = pivot_frame(spec, rows[0]["X_WB"], q_cmd)
+            d = reach - spec.d_press
             phi = 0.0
         end = "max_actions"
         for k in range(1, cfg.max_actions + 1):
@@ -603,28 +711,17 @@ def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:
             else:
                 # Arc about the pivot (W's y axis through it): a positive angle about +y lifts the near side.
                 phi += cfg.arc_step
-                cph, sph = math.cos(phi), math.sin(phi)
-                # Ry(phi) acting on (x, z): x' = x cos + z sin, z' = −x sin + z cos.
-                r = d * np.array([u0[0] * cph + u0[1] * sph, -u0[0] * sph + u0[1] * cph])
-                nominal = np.r_[pivot + r, math.pi / 2 + phi]
+                nominal = arc_command(pivot, u0, d, phi)
             q_next = nominal + nrng.normal(0.0, 1.0, 3) * [sig_t, sig_t, sig_r]
             advance(q_cmd, q_next, cfg.settle)
             q_cmd = q_next
             rows.append(record(q_cmd))
             row = rows[-1]
             _check(cfg, spec, row, k)
-            com_x = (row["X_WB"][:3, :3] @ spec.com_B + row["X_WB"][:3, 3])[0]
-            if not row["tool_contact"]:
-                end = "contact_lost"
+            reason = end_reason(cfg, spec, row)
+            if reason is not None:
+                end = reason
                 break
-            if abs(com_x) > cfg.table_half_extent:
-                end = "left_table"
-                break
-            if spec.primitive == "pivot":
-                pv = row["X_WB"][:3, :3] @ np.array([P[spec.pivot_vertex, 0], 0.0, P[spec.pivot_vertex, 1]])
-                if com_x >= pv[0] + row["X_WB"][0, 3] - cfg.tip_margin:
-                    end = "tipping_point"
-                    break
     except RuntimeError as exc:
         raise EpisodeError(f"{eid}: Drake simulation failed: {str(exc).splitlines()[0]}") from exc
 
