@@ -23,7 +23,7 @@ from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.sources.meta import to_plain
 from contactkit.pipeline.stages import EpisodeLabelStage, register_stage
 
-__all__ = ["DrLabelConfig", "label_push", "camera_poses_W", "face_planes", "DrLabelStage", "LABEL", "GRAVITY"]
+__all__ = ["DrLabelConfig", "label_push", "camera_poses_W", "face_planes", "block_vertex_set", "tool_cloud", "DrLabelStage", "LABEL", "GRAVITY"]
 
 LABEL = "dr"
 GRAVITY = 9.81
@@ -107,6 +107,50 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
     return matrix_to_axis_angle(R)
 
 
+def block_vertex_set(cfg: DrLabelConfig, X_WE: np.ndarray, X_WB: np.ndarray, V_B: np.ndarray, table_top: float,
+                     sphere_radius: float, mass: float):
+    """The block's vertex set at S steps (the vertex encoder's input) and gravity, from pose and geometry.
+
+    X_WE, X_WB (S, 4, 4) wrist and block poses in W; V_B (K, 3) the block's vertices in B. Returns the
+    vertices in W and in E_k (S, K, 3), their height above the table (S, K), the table-contact flag (S, K:
+    height <= ``sphere_radius`` + ``cfg.table_margin``) and m·g in E_k (S, 3).
+    """
+    from contactkit.geometry.transforms import pose_inverse
+
+    X_EW = pose_inverse(X_WE)
+    R_EW = X_EW[:, :3, :3]
+    V_W = np.einsum("sij,kj->ski", X_WB[:, :3, :3], V_B) + X_WB[:, None, :3, 3]
+    V_E = np.einsum("sij,skj->ski", R_EW, V_W) + X_EW[:, None, :3, 3]
+    height = V_W[..., 2] - table_top
+    table_contact = height <= sphere_radius + cfg.table_margin
+    g_W = np.array([0.0, 0.0, -mass * GRAVITY])
+    gravity_E = np.einsum("sij,j->si", R_EW, g_W)
+    return V_W, V_E, height, table_contact, gravity_E
+
+
+def tool_cloud(cfg: DrLabelConfig, X_EW: np.ndarray, sponge_W: np.ndarray, sponge_tri: np.ndarray,
+               block_W: np.ndarray, block_tri: np.ndarray, table_top: float, table_half: float):
+    """The tool's segmented partial cloud at one step: the virtual cameras (:func:`camera_poses_W`, aimed at
+    the sponge's centre) ray-cast against the deformed sponge, the block and the table occluding.
+
+    X_EW (4, 4) the inverse wrist pose; sponge_W (V, 3) deformed sponge vertices and sponge_tri its boundary
+    triangles; block_W (K, 3) the block's vertices in W and block_tri its triangles. Returns the points
+    (P, 3) float32 in E, each one's camera (P,) int8 and the camera poses X_EC (C, 4, 4).
+    """
+    from contactkit.geometry.transforms import transform_points
+    from contactkit.pipeline.ndcf_stages import _render_partial
+
+    top, half = table_top, table_half
+    table_v = np.array([[-half, -half, top], [half, -half, top], [half, half, top], [-half, half, top]])
+    table_f = np.array([[0, 1, 2], [0, 2, 3]])
+    occ_f = np.concatenate([block_tri, table_f + len(block_W)])
+    X_WC = camera_poses_W(cfg, sponge_W.mean(axis=0))
+    X_EC = np.einsum("ij,cjk->cik", X_EW, X_WC)
+    occ_E = transform_points(X_EW, np.concatenate([block_W, table_v]))
+    p, c = _render_partial(cfg, X_EC, transform_points(X_EW, sponge_W), sponge_tri, occ_E, occ_f)
+    return p, c, X_EC
+
+
 def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> dict:
     """Write the ``dr`` label group of one ingested push at ``dest`` (docs/deformable-rigid.md, "Labels").
 
@@ -117,7 +161,6 @@ def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> di
 
     from contactkit.geometry.tetmesh import boundary_triangles
     from contactkit.geometry.transforms import pose_inverse, transform_points
-    from contactkit.pipeline.ndcf_stages import _render_partial
 
     cfg = DrLabelConfig.from_mapping(config)
     meta = dict(group.attrs.get("episode", {}))
@@ -138,19 +181,11 @@ def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> di
     V_B = np.asarray(om["vertices"][:], np.float64)
     tris_B = np.asarray(om["triangles"][:], np.int64)
     flat, offsets = np.asarray(om["polygon_vertices"][:], np.int64), np.asarray(om["polygon_offsets"][:], np.int64)
-    K = len(V_B)
     top, half = float(props["table_top_z"]), float(props["table_half_extent"])
     mass, radius = float(props["mass"]), float(props["contact_sphere_radius"])
 
-    # Block vertices posed in W and E_k, their height above the table and the table-contact flag.
-    V_W = np.einsum("sij,kj->ski", X_WB[:, :3, :3], V_B) + X_WB[:, None, :3, 3]
-    V_E = np.einsum("sij,skj->ski", R_EW, V_W) + X_EW[:, None, :3, 3]
-    height = V_W[..., 2] - top
-    table_contact = height <= radius + cfg.table_margin
-
-    # Gravity on the block, in E_k.
-    g_W = np.array([0.0, 0.0, -mass * GRAVITY])
-    gravity_E = np.einsum("sij,j->si", R_EW, g_W)
+    # Block vertices posed in W and E_k, their height above the table and the table-contact flag; gravity.
+    V_W, V_E, height, table_contact, gravity_E = block_vertex_set(cfg, X_WE, X_WB, V_B, top, radius, mass)
 
     # Block motion k -> k+1: the origin's translation and the world rotation increment, in E_k's axes.
     delta_q = np.full((S, 6), np.nan)
@@ -191,16 +226,10 @@ def label_push(group, dest: Path, config: Mapping[str, Any] | None = None) -> di
     tets = np.asarray(group["fem_deformed/tets"][:], np.int64)
     sponge_tri = boundary_triangles(np.asarray(group["fem_nominal/vertices"][:], np.float64), tets)
     sponge_W = group["fem_deformed/vertices"]
-    table_v = np.array([[-half, -half, top], [half, -half, top], [half, half, top], [-half, half, top]])
-    table_f = np.array([[0, 1, 2], [0, 2, 3]])
-    occ_f = np.concatenate([tris_B, table_f + K])
     pts, cams, counts, X_EC_all = [], [], [], []
     for k in range(S):
-        v_W = np.asarray(sponge_W[k], np.float64)
-        X_WC = camera_poses_W(cfg, v_W.mean(axis=0))
-        X_EC = np.einsum("ij,cjk->cik", X_EW[k], X_WC)
-        occ_E = transform_points(X_EW[k], np.concatenate([V_W[k], table_v]))
-        p, c = _render_partial(cfg, X_EC, transform_points(X_EW[k], v_W), sponge_tri, occ_E, occ_f)
+        p, c, X_EC = tool_cloud(cfg, X_EW[k], np.asarray(sponge_W[k], np.float64), sponge_tri, V_W[k], tris_B,
+                                top, half)
         if not len(p):
             raise EpisodeError(f"{eid}: step {k}: the virtual cameras see none of the sponge")
         pts.append(p)

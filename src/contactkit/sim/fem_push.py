@@ -71,6 +71,8 @@ __all__ = [
     "generate_push_episode_isolated",
     "push_episode_id",
     "PushSession",
+    "wrist_pose",
+    "prism",
     "pivot_frame",
     "arc_command",
     "end_reason",
@@ -287,6 +289,11 @@ def _pose(x: float, z: float, q: float) -> np.ndarray:
     return X
 
 
+def wrist_pose(q) -> np.ndarray:
+    """X_WE (4, 4) of the wrist command q = (x, z, angle): Trans(x, 0, z) · Ry(angle)."""
+    return _pose(float(q[0]), float(q[1]), float(q[2]))
+
+
 def block_polygon(shape: str, params: Mapping[str, float]) -> np.ndarray:
     """(n, 2) polygon (x, z) of a block shape in B, counter-clockwise seen from −y, bottom edge on z = 0."""
     if shape == "rectangle":
@@ -329,6 +336,13 @@ def _prism(P: np.ndarray, depth: float) -> tuple[np.ndarray, list[list[int]]]:
     faces = [list(range(n)), list(range(2 * n - 1, n - 1, -1))]
     faces += [[i, n + i, n + (i + 1) % n, (i + 1) % n] for i in range(n)]
     return V, faces
+
+
+def prism(polygon_B: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """The block's vertices (2n, 3) in B (the order of object.vtk) and their triangles (fan of each face,
+    as the ingester triangulates object.vtk)."""
+    V, faces = _prism(np.asarray(polygon_B, np.float64), depth)
+    return V, np.asarray([[f[0], f[i], f[i + 1]] for f in faces for i in range(1, len(f) - 1)], np.int64)
 
 
 def _obj(V: np.ndarray, faces) -> str:
