@@ -368,6 +368,9 @@ def plot_errors(result: Mapping[str, Any], path: Path) -> Path:
         x = np.arange(len(m))
         ax.plot(x, m, color=color, marker="o", ms=3, label=labels[c])
         ax.fill_between(x, m - s, m + s, color=color, alpha=0.15)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trajectory step")
     ax.set_ylabel("| ‖F_env‖ − ν | (N)")
     ax.set_title(f"force tracking, {result['trials']} trial(s)", fontsize=9)
