@@ -71,6 +71,7 @@ __all__ = [
     "generate_push_episode_isolated",
     "push_episode_id",
     "PushSession",
+    "observe_row",
     "wrist_pose",
     "prism",
     "pivot_frame",
@@ -688,6 +689,37 @@ class PushSession:
     @property
     def sim_steps(self) -> int:
         return int(self._scene.clock["k"])
+
+
+def observe_row(cfg: PushConfig, spec: PushSpec, row: Mapping[str, Any], label_params: Mapping[str, Any] | None,
+                n_points: int, max_vertices: int, rng: np.random.Generator) -> dict:
+    """The chapter V model's observation of one recorded step ``row`` (a :class:`PushSession` row), made as
+    the ``dr_label`` stage and the ``deformable_rigid`` samples make it: the virtual cameras' cloud of the
+    sponge (block and table occluding) in the realised wrist frame, resampled to ``n_points``; the block's
+    vertices in that frame with their table-contact flags, padded to ``max_vertices`` by repeating vertex 0;
+    m·g in that frame. ``label_params``: the dr_label params. Returns float32 ``tool_points`` (n_points, 3),
+    ``object_vertices`` (max_vertices, 4) and ``gravity`` (3,). EpisodeError when no camera sees the sponge.
+    """
+    from contactkit.geometry.pointcloud import resample
+    from contactkit.geometry.tetmesh import boundary_triangles
+    from contactkit.geometry.transforms import pose_inverse
+    from contactkit.pipeline.dr_stages import DrLabelConfig, block_vertex_set, tool_cloud
+    from contactkit.pipeline.samples.deformable_rigid import _pad
+
+    lab = DrLabelConfig.from_mapping(label_params)
+    V_B, tris_B = prism(spec.polygon_B, cfg.depth)
+    s = cfg.sponge_size
+    v_E, tets = cube_tet_mesh(s, cfg.cells, center=(0.0, 0.0, s / 2))
+    sponge_tri = boundary_triangles(np.asarray(v_E, np.float64), np.asarray(tets, np.int64))
+    X_WE, X_WB = np.asarray(row["X_WE"], np.float64), np.asarray(row["X_WB"], np.float64)
+    V_W, V_E, _, flags, g_E = block_vertex_set(lab, X_WE[None], X_WB[None], V_B, 0.0, cfg.sphere_radius, spec.mass)
+    pts, _, _ = tool_cloud(lab, pose_inverse(X_WE), np.asarray(row["sponge_vertices_W"], np.float64), sponge_tri,
+                           V_W[0], tris_B, 0.0, cfg.table_half_extent)
+    if not len(pts):
+        raise EpisodeError(f"{spec.episode_id}: the virtual cameras see none of the sponge")
+    verts = _pad(np.concatenate([V_E, flags[..., None].astype(np.float64)], axis=-1), max_vertices, None)
+    return {"tool_points": resample(np.asarray(pts, np.float64), n_points, rng).astype(np.float32),
+            "object_vertices": verts[0].astype(np.float32), "gravity": g_E[0].astype(np.float32)}
 
 
 def simulate_push(cfg: PushConfig, spec: PushSpec, workdir: Path) -> PushResult:

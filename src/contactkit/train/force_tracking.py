@@ -13,7 +13,7 @@ same start on every trial:
 - **fixed** (the baseline): d held at its initial value d0.
 
 The observation each step is made from the simulator's current state as the labels and samples are made
-(:func:`contactkit.pipeline.dr_stages.tool_cloud` and :func:`~contactkit.pipeline.dr_stages.block_vertex_set`
+(:func:`contactkit.sim.fem_push.observe_row`: dr_stages' ``tool_cloud`` and ``block_vertex_set``
 with the checkpoint's dataset settings, the cloud resampled to ``n_points``, the vertex set padded to
 ``max_vertices``). The score is the true error |‖Σ f_env‖ − ν| at each recorded step, from Drake's contact
 forces on the block (step 0: after the press, the same for both). A trial stops early where the scripted
@@ -87,7 +87,8 @@ class ForceTrackingConfig:
 class ObservationSettings:
     """How the observation is made: the dataset's ``dr_label`` params and samples settings."""
 
-    label: Any
+    label: Mapping[str, Any]
+    """The dr_label params (camera directions, distance, size, field of view, table margin)."""
     n_points: int
     max_vertices: int
     seed: int
@@ -98,14 +99,13 @@ def observation_settings(ckpt: Mapping[str, Any]) -> ObservationSettings:
     """The observation settings of the data a checkpoint trained on (its manifest's provenance); the
     defaults of dr_label and the samples stage when that manifest is not found."""
     from contactkit.datasets.deformable_rigid import DeformableRigidDataConfig
-    from contactkit.pipeline.dr_stages import DrLabelConfig
 
     man_path = Path(str((ckpt.get("data") or {}).get("dir", ""))) / "manifest.json"
     conf, source = {}, "defaults (the training data's manifest was not found)"
     if man_path.is_file():
         conf = json.loads(man_path.read_text()).get("provenance", {}).get("config", {}) or {}
         source = "the training data's manifest"
-    label = DrLabelConfig.from_mapping((conf.get("dr_label") or {}).get("params"))
+    label = dict((conf.get("dr_label") or {}).get("params") or {})
     samples = dict(conf.get("samples") or {})
     data = DeformableRigidDataConfig.from_mapping({k: v for k, v in samples.items()
                                                     if k in {f.name for f in dataclasses.fields(DeformableRigidDataConfig)}})
@@ -113,45 +113,29 @@ def observation_settings(ckpt: Mapping[str, Any]) -> ObservationSettings:
 
 
 class _Block:
-    """The trial's block and sponge geometry (what the observation and the CQP need)."""
+    """The trial's block (what the contact QP needs)."""
 
     def __init__(self, push_cfg, spec):
-        from contactkit.geometry.tetmesh import boundary_triangles
-        from contactkit.sim.fem_mesh import cube_tet_mesh
         from contactkit.sim.fem_push import prism
 
-        self.V_B, self.tris_B = prism(spec.polygon_B, push_cfg.depth)
-        s = push_cfg.sponge_size
-        v_E, tets = cube_tet_mesh(s, push_cfg.cells, center=(0.0, 0.0, s / 2))
-        self.sponge_tri = boundary_triangles(np.asarray(v_E, np.float64), np.asarray(tets, np.int64))
+        self.V_B, _ = prism(spec.polygon_B, push_cfg.depth)
         self.mass, self.friction = float(spec.mass), float(spec.friction)
         self.com_xz = np.asarray(spec.com_B, np.float64)[[0, 2]]
-        self.radius, self.half = float(push_cfg.sphere_radius), float(push_cfg.table_half_extent)
 
 
-def observe(obs: ObservationSettings, block: _Block, row: Mapping[str, np.ndarray], step: int) -> dict[str, torch.Tensor]:
+def observe(obs: ObservationSettings, push_cfg, spec, row: Mapping[str, np.ndarray], step: int) -> dict[str, torch.Tensor]:
     """The model's input at a simulator step ``row`` (a PushSession row), batch of one: ``tool_points``
     (1, n_points, 3), ``object_vertices`` (1, max_vertices, 4), ``mass``, ``friction`` (1,), ``gravity`` (1, 3),
-    all in the realised wrist frame E_k, as the samples are made."""
-    from contactkit.geometry.pointcloud import resample
-    from contactkit.geometry.transforms import pose_inverse
-    from contactkit.pipeline.dr_stages import block_vertex_set, tool_cloud
-    from contactkit.pipeline.samples.deformable_rigid import _pad
+    all in the realised wrist frame E_k, as the samples are made (:func:`contactkit.sim.fem_push.observe_row`)."""
+    from contactkit.sim.fem_push import observe_row
 
-    X_WE, X_WB = np.asarray(row["X_WE"], np.float64), np.asarray(row["X_WB"], np.float64)
-    V_W, V_E, _, flags, g_E = block_vertex_set(obs.label, X_WE[None], X_WB[None], block.V_B, 0.0, block.radius,
-                                               block.mass)
-    pts, _, _ = tool_cloud(obs.label, pose_inverse(X_WE), np.asarray(row["sponge_vertices_W"], np.float64),
-                           block.sponge_tri, V_W[0], block.tris_B, 0.0, block.half)
-    if not len(pts):
-        raise EpisodeError(f"step {step}: the virtual cameras see none of the sponge")
-    cloud = resample(np.asarray(pts, np.float64), obs.n_points, np.random.default_rng([obs.seed, step]))
-    verts = _pad(np.concatenate([V_E, flags[..., None].astype(np.float64)], axis=-1), obs.max_vertices, None)
-    return {"tool_points": torch.as_tensor(cloud, dtype=torch.float32)[None],
-            "object_vertices": torch.as_tensor(verts, dtype=torch.float32),
-            "mass": torch.tensor([block.mass], dtype=torch.float32),
-            "friction": torch.tensor([block.friction], dtype=torch.float32),
-            "gravity": torch.as_tensor(g_E, dtype=torch.float32)}
+    o = observe_row(push_cfg, spec, row, obs.label, obs.n_points, obs.max_vertices,
+                    np.random.default_rng([obs.seed, step]))
+    return {"tool_points": torch.as_tensor(o["tool_points"])[None],
+            "object_vertices": torch.as_tensor(o["object_vertices"])[None],
+            "mass": torch.tensor([spec.mass], dtype=torch.float32),
+            "friction": torch.tensor([spec.friction], dtype=torch.float32),
+            "gravity": torch.as_tensor(o["gravity"])[None]}
 
 
 @torch.no_grad()
@@ -251,7 +235,8 @@ def run_trial(model, obs: ObservationSettings, cfg: ForceTrackingConfig, trial: 
                     ds = np.clip(d + offsets, d0 - cfg.max_press, d0 + cfg.max_release)
                     qs = [arc_command(pivot, u0, float(di), phi) for di in ds]
                     acts = np.stack([_action(row["X_WE"], wrist_pose(q)) for q in qs])
-                    pred = predict_candidates(model, observe(obs, block, row, k - 1), row["X_WE"], row["X_WB"], acts)
+                    batch = observe(obs, push_cfg, spec, row, k - 1)
+                    pred = predict_candidates(model, batch, row["X_WE"], row["X_WB"], acts)
                     net, _ = predicted_table_force(qp, block, pred["X_WB"].numpy(), pred["X_WE"].numpy(),
                                                    pred["tool_point"].numpy(), pred["tool_force"].numpy())
                     mag = np.linalg.norm(net, axis=-1)
@@ -320,7 +305,7 @@ def run_force_tracking(checkpoint: Path | str, trials: int = 10, out: Path | str
     result = {"checkpoint": Path(checkpoint).name, "trials": trials, "steps": cfg.steps,
               "extra_force_N": cfg.extra_force, "config": _plain(dataclasses.asdict(cfg)),
               "observation": {"source": obs.source, "n_points": obs.n_points, "max_vertices": obs.max_vertices,
-                              "camera_size": list(obs.label.camera_size)},
+                              "label_params": _plain(obs.label)},
               "error_N": {c: [_list(np.asarray(e, np.float64)) for e in v] for c, v in errors.items()},
               "per_step": per_step, "runs": [_plain(r) for r in rows]}
     if out is not None:
