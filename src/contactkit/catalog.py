@@ -117,8 +117,8 @@ FAMILIES: tuple[FamilyDecl, ...] = (
                train="contactkit.train.ndcf_baseline", config="ndcf_baseline",
                thesis="ch. IV (4.5.1): point-cloud encoder-decoder baseline"),
     FamilyDecl("deformable_rigid", kind="deformable_rigid", model="contactkit.models.deformable_rigid",
-               train="contactkit.train.deformable_rigid", config="deformable_rigid",
-               thesis="ch. V (5.3): learned motion and tool contact, relaxed CQP"),
+               train="contactkit.train.deformable_rigid", serve="contactkit.serve.family_deformable_rigid",
+               config="deformable_rigid", thesis="ch. V (5.3): learned motion and tool contact, relaxed CQP"),
 )
 
 #: The training side of each family (:class:`contactkit.train.registry.Family`), by family name.

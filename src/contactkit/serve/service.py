@@ -342,12 +342,15 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                 return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
                     out_specs or [], _bound(specs, inputs))
 
+            nan_ok = S.nan_missing_outputs(out_specs)
+
             def finish(outputs, chunked: bool = False) -> Response:
                 head = {"model": name, "version": version, "module": module}
                 if chunked:  # pieces: the compute thread lets the GIL go between them
-                    content = _dumps_outputs_chunked(head, outputs, fmt)
+                    content = _dumps_outputs_chunked(head, outputs, fmt, nan_ok)
                 else:
-                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True)})
+                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True,
+                                                                          nan_ok=nan_ok)})
                 return Response(content, media_type="application/json",
                                 headers={"X-Contactkit-Version": str(version)})
 
@@ -593,20 +596,21 @@ def _call_fields(req: Any) -> tuple[str, str]:
     return module, fmt
 
 
-def _dumps_outputs_chunked(head: dict, outputs, fmt: str) -> bytes:
+def _dumps_outputs_chunked(head: dict, outputs, fmt: str, nan_ok: frozenset[str] = frozenset()) -> bytes:
     """The predict response as :func:`_dumps` writes it, output by output and row by row, so no
-    single call holds the GIL for long. Non-finite outputs raise SchemaError as encode_outputs does."""
+    single call holds the GIL for long. Non-finite outputs raise SchemaError as encode_outputs does
+    (NaN in the ``nan_ok`` outputs is written as null)."""
     import numpy as np
 
     parts = [_dumps(head)[:-1], b',"outputs":{']
     for i, (key, value) in enumerate(outputs.items()):
         arr = np.asarray(value)
         if arr.ndim == 0 or fmt == "b64" or arr.size <= S.CHUNK_ELEMENTS:
-            enc = _dumps(S.encode_outputs({key: arr}, fmt, check_finite=True)[key])
+            enc = _dumps(S.encode_outputs({key: arr}, fmt, check_finite=True, nan_ok=nan_ok)[key])
         else:
             for row in arr:
                 if row.dtype.kind == "f" and not np.isfinite(row).all():
-                    S.encode_outputs({key: row}, fmt, check_finite=True)  # raises naming the output
+                    S.encode_outputs({key: row}, fmt, check_finite=True, nan_ok=nan_ok)  # raises naming it
             enc = b"[" + b",".join(_dumps(row.tolist()) for row in arr) + b"]"
         parts += [b"," if i else b"", _dumps(key), b":", enc]
     parts.append(b"}}")

@@ -50,12 +50,23 @@ DTYPES = ("float32", "float64", "int64", "bool")
 
 
 def tensor_spec(name: str, shape: Sequence[int | str], dtype: str = "float32", units: str = "",
-                frame: str = "", doc: str = "", optional: bool = False) -> dict[str, Any]:
-    """One input or output as the plain dict config.json stores."""
+                frame: str = "", doc: str = "", optional: bool = False, nan_missing: bool = False) -> dict[str, Any]:
+    """One input or output as the plain dict config.json stores.
+
+    nan_missing: an output whose NaN entries mean "not computed" (the service writes them as JSON null,
+    or as NaN in a b64 tensor, instead of refusing the answer); only then is the key stored."""
     if dtype not in DTYPES:
         raise SchemaError(f"tensor_spec {name}: dtype {dtype!r} is not one of {DTYPES}")
-    return {"name": name, "shape": list(shape), "dtype": dtype, "units": units, "frame": frame,
+    spec = {"name": name, "shape": list(shape), "dtype": dtype, "units": units, "frame": frame,
             "doc": doc, "optional": bool(optional)}
+    if nan_missing:
+        spec["nan_missing"] = True
+    return spec
+
+
+def nan_missing_outputs(outputs: Sequence[Mapping[str, Any]] | None) -> frozenset[str]:
+    """Names of the output specs whose NaN entries are answers ("not computed"), not errors."""
+    return frozenset(s["name"] for s in outputs or () if isinstance(s, Mapping) and s.get("nan_missing") is True)
 
 
 #: ``sha256_file(path, chunk)`` / ``sha256_fileobj(f, chunk)``: contactkit.config's (ground floor, no extras)
@@ -305,22 +316,30 @@ def fmt_shape(shape: Sequence[int | str]) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
 
-def encode_outputs(outputs: Mapping[str, Any], fmt: str = "json", *, check_finite: bool = False) -> dict[str, Any]:
+def encode_outputs(outputs: Mapping[str, Any], fmt: str = "json", *, check_finite: bool = False,
+                   nan_ok: frozenset[str] | set[str] = frozenset()) -> dict[str, Any]:
     """Arrays -> JSON-able values: nested lists (``json``) or base64 tensor objects (``b64``).
 
     check_finite: SchemaError naming the first output with NaN or infinity (JSON has no such
-    numbers, so it would be written as null); the service answers that as an error.
+    numbers, so it would be written as null); the service answers that as an error. Outputs named
+    in ``nan_ok`` (specs with ``nan_missing``) may hold NaN (never infinity): JSON null, NaN in b64.
     """
     result = {}
     for name, value in outputs.items():
         arr = np.asarray(value)
-        if check_finite and arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+        if check_finite and arr.dtype.kind in "fc" and name in nan_ok:
+            if np.isinf(arr).any():
+                raise SchemaError(f"outputs.{name}: infinite values; the inputs are outside the range the "
+                                  "model computes in (check their units and magnitudes)")
+        elif check_finite and arr.dtype.kind in "fc" and not np.isfinite(arr).all():
             raise SchemaError(f"outputs.{name}: non-finite values; the inputs are outside the range the "
                               "model computes in (check their units and magnitudes)")
         if fmt == "b64":
             arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
             result[name] = {"dtype": arr.dtype.name, "shape": list(arr.shape),
                             "b64": base64.b64encode(arr.tobytes()).decode("ascii")}
+        elif name in nan_ok and arr.dtype.kind == "f" and np.isnan(arr).any():
+            result[name] = np.where(np.isnan(arr), None, arr.astype(object)).tolist()  # null, not NaN
         else:
             result[name] = arr.tolist()
     return result
