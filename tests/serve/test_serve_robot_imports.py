@@ -216,11 +216,15 @@ def test_robot_modules_import_without_torch_and_run_on_python_310():
     code = BLOCKER + r"""
 import contactkit.cli, contactkit.cli.serve
 import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics as CD
+import contactkit.serve.family_deformable_rigid as DR
 import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
 from contactkit.errors import MissingExtraError
 assert not F.torch_available()
 assert F.get_serve_family("contact_dynamics") is F.SERVE_FAMILIES.get("contact_dynamics") is CD.SERVE_FAMILY
-for call in (lambda: CD.ContactDynamicsPredictor, lambda: F.get_serve_family("contact_dynamics").build({}, {})):
+assert F.get_serve_family("deformable_rigid") is DR.SERVE_FAMILY
+import contactkit.models.cqp  # the rollout's contact QP: numpy and clarabel
+for call in (lambda: CD.ContactDynamicsPredictor, lambda: F.get_serve_family("contact_dynamics").build({}, {}),
+             lambda: F.get_serve_family("deformable_rigid").build({}, {})):
     try:
         call()
         raise SystemExit("no MissingExtraError")
@@ -243,8 +247,9 @@ print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items()
     assert proc.returncode == 0, proc.stderr[-3000:]
     files = json.loads(proc.stdout.strip().splitlines()[-1])
     names = {f.replace("\\", "/").split("/contactkit/", 1)[-1] for f in files}
-    assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli/serve.py"} <= names
-    assert "serve/family_contact_dynamics_torch.py" not in names
+    assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli/serve.py",
+            "serve/family_deformable_rigid.py", "models/cqp.py"} <= names
+    assert not {"serve/family_contact_dynamics_torch.py", "serve/family_deformable_rigid_torch.py"} & names
     assert [u for f in files for u in py311_uses(f)] == []
 
 
@@ -259,8 +264,10 @@ def test_the_311_check_finds_what_310_cannot_run(tmp_path):
 
 
 def test_variants_match_the_model_config():
-    """The torch-free variant list of the family module is the typed config's."""
+    """The torch-free variant lists of the family modules are the typed configs'."""
     from contactkit.models.contact_dynamics import VARIANTS
+    from contactkit.models.deformable_rigid import ENVS
     from contactkit.serve import family_contact_dynamics as CD
+    from contactkit.serve import family_deformable_rigid as DR
 
-    assert CD.VARIANTS == VARIANTS
+    assert CD.VARIANTS == VARIANTS and DR.ENVS == ENVS
