@@ -216,9 +216,13 @@ Registry(store, cache_dir=store + "-c").push(model_dir, "sponge")
 with BackgroundServer(create_app(store, cache_dir=store + "-service")) as url:
     resp = httpx.post(f"{url}/v1/models/sponge:1/predict", timeout=60,
                       json={"inputs": {k: v.tolist() for k, v in inputs.items()}})
+    # one sample-step pair: small enough for the event loop (the first ran in the compute thread)
+    small = {k: (v[1:2, :1] if k == "actions" else v[1:2]).tolist() for k, v in inputs.items()}
+    small = httpx.post(f"{url}/v1/models/sponge:1/predict", timeout=60, json={"inputs": small})
 leaked = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "lightning"))
 print(json.dumps({"runner": type(runner).__name__, "out": {k: v.tolist() for k, v in out.items()},
                   "status": resp.status_code, "served": resp.json(), "leaked": leaked,
+                  "small": [small.status_code, small.json()],
                   "torch_half": "contactkit.serve.family_deformable_rigid_torch" in sys.modules}))
 """
 
@@ -250,5 +254,8 @@ def test_without_torch_the_onnx_rollout_and_the_service_answer_as_torch(served, 
             np.testing.assert_allclose(a, v, atol=1e-4, rtol=0, equal_nan=True, err_msg=f"{name}: {k}")
     assert got["served"]["outputs"]["cqp_status"][1] == [1] * (sub["actions"].shape[1] + 1)
     assert all(x is None for step in served_out["table_forces"][1] for row in step for x in row)
+    status, small = got["small"]
+    assert status == 200, small
+    assert small["outputs"]["cqp_status"] == [[1, 1]] and small["outputs"]["table_forces"][0][0][0] == [None, None]
     assert np.isfinite(np.array(served_out["table_forces"][0], dtype=np.float64)).all() == \
         (np.array(ref["cqp_status"][0]) == 0).all()

@@ -40,6 +40,17 @@ CONTACT_THRESHOLD = 1.25e-3
 evaluation default: the labels' contact sphere radius plus margin)."""
 ROLLOUT_LIMITS = {"B": 256, "T": 64, "V": 4096, "N": 64}
 """Largest sizes of one rollout call: the QP runs once per sample and step on the CPU, in Python."""
+QP_WORK = 1 << 15
+"""Element-equivalents of one QP solve (about 1 ms) for the service's inline-or-compute-thread choice
+(``extra_work``): a rollout of more than 8 sample-steps runs in its compute thread, off the event loop."""
+
+
+def extra_work(module: str, inputs: Mapping[str, np.ndarray]) -> int:
+    """The QP solves of a ``rollout`` call, as element-equivalents (see :data:`QP_WORK`)."""
+    if module != "rollout" or "actions" not in inputs:
+        return 0
+    B, T = inputs["actions"].shape[:2]
+    return QP_WORK * int(B) * (int(T) + 1)
 
 
 def _torch_half():
@@ -193,6 +204,8 @@ class OnnxDeformableRigidRunner:
                                                          providers=["CPUExecutionProvider"])
         self._in = {m: [s["name"] for s in self.config["modules"][m]["inputs"]] for m in MODULES}
         self._out = {m: [s["name"] for s in self.config["modules"][m]["outputs"]] for m in MODULES}
+
+    extra_work = staticmethod(extra_work)
 
     def _call(self, module: str, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         got = self.sessions[module].run(None, {k: np.ascontiguousarray(inputs[k]) for k in self._in[module]})

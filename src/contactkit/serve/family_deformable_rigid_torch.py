@@ -18,7 +18,7 @@ from contactkit.errors import SchemaError
 from contactkit.models.deformable_rigid import (DeformableRigidConfig, DeformableRigidModel,
                                                 commanded_wrist_poses, compose_block_poses)
 from contactkit.serve.families import ExportModule
-from contactkit.serve.family_deformable_rigid import (FAMILY, MODULES, check_rollout_inputs, table_forces)
+from contactkit.serve.family_deformable_rigid import FAMILY, MODULES, check_rollout_inputs, extra_work, table_forces
 from contactkit.serve.spec import tensor_spec
 
 
@@ -94,6 +94,7 @@ class DeformableRigidPredictor:
 
     family = FAMILY
     batchable = True
+    extra_work = staticmethod(extra_work)
 
     def __init__(self, model: DeformableRigidModel, config: Mapping[str, Any],
                  name: str | None = None, version: int | None = None):

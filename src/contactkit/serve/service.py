@@ -77,7 +77,8 @@ INLINE_BODY = 256 << 10
 INLINE_WORK = 1 << 18
 """Predict calls whose inputs and outputs hold at most this many elements (a batch of small requests:
 about 1 ms of model time) run on the event loop through the micro-batcher; larger ones run one at a
-time in a low-priority compute thread, so they never hold up /healthz or the small requests."""
+time in a low-priority compute thread, so they never hold up /healthz or the small requests. A
+predictor's ``extra_work(module, inputs)``, where it has one, adds what the elements do not show."""
 HEAVY_QUEUE = 4
 """Most large predict requests waiting for or in the compute thread; more get 503 (retry later)."""
 
@@ -339,8 +340,10 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             def prepare():
                 inputs = S.validate_inputs(specs, req["inputs"], limits=limits, outputs=out_specs,
                                            max_output_elements=max_output)
+                # work the elements do not show (deformable_rigid's contact QP per sample and step)
+                extra = getattr(predictor, "extra_work", None)
                 return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
-                    out_specs or [], _bound(specs, inputs))
+                    out_specs or [], _bound(specs, inputs)) + (int(extra(module, inputs)) if callable(extra) else 0)
 
             nan_ok = S.nan_missing_outputs(out_specs)
 
