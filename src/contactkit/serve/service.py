@@ -77,7 +77,8 @@ INLINE_BODY = 256 << 10
 INLINE_WORK = 1 << 18
 """Predict calls whose inputs and outputs hold at most this many elements (a batch of small requests:
 about 1 ms of model time) run on the event loop through the micro-batcher; larger ones run one at a
-time in a low-priority compute thread, so they never hold up /healthz or the small requests."""
+time in a low-priority compute thread, so they never hold up /healthz or the small requests. A
+predictor's ``extra_work(module, inputs)``, where it has one, adds what the elements do not show."""
 HEAVY_QUEUE = 4
 """Most large predict requests waiting for or in the compute thread; more get 503 (retry later)."""
 
@@ -339,15 +340,20 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             def prepare():
                 inputs = S.validate_inputs(specs, req["inputs"], limits=limits, outputs=out_specs,
                                            max_output_elements=max_output)
+                # work the elements do not show (deformable_rigid's contact QP per sample and step)
+                extra = getattr(predictor, "extra_work", None)
                 return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
-                    out_specs or [], _bound(specs, inputs))
+                    out_specs or [], _bound(specs, inputs)) + (int(extra(module, inputs)) if callable(extra) else 0)
+
+            nan_ok = S.nan_missing_outputs(out_specs)
 
             def finish(outputs, chunked: bool = False) -> Response:
                 head = {"model": name, "version": version, "module": module}
                 if chunked:  # pieces: the compute thread lets the GIL go between them
-                    content = _dumps_outputs_chunked(head, outputs, fmt)
+                    content = _dumps_outputs_chunked(head, outputs, fmt, nan_ok)
                 else:
-                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True)})
+                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True,
+                                                                          nan_ok=nan_ok)})
                 return Response(content, media_type="application/json",
                                 headers={"X-Contactkit-Version": str(version)})
 
@@ -593,20 +599,21 @@ def _call_fields(req: Any) -> tuple[str, str]:
     return module, fmt
 
 
-def _dumps_outputs_chunked(head: dict, outputs, fmt: str) -> bytes:
+def _dumps_outputs_chunked(head: dict, outputs, fmt: str, nan_ok: frozenset[str] = frozenset()) -> bytes:
     """The predict response as :func:`_dumps` writes it, output by output and row by row, so no
-    single call holds the GIL for long. Non-finite outputs raise SchemaError as encode_outputs does."""
+    single call holds the GIL for long. Non-finite outputs raise SchemaError as encode_outputs does
+    (NaN in the ``nan_ok`` outputs is written as null)."""
     import numpy as np
 
     parts = [_dumps(head)[:-1], b',"outputs":{']
     for i, (key, value) in enumerate(outputs.items()):
         arr = np.asarray(value)
         if arr.ndim == 0 or fmt == "b64" or arr.size <= S.CHUNK_ELEMENTS:
-            enc = _dumps(S.encode_outputs({key: arr}, fmt, check_finite=True)[key])
+            enc = _dumps(S.encode_outputs({key: arr}, fmt, check_finite=True, nan_ok=nan_ok)[key])
         else:
             for row in arr:
                 if row.dtype.kind == "f" and not np.isfinite(row).all():
-                    S.encode_outputs({key: row}, fmt, check_finite=True)  # raises naming the output
+                    S.encode_outputs({key: row}, fmt, check_finite=True, nan_ok=nan_ok)  # raises naming it
             enc = b"[" + b",".join(_dumps(row.tolist()) for row in arr) + b"]"
         parts += [b"," if i else b"", _dumps(key), b":", enc]
     parts.append(b"}}")
