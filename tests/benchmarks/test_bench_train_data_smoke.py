@@ -6,11 +6,14 @@ from __future__ import annotations
 import importlib
 import math
 
+import pytest
+
 from benchmarks import run as bench_run
 
 bench = importlib.import_module("benchmarks.bench_train_data")
 
 
+@pytest.mark.slow  # long; make test-slow runs it (the default suite's time budget)
 def test_train_data_benchmark_runs_and_the_cache_changes_no_weight(tmp_path):
     res = bench_run.check_result(bench.NAME, bench.measure(tmp_path, episodes=6, steps=12, loader_epochs=2,
                                                            fit_epochs=1))

@@ -188,6 +188,7 @@ def test_select_keeps_the_snapshot_with_the_best_validation_metric(trained, tmp_
     assert (run / "snapshots" / cands[0]["name"] / "eval" / "metrics.json").stat().st_mtime_ns == m0
 
 
+@pytest.mark.slow  # long; make test-slow runs it (the default suite's time budget)
 def test_select_scales_the_run_time_by_steps_for_a_snapshot_without_its_clock(trained, tmp_path):
     """Runs fitted before fit wrote snap-….json: the snapshot's seconds are the run's share by steps."""
     from contactkit.train.select import select_snapshot

@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[2]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
@@ -12,6 +14,7 @@ if str(REPO) not in sys.path:
 from benchmarks import bench_shear, run as bench_run  # noqa: E402
 
 
+@pytest.mark.slow  # long; make test-slow runs it (the default suite's time budget)
 def test_measure_tiny(tmp_path):
     res = bench_run.check_result("shear", bench_shear.measure(tmp_path, episodes=1, duration_s=1.0, repeats=1))
     methods = [r["method"] for r in res["table"]]

@@ -245,6 +245,7 @@ def test_ddp_two_cpu_processes_with_gloo(dataset, tmp_path):
     assert "world_size=2" in run.stderr or "distributed_backend=gloo" in run.stderr
 
 
+@pytest.mark.slow  # long; make test-slow runs it (the default suite's time budget)
 def test_a_crash_after_a_fit_still_prints_faulthandlers_traceback(dataset, tmp_path):
     # Lightning's teardown would put SIGSEGV back to SIG_DFL: a crash later in the process printed nothing.
     # faulthandler is enabled at run time, as pytest does: Python then records SIG_DFL for SIGSEGV.
