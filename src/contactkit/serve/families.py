@@ -154,6 +154,21 @@ def check_weight_total(weight_shapes: Mapping[str, Sequence[int]], limit: int = 
     return total
 
 
+def check_declared_weights(declared: Mapping[str, Sequence[int]], weight_shapes: Mapping[str, Sequence[int]]) -> None:
+    """The weights a model_config declares against a safetensors header's: the total under the serving
+    limit, the same names and the same shapes; SchemaError naming the first difference."""
+    check_weight_total(declared)
+    missing = sorted(set(declared) - set(weight_shapes))
+    unexpected = sorted(set(weight_shapes) - set(declared))
+    if missing or unexpected:
+        raise SchemaError(f"model.safetensors does not match model_config: missing {missing[:3]}, "
+                          f"unexpected {unexpected[:3]}")
+    for k, shape in declared.items():
+        if list(weight_shapes[k]) != list(shape):
+            raise SchemaError(f"model.safetensors does not match model_config: {k} is "
+                              f"{list(weight_shapes[k])} in the weights, {list(shape)} in model_config")
+
+
 def weight_shapes(weights: str | Path) -> dict[str, list[int]]:
     """{tensor name: shape} from a safetensors file's header only (no tensor is read)."""
     from safetensors import SafetensorError, safe_open

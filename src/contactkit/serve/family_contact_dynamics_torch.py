@@ -18,6 +18,7 @@ from torch import nn
 from contactkit.errors import SchemaError
 from contactkit.models.contact_dynamics import ContactDynamicsConfig, ContactDynamicsModel
 from contactkit.serve.families import ExportModule
+from contactkit.serve import torch_models
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "contact_dynamics"
@@ -26,28 +27,17 @@ MODULES = ("encoder", "dynamics", "decoder")
 
 def typed_config(model_config: Mapping[str, Any]) -> ContactDynamicsConfig:
     """``ContactDynamicsConfig`` from config.json's ``model_config`` (SchemaError naming the problem)."""
-    try:
-        return ContactDynamicsConfig.from_dict(dict(model_config))
-    except SchemaError as exc:
-        raise SchemaError(f"model_config: {exc}") from exc
-    except (TypeError, ValueError) as exc:
-        raise SchemaError(f"model_config: not a ContactDynamicsConfig ({exc})") from exc
+    return torch_models.typed_config(ContactDynamicsConfig, model_config, read=ContactDynamicsConfig.from_dict)
 
 
 def declared_shapes(cfg: ContactDynamicsConfig) -> dict[str, list[int]]:
-    """{tensor name: shape} of the model ``cfg`` declares, built on the meta device (allocates nothing)."""
-    with torch.device("meta"):
-        return {k: list(v.shape) for k, v in ContactDynamicsModel(cfg).state_dict().items()}
+    """{tensor name: shape} of the model ``cfg`` declares (allocates nothing)."""
+    return torch_models.declared_shapes(ContactDynamicsModel, cfg)
 
 
 def build_model(cfg: ContactDynamicsConfig, state_dict: Mapping[str, Any]) -> ContactDynamicsModel:
     """The plain module in eval mode with ``state_dict`` loaded; SchemaError when they disagree."""
-    model = ContactDynamicsModel(cfg)
-    missing, unexpected = model.load_state_dict(dict(state_dict), strict=False)
-    if missing or unexpected:
-        raise SchemaError(f"model.safetensors does not match model_config: missing {sorted(missing)[:3]}, "
-                          f"unexpected {sorted(unexpected)[:3]}")
-    return model.eval()
+    return torch_models.build_model(ContactDynamicsModel, cfg, state_dict)
 
 
 class _Encoder(nn.Module):

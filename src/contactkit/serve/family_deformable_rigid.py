@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 from contactkit.errors import ContactkitError, SchemaError, require
-from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_weight_total,
-                                       register_serve_family, torch_available)
+from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_declared_weights,
+                                       check_weight_total, register_serve_family, torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "deformable_rigid"
@@ -299,17 +299,7 @@ class DeformableRigidServe(ServeFamily):
         if not torch_available():
             self._check_limits(model_config)
             return
-        declared = _torch_half().declared_shapes(self._config(model_config))
-        check_weight_total(declared)
-        missing = sorted(set(declared) - set(weight_shapes))
-        unexpected = sorted(set(weight_shapes) - set(declared))
-        if missing or unexpected:
-            raise SchemaError(f"model.safetensors does not match model_config: missing {missing[:3]}, "
-                              f"unexpected {unexpected[:3]}")
-        for k, shape in declared.items():
-            if list(weight_shapes[k]) != shape:
-                raise SchemaError(f"model.safetensors does not match model_config: {k} is "
-                                  f"{list(weight_shapes[k])} in the weights, {shape} in model_config")
+        check_declared_weights(_torch_half().declared_shapes(self._config(model_config)), weight_shapes)
 
     def build(self, model_config, state_dict):
         half = _torch_half()

@@ -19,33 +19,23 @@ from contactkit.models.deformable_rigid import (DeformableRigidConfig, Deformabl
                                                 commanded_wrist_poses, compose_block_poses)
 from contactkit.serve.families import ExportModule
 from contactkit.serve.family_deformable_rigid import FAMILY, MODULES, check_rollout_inputs, extra_work, table_forces
+from contactkit.serve import torch_models
 from contactkit.serve.spec import tensor_spec
 
 
 def typed_config(model_config: Mapping[str, Any]) -> DeformableRigidConfig:
     """``DeformableRigidConfig`` from config.json's ``model_config`` (SchemaError naming the problem)."""
-    try:
-        return DeformableRigidConfig.from_mapping(dict(model_config))
-    except SchemaError as exc:
-        raise SchemaError(f"model_config: {exc}") from exc
-    except (TypeError, ValueError) as exc:
-        raise SchemaError(f"model_config: not a DeformableRigidConfig ({exc})") from exc
+    return torch_models.typed_config(DeformableRigidConfig, model_config)
 
 
 def declared_shapes(cfg: DeformableRigidConfig) -> dict[str, list[int]]:
-    """{tensor name: shape} of the model ``cfg`` declares, built on the meta device (allocates nothing)."""
-    with torch.device("meta"):
-        return {k: list(v.shape) for k, v in DeformableRigidModel(cfg).state_dict().items()}
+    """{tensor name: shape} of the model ``cfg`` declares (allocates nothing)."""
+    return torch_models.declared_shapes(DeformableRigidModel, cfg)
 
 
 def build_model(cfg: DeformableRigidConfig, state_dict: Mapping[str, Any]) -> DeformableRigidModel:
     """The plain module in eval mode with ``state_dict`` loaded; SchemaError when they disagree."""
-    model = DeformableRigidModel(cfg)
-    missing, unexpected = model.load_state_dict(dict(state_dict), strict=False)
-    if missing or unexpected:
-        raise SchemaError(f"model.safetensors does not match model_config: missing {sorted(missing)[:3]}, "
-                          f"unexpected {sorted(unexpected)[:3]}")
-    return model.eval()
+    return torch_models.build_model(DeformableRigidModel, cfg, state_dict)
 
 
 class _Encoder(nn.Module):

@@ -12,11 +12,9 @@ Fig. 3.3.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any, Mapping
 
-import lightning as L
 import numpy as np
 import torch
 
@@ -24,6 +22,7 @@ from contactkit.models.contact_dynamics import (ContactDynamicsConfig, ContactDy
                                                 contact_dynamics_loss, encoder_inputs, line_distance,
                                                 line_to_world, propagate_poses)
 from contactkit.errors import ContactkitError
+from contactkit.train.lit import LossTermsModule
 from contactkit.train.registry import Family, register_family
 
 FAMILY = "contact_dynamics"
@@ -37,52 +36,25 @@ def model_config_from(cfg: Mapping[str, Any]) -> ContactDynamicsConfig:
     return ContactDynamicsConfig(**kwargs)
 
 
-class ContactDynamicsModule(L.LightningModule):
+class ContactDynamicsModule(LossTermsModule):
     """Eq. 3.2 on windows of the ``contact_dynamics`` dataset kind."""
 
     def __init__(self, model_cfg: ContactDynamicsConfig, stats: Mapping[str, Any] | None,
                  lr: float = 1e-3, weight_decay: float = 0.0, schedule: str = "none", optimizer: str = "adam"):
-        super().__init__()
-        if schedule not in ("none", "cosine"):
-            raise ContactkitError(f"optim.schedule: {schedule!r} is not none | cosine")
-        if optimizer not in ("adam", "adamw"):
-            raise ContactkitError(f"optim.optimizer: {optimizer!r} is not adam | adamw")
+        super().__init__(lr, weight_decay, schedule, optimizer)
         self.model = ContactDynamicsModel(model_cfg)
         if stats:
             # stats.json keeps per-field statistics under "fields"
             self.model.set_normalization(stats.get("fields", stats))
-        self.lr, self.weight_decay, self.schedule, self.optimizer = lr, weight_decay, schedule, optimizer
 
     def model_config_dict(self) -> dict:
         return self.model.cfg.to_dict()
 
-    def _step(self, batch, stage: str):
-        terms = contact_dynamics_loss(self.model, batch)
-        bs = batch["points"].shape[0]
-        for k, v in terms.items():
-            self.log(f"{stage}/{k}", v, batch_size=bs, prog_bar=(k == "loss"),
-                     on_step=False, on_epoch=True, sync_dist=(stage != "train"))
-        return terms["loss"]
+    def loss_terms(self, batch):
+        return contact_dynamics_loss(self.model, batch)
 
-    def training_step(self, batch, batch_idx):
-        return self._step(batch, "train")
-
-    def validation_step(self, batch, batch_idx):
-        self._step(batch, "val")
-
-    def test_step(self, batch, batch_idx):
-        self._step(batch, "test")
-
-    def configure_optimizers(self):
-        # adam: weight_decay is an L2 term in the gradient; adamw: the weights decay apart from it
-        Opt = torch.optim.AdamW if self.optimizer == "adamw" else torch.optim.Adam
-        opt = Opt(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        if self.schedule == "none":
-            return opt
-        # cosine: lr decays from optim.lr to 1 % of it over trainer.max_epochs, stepped per epoch
-        epochs = max(int(self.trainer.max_epochs or 1), 1)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr * 0.01)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+    def batch_size(self, batch) -> int:
+        return batch["points"].shape[0]
 
 
 def contact_line_stats(data_dir, split: str = "train") -> dict[str, list[float]]:

@@ -21,11 +21,9 @@ predicted tool contact and table forces are moved into W with them.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
-import lightning as L
 import numpy as np
 import torch
 
@@ -36,6 +34,7 @@ from contactkit.models.cqp import ContactQP, CqpConfig, CqpStatus
 from contactkit.models.deformable_rigid import (DeformableRigidConfig, DeformableRigidModel, RigidBaseline,
                                                 commanded_wrist_poses, compose_block_poses,
                                                 deformable_rigid_loss)
+from contactkit.train.lit import LossTermsModule
 from contactkit.train.registry import Family, register_family
 
 FAMILY = "deformable_rigid"
@@ -60,53 +59,28 @@ def model_config_from(cfg: Mapping[str, Any]) -> DeformableRigidConfig:
     return DeformableRigidConfig.from_mapping({k: v for k, v in dict(cfg).items() if k != "family"})
 
 
-class DeformableRigidModule(L.LightningModule):
+class DeformableRigidModule(LossTermsModule):
     """Eq. 5.4 + 5.5 on windows of the ``deformable_rigid`` dataset kind."""
 
     def __init__(self, model_cfg: DeformableRigidConfig, stats: Mapping[str, Any] | None, lr: float = 1e-3,
                  weight_decay: float = 0.0, schedule: str = "none", optimizer: str = "adam"):
-        super().__init__()
-        if schedule not in ("none", "cosine"):
-            raise ContactkitError(f"optim.schedule: {schedule!r} is not none | cosine")
-        if optimizer not in ("adam", "adamw"):
-            raise ContactkitError(f"optim.optimizer: {optimizer!r} is not adam | adamw")
+        super().__init__(lr, weight_decay, schedule, optimizer)
         self.model = DeformableRigidModel(model_cfg)
         if stats:
             self.model.set_normalization(stats)
-        self.lr, self.weight_decay, self.schedule, self.optimizer = lr, weight_decay, schedule, optimizer
 
     def model_config_dict(self) -> dict:
         return self.model.cfg.to_dict()
 
-    def _step(self, batch, stage: str):
+    def loss_terms(self, batch):
         T = batch["action"].shape[1]
         if T != self.model.cfg.horizon:
             raise ContactkitError(f"model.horizon={self.model.cfg.horizon}, but the data's windows hold T={T} "
                                   "transitions (the samples stage's horizon); set model.horizon to match")
-        terms = deformable_rigid_loss(self.model, batch)
-        bs = batch["action"].shape[0]
-        for k, v in terms.items():
-            self.log(f"{stage}/{k}", v, batch_size=bs, prog_bar=(k == "loss"), on_step=False, on_epoch=True,
-                     sync_dist=(stage != "train"))
-        return terms["loss"]
+        return deformable_rigid_loss(self.model, batch)
 
-    def training_step(self, batch, batch_idx):
-        return self._step(batch, "train")
-
-    def validation_step(self, batch, batch_idx):
-        self._step(batch, "val")
-
-    def test_step(self, batch, batch_idx):
-        self._step(batch, "test")
-
-    def configure_optimizers(self):
-        Opt = torch.optim.AdamW if self.optimizer == "adamw" else torch.optim.Adam
-        opt = Opt(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        if self.schedule == "none":
-            return opt
-        epochs = max(int(self.trainer.max_epochs or 1), 1)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=self.lr * 0.01)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+    def batch_size(self, batch) -> int:
+        return batch["action"].shape[0]
 
 
 def build(cfg: Mapping[str, Any], data) -> DeformableRigidModule:
