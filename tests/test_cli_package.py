@@ -130,3 +130,20 @@ def test_python_m_runs_the_cli(module):
     proc = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=60,
                           env=env(), cwd=ROOT)
     assert proc.returncode == 0 and proc.stdout.strip() == __version__, proc.stderr
+
+
+def test_a_reader_that_goes_away_stops_the_command_quietly(monkeypatch, capsys):
+    """``contactkit train presets | head -1``: the pipe closes under the command; it stops with exit 141 (as a
+    shell reports it) and no BrokenPipeError traceback."""
+    from contactkit.cli import main
+
+    class ClosedPipe:
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(sys, "stdout", ClosedPipe())
+    assert main(["train", "presets"]) == 141
+    assert "Traceback" not in capsys.readouterr().err

@@ -32,6 +32,7 @@ def test_an_unknown_experiment_is_an_error_naming_the_presets(tmp_path, capsys, 
     assert cli(["train", "presets"]) == 0
     out = capsys.readouterr().out
     assert "experiment:" in out and "cd_demo" in out and "trainer:" in out and "cpu" in out
+    assert "@package" not in out  # Hydra's package directive is not a preset's description
 
 
 def test_override_errors_keep_hydras_message_and_are_one_line(tmp_path, capsys, monkeypatch):

@@ -11,6 +11,7 @@ can act on print one line (``contactkit: error: …``) and exit 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from contactkit.cli import datasets, label, pipeline, serve, sim, train
@@ -64,3 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("contactkit: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`contactkit … | head`): stop quietly
+        try:
+            sys.stdout = open(os.devnull, "w")  # Python's flush at exit would fail again
+        except OSError:
+            pass
+        return 141

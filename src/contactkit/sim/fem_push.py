@@ -704,7 +704,7 @@ def observe_row(cfg: PushConfig, spec: PushSpec, row: Mapping[str, Any], label_p
     from contactkit.geometry.tetmesh import boundary_triangles
     from contactkit.geometry.transforms import pose_inverse
     from contactkit.pipeline.dr_stages import DrLabelConfig, block_vertex_set, tool_cloud
-    from contactkit.pipeline.samples.deformable_rigid import _pad
+    from contactkit.pipeline.samples.deformable_rigid import pad_rows
 
     lab = DrLabelConfig.from_mapping(label_params)
     V_B, tris_B = prism(spec.polygon_B, cfg.depth)
@@ -717,7 +717,7 @@ def observe_row(cfg: PushConfig, spec: PushSpec, row: Mapping[str, Any], label_p
                            V_W[0], tris_B, 0.0, cfg.table_half_extent)
     if not len(pts):
         raise EpisodeError(f"{spec.episode_id}: the virtual cameras see none of the sponge")
-    verts = _pad(np.concatenate([V_E, flags[..., None].astype(np.float64)], axis=-1), max_vertices, None)
+    verts = pad_rows(np.concatenate([V_E, flags[..., None].astype(np.float64)], axis=-1), max_vertices, None)
     return {"tool_points": resample(np.asarray(pts, np.float64), n_points, rng).astype(np.float32),
             "object_vertices": verts[0].astype(np.float32), "gravity": g_E[0].astype(np.float32)}
 

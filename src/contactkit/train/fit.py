@@ -21,6 +21,7 @@ import contextlib
 import functools
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Iterator, Mapping
@@ -43,8 +44,9 @@ def config_presets(groups: tuple[str, ...] = GROUPS) -> dict[str, list[tuple[str
         rows = []
         for path in sorted((CONFIG_DIR / group).glob("*.yaml")):
             first = next((ln.lstrip("# ").strip() for ln in path.read_text().splitlines()
-                          if ln.startswith("#")), "")
-            first = first.split(". ")[0].rstrip(".")
+                          if ln.startswith("#") and not ln.lstrip("# ").startswith("@package")), "")
+            # the first sentence ("thesis ch. III" and "Eq. 3.2" do not end one)
+            first = re.split(r"(?<!\bch)(?<!\bEq)(?<!\bFig)(?<!\be\.g)(?<!\bi\.e)\. ", first)[0].rstrip(".")
             rows.append((path.stem, first))
         out[group] = rows
     return out

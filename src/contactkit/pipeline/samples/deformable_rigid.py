@@ -20,7 +20,7 @@ def _rng(seed: int, episode: str, step: int) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
-def _pad(a: np.ndarray, n: int, fill) -> np.ndarray:
+def pad_rows(a: np.ndarray, n: int, fill) -> np.ndarray:
     """Pad axis 1 of ``a`` to ``n`` rows: with row 0 (fill None) or with ``fill``."""
     extra = n - a.shape[1]
     if extra <= 0:
@@ -62,13 +62,13 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     contact &= np.diff(off) >= cfg.min_points
     flags = np.asarray(lab["table_contact"][:], np.float64)
     verts = np.concatenate([np.asarray(lab["object_vertices"][:], np.float64), flags[..., None]], axis=-1)
-    verts = _pad(verts, cfg.max_vertices, None).astype(np.float32)
+    verts = pad_rows(verts, cfg.max_vertices, None).astype(np.float32)
     active = np.asarray(lab["env_active"][:], bool)
     env_p = np.where(active[..., None], np.asarray(lab["env_points"][:], np.float64), np.nan)
     env_f = np.where(active[..., None], np.asarray(lab["env_forces"][:], np.float64), np.nan)
-    env_p = _pad(env_p, cfg.max_vertices, np.nan).astype(np.float32)
-    env_f = _pad(env_f, cfg.max_vertices, np.nan).astype(np.float32)
-    active = _pad(active, cfg.max_vertices, False)
+    env_p = pad_rows(env_p, cfg.max_vertices, np.nan).astype(np.float32)
+    env_f = pad_rows(env_f, cfg.max_vertices, np.nan).astype(np.float32)
+    active = pad_rows(active, cfg.max_vertices, False)
     per_step = {
         "gravity": np.asarray(lab["gravity"][:], np.float32),
         "tool_point": np.asarray(lab["data"][:], np.float32),
