@@ -154,6 +154,23 @@ def check_weight_total(weight_shapes: Mapping[str, Sequence[int]], limit: int = 
     return total
 
 
+def check_config_limits(model_config: Any, max_sizes: Mapping[str, int]) -> None:
+    """config.json's ``model_config`` against the serving limits, with plain dict checks (no torch): an
+    object; every list of layers at most :data:`MAX_DEPTH` long and :data:`MAX_WIDTH` wide; each size in
+    ``max_sizes`` under its limit. SchemaError naming the key."""
+    if not isinstance(model_config, Mapping):
+        raise SchemaError("model_config: must be an object")
+    for key, value in model_config.items():
+        if isinstance(value, list):
+            if len(value) > MAX_DEPTH:
+                raise SchemaError(f"model_config.{key}: {len(value)} layers, over the limit of {MAX_DEPTH}")
+            for i, w in enumerate(value):
+                if isinstance(w, int) and w > MAX_WIDTH:
+                    raise SchemaError(f"model_config.{key}[{i}] = {w} is over the width limit of {MAX_WIDTH}")
+        elif key in max_sizes and isinstance(value, int) and value > max_sizes[key]:
+            raise SchemaError(f"model_config.{key} = {value} is over the limit of {max_sizes[key]}")
+
+
 def check_declared_weights(declared: Mapping[str, Sequence[int]], weight_shapes: Mapping[str, Sequence[int]]) -> None:
     """The weights a model_config declares against a safetensors header's: the total under the serving
     limit, the same names and the same shapes; SchemaError naming the first difference."""

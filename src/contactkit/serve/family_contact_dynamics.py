@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from contactkit.errors import SchemaError, require
-from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_declared_weights,
-                                       check_weight_total, register_serve_family, torch_available)
+from contactkit.serve.families import (MAX_WIDTH, ExportModule, ServeFamily, check_config_limits,
+                                       check_declared_weights, check_weight_total, register_serve_family,
+                                       torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "contact_dynamics"
@@ -164,17 +165,7 @@ class ContactDynamicsServe(ServeFamily):
     def _check_limits(self, model_config) -> None:
         """Every width, depth and size of config.json's ``model_config`` against the serving limits
         (plain dict checks: no torch)."""
-        if not isinstance(model_config, Mapping):
-            raise SchemaError("model_config: must be an object")
-        for key, value in model_config.items():
-            if isinstance(value, list):
-                if len(value) > MAX_DEPTH:
-                    raise SchemaError(f"model_config.{key}: {len(value)} layers, over the limit of {MAX_DEPTH}")
-                for i, w in enumerate(value):
-                    if isinstance(w, int) and w > MAX_WIDTH:
-                        raise SchemaError(f"model_config.{key}[{i}] = {w} is over the width limit of {MAX_WIDTH}")
-            elif key in self.MAX_SIZES and isinstance(value, int) and value > self.MAX_SIZES[key]:
-                raise SchemaError(f"model_config.{key} = {value} is over the limit of {self.MAX_SIZES[key]}")
+        check_config_limits(model_config, self.MAX_SIZES)
         variant = model_config.get("variant", "full")
         if variant not in VARIANTS:
             raise SchemaError(f"model_config.variant: {variant!r} is not one of {VARIANTS}")

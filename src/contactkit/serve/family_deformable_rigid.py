@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from contactkit.errors import ContactkitError, SchemaError, require
-from contactkit.serve.families import (MAX_DEPTH, MAX_WIDTH, ExportModule, ServeFamily, check_declared_weights,
-                                       check_weight_total, register_serve_family, torch_available)
+from contactkit.serve.families import (MAX_WIDTH, ExportModule, ServeFamily, check_config_limits,
+                                       check_declared_weights, check_weight_total, register_serve_family,
+                                       torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "deformable_rigid"
@@ -273,17 +274,7 @@ class DeformableRigidServe(ServeFamily):
 
     def _check_limits(self, model_config) -> None:
         """Widths, depths and sizes of config.json's ``model_config`` against the serving limits (no torch)."""
-        if not isinstance(model_config, Mapping):
-            raise SchemaError("model_config: must be an object")
-        for key, value in model_config.items():
-            if isinstance(value, list):
-                if len(value) > MAX_DEPTH:
-                    raise SchemaError(f"model_config.{key}: {len(value)} layers, over the limit of {MAX_DEPTH}")
-                for i, w in enumerate(value):
-                    if isinstance(w, int) and w > MAX_WIDTH:
-                        raise SchemaError(f"model_config.{key}[{i}] = {w} is over the width limit of {MAX_WIDTH}")
-            elif key in self.MAX_SIZES and isinstance(value, int) and value > self.MAX_SIZES[key]:
-                raise SchemaError(f"model_config.{key} = {value} is over the limit of {self.MAX_SIZES[key]}")
+        check_config_limits(model_config, self.MAX_SIZES)
         env = model_config.get("env", "cqp")
         if env not in ENVS:
             raise SchemaError(f"model_config.env: {env!r} is not one of {ENVS}")
