@@ -149,3 +149,15 @@ def test_wandb_mode_is_left_to_wandb(tmp_path):
     assert wandb_mode({}, env) == "online"  # what `wandb login` leaves
     assert wandb_mode({}, {**env, "WANDB_BASE_URL": "https://wandb.example.org"}) == "offline"  # another host
     assert wandb_mode({"wandb_mode": "offline"}, {**env, "WANDB_MODE": "online"}) == "offline"  # forced
+
+
+@pytest.mark.parametrize("preset, widths, epochs", [("dr_cpu", [32, 64, 128], 50), ("dr_thesis", [64, 128, 256], 50)])
+def test_the_chapter_v_presets_compose(preset, widths, epochs, tmp_path, capsys, monkeypatch):
+    import yaml
+
+    monkeypatch.chdir(tmp_path)
+    assert cli(["train", "fit", "model=deformable_rigid", f"experiment={preset}", "data=DATA", "--cfg", "job"]) == 0
+    cfg = yaml.safe_load(capsys.readouterr().out)
+    assert cfg["model"]["family"] == "deformable_rigid" and cfg["model"]["pointnet_widths"] == widths
+    assert cfg["trainer"]["max_epochs"] == epochs and cfg["experiment_name"] == preset
+    assert not (tmp_path / "runs").exists()
