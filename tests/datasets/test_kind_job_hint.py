@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from contactkit.cli import main as cli_main
-from contactkit.pipeline.jobs import job_output_kinds
+from contactkit.catalog import job_output_kinds
 from helpers_raw import basic_episode
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from contactkit.catalog import job_hint_for_kind, job_output_kinds  # noqa: F401 (where they were)
 from contactkit.config import hydra_compose
 from contactkit.errors import ContactkitError
 

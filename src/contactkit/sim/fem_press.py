@@ -47,6 +47,7 @@ import numpy as np
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
+from contactkit.pipeline.sources.meta import to_plain
 from contactkit.sim.fem_common import add_pd_chain, add_welded_sponge, run_isolated
 from contactkit.sim.fem_mesh import (
     TERRAINS,
@@ -442,12 +443,6 @@ def check_press_result(cfg: PressConfig, spec: PressSpec, res: PressResult) -> N
                            f"rest_speed {cfg.rest_speed:g}); raise hold or damping")
 
 
-def _plain(x: Any) -> Any:
-    from contactkit.sim.raw_writer import to_plain
-
-    return to_plain(x)
-
-
 def write_press_episode(root: Path, cfg: PressConfig, spec: PressSpec, res: PressResult) -> Path:
     """Write the raw episode ``<root>/<episode_id>/`` (docs/ndcf.md): episode.yaml + fem/."""
     import json
@@ -481,11 +476,11 @@ def write_press_episode(root: Path, cfg: PressConfig, spec: PressSpec, res: Pres
                       "polygons": len(c["polygons"])} for c in res.contacts],
         "total_force_W": np.sum([c["F_Ac_W"][:3] for c in res.contacts], axis=0) if res.contacts else [0.0] * 3,
     }
-    (fem / "contact.json").write_text(json.dumps(_plain(contact_doc), indent=1))
+    (fem / "contact.json").write_text(json.dumps(to_plain(contact_doc), indent=1))
     wrench_doc = {"frame": "E", "units": "N, N*m", "order": "fx fy fz tx ty tz",
                   "about": "Eo (centre of the mount face)", "from": "wrist actuation minus wrist and tool weight",
                   "t_ns": int(round(res.t_rest * 1e9)), "w_E": res.w_E, "X_WE": res.X_WE}
-    (fem / "wrench.json").write_text(json.dumps(_plain(wrench_doc), indent=1))
+    (fem / "wrench.json").write_text(json.dumps(to_plain(wrench_doc), indent=1))
     meta = {
         "schema_version": 1, "episode_id": spec.episode_id, "kind": "fem_press", "task": "press",
         "tool": "sponge_46mm", "language": "",
@@ -508,7 +503,7 @@ def write_press_episode(root: Path, cfg: PressConfig, spec: PressSpec, res: Pres
     from contactkit.sim.raw_writer import _yaml_dumper
 
     with open(d / "episode.yaml", "w") as f:
-        yaml.dump(_plain(meta), f, Dumper=_yaml_dumper(), sort_keys=False)
+        yaml.dump(to_plain(meta), f, Dumper=_yaml_dumper(), sort_keys=False)
     return d
 
 

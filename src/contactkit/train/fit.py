@@ -104,14 +104,6 @@ def compose(config_name: str, overrides: list[str] | None = None, *, hydra: bool
     return cfg
 
 
-def read_dataset(data_dir: Path) -> tuple[dict, dict, str]:
-    """(manifest, stats, manifest hash) of a shard dataset directory (or handle)."""
-    from contactkit.datasets.handle import open_dataset
-
-    data = open_dataset(data_dir)
-    return data.manifest, data.stats, data.manifest_hash
-
-
 def wandb_credentials(env: Mapping[str, str] | None = None) -> bool:
     """Whether wandb would find credentials: ``WANDB_API_KEY``, an identity token file, or the netrc entry
     that ``wandb login`` writes for ``WANDB_BASE_URL``'s host (default api.wandb.ai)."""
