@@ -154,6 +154,22 @@ def check_weight_total(weight_shapes: Mapping[str, Sequence[int]], limit: int = 
     return total
 
 
+def open_onnx_sessions(model_dir, config: Mapping[str, Any], modules: Sequence[str], threads: int = 1):
+    """One onnxruntime CPU session per exported module of config.json, with ``threads`` intra-op threads:
+    ``({module: session}, {module: [input name, …]})``; SchemaError for a module exported without ONNX."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    sessions = {}
+    for module in modules:
+        rel = config["modules"][module].get("onnx")
+        if rel is None:
+            raise SchemaError(f"{model_dir}: module {module} has no ONNX graph; export without --no-onnx")
+        sessions[module] = ort.InferenceSession(f"{model_dir}/{rel}", opts, providers=["CPUExecutionProvider"])
+    return sessions, {m: [s["name"] for s in config["modules"][m]["inputs"]] for m in modules}
+
+
 def check_config_limits(model_config: Any, max_sizes: Mapping[str, int]) -> None:
     """config.json's ``model_config`` against the serving limits, with plain dict checks (no torch): an
     object; every list of layers at most :data:`MAX_DEPTH` long and :data:`MAX_WIDTH` wide; each size in

@@ -29,8 +29,8 @@ import numpy as np
 
 from contactkit.errors import SchemaError, require
 from contactkit.serve.families import (MAX_WIDTH, ExportModule, ServeFamily, check_config_limits,
-                                       check_declared_weights, check_weight_total, register_serve_family,
-                                       torch_available)
+                                       check_declared_weights, check_weight_total, open_onnx_sessions,
+                                       register_serve_family, torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "contact_dynamics"
@@ -72,8 +72,6 @@ class OnnxContactDynamicsRunner:
 
     def __init__(self, model_dir, config: Mapping[str, Any], name: str | None = None,
                  version: int | None = None, threads: int = 1):
-        import onnxruntime as ort
-
         self.config, self.name, self.version = dict(config), name, version
         # The typed ContactDynamicsConfig lives in a torch module; the rollout needs only the variant.
         variant = (self.config.get("model_config") or {}).get("variant", "full")
@@ -81,16 +79,7 @@ class OnnxContactDynamicsRunner:
             raise SchemaError(f"model_config.variant: {variant!r} is not one of {VARIANTS}")
         self.variant = variant
         self.has_offset = variant != "no_offset"
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        self.sessions = {}
-        for module in MODULES:
-            rel = self.config["modules"][module].get("onnx")
-            if rel is None:
-                raise SchemaError(f"{model_dir}: module {module} has no ONNX graph; export without --no-onnx")
-            self.sessions[module] = ort.InferenceSession(f"{model_dir}/{rel}", opts,
-                                                         providers=["CPUExecutionProvider"])
-        self._in = {m: [s["name"] for s in self.config["modules"][m]["inputs"]] for m in MODULES}
+        self.sessions, self._in = open_onnx_sessions(model_dir, self.config, MODULES, threads)
 
     def _call(self, module: str, inputs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
         return self.sessions[module].run(None, {k: inputs[k] for k in self._in[module]})

@@ -28,8 +28,8 @@ import numpy as np
 
 from contactkit.errors import ContactkitError, SchemaError, require
 from contactkit.serve.families import (MAX_WIDTH, ExportModule, ServeFamily, check_config_limits,
-                                       check_declared_weights, check_weight_total, register_serve_family,
-                                       torch_available)
+                                       check_declared_weights, check_weight_total, open_onnx_sessions,
+                                       register_serve_family, torch_available)
 from contactkit.serve.spec import tensor_spec
 
 FAMILY = "deformable_rigid"
@@ -187,23 +187,12 @@ class OnnxDeformableRigidRunner:
 
     def __init__(self, model_dir, config: Mapping[str, Any], name: str | None = None,
                  version: int | None = None, threads: int = 1):
-        import onnxruntime as ort
-
         self.config, self.name, self.version = dict(config), name, version
         env = (self.config.get("model_config") or {}).get("env", "cqp")
         if env not in ENVS:
             raise SchemaError(f"model_config.env: {env!r} is not one of {ENVS}")
         self.env = env
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        self.sessions = {}
-        for module in MODULES:
-            rel = self.config["modules"][module].get("onnx")
-            if rel is None:
-                raise SchemaError(f"{model_dir}: module {module} has no ONNX graph; export without --no-onnx")
-            self.sessions[module] = ort.InferenceSession(f"{model_dir}/{rel}", opts,
-                                                         providers=["CPUExecutionProvider"])
-        self._in = {m: [s["name"] for s in self.config["modules"][m]["inputs"]] for m in MODULES}
+        self.sessions, self._in = open_onnx_sessions(model_dir, self.config, MODULES, threads)
         self._out = {m: [s["name"] for s in self.config["modules"][m]["outputs"]] for m in MODULES}
 
     extra_work = staticmethod(extra_work)
