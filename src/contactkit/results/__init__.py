@@ -1,4 +1,5 @@
-"""The code behind docs/results: paired bootstrap intervals, reading what ``train select`` and the
+"""The code behind docs/results: the protocol's arithmetic (:mod:`.protocol`: seed figures, bars, orderings),
+paired bootstrap intervals, reading what ``train select`` and the
 evaluations left in run folders, the experiment plans, and writing the pages from their templates.
 
 One module per results page writer (``python -m contactkit.results.<name>``; ``scripts/`` keeps a thin
