@@ -8,7 +8,8 @@ import pytest
 from contactkit.results import pages
 from contactkit.results.pages import HAND_END, HAND_START, PageError
 
-PAGES = sorted(p.stem for p in pages.DOCS.glob("*.md") if p.stem != "README")
+# README.md (how pages are written) and PROTOCOL.md (what they may claim) are about the pages, not pages.
+PAGES = sorted(p.stem for p in pages.DOCS.glob("*.md") if p.stem not in ("README", "PROTOCOL"))
 
 
 def test_every_page_has_a_template_and_figures():
