@@ -240,9 +240,8 @@ def test_a_stalled_body_is_408_and_a_stalled_head_is_closed(tmp_path, monkeypatc
         assert reply.startswith(b"HTTP/1.1 408"), reply[:200]
         with socket.create_connection((host, int(port)), timeout=10) as s:
             s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # never finishes its head
-            t0 = time.monotonic()
-            assert s.recv(4096) == b""  # closed by the service, not by the 10 s socket timeout
-            assert time.monotonic() - t0 < 9
+            # b"" is the service closing it; the 10 s socket timeout would raise instead (no timing asserted)
+            assert s.recv(4096) == b""
         assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
 
 
