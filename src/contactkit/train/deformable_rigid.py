@@ -51,7 +51,10 @@ EVAL_DEFAULTS = {
 METRIC_KEYS = ("tool_point_error_mm", "tool_force_error_N", "block_position_error_mm",
                "block_rotation_error_deg", "rigid_block_position_error_mm", "rigid_block_rotation_error_deg",
                "cqp_table_force_error_N", "cqp_table_net_force_error_N", "cqp_solved_share",
-               "mlp_table_force_error_N", "mlp_table_net_force_error_N")
+               "mlp_table_force_error_N", "mlp_table_net_force_error_N",
+               "floor_cqp_table_force_error_N", "floor_cqp_table_net_force_error_N", "floor_cqp_solved_share",
+               "floor_cqp_cop_table_force_error_N", "floor_cqp_cop_table_net_force_error_N",
+               "floor_cqp_cop_solved_share")
 
 
 def model_config_from(cfg: Mapping[str, Any]) -> DeformableRigidConfig:
@@ -154,13 +157,14 @@ def block_geometry(b: Mapping[str, torch.Tensor]):
 
 
 def cqp_table_forces(qp: ContactQP, X_WB: torch.Tensor, X_WE: torch.Tensor, tool_point_E: torch.Tensor,
-                     tool_force_E: torch.Tensor, b: Mapping[str, torch.Tensor]):
+                     tool_force_E: torch.Tensor, b: Mapping[str, torch.Tensor], candidates: np.ndarray | None = None):
     """Table forces of the relaxed contact QP at every step of a batch of windows.
 
     X_WB, X_WE: (N, T+1, 4, 4) block and wrist poses (predicted, or true for a check); tool_point_E (m),
     tool_force_E (N): (N, T+1, 3) in each step's E; ``b`` the batch (block geometry, mass, friction).
     Returns forces (N, T+1, V, 3) in W (0 off the table, NaN unless solved), active (N, T+1, V) bool
-    and solved (N, T+1) bool.
+    and solved (N, T+1) bool. ``candidates`` (N, T+1, V) bool: the vertices that may touch the table
+    (default: every real one; the floor below passes Drake's own active vertices).
     """
     B, T1 = X_WB.shape[:2]
     real, vxz_B, com_B, _ = block_geometry(b)
@@ -172,7 +176,7 @@ def cqp_table_forces(qp: ContactQP, X_WB: torch.Tensor, X_WE: torch.Tensor, tool
     rep = lambda a: np.broadcast_to(a[:, None], (B, T1) + a.shape[1:])  # noqa: E731
     sol = qp.solve_batch(q_WB, rep(vxz_B), rep(com_B), rep(b["mass"].double().numpy()),
                          rep(b["friction"].double().numpy()), p_tool[..., [0, 2]].numpy(),
-                         f_tool[..., [0, 2]].numpy(), vertex_mask=rep(real))
+                         f_tool[..., [0, 2]].numpy(), vertex_mask=rep(real) if candidates is None else candidates)
     f = np.zeros(sol.f_W_contacts.shape[:-1] + (3,))
     f[..., 0], f[..., 2] = sol.f_W_contacts[..., 0], sol.f_W_contacts[..., 1]
     return f, sol.active, sol.status == int(CqpStatus.SOLVED)
@@ -235,6 +239,19 @@ def predict_split(model: DeformableRigidModel, data, split: str, opts: Mapping[s
             vert, net = _force_errors(f_mlp, act_pred, f_true, act_true)
             put("mlp_table_force_error_N", vert)
             put("mlp_table_net_force_error_N", net)
+        # The floor (5.3.2's quasi-static assumption against Drake's data): the QP on Drake's true pose, true
+        # tool force and true active vertices, with p_tool the contact-mesh centroid (what the model learns,
+        # as the thesis) or the centre of pressure. Nothing learned enters; a step whose centre of pressure is
+        # undefined is left out of the second.
+        for name, point in (("floor_cqp", b["tool_point"].double()), ("floor_cqp_cop", b["tool_cop"].double())):
+            known = torch.isfinite(point).all(-1).numpy()
+            f_fl, act_fl, ok = cqp_table_forces(qp, X_WB_true, X_WE_true, point.nan_to_num(0.0), b["tool_force"],
+                                                b, candidates=act_true)
+            ok &= known
+            vert, net = _force_errors(np.nan_to_num(f_fl), act_fl, f_true, act_true)
+            put(f"{name}_table_force_error_N", np.where(ok, vert, np.nan))
+            put(f"{name}_table_net_force_error_N", np.where(ok, net, np.nan))
+            put(f"{name}_solved_share", ok.astype(np.float64))
         put("shape", b["shape"].numpy())
         put("task", b["task"].numpy())
 
