@@ -532,8 +532,11 @@ def main(argv=None) -> int:
     ft_file = ft_dir / "force_tracking.json"
     ckpt0 = work / "runs" / run_name("cqp", p["seeds"][0]) / "checkpoint.pt"
     res = json.loads(ft_file.read_text()) if ft_file.is_file() else None
-    if (res is None or res.get("trials") != p["trials"] or res.get("config", {}).get("seed") != FT_SEED
-            or ft_file.stat().st_mtime < ckpt0.stat().st_mtime):
+    from contactkit.train.force_tracking import ForceTrackingConfig
+
+    want = ForceTrackingConfig.from_mapping(ft_cfg)
+    if (res is None or res.get("trials") != p["trials"] or res.get("steps") != want.steps
+            or res.get("config", {}).get("seed") != FT_SEED or ft_file.stat().st_mtime < ckpt0.stat().st_mtime):
         import torch
 
         torch.set_num_threads(1)

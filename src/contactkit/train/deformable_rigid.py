@@ -11,6 +11,8 @@ LightningModule (loss Eq. 5.4 + 5.5), registers the family and implements its ev
   tool point and force) and, for ``model.env=mlp``, of the force head (at the candidates the predicted
   pose puts on the table): the mean per-vertex error over the union of the true and the predicted active
   vertices, and the error of the net table force;
+- the floor: the same QP on Drake's own pose, tool force and active vertices, with p_tool the contact-mesh
+  centroid or the centre of pressure (nothing learned: what the quasi-static assumption costs on the data);
 
 over the whole split, per block shape and per primitive (push, pivot); ``metrics.json`` (written by
 :func:`contactkit.train.fit.evaluate`) and one PNG of the errors by step.
