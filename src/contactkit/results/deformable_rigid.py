@@ -159,7 +159,8 @@ def fit_overrides(p: dict, data: Path, env: str, seed: int) -> list[str]:
 
 
 def force_tracking_cfg(p: dict) -> dict:
-    cfg = {"seed": FT_SEED, "push": {"shapes": ["rectangle"], **({"cells": p["ft_cells"]} if p.get("ft_cells") else {})}}
+    cells = {"cells": p["ft_cells"]} if p.get("ft_cells") else {}
+    cfg = {"seed": FT_SEED, "push": {"shapes": ["rectangle"], **cells}}
     if p.get("ft_steps"):
         cfg["steps"] = p["ft_steps"]
     return cfg
@@ -170,7 +171,8 @@ def plan(p: dict, work: Path) -> list[str]:
     raw, out = work / "raw", work / "out"
     data = out / "datasets" / "deformable_rigid"
     lines = [c["command"] for c in generation_calls(p, raw)]
-    lines.append("contactkit pipeline run deformable_rigid " + " ".join(shlex.quote(o) for o in pipeline_overrides(p, raw, out)))
+    lines.append("contactkit pipeline run deformable_rigid "
+                 + " ".join(shlex.quote(o) for o in pipeline_overrides(p, raw, out)))
     for env in ENVS:
         for seed in p["seeds"]:
             run = work / "runs" / run_name(env, seed)
@@ -181,8 +183,8 @@ def plan(p: dict, work: Path) -> list[str]:
             run = work / "runs" / run_name(env, seed)
             lines.append(f"contactkit train eval ckpt={run}/checkpoint.pt data={data} split=test")
     ft = force_tracking_cfg(p)
-    lines.append(f"python scripts/deformable_rigid_force_tracking.py --checkpoint {work}/runs/{run_name('cqp', p['seeds'][0])}"
-                 f"/checkpoint.pt --trials {p['trials']} --seed {FT_SEED}"
+    lines.append("python scripts/deformable_rigid_force_tracking.py --checkpoint "
+                 f"{work}/runs/{run_name('cqp', p['seeds'][0])}/checkpoint.pt --trials {p['trials']} --seed {FT_SEED}"
                  + (f" --steps {ft['steps']}" if "steps" in ft else "")
                  + (f" --cells {p['ft_cells']}" if p.get("ft_cells") else "") + f" --out {work}/force_tracking")
     return lines
@@ -275,9 +277,11 @@ def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds
             out.append(f"- block {metric} below Rigid at every step, push and pivot: no figures")
             continue
         d, s, g, st, v, r = worst
-        out.append(f"- block {metric} error below Rigid at every step, for push and for pivot: {met(d < 0 and not missing)}"
+        out.append(f"- block {metric} error below Rigid at every step, for push and for pivot: "
+                   f"{met(d < 0 and not missing)}"
                    f" — closest (worst seed {s}, {g[5:]}, step {st}): ours {v:.3f} {unit} vs Rigid {r:.3f} {unit}"
-                   f" ({'−' if d < 0 else '+'}{abs(d):.3f} {unit})" + ("; a primitive or step has no test windows" if missing else ""))
+                   f" ({'−' if d < 0 else '+'}{abs(d):.3f} {unit})"
+                   + ("; a primitive or step has no test windows" if missing else ""))
     # CQP below MLP at every step (paired by seed)
     worst, missing = None, False
     for step in (1, 2, 3, 4):
@@ -289,12 +293,14 @@ def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds
                 worst = (a - b, s, step, a, b)
     if worst is not None:
         d, s, st, a, b = worst
-        out.append(f"- CQP table-force error below the MLP head's at every step: {met(d < 0 and not missing)} — closest"
+        out.append("- CQP table-force error below the MLP head's at every step: "
+                   f"{met(d < 0 and not missing)} — closest"
                    f" (seed {s}, step {st}): CQP {a:.3f} N vs MLP {b:.3f} N ({'−' if d < 0 else '+'}{abs(d):.3f} N)")
     # tool contact point < 6 mm, tool force < max(0.2 N, 10 % of the mean test tool force)
     tp = find(rows, "cqp", "tool_point")
     if tp and tp["worst"] is not None:
-        out.append(f"- tool contact point error below 6 mm (mean over steps 1–3): {met(tp['worst'] < 6.0)} — worst seed "
+        out.append("- tool contact point error below 6 mm (mean over steps 1–3): "
+                   f"{met(tp['worst'] < 6.0)} — worst seed "
                    f"{tp['worst']:.2f} mm ({fmt(tp)} over seeds {', '.join(map(str, seeds))})")
     tf = find(rows, "cqp", "tool_force")
     if tf and tf["worst"] is not None:
@@ -302,7 +308,8 @@ def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds
         bar = 0.2 if tenth is None or tenth <= 0.2 else tenth
         which = ("0.2 N (the thesis's figure; 10 % of the test split's mean tool force, "
                  f"{'—' if tenth is None else f'{tenth:.3f} N'}, is smaller)" if bar == 0.2 else
-                 f"10 % of the test split's mean tool force {mean_tool_force:.3f} N, i.e. {bar:.3f} N (larger than 0.2 N)")
+                 f"10 % of the test split's mean tool force {mean_tool_force:.3f} N, i.e. {bar:.3f} N "
+                 "(larger than 0.2 N)")
         out.append(f"- tool force error below {which}: {met(tf['worst'] < bar)} — worst seed {tf['worst']:.3f} N "
                    f"({fmt(tf, 3)})")
     # the rest, against the thesis's figures
@@ -311,7 +318,8 @@ def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds
         r = find(rows, "cqp", metric)
         if r and r["worst"] is not None:
             out.append(f"- against the thesis's {text} ({METRICS[metric][0]}, mean over steps 1–3): "
-                       f"{'within' if r['worst'] < bar else '**above**'} — worst seed {r['worst']:.3f} {unit} ({fmt(r, 3)})")
+                       f"{'within' if r['worst'] < bar else '**above**'} — worst seed {r['worst']:.3f} {unit} "
+                       f"({fmt(r, 3)})")
     if ft is not None:
         g, f = ft["mean_error_N"]["greedy"], ft["mean_error_N"]["fixed"]
         if g is not None and f is not None:
@@ -461,8 +469,8 @@ def main(argv=None) -> int:
         rep = generate_pushes(raw, episodes=c["episodes"], shape=c["shape"], primitive="all", seed=c["seed"],
                               workers=p.get("workers"), overrides=c["overrides"])
         simulated += sum(s.succeeded for s in rep.stages)
-    if simulated:  # a resumed run that simulated nothing keeps the seconds of the run that did
-        record("generate", time.perf_counter() - t0 + (done.get("generate", 0.0) if "generate" in done else 0.0))
+    if simulated:  # a resumed run adds its seconds; one that simulated nothing keeps those of the runs that did
+        record("generate", done.get("generate", 0.0) + time.perf_counter() - t0)
     if args.until == "generate":
         return 0
 
@@ -497,8 +505,11 @@ def main(argv=None) -> int:
         queue = list(todo)
 
         def slot():
-            while queue:
-                env, seed, run = queue.pop(0)
+            while True:
+                try:
+                    env, seed, run = queue.pop(0)  # atomic: the two slots never take the same run
+                except IndexError:
+                    return
                 print(f"[results] training {run.name} (log {run / 'fit.log'})", flush=True)
                 if fit_in_subprocess(run, fit_overrides(p, data, env, seed)) != 0:
                     raise RuntimeError(f"training {run.name} failed; see {run / 'fit.log'}")
@@ -654,7 +665,8 @@ def write_doc(doc: Path, args, p: dict, work: Path, rows, ft, sizes, done, fits,
                  f"Mean ‖f_tool‖ over the test windows' steps 1–3: {sizes['mean_test_tool_force_N']:.3f} N."), ""]
     # per step
     lines += ["## Errors by horizon step (Figs. 5.4, 5.5)", "",
-              f"All test windows. Ours = env=cqp (the method); the MLP head run (env=mlp) is trained the same way.{tag}",
+              "All test windows. Ours = env=cqp (the method); the MLP head run (env=mlp) is trained the same "
+              f"way.{tag}",
               "", "| error | model | step 1 | step 2 | step 3 | step 4 | mean 1–3 | thesis (mean 1–3) |",
               "|---|---|---|---|---|---|---|---|"]
     for metric, models in (("tool_point", ("cqp", "mlp")), ("tool_force", ("cqp", "mlp")),
