@@ -1,7 +1,7 @@
 """Reproduce docs/results/deformable_rigid.md (thesis ch. V, a deformable tool on a rigid block, on a CPU).
 
     python scripts/results_deformable_rigid.py --preset cpu      # the documented run (hours)
-    python scripts/results_deformable_rigid.py --preset small    # about an hour: 72 train episodes, 6-min fits
+    python scripts/results_deformable_rigid.py --preset small    # about an hour: 48 train episodes, 6-min fits
     python scripts/results_deformable_rigid.py --quick --out DIR # seconds: tiny data and models (the tests' run)
     python scripts/results_deformable_rigid.py --preset cpu --plan   # print the commands, run nothing
 
@@ -71,8 +71,8 @@ PRESETS = {
             "train_minutes": 60.0, "trials": 10, "ft_steps": None, "workers": 2,
             "sim": [], "pipeline": ["samples.n_points=128"], "fit": []},
     # a scaled-down run of the same layout (its episodes are the first ones of the cpu preset's ranges):
-    # 3 x 24 train, 3 x 4 val, 3 x 8 test, 6-min fits, 10 force-tracking trials of 8 steps.
-    "small": {"episodes": {"train": 24, "val": 4, "test": 8}, "shapes": SHAPES, "seeds": (0, 1, 2),
+    # 3 x 16 train, 3 x 4 val, 3 x 8 test, 6-min fits, 10 force-tracking trials of 8 steps.
+    "small": {"episodes": {"train": 16, "val": 4, "test": 8}, "shapes": SHAPES, "seeds": (0, 1, 2),
               "train_minutes": 6.0, "trials": 10, "ft_steps": 8, "workers": 2,
               "sim": [], "pipeline": ["samples.n_points=128"], "fit": []},
     # --quick: end to end in seconds (a test runs it); the figures mean nothing.
