@@ -127,7 +127,7 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
     """The raw files that define an episode (their sha256s key the ingest unit).
 
     ``episode.yaml``, ``log.mcap``, every file of ``log/``, ``scans/*.ply``,
-    ``gelsight/*.mp4``, ``gelsight/*.csv`` and every file of ``fem/``; sorted; ``truth/`` and other
+    ``gelsight/*.mp4``, ``gelsight/*.csv``, ``meshes/*.ply`` and every file of ``fem/``; sorted; ``truth/`` and other
     files are not inputs. Never raises for a broken episode: ingest reports that.
     """
     raw_dir = Path(raw_dir)
@@ -156,6 +156,9 @@ def raw_inputs(raw_dir: Path) -> list[Path]:
         out += [p for p in (raw_dir / "scans").glob("*.ply") if ok(p)]
     if folder("gelsight"):
         out += [p for p in (raw_dir / "gelsight").glob("*") if p.suffix in (".mp4", ".csv") and ok(p)]
+    # object and environment meshes (docs/raw-format.md, "Meshes")
+    if folder("meshes"):
+        out += [p for p in (raw_dir / "meshes").glob("*.ply") if ok(p)]
     # FEM outputs of simulated presses (kind fem_press, docs/ndcf.md)
     if folder("fem"):
         out += [p for p in (raw_dir / "fem").rglob("*") if ok(p)]

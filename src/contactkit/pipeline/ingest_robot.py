@@ -43,6 +43,7 @@ from contactkit.pipeline.sources.mcap_log import (
 )
 from contactkit.pipeline.sources.limits import check_dir
 from contactkit.pipeline.sources.meta import meta_pose, time_offset_ns
+from contactkit.pipeline.sources.mesh import read_mesh
 from contactkit.pipeline.sources.ply import read_scan
 
 __all__ = ["ingest_robot"]
@@ -219,6 +220,7 @@ _STREAM_TYPES = {
     "joint_states": "sensor_msgs/msg/JointState",
     "grasped": "std_msgs/msg/Bool",
     "gripper_width": "std_msgs/msg/Float64",
+    "ft_env_wrench": "geometry_msgs/msg/WrenchStamped",
 }
 _CAMERA_TOPIC = re.compile(r"^/camera/([A-Za-z0-9_]+)/(points|image|image/compressed|depth)$")
 _GELSIGHT_TOPIC = re.compile(r"^/gelsight/(left|right)/(image|image/compressed)$")
@@ -367,6 +369,29 @@ class _RobotIngest:
             sink.add(ts, data=w - bias)
 
         self._add("wrench", t, sink, on_wrench)
+
+        t = topics["ft_env_wrench"]
+        if t in channels:
+            fe = self.cal.get("ft_env")
+            if fe is None:
+                raise EpisodeError(f"{L}: {t} has no calibration.ft_env entry in episode.yaml")
+            bias_env = np.asarray(fe["bias"], dtype=np.float64)
+            off_env = time_offset_ns(self.meta, "ft_env")
+            sink = _Sink(G, "ft_env_wrench", {"data": (np.float64, (6,), None)},
+                         {"units": "N, N·m", "frame": "A", "source": self._src(t), "interpolation": "linear",
+                          "bias_removed": bias_env.tolist(),
+                          "doc": "[fx, fy, fz, tx, ty, tz] the outside exerts on the body mounted on the "
+                                 "environment F/T sensor, in A about A's origin"},
+                         B, f"{L}: {t}")
+
+            def on_env_wrench(m, sink=sink, label=f"{L}: {t}"):
+                ts = stamp_ns(m.msg) + off_env
+                w = wrench_from_msg(m.msg)
+                if not np.all(np.isfinite(w)):
+                    raise EpisodeError(f"{label}: non-finite wrench at t={ts} ns")
+                sink.add(ts, data=w - bias_env)
+
+            self._add("ft_env_wrench", t, sink, on_env_wrench)
 
         off_robot = time_offset_ns(self.meta, "robot")
         t = topics["ee_command"]
@@ -544,8 +569,28 @@ class _RobotIngest:
                 raise EpisodeError(f"gelsight/{side}.csv has {len(t)} rows but {label} has {n} frames")
             self.ctx.counts[f"gelsight_{side}"] = sink.finish()
 
+    def meshes(self) -> None:
+        """The object and environment meshes episode.yaml names, read and checked closed, as store groups
+        ``mesh_object`` / ``mesh_environment`` (docs/raw-format.md, "Meshes")."""
+        for key, pose_key in (("object", "X_WO"), ("environment", "X_WN")):
+            body = self.meta.get(key)
+            if body is None:
+                continue
+            rel = body["mesh"]
+            if not os.path.lexists(self.ctx.raw_dir / rel):
+                raise EpisodeError(f"{rel}: missing (episode.yaml's {key}.mesh names it)")
+            mesh = read_mesh(self.ctx.raw_dir / rel, label=rel, budget=self.ctx.budget, root=self.ctx.raw_dir)
+            g = self.ctx.group.create_group(f"mesh_{key}")
+            g.create_array("vertices", shape=mesh.vertices.shape, dtype=np.float64)[:] = mesh.vertices
+            g.create_array("faces", shape=mesh.faces.shape, dtype=np.int32)[:] = mesh.faces
+            frame = "O" if key == "object" else "N"
+            g.attrs.update({"name": body["name"], "file": rel, "frame": frame, "units": "m", pose_key: body[pose_key],
+                            "doc": f"closed triangle mesh of the {key} in its frame {frame}"})
+            self.ctx.counts[f"mesh_{key}"] = int(len(mesh.faces))
+
     def run(self) -> None:
         self.plan()
+        self.meshes()
         self.read_poses()
         self.setup_handlers()
         self.stream_log()

@@ -6,7 +6,8 @@ scans, GelSight videos — and :class:`RawEpisodeWriter` puts it on disk the
 way the lab's recorders would: a ROS 2 MCAP log written with the official
 ``mcap_ros2`` writer (or a rosbag2 directory of split MCAP files), PLY scans
 written with ``plyfile`` in the scanner's units, MP4 + CSV GelSight videos
-written with OpenCV, and ``episode.yaml``.
+written with OpenCV, object and environment meshes as binary PLY written with
+``trimesh``, and ``episode.yaml``.
 
 Everything streams to disk; nothing holds a whole log in memory. The writer
 writes what it is given (NaN wrenches, decreasing stamps): it is also how the
@@ -175,6 +176,19 @@ class RawEpisodeWriter:
             },
         }
         self._write(self.topics["wrench"], "geometry_msgs/msg/WrenchStamped", msg, t_ns)
+
+    def ft_env_wrench(self, t_ns: int, w_A) -> None:
+        """/ft_env/wrench: (6,) [fx, fy, fz, tx, ty, tz] N, N·m the outside exerts on the body on the
+        environment F/T sensor, in its frame A about A's origin, raw (``calibration.ft_env.bias`` NOT removed)."""
+        w = [float(v) for v in np.asarray(w_A, dtype=np.float64).reshape(6)]
+        msg = {
+            "header": _header(t_ns, "A"),
+            "wrench": {
+                "force": {"x": w[0], "y": w[1], "z": w[2]},
+                "torque": {"x": w[3], "y": w[4], "z": w[5]},
+            },
+        }
+        self._write(self.topics["ft_env_wrench"], "geometry_msgs/msg/WrenchStamped", msg, t_ns)
 
     def ee_pose(self, t_ns: int, X_WE) -> None:
         """/robot/ee_pose: measured X_WE (4x4, metres) as PoseStamped in W."""
@@ -360,6 +374,19 @@ class RawEpisodeWriter:
             wr = csv.writer(f)
             wr.writerow(["frame", "t_ns"])
             wr.writerows([i, int(ti)] for i, ti in enumerate(t))
+
+    def mesh(self, name: str, vertices, faces) -> str:
+        """meshes/<name>.ply: a closed triangle mesh (vertices (V, 3) m, faces (F, 3) wound outwards) as
+        binary PLY written by trimesh. Returns its path relative to the episode (``meshes/<name>.ply``),
+        what ``episode.yaml``'s ``object.mesh`` / ``environment.mesh`` name."""
+        import trimesh
+
+        if not EPISODE_ID_RE.match(name):
+            raise ContactkitError(f"mesh name {name!r} must match [A-Za-z0-9_-]+")
+        (self.dir / "meshes").mkdir(exist_ok=True)
+        m = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+        (self.dir / "meshes" / f"{name}.ply").write_bytes(m.export(file_type="ply", encoding="binary"))
+        return f"meshes/{name}.ply"
 
     def truth(self, name: str, **arrays) -> None:
         """truth/<name>.npz: simulator ground truth (ignored by ingest)."""

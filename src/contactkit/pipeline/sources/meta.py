@@ -45,10 +45,16 @@ DEFAULT_TOPICS: dict[str, str] = {
     "joint_states": "/robot/joint_states",
     "grasped": "/gripper/grasped",
     "gripper_width": "/gripper/width",
+    "ft_env_wrench": "/ft_env/wrench",
 }
 
 #: fixed ``time_offset_ns`` keys; ``camera_<name>`` keys are added per camera.
-OFFSET_KEYS = ("ft", "robot", "gripper", "scanner", "gelsight")
+OFFSET_KEYS = ("ft", "ft_env", "robot", "gripper", "scanner", "gelsight")
+#: ``object.mesh`` / ``environment.mesh``: a PLY file directly under ``meshes/`` (docs/raw-format.md, "Meshes").
+MESH_PATH_RE = re.compile(r"^meshes/[A-Za-z0-9_-]+\.ply$")
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+#: where an ``object`` is held: ``plate`` (a fixture on the environment, the whole episode) or ``stand``.
+OBJECT_FIXTURES = ("plate", "stand")
 
 _IDENTITY = np.eye(4).tolist()
 
@@ -141,7 +147,7 @@ def _camera(name: str, cam: Any) -> dict:
 
 def _calibration(cal: Any) -> dict:
     cal = _mapping(cal, "calibration")
-    known = {"cameras", "scanner", "ft", "gelsight", "time_offset_ns"}
+    known = {"cameras", "scanner", "ft", "ft_env", "gelsight", "time_offset_ns"}
     check_keys(cal, known, what="episode.yaml: calibration", error=EpisodeError)
 
     cameras = {str(n): _camera(str(n), c) for n, c in _mapping(cal.get("cameras"), "calibration.cameras").items()}
@@ -157,6 +163,15 @@ def _calibration(cal: Any) -> dict:
     ft: dict[str, Any] = {"bias": _vector(ft_in.get("bias", [0.0] * 6), "calibration.ft.bias", 6)}
     if "X_EF" in ft_in:
         ft["X_EF"] = _pose(ft_in["X_EF"], "calibration.ft.X_EF")
+
+    ft_env = None
+    if cal.get("ft_env") is not None:
+        fe = _mapping(cal.get("ft_env"), "calibration.ft_env")
+        check_keys(fe, {"X_WA", "bias"}, what="episode.yaml: calibration.ft_env", error=EpisodeError)
+        if "X_WA" not in fe:
+            _fail("calibration.ft_env.X_WA is required (the environment F/T sensor's pose in world)")
+        ft_env = {"X_WA": _pose(fe["X_WA"], "calibration.ft_env.X_WA"),
+                  "bias": _vector(fe.get("bias", [0.0] * 6), "calibration.ft_env.bias", 6)}
 
     gelsight = {}
     for side, g in _mapping(cal.get("gelsight"), "calibration.gelsight").items():
@@ -176,7 +191,34 @@ def _calibration(cal: Any) -> dict:
         if isinstance(value, bool) or not isinstance(value, int):
             _fail(f"calibration.time_offset_ns.{key} must be an integer (ns), got {value!r}")
         offsets[key] = value
-    return {"cameras": cameras, "scanner": scanner, "ft": ft, "gelsight": gelsight, "time_offset_ns": offsets}
+    out = {"cameras": cameras, "scanner": scanner, "ft": ft, "gelsight": gelsight, "time_offset_ns": offsets}
+    if ft_env is not None:
+        out["ft_env"] = ft_env
+    return out
+
+
+def _body(doc: dict, key: str, pose_key: str) -> dict | None:
+    """``object`` / ``environment`` of a robot episode: name, mesh (meshes/<name>.ply) and pose."""
+    if doc.get(key) is None:
+        return None
+    body = _mapping(doc[key], key)
+    known = {"name", "mesh", pose_key} | ({"fixture"} if key == "object" else set())
+    check_keys(body, known, what=f"episode.yaml: {key}", error=EpisodeError)
+    for k in ("name", "mesh", pose_key):
+        if k not in body:
+            _fail(f"{key}.{k} is required")
+    name, mesh = body["name"], body["mesh"]
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        _fail(f"{key}.name must match [A-Za-z0-9_-]+, got {name!r}")
+    if not isinstance(mesh, str) or not MESH_PATH_RE.match(mesh):
+        _fail(f"{key}.mesh must be meshes/<name>.ply (name [A-Za-z0-9_-]+), got {mesh!r}")
+    out = {"name": name, "mesh": mesh, pose_key: _pose(body[pose_key], f"{key}.{pose_key}")}
+    if key == "object":
+        fixture = body.get("fixture", "plate")
+        if fixture not in OBJECT_FIXTURES:
+            _fail(f"object.fixture must be one of {', '.join(OBJECT_FIXTURES)}, got {fixture!r}")
+        out["fixture"] = fixture
+    return out
 
 
 def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
@@ -184,9 +226,12 @@ def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
 
     Returns a plain dict: ``schema_version``, ``episode_id``, ``kind``,
     ``task``, ``tool``, ``language``, ``calibration`` (``cameras``,
-    ``scanner`` with ``units``, ``ft`` with ``bias``, ``gelsight``,
-    ``time_offset_ns`` with every sensor key) and ``topics`` (every stream
-    key, defaults filled). Extra top-level keys are kept as they are.
+    ``scanner`` with ``units``, ``ft`` with ``bias``, ``ft_env`` with ``X_WA``
+    and ``bias`` when given, ``gelsight``, ``time_offset_ns`` with every sensor
+    key) and ``topics`` (every stream key, defaults filled); for ``kind: robot``
+    also ``object`` (``name``, ``mesh``, ``X_WO``, ``fixture``) and
+    ``environment`` (``name``, ``mesh``, ``X_WN``) when given. Extra top-level
+    keys are kept as they are.
     The file is read as :func:`~contactkit.pipeline.sources.limits.load_yaml`
     reads inputs (regular file inside the episode, no anchors/aliases, capped
     size, nodes and depth; ``budget`` default: the default read budget).
@@ -233,6 +278,14 @@ def load_episode_meta(raw_dir: Path, budget: ReadBudget | None = None) -> dict:
             "topics": topics,
         }
     )
+    if kind == "robot":
+        # The known geometry of chapter VI (docs/raw-format.md, "Meshes"); the FEM kinds keep their own `object`.
+        for key, pose_key in (("object", "X_WO"), ("environment", "X_WN")):
+            body = _body(doc, key, pose_key)
+            if body is None:
+                out.pop(key, None)
+            else:
+                out[key] = body
     _check_json_safe(out, "")
     return out
 
