@@ -38,6 +38,8 @@ STAGES: Table = Table("pipeline stage", "name", {
     "generate": "contactkit.sim.fem_stages",
     # thesis ch. V (docs/deformable-rigid.md): pushes/pivots generated in sim/
     "generate_push": "contactkit.sim.fem_stages",
+    # thesis ch. VI (docs/tactile.md): the simulated GelSight grasp-and-poke lab
+    "generate_tactile": "contactkit.sim.fem_stages",
     "ndcf_label": "contactkit.pipeline.ndcf_stages",
     "pack_ndcf": "contactkit.pipeline.ndcf_stages",
     # thesis ch. VII (docs/shear.md)

@@ -1,4 +1,4 @@
-"""``contactkit sim synth-raw|spatula|press|gelsight``: simulated data sources that write raw episodes."""
+"""``contactkit sim synth-raw|spatula|press|push|gelsight|tactile``: simulated data sources that write raw episodes."""
 
 from __future__ import annotations
 
@@ -12,6 +12,9 @@ PRESS_TERRAINS = ("box", "curves", "ridges", "all")
 #: ``sim push --shape`` / ``--primitive``: contactkit.sim.fem_push.SHAPES / PRIMITIVES and ``all`` (the same test).
 PUSH_SHAPES = ("rectangle", "triangle", "pentagon", "all")
 PUSH_PRIMITIVES = ("push", "pivot", "all")
+#: ``sim tactile --task`` / ``--objects``: contactkit.sim.tactile.TASKS and the object sets, and ``all`` (the same test).
+TACTILE_TASKS = ("depth", "displace", "poke", "all")
+TACTILE_OBJECTS = ("train", "test", "all")
 
 
 def sim_synth_raw(args) -> int:
@@ -84,6 +87,25 @@ def sim_gelsight(args) -> int:
     return 0
 
 
+def sim_tactile(args) -> int:
+    """``contactkit sim tactile --out DIR --episodes N --task depth|displace|poke|all --objects train|test|all --seed S``.
+
+    Runs the ``tactile_generate`` pipeline job (one episode per unit: a killed run resumes; ``--executor
+    ray`` scales out). An episode that cannot be simulated is quarantined in ``DIR/errors.jsonl``; the
+    others complete.
+    """
+    from contactkit.sim.tactile import generate_tactile
+
+    report = generate_tactile(args.out, episodes=args.episodes, task=args.task, objects=args.objects, seed=args.seed,
+                              executor=args.executor, workers=args.workers, overrides=args.overrides)
+    done = sum(s.succeeded + s.skipped for s in report.stages)
+    kept = sum(s.kept for s in report.stages)
+    again = f", {kept} of them from an earlier run and not simulated again" if kept else ""
+    print(f"wrote {done} tactile episodes to {args.out}; {len(report.errors)} quarantined{again}: "
+          f"see {args.out}/errors.jsonl" + (" (retry_quarantined=true simulates them again)" if kept else ""))
+    return report.exit_code(report.strict)
+
+
 VERBS = [
     Verb("sim", "synth-raw", sim_synth_raw, args=(
         arg("--out", required=True, help="the raw directory to write (one folder per episode)"),
@@ -116,6 +138,16 @@ VERBS = [
         arg("--executor", default="local", choices=["local", "ray"], help="pipeline executor"),
         arg("--workers", type=int, default=None, help="local processes (0: inline)"),
         arg("overrides", nargs="*", help="job overrides, e.g. +generate_push.push.cells=2"),
+    )),
+    Verb("sim", "tactile", sim_tactile, help="Simulated GelSight grasp-and-poke lab (thesis ch. VI, 6.4.2)", args=(
+        arg("--out", required=True, type=Path, help="folder of raw episode directories to write"),
+        arg("--episodes", type=int, default=3, help="number of episodes"),
+        arg("--task", default="all", choices=list(TACTILE_TASKS), help="depth, displace, poke or all (cycling)"),
+        arg("--objects", default="all", choices=list(TACTILE_OBJECTS), help="object set (test: the held-out ones)"),
+        arg("--seed", type=int, default=0, help="base seed; episode i uses (seed, i)"),
+        arg("--executor", default="local", choices=["local", "ray"], help="pipeline executor"),
+        arg("--workers", type=int, default=None, help="local processes (0: inline)"),
+        arg("overrides", nargs="*", help="job overrides, e.g. generate_tactile.tactile.image_size=[160,120]"),
     )),
     Verb("sim", "gelsight", sim_gelsight, args=(
         arg("--out", required=True),

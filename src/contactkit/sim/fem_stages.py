@@ -7,8 +7,11 @@
   ``i`` of a rigid block by the sponge → raw episode ``<out>/<push_id>/``
   (:mod:`contactkit.sim.fem_push`). Job ``fem_push_generate``, run by
   ``contactkit sim push``.
+- ``generate_tactile`` (thesis ch. VI, docs/tactile.md): grasp, displacement or poke episode ``i`` of the
+  simulated GelSight lab → raw episode ``<out>/<tac_id>/`` (:mod:`contactkit.sim.tactile`). Job
+  ``tactile_generate``, run by ``contactkit sim tactile``.
 
-Both: a killed run resumes, ``executor=ray`` scales out, a failed, diverged or
+All: a killed run resumes, ``executor=ray`` scales out, a failed, diverged or
 (push) toppled episode is quarantined with its reason while the others
 complete, and an episode running past ``timeout_s`` is quarantined (a Drake
 hang).
@@ -26,7 +29,7 @@ from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.pipeline.runner import RunContext, Stage, Unit
 from contactkit.pipeline.stages import register_stage
 
-__all__ = ["SimGenerateStage", "GenerateStage", "PushGenerateStage"]
+__all__ = ["SimGenerateStage", "GenerateStage", "PushGenerateStage", "TactileGenerateStage"]
 
 
 class SimGenerateStage(Stage):
@@ -190,3 +193,32 @@ class PushGenerateStage(SimGenerateStage):
         ep = write_push_episode(work / "root", cfg, spec, res)
         return ep, {"shape": spec.shape, "primitive": spec.primitive, "steps": int(len(res.steps["t_ns"])),
                     "end_reason": res.end_reason, "wall_s": round(res.wall_s, 3)}
+
+
+@register_stage
+class TactileGenerateStage(SimGenerateStage):
+    """Simulate tactile episode ``i`` (thesis ch. VI, docs/tactile.md) and write ``<out>/<tac_id>`` (map,
+    no upstream).
+
+    Config: ``episodes`` (N), ``seed``, ``start`` (first index, default 0), ``tactile``
+    (:class:`~contactkit.sim.tactile.TactileConfig` fields: ``task``, ``objects``, ``image_size``, …) and
+    ``per_tactile`` (``{index: {field: value}}``).
+    """
+
+    name = "generate_tactile"
+    section = "tactile"
+
+    def settings_type(self):
+        from contactkit.sim.tactile import TactileConfig
+
+        return TactileConfig
+
+    def episode_id(self, index: int) -> str:
+        from contactkit.sim.tactile import tactile_episode_id
+
+        return tactile_episode_id(index)
+
+    def simulate(self, cfg, unit: Unit, work: Path, timeout_s: float | None) -> tuple[Path, dict]:
+        from contactkit.sim.tactile import write_tactile_episode
+
+        return write_tactile_episode(work / "root", cfg, unit.payload["seed"], unit.payload["index"])
