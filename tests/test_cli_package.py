@@ -67,6 +67,7 @@ def test_registry_pull_loads_no_sim_module_and_no_torch(tmp_path):
 REQUIRED = {
     ("pipeline", "status"): ["OUT"], ("sim", "synth-raw"): ["--out", "R"], ("sim", "spatula"): ["--out", "R"],
     ("sim", "press"): ["--out", "R"], ("sim", "push"): ["--out", "R"], ("sim", "gelsight"): ["--out", "R"],
+    ("sim", "tactile"): ["--out", "R"],
     ("datasets", "export-lerobot"): ["S", "O"], ("datasets", "viz"): ["D", "--episode", "e", "--out", "x.png"],
     ("datasets", "info"): ["D"], ("datasets", "view"): ["D", "--episode", "e"],
     ("serve", "export"): ["C", "O"], ("registry", "push"): ["D", "m"], ("registry", "show"): ["m"],
