@@ -226,4 +226,5 @@ def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, file_bytes: int, max_byt
                               f"{count * dtype.itemsize}")
     arr = np.frombuffer(data, dtype=dtype)
     arr = arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
-    return np.ascontiguousarray(arr)
+
+    return np.array(arr, order="C")  # a copy that keeps 0-d members 0-d
