@@ -92,9 +92,10 @@ def fit_plane_lstsq(points: np.ndarray) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
         raise ContactkitError(f"plane fit needs (N>=3, 3) points, got shape {points.shape}")
     c = points.mean(axis=0)
+    q = points - c
     # Eigenvectors of the 3x3 scatter matrix equal the singular vectors of the
     # centred (N, 3) points, without an SVD of a scan-sized array.
-    scatter = (points - c).T @ (points - c)
+    scatter = q.T @ q
     _, vecs = np.linalg.eigh(scatter)
     n = vecs[:, 0]
     n /= np.linalg.norm(n)
@@ -116,8 +117,11 @@ def fit_plane_ransac(
     of randomness, so equal inputs give equal planes. max_samples: RANSAC
     scores hypotheses on at most this many points (a deterministic random
     subset) — the table holds most of a scan, so a subset finds it as well
-    as the whole cloud at a fraction of the cost. refine_steps: least-squares
-    refits on the inliers of the whole cloud (each refit re-selects inliers).
+    as the whole cloud at a fraction of the cost. Scoring is preemptive:
+    every hypothesis on a random tenth of that subset (at least 1000
+    points), the best tenth of the hypotheses on all of it. refine_steps:
+    least-squares refits on the inliers of the whole cloud (each refit
+    re-selects inliers).
 
     Raises ContactkitError on fewer than 3 finite points or a degenerate
     cloud (all points collinear).
@@ -125,15 +129,18 @@ def fit_plane_ransac(
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ContactkitError(f"plane fit needs (N, 3) points, got shape {points.shape}")
-    finite = np.all(np.isfinite(points), axis=1)
-    pts = points[finite]
+    # A whole-cloud check first: a cloud without NaN rows (the usual case) is not copied.
+    finite = None if np.isfinite(points).all() else np.all(np.isfinite(points), axis=1)
+    pts = points if finite is None else points[finite]
     if len(pts) < 3:
         raise ContactkitError(f"plane fit needs at least 3 finite points, got {len(pts)}")
     rng = np.random.default_rng(seed)
     sub = pts if len(pts) <= max_samples else pts[rng.choice(len(pts), max_samples, replace=False)]
 
-    # All hypotheses at once: (iterations, 3) triples of sample indices.
-    tri = np.stack([rng.choice(len(sub), 3, replace=False) for _ in range(iterations)])
+    # All hypotheses at once: (iterations, 3) triples of sample indices, drawn
+    # in one call; a triple that repeats an index spans no plane and drops out
+    # with the collinear ones below.
+    tri = rng.integers(0, len(sub), size=(iterations, 3))
     a, b, c = sub[tri[:, 0]], sub[tri[:, 1]], sub[tri[:, 2]]
     normals = np.cross(b - a, c - a)
     norms = np.linalg.norm(normals, axis=1)
@@ -142,14 +149,12 @@ def fit_plane_ransac(
         raise ContactkitError("plane fit failed: the points are collinear")
     normals = normals[ok] / norms[ok, None]
     offsets = -np.einsum("ij,ij->i", normals, a[ok])
-    best, best_count = 0, -1
-    # Score in chunks to bound memory at (chunk, max_samples) floats.
-    for start in range(0, len(normals), 32):
-        dist = np.abs(sub @ normals[start:start + 32].T + offsets[start:start + 32])
-        counts = (dist < threshold).sum(axis=0)
-        i = int(np.argmax(counts))
-        if counts[i] > best_count:
-            best, best_count = start + i, int(counts[i])
+    # Preemptive scoring (see the docstring): a tenth of the work of scoring
+    # every hypothesis on every sample point, and as good, since the table's
+    # hypotheses lead on any random subset.
+    pre = _preselect(sub, normals, offsets, threshold, rng)
+    counts = _inlier_counts(sub, normals[pre], offsets[pre], threshold)
+    best = int(pre[int(np.argmax(counts))])
     plane = np.concatenate([normals[best], [offsets[best]]])
 
     inl_finite = np.abs(signed_distance(plane, pts)) < threshold
@@ -162,8 +167,43 @@ def fit_plane_ransac(
             refit = -refit
         plane = refit
         inl_finite = np.abs(signed_distance(plane, pts)) < threshold
-    inliers = np.zeros(len(points), dtype=bool)
-    inliers[np.flatnonzero(finite)[inl_finite]] = True
+    if finite is None:
+        inliers = inl_finite
+    else:
+        inliers = np.zeros(len(points), dtype=bool)
+        inliers[np.flatnonzero(finite)[inl_finite]] = True
     d_in = signed_distance(plane, pts[inl_finite])
     rms = float(np.sqrt(np.mean(d_in**2))) if len(d_in) else float("nan")
     return PlaneFit(plane=plane, inliers=inliers, rms=rms)
+
+
+_PRESCORE = 1000
+"""fit_plane_ransac first scores every hypothesis on a random tenth of its sample, but on at least this many points."""
+
+
+def _inlier_counts(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray, threshold: float) -> np.ndarray:
+    """(H,) points within ``threshold`` of each of H planes (unit ``normals`` (H, 3), ``offsets`` (H,)).
+
+    In float32 about the points' centre (a millimetre threshold on a metre-sized cloud loses nothing) and
+    in blocks of 64 planes, so memory stays at (N, 64) floats.
+    """
+    centre = points.mean(axis=0)
+    p32 = (points - centre).astype(np.float32)
+    n32 = normals.astype(np.float32)
+    o32 = (offsets + normals @ centre).astype(np.float32)
+    counts = np.empty(len(normals), dtype=np.int64)
+    for s in range(0, len(normals), 64):
+        dist = np.abs(p32 @ n32[s:s + 64].T + o32[s:s + 64])
+        counts[s:s + 64] = np.count_nonzero(dist < threshold, axis=0)
+    return counts
+
+
+def _preselect(points: np.ndarray, normals: np.ndarray, offsets: np.ndarray, threshold: float,
+               rng: np.random.Generator) -> np.ndarray:
+    """Indices of the best tenth (at least one) of the hypotheses, scored on a random subset of the points."""
+    m = min(len(points), max(_PRESCORE, len(points) // 10))
+    subset = points if m == len(points) else points[rng.choice(len(points), m, replace=False)]
+    counts = _inlier_counts(subset, normals, offsets, threshold)
+    keep = max(1, len(normals) // 10)
+    # Stable: ties keep the lower hypothesis index, so the result is deterministic.
+    return np.sort(np.argsort(-counts, kind="stable")[:keep])

@@ -248,34 +248,49 @@ def tool_clearance(P: np.ndarray, h: np.ndarray, cfg: ContactLineConfig) -> floa
     return float(hk[min(2, len(hk) - 1)])
 
 
+_PLANE_SAMPLES = 20000
+"""The table plane is fitted, and the scan's noise measured, on a seeded sample of this many scan points."""
+
+
 def _table_plane(
     points_W: np.ndarray, X_WE: np.ndarray | None, cfg: ContactLineConfig
-) -> tuple[np.ndarray, float]:
-    """The table plane in W with its normal pointing up (toward the tool), and the scan's noise σ, m.
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """The table plane in W with its normal pointing up (toward the tool), the scan's noise σ (m), and the
+    height above that plane of every scan point, (N,) m.
 
-    σ is the robust spread (1.4826 x MAD) of the distances of the points
-    within ``plane_threshold`` of the plane: the table's own scatter.
+    The plane (RANSAC and its least-squares refits) and σ come from a seeded sample of
+    ``_PLANE_SAMPLES`` points: the table holds most of a scan, and 20k of its points fix its offset to a
+    few micrometres, so the whole cloud is touched only once, for the heights. σ is the robust spread
+    (1.4826 x MAD) of the sample's distances within ``plane_threshold`` of the plane: the table's own
+    scatter.
     """
+    n = len(points_W)
+    if n > _PLANE_SAMPLES:
+        sample = points_W[np.random.default_rng((cfg.seed, 1)).choice(n, _PLANE_SAMPLES, replace=False)]
+    else:
+        sample = points_W
     if cfg.table_plane is not None:
         plane = np.asarray(cfg.table_plane, dtype=np.float64)
-        d = signed_distance(plane, points_W)
-        near = d[np.abs(d) < cfg.plane_threshold]
+        h = signed_distance(plane, points_W)
     else:
-        fit = fit_plane_ransac(points_W, threshold=cfg.plane_threshold, iterations=cfg.plane_iterations, seed=cfg.seed)
+        fit = fit_plane_ransac(sample, threshold=cfg.plane_threshold, iterations=cfg.plane_iterations,
+                               seed=cfg.seed, max_samples=_PLANE_SAMPLES)
         plane = fit.plane
-        near = signed_distance(plane, points_W[fit.inliers])
         if X_WE is not None:
             # The end effector is always above the table it touches.
             plane = orient_plane(plane, X_WE[:3, 3])
-        else:
+        h = signed_distance(plane, points_W)
+        if X_WE is None:
             # No pose: a scanner sees the table from above, so what is not
             # table (objects, the tool, the arm) lies on the up side.
-            d = signed_distance(plane, points_W[~fit.inliers])
-            far = d[np.abs(d) > 3 * cfg.plane_threshold]
-            if np.sum(far < 0) > np.sum(far > 0):
+            far = 3 * cfg.plane_threshold
+            if np.count_nonzero(h < -far) > np.count_nonzero(h > far):
                 plane = -plane
+                np.negative(h, out=h)
+    d = signed_distance(plane, sample)
+    near = d[np.abs(d) < cfg.plane_threshold]
     sigma = 1.4826 * float(np.median(np.abs(near - np.median(near)))) if len(near) else cfg.plane_threshold
-    return plane, sigma
+    return plane, sigma, h
 
 
 def _edge_line(
@@ -285,8 +300,9 @@ def _edge_line(
     """The contact edge of a cluster, (2, 3) on the table plane, or None to fall back.
 
     C: (K, 3) cluster points in W, hC: (K,) their heights above the plane;
-    Q: (M, 3) every scan point in the clip box, hQ: (M,) their heights;
-    band_min: the band's lower end in use, m.
+    Q: (M, 3) the scan points in the clip box above the band's lower end (no
+    lower point can be the edge), hQ: (M,) their heights; band_min: the band's
+    lower end in use, m.
 
     Within the cluster, heights rise from the contact edge toward the tool
     (the blade leaves the table there), so the edge is the boundary on the
@@ -462,7 +478,8 @@ def label_contact_line(
     points_W = np.asarray(points_W, dtype=np.float64)
     if points_W.ndim != 2 or points_W.shape[1] != 3:
         raise ContactkitError(f"scan points must be (N, 3), got {points_W.shape}")
-    points_W = points_W[np.all(np.isfinite(points_W), axis=1)]
+    if not np.isfinite(points_W).all():  # a whole-array check first: a clean scan is not copied
+        points_W = points_W[np.all(np.isfinite(points_W), axis=1)]
     if len(points_W) < 3:
         raise ContactkitError(f"scan has {len(points_W)} finite points; need at least 3 to find the table")
     if X_WE is not None:
@@ -487,23 +504,26 @@ def label_contact_line(
             raise ContactkitError("X_EF must be a finite 4x4 rigid transform")
         wrench_W = transform_wrench(X_WE @ X_EF, wrench_F)
 
-    plane, sigma = _table_plane(points_W, X_WE, cfg)
-    h = signed_distance(plane, points_W)
+    plane, sigma, h = _table_plane(points_W, X_WE, cfg)
     band_min = cfg.band_min
     if band_min is None:
         band_min = min(max(cfg.band_min_sigmas * sigma, cfg.band_min_floor), 0.5 * cfg.band_max)
+    # Everything below is about points above the band's lower end (a few
+    # percent of a scan: the tool, the clutter): select them once.
+    up = np.flatnonzero(h >= band_min)
+    P_up, h_up = points_W[up], h[up]
 
     if X_WE is not None:
         X_WB = X_WE @ make_pose(p=np.asarray(cfg.box_center_E, dtype=np.float64))
     else:
-        above = points_W[h > band_min]
+        above = P_up[h_up > band_min]
         centre = np.median(above, axis=0) if len(above) else points_W.mean(axis=0)
         X_WB = make_pose(plane_basis(plane), centre)
-    boxed = in_box(points_W, X_WB, cfg.box_size)
-    over = boxed & (h >= band_min)
-    clearance = tool_clearance(points_W[over], h[over], cfg)
-    cand = over & (h <= cfg.band_max)
-    P, hP = points_W[cand], h[cand]
+    boxed = in_box(P_up, X_WB, cfg.box_size)
+    Q, hQ = P_up[boxed], h_up[boxed]  # in the box, above the band's lower end
+    clearance = tool_clearance(Q, hQ, cfg)
+    cand = hQ <= cfg.band_max
+    P, hP = Q[cand], hQ[cand]
 
     line_W = None
     n_points = 0
@@ -513,7 +533,7 @@ def label_contact_line(
         if members.sum() >= cfg.min_cluster_points:
             C, hC = P[members], hP[members]
             n_points = int(len(C))
-            line_W = _edge_line(C, hC, points_W[boxed], h[boxed], plane, band_min, cfg) if cfg.refine == "edge" else None
+            line_W = _edge_line(C, hC, Q, hQ, plane, band_min, cfg) if cfg.refine == "edge" else None
             if line_W is None:
                 i, j = furthest_pair(C)
                 line_W = C[[i, j]]
