@@ -29,6 +29,12 @@ Endpoints are stored in a canonical order (ascending y in the end-effector
 frame E, or in W without a pose) so that equal contacts give equal labels;
 :func:`line_error` compares lines in either order anyway.
 
+Speed (docs/labelers.md, "Speed"): the plane is fitted on a sample of the
+scan, the whole cloud is touched once (its heights), and everything after
+works on the few percent of points above the band's lower end. Rows are
+selected with ``np.compress`` / ``np.take``, several times faster than
+``points[mask]`` on (N, 3) arrays in numpy 2.x.
+
 Also here: the pipeline stage function that labels every scan of one
 episode store group and writes ``labels.zarr/<episode>/contact_line``.
 """
@@ -238,7 +244,7 @@ def tool_clearance(P: np.ndarray, h: np.ndarray, cfg: ContactLineConfig) -> floa
         return float("nan")
     if len(P) > _CLEARANCE_CANDIDATES:
         low = np.argpartition(h, _CLEARANCE_CANDIDATES - 1)[:_CLEARANCE_CANDIDATES]
-        P, h = P[low], h[low]
+        P, h = np.take(P, low, axis=0), h[low]
     labels = radius_clusters(P, cfg.cluster_radius)
     sizes = np.bincount(labels)
     keep = sizes[labels] >= cfg.min_cluster_points
@@ -266,7 +272,7 @@ def _table_plane(
     """
     n = len(points_W)
     if n > _PLANE_SAMPLES:
-        sample = points_W[np.random.default_rng((cfg.seed, 1)).choice(n, _PLANE_SAMPLES, replace=False)]
+        sample = np.take(points_W, np.random.default_rng((cfg.seed, 1)).choice(n, _PLANE_SAMPLES, replace=False), axis=0)
     else:
         sample = points_W
     if cfg.table_plane is not None:
@@ -311,7 +317,7 @@ def _edge_line(
     contact ends along it (:func:`_lift_off_ends`).
     """
     B = plane_basis(plane)
-    o = C.mean(axis=0)
+    o = np.ones(len(C)) @ C / len(C)
     xy = (C - o) @ B[:, :2]
     # Main axis of the cluster in the table plane (PCA); the furthest pair's
     # direction would be skewed by the strip's width.
@@ -355,6 +361,19 @@ def _edge_line(
     return ends - signed_distance(plane, ends)[:, None] * plane[:3]
 
 
+def _bin_medians(bins: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The median of ``x`` in each occupied bin, bins ascending: (B,) float64, as ``np.median`` per bin.
+
+    bins: (M,) int bin of each value, x: (M,) values. One sort for all bins (values ordered within their
+    bin); a bin's median is its middle value, or the mean of its two middle values.
+    """
+    order = np.lexsort((x, bins))
+    xs, bs = x[order], bins[order]
+    starts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1]])
+    counts = np.diff(np.r_[starts, len(bs)])
+    return (xs[starts + (counts - 1) // 2] + xs[starts + counts // 2]) / 2
+
+
 def _lift_off_ends(
     s: np.ndarray, depth: np.ndarray, h: np.ndarray, s0: float, s1: float, h_lim: tuple[float, float],
     cfg: ContactLineConfig,
@@ -384,11 +403,7 @@ def _lift_off_ends(
     if len(s) == 0:
         return s0, s1
     bins = np.floor((s - s0) / w).astype(np.int64)
-    order = np.argsort(bins, kind="stable")
-    s, h, bins = s[order], h[order], bins[order]
-    _, starts = np.unique(bins, return_index=True)
-    hb = np.array([np.median(x) for x in np.split(h, starts[1:])])
-    sb = np.array([np.median(x) for x in np.split(s, starts[1:])])
+    hb, sb = _bin_medians(bins, h), _bin_medians(bins, s)
     n = len(sb)
     if n < 4:
         return s0, s1
@@ -479,7 +494,7 @@ def label_contact_line(
     if points_W.ndim != 2 or points_W.shape[1] != 3:
         raise ContactkitError(f"scan points must be (N, 3), got {points_W.shape}")
     if not np.isfinite(points_W).all():  # a whole-array check first: a clean scan is not copied
-        points_W = points_W[np.all(np.isfinite(points_W), axis=1)]
+        points_W = np.compress(np.all(np.isfinite(points_W), axis=1), points_W, axis=0)
     if len(points_W) < 3:
         raise ContactkitError(f"scan has {len(points_W)} finite points; need at least 3 to find the table")
     if X_WE is not None:
@@ -511,19 +526,19 @@ def label_contact_line(
     # Everything below is about points above the band's lower end (a few
     # percent of a scan: the tool, the clutter): select them once.
     up = np.flatnonzero(h >= band_min)
-    P_up, h_up = points_W[up], h[up]
+    P_up, h_up = np.take(points_W, up, axis=0), h[up]
 
     if X_WE is not None:
         X_WB = X_WE @ make_pose(p=np.asarray(cfg.box_center_E, dtype=np.float64))
     else:
-        above = P_up[h_up > band_min]
+        above = np.compress(h_up > band_min, P_up, axis=0)
         centre = np.median(above, axis=0) if len(above) else points_W.mean(axis=0)
         X_WB = make_pose(plane_basis(plane), centre)
     boxed = in_box(P_up, X_WB, cfg.box_size)
-    Q, hQ = P_up[boxed], h_up[boxed]  # in the box, above the band's lower end
+    Q, hQ = np.compress(boxed, P_up, axis=0), h_up[boxed]  # in the box, above the band's lower end
     clearance = tool_clearance(Q, hQ, cfg)
     cand = hQ <= cfg.band_max
-    P, hP = Q[cand], hQ[cand]
+    P, hP = np.compress(cand, Q, axis=0), hQ[cand]
 
     line_W = None
     n_points = 0
@@ -531,7 +546,7 @@ def label_contact_line(
         labels = radius_clusters(P, cfg.cluster_radius)
         members = labels == 0  # labels are ranked by size: 0 is the largest
         if members.sum() >= cfg.min_cluster_points:
-            C, hC = P[members], hP[members]
+            C, hC = np.compress(members, P, axis=0), hP[members]
             n_points = int(len(C))
             line_W = _edge_line(C, hC, Q, hQ, plane, band_min, cfg) if cfg.refine == "edge" else None
             if line_W is None:
