@@ -15,6 +15,7 @@ from contactkit.geometry.pointcloud import (
     furthest_pair,
     hidden_point_removal,
     in_box,
+    lowest_clustered,
     radius_clusters,
     resample,
     voxel_downsample,
@@ -120,6 +121,67 @@ def test_radius_clusters_match_brute_force_components():
         assert len(np.unique(ref[labels == lab])) == 1
     assert (labels == 0).sum() == 80 and (labels == 1).sum() == 50
     np.testing.assert_array_equal(labels, radius_clusters(pts, 0.006))
+
+
+def _brute_force_components(pts: np.ndarray, radius: float) -> np.ndarray:
+    """Component id per point by flood fill over the brute-force adjacency (distance <= radius)."""
+    adj = squareform(pdist(pts)) <= radius
+    ref = -np.ones(len(pts), int)
+    for s in range(len(pts)):
+        if ref[s] >= 0:
+            continue
+        ref[s], stack = s, [s]
+        while stack:
+            k = stack.pop()
+            for m in np.flatnonzero(adj[k] & (ref < 0)):
+                ref[m] = s
+                stack.append(m)
+    return ref
+
+
+def test_radius_clusters_on_chains_and_many_small_clusters():
+    # Long chains (many union rounds), pairs, singletons: the partition is the flood fill's.
+    rng = np.random.default_rng(8)
+    chain = np.c_[np.linspace(0, 0.5, 250), np.zeros(250), np.zeros(250)]  # 2 mm steps
+    pts = np.vstack([chain[rng.permutation(250)], rng.uniform(-1, 1, (300, 3)),
+                     np.repeat(rng.uniform(2, 3, (40, 3)), 2, axis=0) + rng.normal(0, 1e-4, (80, 3))])
+    labels = radius_clusters(pts, 0.003)
+    ref = _brute_force_components(pts, 0.003)
+    assert len(np.unique(labels)) == len(np.unique(ref))
+    assert all(len(np.unique(ref[labels == lab])) == 1 for lab in np.unique(labels))
+    assert (labels == 0).sum() == 250
+
+
+@pytest.mark.parametrize("min_size,k", [(20, 3), (5, 1), (1, 4), (60, 3)])
+def test_lowest_clustered_matches_clustering_everything(min_size, k):
+    # Blobs of 3-80 points (some just under min_size), stray points and a sheet;
+    # values that interleave the clusters, with ties.
+    rng = np.random.default_rng(min_size)
+    parts = [rng.normal(c, 0.0015, (m, 3)) for c, m in zip(rng.uniform(-0.2, 0.2, (12, 3)),
+                                                            [3, 4, 19, 20, 21, 80, 5, 2, 30, 18, 50, 6])]
+    parts.append(rng.uniform(-0.3, 0.3, (200, 3)))
+    x, y = np.meshgrid(np.arange(0, 0.05, 0.001), np.arange(0, 0.01, 0.001))
+    parts.append(np.c_[x.ravel(), y.ravel(), np.full(x.size, 0.4)])
+    pts = np.vstack(parts)
+    values = np.round(rng.uniform(0, 1, len(pts)), 2)
+    labels = radius_clusters(pts, 0.003)
+    big = np.flatnonzero(np.bincount(labels)[labels] >= min_size)
+    expect = np.sort(values[big])[:k]
+    got = lowest_clustered(pts, values, 0.003, min_size, k)
+    np.testing.assert_array_equal(values[got], expect)
+    assert np.all(np.bincount(labels)[labels[got]] >= min_size)
+    assert len(set(got.tolist())) == len(got)
+
+
+def test_lowest_clustered_none_qualify_and_bad_input():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-1, 1, (50, 3))  # all far apart at 1 mm
+    assert lowest_clustered(pts, pts[:, 2], 0.001, 2, 3).shape == (0,)
+    assert lowest_clustered(pts[:3], pts[:3, 2], 0.001, 5, 3).shape == (0,)
+    with pytest.raises(ContactkitError, match="one value per point"):
+        lowest_clustered(pts, pts[:10, 2], 0.001, 2, 3)
+    with pytest.raises(ContactkitError, match="radius > 0"):
+        lowest_clustered(pts, pts[:, 2], 0.0, 2, 3)
 
 
 # --------------------------------------------------------------------------- planes

@@ -14,8 +14,6 @@ are numpy/scipy only and deterministic: randomness comes from an explicit
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial import QhullError
 
@@ -29,6 +27,7 @@ __all__ = [
     "hidden_point_removal",
     "furthest_pair",
     "radius_clusters",
+    "lowest_clustered",
 ]
 
 
@@ -198,8 +197,7 @@ def radius_clusters(points: np.ndarray, radius: float) -> np.ndarray:
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     pairs = cKDTree(points.astype(np.float64)).query_pairs(radius, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, raw = connected_components(graph, directed=False)
+    raw = _components(n, pairs)
     sizes = np.bincount(raw)
     first = np.full(len(sizes), n, dtype=np.int64)
     np.minimum.at(first, raw, np.arange(n))
@@ -207,3 +205,91 @@ def radius_clusters(points: np.ndarray, radius: float) -> np.ndarray:
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     return rank[raw].astype(np.int64)
+
+
+def _components(n: int, pairs: np.ndarray) -> np.ndarray:
+    """(n,) component ids (0 .. C-1, in order of each component's lowest index) of a graph on n nodes
+    with (E, 2) edges ``pairs``.
+
+    Union by minimum label with pointer jumping, vectorised over the edges: each round hooks the larger
+    of an edge's two roots onto the smaller and compresses every path; edges whose ends already share a
+    root drop out. A few rounds for a scan's clusters, and several times faster than building a sparse
+    matrix for scipy's ``connected_components`` at the sizes the labeler clusters (1k-4k points).
+    """
+    parent = np.arange(n)
+    i, j = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, np.int64),) * 2
+    while len(i):
+        pi, pj = parent[i], parent[j]
+        live = pi != pj
+        if not live.any():
+            break
+        i, j, pi, pj = i[live], j[live], pi[live], pj[live]
+        np.minimum.at(parent, np.maximum(pi, pj), np.minimum(pi, pj))
+        while True:  # every node straight to its root
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    return np.unique(parent, return_inverse=True)[1].reshape(-1)
+
+
+def lowest_clustered(points: np.ndarray, values: np.ndarray, radius: float, min_size: int, k: int) -> np.ndarray:
+    """Indices of the ``k`` points with the smallest ``values`` among those whose :func:`radius_clusters`
+    cluster has at least ``min_size`` points, ascending by value (fewer when fewer qualify).
+
+    The same as clustering every point and sorting the qualifying ones, without building the whole
+    graph: points are visited from the lowest value up, and a point with at least ``min_size`` points
+    within ``radius`` (itself included) is in a big enough cluster, one with none is alone; only the
+    rare point in between has its cluster grown (breadth first, stopping at ``min_size``). A point's
+    cluster is decided once for all its members.
+
+    points: (N, 3) metres; values: (N,) the order (e.g. heights); radius: metres, > 0;
+    min_size >= 1; k >= 1. Returns (<= k,) int64.
+    """
+    points = _check_points(points)
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(values) != len(points):
+        raise ContactkitError(f"lowest_clustered needs one value per point, got {len(values)} for {len(points)}")
+    if not radius > 0 or min_size < 1 or k < 1:
+        raise ContactkitError("lowest_clustered needs radius > 0, min_size >= 1 and k >= 1")
+    n = len(points)
+    if n < min_size:
+        return np.zeros(0, dtype=np.int64)
+    pts = points.astype(np.float64, copy=False)
+    tree = cKDTree(pts)
+    order = np.argsort(values, kind="stable")
+    state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 in a big enough cluster, -1 not
+    found: list[int] = []
+    for start in range(0, n, 64):
+        batch = order[start:start + 64]
+        counts = tree.query_ball_point(np.take(pts, batch, axis=0), radius, return_length=True)
+        for idx, count in zip(batch.tolist(), counts.tolist()):
+            if state[idx] == 0:
+                if count >= min_size:
+                    state[idx] = 1
+                elif count == 1:
+                    state[idx] = -1
+                else:
+                    members, big = _grow_cluster(tree, pts, idx, radius, min_size)
+                    state[members] = 1 if big else -1
+            if state[idx] == 1:
+                found.append(idx)
+                if len(found) == k:
+                    return np.array(found, dtype=np.int64)
+    return np.array(found, dtype=np.int64)
+
+
+def _grow_cluster(tree: cKDTree, pts: np.ndarray, seed: int, radius: float, min_size: int) -> tuple[np.ndarray, bool]:
+    """Breadth-first growth of ``seed``'s radius cluster until it has ``min_size`` points or is complete:
+    (the points reached, whether the cluster has at least ``min_size`` points)."""
+    seen = {seed}
+    frontier = [seed]
+    while frontier and len(seen) < min_size:
+        nxt = []
+        for nb in tree.query_ball_point(np.take(pts, frontier, axis=0), radius):
+            for m in nb:
+                if m not in seen:
+                    seen.add(m)
+                    nxt.append(m)
+        frontier = nxt
+    return np.fromiter(seen, dtype=np.int64, count=len(seen)), len(seen) >= min_size

@@ -53,7 +53,7 @@ from contactkit.catalog import LABELERS
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 from contactkit.geometry.planes import fit_plane_ransac, orient_plane, plane_basis, signed_distance
-from contactkit.geometry.pointcloud import furthest_pair, in_box, radius_clusters
+from contactkit.geometry.pointcloud import furthest_pair, in_box, lowest_clustered, radius_clusters
 from contactkit.geometry.transforms import (interpolate_poses, is_rigid_transform, make_pose, pose_inverse,
                                             transform_points, transform_wrench)
 
@@ -245,13 +245,10 @@ def tool_clearance(P: np.ndarray, h: np.ndarray, cfg: ContactLineConfig) -> floa
     if len(P) > _CLEARANCE_CANDIDATES:
         low = np.argpartition(h, _CLEARANCE_CANDIDATES - 1)[:_CLEARANCE_CANDIDATES]
         P, h = np.take(P, low, axis=0), h[low]
-    labels = radius_clusters(P, cfg.cluster_radius)
-    sizes = np.bincount(labels)
-    keep = sizes[labels] >= cfg.min_cluster_points
-    if not keep.any():
-        return float("nan")
-    hk = np.sort(h[keep])
-    return float(hk[min(2, len(hk) - 1)])
+    # The third-lowest point of the big enough clusters (or their highest, when they hold fewer),
+    # found without clustering all of them (lowest_clustered).
+    lowest = lowest_clustered(P, h, cfg.cluster_radius, cfg.min_cluster_points, 3)
+    return float(h[lowest[-1]]) if len(lowest) else float("nan")
 
 
 _PLANE_SAMPLES = 20000
