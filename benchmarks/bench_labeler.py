@@ -129,3 +129,127 @@ def make_scans(n: int, seed: int = SEED) -> list[Scan]:
     """n seeded scans, a quarter of them hovering (every fourth)."""
     rng = np.random.default_rng(seed)
     return [make_scan(rng, contact=i % 4 != 3) for i in range(n)]
+
+
+# --------------------------------------------------------------------------- timing (child process)
+
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+WAYS = ("today", "before (baseline)")
+
+
+def _label_fns() -> dict:
+    from benchmarks import _legacy_contact_line as legacy
+    from contactkit.pipeline.labelers import label_contact_line
+
+    return {"today": label_contact_line, "before (baseline)": legacy.label_contact_line}
+
+
+def _as_json(lab) -> dict:
+    return {"contact": bool(lab.contact), "n_points": int(lab.n_points),
+            "clearance": None if not np.isfinite(lab.clearance) else float(lab.clearance),
+            "line_W": None if lab.line_W is None else np.asarray(lab.line_W).tolist()}
+
+
+def measure(n_scans: int, rounds: int, seed: int = SEED) -> dict:
+    """Label ``n_scans`` seeded scans with both ways in this process: warm-up, then ``rounds`` timed rounds.
+
+    Within a round the ways alternate scan by scan (which goes first flips each scan). Returns
+    ``{"seconds": {way: [[s per scan] per round]}, "labels": {way: [label dict per scan]},
+    "truth": [line or None per scan], "points": [points per scan]}``.
+    """
+    scans = make_scans(n_scans, seed)
+    fns = _label_fns()
+    labels = {w: [_as_json(f(s.points_W, s.X_WE)) for s in scans] for w, f in fns.items()}  # warm-up
+    seconds = {w: [] for w in fns}
+    for _ in range(rounds):
+        times = {w: [0.0] * n_scans for w in fns}
+        for i, s in enumerate(scans):
+            for w in (WAYS if i % 2 == 0 else WAYS[::-1]):
+                t = time.perf_counter()
+                fns[w](s.points_W, s.X_WE)
+                times[w][i] = time.perf_counter() - t
+        for w in fns:
+            seconds[w].append(times[w])
+    return {"seconds": seconds, "labels": labels, "points": [len(s.points_W) for s in scans],
+            "truth": [None if s.line_W is None else s.line_W.tolist() for s in scans]}
+
+
+def _child(n_scans: int, rounds: int, workdir: Path) -> dict:
+    """:func:`measure` in a fresh interpreter limited to one BLAS/OpenMP thread."""
+    repo = Path(__file__).resolve().parent.parent
+    out = Path(workdir) / "labeler_times.json"
+    env = {**os.environ, **dict.fromkeys(THREAD_ENV, "1"),
+           "PYTHONPATH": os.pathsep.join([str(repo), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    code = ("import json, sys; from benchmarks.bench_labeler import measure; "
+            "json.dump(measure(int(sys.argv[1]), int(sys.argv[2])), open(sys.argv[3], 'w'))")
+    proc = subprocess.run([sys.executable, "-c", code, str(n_scans), str(rounds), str(out)], cwd=repo, env=env,
+                          stderr=subprocess.PIPE, text=True)
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"benchmark labeler: the timing process failed ({tail[0]})")
+    return json.loads(out.read_text())
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _accuracy(labels: list[dict], truth: list) -> tuple[int, np.ndarray]:
+    """(scans with the right contact flag, endpoint errors in m over the contact scans with a line)."""
+    from contactkit.pipeline.labelers import line_error
+
+    right = sum(lab["contact"] == (t is not None) for lab, t in zip(labels, truth))
+    errs = [line_error(np.array(lab["line_W"]), np.array(t)) for lab, t in zip(labels, truth)
+            if t is not None and lab["line_W"] is not None]
+    return right, np.array(errs)
+
+
+def report(raw: dict, rounds: int) -> dict:
+    """The table, notes and figures of a :func:`measure` result."""
+    from contactkit.pipeline.labelers import line_error
+
+    n = len(raw["truth"])
+    table, figures = [], {}
+    rate = {}
+    for w in WAYS:
+        per_round = raw["seconds"][w]
+        rate[w] = n / min(sum(r) for r in per_round)  # the least disturbed round
+        per_scan = np.min(np.array(per_round), axis=0)
+        right, errs = _accuracy(raw["labels"][w], raw["truth"])
+        table.append({"labeler": w, "scans/s (1 thread)": rate[w], "ms/scan (median)": 1e3 * float(np.median(per_scan)),
+                      "ms/scan (max)": 1e3 * float(per_scan.max()),
+                      "contact flag right": f"{right}/{n}",
+                      "mean endpoint error (mm)": 1e3 * float(errs.mean()) if len(errs) else float("nan"),
+                      "median (mm)": 1e3 * float(np.median(errs)) if len(errs) else float("nan")})
+        key = "today" if w == "today" else "before"
+        figures[f"scans_per_s_{key}"] = round(rate[w], 2)
+        figures[f"mean_endpoint_error_mm_{key}"] = round(table[-1]["mean endpoint error (mm)"], 3)
+    for row in table:
+        row["speed vs before"] = rate[row["labeler"]] / rate["before (baseline)"]
+    new, old = raw["labels"]["today"], raw["labels"]["before (baseline)"]
+    both = [(a, b) for a, b in zip(new, old) if a["line_W"] is not None and b["line_W"] is not None]
+    diff = np.array([line_error(np.array(a["line_W"]), np.array(b["line_W"])) for a, b in both]) * 1e3
+    cl = np.array([abs(a["clearance"] - b["clearance"]) for a, b in zip(new, old)
+                   if a["clearance"] is not None and b["clearance"] is not None]) * 1e3
+    figures["speedup"] = round(rate["today"] / rate["before (baseline)"], 2)
+    figures["max_line_diff_mm"] = round(float(diff.max()), 4) if len(diff) else 0.0
+    figures["mean_line_diff_mm"] = round(float(diff.mean()), 4) if len(diff) else 0.0
+    figures["max_clearance_diff_mm"] = round(float(cl.max()), 4) if len(cl) else 0.0
+    figures["flags_differ"] = sum(a["contact"] != b["contact"] for a, b in zip(new, old))
+    figures["lines_found_differ"] = sum((a["line_W"] is None) != (b["line_W"] is None) for a, b in zip(new, old))
+    notes = (
+        f"{n} seeded full-field scans (`make_scan`: {min(raw['points']) // 1000}k-{max(raw['points']) // 1000}k "
+        f"finite points, a quarter hovering 5-20 mm up, 30 % corner contacts), default `ContactLineConfig`, the "
+        f"scan's pose given. Timed in a child process with {', '.join(THREAD_ENV)} = 1 after one untimed pass; "
+        f"{rounds} round{'s' if rounds > 1 else ''}, the two labelers alternating scan by scan; scans/s is the "
+        "scans over the least disturbed round's total, ms/scan the per-scan minimum over rounds. The baseline "
+        "is the labeler before the speed-up (`benchmarks/_legacy_contact_line.py`, a frozen copy). Labels: "
+        f"today's lines lie within {figures['max_line_diff_mm']:.3f} mm (mean endpoint distance, at most; "
+        f"{figures['mean_line_diff_mm']:.4f} mm on average) of the baseline's on the same scans, the clearance "
+        f"within {figures['max_clearance_diff_mm']:.3f} mm, {figures['flags_differ']} contact flags differ. "
+        f"Target: >= {TARGET_SCANS_PER_S:g} scans/s at one thread. What changed: docs/labelers.md, \"Speed\".")
+    return {"table": table, "notes": notes, "figures": figures}
+
+
+def run(quick: bool, workdir: Path) -> dict:
+    n_scans, rounds = (8, 1) if quick else (40, 3)
+    return report(_child(n_scans, rounds, Path(workdir)), rounds)
