@@ -404,17 +404,26 @@ def _lift_off_ends(
     n = len(sb)
     if n < 4:
         return s0, s1
-    # All knot pairs (i <= j): columns [1, max(0, s - s_j), max(0, s_i - s)].
+    # All knot pairs (i < j): columns [1, max(0, s - s_j), max(0, s_i - s)].
+    # The normal equations come from per-knot sums (O(n^2) in all, not
+    # O(n) per pair): the two hinge columns never overlap (one is non-zero
+    # only above s_j, the other only below s_i < s_j), so their product sums
+    # to zero.
     i, j = np.triu_indices(n, k=1)  # the flat part spans at least two bins
-    A = np.stack([
-        np.ones((len(i), n)),
-        np.maximum(0.0, sb[None, :] - sb[j, None]),
-        np.maximum(0.0, sb[i, None] - sb[None, :]),
-    ], axis=-1)  # (pairs, n, 3)
-    AtA = np.einsum("pnk,pnl->pkl", A, A) + 1e-12 * np.eye(3)
-    Atb = np.einsum("pnk,n->pk", A, hb)
+    up = np.maximum(0.0, sb[None, :] - sb[:, None])  # up[j, m] = max(0, s_m - s_j)
+    down = np.maximum(0.0, sb[:, None] - sb[None, :])  # down[i, m] = max(0, s_i - s_m)
+    su, sd = up.sum(axis=1), down.sum(axis=1)
+    AtA = np.zeros((len(i), 3, 3))
+    AtA[:, 0, 0] = n
+    AtA[:, 0, 1] = AtA[:, 1, 0] = su[j]
+    AtA[:, 0, 2] = AtA[:, 2, 0] = sd[i]
+    AtA[:, 1, 1] = (up * up).sum(axis=1)[j]
+    AtA[:, 2, 2] = (down * down).sum(axis=1)[i]
+    AtA += 1e-12 * np.eye(3)
+    Atb = np.stack([np.full(len(i), hb.sum()), (up @ hb)[j], (down @ hb)[i]], axis=1)
     coef = np.linalg.solve(AtA, Atb[..., None])[..., 0]
-    sse = np.sum((np.einsum("pnk,pk->pn", A, coef) - hb) ** 2, axis=1)
+    fit = coef[:, :1] + coef[:, 1:2] * up[j] + coef[:, 2:3] * down[i]  # (pairs, n)
+    sse = np.sum((fit - hb) ** 2, axis=1)
     sse[(coef[:, 1] < 0) | (coef[:, 2] < 0)] = np.inf
     best = int(np.argmin(sse))
     h0, k_hi, k_lo = coef[best]
@@ -679,7 +688,8 @@ def label_episode_contact_lines(episode_group, dest: Path, cfg: Mapping[str, Any
                     raise EpisodeError(f"{episode}: scan at t={t} ns has no wrench within {config.max_time_gap_s} s")
                 w = wrench_d[j]
         pts = np.asarray(points[offsets[k]:offsets[k + 1]], dtype=np.float64)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not np.isfinite(pts).all():  # a clean scan is not copied
+            pts = np.compress(np.all(np.isfinite(pts), axis=1), pts, axis=0)
         if len(pts) < 3:
             raise EpisodeError(f"{episode}: scan {k} at t={t} ns is empty ({len(pts)} finite points)")
         try:
