@@ -252,7 +252,7 @@ def tool_clearance(P: np.ndarray, h: np.ndarray, cfg: ContactLineConfig) -> floa
 
 
 _PLANE_SAMPLES = 20000
-"""The table plane is fitted, and the scan's noise measured, on a seeded sample of this many scan points."""
+"""The table plane is fitted on a seeded sample of this many scan points."""
 
 
 def _table_plane(
@@ -261,11 +261,10 @@ def _table_plane(
     """The table plane in W with its normal pointing up (toward the tool), the scan's noise σ (m), and the
     height above that plane of every scan point, (N,) m.
 
-    The plane (RANSAC and its least-squares refits) and σ come from a seeded sample of
-    ``_PLANE_SAMPLES`` points: the table holds most of a scan, and 20k of its points fix its offset to a
-    few micrometres, so the whole cloud is touched only once, for the heights. σ is the robust spread
-    (1.4826 x MAD) of the sample's distances within ``plane_threshold`` of the plane: the table's own
-    scatter.
+    The plane (RANSAC and its least-squares refits) comes from a seeded sample of ``_PLANE_SAMPLES``
+    points: the table holds most of a scan, and 20k of its points fix its offset to a few micrometres,
+    so the whole cloud is touched only for the heights. σ is the robust spread (1.4826 x MAD) of the
+    heights within ``plane_threshold`` of the plane, over the whole scan: the table's own scatter.
     """
     n = len(points_W)
     if n > _PLANE_SAMPLES:
@@ -290,8 +289,9 @@ def _table_plane(
             if np.count_nonzero(h < -far) > np.count_nonzero(h > far):
                 plane = -plane
                 np.negative(h, out=h)
-    d = signed_distance(plane, sample)
-    near = d[np.abs(d) < cfg.plane_threshold]
+    # σ from every table point, not the sample: the band starts at 3.5σ, and
+    # the edge's knots can jump with a band start a few micrometres off.
+    near = h[np.abs(h) < cfg.plane_threshold]
     sigma = 1.4826 * float(np.median(np.abs(near - np.median(near)))) if len(near) else cfg.plane_threshold
     return plane, sigma, h
 
