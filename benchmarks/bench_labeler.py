@@ -237,7 +237,7 @@ def report(raw: dict, rounds: int) -> dict:
     figures["flags_differ"] = sum(a["contact"] != b["contact"] for a, b in zip(new, old))
     figures["lines_found_differ"] = sum((a["line_W"] is None) != (b["line_W"] is None) for a, b in zip(new, old))
     notes = (
-        f"{n} seeded full-field scans (`make_scan`: {min(raw['points']) // 1000}k-{max(raw['points']) // 1000}k "
+        f"{n} seeded full-field scans (`make_scan`: {min(raw['points']) / 1e3:.1f}k-{max(raw['points']) / 1e3:.1f}k "
         f"finite points, a quarter hovering 5-20 mm up, 30 % corner contacts), default `ContactLineConfig`, the "
         f"scan's pose given. Timed in a child process with {', '.join(THREAD_ENV)} = 1 after one untimed pass; "
         f"{rounds} round{'s' if rounds > 1 else ''}, the two labelers alternating scan by scan; scans/s is the "
