@@ -124,9 +124,8 @@ def fit_plane_ransac(
     subset) — the table holds most of a scan, so a subset finds it as well
     as the whole cloud at a fraction of the cost. Scoring is preemptive:
     every hypothesis on 1000 random points of that subset, the best tenth
-    of the hypotheses on all of it. refine_steps:
-    least-squares refits on the inliers of the whole cloud (each refit
-    re-selects inliers).
+    of the hypotheses on all of it. refine_steps: least-squares refits on
+    the inliers of the whole cloud (each refit re-selects inliers).
 
     Raises ContactkitError on fewer than 3 finite points or a degenerate
     cloud (all points collinear).

@@ -268,7 +268,8 @@ def _table_plane(
     """
     n = len(points_W)
     if n > _PLANE_SAMPLES:
-        sample = np.take(points_W, np.random.default_rng((cfg.seed, 1)).choice(n, _PLANE_SAMPLES, replace=False), axis=0)
+        pick = np.random.default_rng((cfg.seed, 1)).choice(n, _PLANE_SAMPLES, replace=False)
+        sample = np.take(points_W, pick, axis=0)
     else:
         sample = points_W
     if cfg.table_plane is not None:
