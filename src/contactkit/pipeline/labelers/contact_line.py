@@ -69,7 +69,9 @@ __all__ = [
 ]
 
 LABELER_NAME = "contact_line"
-LABELER_VERSION = "3"
+# 4: the sampled plane fit and the faster clustering / hinge fit (docs/labelers.md, "Speed"): lines move
+# by micrometres, so labels of version 3 are not reused for version 4 results.
+LABELER_VERSION = "4"
 
 _CONTACT_FROM = ("line", "ft", "both", "either")
 _REFINE = ("edge", "none")
