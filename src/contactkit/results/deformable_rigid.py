@@ -715,7 +715,7 @@ def write_doc(doc: Path, args, p: dict, work: Path, rows, ft, sizes, done, fits,
               "checkpoint: the greedy controller picks the arc distance d whose predicted net table force (model + "
               "CQP) is closest to ν = m g + 1.5 N; the baseline keeps d at its initial value. The thesis ran five "
               "trials on a real robot; this is Drake in closed loop.", "",
-              "| controller | mean \|‖F_env‖ − ν\| over steps 1.. (N) | trials better than the other |", "|---|---|---|",
+              r"| controller | mean \|‖F_env‖ − ν\| over steps 1.. (N) | trials better than the other |", "|---|---|---|",
               f"| greedy | {'—' if g is None else f'{g:.3f}'} | {ft['trials_greedy_lower']} of {ft['trials']} |",
               f"| fixed d | {'—' if f is None else f'{f:.3f}'} | {ft['trials'] - ft['trials_greedy_lower']} of "
               f"{ft['trials']} (or tied) |", "", f"![force tracking]({rel}/force_tracking.png)", ""]
