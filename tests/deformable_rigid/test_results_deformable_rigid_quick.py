@@ -106,10 +106,13 @@ def test_bars_on_made_up_rows_name_the_worst_seed():
     text = "\n".join(dr.bars(rows, ft, mean_tool_force=3.0, seeds=(0, 1)))
     assert "block position error below Rigid at every step, for push and for pivot: met" in text
     assert "worst seed 1" in text and "step 4" in text
-    # CQP seed 1 at step 4 is 0.05 + 0.4 = 0.45 N against the MLP's 0.09 N: missed, named
-    assert "CQP table-force error below the MLP head's at every step: **missed**" in text and "seed 1, step 4" in text
-    # 10 % of 3 N is 0.3 N > 0.2 N: that bar applies; seed 1's tool force 0.1 + 0.2 = 0.3 N is not below it
+    # CQP seed 1 at step 4 is 0.05 + 0.4 = 0.45 N against the MLP's 0.09 N: the seed ranges overlap, missed
+    assert "CQP table-force error below the MLP head's at every step, seed ranges apart: **missed**" in text
+    assert "step 4: CQP 0.250 ± 0.200 vs MLP 0.090 ± 0.000 N (overlapping)" in text
+    # 10 % of 3 N is 0.3 N > 0.2 N: that bar applies; the seed mean (0.1 + 0.3) / 2 = 0.2 N meets it, seed 1's
+    # 0.3 N is not below it (PROTOCOL.md: met by the mean, the worst seed's margin beside)
     assert "10 % of the test split's mean tool force 3.000 N, i.e. 0.300 N" in text
+    assert "seed mean: met — 0.200 ± 0.100 N, met by 0.100 (worst seed misses by 0.000) N" in text
     assert "force tracking" in text and "greedy 0.300 N vs fixed 0.500 N" in text
     r = dr.find(rows, "cqp", "tool_point")
     assert r["seeds"] == {"0": 5.0, "1": pytest.approx(5.2)} and r["worst"] == pytest.approx(5.2)
@@ -120,7 +123,7 @@ def test_the_plan_lists_the_layout_and_every_run():
     lines = dr.plan(dr.PRESETS["small"], dr.ROOT / "W")
     gen = [x for x in lines if x.startswith("contactkit sim push")]
     assert len(gen) == 9
-    assert any("--episodes 24 --shape triangle --primitive all --seed 510" in x and "generate_push.start=10000" in x
+    assert any("--episodes 16 --shape triangle --primitive all --seed 510" in x and "generate_push.start=10000" in x
                for x in gen)
     assert any("--episodes 8 --shape pentagon --primitive all --seed 530" in x and "generate_push.start=28000" in x
                for x in gen)

@@ -48,6 +48,7 @@ from pathlib import Path
 
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
+from .protocol import SeedFigure, bar_status, ordering
 from .runs import ROOT, fit_in_subprocess, in_parallel
 from .runs import git_rev as _git_rev
 
@@ -227,7 +228,7 @@ def collect_rows(evals: dict[str, dict[int, dict]]) -> list[dict]:
                     got = [v for v in vals.values() if v is not None]
                     rows.append({"model": model, "metric": metric, "group": group or "all", "step": step,
                                  "seeds": vals, "mean": float(np.mean(got)) if got else None,
-                                 "std": float(np.std(got)) if len(got) > 1 else None,
+                                 "spread": SeedFigure.of(got).spread if len(got) > 1 else None,
                                  "worst": float(np.max(got)) if got else None})
     return rows
 
@@ -238,17 +239,19 @@ def find(rows: list[dict], model: str, metric: str, group: str = "all", step="me
 
 
 def fmt(row: dict | None, nd: int = 2) -> str:
-    """``mean ± std`` over seeds (std of the seeds' values; a single value alone)."""
+    """``mean ± spread`` over seeds (half their range, docs/results/PROTOCOL.md; a single value alone)."""
     if row is None or row["mean"] is None:
         return "—"
-    return f"{row['mean']:.{nd}f}" + (f" ± {row['std']:.{nd}f}" if row.get("std") is not None else "")
+    return f"{row['mean']:.{nd}f}" + (f" ± {row['spread']:.{nd}f}" if row.get("spread") is not None else "")
 
 
 DIGITS = {"tool_point": 2, "tool_force": 3, "position": 2, "rotation": 3, "table_force": 3, "table_net": 3}
 
 
 def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds) -> list[str]:
-    """The issue's Done-when accuracy and force-tracking bars against these figures, with the worst seed."""
+    """The issue's Done-when accuracy and force-tracking bars against these figures (docs/results/PROTOCOL.md:
+    a bar is met by the seed mean, with the worst seed's margin; "below X at every step" is an ordering, met
+    when every seed beats X)."""
     out = []
 
     def met(ok):
@@ -282,36 +285,39 @@ def bars(rows: list[dict], ft: dict | None, mean_tool_force: float | None, seeds
                    f" — closest (worst seed {s}, {g[5:]}, step {st}): ours {v:.3f} {unit} vs Rigid {r:.3f} {unit}"
                    f" ({'−' if d < 0 else '+'}{abs(d):.3f} {unit})"
                    + ("; a primitive or step has no test windows" if missing else ""))
-    # CQP below MLP at every step (paired by seed)
-    worst, missing = None, False
+    # CQP below MLP at every step: an ordering holds where CQP's worst seed beats MLP's best (PROTOCOL.md §3)
+    orders, missing = {}, False
     for step in (1, 2, 3, 4):
         c, m = per_seed("cqp", "table_force", "all", step), per_seed("mlp", "table_force", "all", step)
-        pairs = [(s, c[s], m[s]) for s in c if s in m]
-        missing |= not pairs
-        for s, a, b in pairs:
-            if worst is None or a - b > worst[0]:
-                worst = (a - b, s, step, a, b)
-    if worst is not None:
-        d, s, st, a, b = worst
-        out.append("- CQP table-force error below the MLP head's at every step: "
-                   f"{met(d < 0 and not missing)} — closest"
-                   f" (seed {s}, step {st}): CQP {a:.3f} N vs MLP {b:.3f} N ({'−' if d < 0 else '+'}{abs(d):.3f} N)")
+        if not c or not m:
+            missing = True
+            continue
+        orders[step] = (ordering(list(c.values()), list(m.values())), SeedFigure.of(c.values()),
+                        SeedFigure.of(m.values()))
+    if orders:
+        detail = "; ".join(f"step {st}: CQP {a.text(3)} vs MLP {b.text(3)} N ({o})" for st, (o, a, b) in orders.items())
+        out.append("- CQP table-force error below the MLP head's at every step, seed ranges apart: "
+                   f"{met(all(o == 'holds' for o, _, _ in orders.values()) and not missing)} — {detail}")
     # tool contact point < 6 mm, tool force < max(0.2 N, 10 % of the mean test tool force)
+    def seed_values(r):
+        return [v for v in r["seeds"].values() if v is not None]
+
     tp = find(rows, "cqp", "tool_point")
-    if tp and tp["worst"] is not None:
-        out.append("- tool contact point error below 6 mm (mean over steps 1–3): "
-                   f"{met(tp['worst'] < 6.0)} — worst seed "
-                   f"{tp['worst']:.2f} mm ({fmt(tp)} over seeds {', '.join(map(str, seeds))})")
+    if tp and tp["mean"] is not None:
+        st = bar_status(seed_values(tp), 6.0)
+        out.append("- tool contact point error below 6 mm (mean over steps 1–3, seed mean): "
+                   f"{met(st['met'])} — {fmt(tp)} mm, {st['text']} mm")
     tf = find(rows, "cqp", "tool_force")
-    if tf and tf["worst"] is not None:
+    if tf and tf["mean"] is not None:
         tenth = None if mean_tool_force is None else 0.1 * mean_tool_force
         bar = 0.2 if tenth is None or tenth <= 0.2 else tenth
         which = ("0.2 N (the thesis's figure; 10 % of the test split's mean tool force, "
                  f"{'—' if tenth is None else f'{tenth:.3f} N'}, is smaller)" if bar == 0.2 else
                  f"10 % of the test split's mean tool force {mean_tool_force:.3f} N, i.e. {bar:.3f} N "
                  "(larger than 0.2 N)")
-        out.append(f"- tool force error below {which}: {met(tf['worst'] < bar)} — worst seed {tf['worst']:.3f} N "
-                   f"({fmt(tf, 3)})")
+        st = bar_status(seed_values(tf), bar, digits=3)
+        out.append(f"- tool force error below {which}, seed mean: {met(st['met'])} — {fmt(tf, 3)} N, "
+                   f"{st['text']} N")
     # the rest, against the thesis's figures
     for metric, bar, unit, text in (("position", 1.0, "mm", "sub-mm"), ("rotation", 0.5, "°", "< 0.5°"),
                                     ("table_force", 0.08, "N", "< 0.08 N")):
@@ -640,8 +646,9 @@ def write_doc(doc: Path, args, p: dict, work: Path, rows, ft, sizes, done, fits,
                "no GPU (trainer=cpu)")
     lines = ["# Deformable tool on a rigid block (thesis ch. V) — CPU results", "",
              f"Reproduce: `python scripts/results_deformable_rigid.py {cmd}` (git revision `{_git_rev()}`; {machine}).",
-             "Every figure is a mean ± standard deviation over the training seeds "
-             f"({seeds}) of one evaluation on the test split; the bars below name the worst seed." +
+             "Every figure is a mean ± spread (half the range) over the training seeds "
+             f"({seeds}) of one evaluation on the test split, under docs/results/PROTOCOL.md: a bar is met by "
+             "the seed mean, and the worst seed's margin is given beside it." +
              (f" **Not the issue's CPU preset**: {dev}." if dev else ""), "",
              "## Bars of the issue", "", *bars(rows, ft, sizes.get("mean_test_tool_force_N"), p["seeds"]), ""]
     # data
