@@ -504,18 +504,92 @@ class ContactQP:
         f_hat = np.full((N, 2), np.nan)
         active = np.zeros((N, V), dtype=bool)
         iters = np.zeros(N, dtype=np.int32)
-        for i in range(N):
-            step = _step_from_checked(flat["q_WB"][i], V_flat[i], flat["com_B"][i], m_flat[i], mu_flat[i],
-                                      flat["gravity_W"][i], flat["p_W_tool"][i], flat["f_W_tool"][i],
-                                      self.config, None if mask_flat is None else mask_flat[i])
-            sol = self.solve(step)
-            status[i] = sol.status
-            iters[i] = sol.iterations
-            active[i, step.vertex_index] = True
-            if sol.status is CqpStatus.SOLVED:
-                forces[i] = 0.0
-                forces[i, step.vertex_index] = sol.f_W_contacts
-                f_hat[i] = sol.f_W_tool_hat
+        if not self.config.reuse:
+            # No solver cache to update: the step-by-step path, one solver built per step.
+            for i in range(N):
+                step = _step_from_checked(flat["q_WB"][i], V_flat[i], flat["com_B"][i], m_flat[i], mu_flat[i],
+                                          flat["gravity_W"][i], flat["p_W_tool"][i], flat["f_W_tool"][i],
+                                          self.config, None if mask_flat is None else mask_flat[i])
+                sol = self.solve(step)
+                status[i] = sol.status
+                iters[i] = sol.iterations
+                active[i, step.vertex_index] = True
+                if sol.status is CqpStatus.SOLVED:
+                    forces[i] = 0.0
+                    forces[i, step.vertex_index] = sol.f_W_contacts
+                    f_hat[i] = sol.f_W_tool_hat
+        else:
+            self._solve_flat(flat, V_flat, m_flat, mu_flat, mask_flat, status, forces, f_hat, active, iters)
         return CqpBatch(status=status.reshape(S), f_W_contacts=forces.reshape(S + (V, 2)),
                         f_W_tool_hat=f_hat.reshape(S + (2,)), active=active.reshape(S + (V,)),
                         iterations=iters.reshape(S))
+
+    def _solve_flat(self, flat, V_flat, m_flat, mu_flat, mask_flat, status, forces, f_hat, active, iters) -> None:
+        """The batched path: every step's QP data at once (numpy over the steps of each contact count K),
+        then one ``update`` + ``solve`` of the cached K solver per step. The same data, in the same
+        structural order, as :meth:`solve` on :func:`build_step`'s steps, so the same answers; what it saves
+        is building a :class:`CqpStep` and its dense matrices per step. (One block-diagonal Clarabel problem
+        over many steps was tried and does not pay here: Clarabel's time grows with the stacked size, its
+        interior-point iterations with the number of blocks, and the stacked gap tolerance loosens each
+        step's accuracy; docs/deformable-rigid.md.)"""
+        cfg = self.config
+        U = cfg.U
+        theta = flat["q_WB"][:, 2]
+        p_W = flat["q_WB"][:, None, :2] + _rotate(theta, V_flat)                   # (N, V, 2)
+        act = p_W[..., 1] - cfg.table_z <= cfg.contact_threshold
+        if mask_flat is not None:
+            act &= mask_flat
+        active[:] = act
+        p_WC = flat["q_WB"][:, :2] + _rotate(theta, flat["com_B"][:, None])[:, 0]     # (N, 2)
+        r_tool = flat["p_W_tool"] - p_WC
+        K_all = act.sum(axis=1)
+        status[K_all == 0] = CqpStatus.NO_CONTACT
+        # Active vertices of each step in vertex order (a stable sort puts them first).
+        order = np.argsort(~act, axis=1, kind="stable")
+        for K in np.unique(K_all[K_all > 0]):
+            K = int(K)
+            idx = np.flatnonzero(K_all == K)
+            M = len(idx)
+            vid = order[idx, :K]                                                      # (M, K)
+            r_c = np.take_along_axis(p_W[idx], vid[..., None], axis=1) - p_WC[idx, None]  # (M, K, 2)
+            mu = mu_flat[idx]
+            # A's values in the CSC order of _pattern(K): f_hat's two columns, then per contact its two.
+            vals = np.empty((M, 4 + 9 * K))
+            vals[:, 0], vals[:, 1] = 1.0, r_tool[idx, 1]
+            vals[:, 2], vals[:, 3] = 1.0, -r_tool[idx, 0]
+            per = vals[:, 4:].reshape(M, K, 9)
+            per[..., 0], per[..., 1], per[..., 2], per[..., 3] = 1.0, r_c[..., 1], 1.0, -1.0
+            per[..., 4], per[..., 5] = 1.0, -r_c[..., 0]
+            per[..., 6], per[..., 7], per[..., 8] = -mu[:, None], -mu[:, None], -1.0
+            q = np.zeros((M, 2 + 2 * K))
+            q[:, :2] = -2.0 * flat["f_W_tool"][idx] @ U.T
+            b = np.zeros((M, N_EQ + ROWS_PER_CONTACT * K))
+            b[:, :2] = -m_flat[idx, None] * flat["gravity_W"][idx]
+            start = 0
+            if K not in self._solvers:  # the first step of this K builds (and caches) its solver
+                i = idx[0]
+                step = _step_from_checked(flat["q_WB"][i], V_flat[i], flat["com_B"][i], m_flat[i], mu_flat[i],
+                                          flat["gravity_W"][i], flat["p_W_tool"][i], flat["f_W_tool"][i],
+                                          cfg, None if mask_flat is None else mask_flat[i])
+                self._store(i, self.solve(step), vid[0], status, forces, f_hat, iters)
+                start = 1
+            solver = self._solvers[K][0]
+            for j in range(start, M):
+                solver.update(q=q[j], A=vals[j], b=b[j])
+                result = solver.solve()
+                st = _STATUS_FROM_CLARABEL.get(str(result.status), CqpStatus.FAILED)
+                i = idx[j]
+                status[i], iters[i] = st, result.iterations
+                if st is CqpStatus.SOLVED:
+                    x = np.asarray(result.x, dtype=np.float64)
+                    forces[i] = 0.0
+                    forces[i, vid[j]] = x[2:].reshape(K, 2)
+                    f_hat[i] = x[:2]
+
+    @staticmethod
+    def _store(i, sol: CqpSolution, vid, status, forces, f_hat, iters) -> None:
+        status[i], iters[i] = sol.status, sol.iterations
+        if sol.status is CqpStatus.SOLVED:
+            forces[i] = 0.0
+            forces[i, vid] = sol.f_W_contacts
+            f_hat[i] = sol.f_W_tool_hat

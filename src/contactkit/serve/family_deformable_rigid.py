@@ -21,6 +21,7 @@ This module imports no torch.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -92,15 +93,21 @@ def block_poses(X_WB0: np.ndarray, X_WE: np.ndarray, delta_q: np.ndarray) -> np.
     from contactkit.geometry.transforms import axis_angle_to_matrix
 
     dq = np.asarray(delta_q, dtype=np.float64)
+    R_delta = axis_angle_to_matrix(dq[..., 3:])  # every step at once
     X = [np.asarray(X_WB0, dtype=np.float64)]
     for i in range(dq.shape[1]):
         R_WE = X_WE[:, i, :3, :3]
         nxt = np.zeros_like(X[-1])
-        nxt[:, :3, :3] = R_WE @ axis_angle_to_matrix(dq[:, i, 3:]) @ R_WE.transpose(0, 2, 1) @ X[-1][:, :3, :3]
+        nxt[:, :3, :3] = R_WE @ R_delta[:, i] @ R_WE.transpose(0, 2, 1) @ X[-1][:, :3, :3]
         nxt[:, :3, 3] = X[-1][:, :3, 3] + (R_WE @ dq[:, i, :3, None])[..., 0]
         nxt[:, 3, 3] = 1.0
         X.append(nxt)
     return np.stack(X, 1)
+
+
+_QP = threading.local()
+"""This thread's contact QP (:class:`contactkit.models.cqp.ContactQP` keeps one Clarabel solver per contact
+count and updates it: building one costs about as much as a whole rollout's solves)."""
 
 
 def table_forces(X_WE: np.ndarray, X_WB: np.ndarray, tool_point: np.ndarray, tool_force: np.ndarray,
@@ -131,7 +138,9 @@ def table_forces(X_WE: np.ndarray, X_WB: np.ndarray, tool_point: np.ndarray, too
     p_tool[..., 2] -= table_z[:, None]
     f_tool = (X_WE[..., :3, :3] @ tool_force.astype(np.float64)[..., None])[..., 0]
     rep = lambda a: np.broadcast_to(a[:, None], (B, T1) + a.shape[1:])  # noqa: E731
-    qp = ContactQP(CqpConfig(contact_threshold=CONTACT_THRESHOLD))  # per call: the service may run two at once
+    qp = getattr(_QP, "qp", None)
+    if qp is None:  # one per thread (the service may run two calls at once), kept: its solvers are reused
+        qp = _QP.qp = ContactQP(CqpConfig(contact_threshold=CONTACT_THRESHOLD))
     try:
         sol = qp.solve_batch(q_WB, rep(polygon), rep(inputs["com_B"].astype(np.float64)), rep(mass), rep(mu),
                              p_tool[..., [0, 2]], f_tool[..., [0, 2]], gravity_W=rep(g_W),

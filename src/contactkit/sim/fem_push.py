@@ -36,6 +36,7 @@ isolated variant forks like the press, so a Drake abort costs that episode alone
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -691,6 +692,17 @@ class PushSession:
         return int(self._scene.clock["k"])
 
 
+@functools.lru_cache(maxsize=8)
+def _sponge_surface(size: float, cells: int) -> np.ndarray:
+    """The sponge mesh's boundary triangles (indices into its vertices); the same every step, so kept."""
+    from contactkit.geometry.tetmesh import boundary_triangles
+
+    v_E, tets = cube_tet_mesh(size, cells, center=(0.0, 0.0, size / 2))
+    tri = boundary_triangles(np.asarray(v_E, np.float64), np.asarray(tets, np.int64))
+    tri.setflags(write=False)
+    return tri
+
+
 def observe_row(cfg: PushConfig, spec: PushSpec, row: Mapping[str, Any], label_params: Mapping[str, Any] | None,
                 n_points: int, max_vertices: int, rng: np.random.Generator) -> dict:
     """The chapter V model's observation of one recorded step ``row`` (a :class:`PushSession` row), made as
@@ -701,16 +713,13 @@ def observe_row(cfg: PushConfig, spec: PushSpec, row: Mapping[str, Any], label_p
     ``object_vertices`` (max_vertices, 4) and ``gravity`` (3,). EpisodeError when no camera sees the sponge.
     """
     from contactkit.geometry.pointcloud import resample
-    from contactkit.geometry.tetmesh import boundary_triangles
     from contactkit.geometry.transforms import pose_inverse
     from contactkit.pipeline.dr_stages import DrLabelConfig, block_vertex_set, tool_cloud
     from contactkit.pipeline.samples.deformable_rigid import pad_rows
 
     lab = DrLabelConfig.from_mapping(label_params)
     V_B, tris_B = prism(spec.polygon_B, cfg.depth)
-    s = cfg.sponge_size
-    v_E, tets = cube_tet_mesh(s, cfg.cells, center=(0.0, 0.0, s / 2))
-    sponge_tri = boundary_triangles(np.asarray(v_E, np.float64), np.asarray(tets, np.int64))
+    sponge_tri = _sponge_surface(float(cfg.sponge_size), int(cfg.cells))
     X_WE, X_WB = np.asarray(row["X_WE"], np.float64), np.asarray(row["X_WB"], np.float64)
     V_W, V_E, _, flags, g_E = block_vertex_set(lab, X_WE[None], X_WB[None], V_B, 0.0, cfg.sphere_radius, spec.mass)
     pts, _, _ = tool_cloud(lab, pose_inverse(X_WE), np.asarray(row["sponge_vertices_W"], np.float64), sponge_tri,

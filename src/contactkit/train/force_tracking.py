@@ -37,7 +37,7 @@ from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import ContactkitError, EpisodeError
 
 __all__ = ["ForceTrackingConfig", "ObservationSettings", "observation_settings", "observe", "predict_candidates",
-           "select_candidate", "predicted_table_force", "run_trial", "run_force_tracking", "plot_errors",
+           "select_candidate", "predicted_table_force", "greedy_step", "run_trial", "run_force_tracking", "plot_errors",
            "CONTROLLERS"]
 
 CONTROLLERS = ("greedy", "fixed")
@@ -188,17 +188,36 @@ def select_candidate(force_magnitude: np.ndarray, target: float, fallback: int) 
     return int(np.argmin(err)) if np.isfinite(err).any() else int(fallback)
 
 
-def _action(X_WE: np.ndarray, X_cmd: np.ndarray) -> np.ndarray:
-    """The samples' action: ``X_WE(k) T(a) = X_WE_cmd(k+1)`` in the realised E_k."""
-    from contactkit.geometry.transforms import matrix_to_axis_angle, pose_inverse
-
-    rel = pose_inverse(X_WE) @ X_cmd
-    return np.concatenate([rel[:3, 3], matrix_to_axis_angle(rel[:3, :3])])
-
-
 def true_net_force(row: Mapping[str, np.ndarray]) -> float:
     """‖Σ_k f_env,k‖ of a simulator row (Drake's table forces on the block), N."""
     return float(np.linalg.norm(np.asarray(row["f_env_W"], np.float64).sum(axis=0)))
+
+
+def greedy_step(model, obs: ObservationSettings, cfg: ForceTrackingConfig, push_cfg, spec, block: _Block, qp,
+                row: Mapping[str, np.ndarray], pivot: np.ndarray, u0: np.ndarray, d: float, d0: float, phi: float,
+                nu: float, step: int) -> tuple[float, float]:
+    """One decision of the greedy controller at simulator row ``row``: the candidates ``d + d_offsets``
+    (clipped to ``[d0 - max_press, d0 + max_release]``) for the arc angle ``phi`` about ``pivot``, one
+    observation (``step`` seeds its resampling), one batched model prediction and QP over the candidates.
+    Returns (the chosen d, its predicted net table force magnitude; NaN when no candidate solved and d
+    is held)."""
+    from contactkit.geometry.transforms import matrix_to_axis_angle, pose_inverse
+    from contactkit.sim.fem_push import arc_command, wrist_pose
+
+    offsets = np.asarray(cfg.d_offsets, np.float64)
+    hold = int(np.argmin(np.abs(offsets)))
+    ds = np.clip(d + offsets, d0 - cfg.max_press, d0 + cfg.max_release)
+    # The samples' action of every candidate at once: X_WE(k) T(a) = X_WE_cmd(k+1).
+    rel = pose_inverse(np.asarray(row["X_WE"], np.float64)) @ np.stack(
+        [wrist_pose(arc_command(pivot, u0, float(di), phi)) for di in ds])
+    acts = np.concatenate([rel[:, :3, 3], matrix_to_axis_angle(rel[:, :3, :3])], axis=-1)
+    batch = observe(obs, push_cfg, spec, row, step)
+    pred = predict_candidates(model, batch, row["X_WE"], row["X_WB"], acts)
+    net, _ = predicted_table_force(qp, block, pred["X_WB"].numpy(), pred["X_WE"].numpy(),
+                                   pred["tool_point"].numpy(), pred["tool_force"].numpy())
+    mag = np.linalg.norm(net, axis=-1)
+    i = select_candidate(mag, nu, hold)
+    return float(ds[i]), float(mag[i])
 
 
 def run_trial(model, obs: ObservationSettings, cfg: ForceTrackingConfig, trial: int, controller: str,
@@ -206,7 +225,7 @@ def run_trial(model, obs: ObservationSettings, cfg: ForceTrackingConfig, trial: 
     """One trial of one controller (``greedy`` | ``fixed``): per recorded step 0..steps the true net table
     force, its error to ν, d and (greedy) the chosen candidate's predicted force; NaN after an early end."""
     from contactkit.models.cqp import ContactQP, CqpConfig
-    from contactkit.sim.fem_push import PushSession, arc_command, end_reason, pivot_frame, sample_push, wrist_pose
+    from contactkit.sim.fem_push import PushSession, arc_command, end_reason, pivot_frame, sample_push
 
     if controller not in CONTROLLERS:
         raise ContactkitError(f"force tracking: controller {controller!r} is not one of {', '.join(CONTROLLERS)}")
@@ -220,8 +239,6 @@ def run_trial(model, obs: ObservationSettings, cfg: ForceTrackingConfig, trial: 
            "mass": spec.mass, "friction": spec.friction, "nu_N": nu, "force_N": [math.nan] * n,
            "error_N": [math.nan] * n, "d_m": [math.nan] * n, "predicted_force_N": [math.nan] * n,
            "end_reason": "steps"}
-    offsets = np.asarray(cfg.d_offsets, np.float64)
-    hold = int(np.argmin(np.abs(offsets)))
     try:
         sess = PushSession(push_cfg, spec, workdir)
         row = sess.press()
@@ -232,17 +249,8 @@ def run_trial(model, obs: ObservationSettings, cfg: ForceTrackingConfig, trial: 
             if k:
                 phi = k * push_cfg.arc_step
                 if controller == "greedy":
-                    ds = np.clip(d + offsets, d0 - cfg.max_press, d0 + cfg.max_release)
-                    qs = [arc_command(pivot, u0, float(di), phi) for di in ds]
-                    acts = np.stack([_action(row["X_WE"], wrist_pose(q)) for q in qs])
-                    batch = observe(obs, push_cfg, spec, row, k - 1)
-                    pred = predict_candidates(model, batch, row["X_WE"], row["X_WB"], acts)
-                    net, _ = predicted_table_force(qp, block, pred["X_WB"].numpy(), pred["X_WE"].numpy(),
-                                                   pred["tool_point"].numpy(), pred["tool_force"].numpy())
-                    mag = np.linalg.norm(net, axis=-1)
-                    i = select_candidate(mag, nu, hold)
-                    d = float(ds[i])
-                    out["predicted_force_N"][k] = float(mag[i])
+                    d, out["predicted_force_N"][k] = greedy_step(model, obs, cfg, push_cfg, spec, block, qp, row,
+                                                                 pivot, u0, d, d0, phi, nu, k - 1)
                 row = sess.move(arc_command(pivot, u0, d, phi))
             out["force_N"][k] = true_net_force(row)
             out["error_N"][k] = abs(out["force_N"][k] - nu)
