@@ -293,6 +293,7 @@ def _serving_rows(workdir: Path, quick: bool) -> tuple[list[dict], dict]:
 def run(quick: bool, workdir: Path) -> dict:
     n, rounds = (200, 2) if quick else (1000, 5)
     inputs = make_inputs(n)
+    n = len(inputs["mass"])
     steps = _steps(inputs)
     exact = [solve_exact(s) for s in steps]
     ways: dict = {OURS: ContactQP().solve, BUILT: ContactQP(CqpConfig(reuse=False)).solve}
