@@ -1,5 +1,7 @@
 """The relaxed contact QP (thesis Eq. 5.7): Clarabel against an exact active-set oracle and cvxpy.
 
+cvxpy is a test-only reference (the ``dev`` extra), always called with the solver named.
+
 Instances are blocks from Table 5.1 (rectangle, triangle, pentagon; mass
 0.3-0.43 kg; mu = 0.2 + 0.6 Beta(2, 5)) resting on the table on one or two
 vertices, pushed at a point of their boundary. Three kinds, seeded:
@@ -8,8 +10,9 @@ vertices, pushed at a point of their boundary. Three kinds, seeded:
   force and point chosen so that Eq. 5.6 (no relaxation) is feasible;
 - *relaxed*: the tool force of a balanced instance perturbed until Eq. 5.6 is
   infeasible (checked by an LP), so only the relaxation balances it;
-- *unbalanced*: Eq. 5.7 itself infeasible (mu = 0 on one vertex, or the
-  block lifted off the table), which must come back flagged with NaN forces.
+- *unbalanced*: Eq. 5.7 itself infeasible (mu = 0 on one vertex with the
+  tool point horizontally between it and the centre of mass, or the block
+  lifted off the table), which must come back flagged with NaN forces.
 """
 
 from __future__ import annotations
@@ -108,7 +111,7 @@ def make_instance(rng, kind: str) -> dict:
     """One seeded instance of the given kind (see the module docstring)."""
     shape = ["rectangle", "triangle", "pentagon"][rng.integers(3)]
     V = shape_vertices(rng, shape)
-    two = rng.random() < 0.6
+    two = rng.random() < 0.6 and kind != "unbalanced"  # an unbalanced block is lifted or on one vertex
     # Rest on the edge V0-V1 (two contacts, within the threshold) or tip onto V0 alone.
     edge = V[1] - V[0]
     theta = np.arctan2(edge[1], edge[0])  # rotating by +theta about +y levels the edge
@@ -155,8 +158,11 @@ def make_instance(rng, kind: str) -> dict:
         else:  # pragma: no cover - the seeds below always find one
             raise AssertionError("no Eq. 5.6-infeasible perturbation found")
     if kind == "unbalanced" and inst["mu"] == 0.0:
-        # With mu = 0 the torque can only be closed by normal forces of one sign: make it the wrong one.
-        inst["f_W_tool"] = force + rng.normal(0, 1.5, 2)
+        # f_hat is free, so it takes the force balance; what is left is the moment about the tool point:
+        # sum_k (x_k - x_t) f_n,k = (x_C - x_t) m |g| with f_n,k >= 0 (mu = 0: normal forces only). With the
+        # tool point horizontally between the centre of mass and the one contact no f_n >= 0 closes it.
+        (x_k,) = contacts[:, 0]
+        inst["p_W_tool"] = np.array([0.5 * (p_WC[0] + x_k), inst["p_W_tool"][1]])
     inst["kind"] = kind
     return inst
 
@@ -196,8 +202,8 @@ def test_instances_cover_every_case(instances, solved):
     K = np.array([s.n_contacts for s in steps])
     assert min(kinds.count(k) for k in ("balanced", "relaxed", "unbalanced")) >= 100
     assert (K == 0).sum() >= 30 and (K == 1).sum() >= 200 and (K == 2).sum() >= 200
-    infeasible = sum(e.status is CqpStatus.INFEASIBLE for e in exact)
-    assert infeasible >= 20  # mu = 0 instances the oracle rejects, not only "no contact"
+    infeasible = sum(e.status is CqpStatus.INFEASIBLE and s.n_contacts > 0 for e, s in zip(exact, steps))
+    assert infeasible >= 50  # mu = 0 instances the oracle rejects with a contact, not only "no contact"
 
 
 def test_clarabel_matches_exact_oracle(instances, solved):
@@ -229,6 +235,8 @@ def test_infeasible_steps_are_nan_not_zero(instances, solved):
     for sol in flagged:
         assert sol.status in (CqpStatus.NO_CONTACT, CqpStatus.INFEASIBLE)
         assert np.isnan(sol.f_W_contacts).all() and np.isnan(sol.f_W_tool_hat).all()
+    # Clarabel's own infeasibility certificate (x = 0 there) on steps with a contact, not only "no contact".
+    assert sum(s.status is CqpStatus.INFEASIBLE and s.f_W_contacts.shape == (1, 2) for s in flagged) >= 50
 
 
 def test_solution_satisfies_balance_and_cones(instances, solved):
@@ -268,7 +276,7 @@ def test_reuse_gives_the_same_answer_as_building_each_time(instances, solved):
         assert other.status == sol.status
         if sol.status is CqpStatus.SOLVED:
             # An updated solver keeps the equilibration of its first problem: equal to solver accuracy.
-            assert max_force_error(other, sol) < 1e-7
+            assert max_force_error(other, sol) < 1e-6  # (both within ACCURACY_N of the oracle)
     assert fresh.builds == sum(s.n_contacts > 0 for s in steps[:100])
 
 
@@ -280,40 +288,59 @@ def test_default_clarabel_tolerances_are_not_enough(solved):
     assert worst > ACCURACY_N
 
 
-def cvxpy_solve(inst, cp):
-    """Eq. 5.7 written out in cvxpy from the instance alone (own contacts, lever arms and cone)."""
-    V_W = world_points(inst["q_WB"], inst["vertices_B"])
-    contacts = V_W[V_W[:, 1] <= 1e-3]
-    K = len(contacts)
-    p_WC = world_points(inst["q_WB"], inst["com_B"][None])[0]
-    f_hat = cp.Variable(2)
-    F = cp.Variable((K, 2))
-    r_t, r_c = inst["p_W_tool"] - p_WC, contacts - p_WC
-    cons = [inst["mass"] * G_W + f_hat + cp.sum(F, axis=0) == 0,
-            r_t[1] * f_hat[0] - r_t[0] * f_hat[1] + cp.sum(cp.multiply(r_c[:, 1], F[:, 0])
-                                                        - cp.multiply(r_c[:, 0], F[:, 1])) == 0,
-            cp.abs(F[:, 0]) <= inst["mu"] * F[:, 1], F[:, 1] >= 0]
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(inst["f_W_tool"] - f_hat) + 1e-3 * cp.sum_squares(F)), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    return prob.status, F.value, f_hat.value
+class CvxpyReference:
+    """Eq. 5.7 written out in cvxpy from an instance alone (its own contacts, lever arms and cone), one
+    DPP-parametrised problem per contact count K, solved with the solver named (``cp.CLARABEL``: cvxpy
+    would pick MOSEK when it is installed) at tolerances 1e-10."""
+
+    def __init__(self, cp):
+        self.cp, self.problems = cp, {}
+
+    def _problem(self, K: int):
+        cp = self.cp
+        f_tool, r_t, mg, mu = cp.Parameter(2), cp.Parameter(2), cp.Parameter(2), cp.Parameter(nonneg=True)
+        r_c = cp.Parameter((K, 2))
+        f_hat, F = cp.Variable(2), cp.Variable((K, 2))
+        cons = [mg + f_hat + cp.sum(F, axis=0) == 0,
+                r_t[1] * f_hat[0] - r_t[0] * f_hat[1] + cp.sum(cp.multiply(r_c[:, 1], F[:, 0])
+                                                            - cp.multiply(r_c[:, 0], F[:, 1])) == 0,
+                cp.abs(F[:, 0]) <= mu * F[:, 1], F[:, 1] >= 0]
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(f_tool - f_hat) + 1e-3 * cp.sum_squares(F)), cons)
+        assert prob.is_dpp()
+        return prob, (f_tool, r_t, mg, mu, r_c), (f_hat, F)
+
+    def solve(self, inst):
+        V_W = world_points(inst["q_WB"], inst["vertices_B"])
+        contacts = V_W[V_W[:, 1] <= 1e-3]
+        K = len(contacts)
+        if K not in self.problems:
+            self.problems[K] = self._problem(K)
+        prob, (f_tool, r_t, mg, mu, r_c), (f_hat, F) = self.problems[K]
+        p_WC = world_points(inst["q_WB"], inst["com_B"][None])[0]
+        f_tool.value, r_t.value = inst["f_W_tool"], inst["p_W_tool"] - p_WC
+        mg.value, mu.value, r_c.value = inst["mass"] * G_W, inst["mu"], contacts - p_WC
+        prob.solve(solver=self.cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        return prob.status, F.value, f_hat.value
 
 
-def test_matches_cvxpy_on_a_subset(instances, solved):
+def test_matches_cvxpy_on_every_instance(instances, solved):
+    """All 1000 instances with a contact: the same status (optimal or infeasible) and forces to 1e-5 N."""
     cp = pytest.importorskip("cvxpy")
     steps, sols, _, _ = solved
-    checked = 0
-    for inst, step, sol in list(zip(instances, steps, sols))[:40]:
+    ref = CvxpyReference(cp)
+    errors, infeasible = [], 0
+    for inst, step, sol in zip(instances, steps, sols):
         if step.n_contacts == 0:
             continue
-        status, F, f_hat = cvxpy_solve(inst, cp)
+        status, F, f_hat = ref.solve(inst)
         if sol.status is CqpStatus.INFEASIBLE:
-            assert status == cp.INFEASIBLE
+            assert status == cp.INFEASIBLE, inst["kind"]
+            infeasible += 1
             continue
-        assert status == cp.OPTIMAL
-        err = max(np.abs(F - sol.f_W_contacts).max(), np.abs(f_hat - sol.f_W_tool_hat).max())
-        assert err <= ACCURACY_N, err
-        checked += 1
-    assert checked >= 25
+        assert status == cp.OPTIMAL, inst["kind"]
+        errors.append(max(np.abs(F - sol.f_W_contacts).max(), np.abs(f_hat - sol.f_W_tool_hat).max()))
+    assert len(errors) >= 700 and infeasible >= 20
+    assert max(errors) <= ACCURACY_N, max(errors)
 
 
 def test_block_resting_pushed_horizontally():
@@ -359,11 +386,58 @@ def test_batched_matches_per_step(instances, solved):
         assert out.status.reshape(-1)[j] == sols[i].status
         assert set(np.flatnonzero(out.active.reshape(24, 4)[j])) == set(steps[i].vertex_index)
         if sols[i].status is CqpStatus.SOLVED:
-            np.testing.assert_allclose(flat_f[j, steps[i].vertex_index], sols[i].f_W_contacts, atol=1e-9)
+            # A cached solver keeps the equilibration of the first step it was built for, and the two
+            # ContactQPs were built on different steps: equal to solver accuracy.
+            np.testing.assert_allclose(flat_f[j, steps[i].vertex_index], sols[i].f_W_contacts, atol=1e-6, rtol=0)
             others = np.setdiff1d(np.arange(4), steps[i].vertex_index)
             assert (flat_f[j, others] == 0.0).all()
         else:
             assert np.isnan(flat_f[j]).all()
+
+
+def test_batched_path_on_every_instance_matches_the_oracle(instances, solved):
+    """All 1000 instances in one call (3-, 4- and 5-gons padded with vertex_mask): the oracle's status and
+    its forces to ACCURACY_N; a batch whose first step builds the solver gives the per-step path's answer
+    to the last bit (the same data, in the same order)."""
+    steps, _, exact, _ = solved
+    Vmax = 5
+    V = np.zeros((len(instances), Vmax, 2))
+    mask = np.zeros((len(instances), Vmax), dtype=bool)
+    for i, inst in enumerate(instances):
+        n = len(inst["vertices_B"])
+        V[i, :n], V[i, n:], mask[i, :n] = inst["vertices_B"], inst["vertices_B"][0], True
+    arr = {k: np.stack([inst[k] for inst in instances]) for k in ("q_WB", "com_B", "mass", "mu", "p_W_tool",
+                                                                   "f_W_tool")}
+    qp = ContactQP()
+    out = qp.solve_batch(arr["q_WB"], V, arr["com_B"], arr["mass"], arr["mu"], arr["p_W_tool"], arr["f_W_tool"],
+                         G_W, vertex_mask=mask)
+    assert qp.builds == 2
+    seen = set()
+    for i, (step, ex) in enumerate(zip(steps, exact)):
+        assert set(np.flatnonzero(out.active[i])) == set(step.vertex_index)
+        if step.n_contacts == 0:
+            assert out.status[i] == CqpStatus.NO_CONTACT and np.isnan(out.f_W_contacts[i]).all()
+            continue
+        assert out.status[i] == ex.status
+        seen.add(CqpStatus(out.status[i]))
+        if ex.status is CqpStatus.SOLVED:
+            err = max(np.abs(out.f_W_contacts[i, step.vertex_index] - ex.f_W_contacts).max(),
+                      np.abs(out.f_W_tool_hat[i] - ex.f_W_tool_hat).max())
+            assert err <= ACCURACY_N, (i, err)
+        else:
+            assert np.isnan(out.f_W_contacts[i]).all() and np.isnan(out.f_W_tool_hat[i]).all()
+    assert seen == {CqpStatus.SOLVED, CqpStatus.INFEASIBLE}
+    # Step by step with solvers built on the same first steps: identical.
+    ref = ContactQP()
+    first = {}
+    for i, s in enumerate(steps):
+        first.setdefault(s.n_contacts, i)
+    order = sorted(first.values()) + [i for i in range(len(steps)) if i not in first.values()]
+    per = {i: ref.solve(steps[i]) for i in order if steps[i].n_contacts}
+    for i, sol in per.items():
+        assert out.status[i] == sol.status
+        if sol.status is CqpStatus.SOLVED:
+            assert np.array_equal(out.f_W_contacts[i, steps[i].vertex_index], sol.f_W_contacts)
 
 
 def test_vertex_mask_drops_padding():
