@@ -259,3 +259,83 @@ def test_without_torch_the_onnx_rollout_and_the_service_answer_as_torch(served, 
     assert small["outputs"]["cqp_status"] == [[1, 1]] and small["outputs"]["table_forces"][0][0][0] == [None, None]
     assert np.isfinite(np.array(served_out["table_forces"][0], dtype=np.float64)).all() == \
         (np.array(ref["cqp_status"][0]) == 0).all()
+
+
+SERVE_RUN = r"""
+import importlib.abc, sys
+
+class NoTorch(importlib.abc.MetaPathFinder):  # the robot PC's `serve` extra: no torch
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "lightning") or name == "safetensors.torch":
+            raise ImportError(f"not installed on the robot PC: {name}")
+
+sys.meta_path.insert(0, NoTorch())
+from contactkit.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _tree(path):
+    return {p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_registry_cli_round_trips_the_model_and_serve_run_answers_rollout(served, rolled, tmp_path, capsys):
+    """`contactkit registry push` / `alias` / `pull` give back the exported files byte for byte (a verified
+    copy that rolls out as the original), and `contactkit serve run` on that store, torch unimportable,
+    answers a `rollout` predict over HTTP with the ONNX runner's outputs."""
+    import queue
+    import re
+    import threading
+    import time
+
+    import httpx
+
+    from contactkit.serve.runtime import load_dir
+
+    out, _, _ = served
+    inputs = rolled[0]
+    store = tmp_path / "store"
+    assert cli(["registry", "push", str(out), "sponge", "--registry", str(store)]) == 0
+    assert cli(["registry", "alias", "sponge", "1", "production", "--registry", str(store)]) == 0
+    dest = tmp_path / "pulled"
+    assert cli(["registry", "pull", "sponge@production", "--to", str(dest), "--registry", str(store),
+                "--cache", str(tmp_path / "cache")]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == str(dest)
+    pulled = _tree(dest)
+    assert json.loads(pulled.pop("MANIFEST.json"))["version"] == 1 and pulled == _tree(out)
+    ref = load_dir(out, backend="onnx").run("rollout", inputs)
+    again = load_dir(dest, backend="onnx").run("rollout", inputs)
+    for k, v in ref.items():
+        assert np.array_equal(again[k], v, equal_nan=True), k
+
+    proc = subprocess.Popen([sys.executable, "-c", SERVE_RUN, "serve", "run", "--registry", str(store), "--port", "0",
+                             "--cache", str(tmp_path / "service-cache")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(line) for line in proc.stderr], daemon=True).start()
+        url, seen, deadline = None, [], time.monotonic() + 120
+        while url is None and time.monotonic() < deadline and proc.poll() is None:
+            try:
+                seen.append(lines.get(timeout=1))
+            except queue.Empty:
+                continue
+            m = re.search(r"listening on (http://[^\s,]+)", seen[-1])
+            url = m.group(1) if m else None
+        assert url, "contactkit serve run did not start:\n" + "".join(seen)[-3000:]
+        resp = httpx.post(f"{url}/v1/models/sponge@production/predict", timeout=120,
+                          json={"module": "rollout", "inputs": {k: v.tolist() for k, v in inputs.items()}})
+        assert resp.status_code == 200, resp.text[:2000]
+        body = resp.json()
+        assert body["version"] == 1 and set(body["outputs"]) == set(ref)
+        for k, v in ref.items():
+            got = np.array(body["outputs"][k], dtype=np.float64 if v.dtype.kind == "f" else v.dtype)  # null -> NaN
+            np.testing.assert_allclose(got, v, atol=1e-6, rtol=0, equal_nan=True, err_msg=k)
+        assert (np.array(body["outputs"]["cqp_status"]) == 0).any()  # the QP ran in the service
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
