@@ -50,13 +50,24 @@ def test_job_writes_shards_of_the_kind_with_padding_and_the_shape_holdout(dr_job
 
 
 def test_table_contact_flags_agree_with_drakes_active_vertices(dr_job):
+    """>= 95 % of steps agree on every vertex. The rest (docs/deformable-rigid.md) are pivot steps where a
+    vertex has just lifted off: above its contact sphere's radius but within ``table_margin`` of it, so
+    flagged, while Drake's sphere carries no force; the test allows only that kind of disagreement."""
     _, out, _, _ = dr_job[:4]
     steps = agree = 0
     for eid in GOOD:
         lab = _labels(out, eid)
-        flag, active = lab["table_contact"][:], lab["env_active"][:]
+        ep = zarr.open_group(out / "episodes.zarr" / eid, mode="r")
+        radius = float(ep["object_mesh"].attrs["contact_sphere_radius"])
+        margin = float(lab.attrs["labeler"]["config"]["table_margin"])
+        flag, active, height = lab["table_contact"][:], lab["env_active"][:], lab["vertex_height"][:]
         steps += len(flag)
         agree += int(np.all(flag == active, axis=1).sum())
+        assert lab.attrs["table_contact_agreement"] == pytest.approx(np.all(flag == active, axis=1).mean())
+        for k, v in zip(*np.nonzero(flag != active)):
+            assert flag[k, v] and not active[k, v], (eid, k, v)  # flagged, Drake not touching
+            assert radius < height[k, v] <= radius + margin, (eid, k, v, height[k, v])
+            assert np.all(ep["env_contact/f_W"][k, v] == 0.0)
     assert agree / steps >= 0.95, f"flags agree on {agree}/{steps} steps"
     # the pivot lifts a vertex: both say so
     lab = _labels(out, "push_00001")

@@ -7,8 +7,10 @@ with its ``serve`` extra, non-editable, from a copy of the source tree. In that
 venv: ``import torch`` fails; the ``contactkit`` entry point pulls
 ``spatula@production``; ``load_dir(DIR, backend="onnx")`` and the default
 backend give the onnxruntime runner, whose rollout must match the ONNX rollout
-here; and ``contactkit serve run`` answers a predict over HTTP with the same
-outputs, all without torch ever being imported.
+here; ``contactkit serve run`` answers a predict over HTTP with the same
+outputs, all without torch ever being imported; and the chapter V contact QP
+solves with only the standard library and the extra's numpy and clarabel
+(with its scipy and cffi) importable.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import httpx
 import numpy as np
 import pytest
 from serve_fixtures import observation
+from test_serve_robot_imports import CQP_ALONE, CQP_DEPENDENCIES, check_cqp_alone
 
 from contactkit.serve.registry import Registry
 from contactkit.serve.runtime import load_dir
@@ -140,6 +143,12 @@ def test_serve_extra_installs_pulls_loads_predicts_and_serves_without_torch(mino
 
     no_torch = subprocess.run([str(vpy), "-c", "import torch"], capture_output=True, text=True, env=env)
     assert no_torch.returncode != 0 and "No module named 'torch'" in no_torch.stderr, no_torch.stderr
+
+    # The chapter V rollout's contact QP, on what the serve extra installed (and nothing else importable).
+    cqp = subprocess.run([str(vpy), "-c", CQP_ALONE, json.dumps(CQP_DEPENDENCIES)], capture_output=True, text=True,
+                         timeout=300, env=env, cwd=tmp_path)
+    assert cqp.returncode == 0, cqp.stderr[-3000:]
+    check_cqp_alone(cqp.stdout)
 
     dest = tmp_path / "model"
     pull = subprocess.run([str(contactkit), "registry", "pull", "spatula@production", "--to", str(dest),

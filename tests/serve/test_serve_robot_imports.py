@@ -18,6 +18,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from contactkit.serve.registry import Registry
 from contactkit.serve.service import BackgroundServer, create_app
 
@@ -271,3 +273,62 @@ def test_variants_match_the_model_config():
     from contactkit.serve import family_deformable_rigid as DR
 
     assert CD.VARIANTS == VARIANTS and DR.ENVS == ENVS
+
+
+CQP_ALONE = r"""
+import importlib.abc, json, sys
+# What the `serve` extra's contact QP may use: the standard library, contactkit and what `clarabel` pulls in
+# (numpy, scipy, cffi). Everything else is refused, torch and the pipeline and serving stacks included.
+ALLOWED = set(json.loads(sys.argv[1])) | set(sys.stdlib_module_names)
+
+class OnlyTheQPsDependencies(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        top = name.split(".")[0]
+        if top not in ALLOWED and not top.startswith("_sysconfigdata"):  # (the interpreter's build data)
+            raise ImportError(f"not a dependency of the contact QP: {name}")
+        return None
+
+sys.meta_path.insert(0, OnlyTheQPsDependencies())
+import numpy as np
+from contactkit.models.cqp import ContactQP, CqpStatus, build_step
+
+V = np.array([[-0.04, -0.06], [0.04, -0.06], [0.04, 0.06], [-0.04, 0.06]])
+args = dict(q_WB=[0.0, 0.06, 0.0], vertices_B=V, com_B=[0.0, 0.0], mass=0.4, mu=0.5, p_W_tool=[-0.04, 0.06],
+            f_W_tool=[1.0, 0.0])
+qp = ContactQP()
+one = qp.solve(build_step(**args))
+lifted = qp.solve(build_step(**{**args, "q_WB": [0.0, 0.07, 0.0]}))
+batch = qp.solve_batch(**{k: np.broadcast_to(np.asarray(v, float), (3,) + np.shape(v)) for k, v in args.items()})
+print(json.dumps({"status": int(one.status), "forces": one.f_W_contacts.tolist(), "f_hat": one.f_W_tool_hat.tolist(),
+                  "lifted": int(lifted.status), "batch": batch.f_W_contacts.tolist()}))
+"""
+
+
+CQP_DEPENDENCIES = ["contactkit", "numpy", "scipy", "clarabel", "cffi", "_cffi_backend"]
+"""Top-level packages CQP_ALONE lets the contact QP import besides the standard library."""
+
+
+def check_cqp_alone(stdout: str) -> None:
+    """CQP_ALONE's answers against this process's own solve."""
+    import numpy as np
+
+    from contactkit.models.cqp import ContactQP, CqpStatus, build_step
+
+    got = json.loads(stdout.strip().splitlines()[-1])
+    V = np.array([[-0.04, -0.06], [0.04, -0.06], [0.04, 0.06], [-0.04, 0.06]])
+    ref = ContactQP().solve(build_step([0.0, 0.06, 0.0], V, [0.0, 0.0], 0.4, 0.5, [-0.04, 0.06], [1.0, 0.0]))
+    assert got["status"] == CqpStatus.SOLVED and got["lifted"] == CqpStatus.NO_CONTACT
+    assert np.allclose(got["forces"], ref.f_W_contacts, atol=1e-9) and np.allclose(got["f_hat"], ref.f_W_tool_hat)
+    # Flat on two corners: the table carries the block's weight, in the batch too.
+    assert sum(f[1] for f in got["forces"]) == pytest.approx(0.4 * 9.81, abs=0.05)
+    assert np.allclose(np.array(got["batch"])[:, :2], ref.f_W_contacts, atol=1e-9)
+
+
+def test_the_contact_qp_runs_on_the_serve_extras_dependencies_alone():
+    """The rollout's contact QP imports and solves (one step, a batch, a step off the table) with nothing but
+    the standard library, numpy and clarabel's own dependencies importable, and gives this process's answer.
+    (test_robot_install.py runs the same script in a fresh venv with only the ``serve`` extra installed.)"""
+    proc = subprocess.run([sys.executable, "-c", CQP_ALONE, json.dumps(CQP_DEPENDENCIES)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    check_cqp_alone(proc.stdout)
