@@ -278,12 +278,15 @@ def _serving_rows(workdir: Path, quick: bool) -> tuple[list[dict], dict]:
     d, force = FT.greedy_step(*args)
     t_ctrl = _time_calls(lambda: FT.greedy_step(*args), 3 if quick else 30, warmup=1)
     rows = [{"path": "rollout predict, ONNX + CQP (B=1, T=4)", "us/call": statistics.median(t_roll) * 1e6,
-             "calls": len(t_roll), "target": f"< {TARGETS['rollout_ms']:g} ms", "solved": rollout_solved},
+             "calls": len(t_roll), "min us/call": min(t_roll) * 1e6, "target": f"< {TARGETS['rollout_ms']:g} ms",
+             "solved": rollout_solved},
             {"path": f"greedy controller step ({CANDIDATES} candidates)", "us/call": statistics.median(t_ctrl) * 1e6,
-             "calls": len(t_ctrl), "target": f"< {TARGETS['controller_ms']:g} ms",
+             "calls": len(t_ctrl), "min us/call": min(t_ctrl) * 1e6, "target": f"< {TARGETS['controller_ms']:g} ms",
              "solved": int(math.isfinite(force))}]
-    figures = {"rollout_ms": statistics.median(t_roll) * 1e3, "rollout_p90_ms": float(np.quantile(t_roll, 0.9)) * 1e3,
-               "controller_step_ms": statistics.median(t_ctrl) * 1e3, "rollout_qp_solved": rollout_solved}
+    figures = {"rollout_ms": statistics.median(t_roll) * 1e3, "rollout_min_ms": min(t_roll) * 1e3,
+               "rollout_p90_ms": float(np.quantile(t_roll, 0.9)) * 1e3,
+               "controller_step_ms": statistics.median(t_ctrl) * 1e3, "controller_step_min_ms": min(t_ctrl) * 1e3,
+               "rollout_qp_solved": rollout_solved}
     return rows, figures
 
 
@@ -379,7 +382,7 @@ def run(quick: bool, workdir: Path) -> dict:
              f"(onnxruntime, one thread), {N_POINTS} cloud points, thesis-size model; controller step: "
              f"`force_tracking.greedy_step` with {CANDIDATES} candidates (observation by the virtual cameras "
              f"at the undeformed sponge touching the block, torch on one thread, the QP batch); medians over "
-             f"the calls.")
+             f"the calls, and the fastest call (`min us/call`: the least contended on a shared machine).")
     if missing:
         notes += f" Not installed, rows skipped: {', '.join(missing)}."
     return {"table": table, "notes": notes, "figures": figures}
