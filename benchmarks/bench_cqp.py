@@ -125,7 +125,7 @@ class OsqpQP:
         else:
             solver, rows, cols = cached
             solver.update(q=step.q, Ax=A[rows, cols], l=l, u=u)
-        res = cached[0].solve()
+        res = cached[0].solve(raise_error=False)  # a failed solve is a status here, not an exception
         if str(res.info.status).lower() not in ("solved", "osqp_solved"):
             return CqpStatus.FAILED, None
         return CqpStatus.SOLVED, np.asarray(res.x, np.float64)
