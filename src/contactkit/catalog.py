@@ -49,6 +49,8 @@ STAGES: Table = Table("pipeline stage", "name", {
     "pack_shear": "contactkit.pipeline.shear_stages",
     # thesis ch. V (docs/deformable-rigid.md): pushes and pivots of a block by a sponge
     "dr_label": "contactkit.pipeline.dr_stages",
+    # thesis ch. VI (docs/tactile.md): labels of the tactile grasp-and-poke episodes
+    "tactile_label": "contactkit.pipeline.tactile_stages",
 })
 
 #: Labelers the ``label`` stage runs, by its ``labeler:`` setting (docs/labelers.md).
@@ -70,6 +72,9 @@ KINDS: Table = Table("dataset kind", "name", {
     "shear": "contactkit.datasets.shear",
     "ndcf": "contactkit.datasets.ndcf",
     "deformable_rigid": "contactkit.datasets.deformable_rigid",
+    "tactile_depth": "contactkit.datasets.tactile_depth",
+    "tactile_grasp": "contactkit.datasets.tactile_grasp",
+    "tacgraph": "contactkit.datasets.tacgraph",
 })
 
 #: What turns one ingested episode (and its labels) into samples of a kind, by kind: the ``samples``
@@ -80,6 +85,9 @@ SAMPLE_BUILDERS: Table = Table("sample builder", "dataset kind", {
     "shear": "contactkit.pipeline.samples.shear",
     "ndcf": "contactkit.pipeline.samples.ndcf",
     "deformable_rigid": "contactkit.pipeline.samples.deformable_rigid",
+    "tactile_depth": "contactkit.pipeline.samples.tactile_depth",
+    "tactile_grasp": "contactkit.pipeline.samples.tactile_grasp",
+    "tacgraph": "contactkit.pipeline.samples.tacgraph",
 })
 
 
