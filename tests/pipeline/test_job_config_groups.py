@@ -22,7 +22,7 @@ BEFORE = json.loads((Path(__file__).parent / "data" / "job_configs_composed.json
 
 #: Jobs added after the groups (they never had a copy of their own to compare with): they compose with
 #: the shared executor settings.
-NEWER = {"deformable_rigid", "fem_push_generate", "tactile_generate"}
+NEWER = {"deformable_rigid", "fem_push_generate", "tactile_generate", "tacgraph"}
 
 
 def test_every_job_is_pinned():

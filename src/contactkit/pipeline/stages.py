@@ -290,11 +290,15 @@ class PackStage(Stage):
         """The override that sets this pack's split fractions: the section its ``split`` comes from.
 
         Job configs point ``pack.split`` at another section's (``${samples.split}``); that section
-        is the one to override. Its upstream (``after``) is tried first.
+        is the one to override. Its upstream (``after``) is tried first; for a suffixed upstream
+        (``samples@depth``) the shared section of its base name (``samples``) before it, since the
+        suffixed sections point their ``split`` there.
         """
         split = self.config.get("split")
         after = self.config.get("after", "samples")
-        names = ([after] if isinstance(after, str) else list(after or [])) + list(ctx.config)
+        ups = [after] if isinstance(after, str) else list(after or [])
+        shared = [u.split("@")[0] for u in ups if "@" in u and u.split("@")[0] in ctx.config]
+        names = shared + ups + list(ctx.config)
         for name in names:
             section = ctx.config.get(name)
             if name != self.name and split and isinstance(section, dict) and section.get("split") == split:
