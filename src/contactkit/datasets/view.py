@@ -336,6 +336,68 @@ def view_deformable_rigid(rec, ep: Episode, predictions=None) -> None:
         _scalar(rec, "tool_force_N", np.linalg.norm(s["tool_force"][0]))
 
 
+@viewer("tactile_depth")
+def view_tactile_depth(rec, ep: Episode, predictions=None) -> None:
+    """Each sample's tactile frame, reference frame, depth label (a depth image, m) and contact mask."""
+    rr = _rr()
+    for step, s in zip(ep.steps, ep.samples):
+        rec.set_time(TIMELINE, sequence=step)
+        rec.log("tactile/image", rr.Image(s["image"]))
+        rec.log("tactile/reference", rr.Image(s["reference"]))
+        rec.log("tactile/depth", rr.DepthImage(np.asarray(s["depth"], np.float32), meter=1.0))
+        rec.log("tactile/mask", rr.Image(np.asarray(s["mask"], np.uint8) * 255))
+        _scalar(rec, "depth_max_mm", 1e3 * float(np.max(s["depth"])))
+        _scalar(rec, "side", int(s["side"]))
+
+
+@viewer("tactile_grasp")
+def view_tactile_grasp(rec, ep: Episode, predictions=None) -> None:
+    """Both sensors' frames and references, the δ label (where known) and the grasp wrench label."""
+    rr = _rr()
+    _wrench_series(rec)
+    for step, s in zip(ep.steps, ep.samples):
+        rec.set_time(TIMELINE, sequence=step)
+        for key in ("image_left", "image_right", "reference_left", "reference_right"):
+            rec.log(f"tactile/{key}", rr.Image(s[key]))
+        _wrench(rec, s["wrench"])
+        if bool(s["has_delta"]):
+            for name, v in zip(("wx", "wy", "wz", "vx", "vy", "vz"), np.asarray(s["delta"], np.float64)):
+                _scalar(rec, f"delta/{name}", v)
+        _scalar(rec, "contact", bool(s["contact"]))
+
+
+@viewer("tacgraph")
+def view_tacgraph(rec, ep: Episode, predictions=None) -> None:
+    """Each poke episode frame by frame (the timeline is the frame): the meshes (environment posed, static),
+    the grasp frame, both tactile frames, the visual cloud, the Eq. 6.12 contact point and force (1 N drawn
+    1 cm) and the grasp wrench."""
+    rr = _rr()
+    _world(rec)
+    _wrench_series(rec)
+    for s in ep.samples:
+        X_WN = np.asarray(s["X_WN"], np.float64)
+        env = np.asarray(s["environment_vertices"], np.float64) @ X_WN[:3, :3].T + X_WN[:3, 3]
+        rec.log("world/environment", rr.Mesh3D(vertex_positions=env, triangle_indices=np.asarray(s["environment_faces"]),
+                                               vertex_colors=[(170, 170, 170)] * len(env)), static=True)
+        _trajectory(rec, np.asarray(s["g"], np.float64))
+        if len(s["visual_points"]):
+            rec.log("world/visual_cloud", rr.Points3D(np.asarray(s["visual_points"], np.float64),
+                                                      colors=[(120, 120, 120)], radii=0.0005), static=True)
+        for k in range(len(s["t_ns"])):
+            rec.set_time(TIMELINE, sequence=k)
+            _pose(rec, "world/ee", s["g"][k])
+            rec.log("tactile/left", rr.Image(s["images_left"][k]))
+            rec.log("tactile/right", rr.Image(s["images_right"][k]))
+            _wrench(rec, s["wrench"][k])
+            _scalar(rec, "contact", bool(s["contact"][k]))
+            c = np.asarray(s["contact_point"][k], np.float64)
+            if bool(s["contact"][k]) and np.isfinite(c).all():
+                rec.log("world/contact", rr.Arrows3D(origins=[c], vectors=[0.01 * np.asarray(s["contact_force"][k])],
+                                                     colors=[CONTACT_RGB]))
+            else:
+                rec.log("world/contact", rr.Clear(recursive=False))
+
+
 @viewer("shear")
 def view_shear(rec, ep: Episode, predictions=None) -> None:
     """Annotated camera views, GelSight frames with their shear arrows, joint state and gripper."""

@@ -13,7 +13,11 @@ has one renderer in :data:`RENDERERS` (filled by :func:`renderer`):
 - ``contact_dynamics``: the window's first cloud in E_t with its contact
   line label, beside that step's wrench;
 - ``ndcf``: the deformed mesh with its contact faces, the contact patch seen
-  from below, and the partial cloud coloured by camera.
+  from below, and the partial cloud coloured by camera;
+- ``tactile_depth``: reference and tactile frame, depth label and contact mask;
+- ``tactile_grasp``: both sensors' frames and references, the δ and wrench labels;
+- ``tacgraph``: the poke episode in W (environment, gripper path, visual cloud,
+  Eq. 6.12 contacts and forces), the wrench over the frames, the frames at contact.
 
 :func:`plot_contact_line` draws a scan, its table plane and the contact line
 the labeler found (``contactkit label contact-line --png``).
@@ -351,6 +355,117 @@ def render_deformable_rigid(dataset_dir: Path, manifest: dict, episode_id: str, 
     fig.suptitle(f"{episode_id} window {step} (steps {int(s['step'])}..{int(s['step']) + len(s['t_ns']) - 1})",
                  fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
+    _save(fig, out_png)
+
+
+@renderer("tactile_depth")
+def render_tactile_depth(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """The sensor's reference and tactile frames, the depth label (mm) and its contact mask, side by side."""
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    depth = np.asarray(s["depth"], np.float64) * 1e3
+    fig = _figure(12, 3.4)
+    side = "left" if int(s["side"]) == 0 else "right"
+    for i, (img, title) in enumerate(((s["reference"], "reference (frame 0)"), (s["image"], f"tactile {side}"))):
+        ax = fig.add_subplot(1, 4, i + 1)
+        ax.imshow(img)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    ax = fig.add_subplot(1, 4, 3)
+    im = ax.imshow(depth, cmap="viridis")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="depth [mm]")
+    ax.set_title(f"depth label, max {depth.max():.2f} mm", fontsize=9)
+    ax.axis("off")
+    ax = fig.add_subplot(1, 4, 4)
+    ax.imshow(np.asarray(s["mask"], bool), cmap="gray")
+    ax.set_title(f"contact mask ({int(np.sum(s['mask']))} px)", fontsize=9)
+    ax.axis("off")
+    fig.suptitle(f"{episode_id} sample {step} (grasp {int(s['grasp'])})", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    _save(fig, out_png)
+
+
+_DELTA_NAMES = ("ωx", "ωy", "ωz", "vx", "vy", "vz")
+_WRENCH_NAMES = ("fx", "fy", "fz", "τx", "τy", "τz")
+
+
+@renderer("tactile_grasp")
+def render_tactile_grasp(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """Both sensors' reference and tactile frames, then the δ label (mrad, mm) and the wrench label (N, N·mm)."""
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    fig = _figure(12, 5.6)
+    for i, key in enumerate(("reference_left", "image_left", "reference_right", "image_right")):
+        ax = fig.add_subplot(2, 4, i + 1)
+        ax.imshow(s[key])
+        ax.set_title(key.replace("_", " "), fontsize=9)
+        ax.axis("off")
+    ax = fig.add_subplot(2, 2, 3)
+    delta = np.asarray(s["delta"], np.float64) * 1e3
+    if bool(s["has_delta"]):
+        ax.bar(_DELTA_NAMES, delta, color=["tab:orange"] * 3 + ["tab:blue"] * 3)
+        ax.set_title("δ label [mrad, mm] (P)", fontsize=9)
+    else:
+        ax.text(0.5, 0.5, "δ not labelled (object not fixture-held)", ha="center", va="center", fontsize=9)
+        ax.set_xticks([])
+    ax.axhline(0, color="k", lw=0.5)
+    ax = fig.add_subplot(2, 2, 4)
+    w = np.asarray(s["wrench"], np.float64) * np.array([1, 1, 1, 1e3, 1e3, 1e3])
+    ax.bar(_WRENCH_NAMES, w, color=["tab:red"] * 3 + ["tab:green"] * 3)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_title(f"wrench label [N, N·mm] (P); contact {bool(s['contact'])}", fontsize=9)
+    fig.suptitle(f"{episode_id} sample {step} (grasp {int(s['grasp'])})", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    _save(fig, out_png)
+
+
+@renderer("tacgraph")
+def render_tacgraph(dataset_dir: Path, manifest: dict, episode_id: str, step: int, out_png: Path) -> None:
+    """The poke episode in W: the environment mesh, the grasp frame's path, the visual cloud, the Eq. 6.12
+    contact points with their forces; beside it the grasp wrench's force over the frames (contact shaded)
+    and both tactile frames at the first contact."""
+    s, _ = read_sample(dataset_dir, episode_id, step)
+    X_WN = np.asarray(s["X_WN"], np.float64)
+    env = np.asarray(s["environment_vertices"], np.float64) @ X_WN[:3, :3].T + X_WN[:3, 3]
+    g = np.asarray(s["g"], np.float64)
+    contact = np.asarray(s["contact"], bool)
+    c, f = np.asarray(s["contact_point"], np.float64), np.asarray(s["contact_force"], np.float64)
+    fig = _figure(13, 5.2)
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax3.plot_trisurf(env[:, 0], env[:, 1], env[:, 2], triangles=np.asarray(s["environment_faces"]),
+                     color=(0.8, 0.8, 0.8, 0.35), edgecolor=(0.5, 0.5, 0.5, 0.3), linewidth=0.2)
+    ax3.plot(g[:, 0, 3], g[:, 1, 3], g[:, 2, 3], color="tab:blue", lw=1, label="grasp frame path")
+    pts = np.asarray(s["visual_points"], np.float64)
+    if len(pts):
+        j = _subsample(pts, 2000)
+        ax3.scatter(pts[j, 0], pts[j, 1], pts[j, 2], s=1, c="tab:gray", depthshade=False, label="visual cloud")
+    k = np.flatnonzero(contact & np.isfinite(c[:, 0]))
+    if len(k):
+        scale = 0.02 / max(float(np.linalg.norm(f[k], axis=1).max()), 1e-6)
+        ax3.scatter(c[k, 0], c[k, 1], c[k, 2], s=20, c="tab:red", depthshade=False, label="contact (Eq. 6.12)")
+        ax3.quiver(c[k, 0], c[k, 1], c[k, 2], f[k, 0] * scale, f[k, 1] * scale, f[k, 2] * scale, color="tab:purple")
+    _equal_3d(ax3, np.concatenate([env, g[:, :3, 3]]))
+    ax3.legend(fontsize=7, loc="upper left")
+    ax3.set_title("environment, gripper path, contacts and forces (W)", fontsize=9)
+    ax = fig.add_subplot(2, 4, 3)
+    w = np.asarray(s["wrench"], np.float64)
+    frames = np.arange(len(w))
+    ax.plot(frames, np.linalg.norm(w[:, :3], axis=1), "o-", ms=3, color="tab:red")
+    for i in np.flatnonzero(contact):
+        ax.axvspan(i - 0.5, i + 0.5, color="tab:orange", alpha=0.25, lw=0)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("|f| in P [N]")
+    ax.set_title("grasp wrench (contact shaded)", fontsize=9)
+    first = int(k[0]) if len(k) else int(np.argmax(np.asarray(s["grasped"], bool)))
+    for i, side in enumerate(("left", "right")):
+        ax = fig.add_subplot(2, 4, 7 + i)
+        ax.imshow(np.asarray(s[f"images_{side}"][first]))
+        ax.set_title(f"{side}, frame {first}", fontsize=9)
+        ax.axis("off")
+    ax = fig.add_subplot(2, 4, 4)
+    ax.imshow(np.asarray(s["reference_left"]))
+    ax.set_title("left reference", fontsize=9)
+    ax.axis("off")
+    fig.suptitle(f"{episode_id}: {len(frames)} frames, {int(contact.sum())} in contact", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     _save(fig, out_png)
 
 
