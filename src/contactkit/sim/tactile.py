@@ -582,7 +582,7 @@ def _frames_poke(lab: _Lab, rng) -> tuple[list[_Frame], list[_Grasp], np.ndarray
     frames = [_Frame(0, home, OPEN_WIDTH, False, X_WO),
               _Frame(1, gr.g0 @ pose_inverse(X_EP), gr.width, True, X_WO, grasp=0)]
     lift = make_pose(None, [0, 0, 0.10]) @ gr.g0
-    frames.append(_Frame(1, lift @ pose_inverse(X_EP), gr.width, True, lift @ gr.o_r, grasp=0, cloud=True))
+    frames.append(_Frame(1, lift @ pose_inverse(X_EP), gr.width, True, lift @ gr.o_r, grasp=0))
     R_WP = lift[:3, :3]
     for k, (target_N, d_N) in enumerate(POKES):
         d = X_WN[:3, :3] @ np.asarray(d_N) / np.linalg.norm(d_N)
@@ -603,7 +603,8 @@ def _frames_poke(lab: _Lab, rng) -> tuple[list[_Frame], list[_Grasp], np.ndarray
         n_W = n_W if n_W @ d < 0 else -n_W  # the face's normal points back at the object
         g_touch = make_pose(R_WP, g_start[:3, 3] + s * d)
         frames.append(_Frame(2, make_pose(R_WP, g_touch[:3, 3] - 0.002 * d) @ pose_inverse(X_EP), gr.width, True,
-                             make_pose(R_WP, g_touch[:3, 3] - 0.002 * d) @ gr.o_r, grasp=0, poke=k))
+                             make_pose(R_WP, g_touch[:3, 3] - 0.002 * d) @ gr.o_r, grasp=0, poke=k,
+                             cloud=(k == 0)))  # the stand and the lift are out of the scene camera's view
         depth = lab.cfg.poke_depth_m
         for attempt in range(4):
             try:
