@@ -25,6 +25,8 @@ def test_the_job_configs_declare_their_output_kinds():
     assert kinds["contact_dynamics"] == ["contact_dynamics"]
     assert kinds["ndcf"] == ["ndcf"] and kinds["shear"] == ["shear"]
     assert kinds["deformable_rigid"] == ["deformable_rigid"]
+    # one job, three kinds (its stages samples@<kind> / pack@<kind>)
+    assert kinds["tactile_depth"] == kinds["tactile_grasp"] == kinds["tacgraph"] == ["tacgraph"]
     assert not any("fem_generate" in jobs for jobs in kinds.values())  # it writes raw presses
 
 

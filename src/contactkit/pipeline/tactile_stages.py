@@ -172,6 +172,24 @@ def candidate_grid(vertices: np.ndarray, faces: np.ndarray, spacing: float, min_
     return pts[np.sort(keep)]
 
 
+_GRIDS: dict[str, np.ndarray] = {}
+
+
+def _cached_grid(vertices: np.ndarray, faces: np.ndarray, spacing: float, min_normal_z: float) -> np.ndarray:
+    """:func:`candidate_grid`, kept per mesh and settings for the worker's next episode (the lab's environment
+    is usually the same mesh every episode)."""
+    import hashlib
+
+    key = hashlib.sha256(np.ascontiguousarray(vertices, np.float64).tobytes()
+                         + np.ascontiguousarray(faces, np.int64).tobytes()
+                         + np.array([spacing, min_normal_z]).tobytes()).hexdigest()
+    if key not in _GRIDS:
+        if len(_GRIDS) >= 8:
+            _GRIDS.clear()
+        _GRIDS[key] = candidate_grid(vertices, faces, spacing, min_normal_z)
+    return _GRIDS[key]
+
+
 def eq612_contact(w_A: np.ndarray, candidates_A: np.ndarray) -> tuple[np.ndarray, float]:
     """Thesis Eq. 6.12: the candidate ``C_l`` minimising ``‖τ − C_l × f‖`` for the sensor wrench ``[f, τ]``
     (both in A about A's origin). Returns the point (3,) in A and the minimum (N·m)."""
@@ -306,7 +324,7 @@ def label_tactile(group, dest: Path, config: Mapping[str, Any] | None = None) ->
     # Eq. 6.12 over the candidate grid, for an object in the hand.
     V_N = np.asarray(group["mesh_environment/vertices"][:], np.float64)
     F_N = np.asarray(group["mesh_environment/faces"][:], np.int64)
-    C_N = candidate_grid(V_N, F_N, cfg.candidate_spacing_m, cfg.candidate_min_normal_z)
+    C_N = _cached_grid(V_N, F_N, cfg.candidate_spacing_m, cfg.candidate_min_normal_z)
     C_A = transform_points(pose_inverse(X_WA) @ X_WN, C_N)
     c = np.full((N, 3), np.nan)
     c_res = np.full(N, np.nan)
