@@ -6,6 +6,7 @@ are packed with the held-out objects apart; a bad episode is quarantined with it
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -38,7 +39,16 @@ def job(tmp_path_factory):
     raw, out = root / "raw", root / "out"
     _generate(raw, 3, "all", seed=5)
     _generate(raw, 5, "poke", seed=5, start=3)
-    report = jobs.run("tacgraph", [f"raw={raw}", f"out={out}", "workers=0"])
+    seen: list[str] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda record: seen.append(record.getMessage())
+    logger = logging.getLogger("contactkit.pipeline")
+    logger.addHandler(handler)
+    try:
+        report = jobs.run("tacgraph", [f"raw={raw}", f"out={out}", "workers=0"])
+    finally:
+        logger.removeHandler(handler)
+    report.warnings = seen
     return raw, out, report
 
 
@@ -60,6 +70,9 @@ def test_every_episode_is_labelled_and_packed(job):
         m = json.loads((out / "datasets" / kind / "manifest.json").read_text())
         assert m["kind"] == kind and set(m["splits"]) == {"train", "val", "test", "test_unseen"}
         assert m["split"]["holdout_by"] == "tool" and set(m["split"]["holdout"]["test_unseen"]) == HELD_OUT
+    # a split left empty by so few episodes is reported with the shared section's override
+    empty = [w for w in report.warnings if "are empty" in w or "is empty" in w]
+    assert empty and all("samples.split.fractions=" in w and "samples@" not in w.split("e.g.")[-1] for w in empty)
 
 
 def test_labels_agree_with_truth(job):
