@@ -188,7 +188,7 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     a request body may stall (408). ``docs``: serve ``/docs`` and ``/openapi.json`` (behind the
     token); off by default.
     """
-    from fastapi import Depends, FastAPI, HTTPException, Request
+    from fastapi import Depends, HTTPException, Request
     from fastapi.responses import Response, StreamingResponse
 
     from contactkit.serve.batching import MicroBatcher
@@ -210,16 +210,15 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
     token = token or None
 
     # No /docs, /redoc or /openapi.json unless asked for (then behind the token, below).
-    app = FastAPI(title="contactkit inference service", version=__version__, docs_url=None, redoc_url=None,
-                  openapi_url=None)
-    app.add_middleware(_AccessLog)
+    app = _service_app_class()(title="contactkit inference service", version=__version__, docs_url=None,
+                               redoc_url=None, openapi_url=None)
+
+    def token_ok(header: str) -> bool:
+        scheme, _, given = header.partition(" ")
+        return scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode())
 
     async def check_token(request: Request) -> None:  # async: no thread-pool hop per request
-        if token is None:
-            return
-        header = request.headers.get("authorization", "")
-        scheme, _, given = header.partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+        if token is not None and not token_ok(request.headers.get("authorization", "")):
             raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
 
     auth = [Depends(check_token)]
@@ -292,18 +291,109 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 
     @app.post("/v1/models/{ref}/predict", dependencies=auth)
     async def predict(ref: str, request: Request):
-        # Small calls are computed inline on the event loop (a hop to a thread costs more than a
-        # small model call, and the service is pinned to few cores anyway), concurrent requests for
-        # one model as one batch (contactkit.serve.batching). Large bodies and calls go to the
-        # low-priority compute thread, bounded by HEAVY_QUEUE.
+        # Not reached for requests that come through the service app (its predict_asgi answers them
+        # without FastAPI's routing); kept so that /docs lists the endpoint, and answering the same.
         ticket = batcher.started()
         try:
-            return await _predict(ref, request, ticket)
+            body = await read_limited(request, max_body)
+            content, version = await predict_body(ref, body, ticket)
         finally:
-            batcher.leave(ticket)  # no-op once the request has joined a batch
+            batcher.leave(ticket)
+        return Response(content, media_type="application/json", headers={"X-Contactkit-Version": str(version)})
 
-    async def _predict(ref: str, request: Request, ticket):
-        body = await read_limited(request, max_body)
+    async def predict_asgi(ref: str, scope, receive, send) -> None:
+        """POST /v1/models/{ref}/predict straight from ASGI: the robot path.
+
+        Answers as the FastAPI route would (token, limits, errors as ``{"detail": ...}``) without its
+        per-request routing, dependency solving and middleware layers. Small calls are computed inline
+        on the event loop (a hop to a thread costs more than a small model call, and the service is
+        pinned to few cores anyway), concurrent requests for one model as one batch
+        (contactkit.serve.batching). Large bodies and calls go to the low-priority compute thread,
+        bounded by HEAVY_QUEUE.
+        """
+        started = False
+
+        async def answer(status: int, content: bytes, headers: list[tuple[bytes, bytes]],
+                         media: bytes = b"application/json") -> None:
+            nonlocal started
+            started = True
+            await send({"type": "http.response.start", "status": status,
+                        "headers": [(b"content-length", str(len(content)).encode()), (b"content-type", media),
+                                    *headers]})
+            await send({"type": "http.response.body", "body": content})
+
+        try:
+            try:
+                if token is not None and not token_ok(_header(scope, b"authorization")):
+                    raise HTTPException(401, "missing or wrong bearer token", headers={"WWW-Authenticate": "Bearer"})
+                ticket = batcher.started()
+                try:
+                    body = await read_body(scope, receive, max_body)
+                    if body is None:  # the client went away: nobody to answer
+                        return
+                    content, version = await predict_body(ref, body, ticket)
+                finally:
+                    batcher.leave(ticket)  # no-op once the request has joined a batch
+            except HTTPException as exc:
+                await answer(exc.status_code, _error_body(exc.detail),
+                             [(k.lower().encode("latin-1"), v.encode("latin-1"))
+                              for k, v in (exc.headers or {}).items()])
+                return
+            await answer(200, content, [(b"x-contactkit-version", str(version).encode())])
+        except Exception:
+            if not started:  # as FastAPI's ServerErrorMiddleware: a plain 500, the error raised to the server
+                await answer(500, b"Internal Server Error", [], b"text/plain; charset=utf-8")
+            raise
+
+    app.predict_asgi = predict_asgi
+
+    async def read_body(scope, receive, limit: int) -> bytes | None:
+        """The request body from ASGI messages with :func:`read_limited`'s limits (413, 408 when it
+        stalls ``body_timeout`` s); None if the client disconnected.
+
+        One timer per request, re-armed per chunk, instead of a ``wait_for`` task per chunk (a
+        body that has already arrived is read without a turn of the event loop)."""
+        declared = _header(scope, b"content-length")
+        if declared and declared.isdigit() and int(declared) > limit:
+            raise HTTPException(413, f"body of {declared} bytes exceeds the limit of {limit} bytes")
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        state = {"reading": True, "stalled": False}
+
+        def stall() -> None:
+            if state["reading"]:  # only while this coroutine waits in the loop below
+                state["stalled"] = True
+                task.cancel()
+
+        chunks, n = [], 0
+        timer = loop.call_later(body_timeout, stall)
+        try:
+            while True:
+                message = await receive()
+                if message["type"] == "http.disconnect":
+                    return None
+                chunk = message.get("body", b"")
+                n += len(chunk)
+                if n > limit:
+                    raise HTTPException(413, f"body exceeds the limit of {limit} bytes")
+                chunks.append(chunk)
+                if not message.get("more_body", False):
+                    break
+                timer.cancel()
+                timer = loop.call_later(body_timeout, stall)
+        except asyncio.CancelledError:
+            if not state["stalled"]:
+                raise
+            if hasattr(task, "uncancel"):  # Python 3.11+: this cancellation was ours, and it is handled
+                task.uncancel()
+            raise HTTPException(408, f"request body stalled for {body_timeout:g} s") from None
+        finally:
+            state["reading"] = False
+            timer.cancel()
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+    async def predict_body(ref: str, body: bytes, ticket) -> tuple[bytes, int]:
+        """(response content, version that answered) of one predict body; HTTPException otherwise."""
         heavy = False
         try:
             if len(body) > INLINE_BODY:  # parsing and validating it would hold the loop for tens of ms
@@ -346,19 +436,10 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                     out_specs or [], _bound(specs, inputs)) + (int(extra(module, inputs)) if callable(extra) else 0)
 
             nan_ok = S.nan_missing_outputs(out_specs)
+            head = {"model": name, "version": version, "module": module}
 
-            def finish(outputs, chunked: bool = False) -> Response:
-                head = {"model": name, "version": version, "module": module}
-                if chunked:  # pieces: the compute thread lets the GIL go between them
-                    content = _dumps_outputs_chunked(head, outputs, fmt, nan_ok)
-                else:
-                    content = _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True,
-                                                                          nan_ok=nan_ok)})
-                return Response(content, media_type="application/json",
-                                headers={"X-Contactkit-Version": str(version)})
-
-            def compute_alone(inputs):
-                return finish(predictor.run(module, inputs), chunked=True)
+            def compute_alone(inputs):  # pieces: the compute thread lets the GIL go between them
+                return _dumps_outputs_chunked(head, predictor.run(module, inputs), fmt, nan_ok)
 
             try:
                 if heavy:
@@ -372,9 +453,10 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                                             headers={"Retry-After": "1"})
                     heavy = True
                 if heavy:
-                    return await compute.run(compute_alone, inputs)
+                    return await compute.run(compute_alone, inputs), version
                 outputs = await batcher.run(predictor, module, inputs, ticket)
-                return finish(outputs)
+                return _dumps({**head, "outputs": S.encode_outputs(outputs, fmt, check_finite=True,
+                                                                   nan_ok=nan_ok)}), version
             except S.RequestTooLarge as exc:
                 raise HTTPException(413, str(exc)) from exc
             except SchemaError as exc:
@@ -500,6 +582,56 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
 _ACCESS = "%s %s %s %d %.2f ms"
 _ACCESS_PREDICT = _ACCESS + " model=%s version=%s"
 _PREDICT_PREFIX, _PREDICT_SUFFIX = "/v1/models/", "/predict"
+
+
+def _header(scope, name: bytes) -> str:
+    """The first value of request header ``name`` (lower case) in an ASGI scope, or ""."""
+    for key, value in scope["headers"]:
+        if key == name:
+            return value.decode("latin-1")
+    return ""
+
+
+def _error_body(detail: Any) -> bytes:
+    """``{"detail": ...}`` as FastAPI's HTTPException handler writes it."""
+    return json.dumps({"detail": detail}, ensure_ascii=False, allow_nan=False, indent=None,
+                      separators=(",", ":")).encode("utf-8")
+
+
+_SERVICE_APP = None
+
+
+def _service_app_class():
+    """The service's FastAPI subclass (made on first use: fastapi is imported lazily here).
+
+    Every request passes the access log (:class:`_AccessLog`) first; ``POST /v1/models/{ref}/predict``
+    then goes to the app's ``predict_asgi`` (set by :func:`create_app`), everything else to FastAPI.
+    """
+    global _SERVICE_APP
+    if _SERVICE_APP is None:
+        from fastapi import FastAPI
+
+        class ServiceApp(FastAPI):
+            predict_asgi = None
+            _entry = None
+
+            async def __call__(self, scope, receive, send) -> None:
+                if self._entry is None:
+                    self._entry = _AccessLog(self._dispatch)
+                await self._entry(scope, receive, send)
+
+            async def _dispatch(self, scope, receive, send) -> None:
+                if (scope["type"] == "http" and scope["method"] == "POST" and self.predict_asgi is not None
+                        and not scope.get("root_path")):
+                    path = scope["path"]  # the route's {ref}: one non-empty path segment
+                    if path.startswith(_PREDICT_PREFIX) and path.endswith(_PREDICT_SUFFIX):
+                        ref = path[len(_PREDICT_PREFIX):-len(_PREDICT_SUFFIX)]
+                        if ref and "/" not in ref:
+                            return await self.predict_asgi(ref, scope, receive, send)
+                await FastAPI.__call__(self, scope, receive, send)
+
+        _SERVICE_APP = ServiceApp
+    return _SERVICE_APP
 
 
 class _AccessLog:
