@@ -208,8 +208,31 @@ def open_regular(root: Path, rel: str, *, what: str = "", size: int | None = Non
     when ``size`` is given and differs.
     """
     parts = PurePosixPath(_safe_rel(rel)).parts
-    what = what or str(root)
-    rel = label or rel  # what messages call the file
+    fd, st = _open_regular_fd(str(root), parts, what or str(root), label or rel)
+    if size is not None and st.st_size != size:
+        os.close(fd)
+        raise IntegrityError(f"{what or root}: {label or rel} has {st.st_size} bytes, its manifest says {size} "
+                             "(tampered or corrupt); refusing it")
+    return os.fdopen(fd, "rb")
+
+
+def read_regular(root: str, parts: tuple[str, ...], *, what: str) -> bytes:
+    """The bytes of ``root/<parts>``, opened as :func:`open_regular` opens it (no link followed, a
+    regular file only; IntegrityError otherwise). ``parts`` must be plain names (no ``/``, ``..``):
+    the caller validated them (a record path made of checked model and alias names)."""
+    fd, st = _open_regular_fd(root, parts, what, "/".join(parts))
+    try:
+        chunks, n = [], 0
+        while chunk := os.read(fd, max(st.st_size - n, 0) + 1):  # +1: a file that grew is read whole
+            chunks.append(chunk)
+            n += len(chunk)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _open_regular_fd(root: str, parts: tuple[str, ...], what: str, rel: str) -> tuple[int, os.stat_result]:
+    """(fd, its fstat) of the regular file ``root/<parts>`` reached without following links."""
     nofollow = getattr(os, "O_NOFOLLOW", 0)
     try:
         if os.open in os.supports_dir_fd:
@@ -237,13 +260,9 @@ def open_regular(root: Path, rel: str, *, what: str = "", size: int | None = Non
     if not stat.S_ISREG(st.st_mode):
         os.close(fd)
         raise IntegrityError(f"{what}: {rel} is not a regular file; refusing it")
-    if size is not None and st.st_size != size:
-        os.close(fd)
-        raise IntegrityError(f"{what}: {rel} has {st.st_size} bytes, its manifest says {size} "
-                             "(tampered or corrupt); refusing it")
     if hasattr(os, "O_NONBLOCK"):
         os.set_blocking(fd, True)
-    return os.fdopen(fd, "rb")
+    return fd, st
 
 
 def write_file(dest: Path, fin: io.RawIOBase | io.BufferedIOBase, limit: int | None = None) -> tuple[str, int]:
@@ -611,6 +630,17 @@ class LocalStore(FsspecStore):
     def open_file(self, name: str, version: int, rel: str, size: int | None = None) -> io.BufferedIOBase:
         path = f"{validate_name(name)}/versions/{int(version)}/{_safe_rel(rel)}"
         return open_regular(Path(self.root), path, what=f"{name}:{version}", size=size, label=rel)
+
+    def resolve_alias(self, name: str, alias: str) -> int:
+        # Every predict resolves its alias: one read of the record, without fsspec or pathlib on the
+        # way (the names are checked, so the parts are plain); a missing record takes the general path,
+        # which names the aliases there are and refuses a linked or odd record as before.
+        parts = (validate_name(name), "aliases", f"{validate_name(alias, 'alias')}.json")
+        try:
+            data = read_regular(self.root, parts, what=f"registry {self.root}")
+        except (IntegrityError, OSError):
+            return super().resolve_alias(name, alias)
+        return _alias_version(data, f"{name}@{alias}")
 
     def _put(self, src: Path, dest: str) -> tuple[str, int]:
         with open_regular(src.parent, src.name, what="push") as fin:

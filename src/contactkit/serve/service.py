@@ -144,6 +144,41 @@ class ModelCache:
         return entry.predictor
 
 
+@dataclass
+class _Call:
+    """What a predict of one module of one loaded version needs from its config, looked up once."""
+
+    predictor: Any
+    specs: list
+    out_specs: list | None
+    limits: dict
+    nan_ok: frozenset
+    count_outputs: Any
+    extra_work: Any
+
+
+def _call_of(predictor: Any, name: str, version: int, module: str) -> _Call:
+    """The :class:`_Call` of ``module``; 422 for a module the model does not have, 500 for a config
+    without a usable spec."""
+    from fastapi import HTTPException
+
+    config = predictor.config
+    try:
+        spec = config["predict"] if module == "rollout" else config.get("modules", {}).get(module)
+        if spec is None:
+            known = ", ".join(["rollout", *config.get("modules", {})])
+            raise HTTPException(422, f"module: {module!r} is not one of {known}")
+        limits = F.get_serve_family(config["family"]).request_limits(config, module)
+        specs, out_specs = spec["inputs"], spec.get("outputs")
+        counter = S.output_counter(out_specs or [])
+    except (KeyError, TypeError, AttributeError, ContactkitError) as exc:
+        raise HTTPException(500, f"model {name}:{version}: config.json has no usable spec for {module!r} "
+                                 f"({type(exc).__name__}: {exc})") from exc
+    extra = getattr(predictor, "extra_work", None)
+    return _Call(predictor, specs, out_specs, limits, S.nan_missing_outputs(out_specs), counter,
+                 extra if callable(extra) else None)
+
+
 class _ComputeThread:
     """One low-priority thread for the large predict calls, with a bounded queue.
 
@@ -392,6 +427,8 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
             timer.cancel()
         return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
+    calls: dict[tuple[str, int, str], _Call] = {}  # per loaded version and module: versions are immutable
+
     async def predict_body(ref: str, body: bytes, ticket) -> tuple[bytes, int]:
         """(response content, version that answered) of one predict body; HTTPException otherwise."""
         heavy = False
@@ -415,27 +452,21 @@ def create_app(registry: str | Path, *, token: str | None = None, cache_dir: str
                     predictor = await run_in_threadpool(models.get, name, version)
                 except ContactkitError as exc:
                     raise HTTPException(500, str(exc)) from exc
-            config = predictor.config
-            try:
-                spec = config["predict"] if module == "rollout" else config.get("modules", {}).get(module)
-                if spec is None:
-                    known = ", ".join(["rollout", *config.get("modules", {})])
-                    raise HTTPException(422, f"module: {module!r} is not one of {known}")
-                limits = F.get_serve_family(config["family"]).request_limits(config, module)
-                specs, out_specs = spec["inputs"], spec.get("outputs")
-            except (KeyError, TypeError, AttributeError, ContactkitError) as exc:
-                raise HTTPException(500, f"model {name}:{version}: config.json has no usable spec for {module!r} "
-                                         f"({type(exc).__name__}: {exc})") from exc
+            call = calls.get((name, version, module))
+            if call is None or call.predictor is not predictor:
+                call = calls[(name, version, module)] = _call_of(predictor, name, version, module)
+            specs, out_specs, limits, nan_ok = call.specs, call.out_specs, call.limits, call.nan_ok
 
             def prepare():
-                inputs = S.validate_inputs(specs, req["inputs"], limits=limits, outputs=out_specs,
-                                           max_output_elements=max_output)
+                inputs, bound = S.validate_inputs_bound(specs, req["inputs"], limits=limits)
+                n_out = call.count_outputs({k: v[0] for k, v in bound.items()})
+                if out_specs is not None:
+                    S.check_output_elements(n_out, bound, max_output)
                 # work the elements do not show (deformable_rigid's contact QP per sample and step)
-                extra = getattr(predictor, "extra_work", None)
-                return inputs, sum(a.size for a in inputs.values()) + S.output_elements(
-                    out_specs or [], _bound(specs, inputs)) + (int(extra(module, inputs)) if callable(extra) else 0)
+                extra = call.extra_work
+                return inputs, sum(a.size for a in inputs.values()) + n_out + (
+                    int(extra(module, inputs)) if extra is not None else 0)
 
-            nan_ok = S.nan_missing_outputs(out_specs)
             head = {"model": name, "version": version, "module": module}
 
             def compute_alone(inputs):  # pieces: the compute thread lets the GIL go between them
@@ -750,18 +781,6 @@ def _dumps_outputs_chunked(head: dict, outputs, fmt: str, nan_ok: frozenset[str]
         parts += [b"," if i else b"", _dumps(key), b":", enc]
     parts.append(b"}}")
     return b"".join(parts)
-
-
-def _bound(specs, inputs) -> dict[str, int]:
-    """{symbol: size} the validated inputs bind."""
-    bound: dict[str, int] = {}
-    for spec in specs:
-        arr = inputs.get(spec["name"])
-        if arr is not None:
-            for dim, got in zip(spec["shape"], arr.shape):
-                if isinstance(dim, str):
-                    bound.setdefault(dim, int(got))
-    return bound
 
 
 # --------------------------------------------------------------------------- running it

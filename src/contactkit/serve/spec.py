@@ -28,7 +28,9 @@ numpy, so the service can validate requests before touching torch.
 from __future__ import annotations
 
 import base64
+import binascii
 import json
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -147,10 +149,20 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
+if sys.version_info >= (3, 11):
+    def _b64decode_strict(text: str) -> bytes:
+        """Base64 text -> bytes; ValueError for anything but the base64 alphabet with correct padding."""
+        return binascii.a2b_base64(text, strict_mode=True)  # no regex pass first: about 2x faster
+else:  # pragma: no cover - Python 3.10 (the robot PC on ROS 2 Humble)
+    def _b64decode_strict(text: str) -> bytes:
+        """Base64 text -> bytes; ValueError for anything but the base64 alphabet with correct padding."""
+        return base64.b64decode(text, validate=True)
+
+
 def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
     """A request value (nested list of numbers, or a base64 tensor object) -> array of spec dtype."""
     name, want = spec["name"], spec["dtype"]
-    if isinstance(value, Mapping):
+    if isinstance(value, dict) or isinstance(value, Mapping):
         # {"dtype": "float32", "shape": [...], "b64": "<little-endian C-order bytes>"}
         missing = [k for k in ("dtype", "shape", "b64") if k not in value]
         if missing:
@@ -163,7 +175,7 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         if not isinstance(value["b64"], str):
             raise SchemaError(f"{name}: b64 must be a string, got {type(value['b64']).__name__}")
         try:
-            raw = base64.b64decode(value["b64"], validate=True)
+            raw = _b64decode_strict(value["b64"])
         except (ValueError, TypeError) as exc:
             raise SchemaError(f"{name}: b64 is not valid base64") from exc
         dt = np.dtype(want).newbyteorder("<")
@@ -217,18 +229,30 @@ def _as_array(value: Any) -> np.ndarray:
 
 def _dim_size(dim: int | str, bound: Mapping[str, int]) -> int | None:
     """A spec dimension's size: an int, a bound symbol, or ``SYMBOL+n`` / ``SYMBOL-n``; None if unknown."""
-    if _is_int(dim):
+    if type(dim) is int:
         return dim
     if not isinstance(dim, str):
         return None
-    if dim in bound:
-        return bound[dim]
+    size = bound.get(dim)
+    if size is not None:
+        return size
+    parsed = _OFFSET_DIMS.get(dim)
+    if parsed is None:
+        parsed = _OFFSET_DIMS[dim] = _parse_offset_dim(dim) if len(_OFFSET_DIMS) < 4096 else (None, 0)
+    sym, off = parsed
+    return bound[sym] + off if sym is not None and sym in bound else None
+
+
+_OFFSET_DIMS: dict[str, tuple[str | None, int]] = {}
+"""``SYMBOL+n`` / ``SYMBOL-n`` dimensions parsed once: {text: (symbol or None, signed offset)}."""
+
+
+def _parse_offset_dim(dim: str) -> tuple[str | None, int]:
     for op in ("+", "-"):
         sym, sep, off = dim.partition(op)
-        if sep and sym.strip() in bound and off.strip().isdigit():
-            n = int(off)
-            return bound[sym.strip()] + (n if op == "+" else -n)
-    return None
+        if sep and off.strip().isdigit():
+            return sym.strip(), int(off) if op == "+" else -int(off)
+    return None, 0
 
 
 def output_elements(outputs: Sequence[Mapping[str, Any]], bound: Mapping[str, int]) -> int:
@@ -241,6 +265,35 @@ def output_elements(outputs: Sequence[Mapping[str, Any]], bound: Mapping[str, in
             n *= max(size, 0) if size is not None else 1
         total += n
     return total
+
+
+def output_counter(outputs: Sequence[Mapping[str, Any]]):
+    """``count(bound)`` equal to ``output_elements(outputs, bound)``, with the specs' shapes parsed once
+    (the service compiles each model call's output specs when it first answers it)."""
+    terms = []
+    for spec in outputs:
+        const, syms = 1, []
+        for dim in spec.get("shape", []):
+            if type(dim) is int:
+                const *= max(dim, 0)
+            elif isinstance(dim, str):
+                syms.append((dim, *_parse_offset_dim(dim)))
+        terms.append((const, syms))
+
+    def count(bound: Mapping[str, int]) -> int:
+        total = 0
+        for const, syms in terms:
+            n = const
+            for dim, sym, off in syms:
+                size = bound.get(dim)
+                if size is None and sym is not None and sym in bound:
+                    size = bound[sym] + off
+                if size is not None:
+                    n *= max(size, 0)
+            total += n
+        return total
+
+    return count
 
 
 def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any, *, limits: Mapping[str, int] | None = None,
@@ -257,6 +310,27 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any, *, limits:
     (sized from the output specs) would hold more elements. Both are checked
     before any model runs.
     """
+    out, bound = validate_inputs_bound(specs, payload, limits=limits)
+    if outputs is not None and max_output_elements is not None:
+        check_output_elements(output_elements(outputs, {k: v[0] for k, v in bound.items()}), bound,
+                              max_output_elements)
+    return out
+
+
+def check_output_elements(n_out: int, bound: Mapping[str, tuple[int, str]], max_output_elements: int) -> None:
+    """RequestTooLarge when a call's ``n_out`` output elements are over the limit (``bound``: the sizes
+    :func:`validate_inputs_bound` found)."""
+    if n_out > max_output_elements:
+        sizes = ", ".join(f"{k}={v[0]}" for k, v in bound.items())
+        raise RequestTooLarge(f"outputs: {n_out:,} elements for {sizes}, over the limit of "
+                              f"{max_output_elements:,} per request; send fewer samples or steps")
+
+
+def validate_inputs_bound(specs: Sequence[Mapping[str, Any]], payload: Any, *,
+                          limits: Mapping[str, int] | None = None
+                          ) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, str]]]:
+    """:func:`validate_inputs` without the output check: ({name: array}, {symbol: (size, input that set
+    it)}), the symbols in the order the inputs bound them."""
     if not isinstance(payload, Mapping):
         raise SchemaError("inputs: expected a JSON object {name: value}")
     known = {s["name"] for s in specs}
@@ -274,13 +348,15 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any, *, limits:
             raise SchemaError(f"{name}: missing input (shape {fmt_shape(spec['shape'])}, {spec['dtype']})")
         value = payload[name]
         want = spec["shape"]
-        if isinstance(value, Mapping) and isinstance(value.get("shape"), list):
+        tensor = isinstance(value, Mapping) and isinstance(value.get("shape"), list)
+        if tensor:
             _check_limits(name, value["shape"], want, limits)  # before decoding the bytes
         arr = _decode_value(spec, value)
         if arr.ndim != len(want):
             raise SchemaError(f"{name}: shape {list(arr.shape)} has rank {arr.ndim}, expected "
                               f"{fmt_shape(want)}")
-        _check_limits(name, list(arr.shape), want, limits)
+        if not tensor:  # a tensor object's array has the shape just checked
+            _check_limits(name, list(arr.shape), want, limits)
         for axis, (got, dim) in enumerate(zip(arr.shape, want)):
             if isinstance(dim, int):
                 if got != dim:
@@ -296,13 +372,7 @@ def validate_inputs(specs: Sequence[Mapping[str, Any]], payload: Any, *, limits:
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             raise SchemaError(f"{name}: contains non-finite values")
         out[name] = arr
-    if outputs is not None and max_output_elements is not None:
-        n_out = output_elements(outputs, {k: v[0] for k, v in bound.items()})
-        if n_out > max_output_elements:
-            sizes = ", ".join(f"{k}={v[0]}" for k, v in bound.items())
-            raise RequestTooLarge(f"outputs: {n_out:,} elements for {sizes}, over the limit of "
-                                  f"{max_output_elements:,} per request; send fewer samples or steps")
-    return out
+    return out, bound
 
 
 def _check_limits(name: str, shape: Sequence[Any], want: Sequence[Any], limits: Mapping[str, int]) -> None:
@@ -335,14 +405,21 @@ def encode_outputs(outputs: Mapping[str, Any], fmt: str = "json", *, check_finit
             raise SchemaError(f"outputs.{name}: non-finite values; the inputs are outside the range the "
                               "model computes in (check their units and magnitudes)")
         if fmt == "b64":
-            arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
-            result[name] = {"dtype": arr.dtype.name, "shape": list(arr.shape),
-                            "b64": base64.b64encode(arr.tobytes()).decode("ascii")}
+            if arr.ndim == 0 or arr.dtype.byteorder == ">" or not arr.flags.c_contiguous:  # (0-d: as 1-d, as before)
+                arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
+            dtype_name = _DTYPE_NAMES.get(arr.dtype) or arr.dtype.name  # .name is a slow property
+            # b2a_base64 reads the array's buffer in place (no tobytes copy)
+            result[name] = {"dtype": dtype_name, "shape": list(arr.shape),
+                            "b64": binascii.b2a_base64(arr, newline=False).decode("ascii") if arr.size else ""}
         elif name in nan_ok and arr.dtype.kind == "f" and np.isnan(arr).any():
             result[name] = np.where(np.isnan(arr), None, arr.astype(object)).tolist()  # null, not NaN
         else:
             result[name] = arr.tolist()
     return result
+
+
+_DTYPE_NAMES = {np.dtype(d).newbyteorder("<"): d for d in DTYPES + ("float16", "int32", "int16", "int8", "uint8")}
+"""Little-endian dtypes -> their names, for the b64 tensor objects."""
 
 
 def tensor_to_b64(arr: np.ndarray) -> dict[str, Any]:
