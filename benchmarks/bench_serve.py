@@ -100,6 +100,34 @@ from contactkit.serve.service import serve
 serve(sys.argv[2], host="127.0.0.1", port=int(sys.argv[3]), cache_dir=sys.argv[4], max_batch=int(sys.argv[5]))
 """
 
+BASELINE_REV = "687d07ebd06cad9df3a423805c2342737e9d56a5"
+"""The revision whose request path is the baseline rows' (before issue 34's robot-path work): its
+``src/`` is checked out of this repository's git history into the work directory and the same
+``serve()`` is started from it, beside the current code, on the same model and core."""
+ROUNDS = 2
+"""Each current-vs-baseline comparison alternates between the two services this many times."""
+PACED_P99_TARGET_MS = 5.0
+THROUGHPUT_GAIN_TARGET = 1.3
+
+
+def _baseline_src(workdir: Path) -> Path | None:
+    """``src/`` of :data:`BASELINE_REV` extracted under ``workdir`` (``git archive``); None without git
+    or that revision (an installed copy, a shallow clone): the baseline rows are then left out."""
+    repo = Path(__file__).resolve().parent.parent
+    dest = workdir / "baseline"
+    try:
+        archive = subprocess.run(["git", "-C", str(repo), "archive", BASELINE_REV, "src"], capture_output=True,
+                                 check=True, timeout=120).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    dest.mkdir(parents=True, exist_ok=True)
+    import io
+    import tarfile
+
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest / "src"
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -181,10 +209,34 @@ async def _load(url: str, method: str, body: bytes | None, n_total: int, cap_s: 
         t0 = time.perf_counter()
         await asyncio.gather(*(worker(i) for i in range(CLIENTS)))
         wall = time.perf_counter() - t0
-    ms = np.array(latencies) * 1e3
+    return _figures(np.array(latencies) * 1e3, failures, wall)
+
+
+def _figures(ms: np.ndarray, failures: int, wall: float) -> dict:
     return {"requests": len(ms), "failed": failures, "req_per_s": len(ms) / wall,
             "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max())}
+            "max_ms": float(ms.max()), "_ms": ms, "_wall_s": wall}
+
+
+def _merged(parts: list[dict]) -> dict:
+    """One scenario's figures from its rounds (see :func:`_alternating`)."""
+    r = _figures(np.concatenate([p["_ms"] for p in parts]), sum(p["failed"] for p in parts),
+                 sum(p["_wall_s"] for p in parts))
+    if all(isinstance(p.get("mean_batch"), float) for p in parts):
+        r["mean_batch"] = float(np.average([p["mean_batch"] for p in parts], weights=[p["requests"] for p in parts]))
+    else:
+        r["mean_batch"] = ""
+    return r
+
+
+def _alternating(loads: dict, rounds: int = ROUNDS) -> dict:
+    """Run each ``{key: (base URL, make_load(n_share))}`` load in turn, ``rounds`` times, and merge each
+    key's rounds: on a machine whose load drifts, two services compared this way see the same drift."""
+    parts: dict = {k: [] for k in loads}
+    for _ in range(rounds):
+        for key, (base, make) in loads.items():
+            parts[key].append(_measure(base, make()))
+    return {k: _merged(v) for k, v in parts.items()}
 
 
 def _hostile_body(sizes: dict | None = None) -> bytes:
@@ -283,12 +335,16 @@ def _in_process(store: Path, workdir: Path, n: int) -> dict:
             "max_ms": float(ms.max())}
 
 
-def _start_server(server_core: int, store: Path, cache: Path, max_batch: int):
-    """``contactkit serve run`` in its own process pinned to ``server_core``; returns (process, base URL)."""
+def _start_server(server_core: int, store: Path, cache: Path, max_batch: int, src: Path | None = None):
+    """``contactkit serve run`` in its own process pinned to ``server_core``; returns (process, base URL).
+
+    ``src``: import contactkit from there (the baseline revision's checkout) instead of this process's."""
     import httpx
 
     port = _free_port()
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(src), *filter(None, [os.environ.get("PYTHONPATH")])])
     server = subprocess.Popen([sys.executable, "-c", SERVER, str(server_core), str(store), str(port),
                                str(cache), str(max_batch)], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -341,24 +397,53 @@ def run(quick: bool, workdir: Path) -> dict:
     client_affinity = set(cores[1:]) or {server_core}
     saved_affinity = os.sched_getaffinity(0)
     rows = []
+    baseline_rows = []
     body_b64 = _bodies("b64")
+    baseline_src = _baseline_src(workdir)
+    share, share_cap = n // ROUNDS, cap / ROUNDS
     try:
         server, base = _start_server(server_core, store, workdir / "service-cache", MAX_BATCH)
+        # Today's request path beside it (BASELINE_REV's code, same model, same core; idle while the other runs).
+        old, old_base = (_start_server(server_core, store, workdir / "baseline-cache", MAX_BATCH, src=baseline_src)
+                         if baseline_src is not None else (None, None))
         try:
             os.sched_setaffinity(0, client_affinity)
-            scenarios = [
-                ("GET /healthz (HTTP stack baseline)", "GET", f"{base}/healthz", None),
-                ("predict rollout, base64 tensors", "POST", base + PREDICT, body_b64),
-                ("predict rollout, JSON lists", "POST", base + PREDICT, _bodies("json")),
-            ]
-            for label, method, url, body in scenarios:
-                r = _measure(base, _load(url, method, body, n, cap))
-                rows.append({"scenario": label, "clients": CLIENTS, "offered_req_per_s": "max", **r})
-            # Robot-like load: every client at a fixed control rate, together half of the capacity just measured.
+            r = _measure(base, _load(f"{base}/healthz", "GET", None, n, cap))
+            rows.append({"scenario": "GET /healthz (HTTP stack baseline)", "clients": CLIENTS,
+                         "offered_req_per_s": "max", **r})
+
+            def closed(url):
+                return lambda: _load(url + PREDICT, "POST", body_b64, share, share_cap)
+
+            loads = {"new": (base, closed(base))}
+            if old is not None:
+                loads["old"] = (old_base, closed(old_base))
+            got = _alternating(loads)
+            rows.append({"scenario": "predict rollout, base64 tensors", "clients": CLIENTS,
+                         "offered_req_per_s": "max", **got["new"]})
+            r = _measure(base, _load(base + PREDICT, "POST", _bodies("json"), n, cap))
+            rows.append({"scenario": "predict rollout, JSON lists", "clients": CLIENTS, "offered_req_per_s": "max",
+                         **r})
+            # Robot-like load: every client at a fixed control rate, together half of the capacity just
+            # measured; today's code gets the same offered load.
             rate = 0.5 * rows[1]["req_per_s"] / CLIENTS
-            r = _measure(base, _load(base + PREDICT, "POST", body_b64, n, cap, rate_per_client=rate))
+
+            def paced(url):
+                return lambda: _load(url + PREDICT, "POST", body_b64, share, share_cap, rate_per_client=rate)
+
+            loads_paced = {"new": (base, paced(base))}
+            if old is not None:
+                loads_paced["old"] = (old_base, paced(old_base))
+            got_paced = _alternating(loads_paced)
             rows.append({"scenario": f"predict rollout, base64, each client at {rate:.1f} Hz", "clients": CLIENTS,
-                         "offered_req_per_s": round(rate * CLIENTS, 1), **r})
+                         "offered_req_per_s": round(rate * CLIENTS, 1), **got_paced["new"]})
+            if old is not None:
+                rev = BASELINE_REV[:7]
+                baseline_rows = [
+                    {"scenario": f"today's code ({rev}): predict rollout, base64 tensors", "clients": CLIENTS,
+                     "offered_req_per_s": "max", **got["old"]},
+                    {"scenario": f"today's code ({rev}): predict rollout, base64, each client at {rate:.1f} Hz",
+                     "clients": CLIENTS, "offered_req_per_s": round(rate * CLIENTS, 1), **got_paced["old"]}]
             # The same paced load beside a stream of maximal-but-valid requests (issue 26).
             paced_h, health, stream = _paced_with_hostile(base, body_b64, rate, n, cap, workdir, _hostile_body())
             rows.append({"scenario": f"same paced load + {HOSTILE_CLIENTS} clients of maximal requests "
@@ -371,6 +456,8 @@ def run(quick: bool, workdir: Path) -> dict:
         finally:
             os.sched_setaffinity(0, saved_affinity)
             _stop(server)
+            if old is not None:
+                _stop(old)
         # Baseline in the same run: the same service with batching off (every request its own model call).
         server, base = _start_server(server_core, store, workdir / "service-cache", 1)
         try:
@@ -386,13 +473,17 @@ def run(quick: bool, workdir: Path) -> dict:
         os.sched_setaffinity(0, saved_affinity)
     rows.append({"scenario": "in-process rollout (model alone, no HTTP)", "clients": 1, "offered_req_per_s": "max",
                  **_in_process(store, workdir, 200 if quick else 1000), "mean_batch": 1.0})
+    rows += baseline_rows
 
     for r in rows:
+        r.pop("_ms", None)
+        r.pop("_wall_s", None)
         for k in ("req_per_s", "p50_ms", "p99_ms", "max_ms", "mean_batch", "healthz_p99_ms", "healthz_max_ms",
                   "maximal_p50_ms"):
             if isinstance(r.get(k), float):
                 r[k] = round(r[k], 2)
-    health, b64, _json_lists, paced, hostile, unbatched, alone = rows
+    health, b64, _json_lists, paced, hostile, unbatched, alone = rows[:7]
+    old_b64, old_paced = baseline_rows or (None, None)
     figures = {"predict_req_per_s": b64["req_per_s"], "predict_p50_ms": b64["p50_ms"],
                "predict_p99_ms": b64["p99_ms"], "paced_p50_ms": paced["p50_ms"], "paced_p99_ms": paced["p99_ms"],
                "predict_failed": sum(r["failed"] for r in rows),
@@ -408,7 +499,29 @@ def run(quick: bool, workdir: Path) -> dict:
                "hostile_healthz_max_ms": hostile["healthz_max_ms"],
                "hostile_maximal_answered": hostile["maximal_answered"],
                "hostile_p99_ratio_under_2x": float(hostile["p99_ms"] < P99_RATIO_TARGET * paced["p99_ms"]),
-               "hostile_healthz_under_100ms": float(hostile["healthz_max_ms"] < HEALTHZ_TARGET_MS)}
+               "hostile_healthz_under_100ms": float(hostile["healthz_max_ms"] < HEALTHZ_TARGET_MS),
+               "paced_p99_under_5ms": float(paced["p99_ms"] <= PACED_P99_TARGET_MS)}
+    if old_b64 is not None:
+        figures.update({
+            "baseline_req_per_s": old_b64["req_per_s"], "baseline_p99_ms": old_b64["p99_ms"],
+            "baseline_paced_p50_ms": old_paced["p50_ms"], "baseline_paced_p99_ms": old_paced["p99_ms"],
+            "throughput_vs_baseline": round(b64["req_per_s"] / old_b64["req_per_s"], 3),
+            "paced_p99_vs_baseline": round(paced["p99_ms"] / old_paced["p99_ms"], 3),
+            "throughput_gain_met": float(b64["req_per_s"] >= THROUGHPUT_GAIN_TARGET * old_b64["req_per_s"])})
+    if old_b64 is None:
+        baseline_note = (f"Baseline rows left out: revision {BASELINE_REV[:7]} is not in this checkout's git "
+                         "history (an installed copy or a shallow clone).")
+    else:
+        baseline_note = (
+            f"Today's code: the rows marked ({BASELINE_REV[:7]}) are the same `serve()` started from that "
+            "revision's `src/` (extracted from git history with `git archive`, imported through PYTHONPATH), "
+            "on the same model, core and clients; it was up beside the current service (idle while the other "
+            f"ran), and each comparison alternated between the two {ROUNDS} times (half the requests per "
+            "turn), so both saw the same machine. The paced rows of both run at the same offered rate. "
+            f"Closed-loop throughput {figures['throughput_vs_baseline']}x today's (target at least "
+            f"{THROUGHPUT_GAIN_TARGET:g}x: {'met' if figures['throughput_gain_met'] else 'NOT met'}); paced p99 "
+            f"{paced['p99_ms']} ms against today's {old_paced['p99_ms']} ms "
+            f"({figures['paced_p99_vs_baseline']}x).")
     notes = (__doc__.split("Protocol", 1)[1].split("\n", 1)[1].strip() + "\n\n"
              f"Server on core {server_core}, clients on cores {sorted(client_affinity)}; "
              f"{'quick' if quick else 'full'} mode: up to {n} requests or {cap:.0f} s per scenario. "
@@ -426,7 +539,9 @@ def run(quick: bool, workdir: Path) -> dict:
              f"{'met' if figures['hostile_p99_ratio_under_2x'] else 'NOT met'}), worst /healthz "
              f"{figures['hostile_healthz_max_ms']} ms (target under {HEALTHZ_TARGET_MS:.0f} ms: "
              f"{'met' if figures['hostile_healthz_under_100ms'] else 'NOT met'}), "
-             f"{figures['hostile_maximal_answered']} maximal requests answered meanwhile.")
+             f"{figures['hostile_maximal_answered']} maximal requests answered meanwhile. "
+             f"Robot target (issue 34): paced p99 at most {PACED_P99_TARGET_MS:g} ms: "
+             f"{'met' if figures['paced_p99_under_5ms'] else 'NOT met'} here. " + baseline_note)
     return {"table": rows, "notes": notes, "figures": figures}
 
 

@@ -113,9 +113,11 @@ class OnnxContactDynamicsRunner:
             X[..., 3, 3] = 1.0
             return X
 
-        step = T_of(actions.astype(np.float64))
-        if self.has_offset:
-            step = step @ T_of(delta_a.astype(np.float64))
+        if self.has_offset:  # both transforms in one call (numpy's per-call cost dominates at small B)
+            both = T_of(np.stack([actions, delta_a]).astype(np.float64))
+            step = both[0] @ both[1]
+        else:
+            step = T_of(actions.astype(np.float64))
         X_WE0 = inputs.get("X_WE0")
         poses = [np.broadcast_to(np.eye(4), (B, 4, 4)) if X_WE0 is None else X_WE0.astype(np.float64)]
         for t in range(T):
