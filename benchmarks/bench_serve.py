@@ -28,6 +28,11 @@ Protocol (all in one run, same model, same machine):
   closed-loop clients on one server core, latency is about 16 service times
   divided by the batch that forms: the p99 reported is what a 16th client in
   the queue waits.
+- Today's code (issue 34): the closed-loop and paced base64 rows are measured again on the service
+  of a fixed earlier revision (``BASELINE_REV``, the request path before the robot-path work), started
+  the same way from that revision's ``src/``, alternating with the current service so that both see the
+  same machine; ``throughput_vs_baseline`` is the current closed-loop throughput over today's (target at
+  least 1.3x) and the robot target is a paced p99 of at most 5 ms.
 - Hostile stream (issue 26): the paced robot load again while, from another
   process, ``HOSTILE_CLIENTS`` clients send maximal-but-valid requests back to
   back (``HOSTILE``: JSON lists near the 4 MiB body limit, B = 64 clouds of
