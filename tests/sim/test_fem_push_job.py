@@ -57,6 +57,16 @@ def test_sim_push_writes_resumes_and_quarantines_one_episode(tmp_path, capsys):
     assert stage.succeeded == 0 and stage.skipped == 2 and stage.kept == 3
     assert before == {e: (raw / e / "fem" / "steps.npz").stat().st_mtime_ns for e in eps}
 
+    # Another range into the same folder (generate_push.start): the first range's quarantined episodes
+    # stay listed, and stay quarantined when that range runs again (nothing is simulated twice).
+    base = [f"out={raw}", "workers=0", "generate_push.push.shapes=[rectangle]", *TINY, *FAILING]
+    rep = jobs.run("fem_push_generate", [*base, "generate_push.episodes=1", "generate_push.start=5"])
+    assert rep.stages[0].succeeded == 1 and (raw / "push_00005" / "episode.yaml").is_file()
+    listed = {e["episode"] for e in map(json.loads, (raw / "errors.jsonl").read_text().splitlines())}
+    assert listed == {"push_00002", "push_00003", "push_00004"}
+    (stage,) = jobs.run("fem_push_generate", [*base, "generate_push.episodes=5"]).stages
+    assert stage.succeeded == 0 and stage.skipped == 2 and stage.kept == 3
+
 
 def test_bad_shared_settings_fail_the_job_before_drake(tmp_path, capsys):
     with pytest.raises(ContactkitError, match=r"poissons_ratio must lie in \(-1, 0.5\)"):

@@ -151,6 +151,10 @@ class Stage:
     name: str = ""
     version: str = "1"
     kind: str = "map"  # "map" | "reduce"
+    #: Whether a unit missing from this run's plan is gone (an episode removed from raw/: its error
+    #: record is dropped). False for a stage whose plan is a requested range (generation): another
+    #: range written into the same folder stays valid, quarantined units included.
+    plan_is_complete: bool = True
 
     def __init__(self, config: dict | None = None):
         self.config = dict(config or {})
@@ -860,10 +864,11 @@ def run_job(stages: list[Stage], ctx: RunContext, executor=None, stream=None) ->
                     log.info("%s: %d unit(s) stay quarantined from an earlier run (same input; "
                              "retry_quarantined=true runs them again)", stage.name, kept)
                 # Units of this stage that are no longer planned (an episode removed
-                # from raw/) keep neither an error record nor a stale claim.
+                # from raw/) keep neither an error record nor a stale claim; a generation
+                # stage's other ranges keep theirs (Stage.plan_is_complete).
                 planned = {record_name(u) for u in plan[stage.name]}
                 err_dir = ctx.state / "errors" / stage.name
-                if err_dir.is_dir():
+                if err_dir.is_dir() and stage.plan_is_complete:
                     for p in err_dir.glob("*.json"):
                         if p.stem not in planned:
                             _discard(p)

@@ -44,6 +44,7 @@ class SimGenerateStage(Stage):
 
     version = "1"
     kind = "map"
+    plan_is_complete = False  # ranges from other `start`s in the same folder stay, quarantined ones too
     section = ""
 
     #: Keys that say which episodes to run, not how: kept out of ``config`` (which the runner hashes into
