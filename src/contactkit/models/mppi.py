@@ -75,6 +75,11 @@ class MPPIConfig:
     """Warm start: after a command the mean shifts by one; the freed last action is zero | last."""
     seed: int | None = None
     """Seed of the controller's own noise generator (None: nondeterministic)."""
+    fused_rollout: bool = True
+    """Score samples with the model's fused planning rollout when it has one
+    (``planning_rollout()``, e.g. :class:`~contactkit.models.contact_dynamics.planning.PlanningRollout`):
+    the same Eq. 3.3 inputs as ``unroll`` to float rounding, computed once where all K samples share
+    them. False: always the model's generic ``unroll`` (the reference the fused one is tested against)."""
 
     def __post_init__(self) -> None:
         for name in ("noise_sigma", "action_low", "action_high"):
@@ -143,10 +148,29 @@ class MPPIController:
         import inspect
 
         self._unroll_kw = {"wrench": False} if "wrench" in inspect.signature(model.unroll).parameters else {}
+        self._fused: tuple[list, Any] | None = None  # ([(tensor, data_ptr, version)], planning_rollout())
+
+    def _fused_rollout(self) -> Any:
+        """The model's ``planning_rollout()`` (None: it has none or cfg.fused_rollout is off).
+
+        It holds a copy of the weights, so it is built again when a parameter or buffer it was built
+        from changed in place or moved (``optimizer.step``, ``load_state_dict``, ``.to``); after
+        replacing parameter objects call :meth:`reset`.
+        """
+        make = getattr(self.model, "planning_rollout", None) if self.cfg.fused_rollout else None
+        if make is None:
+            return None
+        if self._fused is not None and all(t.data_ptr() == ptr and t._version == version
+                                           for t, ptr, version in self._fused[0]):
+            return self._fused[1]
+        tensors = (*self.model.parameters(), *self.model.buffers()) if isinstance(self.model, torch.nn.Module) else ()
+        self._fused = ([(t, t.data_ptr(), t._version) for t in tensors], make())
+        return self._fused[1]
 
     def reset(self) -> None:
-        """Forget the warm-start mean (call at the start of a new task)."""
-        self.mean.zero_()
+        """Forget the warm-start mean (call at the start of a new task) and the fused rollout's weights."""
+        self.mean = torch.zeros_like(self.mean)
+        self._fused = None
 
     def _goals(self, goals: Any) -> torch.Tensor:
         g = torch.as_tensor(np.asarray(goals, dtype=np.float64), device=self.device)
@@ -199,7 +223,7 @@ class MPPIController:
             raise ContactkitError(f"MPPI: X_WE must be a finite (4, 4) pose, got {tuple(X.shape)}")
         g = self._goals(goals)
 
-        if hasattr(self.model, "eval"):
+        if getattr(self.model, "training", False):
             self.model.eval()
         prev = {}
         if getattr(getattr(self.model, "cfg", None), "prev_step", False):
@@ -211,22 +235,28 @@ class MPPIController:
                     raise ContactkitError(f"MPPI: {name} must be a finite (6,) vector, got shape {tuple(v.shape)}")
                 prev[name] = v[None]
         state = self.model.encode(pts[None], wh, **prev)
-        state_K = state.expand(K, *state.shape[1:])
-        X_K = X.expand(K, 4, 4)
+        # The fused rollout shares what all K samples have in common (one state, one pose); see
+        # MPPIConfig.fused_rollout. Built per plan so it always reads the current weights.
+        fused = self._fused_rollout()
+        if fused is not None:
+            rollout = fused.start(state, X[None])
+        else:
+            state_K, X_K = state.expand(K, *state.shape[1:]), X.expand(K, 4, 4)
+            rollout = lambda acts: self.model.unroll(state_K, acts, X_K, **self._unroll_kw)  # noqa: E731
         for _ in range(cfg.n_iterations):
-            noise = torch.randn(K, H, 6, generator=self.generator, device=self.device) * self.sigma
+            noise = torch.randn(K, H, 6, generator=self.generator, device=self.device).mul_(self.sigma)
             if cfg.include_mean:
                 noise[0] = 0.0
-            actions = torch.minimum(torch.maximum(self.mean + noise, self.low), self.high)
-            costs = self.cost(self.model.unroll(state_K, actions, X_K, **self._unroll_kw), g)
+            actions = torch.clamp(noise.add_(self.mean), min=self.low, max=self.high)
+            costs = self.cost(rollout(actions), g)
             costs = torch.nan_to_num(costs.float(), nan=float("inf"))
             if not torch.isfinite(costs).any():
                 raise ContactkitError("MPPI: every sampled rollout has a non-finite cost; check the model inputs")
             weights = torch.softmax(-(costs - costs.min()) / cfg.temperature, dim=0)
             # The clamped samples are what would be executed, so average those.
-            self.mean = (weights[:, None, None] * actions).sum(0)
+            self.mean = (weights @ actions.view(K, H * 6)).view(H, 6)
 
-        best = self.model.unroll(state, self.mean[None], X[None])
+        best = rollout(self.mean[None]) if fused is not None else self.model.unroll(state, self.mean[None], X[None])
         plan = MPPIPlan(
             action=self.mean[0].double().cpu().numpy(),
             actions=self.mean.double().cpu().numpy(),

@@ -22,6 +22,7 @@ from contactkit.models.contact_dynamics.features import (
     subsample_points,
 )
 from contactkit.models.contact_dynamics.geometry import line_to_world, propagate_poses
+from contactkit.models.contact_dynamics.planning import PlanningRollout
 from contactkit.models.pointnet import PointNetEncoder, mlp
 
 _NORM_KEYS = {"wrench": 6, "line": 3, "action": 6, "delta_a": 6}
@@ -321,6 +322,12 @@ class ContactDynamicsModel(nn.Module):
             out["X_WE"] = X_WE
             out["line_W"] = line_to_world(X_WE, line)
         return out
+
+    def planning_rollout(self) -> PlanningRollout:
+        """The planner's fused rollout over the current weights (:class:`~.planning.PlanningRollout`):
+        ``contact_prob`` and ``line_W`` of K action sequences from one state, as :meth:`unroll` gives them.
+        The weights are copied when it is built: build a new one after they change."""
+        return PlanningRollout(self)
 
     def rollout(
         self,
