@@ -14,6 +14,10 @@ for three controllers driving the *same* :class:`ContactDynamicsModel`:
   ``n_iterations`` (3 MPPI updates per command);
 - ours with ``n_iterations=1``, the like-for-like row against pytorch_mppi,
   which makes one update per ``command()``;
+- ours with ``n_iterations=1`` and ``fused_rollout=False``: the same
+  controller scoring samples with the model's generic ``unroll`` instead of
+  its fused planning rollout (the code path before the fused one existed), so
+  the run also shows what the fused rollout gains;
 - :class:`pytorch_mppi.MPPI` (the peer implementation) with the same K, H,
   noise sigma (as the diagonal covariance sigma^2), temperature lambda,
   action bounds and zero initial / shift-fill action. Its state is z with the
@@ -308,6 +312,8 @@ def _controllers(model: ContactDynamicsModel, base: MPPIConfig) -> dict[str, Any
     return {
         f"contactkit MPPIController (n_iterations={base.n_iterations}, default)": _Ours(model, base),
         "contactkit MPPIController (n_iterations=1)": _Ours(model, n1),
+        "contactkit MPPIController (n_iterations=1, generic unroll)": _Ours(
+            model, dataclasses.replace(n1, fused_rollout=False)),
         f"pytorch_mppi {_peer_version()} MPPI (1 update / command)": PytorchMPPIDriver(model, base),
     }
 
@@ -342,28 +348,38 @@ def _time_loop(model: ContactDynamicsModel, base: MPPIConfig, problem: Problem, 
     return res
 
 
-def _cold_start_costs(model: ContactDynamicsModel, base: MPPIConfig, n_problems: int) -> dict[str, list[float]]:
-    """One command from a zero mean on each of n_problems scenes; Eq. 3.3 of each returned plan."""
+def _cold_start_costs(
+    model: ContactDynamicsModel, base: MPPIConfig, n_problems: int
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """One command from a zero mean on each of n_problems scenes, each by a freshly built controller:
+    Eq. 3.3 of each returned plan, and the seconds of that first command (what a new controller's first
+    call costs, the fused rollout's weight copy included)."""
     costs: dict[str, list[float]] = {}
+    seconds: dict[str, list[float]] = {}
     for k in range(n_problems):
         problem = make_problem(model, n_steps=1, horizon=base.horizon, seed=1000 + k)
         torch.manual_seed(1000 + k)
         cfg = dataclasses.replace(base, seed=1000 + k)
         args = (problem.clouds[0], problem.wrench_hists[0], problem.X_WE)
         for name, ctrl in _controllers(model, cfg).items():
+            t0 = time.perf_counter()
             ctrl.command(problem.clouds[0], problem.wrench_hists[0], problem.goals_W, problem.X_WE)
+            seconds.setdefault(name, []).append(time.perf_counter() - t0)
             costs.setdefault(name, []).append(plan_cost(model, base, *args, ctrl.actions, problem.goals_W))
         costs.setdefault("zero actions", []).append(
             plan_cost(model, base, *args, np.zeros((base.horizon, 6)), problem.goals_W))
         costs.setdefault("reference actions (made the goals)", []).append(
             plan_cost(model, base, *args, problem.reference_actions, problem.goals_W))
-    return costs
+    return costs, seconds
 
 
 def _short(name: str) -> str:
-    """Figure-key slug of a row name: pytorch_mppi | ours_n1 | ours_default | encode | zero | reference."""
+    """Figure-key slug of a row name: pytorch_mppi | ours_n1 | ours_n1_generic | ours_default | encode | zero
+    | reference."""
     if name.startswith("pytorch_mppi"):
         return "pytorch_mppi"
+    if "generic unroll" in name:
+        return "ours_n1_generic"
     if "n_iterations=1)" in name:
         return "ours_n1"
     if name.startswith("contactkit"):
@@ -434,29 +450,41 @@ def run_sized(
                 figures[f"speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}"] = round(
                     figures[f"hz_{prefix}ours_n1_t{threads}"] / figures[f"hz_{prefix}pytorch_mppi_t{threads}"], 3
                 )
-        cold = _cold_start_costs(model, base, n_problems)
+                figures[f"speedup_{prefix}ours_n1_fused_vs_generic_t{threads}"] = round(
+                    figures[f"hz_{prefix}ours_n1_t{threads}"] / figures[f"hz_{prefix}ours_n1_generic_t{threads}"], 3
+                )
+        cold, cold_seconds = _cold_start_costs(model, base, n_problems)
     finally:
         torch.set_num_threads(threads_before)
     for name, values in cold.items():
         figures[f"cold_cost_{_short(name)}"] = round(statistics.fmean(values), 6)
+    for name, values in cold_seconds.items():
+        figures[f"cold_ms_{_short(name)}"] = round(1e3 * statistics.fmean(values), 2)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "mppi_timings.json").write_text(json.dumps({"timed": raw, "cold_start_costs": cold}, indent=1))
+    (workdir / "mppi_timings.json").write_text(json.dumps(
+        {"timed": raw, "cold_start_costs": cold, "cold_start_seconds": cold_seconds}, indent=1))
 
     verdicts = []
     for label, (_, _, prefix) in models.items():
         for threads in threads_list:
-            rates = {k: figures[f"hz_{prefix}{k}_t{threads}"] for k in ("ours_default", "ours_n1", "pytorch_mppi")}
+            rates = {k: figures[f"hz_{prefix}{k}_t{threads}"]
+                     for k in ("ours_default", "ours_n1", "ours_n1_generic", "pytorch_mppi")}
             verdicts.append(
                 f"{label}, {threads} thread{'s' if threads > 1 else ''}: ours (n_iterations={base.n_iterations}) "
                 f"{rates['ours_default']:.1f} Hz ({'meets' if rates['ours_default'] >= TARGET_HZ else 'misses'} "
                 f"{TARGET_HZ:g} Hz), ours (n_iterations=1) {rates['ours_n1']:.1f} Hz "
                 f"({'meets' if rates['ours_n1'] >= TARGET_HZ else 'misses'}), pytorch_mppi "
                 f"{rates['pytorch_mppi']:.1f} Hz; like-for-like ratio ours / pytorch_mppi "
-                f"{figures[f'speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}']:.2f}."
+                f"{figures[f'speedup_{prefix}ours_n1_vs_pytorch_mppi_t{threads}']:.2f} (with the generic "
+                f"unroll {rates['ours_n1_generic']:.1f} Hz: the fused rollout gives "
+                f"{figures[f'speedup_{prefix}ours_n1_fused_vs_generic_t{threads}']:.2f}x)."
             )
     verdict = "\n".join(f"- {v}" for v in verdicts)
-    cold_lines = "\n".join(f"| {name} | {statistics.fmean(v):.5f} |" for name, v in cold.items())
+    cold_lines = "\n".join(
+        f"| {name} | {statistics.fmean(v):.5f} | "
+        f"{f'{1e3 * statistics.fmean(cold_seconds[name]):.1f}' if name in cold_seconds else ''} |"
+        for name, v in cold.items())
     notes = f"""\
 **Result.**
 {verdict}
@@ -478,9 +506,16 @@ heights over the plane the heads read. Its encode alone: {1e3 / figures[f"hz_{PR
 
 **Baseline.** pytorch_mppi {_peer_version()} `MPPI` driving the same model object in the same run: state = [z, X_WE
 rows 1-3] (float32), dynamics = `ContactDynamicsModel.step` + the 3.3.1 pose propagation, step-dependent
-running cost = Eq. 3.3 on the decoded line and contact likelihood at each step (both call `decode`, wrench
-head included; ours also decodes t = 0 for all K samples, propagates poses in float64 and runs one extra
-1-sample rollout to report its plan), same sigma (as covariance sigma^2), lambda = {base.temperature:g}, bounds, zero initial sequence.
+running cost = Eq. 3.3 on the decoded line and contact likelihood at each step (`decode`, wrench head
+included), same sigma (as covariance sigma^2), lambda = {base.temperature:g}, bounds, zero initial sequence.
+Ours scores the K samples with the model's fused planning rollout
+(`ContactDynamicsModel.planning_rollout`, `contactkit.models.contact_dynamics.planning`): the same
+network and Eq. 3.3 inputs to float rounding (tested against `unroll`), but what all K samples share is
+computed once (the state's share of the first layers at t = 0, the decode at t = 0), layers that read
+one input are one product, f's last linear layer is folded into the layers that read the latent, the
+wrench head is skipped, and poses are propagated in float64 with elementwise 3x3 algebra. It also runs
+one extra 1-sample rollout to report its plan (cost, lines). The `generic unroll` row is the same
+controller with `fused_rollout=False`: every sample through `ContactDynamicsModel.unroll`, as before.
 pytorch_mppi makes **one** MPPI update per `command()`; the like-for-like row is ours with
 `n_iterations=1`. Ours by default makes {base.n_iterations} (steadier plans, see `MPPIConfig.n_iterations`).
 pytorch_mppi also adds its information-theoretic action-perturbation cost and does not evaluate the
@@ -494,9 +529,12 @@ while the mean sequence is warm-started and shifted each step. Cold start, one c
 same noise (a `torch.Generator` and torch's global generator give one stream for one seed), so the
 n_iterations=1 and pytorch_mppi plans differ only by the algorithms (mean sample, perturbation cost):
 
-| plan | cost |
-|---|---|
+| plan | cost | first command, ms |
+|---|---|---|
 {cold_lines}
+
+(The first command of a freshly built controller: ours with the fused rollout copies the weights into
+their fused form then; nothing is compiled or traced.)
 
 **Machine.** Compare rows within one run only: with 2 threads every op waits for both cores, so those
 rows suffer most when other work holds one (see the load average above). Raw per-step timings and

@@ -95,7 +95,7 @@ def test_run_sized_keeps_the_result_contract(tmp_path):
     assert set(result) == {"table", "notes", "figures"}
     for label in ("A.1", bench.PRESET):  # the A.1 sizes and the documented run's architecture
         controllers = [row["controller"] for row in result["table"] if row["model"] == label]
-        assert len(controllers) == 4 and any(c.startswith("pytorch_mppi") for c in controllers)
+        assert len(controllers) == 5 and any(c.startswith("pytorch_mppi") for c in controllers)
         assert "encode only" in controllers
     for row in result["table"]:
         assert row["torch threads"] == 1 and row["rate Hz"] > 0
@@ -104,7 +104,8 @@ def test_run_sized_keeps_the_result_contract(tmp_path):
     for key in ("hz_ours_default_t1", "hz_ours_n1_t1", "hz_pytorch_mppi_t1", "hz_encode_t1",
                 "speedup_ours_n1_vs_pytorch_mppi_t1", f"hz_{p}_ours_default_t1", f"hz_{p}_encode_t1",
                 f"speedup_{p}_ours_n1_vs_pytorch_mppi_t1", "cold_cost_pytorch_mppi", "cold_cost_ours_n1",
-                "cold_cost_zero", "cold_cost_reference"):
+                "cold_cost_zero", "cold_cost_reference", "hz_ours_n1_generic_t1", "cold_ms_ours_n1",
+                "speedup_ours_n1_fused_vs_generic_t1", f"speedup_{p}_ours_n1_fused_vs_generic_t1"):
         assert math.isfinite(figures[key]) and figures[key] >= 0, key
     assert figures["cold_cost_ours_default"] < figures["cold_cost_zero"]
     assert "pytorch_mppi" in result["notes"] and "untrained" in result["notes"]
