@@ -287,16 +287,17 @@ class PytorchMPPIDriver:
 
 
 class _Ours:
-    """Our controller behind the same step call as the peer (plan() is what command() does)."""
+    """Our controller behind the same step call as the peer: ``command()``, the action only, as the robot
+    runtime calls it (``plan()`` also rolls the optimised mean out once more to report its lines)."""
 
     def __init__(self, model: ContactDynamicsModel, cfg: MPPIConfig):
         self.controller = MPPIController(model, cfg)
         self.actions = np.zeros((cfg.horizon, 6))
 
     def command(self, points: np.ndarray, wrench_hist: np.ndarray, goals_W: np.ndarray, X_WE: np.ndarray) -> np.ndarray:
-        plan = self.controller.plan(points, wrench_hist, goals_W, X_WE)
-        self.actions = plan.actions
-        return plan.action
+        action = self.controller.command(points, wrench_hist, goals_W, X_WE)
+        self.actions = self.controller.last_actions
+        return action
 
 
 def _peer_version() -> str:
@@ -513,9 +514,11 @@ Ours scores the K samples with the model's fused planning rollout
 network and Eq. 3.3 inputs to float rounding (tested against `unroll`), but what all K samples share is
 computed once (the state's share of the first layers at t = 0, the decode at t = 0), layers that read
 one input are one product, f's last linear layer is folded into the layers that read the latent, the
-wrench head is skipped, and poses are propagated in float64 with elementwise 3x3 algebra. It also runs
-one extra 1-sample rollout to report its plan (cost, lines). The `generic unroll` row is the same
-controller with `fused_rollout=False`: every sample through `ContactDynamicsModel.unroll`, as before.
+wrench head is skipped, and poses are propagated in float64 with elementwise 3x3 algebra. Both are
+timed through `command()`, which returns the action (ours no longer rolls the optimised mean out a
+second time there; `plan()` does, to report the plan's lines and cost to the trajectory follower).
+The `generic unroll` row is the same controller with `fused_rollout=False`: every sample through
+`ContactDynamicsModel.unroll`, as the controller did before.
 pytorch_mppi makes **one** MPPI update per `command()`; the like-for-like row is ours with
 `n_iterations=1`. Ours by default makes {base.n_iterations} (steadier plans, see `MPPIConfig.n_iterations`).
 pytorch_mppi also adds its information-theoretic action-perturbation cost and does not evaluate the

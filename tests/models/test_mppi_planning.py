@@ -169,3 +169,17 @@ def test_a_model_without_the_fused_rollout_uses_unroll():
     fused, generic = (MPPIController(model, MPPIConfig(fused_rollout=flag))._fused_rollout() for flag in (True, False))
     assert isinstance(fused, PlanningRollout) and generic is None
     assert dataclasses.replace(MPPIConfig(), fused_rollout=False).fused_rollout is False
+
+
+def test_command_is_plan_without_the_report():
+    model = _model(CONFIGS["full"])
+    points, wrench, X_WE = _observation(5)
+    goal = np.array([[-0.05, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    planner, commander = (MPPIController(model, MPPIConfig(seed=2, n_samples=32)) for _ in range(2))
+    for _ in range(3):
+        plan = planner.plan(points, wrench, goal, X_WE)
+        action = commander.command(points, wrench, goal, X_WE)
+        np.testing.assert_array_equal(action, plan.action)
+        np.testing.assert_array_equal(commander.last_actions, plan.actions)
+        np.testing.assert_array_equal(planner.last_actions, plan.actions)
+    assert np.abs(action).max() > 1e-4

@@ -149,6 +149,8 @@ class MPPIController:
 
         self._unroll_kw = {"wrench": False} if "wrench" in inspect.signature(model.unroll).parameters else {}
         self._fused: tuple[list, Any] | None = None  # ([(tensor, data_ptr, version)], planning_rollout())
+        self.last_actions: np.ndarray | None = None
+        """(H, 6) float64 the optimised mean sequence of the last plan or command (before the warm-start shift)."""
 
     def _fused_rollout(self) -> Any:
         """The model's ``planning_rollout()`` (None: it has none or cfg.fused_rollout is off).
@@ -192,7 +194,6 @@ class MPPIController:
         penalty = torch.clamp(self.cfg.contact_threshold - p, min=0.0)
         return (dist + self.cfg.contact_weight * penalty).sum(-1)
 
-    @torch.no_grad()
     def plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None,
              prev_wrench: Any = None, prev_action: Any = None) -> MPPIPlan:
         """Optimise the action sequence for the current observation.
@@ -205,7 +206,17 @@ class MPPIController:
         each, the newest wrench before the previous command and that command's
         motion, for a model that reads them (``cfg.prev_step``); None: the robot
         held still.
+
+        Besides optimising, a plan rolls the optimised mean out once more to
+        report its cost, lines and contact likelihoods (:class:`MPPIPlan`);
+        :meth:`command` skips that.
         """
+        return self._plan(points, wrench_hist, goals, X_WE, prev_wrench, prev_action, report=True)
+
+    @torch.no_grad()
+    def _plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any, prev_wrench: Any, prev_action: Any,
+              report: bool) -> MPPIPlan | np.ndarray:
+        """:meth:`plan` (report) or :meth:`command` (not: the action only)."""
         cfg, K, H = self.cfg, self.cfg.n_samples, self.cfg.horizon
         pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=self.device)
         if pts.ndim != 2 or pts.shape[-1] != 3 or not torch.isfinite(pts).all():
@@ -236,7 +247,7 @@ class MPPIController:
                 prev[name] = v[None]
         state = self.model.encode(pts[None], wh, **prev)
         # The fused rollout shares what all K samples have in common (one state, one pose); see
-        # MPPIConfig.fused_rollout. Built per plan so it always reads the current weights.
+        # MPPIConfig.fused_rollout.
         fused = self._fused_rollout()
         if fused is not None:
             rollout = fused.start(state, X[None])
@@ -256,21 +267,31 @@ class MPPIController:
             # The clamped samples are what would be executed, so average those.
             self.mean = (weights @ actions.view(K, H * 6)).view(H, 6)
 
-        best = rollout(self.mean[None]) if fused is not None else self.model.unroll(state, self.mean[None], X[None])
-        plan = MPPIPlan(
-            action=self.mean[0].double().cpu().numpy(),
-            actions=self.mean.double().cpu().numpy(),
-            cost=float(self.cost(best, g)[0]),
-            line_W=best["line_W"][0].double().cpu().numpy(),
-            contact_prob=best["contact_prob"][0].double().cpu().numpy(),
-        )
+        self.last_actions = actions_np = self.mean.double().cpu().numpy()
+        if report:
+            best = rollout(self.mean[None]) if fused is not None else self.model.unroll(state, self.mean[None], X[None])
+            result: MPPIPlan | np.ndarray = MPPIPlan(
+                action=actions_np[0].copy(),
+                actions=actions_np.copy(),
+                cost=float(self.cost(best, g)[0]),
+                line_W=best["line_W"][0].double().cpu().numpy(),
+                contact_prob=best["contact_prob"][0].double().cpu().numpy(),
+            )
+        else:
+            result = actions_np[0].copy()
         fill = self.mean[-1:] if cfg.shift_fill == "last" else torch.zeros_like(self.mean[-1:])
         self.mean = torch.cat([self.mean[1:], fill])
-        return plan
+        return result
 
-    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None, **prev: Any) -> np.ndarray:
-        """Next action (6,) [m, rad] in the current E frame; arguments as :meth:`plan`."""
-        return self.plan(points, wrench_hist, goals, X_WE, **prev).action
+    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None,
+                prev_wrench: Any = None, prev_action: Any = None) -> np.ndarray:
+        """Next action (6,) [m, rad] in the current E frame; arguments as :meth:`plan`.
+
+        The same optimisation as :meth:`plan` (the same action for the same state
+        and seed) without rolling the result out again to report it;
+        ``last_actions`` holds the optimised sequence (H, 6).
+        """
+        return self._plan(points, wrench_hist, goals, X_WE, prev_wrench, prev_action, report=False)
 
 
 class ContactTrajectoryFollower:

@@ -110,6 +110,11 @@ _SKEW_INDEX = torch.tensor([[0, 2, 1], [2, 0, 0], [1, 0, 0]])
 _SKEW_SIGN = torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]])
 
 
+def _cm(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A permuted view copied to contiguous memory in ``dtype`` (``.to`` alone keeps the permuted strides)."""
+    return torch.empty(x.shape, dtype=dtype, device=x.device).copy_(x)
+
+
 def _rotation(w: torch.Tensor) -> torch.Tensor:
     """Rodrigues R = cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T: w (3, N...) rad -> R (3, 3, N...).
 
@@ -120,11 +125,23 @@ def _rotation(w: torch.Tensor) -> torch.Tensor:
     theta = (w * w).sum(0).sqrt_()
     a = torch.sinc(theta / math.pi)
     b = torch.sinc(theta / (2.0 * math.pi)).square_().mul_(0.5)
-    shape = (3, 3) + (1,) * (w.ndim - 1)
+    index, sign = _skew_constants(w.device, w.dtype, w.ndim - 1)
     R = (b * w)[:, None] * w[None]
-    R += (a * w)[_SKEW_INDEX.to(w.device)] * _SKEW_SIGN.to(w.device, w.dtype).view(shape)
+    R += (a * w)[index] * sign
     R.diagonal(dim1=0, dim2=1).add_(torch.cos(theta)[..., None])
     return R
+
+
+_SKEW_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _skew_constants(device: torch.device, dtype: torch.dtype, batch_dims: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """_SKEW_INDEX on ``device`` and _SKEW_SIGN shaped (3, 3, 1...) for ``batch_dims`` batch axes."""
+    key = (device, dtype, batch_dims)
+    if key not in _SKEW_CACHE:
+        _SKEW_CACHE[key] = (_SKEW_INDEX.to(device),
+                            _SKEW_SIGN.to(device, dtype).view((3, 3) + (1,) * batch_dims))
+    return _SKEW_CACHE[key]
 
 
 def _matmul3(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
@@ -282,8 +299,10 @@ class _FromState:
         pre_all[0] += self.first
 
         # Component-major (see _rotation): rows [v (3), w (3)] of every step and sample, (6, T, K).
-        a_cm = actions.permute(2, 1, 0).to(dt)
-        R_a, t_a = _rotation(a_cm[3:]), a_cm[:3]  # (3, 3, T, K), (3, T, K)
+        a_cm = _cm(actions.permute(2, 1, 0), dt)
+        t_a = a_cm[:3]  # (3, T, K)
+        # the commands' rotations (3, 3, T, K): needed in the loop only to move the plane
+        R_a = _rotation(a_cm[3:]) if cfg.table_state else None
         carried = torch.empty(T, K, r.carry_dim, dtype=self.z0.dtype, device=dev)
         planes = torch.empty(T, K, _PLANE_DIM, dtype=self.z0.dtype, device=dev) if cfg.table_state else None
         deltas = []
@@ -308,11 +327,11 @@ class _FromState:
                 deltas.append(delta)
             if planes is not None:
                 # move_plane: with T(a) T(Δa) = [R | t], n' = R^T n and offset' = offset + n . t / 0.1 m
-                n = plane[:, :3].t().to(dt)  # (3, K)
+                n = _cm(plane[:, :3].t(), dt)  # (3, K)
                 n_next = _apply3_t(R_a[:, :, t], n)
                 t_step = t_a[:, t]
                 if delta is not None:
-                    d = delta.t().to(dt)  # (6, K)
+                    d = _cm(delta.t(), dt)  # (6, K)
                     n_next = _apply3_t(_rotation(d[3:]), n_next)
                     t_step = t_step + _apply3(R_a[:, :, t], d[:3])
                 planes[t, :, :3] = n_next.t()
@@ -325,11 +344,16 @@ class _FromState:
 
         # Poses: X(t+1) = X(t) T(a_t) T(Δa_{t+1}), as rotation R and translation p, component-major.
         if deltas:
-            d = torch.stack(deltas).permute(2, 0, 1).to(dt)  # (6, T, K)
-            R_step = _matmul3(R_a, _rotation(d[3:]))
+            d = _cm(torch.stack(deltas).permute(2, 0, 1), dt)  # (6, T, K)
+            if R_a is None:  # the commands' and the offsets' rotations in one go
+                R_both = _rotation(torch.cat([a_cm[3:], d[3:]], dim=1))
+                R_a, R_d = R_both[:, :, :T], R_both[:, :, T:]
+            else:
+                R_d = _rotation(d[3:])
+            R_step = _matmul3(R_a, R_d)
             p_step = t_a + _apply3(R_a, d[:3])
         else:
-            R_step, p_step = R_a, t_a
+            R_step, p_step = (R_a if R_a is not None else _rotation(a_cm[3:])), t_a
         R, p = self.R0, self.p0
         Rs, ps = [], []
         for t in range(T):
@@ -338,7 +362,7 @@ class _FromState:
             Rs.append(R)
             ps.append(p)
         # endpoints (3, 2, T, K) in E_t -> in W
-        line = line.view(T, K, 2, 3).permute(3, 2, 0, 1).to(dt)
+        line = _cm(line.view(T, K, 2, 3).permute(3, 2, 0, 1), dt)
         q = (torch.stack(Rs, dim=2)[:, :, None] * line[None]).sum(1) + torch.stack(ps, dim=1)[:, None]
         line_W = torch.empty(K, T + 1, 2, 3, dtype=dt, device=dev)
         line_W[:, 0] = self.line_W0
