@@ -183,3 +183,17 @@ def test_command_is_plan_without_the_report():
         np.testing.assert_array_equal(commander.last_actions, plan.actions)
         np.testing.assert_array_equal(planner.last_actions, plan.actions)
     assert np.abs(action).max() > 1e-4
+
+
+def test_the_robot_side_predictor_plans_with_the_fused_rollout():
+    from contactkit.serve.family_contact_dynamics_torch import ContactDynamicsPredictor
+
+    model = _model(CONFIGS["keypoints_learned"])
+    predictor = ContactDynamicsPredictor(model, {})
+    points, wrench, X_WE = _observation(6)
+    goal = np.array([[-0.05, 0.0, -0.16], [0.05, 0.0, -0.16]])
+    fused = MPPIController(predictor, MPPIConfig(seed=3, n_samples=32))
+    generic = MPPIController(predictor, MPPIConfig(seed=3, n_samples=32, fused_rollout=False))
+    assert isinstance(fused._fused_rollout(), PlanningRollout)
+    np.testing.assert_allclose(fused.command(points, wrench, goal, X_WE), generic.command(points, wrench, goal, X_WE),
+                               atol=1e-6)

@@ -4,7 +4,8 @@
 Predictive Path Integral control (Williams et al., thesis ref. [125]) over a
 contact-feature dynamics model: it encodes the current observation once,
 unrolls K sampled action sequences of horizon H in latent space as one batch
-(torch, on the model's device), scores them with Eq. 3.3
+(torch, on the model's device; through the model's fused ``planning_rollout()``
+where it has one), scores them with Eq. 3.3
 
     sum_{t=1..H} d(^W c_l_t, g_{i+t}) + phi · max(0, psi - c_b_t)
 
@@ -37,7 +38,14 @@ from contactkit.models.contact_dynamics import line_distance
 
 
 class PlanningModel(Protocol):
-    """What the controller needs from a contact-feature dynamics model."""
+    """What the controller needs from a contact-feature dynamics model.
+
+    A model may also offer ``planning_rollout()`` (the learned model does:
+    :class:`~contactkit.models.contact_dynamics.planning.PlanningRollout`): an object whose
+    ``start(state (1, ...), X_WE0 (1, 4, 4))`` returns a function of actions (K, T, 6) giving the same
+    ``contact_prob`` and ``line_W`` as ``unroll`` of the state broadcast to K samples, computed once
+    where the samples share it. The controller then scores with it (``MPPIConfig.fused_rollout``).
+    """
 
     def encode(self, points: torch.Tensor, wrench_hist: torch.Tensor | None) -> torch.Tensor:
         """(B, P, 3) m in E, (B, H, 6) N/N·m in E -> state (B, ...)."""
@@ -165,7 +173,8 @@ class MPPIController:
         if self._fused is not None and all(t.data_ptr() == ptr and t._version == version
                                            for t, ptr, version in self._fused[0]):
             return self._fused[1]
-        tensors = (*self.model.parameters(), *self.model.buffers()) if isinstance(self.model, torch.nn.Module) else ()
+        tensors = [t for name in ("parameters", "buffers") if callable(getattr(self.model, name, None))
+                   for t in getattr(self.model, name)()]
         self._fused = ([(t, t.data_ptr(), t._version) for t in tensors], make())
         return self._fused[1]
 

@@ -167,6 +167,11 @@ class ContactDynamicsPredictor:
         return self.model.rollout(_as_tensor(points, torch.float32, dev), wh,
                                   _as_tensor(actions, torch.float32, dev), X, *self._prev(prev_wrench, prev_action))
 
+    def planning_rollout(self):
+        """The model's fused planning rollout (:meth:`ContactDynamicsModel.planning_rollout`), which
+        ``MPPIController`` scores its samples with."""
+        return self.model.planning_rollout()
+
     # -- the service's predict ---------------------------------------------------
 
     def run(self, module: str, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -29,6 +29,9 @@ Contents (one module each; everything is importable from this package as before)
   :func:`line_error_world`, :func:`realised_action_offset`.
 - :mod:`.features`: the encoder's input features: :func:`dominant_plane`, :func:`move_plane`,
   :func:`centre_of_pressure`, :func:`subsample_points`.
+- :mod:`.planning`: :class:`~.planning.PlanningRollout`, the planner's fused rollout of K action
+  sequences from one state (what :meth:`ContactDynamicsModel.planning_rollout` returns and MPPI
+  scores its samples with): ``unroll``'s ``contact_prob`` and ``line_W``, to float rounding, for less.
 
 Units: inputs and outputs of every public method are SI (metres, N, N·m,
 radians). Normalisation by dataset statistics happens inside the module
@@ -45,6 +48,9 @@ needs; both the learned model and the rigid baseline implement it):
 - ``unroll(state, actions (B,T,6), X_WE0 (B,4,4) | None) -> dict`` with at
   least ``contact_prob`` (B,T+1), ``line_W`` (B,T+1,2,3) and ``X_WE``
   (B,T+1,4,4) when ``X_WE0`` is given.
+- optionally ``planning_rollout() -> callable`` with ``start(state (1,...), X_WE0 (1,4,4))``
+  returning ``f(actions (K,T,6)) -> {contact_prob, line_W}``: the same two entries as ``unroll``
+  of the state broadcast to K, computed the cheaper way (the learned model has one).
 """
 
 from __future__ import annotations
