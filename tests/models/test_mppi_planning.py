@@ -57,7 +57,8 @@ def _model(cfg: ContactDynamicsConfig, seed: int = 0) -> ContactDynamicsModel:
 
 def _observation(seed: int = 0, n: int = 48):
     rng = np.random.default_rng(seed)
-    tool = np.stack([0.05 * rng.uniform(-1, 1, n), 0.03 * rng.uniform(-1, 1, n), -0.15 + 0.01 * rng.uniform(size=n)], -1)
+    tool = np.stack([0.05 * rng.uniform(-1, 1, n), 0.03 * rng.uniform(-1, 1, n),
+                     -0.15 + 0.01 * rng.uniform(size=n)], -1)
     table = np.stack([0.1 * rng.uniform(-1, 1, n), 0.1 * rng.uniform(-1, 1, n), np.full(n, -0.16)], -1)
     points = np.concatenate([tool, table]).astype(np.float32)
     wrench = (np.array([0.3, -0.2, 6.0, 0.01, -0.02, 0.0]) + 0.2 * rng.standard_normal((4, 6))).astype(np.float32)

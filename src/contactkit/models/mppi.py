@@ -134,7 +134,8 @@ def _device_of(model: Any) -> torch.device:
 class MPPIController:
     """Eq. 3.3 MPPI over a :class:`PlanningModel`; call :meth:`command` once per control step.
 
-    The model is used in eval mode under ``torch.no_grad``. Goals and
+    The model is used in eval mode (a model whose ``training`` flag is set is
+    switched to eval by each plan) under ``torch.no_grad``. Goals and
     the optional ``X_WE`` are in one frame W; without ``X_WE`` the planner
     works in the current end-effector frame (W := E_0), so goals are then
     given in E.

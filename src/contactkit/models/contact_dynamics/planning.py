@@ -19,14 +19,21 @@ actions, X_WE0.expand(K, 4, 4))`` gives for ``contact_prob`` and ``line_W``
   the contact and line heads;
 - folding the normalisations into the weights (action in, offset and line out),
   and embedding the actions of every step in one product;
+- folding f's last layer (linear) into the layers that read the latent (the
+  next step's first layers and the heads'), so the latent itself is never
+  formed, where that saves products (not with ``dynamics_residual``);
 - decoding t = 1..T in one batch after the loop, skipping the wrench head, and
-  propagating the poses with rotation matrices and translations (float64, as
-  :func:`~contactkit.models.contact_dynamics.geometry.propagate_poses`) rather
-  than 4x4 products.
+  propagating the poses as rotation matrices and translations in float64 (as
+  :func:`~contactkit.models.contact_dynamics.geometry.propagate_poses`), written
+  out elementwise over a component-major layout instead of batched 4x4 products.
 
-The weights are read when the object is built (:meth:`ContactDynamicsModel.planning_rollout`
-builds one): build a new one after the weights change. It runs without autograd
-and is meant for eval-mode planning only.
+Per sample that is about 0.8 of ``unroll``'s multiply-adds at the A.1 sizes
+(about 400k instead of 495k for K x H = 512 x 3, the wrench head not counted)
+and a fraction of its small tensor operations.
+
+The weights are copied when the object is built (:meth:`ContactDynamicsModel.planning_rollout`
+builds one): build a new one after they change (:class:`~contactkit.models.mppi.MPPIController`
+does so by itself). It runs without autograd and is meant for eval-mode planning only.
 """
 
 from __future__ import annotations
