@@ -4,7 +4,8 @@
 Predictive Path Integral control (Williams et al., thesis ref. [125]) over a
 contact-feature dynamics model: it encodes the current observation once,
 unrolls K sampled action sequences of horizon H in latent space as one batch
-(torch, on the model's device), scores them with Eq. 3.3
+(torch, on the model's device; through the model's fused ``planning_rollout()``
+where it has one), scores them with Eq. 3.3
 
     sum_{t=1..H} d(^W c_l_t, g_{i+t}) + phi · max(0, psi - c_b_t)
 
@@ -37,7 +38,14 @@ from contactkit.models.contact_dynamics import line_distance
 
 
 class PlanningModel(Protocol):
-    """What the controller needs from a contact-feature dynamics model."""
+    """What the controller needs from a contact-feature dynamics model.
+
+    A model may also offer ``planning_rollout()`` (the learned model does:
+    :class:`~contactkit.models.contact_dynamics.planning.PlanningRollout`): an object whose
+    ``start(state (1, ...), X_WE0 (1, 4, 4))`` returns a function of actions (K, T, 6) giving the same
+    ``contact_prob`` and ``line_W`` as ``unroll`` of the state broadcast to K samples, computed once
+    where the samples share it. The controller then scores with it (``MPPIConfig.fused_rollout``).
+    """
 
     def encode(self, points: torch.Tensor, wrench_hist: torch.Tensor | None) -> torch.Tensor:
         """(B, P, 3) m in E, (B, H, 6) N/N·m in E -> state (B, ...)."""
@@ -75,6 +83,11 @@ class MPPIConfig:
     """Warm start: after a command the mean shifts by one; the freed last action is zero | last."""
     seed: int | None = None
     """Seed of the controller's own noise generator (None: nondeterministic)."""
+    fused_rollout: bool = True
+    """Score samples with the model's fused planning rollout when it has one
+    (``planning_rollout()``, e.g. :class:`~contactkit.models.contact_dynamics.planning.PlanningRollout`):
+    the same Eq. 3.3 inputs as ``unroll`` to float rounding, computed once where all K samples share
+    them. False: always the model's generic ``unroll`` (the reference the fused one is tested against)."""
 
     def __post_init__(self) -> None:
         for name in ("noise_sigma", "action_low", "action_high"):
@@ -121,7 +134,8 @@ def _device_of(model: Any) -> torch.device:
 class MPPIController:
     """Eq. 3.3 MPPI over a :class:`PlanningModel`; call :meth:`command` once per control step.
 
-    The model is used in eval mode under ``torch.no_grad``. Goals and
+    The model is used in eval mode (a model whose ``training`` flag is set is
+    switched to eval by each plan) under ``torch.no_grad``. Goals and
     the optional ``X_WE`` are in one frame W; without ``X_WE`` the planner
     works in the current end-effector frame (W := E_0), so goals are then
     given in E.
@@ -143,10 +157,32 @@ class MPPIController:
         import inspect
 
         self._unroll_kw = {"wrench": False} if "wrench" in inspect.signature(model.unroll).parameters else {}
+        self._fused: tuple[list, Any] | None = None  # ([(tensor, data_ptr, version)], planning_rollout())
+        self.last_actions: np.ndarray | None = None
+        """(H, 6) float64 the optimised mean sequence of the last plan or command (before the warm-start shift)."""
+
+    def _fused_rollout(self) -> Any:
+        """The model's ``planning_rollout()`` (None: it has none or cfg.fused_rollout is off).
+
+        It holds a copy of the weights, so it is built again when a parameter or buffer it was built
+        from changed in place or moved (``optimizer.step``, ``load_state_dict``, ``.to``); after
+        replacing parameter objects call :meth:`reset`.
+        """
+        make = getattr(self.model, "planning_rollout", None) if self.cfg.fused_rollout else None
+        if make is None:
+            return None
+        if self._fused is not None and all(t.data_ptr() == ptr and t._version == version
+                                           for t, ptr, version in self._fused[0]):
+            return self._fused[1]
+        tensors = [t for name in ("parameters", "buffers") if callable(getattr(self.model, name, None))
+                   for t in getattr(self.model, name)()]
+        self._fused = ([(t, t.data_ptr(), t._version) for t in tensors], make())
+        return self._fused[1]
 
     def reset(self) -> None:
-        """Forget the warm-start mean (call at the start of a new task)."""
-        self.mean.zero_()
+        """Forget the warm-start mean (call at the start of a new task) and the fused rollout's weights."""
+        self.mean = torch.zeros_like(self.mean)
+        self._fused = None
 
     def _goals(self, goals: Any) -> torch.Tensor:
         g = torch.as_tensor(np.asarray(goals, dtype=np.float64), device=self.device)
@@ -168,7 +204,6 @@ class MPPIController:
         penalty = torch.clamp(self.cfg.contact_threshold - p, min=0.0)
         return (dist + self.cfg.contact_weight * penalty).sum(-1)
 
-    @torch.no_grad()
     def plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None,
              prev_wrench: Any = None, prev_action: Any = None) -> MPPIPlan:
         """Optimise the action sequence for the current observation.
@@ -181,7 +216,17 @@ class MPPIController:
         each, the newest wrench before the previous command and that command's
         motion, for a model that reads them (``cfg.prev_step``); None: the robot
         held still.
+
+        Besides optimising, a plan rolls the optimised mean out once more to
+        report its cost, lines and contact likelihoods (:class:`MPPIPlan`);
+        :meth:`command` skips that.
         """
+        return self._plan(points, wrench_hist, goals, X_WE, prev_wrench, prev_action, report=True)
+
+    @torch.no_grad()
+    def _plan(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any, prev_wrench: Any, prev_action: Any,
+              report: bool) -> MPPIPlan | np.ndarray:
+        """:meth:`plan` (report) or :meth:`command` (not: the action only)."""
         cfg, K, H = self.cfg, self.cfg.n_samples, self.cfg.horizon
         pts = torch.as_tensor(np.asarray(points, dtype=np.float32), device=self.device)
         if pts.ndim != 2 or pts.shape[-1] != 3 or not torch.isfinite(pts).all():
@@ -199,7 +244,7 @@ class MPPIController:
             raise ContactkitError(f"MPPI: X_WE must be a finite (4, 4) pose, got {tuple(X.shape)}")
         g = self._goals(goals)
 
-        if hasattr(self.model, "eval"):
+        if getattr(self.model, "training", False):
             self.model.eval()
         prev = {}
         if getattr(getattr(self.model, "cfg", None), "prev_step", False):
@@ -211,36 +256,52 @@ class MPPIController:
                     raise ContactkitError(f"MPPI: {name} must be a finite (6,) vector, got shape {tuple(v.shape)}")
                 prev[name] = v[None]
         state = self.model.encode(pts[None], wh, **prev)
-        state_K = state.expand(K, *state.shape[1:])
-        X_K = X.expand(K, 4, 4)
+        # The fused rollout shares what all K samples have in common (one state, one pose); see
+        # MPPIConfig.fused_rollout.
+        fused = self._fused_rollout()
+        if fused is not None:
+            rollout = fused.start(state, X[None])
+        else:
+            state_K, X_K = state.expand(K, *state.shape[1:]), X.expand(K, 4, 4)
+            rollout = lambda acts: self.model.unroll(state_K, acts, X_K, **self._unroll_kw)  # noqa: E731
         for _ in range(cfg.n_iterations):
-            noise = torch.randn(K, H, 6, generator=self.generator, device=self.device) * self.sigma
+            noise = torch.randn(K, H, 6, generator=self.generator, device=self.device).mul_(self.sigma)
             if cfg.include_mean:
                 noise[0] = 0.0
-            actions = torch.minimum(torch.maximum(self.mean + noise, self.low), self.high)
-            costs = self.cost(self.model.unroll(state_K, actions, X_K, **self._unroll_kw), g)
+            actions = torch.clamp(noise.add_(self.mean), min=self.low, max=self.high)
+            costs = self.cost(rollout(actions), g)
             costs = torch.nan_to_num(costs.float(), nan=float("inf"))
             if not torch.isfinite(costs).any():
                 raise ContactkitError("MPPI: every sampled rollout has a non-finite cost; check the model inputs")
             weights = torch.softmax(-(costs - costs.min()) / cfg.temperature, dim=0)
             # The clamped samples are what would be executed, so average those.
-            self.mean = (weights[:, None, None] * actions).sum(0)
+            self.mean = (weights @ actions.view(K, H * 6)).view(H, 6)
 
-        best = self.model.unroll(state, self.mean[None], X[None])
-        plan = MPPIPlan(
-            action=self.mean[0].double().cpu().numpy(),
-            actions=self.mean.double().cpu().numpy(),
-            cost=float(self.cost(best, g)[0]),
-            line_W=best["line_W"][0].double().cpu().numpy(),
-            contact_prob=best["contact_prob"][0].double().cpu().numpy(),
-        )
+        self.last_actions = actions_np = self.mean.double().cpu().numpy()
+        if report:
+            best = rollout(self.mean[None]) if fused is not None else self.model.unroll(state, self.mean[None], X[None])
+            result: MPPIPlan | np.ndarray = MPPIPlan(
+                action=actions_np[0].copy(),
+                actions=actions_np.copy(),
+                cost=float(self.cost(best, g)[0]),
+                line_W=best["line_W"][0].double().cpu().numpy(),
+                contact_prob=best["contact_prob"][0].double().cpu().numpy(),
+            )
+        else:
+            result = actions_np[0].copy()
         fill = self.mean[-1:] if cfg.shift_fill == "last" else torch.zeros_like(self.mean[-1:])
         self.mean = torch.cat([self.mean[1:], fill])
-        return plan
+        return result
 
-    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None, **prev: Any) -> np.ndarray:
-        """Next action (6,) [m, rad] in the current E frame; arguments as :meth:`plan`."""
-        return self.plan(points, wrench_hist, goals, X_WE, **prev).action
+    def command(self, points: Any, wrench_hist: Any, goals: Any, X_WE: Any = None,
+                prev_wrench: Any = None, prev_action: Any = None) -> np.ndarray:
+        """Next action (6,) [m, rad] in the current E frame; arguments as :meth:`plan`.
+
+        The same optimisation as :meth:`plan` (the same action for the same state
+        and seed) without rolling the result out again to report it;
+        ``last_actions`` holds the optimised sequence (H, 6).
+        """
+        return self._plan(points, wrench_hist, goals, X_WE, prev_wrench, prev_action, report=False)
 
 
 class ContactTrajectoryFollower:
