@@ -129,6 +129,15 @@ FAMILIES: tuple[FamilyDecl, ...] = (
     FamilyDecl("deformable_rigid", kind="deformable_rigid", model="contactkit.models.deformable_rigid",
                train="contactkit.train.deformable_rigid", serve="contactkit.serve.family_deformable_rigid",
                config="deformable_rigid", thesis="ch. V (5.3): learned motion and tool contact, relaxed CQP"),
+    FamilyDecl("tactile_depth", kind="tactile_depth", model="contactkit.models.tactile",
+               train="contactkit.train.tactile_depth", serve="contactkit.serve.family_tactile",
+               config="tactile_depth", thesis="ch. VI (6.3.1): tactile image -> depth -> tactile cloud P^T"),
+    FamilyDecl("tactile_displacement", kind="tactile_grasp", model="contactkit.models.tactile",
+               train="contactkit.train.tactile_grasp", serve="contactkit.serve.family_tactile",
+               config="tactile_displacement", thesis="ch. VI (6.3.1): both tactile images -> in-hand displacement"),
+    FamilyDecl("tactile_wrench", kind="tactile_grasp", model="contactkit.models.tactile",
+               train="contactkit.train.tactile_grasp", serve="contactkit.serve.family_tactile",
+               config="tactile_wrench", thesis="ch. VI (6.3.1): both tactile images -> grasp wrench, contact flag"),
 )
 
 #: The training side of each family (:class:`contactkit.train.registry.Family`), by family name.
