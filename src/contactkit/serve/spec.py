@@ -46,7 +46,8 @@ STATS_FILE = "stats.json"
 CARD_FILE = "card.md"
 ONNX_DIR = "onnx"
 
-DTYPES = ("float32", "float64", "int64", "bool")
+DTYPES = ("float32", "float64", "int64", "uint8", "bool")
+"""``uint8``: images (tactile frames); a nested-list value must hold integers in 0..255."""
 
 
 def tensor_spec(name: str, shape: Sequence[int | str], dtype: str = "float32", units: str = "",
@@ -188,6 +189,8 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         ok = arr.dtype.kind in "iuf"  # JSON has no float type for 1.0 written as 1
     if not ok:
         raise SchemaError(f"{name}: expected {want} numbers, got {arr.dtype.name} values")
+    if want == "uint8" and arr.size and (arr.min() < 0 or arr.max() > 255):
+        raise SchemaError(f"{name}: uint8 values must lie in 0..255, got {arr.min()}..{arr.max()}")
     try:
         return arr.astype(want)
     except OverflowError as exc:  # pragma: no cover - numpy raises for ints beyond the dtype
