@@ -79,6 +79,10 @@ class TactileDepthConfig:
     contact_weight: float = 4.0
     """Loss: mean |error| over all pixels + this weight x the mean |error| over the label's contact pixels
     (both in mm), so the small contact patch is not drowned by the empty gel."""
+    free_frame_share: float = 0.25
+    """Training only: this share of each batch (at least one frame) is added again as a frame without
+    contact, the reference as the image and zero depth, since the data's frames are all grasped ones and a
+    sensor with nothing touching must give an empty cloud (0 turns it off)."""
     cloud_threshold_m: float = 5e-5
     """A predicted depth over this is a contact pixel (de-projected into P^T); the labels' own contact
     threshold is 1e-5 m, on exact depths."""
@@ -94,6 +98,7 @@ class TactileDepthConfig:
                               f"({len(self.channels)} levels)")
         _weight(owner, "contact_weight", self.contact_weight)
         _weight(owner, "cloud_threshold_m", self.cloud_threshold_m)
+        _weight(owner, "free_frame_share", self.free_frame_share)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -197,10 +202,17 @@ class TactileDepthUNet(nn.Module):
 
 
 def depth_loss(model: TactileDepthUNet, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """L1 in mm over all pixels + ``contact_weight`` x L1 over the label's contact pixels (see the config)."""
+    """L1 in mm over all pixels + ``contact_weight`` x L1 over the label's contact pixels (see the config);
+    in training, with ``free_frame_share`` of the batch added again as frames without contact."""
     _check_images(model.cfg.image_size, image=batch["image"], reference=batch["reference"])
-    err = (model.raw(batch["image"], batch["reference"]) - batch["depth"].float() / DEPTH_UNIT).abs()
-    mask = batch["mask"].bool()
+    image, reference, depth, mask = batch["image"], batch["reference"], batch["depth"].float(), batch["mask"].bool()
+    if model.training and model.cfg.free_frame_share > 0:
+        k = max(1, round(model.cfg.free_frame_share * len(image)))
+        image = torch.cat([image, reference[:k]])
+        reference = torch.cat([reference, reference[:k]])
+        depth = torch.cat([depth, torch.zeros_like(depth[:k])])
+        mask = torch.cat([mask, torch.zeros_like(mask[:k])])
+    err = (model.raw(image, reference) - depth / DEPTH_UNIT).abs()
     l1_all = err.mean()
     l1_contact = (err * mask).sum() / mask.sum().clamp(min=1)
     return {"loss": l1_all + model.cfg.contact_weight * l1_contact, "l1_all_mm": l1_all,

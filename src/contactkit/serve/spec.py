@@ -183,7 +183,7 @@ def _decode_value(spec: Mapping[str, Any], value: Any) -> np.ndarray:
         raise SchemaError(f"{name}: not a rectangular nested list of numbers ({type(exc).__name__})") from exc
     if want == "bool":
         ok = arr.dtype.kind == "b"
-    elif want.startswith("int"):
+    elif want.startswith(("int", "uint")):
         ok = arr.dtype.kind in "iu"
     else:
         ok = arr.dtype.kind in "iuf"  # JSON has no float type for 1.0 written as 1
