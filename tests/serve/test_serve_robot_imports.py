@@ -219,14 +219,19 @@ def test_robot_modules_import_without_torch_and_run_on_python_310():
 import contactkit.cli, contactkit.cli.serve
 import contactkit.serve.families as F, contactkit.serve.family_contact_dynamics as CD
 import contactkit.serve.family_deformable_rigid as DR
+import contactkit.serve.family_tactile as TA
 import contactkit.serve.runtime, contactkit.serve.registry, contactkit.serve.service, contactkit.serve.spec
 from contactkit.errors import MissingExtraError
 assert not F.torch_available()
 assert F.get_serve_family("contact_dynamics") is F.SERVE_FAMILIES.get("contact_dynamics") is CD.SERVE_FAMILY
 assert F.get_serve_family("deformable_rigid") is DR.SERVE_FAMILY
+assert [F.get_serve_family(n) for n in ("tactile_depth", "tactile_displacement", "tactile_wrench")] == [
+    TA.DEPTH_SERVE, TA.DISPLACEMENT_SERVE, TA.WRENCH_SERVE]
 import contactkit.models.cqp  # the rollout's contact QP: numpy and clarabel
 for call in (lambda: CD.ContactDynamicsPredictor, lambda: F.get_serve_family("contact_dynamics").build({}, {}),
-             lambda: F.get_serve_family("deformable_rigid").build({}, {})):
+             lambda: F.get_serve_family("deformable_rigid").build({}, {}),
+             *(lambda n=n: F.get_serve_family(n).build({}, {}) for n in ("tactile_depth", "tactile_displacement",
+                                                                          "tactile_wrench"))):
     try:
         call()
         raise SystemExit("no MissingExtraError")
@@ -250,8 +255,9 @@ print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items()
     files = json.loads(proc.stdout.strip().splitlines()[-1])
     names = {f.replace("\\", "/").split("/contactkit/", 1)[-1] for f in files}
     assert {"serve/runtime.py", "serve/family_contact_dynamics.py", "serve/service.py", "cli/serve.py",
-            "serve/family_deformable_rigid.py", "models/cqp.py"} <= names
-    assert not {"serve/family_contact_dynamics_torch.py", "serve/family_deformable_rigid_torch.py"} & names
+            "serve/family_deformable_rigid.py", "models/cqp.py", "serve/family_tactile.py"} <= names
+    assert not {"serve/family_contact_dynamics_torch.py", "serve/family_deformable_rigid_torch.py",
+                "serve/family_tactile_torch.py"} & names
     assert [u for f in files for u in py311_uses(f)] == []
 
 
@@ -273,6 +279,10 @@ def test_variants_match_the_model_config():
     from contactkit.serve import family_deformable_rigid as DR
 
     assert CD.VARIANTS == VARIANTS and DR.ENVS == ENVS
+    from contactkit.models.tactile import TARGETS
+    from contactkit.serve import family_tactile as TA
+
+    assert TA.TARGETS == TARGETS and {f for _, (m, t) in TA.FAMILIES.items() for f in [t] if t} == set(TARGETS)
 
 
 CQP_ALONE = r"""
