@@ -106,21 +106,22 @@ def test_the_contact_flag_is_chosen_on_val_and_travels_in_the_checkpoint(tactile
 
 
 def test_choose_contact_flag_separates_a_clean_case():
+    from contactkit.train.tactile_grasp import choose_contact_flag
+
     rng = np.random.default_rng(0)
     free = rng.normal(0, 0.01, (50, 6))
     loaded = rng.normal(0, 0.01, (50, 6)) + np.array([2.0, 0, 0, 0, 0.1, 0])
     w = np.concatenate([free, loaded])
     contact = np.r_[np.zeros(50, bool), np.ones(50, bool)]
-    s, eps = choose_contact_flag(w, contact, np.ones(6))
+    s, eps = choose_contact_flag(w, contact, np.full(6, 0.1))  # the floor, 1 % of it, is below the noise
     np.testing.assert_allclose(s, free.std(0))
     assert np.all((np.linalg.norm(w / s, axis=-1) > eps) == contact)
 
 
-def test_a_model_for_other_images_says_which_setting_to_change(tactile_data, tmp_path):
+def test_a_model_for_other_images_says_which_setting_to_change(tactile_data, tmp_path, capsys):
     from contactkit.cli import main
-    from contactkit.errors import ContactkitError
 
-    with pytest.raises(ContactkitError, match=r"model.image_size=\[32,24\]"):
-        main(["train", "fit", "model=tactile_wrench", f"data={tactile_data / 'datasets' / 'tactile_grasp'}",
+    assert main(["train", "fit", "model=tactile_wrench", f"data={tactile_data / 'datasets' / 'tactile_grasp'}",
               "experiment=tactile_wrench_cpu", f"run_dir={tmp_path / 'r'}", "logger=csv",
-              "trainer.enable_progress_bar=false", "model.channels=[4]", "trainer.max_epochs=1"])
+              "trainer.enable_progress_bar=false", "model.channels=[4]", "trainer.max_epochs=1"]) != 0
+    assert "model.image_size=[32,24]" in capsys.readouterr().err
