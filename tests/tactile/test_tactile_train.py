@@ -124,4 +124,5 @@ def test_a_model_for_other_images_says_which_setting_to_change(tactile_data, tmp
     assert main(["train", "fit", "model=tactile_wrench", f"data={tactile_data / 'datasets' / 'tactile_grasp'}",
               "experiment=tactile_wrench_cpu", f"run_dir={tmp_path / 'r'}", "logger=csv",
               "trainer.enable_progress_bar=false", "model.channels=[4]", "trainer.max_epochs=1"]) != 0
-    assert "model.image_size=[32,24]" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "24, 32, 3]" in err and "model.image_size=[160,120]; set it to the data's" in err
