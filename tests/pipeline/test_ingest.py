@@ -113,7 +113,8 @@ def test_camera_images(synth):
     ep, dest, _ = synth
     g = zarr.open_group(dest, mode="r")
     scene = g["camera_scene_image/data"]
-    assert scene.shape == (20, 48, 64, 3) and scene.chunks == (1, 48, 64, 3)
+    assert scene.shape == (20, 48, 64, 3) and scene.chunks == (8, 48, 64, 3)  # image_chunk: 8 frames
+    assert [type(c).__name__ for c in scene.compressors] == ["BloscCodec"] and scene.compressors[0].cname.value == "lz4"
     # raw rgb8: the moving square sits at column k = frame index
     assert scene[5][16:24, 5:13].min() == 255
     wrist = g["camera_wrist_image/data"]  # JPEG: approximately the same picture
@@ -123,6 +124,37 @@ def test_camera_images(synth):
     assert depth.dtype == np.float32 and np.isnan(depth[0][0, 0]) and depth[0][-1, -1] == pytest.approx(0.9)
 
 
+def _arrays(group, prefix: str = "") -> dict[str, np.ndarray]:
+    """Every array of a zarr group, by path, read whole."""
+    out = {}
+    for name, item in group.members():
+        if isinstance(item, zarr.Array):
+            out[prefix + name] = item[...]
+        else:
+            out.update(_arrays(item, f"{prefix}{name}/"))
+    return out
+
+
+def test_chunking_codec_and_cloud_holding_change_no_value(synth, tmp_path):
+    """Frames per chunk, the image codec and the memory budget (which decides whether a wrist cloud waits
+    for its pose in memory or is stored in the camera frame and moved in place after the pass) change
+    stored bytes only: every array reads the same values."""
+    ep, dest, _ = synth
+    ref = _arrays(zarr.open_group(dest, mode="r"))
+    configs = [{"image_chunk": 1, "image_codec": "zstd"}, {"image_chunk": 3, "image_codec": "none"},
+               {"image_batch_mb": 0.01}]  # 10 kB: every waiting cloud is deferred, every flush partial
+    for i, cfg in enumerate(configs):
+        got_group = zarr.open_group(tmp_path / f"o{i}", mode="r") if ingest_episode(ep, tmp_path / f"o{i}", cfg) else None
+        got = _arrays(got_group)
+        assert sorted(got) == sorted(ref), cfg
+        for name, value in ref.items():
+            np.testing.assert_array_equal(got[name], value, err_msg=f"{cfg}: {name}")
+        if "image_chunk" in cfg:
+            assert got_group["gelsight_left/data"].chunks[0] == cfg["image_chunk"]
+    with pytest.raises(ContactkitError, match="image_codec must be one of lz4, zstd, none"):
+        ingest_episode(ep, tmp_path / "bad", {"image_codec": "gzip"})
+
+
 def test_gelsight_frames_match_truth(synth):
     ep, dest, _ = synth
     for side in ("left", "right"):
@@ -130,7 +162,7 @@ def test_gelsight_frames_match_truth(synth):
         tr = _truth(ep, f"gelsight_{side}")
         np.testing.assert_array_equal(g["t"][:], tr["t"])  # gelsight clock offset applied
         data = g["data"]
-        assert data.shape == (50, 240, 320, 3) and data.chunks == (1, 240, 320, 3)
+        assert data.shape == (50, 240, 320, 3) and data.chunks == (8, 240, 320, 3)
         errs = []
         for i in (0, 20, 35, 49):
             ref = render_gelsight(tr["shift_px"][i], tr["press"][i]).astype(np.float32)

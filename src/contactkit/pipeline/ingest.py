@@ -4,11 +4,11 @@ The first stage of the pipeline (DESIGN.md, "The one-way flow"): it reads a
 raw episode in the contract of docs/raw-format.md and writes the episode
 group of docs/data-layout.md — SI units, F/T bias removed, wrench in F,
 camera clouds and scans moved to world, non-finite points dropped and
-counted, images one frame per chunk, and the parsed ``episode.yaml`` with
-provenance in the group's attributes.
+counted, images chunked by time (``image_chunk`` frames a chunk), and the parsed
+``episode.yaml`` with provenance in the group's attributes.
 
-The robot ingester (:mod:`.ingest_robot`) streams: a log of any size ingests
-in bounded memory.
+The robot ingester (:mod:`.ingest_robot`) streams: it reads a log once, of any
+size, in bounded memory.
 
 Ingesters are registered by episode ``kind`` (``@register_ingester(kind)``);
 ``robot`` (:mod:`.ingest_robot`) and ``fem_press`` (:mod:`.ingest_fem`) are lazy entries, each imported
@@ -38,13 +38,17 @@ __all__ = [
     "raw_inputs",
     "register_ingester",
     "ingesters",
+    "warm_ingesters",
     "IngestContext",
 ]
 
 #: Ingest stage config (the ``config`` argument of :func:`ingest_episode`).
 DEFAULT_CONFIG: dict[str, Any] = {
-    # frames per zarr chunk for image streams (1: random access to any frame)
-    "image_chunk": 1,
+    # frames per zarr chunk for image streams (camera images and depth, GelSight): chunked by time, so
+    # zarr's per-chunk cost is paid once per 8 frames (docs/data-layout.md, "Chunks and codecs")
+    "image_chunk": 8,
+    # codec of image streams: "lz4" (Blosc LZ4, the fastest to write), "zstd" (smaller) or "none"
+    "image_codec": "lz4",
     # MiB buffered over all streams (images, clouds, ...) before appending to zarr
     "image_batch_mb": 64,
     # how far (ms) a wrist-camera cloud may lie outside the ee_pose time range
@@ -56,6 +60,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "budget": {},
 }
 
+#: the values of ``image_codec``
+IMAGE_CODECS = ("lz4", "zstd", "none")
 
 
 # ---------------------------------------------------------------------------
@@ -97,6 +103,30 @@ def register_ingester(kind: str) -> Callable[[IngestFn], IngestFn]:
 def ingesters() -> list[str]:
     """Registered episode kinds."""
     return _INGESTERS.names()
+
+
+def warm_ingesters(raw_dirs: list[Path]) -> None:
+    """Import the ingesters of the episodes in ``raw_dirs`` and let each warm up (its module's
+    ``warm_up()``, if any), in this process: the driver calls it before its executor forks, so the
+    workers inherit what would otherwise be imported once per episode. Never raises for a bad episode
+    (ingest reports it)."""
+    import importlib
+    import sys
+
+    kinds = set()
+    for d in raw_dirs:
+        try:
+            kinds.add(load_episode_meta(Path(d), DEFAULT_BUDGET)["kind"])
+        except Exception:  # noqa: BLE001 - the episode's own ingest names the problem
+            continue
+    for kind in sorted(k for k in kinds if k in _INGESTERS):
+        try:
+            fn = _INGESTERS.get(kind)
+            warm = getattr(sys.modules.get(fn.__module__) or importlib.import_module(fn.__module__), "warm_up", None)
+            if warm is not None:
+                warm()
+        except Exception:  # noqa: BLE001 - a missing extra: the episode's ingest reports it
+            continue
 
 
 def fem_inputs(ctx: IngestContext, files: tuple[str, ...], kind: str) -> Path:
@@ -169,6 +199,9 @@ def resolve_config(config: dict | None) -> dict:
     out = {**DEFAULT_CONFIG, **config}
     if isinstance(out["image_chunk"], bool) or not isinstance(out["image_chunk"], int) or out["image_chunk"] < 1:
         raise ContactkitError(f"ingest config image_chunk must be a positive integer, got {out['image_chunk']!r}")
+    if out["image_codec"] not in IMAGE_CODECS:
+        raise ContactkitError(f"ingest config image_codec must be one of {', '.join(IMAGE_CODECS)}, "
+                              f"got {out['image_codec']!r}")
     for key in ("image_batch_mb", "pose_tolerance_ms"):
         value = out[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:

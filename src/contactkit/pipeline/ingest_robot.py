@@ -3,19 +3,22 @@
 The robot ingester of :mod:`contactkit.pipeline.ingest` (registered there as a lazy entry, imported
 on the first robot episode). It writes the episode group of docs/data-layout.md: SI units, F/T bias
 removed, wrench in F, camera clouds and scans moved to world, non-finite points dropped and counted,
-images one frame per chunk.
+images chunked by time (``image_chunk`` frames a chunk, codec ``image_codec``).
 
-It streams: MCAP messages are decoded one at a time and appended to zarr
-arrays in bounded batches (``image_batch_mb`` over all streams together), so a
-log of any size ingests in bounded memory. The exception is ``ee_pose``,
-held in memory (128 bytes a sample) because wrist-camera clouds need
-``X_WE`` at their stamps wherever they sit in the log.
+It streams, in one pass over the log: MCAP messages are decoded one at a time and appended to zarr
+arrays in bounded batches (``image_batch_mb`` over all streams together), whole chunks at a time, so a
+log of any size ingests in bounded memory. ``ee_pose`` is also kept in memory (128 bytes a sample):
+a wrist-camera cloud needs ``X_WE`` at its stamp, so it waits (counted in the batch budget) until the
+first pose after it has been read; clouds the budget cannot hold are stored in the camera frame and
+moved to world after the pass, in place (docs/data-layout.md, "One pass over the log").
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 import re
+from collections import deque
 from typing import Any, Callable
 
 import numpy as np
@@ -49,6 +52,21 @@ __all__ = ["ingest_robot"]
 
 _POINTS_CHUNK = 1 << 16  # rows per chunk of ragged point arrays (768 KiB of float32 xyz)
 _T_CHUNK = 1 << 16
+#: every array is written without comparing each chunk to the fill value first (zarr's
+#: ``write_empty_chunks=False`` scans every chunk it writes): a chunk of fill values is stored like any other
+_ARRAY_CONFIG = {"write_empty_chunks": True}
+
+
+def image_compressors(codec: str, dtype) -> Any:
+    """The ``compressors`` of an image array for ingest config ``image_codec`` (docs/data-layout.md)."""
+    from zarr.codecs import BloscCodec, ZstdCodec
+
+    if codec == "none":
+        return None
+    if codec == "zstd":
+        return [ZstdCodec(level=0)]  # zarr's default: level 3
+    # Blosc LZ4; the byte shuffle helps multi-byte samples (depth) and is a no-op for uint8
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle" if np.dtype(dtype).itemsize > 1 else "noshuffle")]
 
 
 # ---------------------------------------------------------------------------
@@ -56,18 +74,35 @@ _T_CHUNK = 1 << 16
 
 
 class _Budget:
-    """Bytes buffered over all sinks; past the limit every sink flushes."""
+    """Bytes buffered over all holders and sinks; past the limit every holder (clouds waiting for a pose),
+    then every sink, flushes. A sink flushes whole chunks and keeps the rest (less than a chunk); if what is
+    kept is still over half the limit, everything goes out."""
 
     def __init__(self, limit: int) -> None:
         self.limit = limit
         self.used = 0
+        self.holders: list[Any] = []
         self.sinks: list[Any] = []
+        self._flushing = False
 
     def add(self, nbytes: int) -> None:
         self.used += nbytes
-        if self.used > self.limit:
+        if self.used > self.limit and not self._flushing:
+            self._flushing = True  # a holder's flush adds to a sink: no second flush from inside this one
+            try:
+                self._flush()
+            finally:
+                self._flushing = False
+
+    def _flush(self) -> None:
+        for holder in self.holders:
+            holder.flush()
+        for sink in self.sinks:
+            sink.flush()
+        self.used = sum(sink.buffered for sink in self.sinks)
+        if self.used > self.limit // 2:
             for sink in self.sinks:
-                sink.flush()
+                sink.flush(whole=True)
             self.used = 0
 
 
@@ -76,12 +111,15 @@ class _Sink:
 
     arrays: name -> (dtype, item shape or None if taken from the first item,
     chunk rows or None for about 1 MiB chunks). Rejects stamps that do not
-    strictly increase and items whose shape changes.
+    strictly increase and items whose shape changes. ``compressors``: name ->
+    zarr ``compressors`` (default: zarr's). A flush before the end writes whole
+    chunks of the arrays with fixed chunk rows and keeps the rest, so no chunk
+    is written twice.
     """
 
     def __init__(
         self, group, name: str, arrays: dict, attrs: dict, budget: _Budget, label: str,
-        empty_shapes: dict[str, tuple] | None = None,
+        empty_shapes: dict[str, tuple] | None = None, compressors: dict[str, Any] | None = None,
     ) -> None:
         self.g = group.create_group(name)
         self.g.attrs.update(attrs)
@@ -89,6 +127,10 @@ class _Sink:
         self.spec = arrays
         # item shapes to use when a stream ends without any item to take them from
         self.empty_shapes = empty_shapes or {}
+        self.compressors = compressors or {}
+        # flushes before the end write a multiple of this many rows (the largest fixed chunk)
+        self.align = max([1, *(v[2] for v in arrays.values() if v[2])])
+        self.buffered = 0  # bytes held in buf
         self.shapes: dict[str, tuple | None] = {k: v[1] for k, v in arrays.items()}
         self.arrays: dict[str, Any] = {}
         self.t: list[int] = []
@@ -114,6 +156,7 @@ class _Sink:
             nbytes += v.nbytes
         self.t.append(t_ns)
         self.count += 1
+        self.buffered += nbytes
         self.budget.add(nbytes)
 
     def _array(self, name: str, dtype, item_shape: tuple, chunk_rows: int | None):
@@ -121,23 +164,27 @@ class _Sink:
             item_bytes = max(1, int(np.prod(item_shape, dtype=np.int64)) * np.dtype(dtype).itemsize)
             rows = chunk_rows or max(1, (1 << 20) // item_bytes)
             self.arrays[name] = self.g.create_array(
-                name, shape=(0, *item_shape), chunks=(rows, *item_shape), dtype=dtype
+                name, shape=(0, *item_shape), chunks=(rows, *item_shape), dtype=dtype,
+                compressors=self.compressors.get(name, "auto"), config=_ARRAY_CONFIG,
             )
         return self.arrays[name]
 
-    def flush(self, final: bool = False) -> None:
+    def flush(self, final: bool = False, whole: bool = False) -> None:
         # Arrays are created on the first flush with data (item shapes come from the
-        # first item), or empty at the end for a stream without messages.
-        if not self.t and not (final and not self.arrays):
+        # first item), or empty at the end (final) for a stream without messages.
+        # Before the end only whole chunks are written, unless ``whole``.
+        n = len(self.t) if final or whole else len(self.t) // self.align * self.align
+        if not n and not (final and not self.arrays):
             return
-        self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t, dtype=np.int64), axis=0)
+        self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t[:n], dtype=np.int64), axis=0)
         for k, (dtype, _, rows) in self.spec.items():
             shape = self.shapes[k] if self.shapes[k] is not None else self.empty_shapes.get(k, ())
             arr = self._array(k, dtype, shape, rows)
-            if self.buf[k]:
-                arr.append(np.stack(self.buf[k]), axis=0)
-            self.buf[k] = []
-        self.t = []
+            if n:
+                arr.append(np.stack(self.buf[k][:n]), axis=0)
+            del self.buf[k][:n]
+        del self.t[:n]
+        self.buffered = sum(v.nbytes for b in self.buf.values() for v in b) + 8 * len(self.t)
 
     def finish(self) -> int:
         self.flush(final=True)
@@ -159,6 +206,7 @@ class _RaggedSink:
         self.has: dict[str, bool] | None = None
         self.last_t: int | None = None
         self.dropped = 0
+        self.buffered = 0  # bytes held in buf (a flush writes them all)
         budget.sinks.append(self)
 
     def add(self, t_ns: int, points: np.ndarray, normals=None, colors=None, dropped: int = 0) -> None:
@@ -180,14 +228,17 @@ class _RaggedSink:
         if colors is not None:
             self.buf["colors"].append(np.asarray(colors, dtype=np.uint8))
         self.dropped += int(dropped)
-        self.budget.add(8 + sum(a[-1].nbytes for a in self.buf.values() if a))
+        nbytes = 8 + sum(a[-1].nbytes for a in self.buf.values() if a)
+        self.buffered += nbytes
+        self.budget.add(nbytes)
 
     def _array(self, name: str, dtype, item_shape: tuple, rows: int):
         if name not in self.arrays:
-            self.arrays[name] = self.g.create_array(name, shape=(0, *item_shape), chunks=(rows, *item_shape), dtype=dtype)
+            self.arrays[name] = self.g.create_array(name, shape=(0, *item_shape), chunks=(rows, *item_shape),
+                                                    dtype=dtype, config=_ARRAY_CONFIG)
         return self.arrays[name]
 
-    def flush(self, final: bool = False) -> None:
+    def flush(self, final: bool = False, whole: bool = True) -> None:
         if not self.t and not (final and not self.arrays):
             return
         self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t, dtype=np.int64), axis=0)
@@ -200,13 +251,129 @@ class _RaggedSink:
                 arr.append(np.concatenate(self.buf[k], axis=0), axis=0)
             self.buf[k] = []
         self.t = []
+        self.buffered = 0
 
     def finish(self) -> int:
         self.flush(final=True)
         off = np.asarray(self.offsets, dtype=np.int64)
-        self.g.create_array("offsets", shape=off.shape, chunks=(max(1, min(len(off), _T_CHUNK)),), dtype=np.int64)[:] = off
+        self.g.create_array("offsets", shape=off.shape, chunks=(max(1, min(len(off), _T_CHUNK)),), dtype=np.int64,
+                            config=_ARRAY_CONFIG)[:] = off
         self.g.attrs["dropped_nonfinite"] = int(self.dropped)
         return len(self.offsets) - 1
+
+
+# ---------------------------------------------------------------------------
+# Wrist clouds: moved to world once the poses around their stamps are known
+
+
+class _Poses:
+    """``ee_pose`` as read so far: stamps and X_WE (128 bytes a sample), in stamp order."""
+
+    def __init__(self, tolerance_ns: int) -> None:
+        self.t: list[int] = []
+        self.X: list[np.ndarray] = []
+        self.tol = tolerance_ns
+        self.complete = False  # the log has been read: no pose will come
+
+    def add(self, t_ns: int, X: np.ndarray) -> None:
+        self.t.append(t_ns)
+        self.X.append(X)
+
+    def known_at(self, t_ns: int) -> bool:
+        """Whether X_WE at ``t_ns`` is final: a later pose has been read (or none will come)."""
+        return self.complete or (len(self.t) >= 2 and self.t[-1] > t_ns)
+
+    def at(self, t_ns: int, label: str) -> np.ndarray:
+        """X_WE at ``t_ns`` (only once :meth:`known_at`): the two poses around it interpolated, as
+        ``interpolate_poses`` over the whole stream gives it; clamped to the end poses within
+        ``pose_tolerance_ms``, an EpisodeError beyond."""
+        t = self.t
+        if t_ns < t[0] - self.tol or (self.complete and t_ns > t[-1] + self.tol):
+            raise EpisodeError(
+                f"{label}: cloud at t={t_ns} ns is outside the ee_pose time range "
+                f"[{t[0]}, {t[-1]}] ns by more than {self.tol} ns"
+            )
+        if len(t) == 1:
+            return np.array(self.X[0], dtype=np.float64)
+        i1 = min(max(bisect.bisect_right(t, t_ns), 1), len(t) - 1)
+        pair = slice(i1 - 1, i1 + 1)
+        return interpolate_poses(np.asarray(t[pair], dtype=np.int64), np.stack(self.X[pair]),
+                                 np.array([t_ns], dtype=np.int64))[0]
+
+
+class _WristClouds:
+    """Clouds of a camera on the end effector (``X_EC``), in stamp order, waiting for ``X_WE``.
+
+    :meth:`add` holds a cloud (camera frame, finite points) until its pose is known, then moves it to world
+    into ``sink``. A budget flush stores every waiting cloud in the camera frame as it is and notes it;
+    :meth:`finish` moves those to world in place, in blocks of the stored points, once all poses are read.
+    """
+
+    def __init__(self, sink: _RaggedSink, poses: _Poses, X_EC: np.ndarray, budget: _Budget, label: str) -> None:
+        self.sink, self.poses, self.X_EC, self.budget, self.label = sink, poses, X_EC, budget, label
+        self.waiting: deque[tuple[int, np.ndarray, int]] = deque()  # (t, p_C, dropped)
+        self.deferred: list[tuple[int, int]] = []  # (cloud index in the sink, t) stored in the camera frame
+        budget.holders.append(self)
+
+    def add(self, t_ns: int, p_C: np.ndarray, dropped: int) -> None:
+        last = self.waiting[-1][0] if self.waiting else self.sink.last_t
+        if last is not None and t_ns <= last:
+            raise EpisodeError(f"{self.label}: timestamps are not strictly increasing ({last} then {t_ns} ns)")
+        self.waiting.append((t_ns, p_C, dropped))
+        self.release()
+        if self.waiting:
+            self.budget.add(p_C.nbytes)
+
+    def release(self) -> None:
+        """Move to world and store the waiting clouds whose pose is now known (in order)."""
+        while self.waiting and self.poses.known_at(self.waiting[0][0]):
+            t, p_C, dropped = self.waiting.popleft()
+            X = self.poses.at(t, self.label) @ self.X_EC
+            self.sink.add(t, transform_points(X, p_C), dropped=dropped)
+
+    def flush(self) -> None:
+        """Budget: store the waiting clouds in the camera frame, to be moved in :meth:`finish`."""
+        while self.waiting:
+            t, p_C, dropped = self.waiting.popleft()
+            self.deferred.append((len(self.sink.offsets) - 1, t))
+            self.sink.add(t, p_C, dropped=dropped)
+
+    def finish(self) -> None:
+        """After the last pose: the rest of the waiting clouds, then the deferred ones, in place."""
+        self.release()
+        if not self.deferred:
+            return
+        self.sink.flush(final=True)
+        points = self.sink.arrays["points"]
+        off = self.sink.offsets
+        block: list[tuple[int, int]] = []
+        for k, t in self.deferred:
+            block.append((k, t))
+            if off[k + 1] - off[block[0][0]] >= 4 * _POINTS_CHUNK:  # a few chunks of rows at a time
+                self._move(points, off, block)
+                block = []
+        if block:
+            self._move(points, off, block)
+
+    def _move(self, points, off: list[int], block: list[tuple[int, int]]) -> None:
+        for run in _contiguous(block):
+            lo, hi = off[run[0][0]], off[run[-1][0] + 1]
+            p = points[lo:hi]
+            for k, t in run:
+                a, b = off[k] - lo, off[k + 1] - lo
+                p[a:b] = transform_points(self.poses.at(t, self.label) @ self.X_EC, p[a:b])
+            points[lo:hi] = p
+
+
+def _contiguous(block: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+    """``block`` (cloud index, t) split into runs of consecutive cloud indices."""
+    runs: list[list[tuple[int, int]]] = []
+    for item in block:
+        if runs and runs[-1][-1][0] + 1 == item[0]:
+            runs[-1].append(item)
+        else:
+            runs.append([item])
+    return runs
 
 
 # ---------------------------------------------------------------------------
@@ -260,8 +427,8 @@ class _RobotIngest:
         self.handlers: dict[str, Callable[[LogMessage], None]] = {}  # topic -> handler
         self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
         self.cameras: dict[str, dict[str, str]] = {}  # camera -> {points|image|image/compressed|depth: topic}
-        self.pose_t = np.zeros(0, dtype=np.int64)  # ee_pose, kept for wrist cameras
-        self.pose_X = np.zeros((0, 4, 4))
+        self.poses = _Poses(int(ctx.config["pose_tolerance_ms"] * 1e6))  # ee_pose, kept for wrist cameras
+        self.wrist: list[_WristClouds] = []
 
     # -- planning ------------------------------------------------------------------
 
@@ -309,9 +476,10 @@ class _RobotIngest:
     def _src(self, topic: str) -> str:
         return f"{self.log.label}:{topic}"
 
-    # -- pass 1: ee_pose (kept in memory for wrist cameras) ----------------------------------
+    # -- handlers: one per topic, called in one pass over the log ------------------------
 
-    def read_poses(self) -> None:
+    def _ee_pose(self) -> None:
+        """ee_pose: stored, and kept for wrist cameras (each pose may release the clouds waiting for it)."""
         topic = self.meta["topics"]["ee_pose"]
         label = f"{self.log.label}: {topic}"
         off = time_offset_ns(self.meta, "robot")
@@ -321,27 +489,17 @@ class _RobotIngest:
              "doc": "X_WE: pose of the end effector E in world W"},
             self.budget, label,
         )
-        ts, Xs = [], []
-        for m in self.log.iter_messages({topic}):
+        poses, wrist = self.poses, self.wrist
+
+        def on_pose(m):
             t = stamp_ns(m.msg) + off
             X = _pose_matrix(pose_from_msg(m.msg), label, t)
-            sink.add(t, data=X)
-            ts.append(t)
-            Xs.append(X)
-        if not ts:
-            raise EpisodeError(f"{label}: required stream ee_pose has no messages")
-        self.ctx.counts["ee_pose"] = sink.finish()
-        self.pose_t = np.asarray(ts, dtype=np.int64)
-        self.pose_X = np.stack(Xs)
+            sink.add(t, data=X)  # checks that stamps increase
+            poses.add(t, X)
+            for clouds in wrist:
+                clouds.release()
 
-    def X_WE_at(self, t_ns: int, label: str) -> np.ndarray:
-        tol = int(self.ctx.config["pose_tolerance_ms"] * 1e6)
-        if t_ns < self.pose_t[0] - tol or t_ns > self.pose_t[-1] + tol:
-            raise EpisodeError(
-                f"{label}: cloud at t={t_ns} ns is outside the ee_pose time range "
-                f"[{self.pose_t[0]}, {self.pose_t[-1]}] ns by more than {tol} ns"
-            )
-        return interpolate_poses(self.pose_t, self.pose_X, np.array([t_ns]))[0]
+        self._add("ee_pose", topic, sink, on_pose)
 
     # -- pass 2 handlers -----------------------------------------------------------------
 
@@ -349,6 +507,7 @@ class _RobotIngest:
         topics = self.meta["topics"]
         channels = self.log.channels()
         G, B, L = self.ctx.group, self.budget, self.log.label
+        self._ee_pose()
 
         t = topics["wrench"]
         bias = np.asarray(self.cal["ft"]["bias"], dtype=np.float64)
@@ -455,13 +614,21 @@ class _RobotIngest:
                            self.budget, label)
         X_WC = meta_pose(self.meta, "calibration", "cameras", name, "X_WC")
         X_EC = meta_pose(self.meta, "calibration", "cameras", name, "X_EC")
+        # A camera on the end effector: its clouds wait for X_WE at their stamps.
+        wrist = _WristClouds(sink, self.poses, X_EC, self.budget, label) if X_WC is None else None
+        if wrist is not None:
+            self.wrist.append(wrist)
 
         def on_points(m):
             ts = stamp_ns(m.msg) + off
             p_C = _decoded(points_from_msg, m.msg, self.ctx.budget, label, ts)
             keep = np.all(np.isfinite(p_C), axis=1)
-            X = X_WC if X_WC is not None else self.X_WE_at(ts, label) @ X_EC
-            sink.add(ts, transform_points(X, p_C[keep]), dropped=int((~keep).sum()))
+            dropped = int(p_C.shape[0] - np.count_nonzero(keep))
+            p_C = p_C[keep] if dropped else p_C
+            if wrist is not None:
+                wrist.add(ts, p_C, dropped)
+            else:
+                sink.add(ts, transform_points(X_WC, p_C), dropped=dropped)
 
         self._add(f"camera_{name}_points", topic, sink, on_points)
 
@@ -471,7 +638,8 @@ class _RobotIngest:
         empty = (0, 0) if dtype == np.float32 else (0, 0, 3)  # depth (H, W) or RGB (H, W, 3)
         sink = _Sink(self.ctx.group, group, {"data": (dtype, None, chunk)},
                      {**attrs, "source": self._src(topic), "interpolation": "nearest"}, self.budget, label,
-                     empty_shapes={"data": empty})
+                     empty_shapes={"data": empty},
+                     compressors={"data": image_compressors(self.ctx.config["image_codec"], dtype)})
 
         def on_image(m):
             ts = stamp_ns(m.msg) + off
@@ -533,7 +701,8 @@ class _RobotIngest:
             label = f"gelsight/{video.name}"
             sink = _Sink(self.ctx.group, f"gelsight_{side}", {"data": (np.uint8, None, chunk)},
                          {"units": "", "frame": f"gelsight_{side}", "source": label, "interpolation": "nearest"},
-                         self.budget, f"gelsight/{side}.csv", empty_shapes={"data": (0, 0, 3)})
+                         self.budget, f"gelsight/{side}.csv", empty_shapes={"data": (0, 0, 3)},
+                         compressors={"data": image_compressors(self.ctx.config["image_codec"], np.uint8)})
             n = 0
             for frame in iter_video_frames(video, label=label, budget=self.ctx.budget, root=self.ctx.raw_dir):
                 if n >= len(t):
@@ -546,9 +715,14 @@ class _RobotIngest:
 
     def run(self) -> None:
         self.plan()
-        self.read_poses()
         self.setup_handlers()
         self.stream_log()
+        if not self.poses.t:
+            topic = self.meta["topics"]["ee_pose"]
+            raise EpisodeError(f"{self.log.label}: {topic}: required stream ee_pose has no messages")
+        self.poses.complete = True
+        for clouds in self.wrist:
+            clouds.finish()
         for group, sink in self.sinks.items():
             self.ctx.counts[group] = sink.finish()
             if isinstance(sink, _RaggedSink):
@@ -563,4 +737,16 @@ class _RobotIngest:
 def ingest_robot(ctx: IngestContext) -> None:
     """Ingest a ``kind: robot`` episode (docs/raw-format.md)."""
     _RobotIngest(ctx).run()
+
+
+def warm_up() -> None:
+    """Import the readers and writers an episode needs and build the ROS 2 type store (about a second):
+    called once in the driver before the local executor forks its children, which then inherit them
+    instead of paying it per episode."""
+    import mcap.reader  # noqa: F401
+    import zarr.codecs  # noqa: F401
+
+    from contactkit.pipeline.sources.mcap_log import _typestore
+
+    _typestore()
 

@@ -98,7 +98,7 @@ class IngestStage(Stage):
     kind = "map"
 
     def units(self, ctx: RunContext) -> list[Unit]:
-        from contactkit.pipeline.ingest import raw_inputs
+        from contactkit.pipeline.ingest import raw_inputs, warm_ingesters
 
         if ctx.raw is None:
             raise ContactkitError("raw=DIR is required: the folder of raw episode directories")
@@ -116,6 +116,8 @@ class IngestStage(Stage):
             units.append(Unit(id=d.name, inputs=inputs, payload=str(d)))
         cache.save()
         self._ensure_root(ctx.out / "episodes.zarr")
+        # Imports the workers would each repeat (the local executor forks one per episode) happen once here.
+        warm_ingesters([Path(u.payload) for u in units])
         return units
 
     @staticmethod
