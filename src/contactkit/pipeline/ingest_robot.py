@@ -38,11 +38,9 @@ from contactkit.pipeline.sources.mcap_log import (
     McapLog,
     depth_from_msg,
     points_from_msg,
-    pose_from_msg,
     rgb_from_compressed_msg,
     rgb_from_image_msg,
     stamp_ns,
-    wrench_from_msg,
 )
 from contactkit.pipeline.sources.limits import check_dir
 from contactkit.pipeline.sources.meta import meta_pose, time_offset_ns
@@ -73,13 +71,67 @@ def image_compressors(codec: str, dtype) -> Any:
 # Bounded-memory writers of stream groups
 
 
-class _Budget:
-    """Bytes buffered over all holders and sinks; past the limit every holder (clouds waiting for a pose),
-    then every sink, flushes. A sink flushes whole chunks and keeps the rest (less than a chunk); if what is
-    kept is still over half the limit, everything goes out."""
+class _Writer:
+    """One thread that runs the store's appends in the order they were submitted, beside the decoding.
 
-    def __init__(self, limit: int) -> None:
+    zarr's synchronous calls hand every operation to its event-loop thread and wait; here the decoding
+    goes on while a batch is compressed and written. An exception in a write is raised again by the
+    next :meth:`submit` or :meth:`wait` (and later writes are skipped).
+    """
+
+    def __init__(self) -> None:
+        import queue
+        import threading
+
+        self._q: Any = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="contactkit-ingest-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            fn = self._q.get()
+            try:
+                if fn is None:
+                    return
+                if self._error is None:
+                    fn()
+            except BaseException as exc:  # noqa: BLE001 - raised again in the ingesting thread
+                self._error = exc
+            finally:
+                self._q.task_done()
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def submit(self, fn: Callable[[], None]) -> None:
+        self._check()
+        self._q.put(fn)
+
+    def wait(self) -> None:
+        """Until every submitted write is done."""
+        self._q.join()
+        self._check()
+
+    def close(self, discard: bool = False) -> None:
+        """Stop the thread once the writes submitted are done (``discard``: skip those not started)."""
+        if discard and self._error is None:
+            self._error = EpisodeError("ingest stopped")
+        self._q.put(None)
+        self._thread.join()
+
+
+class _Budget:
+    """Bytes held over all holders and sinks: at most ``limit``, half buffered, half being written.
+
+    Past half the limit: the previous batch's writes are waited for, then every holder (clouds waiting
+    for a pose), then every sink, flushes to the writer. A sink flushes whole chunks and keeps the rest
+    (less than a chunk); if what is kept is still over a quarter of the limit, everything goes out."""
+
+    def __init__(self, limit: int, writer: _Writer) -> None:
         self.limit = limit
+        self.writer = writer
         self.used = 0
         self.holders: list[Any] = []
         self.sinks: list[Any] = []
@@ -87,7 +139,7 @@ class _Budget:
 
     def add(self, nbytes: int) -> None:
         self.used += nbytes
-        if self.used > self.limit and not self._flushing:
+        if self.used > self.limit // 2 and not self._flushing:
             self._flushing = True  # a holder's flush adds to a sink: no second flush from inside this one
             try:
                 self._flush()
@@ -95,15 +147,20 @@ class _Budget:
                 self._flushing = False
 
     def _flush(self) -> None:
+        self.writer.wait()  # the batch being written is let go before the next one is made
         for holder in self.holders:
             holder.flush()
         for sink in self.sinks:
             sink.flush()
         self.used = sum(sink.buffered for sink in self.sinks)
-        if self.used > self.limit // 2:
+        if self.used > self.limit // 4:
             for sink in self.sinks:
                 sink.flush(whole=True)
             self.used = 0
+
+
+def _create_group(parent, name: str, attrs: dict):
+    return parent.create_group(name, attributes=attrs)
 
 
 class _Sink:
@@ -114,15 +171,23 @@ class _Sink:
     strictly increase and items whose shape changes. ``compressors``: name ->
     zarr ``compressors`` (default: zarr's). A flush before the end writes whole
     chunks of the arrays with fixed chunk rows and keeps the rest, so no chunk
-    is written twice.
+    is written twice. Writes go through the budget's writer, in order.
+
+    ``rows``: items come through :meth:`add_row` as numbers or tuples of numbers (fixed item shapes),
+    made into arrays a batch at a time; ``post(t, arrays)`` then checks and converts each batch (it may
+    raise EpisodeError naming a stamp).
     """
 
     def __init__(
         self, group, name: str, arrays: dict, attrs: dict, budget: _Budget, label: str,
         empty_shapes: dict[str, tuple] | None = None, compressors: dict[str, Any] | None = None,
+        rows: bool = False, post: Callable[[np.ndarray, dict], dict] | None = None,
     ) -> None:
-        self.g = group.create_group(name)
-        self.g.attrs.update(attrs)
+        self.g = _create_group(group, name, attrs)
+        self.rows, self.post = rows, post
+        # bytes a row holds as Python numbers (about 32 a number, 56 a tuple) and its stamp
+        self.row_bytes = 8 + sum(56 + 32 * int(np.prod(v[1] or (), dtype=np.int64)) for v in arrays.values()) \
+            if rows else 0
         self.name, self.label, self.budget = name, label, budget
         self.spec = arrays
         # item shapes to use when a stream ends without any item to take them from
@@ -132,7 +197,8 @@ class _Sink:
         self.align = max([1, *(v[2] for v in arrays.values() if v[2])])
         self.buffered = 0  # bytes held in buf
         self.shapes: dict[str, tuple | None] = {k: v[1] for k, v in arrays.items()}
-        self.arrays: dict[str, Any] = {}
+        self.arrays: dict[str, Any] = {}  # touched by the writer only (read after it is waited for)
+        self.created = False
         self.t: list[int] = []
         self.buf: dict[str, list] = {k: [] for k in arrays}
         self.last_t: int | None = None
@@ -159,6 +225,20 @@ class _Sink:
         self.buffered += nbytes
         self.budget.add(nbytes)
 
+    def add_row(self, t_ns: int, **items) -> None:
+        """:meth:`add` for a ``rows`` sink: each item a number or a tuple of numbers of the item shape."""
+        if self.last_t is not None and t_ns <= self.last_t:
+            raise EpisodeError(
+                f"{self.label}: timestamps are not strictly increasing ({self.last_t} then {t_ns} ns)"
+            )
+        self.last_t = t_ns
+        for k, v in items.items():
+            self.buf[k].append(v)
+        self.t.append(t_ns)
+        self.count += 1
+        self.buffered += self.row_bytes
+        self.budget.add(self.row_bytes)
+
     def _array(self, name: str, dtype, item_shape: tuple, chunk_rows: int | None):
         if name not in self.arrays:
             item_bytes = max(1, int(np.prod(item_shape, dtype=np.int64)) * np.dtype(dtype).itemsize)
@@ -174,17 +254,38 @@ class _Sink:
         # first item), or empty at the end (final) for a stream without messages.
         # Before the end only whole chunks are written, unless ``whole``.
         n = len(self.t) if final or whole else len(self.t) // self.align * self.align
-        if not n and not (final and not self.arrays):
+        if not n and not (final and not self.created):
             return
-        self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t[:n], dtype=np.int64), axis=0)
+        self.created = True
+        t = np.asarray(self.t[:n], dtype=np.int64)
+        data: dict[str, np.ndarray | None] = {}
+        for k, (dtype, _, _) in self.spec.items():
+            if not n:
+                data[k] = None
+            elif self.rows:  # (n, row length) or (n,); ``post`` makes items of the array's shape
+                data[k] = np.asarray(self.buf[k][:n], dtype=dtype)
+            else:
+                data[k] = np.stack(self.buf[k][:n])
+        if n and self.post is not None:
+            data = self.post(t, data)
+        batch = [("t", np.int64, (), _T_CHUNK, t)]
         for k, (dtype, _, rows) in self.spec.items():
             shape = self.shapes[k] if self.shapes[k] is not None else self.empty_shapes.get(k, ())
-            arr = self._array(k, dtype, shape, rows)
-            if n:
-                arr.append(np.stack(self.buf[k][:n]), axis=0)
+            batch.append((k, dtype, shape, rows, data[k]))
             del self.buf[k][:n]
         del self.t[:n]
-        self.buffered = sum(v.nbytes for b in self.buf.values() for v in b) + 8 * len(self.t)
+        if self.rows:
+            self.buffered = self.row_bytes * len(self.t)
+        else:
+            self.buffered = sum(v.nbytes for b in self.buf.values() for v in b) + 8 * len(self.t)
+
+        def write(batch=batch):
+            for k, dtype, shape, rows, data in batch:
+                arr = self._array(k, dtype, shape, rows)
+                if data is not None:
+                    arr.append(data, axis=0)
+
+        self.budget.writer.submit(write)
 
     def finish(self) -> int:
         self.flush(final=True)
@@ -193,13 +294,14 @@ class _Sink:
 
 class _RaggedSink:
     """A ragged cloud stream: ``t`` [K], ``points`` [M,3], ``offsets`` [K+1],
-    optional ``normals`` / ``colors``; counts dropped non-finite points."""
+    optional ``normals`` / ``colors``; counts dropped non-finite points. Writes go through the budget's
+    writer, in order."""
 
     def __init__(self, group, name: str, attrs: dict, budget: _Budget, label: str) -> None:
-        self.g = group.create_group(name)
-        self.g.attrs.update(attrs)
+        self.g = _create_group(group, name, attrs)
         self.name, self.label, self.budget = name, label, budget
-        self.arrays: dict[str, Any] = {}
+        self.arrays: dict[str, Any] = {}  # touched by the writer only (read after it is waited for)
+        self.created = False
         self.t: list[int] = []
         self.offsets = [0]  # K+1 ints: small, kept whole
         self.buf: dict[str, list] = {"points": [], "normals": [], "colors": []}
@@ -239,26 +341,38 @@ class _RaggedSink:
         return self.arrays[name]
 
     def flush(self, final: bool = False, whole: bool = True) -> None:
-        if not self.t and not (final and not self.arrays):
+        if not self.t and not (final and not self.created):
             return
-        self._array("t", np.int64, (), _T_CHUNK).append(np.asarray(self.t, dtype=np.int64), axis=0)
+        self.created = True
+        batch = [("t", np.int64, (), _T_CHUNK, np.asarray(self.t, dtype=np.int64))]
         dtypes = {"points": np.float32, "normals": np.float32, "colors": np.uint8}
         for k, dtype in dtypes.items():
             if k != "points" and not (self.has or {}).get(k):
                 continue
-            arr = self._array(k, dtype, (3,), _POINTS_CHUNK)
-            if self.buf[k]:
-                arr.append(np.concatenate(self.buf[k], axis=0), axis=0)
+            batch.append((k, dtype, (3,), _POINTS_CHUNK, np.concatenate(self.buf[k], axis=0) if self.buf[k] else None))
             self.buf[k] = []
         self.t = []
         self.buffered = 0
 
+        def write(batch=batch):
+            for k, dtype, shape, rows, data in batch:
+                arr = self._array(k, dtype, shape, rows)
+                if data is not None:
+                    arr.append(data, axis=0)
+
+        self.budget.writer.submit(write)
+
     def finish(self) -> int:
         self.flush(final=True)
         off = np.asarray(self.offsets, dtype=np.int64)
-        self.g.create_array("offsets", shape=off.shape, chunks=(max(1, min(len(off), _T_CHUNK)),), dtype=np.int64,
-                            config=_ARRAY_CONFIG)[:] = off
-        self.g.attrs["dropped_nonfinite"] = int(self.dropped)
+        dropped = int(self.dropped)
+
+        def write():
+            self.g.create_array("offsets", shape=off.shape, chunks=(max(1, min(len(off), _T_CHUNK)),),
+                                dtype=np.int64, config=_ARRAY_CONFIG)[:] = off
+            self.g.attrs["dropped_nonfinite"] = dropped
+
+        self.budget.writer.submit(write)
         return len(self.offsets) - 1
 
 
@@ -271,13 +385,18 @@ class _Poses:
 
     def __init__(self, tolerance_ns: int) -> None:
         self.t: list[int] = []
-        self.X: list[np.ndarray] = []
+        self.v: list[tuple] = []  # [x, y, z, qx, qy, qz, qw] as read; made into X_WE when needed
         self.tol = tolerance_ns
         self.complete = False  # the log has been read: no pose will come
+        self.label = "ee_pose"
 
-    def add(self, t_ns: int, X: np.ndarray) -> None:
+    def add(self, t_ns: int, v: tuple) -> None:
         self.t.append(t_ns)
-        self.X.append(X)
+        self.v.append(v)
+
+    def _X(self, rows: slice) -> np.ndarray:
+        return _pose_matrices(np.asarray(self.t[rows], dtype=np.int64), np.asarray(self.v[rows], dtype=np.float64),
+                              self.label)
 
     def known_at(self, t_ns: int) -> bool:
         """Whether X_WE at ``t_ns`` is final: a later pose has been read (or none will come)."""
@@ -294,11 +413,16 @@ class _Poses:
                 f"[{t[0]}, {t[-1]}] ns by more than {self.tol} ns"
             )
         if len(t) == 1:
-            return np.array(self.X[0], dtype=np.float64)
+            return self._X(slice(0, 1))[0]
         i1 = min(max(bisect.bisect_right(t, t_ns), 1), len(t) - 1)
         pair = slice(i1 - 1, i1 + 1)
-        return interpolate_poses(np.asarray(t[pair], dtype=np.int64), np.stack(self.X[pair]),
+        return interpolate_poses(np.asarray(t[pair], dtype=np.int64), self._X(pair),
                                  np.array([t_ns], dtype=np.int64))[0]
+
+
+def _pose_post(label: str) -> Callable[[np.ndarray, dict], dict]:
+    """A ``post`` for a pose sink: rows of [x, y, z, qx, qy, qz, qw] to X (4, 4)."""
+    return lambda t, data: {"data": _pose_matrices(t, data["data"].reshape(len(t), 7), label)}
 
 
 class _WristClouds:
@@ -344,6 +468,7 @@ class _WristClouds:
         if not self.deferred:
             return
         self.sink.flush(final=True)
+        self.budget.writer.wait()
         points = self.sink.arrays["points"]
         off = self.sink.offsets
         block: list[tuple[int, int]] = []
@@ -397,13 +522,17 @@ _IMAGE_TYPES = {
 }
 
 
-def _pose_matrix(v: np.ndarray, label: str, t_ns: int) -> np.ndarray:
-    if not np.all(np.isfinite(v)):
-        raise EpisodeError(f"{label}: non-finite pose at t={t_ns} ns")
-    n = np.linalg.norm(v[3:])
-    if n < 1e-6:
-        raise EpisodeError(f"{label}: zero quaternion at t={t_ns} ns")
-    return make_pose(quat_to_matrix(v[3:] / n), v[:3])
+def _pose_matrices(t: np.ndarray, v: np.ndarray, label: str) -> np.ndarray:
+    """(n, 4, 4) poses from (n, 7) [x, y, z, qx, qy, qz, qw] rows stamped ``t``, each row as
+    one message at a time would make it; EpisodeError at the first non-finite pose or zero quaternion."""
+    finite = np.isfinite(v).all(axis=1)
+    if not finite.all():
+        raise EpisodeError(f"{label}: non-finite pose at t={int(t[np.argmin(finite)])} ns")
+    norms = np.array([np.linalg.norm(q) for q in v[:, 3:]])  # one row at a time, as _pose_matrix
+    zero = norms < 1e-6
+    if zero.any():
+        raise EpisodeError(f"{label}: zero quaternion at t={int(t[np.argmax(zero)])} ns")
+    return make_pose(quat_to_matrix(v[:, 3:] / norms[:, None]), v[:, :3])
 
 
 def _decoded(decode, msg, budget, label: str, t_ns: int) -> np.ndarray:
@@ -421,8 +550,9 @@ class _RobotIngest:
         self.ctx = ctx
         self.meta = ctx.meta
         self.cal = ctx.meta["calibration"]
-        self.budget = _Budget(int(ctx.config["image_batch_mb"] * (1 << 20)))
         self.log = McapLog(ctx.raw_dir, ctx.budget)
+        self.writer = _Writer()
+        self.budget = _Budget(int(ctx.config["image_batch_mb"] * (1 << 20)), self.writer)
         self.sinks: dict[str, Any] = {}  # store group -> sink, for streams from the log
         self.handlers: dict[str, Callable[[LogMessage], None]] = {}  # topic -> handler
         self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
@@ -487,15 +617,17 @@ class _RobotIngest:
             self.ctx.group, "ee_pose", {"data": (np.float64, (4, 4), None)},
             {"units": "m", "frame": "W", "source": self._src(topic), "interpolation": "slerp",
              "doc": "X_WE: pose of the end effector E in world W"},
-            self.budget, label,
+            self.budget, label, rows=True, post=_pose_post(label),
         )
         poses, wrist = self.poses, self.wrist
+        poses.label = label
 
         def on_pose(m):
             t = stamp_ns(m.msg) + off
-            X = _pose_matrix(pose_from_msg(m.msg), label, t)
-            sink.add(t, data=X)  # checks that stamps increase
-            poses.add(t, X)
+            p, q = m.msg.pose.position, m.msg.pose.orientation
+            v = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+            sink.add_row(t, data=v)  # checks that stamps increase
+            poses.add(t, v)
             for clouds in wrist:
                 clouds.release()
 
@@ -512,18 +644,24 @@ class _RobotIngest:
         t = topics["wrench"]
         bias = np.asarray(self.cal["ft"]["bias"], dtype=np.float64)
         off_ft = time_offset_ns(self.meta, "ft")
+        label = f"{L}: {t}"
+
+        def unbias(ts: np.ndarray, data: dict, label=label) -> dict:
+            w = data["data"]
+            finite = np.isfinite(w).all(axis=1)
+            if not finite.all():
+                raise EpisodeError(f"{label}: non-finite wrench at t={int(ts[np.argmin(finite)])} ns")
+            return {"data": w - bias}
+
         sink = _Sink(G, "wrench", {"data": (np.float64, (6,), None)},
                      {"units": "N, N·m", "frame": "F", "source": self._src(t), "interpolation": "linear",
                       "bias_removed": bias.tolist(),
                       "doc": "[fx, fy, fz, tx, ty, tz] the environment exerts on the tool, in F about F's origin"},
-                     B, f"{L}: {t}")
+                     B, label, rows=True, post=unbias)
 
-        def on_wrench(m, sink=sink, label=f"{L}: {t}"):
-            ts = stamp_ns(m.msg) + off_ft
-            w = wrench_from_msg(m.msg)
-            if not np.all(np.isfinite(w)):
-                raise EpisodeError(f"{label}: non-finite wrench at t={ts} ns")
-            sink.add(ts, data=w - bias)
+        def on_wrench(m, sink=sink):
+            f, tq = m.msg.wrench.force, m.msg.wrench.torque
+            sink.add_row(stamp_ns(m.msg) + off_ft, data=(f.x, f.y, f.z, tq.x, tq.y, tq.z))
 
         self._add("wrench", t, sink, on_wrench)
 
@@ -532,11 +670,11 @@ class _RobotIngest:
         if t in channels:
             sink = _Sink(G, "ee_command", {"data": (np.float64, (4, 4), None)},
                          {"units": "m", "frame": "W", "source": self._src(t), "interpolation": "slerp",
-                          "doc": "commanded X_WE"}, B, f"{L}: {t}")
+                          "doc": "commanded X_WE"}, B, f"{L}: {t}", rows=True, post=_pose_post(f"{L}: {t}"))
 
-            def on_command(m, sink=sink, label=f"{L}: {t}"):
-                ts = stamp_ns(m.msg) + off_robot
-                sink.add(ts, data=_pose_matrix(pose_from_msg(m.msg), label, ts))
+            def on_command(m, sink=sink):
+                p, q = m.msg.pose.position, m.msg.pose.orientation
+                sink.add_row(stamp_ns(m.msg) + off_robot, data=(p.x, p.y, p.z, q.x, q.y, q.z, q.w))
 
             self._add("ee_command", t, sink, on_command)
 
@@ -548,13 +686,16 @@ class _RobotIngest:
         t = topics["grasped"]
         if t in channels:
             sink = _Sink(G, "grasped", {"data": (np.bool_, (), None)},
-                         {"units": "", "frame": "", "source": self._src(t), "interpolation": "nearest"}, B, f"{L}: {t}")
-            self._add("grasped", t, sink, lambda m, s=sink: s.add(m.log_time_ns + off_grip, data=bool(m.msg.data)))
+                         {"units": "", "frame": "", "source": self._src(t), "interpolation": "nearest"}, B, f"{L}: {t}",
+                         rows=True)
+            self._add("grasped", t, sink, lambda m, s=sink: s.add_row(m.log_time_ns + off_grip, data=bool(m.msg.data)))
         t = topics["gripper_width"]
         if t in channels:
             sink = _Sink(G, "gripper_width", {"data": (np.float64, (), None)},
-                         {"units": "m", "frame": "", "source": self._src(t), "interpolation": "linear"}, B, f"{L}: {t}")
-            self._add("gripper_width", t, sink, lambda m, s=sink: s.add(m.log_time_ns + off_grip, data=float(m.msg.data)))
+                         {"units": "m", "frame": "", "source": self._src(t), "interpolation": "linear"}, B, f"{L}: {t}",
+                         rows=True)
+            self._add("gripper_width", t, sink,
+                      lambda m, s=sink: s.add_row(m.log_time_ns + off_grip, data=float(m.msg.data)))
 
         for name, kinds in sorted(self.cameras.items()):
             off = time_offset_ns(self.meta, f"camera_{name}")
@@ -590,7 +731,7 @@ class _RobotIngest:
             names = list(m.msg.name)
             if "names" not in state:
                 state["names"] = names
-                sink.g.attrs["names"] = names
+                self.writer.submit(lambda: sink.g.attrs.update({"names": names}))
             elif names != state["names"]:
                 raise EpisodeError(f"{label}: joint names changed at t={ts} ns")
             J = len(names)
@@ -714,6 +855,15 @@ class _RobotIngest:
             self.ctx.counts[f"gelsight_{side}"] = sink.finish()
 
     def run(self) -> None:
+        try:
+            self._run()
+            self.writer.wait()
+        except BaseException:
+            self.writer.close(discard=True)  # nothing writes into the group once this returns
+            raise
+        self.writer.close()
+
+    def _run(self) -> None:
         self.plan()
         self.setup_handlers()
         self.stream_log()
