@@ -1,4 +1,4 @@
-"""Ingest throughput: ``executor=local`` vs ``executor=ray`` vs bare MCAP decode.
+"""Ingest throughput: ``executor=local`` and ``executor=ray`` beside bare MCAP decode.
 
 The ingest stage (DESIGN.md, "The one-way flow") is the pipeline's widest
 pipe: every byte a lab records goes through it once. This benchmark writes one
@@ -7,12 +7,14 @@ files, measures
 
 1. **bare decode**: every message of every ``log.mcap`` iterated with
    ``mcap.reader.make_reader`` + ``mcap_ros2.decoder.DecoderFactory`` and
-   nothing else, in 1 process and in as many processes as ingest workers
-   (the baseline: the fastest any MCAP-based ingest could go in Python);
-2. **ingest, executor=local** (a process pool of ``WORKERS``);
+   nothing else, in 1 process and in ``WORKERS`` processes (the baseline: the
+   fastest any MCAP-based ingest could go in Python);
+2. **ingest, executor=local** with ``workers=1`` and ``workers=WORKERS``, each
+   beside the bare decode with as many processes (the two alternate within each
+   repeat, so that a burst of load from elsewhere hits both);
 3. **ingest, executor=ray** (an embedded Ray with ``WORKERS`` CPUs; Ray
    start-up and the first job that spawns its workers are timed apart and
-   excluded from throughput).
+   excluded from throughput), beside local ingest with ``WORKERS``.
 
 Ingest runs through the public job entry point
 (``contactkit.pipeline.jobs.run("ingest", [..., "stages=[ingest]"])``) into a
@@ -258,13 +260,13 @@ def _sig(x: float, digits: int = 3) -> float:
 def _row(what: str, includes: str, seconds: list[float], nbytes: int, per: str, n: int) -> dict:
     s = statistics.median(seconds)
     r = {"run": what, "includes": includes, "s": _sig(s), "MB/s": _sig(nbytes / 1e6 / s),
-         "msg/s": None, "episodes/s": None, "vs decode": None}
+         "msg/s": None, "episodes/s": None, "vs decode": None, "baseline": None}
     r[per] = _sig(n / s)
     return r
 
 
 _DECODE_INCLUDES = "read, zstd-decompress chunks, CDR-decode"
-_INGEST_INCLUDES = "hash inputs, decode, to SI and world frame, zarr writes (zstd), commit"
+_INGEST_INCLUDES = "hash inputs, decode, to SI and world frame, zarr writes, commit"
 
 
 def _ray_rows(raw: Path, workdir: Path, written: dict, in_bytes: int, repeats: int) -> tuple[dict, dict] | None:
@@ -325,48 +327,50 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
     log_bytes = sum(p.stat().st_size for p in logs)
     n_written = sum(sum(c.values()) for c in written.values())
 
-    # 1. bare decode, the baseline: 1 process, and as many as ingest has workers
-    rows = []
-    for procs in sorted({1, WORKERS}):
-        times = []
-        for _ in range(repeats):
-            sec, n, msg_bytes = bare_decode(logs, procs)
-            if n != n_written:
-                raise ContactkitError(f"bare decode read {n} messages, {n_written} were written")
-            times.append(sec)
-        rows.append(_row(f"bare decode, {procs} process{'es' * (procs > 1)}", _DECODE_INCLUDES, times,
-                         log_bytes, "msg/s", n_written))
-    decode_1p, decode_np = rows[0], rows[-1]
-
-    # 2. executor=local
-    times = []
+    # 1-2. bare decode (the baseline) and local ingest, 1 process beside 1, WORKERS beside WORKERS; within
+    # each repeat the decode runs just before the ingest it is the baseline of.
+    procs = sorted({1, WORKERS})
+    times: dict[str, list[float]] = {f"{k}{n}": [] for k in ("decode", "local") for n in procs}
     for i in range(repeats):
-        out = workdir / f"out_local_{i}"
-        res = ingest_once(raw, out, ["executor=local", f"workers={WORKERS}"], written)
-        times.append(res["wall_s"])
-        codecs, out_bytes = _zarr_codecs(out, episodes[0]), res["out_bytes"]
-        shutil.rmtree(out)
-    local = _row(f"ingest, executor=local workers={WORKERS}", _INGEST_INCLUDES, times, in_bytes,
-                 "episodes/s", len(episodes))
-    rows.append(local)
+        for n in procs:
+            sec, got, msg_bytes = bare_decode(logs, n)
+            if got != n_written:
+                raise ContactkitError(f"bare decode read {got} messages, {n_written} were written")
+            times[f"decode{n}"].append(sec)
+            out = workdir / f"out_local{n}_{i}"
+            res = ingest_once(raw, out, ["executor=local", f"workers={n}"], written)
+            times[f"local{n}"].append(res["wall_s"])
+            codecs, out_bytes = _zarr_codecs(out, episodes[0]), res["out_bytes"]
+            shutil.rmtree(out)
+    rows, decode, local = [], {}, {}
+    for n in procs:
+        decode[n] = _row(f"bare decode, {n} process{'es' * (n > 1)}", _DECODE_INCLUDES, times[f"decode{n}"],
+                         log_bytes, "msg/s", n_written)
+        local[n] = _row(f"ingest, executor=local workers={n}", _INGEST_INCLUDES, times[f"local{n}"], in_bytes,
+                        "episodes/s", len(episodes))
+        local[n]["vs decode"] = round(local[n]["MB/s"] / decode[n]["MB/s"], 2)
+        local[n]["baseline"] = decode[n]["run"]
+        rows += [decode[n], local[n]]
 
-    # 3. executor=ray
+    # 3. executor=ray, beside local ingest with as many workers
     ray_res = _ray_rows(raw, workdir, written, in_bytes, repeats) if ray else None
     if ray_res is not None:
-        rows.append(ray_res[0])
+        ray_row = ray_res[0]
+        ray_row["vs decode"] = round(ray_row["MB/s"] / decode[WORKERS]["MB/s"], 2)
+        ray_row["vs local"] = round(ray_row["MB/s"] / local[WORKERS]["MB/s"], 2)
+        ray_row["baseline"] = f"{decode[WORKERS]['run']}; {local[WORKERS]['run']}"
+        rows.append(ray_row)
 
-    base = decode_np["MB/s"]
-    for r in rows:
-        r["vs decode"] = round(r["MB/s"] / base, 2)
-    figures = {
-        "decode_1p_MBps": decode_1p["MB/s"], f"decode_{WORKERS}p_MBps": base, "decode_1p_msgps": decode_1p["msg/s"],
-        "local_MBps": local["MB/s"], "local_eps": local["episodes/s"], "local_vs_decode": local["vs decode"],
-    }
+    figures = {"decode_1p_MBps": decode[1]["MB/s"], f"decode_{WORKERS}p_MBps": decode[WORKERS]["MB/s"],
+               "decode_1p_msgps": decode[1]["msg/s"],
+               "local1_MBps": local[1]["MB/s"], "local1_vs_decode_1p": local[1]["vs decode"],
+               "local_MBps": local[WORKERS]["MB/s"], "local_eps": local[WORKERS]["episodes/s"],
+               "local_vs_decode": local[WORKERS]["vs decode"]}
     if ray_res is not None:
         ray_row, start = ray_res
         figures.update({"ray_MBps": ray_row["MB/s"], "ray_eps": ray_row["episodes/s"],
-                        "ray_vs_decode": ray_row["vs decode"], "ray_init_s": round(start["init_s"], 2),
-                        "ray_first_job_s": round(start["first_job_s"], 2)})
+                        "ray_vs_decode": ray_row["vs decode"], "ray_vs_local": ray_row["vs local"],
+                        "ray_init_s": round(start["init_s"], 2), "ray_first_job_s": round(start["first_job_s"], 2)})
         ray_note = (f"Ray start-up, excluded from its row: `ray.init(address=\"local\", num_cpus={WORKERS})` took "
                     f"{start['init_s']:.1f} s, then a first job on {WARMUP.episodes} tiny episodes "
                     f"(worker processes spawn and import contactkit) {start['first_job_s']:.1f} s.")
@@ -382,19 +386,23 @@ def measure(workdir: Path, spec: DataSpec, repeats: int = 1, ray: bool = True) -
         f"{msg_bytes / MB:.0f} MB of message payload in {log_bytes / MB:.0f} MB of logs."
     )
     protocol = (
-        f"**Protocol.** Rows run in the order shown, each the median of {repeats} run(s), on files in "
-        "the page cache. Each ingest run writes a fresh output directory, runs `stages=[ingest]` through "
-        "`contactkit.pipeline.jobs.run` (its wall time includes composing the job config and the driver "
-        "hashing the inputs; the worker hashes them again for provenance), and is checked complete, "
-        f"message counts included, before its time counts. The store came to {out_bytes / MB:.0f} MB "
-        f"(image arrays: {codecs}). MB = 10^6 bytes of raw input on disk. OMP_NUM_THREADS is "
+        f"**Protocol.** Each figure is the median of {repeats} run(s), on files in the page cache. Within "
+        "each repeat the bare decode with 1 process runs, then local ingest with `workers=1`, then the "
+        f"decode with {WORKERS} processes and ingest with `workers={WORKERS}`; the Ray runs come last (the "
+        "local executor forks, which must happen before Ray's threads exist in this process). Each ingest "
+        "run writes a fresh output directory, runs `stages=[ingest]` through `contactkit.pipeline.jobs.run` "
+        "(its wall time includes composing the job config, the driver hashing the inputs once, which the "
+        "workers reuse for provenance, and the commit records), and is checked complete, message counts "
+        f"included, before its time counts. The store came to {out_bytes / MB:.0f} MB (image arrays: "
+        f"{codecs}). MB = 10^6 bytes of raw input on disk. OMP_NUM_THREADS is "
         f"{os.environ.get('OMP_NUM_THREADS', 'unset')} in the driver and local workers; Ray sets it "
         "to 1 in its workers."
     )
     baseline = (
-        f"**Baseline.** `vs decode` divides by the {WORKERS}-process bare decode (the parallelism of "
-        "ingest): the official MCAP reader and ROS 2 decoder doing nothing with the messages, the "
-        f"fastest a Python MCAP ingest could go. {ray_note}"
+        "**Baseline.** `vs decode` divides each ingest row by the bare decode with as many processes "
+        "(`baseline` names it): the official MCAP reader and ROS 2 decoder doing nothing with the "
+        "messages, the fastest a Python MCAP ingest could go. Ray's `vs local` divides by local ingest "
+        f"with `workers={WORKERS}` in the same run. {ray_note}"
     )
     notes = "\n\n".join([data, protocol, baseline])
     return {"table": rows, "notes": notes, "figures": figures}

@@ -56,20 +56,26 @@ def test_measure_tiny_gives_consistent_rows(tmp_path, ray):
     # With Ray it takes 15-40 s here (ray.init alone 8-20 s on 2 loaded cores): slow.
     res = bench_ingest.measure(tmp_path, TINY, repeats=1, ray=ray)
     bench_run.check_result("ingest", res)
-    runs = [r["run"] for r in res["table"]]
-    assert runs[0].startswith("bare decode, 1") and runs[1].startswith("bare decode, 2")
-    assert any("executor=local" in r for r in runs)
-    assert any("executor=ray" in r for r in runs) == ray
+    rows = {r["run"]: r for r in res["table"]}
+    # ingest with 1 worker beside decode with 1 process, 2 beside 2, Ray last
+    assert list(rows)[:4] == ["bare decode, 1 process", "ingest, executor=local workers=1",
+                              "bare decode, 2 processes", "ingest, executor=local workers=2"]
+    assert any("executor=ray" in r for r in rows) == ray
     for r in res["table"]:
         assert r["s"] > 0 and r["MB/s"] > 0
         assert (r["msg/s"] is None) != (r["episodes/s"] is None)
-    base = res["table"][1]["MB/s"]
-    local = next(r for r in res["table"] if "executor=local" in r["run"])
-    assert local["vs decode"] == pytest.approx(local["MB/s"] / base, abs=0.01)
+    for n, decode in ((1, "bare decode, 1 process"), (2, "bare decode, 2 processes")):
+        local = rows[f"ingest, executor=local workers={n}"]
+        assert local["baseline"] == decode
+        assert local["vs decode"] == pytest.approx(local["MB/s"] / rows[decode]["MB/s"], abs=0.01)
     f = res["figures"]
-    assert f["local_eps"] == local["episodes/s"]
+    assert f["local_eps"] == rows["ingest, executor=local workers=2"]["episodes/s"]
+    assert f["local1_vs_decode_1p"] == rows["ingest, executor=local workers=1"]["vs decode"]
     assert "Baseline" in res["notes"]
     if ray:
+        ray_row = next(r for name, r in rows.items() if "executor=ray" in name)
+        local = rows["ingest, executor=local workers=2"]
+        assert ray_row["vs local"] == pytest.approx(ray_row["MB/s"] / local["MB/s"], abs=0.01)
         assert f["ray_init_s"] > 0 and f["ray_first_job_s"] > 0 and "ray.init" in res["notes"]
 
 

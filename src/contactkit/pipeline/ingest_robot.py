@@ -75,14 +75,18 @@ class _Writer:
     """One thread that runs the store's appends in the order they were submitted, beside the decoding.
 
     zarr's synchronous calls hand every operation to its event-loop thread and wait; here the decoding
-    goes on while a batch is compressed and written. An exception in a write is raised again by the
-    next :meth:`submit` or :meth:`wait` (and later writes are skipped).
+    goes on while a batch is compressed and written. At most ``cap`` bytes of submitted batches wait or
+    are being written: :meth:`submit` blocks until there is room. An exception in a write is raised again
+    by the next :meth:`submit` or :meth:`wait` (and later writes are skipped).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, cap: int) -> None:
         import queue
         import threading
 
+        self.cap = cap
+        self.inflight = 0  # bytes submitted and not yet written
+        self._room = threading.Condition()
         self._q: Any = queue.Queue()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="contactkit-ingest-writer", daemon=True)
@@ -90,7 +94,7 @@ class _Writer:
 
     def _run(self) -> None:
         while True:
-            fn = self._q.get()
+            fn, nbytes = self._q.get()
             try:
                 if fn is None:
                     return
@@ -99,15 +103,24 @@ class _Writer:
             except BaseException as exc:  # noqa: BLE001 - raised again in the ingesting thread
                 self._error = exc
             finally:
+                with self._room:
+                    self.inflight -= nbytes
+                    self._room.notify_all()
                 self._q.task_done()
 
     def _check(self) -> None:
         if self._error is not None:
             raise self._error
 
-    def submit(self, fn: Callable[[], None]) -> None:
+    def submit(self, fn: Callable[[], None], nbytes: int = 0) -> None:
+        """Queue ``fn`` (a write of ``nbytes`` held until it is done), once the bytes in flight leave room."""
         self._check()
-        self._q.put(fn)
+        with self._room:
+            while self.inflight and self.inflight + nbytes > self.cap and self._error is None:
+                self._room.wait()
+            self.inflight += nbytes
+        self._check()
+        self._q.put((fn, nbytes))
 
     def wait(self) -> None:
         """Until every submitted write is done."""
@@ -118,16 +131,18 @@ class _Writer:
         """Stop the thread once the writes submitted are done (``discard``: skip those not started)."""
         if discard and self._error is None:
             self._error = EpisodeError("ingest stopped")
-        self._q.put(None)
+        self._q.put((None, 0))
         self._thread.join()
 
 
 class _Budget:
     """Bytes held over all holders and sinks: at most ``limit``, half buffered, half being written.
 
-    Past half the limit: the previous batch's writes are waited for, then every holder (clouds waiting
-    for a pose), then every sink, flushes to the writer. A sink flushes whole chunks and keeps the rest
-    (less than a chunk); if what is kept is still over a quarter of the limit, everything goes out."""
+    Past half the limit every holder (clouds waiting for a pose), then every sink, flushes to the
+    writer (which holds at most the other half). A sink flushes whole chunks and keeps the rest (less
+    than a chunk); if what is kept is still over a quarter of the limit, everything goes out. Image and
+    cloud sinks also flush on their own each time they hold :data:`_EAGER_BYTES` of whole chunks, so
+    writing keeps pace with decoding."""
 
     def __init__(self, limit: int, writer: _Writer) -> None:
         self.limit = limit
@@ -147,7 +162,6 @@ class _Budget:
                 self._flushing = False
 
     def _flush(self) -> None:
-        self.writer.wait()  # the batch being written is let go before the next one is made
         for holder in self.holders:
             holder.flush()
         for sink in self.sinks:
@@ -157,6 +171,23 @@ class _Budget:
             for sink in self.sinks:
                 sink.flush(whole=True)
             self.used = 0
+
+
+#: bytes of whole chunks at which an image or cloud sink hands them to the writer without waiting for the budget
+_EAGER_BYTES = 16 << 20
+
+
+def _submit(sink, batch: list) -> None:
+    """Hand ``batch`` [(array name, dtype, item shape, chunk rows, rows to append or None)] of ``sink`` to
+    the writer: each array is created on its first batch, then appended to."""
+
+    def write() -> None:
+        for k, dtype, shape, rows, data in batch:
+            arr = sink._array(k, dtype, shape, rows)
+            if data is not None:
+                arr.append(data, axis=0)
+
+    sink.budget.writer.submit(write, sum(b[-1].nbytes for b in batch if b[-1] is not None))
 
 
 def _create_group(parent, name: str, attrs: dict):
@@ -223,6 +254,10 @@ class _Sink:
         self.t.append(t_ns)
         self.count += 1
         self.buffered += nbytes
+        if self.align > 1 and self.buffered >= _EAGER_BYTES and len(self.t) >= self.align:
+            self.budget.used -= self.buffered - nbytes  # this sink's share, recounted after the flush
+            self.flush()
+            self.budget.used += self.buffered - nbytes
         self.budget.add(nbytes)
 
     def add_row(self, t_ns: int, **items) -> None:
@@ -278,14 +313,7 @@ class _Sink:
             self.buffered = self.row_bytes * len(self.t)
         else:
             self.buffered = sum(v.nbytes for b in self.buf.values() for v in b) + 8 * len(self.t)
-
-        def write(batch=batch):
-            for k, dtype, shape, rows, data in batch:
-                arr = self._array(k, dtype, shape, rows)
-                if data is not None:
-                    arr.append(data, axis=0)
-
-        self.budget.writer.submit(write)
+        _submit(self, batch)
 
     def finish(self) -> int:
         self.flush(final=True)
@@ -332,6 +360,10 @@ class _RaggedSink:
         self.dropped += int(dropped)
         nbytes = 8 + sum(a[-1].nbytes for a in self.buf.values() if a)
         self.buffered += nbytes
+        if self.buffered >= _EAGER_BYTES + 12 * _POINTS_CHUNK:
+            self.budget.used -= self.buffered - nbytes  # this sink's share, recounted after the flush
+            self.flush()
+            self.budget.used += self.buffered - nbytes
         self.budget.add(nbytes)
 
     def _array(self, name: str, dtype, item_shape: tuple, rows: int):
@@ -340,8 +372,12 @@ class _RaggedSink:
                                                     dtype=dtype, config=_ARRAY_CONFIG)
         return self.arrays[name]
 
-    def flush(self, final: bool = False, whole: bool = True) -> None:
-        if not self.t and not (final and not self.created):
+    def flush(self, final: bool = False, whole: bool = False) -> None:
+        # Every stamp goes out; point rows go out in whole chunks before the end (unless ``whole``), the
+        # rest (less than a chunk) kept as one array.
+        rows = sum(len(a) for a in self.buf["points"])
+        n = rows if final or whole else rows // _POINTS_CHUNK * _POINTS_CHUNK
+        if not self.t and not n and not (final and not self.created):
             return
         self.created = True
         batch = [("t", np.int64, (), _T_CHUNK, np.asarray(self.t, dtype=np.int64))]
@@ -349,18 +385,12 @@ class _RaggedSink:
         for k, dtype in dtypes.items():
             if k != "points" and not (self.has or {}).get(k):
                 continue
-            batch.append((k, dtype, (3,), _POINTS_CHUNK, np.concatenate(self.buf[k], axis=0) if self.buf[k] else None))
-            self.buf[k] = []
+            data = np.concatenate(self.buf[k], axis=0) if self.buf[k] else None
+            self.buf[k] = [] if data is None or n == rows else [data[n:]]
+            batch.append((k, dtype, (3,), _POINTS_CHUNK, None if data is None else data[:n]))
         self.t = []
-        self.buffered = 0
-
-        def write(batch=batch):
-            for k, dtype, shape, rows, data in batch:
-                arr = self._array(k, dtype, shape, rows)
-                if data is not None:
-                    arr.append(data, axis=0)
-
-        self.budget.writer.submit(write)
+        self.buffered = sum(a.nbytes for b in self.buf.values() for a in b)
+        _submit(self, batch)
 
     def finish(self) -> int:
         self.flush(final=True)
@@ -372,7 +402,7 @@ class _RaggedSink:
                                 dtype=np.int64, config=_ARRAY_CONFIG)[:] = off
             self.g.attrs["dropped_nonfinite"] = dropped
 
-        self.budget.writer.submit(write)
+        self.budget.writer.submit(write, off.nbytes)
         return len(self.offsets) - 1
 
 
@@ -402,22 +432,24 @@ class _Poses:
         """Whether X_WE at ``t_ns`` is final: a later pose has been read (or none will come)."""
         return self.complete or (len(self.t) >= 2 and self.t[-1] > t_ns)
 
-    def at(self, t_ns: int, label: str) -> np.ndarray:
-        """X_WE at ``t_ns`` (only once :meth:`known_at`): the two poses around it interpolated, as
-        ``interpolate_poses`` over the whole stream gives it; clamped to the end poses within
-        ``pose_tolerance_ms``, an EpisodeError beyond."""
+    def at(self, ts: list[int], label: str) -> np.ndarray:
+        """X_WE (len(ts), 4, 4) at increasing stamps ``ts`` (each :meth:`known_at`): the poses around each
+        interpolated, as ``interpolate_poses`` over the whole stream gives them; clamped to the end poses
+        within ``pose_tolerance_ms``, an EpisodeError beyond."""
         t = self.t
-        if t_ns < t[0] - self.tol or (self.complete and t_ns > t[-1] + self.tol):
-            raise EpisodeError(
-                f"{label}: cloud at t={t_ns} ns is outside the ee_pose time range "
-                f"[{t[0]}, {t[-1]}] ns by more than {self.tol} ns"
-            )
+        for t_ns in (ts[0], ts[-1]):
+            if t_ns < t[0] - self.tol or (self.complete and t_ns > t[-1] + self.tol):
+                raise EpisodeError(
+                    f"{label}: cloud at t={t_ns} ns is outside the ee_pose time range "
+                    f"[{t[0]}, {t[-1]}] ns by more than {self.tol} ns"
+                )
         if len(t) == 1:
-            return self._X(slice(0, 1))[0]
-        i1 = min(max(bisect.bisect_right(t, t_ns), 1), len(t) - 1)
-        pair = slice(i1 - 1, i1 + 1)
-        return interpolate_poses(np.asarray(t[pair], dtype=np.int64), self._X(pair),
-                                 np.array([t_ns], dtype=np.int64))[0]
+            return np.repeat(self._X(slice(0, 1)), len(ts), axis=0)
+        # only the poses from the one before the first stamp to the one after the last
+        lo = min(max(bisect.bisect_right(t, ts[0]), 1), len(t) - 1) - 1
+        hi = min(max(bisect.bisect_right(t, ts[-1]), 1), len(t) - 1) + 1
+        return interpolate_poses(np.asarray(t[lo:hi], dtype=np.int64), self._X(slice(lo, hi)),
+                                 np.asarray(ts, dtype=np.int64))
 
 
 def _pose_post(label: str) -> Callable[[np.ndarray, dict], dict]:
@@ -439,24 +471,34 @@ class _WristClouds:
         self.deferred: list[tuple[int, int]] = []  # (cloud index in the sink, t) stored in the camera frame
         budget.holders.append(self)
 
+    #: clouds whose pose is known are moved this many at a time (one pose interpolation for them all)
+    BATCH = 8
+
     def add(self, t_ns: int, p_C: np.ndarray, dropped: int) -> None:
         last = self.waiting[-1][0] if self.waiting else self.sink.last_t
         if last is not None and t_ns <= last:
             raise EpisodeError(f"{self.label}: timestamps are not strictly increasing ({last} then {t_ns} ns)")
         self.waiting.append((t_ns, p_C, dropped))
-        self.release()
-        if self.waiting:
-            self.budget.add(p_C.nbytes)
+        self.budget.add(p_C.nbytes)
 
-    def release(self) -> None:
-        """Move to world and store the waiting clouds whose pose is now known (in order)."""
-        while self.waiting and self.poses.known_at(self.waiting[0][0]):
-            t, p_C, dropped = self.waiting.popleft()
-            X = self.poses.at(t, self.label) @ self.X_EC
-            self.sink.add(t, transform_points(X, p_C), dropped=dropped)
+    def release(self, batch: int = 1) -> None:
+        """Move to world and store the waiting clouds whose pose is known (in order), once at least
+        ``batch`` of them are."""
+        poses, waiting = self.poses, self.waiting
+        if len(waiting) < batch or not poses.known_at(waiting[min(batch, len(waiting)) - 1][0]):
+            return
+        n = 0
+        while n < len(waiting) and poses.known_at(waiting[n][0]):
+            n += 1
+        ready = [waiting.popleft() for _ in range(n)]
+        Xs = poses.at([t for t, _, _ in ready], self.label)
+        for (t, p_C, dropped), X in zip(ready, Xs):
+            self.sink.add(t, transform_points(X @ self.X_EC, p_C), dropped=dropped)
 
     def flush(self) -> None:
-        """Budget: store the waiting clouds in the camera frame, to be moved in :meth:`finish`."""
+        """Budget: move the clouds whose pose is known; store the others in the camera frame, to be moved
+        in :meth:`finish`."""
+        self.release()
         while self.waiting:
             t, p_C, dropped = self.waiting.popleft()
             self.deferred.append((len(self.sink.offsets) - 1, t))
@@ -486,7 +528,7 @@ class _WristClouds:
             p = points[lo:hi]
             for k, t in run:
                 a, b = off[k] - lo, off[k + 1] - lo
-                p[a:b] = transform_points(self.poses.at(t, self.label) @ self.X_EC, p[a:b])
+                p[a:b] = transform_points(self.poses.at([t], self.label)[0] @ self.X_EC, p[a:b])
             points[lo:hi] = p
 
 
@@ -551,8 +593,9 @@ class _RobotIngest:
         self.meta = ctx.meta
         self.cal = ctx.meta["calibration"]
         self.log = McapLog(ctx.raw_dir, ctx.budget)
-        self.writer = _Writer()
-        self.budget = _Budget(int(ctx.config["image_batch_mb"] * (1 << 20)), self.writer)
+        limit = int(ctx.config["image_batch_mb"] * (1 << 20))
+        self.writer = _Writer(limit // 2)
+        self.budget = _Budget(limit, self.writer)
         self.sinks: dict[str, Any] = {}  # store group -> sink, for streams from the log
         self.handlers: dict[str, Callable[[LogMessage], None]] = {}  # topic -> handler
         self.image_sources: dict[str, str] = {}  # store group -> topic, to refuse two sources
@@ -629,7 +672,7 @@ class _RobotIngest:
             sink.add_row(t, data=v)  # checks that stamps increase
             poses.add(t, v)
             for clouds in wrist:
-                clouds.release()
+                clouds.release(_WristClouds.BATCH)
 
         self._add("ee_pose", topic, sink, on_pose)
 
