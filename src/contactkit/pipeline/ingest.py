@@ -248,9 +248,9 @@ def ingest_episode(raw_dir: Path, dest: Path, config: dict,
     }
     if dest.exists():
         raise ContactkitError(f"{dest} already exists; ingest writes a fresh group")
-    group = zarr.open_group(dest, mode="w-", zarr_format=3)
+    group = zarr.open_group(dest, mode="w-", zarr_format=3, attributes={
+        "schema_version": SCHEMA_VERSION, "episode": meta, "provenance": provenance})
     try:
-        group.attrs.update({"schema_version": SCHEMA_VERSION, "episode": meta, "provenance": provenance})
         ctx = IngestContext(raw_dir, meta, group, cfg, budget)
         fn(ctx)
     except BaseException:

@@ -248,6 +248,28 @@ def _safe_loader(label: str, budget: ReadBudget):
     return Loader
 
 
+def _check_events(events, label: str, budget: ReadBudget) -> None:
+    """The rules of :func:`_safe_loader` on a stream of parser events: no anchors or aliases, at most
+    ``max_yaml_nodes`` nodes, nesting at most ``max_yaml_depth`` deep (a scalar counts one level)."""
+    from yaml.events import AliasEvent, CollectionEndEvent, CollectionStartEvent, ScalarEvent
+
+    nodes = depth = 0
+    for event in events:
+        if isinstance(event, (ScalarEvent, CollectionStartEvent, AliasEvent)):
+            if isinstance(event, AliasEvent) or event.anchor is not None:
+                line = event.start_mark.line + 1 if event.start_mark is not None else "?"
+                raise EpisodeError(f"{label}: YAML anchors and aliases are not allowed (line {line})")
+            nodes += 1
+            if nodes > budget.max_yaml_nodes:
+                raise EpisodeError(f"{label}: more than {budget.max_yaml_nodes} YAML nodes (max_yaml_nodes)")
+            if depth + 1 > budget.max_yaml_depth:
+                raise EpisodeError(f"{label}: YAML nested deeper than {budget.max_yaml_depth} (max_yaml_depth)")
+            if isinstance(event, CollectionStartEvent):
+                depth += 1
+        elif isinstance(event, CollectionEndEvent):
+            depth -= 1
+
+
 def load_yaml(text: "str | bytes", label: str, budget: ReadBudget | None = None) -> Any:
     """Parse one YAML document from an input: safe tags only, no anchors/aliases, capped size.
 
@@ -268,6 +290,16 @@ def load_yaml(text: "str | bytes", label: str, budget: ReadBudget | None = None)
     if len(text) > budget.max_yaml_kb * 1024:
         raise EpisodeError(f"{label}: {_size(len(text))} of YAML is over the read budget's "
                            f"{_size(budget.max_yaml_kb * 1024)} (max_yaml_kb)")
+    if getattr(yaml, "__with_libyaml__", False):
+        # libyaml: the events are checked first (the same rules as the Python loader's below), then the
+        # document is composed in C, about ten times faster (an episode.yaml: 2 ms rather than 20)
+        try:
+            _check_events(yaml.parse(text, Loader=yaml.CSafeLoader), label, budget)
+            return yaml.load(text, Loader=yaml.CSafeLoader)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}" if mark is not None else ""
+            raise EpisodeError(f"{label}: not valid YAML{where}") from exc
     loader = _safe_loader(label, budget)(text)
     try:
         return loader.get_single_data()
