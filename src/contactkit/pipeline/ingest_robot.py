@@ -31,7 +31,7 @@ from contactkit.geometry.transforms import (
     transform_points,
     transform_vectors,
 )
-from contactkit.pipeline.ingest import IngestContext, register_ingester
+from contactkit.pipeline.ingest import IMAGE_CODECS, IngestContext, register_ingester
 from contactkit.pipeline.sources.gelsight import iter_video_frames, read_frame_times
 from contactkit.pipeline.sources.mcap_log import (
     LogMessage,
@@ -933,13 +933,25 @@ def ingest_robot(ctx: IngestContext) -> None:
 
 
 def warm_up() -> None:
-    """Import the readers and writers an episode needs and build the ROS 2 type store (about a second):
-    called once in the driver before the local executor forks its children, which then inherit them
-    instead of paying it per episode."""
+    """Import the readers and writers an episode needs, build the ROS 2 type store with the decoders of
+    the message types a robot log holds, and write one tiny array with each codec into memory (zarr
+    loads its codecs on first use): about a second, paid once in the driver before the local executor
+    forks its children, which inherit it all instead of paying it per episode."""
     import mcap.reader  # noqa: F401
+    import zarr
     import zarr.codecs  # noqa: F401
+    from zarr.storage import MemoryStore
 
     from contactkit.pipeline.sources.mcap_log import _typestore
 
-    _typestore()
+    store = _typestore()
+    for msgtype in {*_STREAM_TYPES.values(), *_IMAGE_TYPES.values(), "sensor_msgs/msg/CompressedImage"}:
+        store.get_msgdef(msgtype)  # generates its CDR decoder
+    group = zarr.open_group(MemoryStore(), mode="w", zarr_format=3, attributes={"warm": True})
+    for i, codec in enumerate(IMAGE_CODECS):
+        for dtype in (np.uint8, np.float32):
+            arr = group.create_array(f"a{i}{np.dtype(dtype).char}", shape=(0, 2), chunks=(2, 2), dtype=dtype,
+                                     compressors=image_compressors(codec, dtype), config=_ARRAY_CONFIG)
+            arr.append(np.zeros((2, 2), dtype=dtype), axis=0)
+    group.create_array("t", shape=(2,), chunks=(2,), dtype=np.int64, config=_ARRAY_CONFIG)[:] = 0
 

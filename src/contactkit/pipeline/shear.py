@@ -327,7 +327,9 @@ def shear_episode(episode_group: Any, dest: Path, side: str, config: Mapping[str
             start += len(block)
             buf = []
 
-    frames = (data[k] for k in range(len(t)))
+    # frame by frame, read a chunk at a time (image streams hold several frames a chunk)
+    step = max(1, int(data.chunks[0]))
+    frames = (frame for lo in range(0, len(t), step) for frame in data[lo:min(lo + step, len(t))])
     for s in iter_shear(frames, states, cfg, label):
         buf.append(s)
         if len(buf) == 256:

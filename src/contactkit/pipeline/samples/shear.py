@@ -14,6 +14,21 @@ from contactkit.errors import ContactkitError, EpisodeError
 __all__ = ["build_shear_samples"]
 
 
+class _Frames:
+    """Frames of an image stream's ``data``, read a chunk at a time and the last chunk kept: the
+    builder reads frames at increasing stamps, so each chunk (several frames) is decoded once."""
+
+    def __init__(self, data: Any) -> None:
+        self.data, self.step = data, max(1, int(data.chunks[0]))
+        self.lo, self.block = -1, None
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        lo = int(k) // self.step * self.step
+        if lo != self.lo:
+            self.lo, self.block = lo, self.data[lo:lo + self.step]
+        return self.block[int(k) - lo]
+
+
 def _stream(group: Any, name: str) -> Any:
     if name not in group:
         raise EpisodeError(f"episode store: stream {name!r} is missing (needed by dataset kind shear)")
@@ -70,6 +85,8 @@ def build_shear_samples(group: Any, labels: Any, config: Mapping[str, Any]) -> I
     view_t = {slot: np.asarray(views[slot]["t"][...], np.int64) for slot in VIEW_SLOTS}
     tact = {side: _stream(group, f"gelsight_{side}") for side in SIDES}
     tact_t = {side: np.asarray(tact[side]["t"][...], np.int64) for side in SIDES}
+    view_frames = {slot: _Frames(views[slot]["data"]) for slot in VIEW_SLOTS}
+    tact_frames = {side: _Frames(tact[side]["data"]) for side in SIDES}
     shear = {}
     for side in SIDES:
         name = f"shear_{side}"
@@ -116,12 +133,12 @@ def build_shear_samples(group: Any, labels: Any, config: Mapping[str, Any]) -> I
         shears = {side: shear[side][tidx[side]] for side in SIDES}
         sample: dict[str, Any] = {"t_ns": np.int64(t)}
         for slot in VIEW_SLOTS:
-            img = np.asarray(views[slot]["data"][idx[slot]], np.uint8)
+            img = np.array(view_frames[slot][idx[slot]], np.uint8)  # a copy: annotating draws on it
             if cfg.annotate:
                 img = annotate_view(img, cams[slot], X_s[k], float(w_s[k]), shears, sensors, cfg.p95_px, draw)
             sample[f"image_{slot}"] = np.ascontiguousarray(img)
         for side in SIDES:
-            sample[f"tactile_{side}"] = np.asarray(tact[side]["data"][tidx[side]], np.uint8)
+            sample[f"tactile_{side}"] = np.array(tact_frames[side][tidx[side]], np.uint8)
             sample[f"shear_{side}"] = np.ascontiguousarray(shears[side], np.float32)
         sample["joint_position"] = q_s[k].astype(np.float32)
         sample["gripper_width"] = np.float32(w_s[k])
