@@ -954,4 +954,25 @@ def warm_up() -> None:
                                      compressors=image_compressors(codec, dtype), config=_ARRAY_CONFIG)
             arr.append(np.zeros((2, 2), dtype=dtype), axis=0)
     group.create_array("t", shape=(2,), chunks=(2,), dtype=np.int64, config=_ARRAY_CONFIG)[:] = 0
+    _keep_freed_memory()
+
+
+def _keep_freed_memory() -> None:
+    """With glibc: buffers up to 16 MiB (decompressed chunks, frames, batches) come from the heap and up to
+    32 MiB freed stays there, instead of each large buffer being a fresh mmap the kernel zeroes and faults
+    in. A forked child inherits the setting; without it, a child ingesting its one episode paid that on
+    every buffer (its parent's malloc had adapted, the child's start had not): about 0.5 s an episode of
+    the ingest benchmark. Elsewhere, nothing."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or os.uname().sysname != "Linux":
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        libc.mallopt(-3, 16 << 20)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 32 << 20)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        return
 
