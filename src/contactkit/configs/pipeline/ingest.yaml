@@ -13,7 +13,7 @@ out: ???              # output root (docs/data-layout.md)
 stages: [ingest, samples, pack]
 
 ingest:
-  image_batch_mb: 64  # images/clouds are appended to zarr in batches of at most this size
+  image_batch_mb: 64  # MiB of images/clouds held at most: half buffered, half being appended to zarr
 
 samples:
   kind: ft_pose       # dataset kind (contactkit.datasets.kinds)
