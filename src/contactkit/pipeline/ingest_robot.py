@@ -691,18 +691,11 @@ class _RobotIngest:
         off_ft = time_offset_ns(self.meta, "ft")
         label = f"{L}: {t}"
 
-        def unbias(ts: np.ndarray, data: dict, label=label) -> dict:
-            w = data["data"]
-            finite = np.isfinite(w).all(axis=1)
-            if not finite.all():
-                raise EpisodeError(f"{label}: non-finite wrench at t={int(ts[np.argmin(finite)])} ns")
-            return {"data": w - bias}
-
         sink = _Sink(G, "wrench", {"data": (np.float64, (6,), None)},
                      {"units": "N, N·m", "frame": "F", "source": self._src(t), "interpolation": "linear",
                       "bias_removed": bias.tolist(),
                       "doc": "[fx, fy, fz, tx, ty, tz] the environment exerts on the tool, in F about F's origin"},
-                     B, label, rows=True, post=unbias)
+                     B, label, rows=True, post=_unbiased(bias, label))
 
         def on_wrench(m, sink=sink):
             f, tq = m.msg.wrench.force, m.msg.wrench.torque
@@ -717,19 +710,17 @@ class _RobotIngest:
                 raise EpisodeError(f"{L}: {t} has no calibration.ft_env entry in episode.yaml")
             bias_env = np.asarray(fe["bias"], dtype=np.float64)
             off_env = time_offset_ns(self.meta, "ft_env")
+            env_label = f"{L}: {t}"
             sink = _Sink(G, "ft_env_wrench", {"data": (np.float64, (6,), None)},
                          {"units": "N, N·m", "frame": "A", "source": self._src(t), "interpolation": "linear",
                           "bias_removed": bias_env.tolist(),
                           "doc": "[fx, fy, fz, tx, ty, tz] the outside exerts on the body mounted on the "
                                  "environment F/T sensor, in A about A's origin"},
-                         B, f"{L}: {t}")
+                         B, env_label, rows=True, post=_unbiased(bias_env, env_label))
 
-            def on_env_wrench(m, sink=sink, label=f"{L}: {t}"):
-                ts = stamp_ns(m.msg) + off_env
-                w = wrench_from_msg(m.msg)
-                if not np.all(np.isfinite(w)):
-                    raise EpisodeError(f"{label}: non-finite wrench at t={ts} ns")
-                sink.add(ts, data=w - bias_env)
+            def on_env_wrench(m, sink=sink):
+                f, tq = m.msg.wrench.force, m.msg.wrench.torque
+                sink.add_row(stamp_ns(m.msg) + off_env, data=(f.x, f.y, f.z, tq.x, tq.y, tq.z))
 
             self._add("ft_env_wrench", t, sink, on_env_wrench)
 
@@ -969,6 +960,19 @@ class _RobotIngest:
             raise EpisodeError(f"{self.log.label}: required stream wrench ({self.meta['topics']['wrench']}) has no messages")
         self.scans()
         self.gelsight_videos()
+
+
+def _unbiased(bias: np.ndarray, label: str):
+    """A row sink's ``post`` for a wrench stream: refuse a non-finite row (naming its stamp), remove the bias."""
+
+    def post(ts: np.ndarray, data: dict) -> dict:
+        w = data["data"]
+        finite = np.isfinite(w).all(axis=1)
+        if not finite.all():
+            raise EpisodeError(f"{label}: non-finite wrench at t={int(ts[np.argmin(finite)])} ns")
+        return {"data": w - bias}
+
+    return post
 
 
 @register_ingester("robot")
