@@ -32,12 +32,15 @@ MAX_CELLS = 1 << 28
 
 # The 8 corners of a cell, as (di, dj, dk).
 _CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], np.int64)
+SMALL_QUERY = 8  # up to this many points a query runs in plain Python (numpy's per-call cost dominates)
 
 
 class GridSDF:
     """A signed-distance grid. origin (3,) m: the node (0, 0, 0); spacing m; values (nx, ny, nz) m.
 
-    ``query(points)`` returns (sdf (N,), gradient (N, 3)) in the grid's frame.
+    ``query(points)`` returns (sdf (N,), gradient (N, 3)) in the grid's frame; ``query_T`` the
+    same with the gradient as (3, N) rows, ``value(points)`` (or calling the grid) the SDF alone,
+    ``point(x, y, z)`` one point as plain floats.
     """
 
     def __init__(self, origin, spacing: float, values, source: str = ""):
@@ -56,9 +59,20 @@ class GridSDF:
         self.shape = np.array(values.shape, np.int64)
         self.lo = origin
         self.hi = origin + spacing * (self.shape - 1)
+        # Precomputed for the queries: grid coordinates u = p / spacing - origin / spacing, the flat
+        # values with their strides and corner offsets, and plain-Python copies for one-point queries.
         self._flat = values.ravel()
-        self._strides = np.array([values.shape[1] * values.shape[2], values.shape[2], 1], np.int64)
-        self._corner_offsets = _CORNERS @ self._strides  # (8,)
+        self._inv = 1.0 / spacing
+        self._origin_u = origin * self._inv
+        self._top = (self.shape - 1).astype(np.float64)
+        self._imax = (self.shape - 2).astype(np.intp)
+        self._strides = np.array([values.shape[1] * values.shape[2], values.shape[2], 1], np.intp)
+        self._corner_offsets = (_CORNERS @ self._strides).astype(np.intp)[:, None]  # (8, 1)
+        self._mv = memoryview(self._flat)
+        self._inv_o = (self._inv, *self._origin_u.tolist())
+        self._top_list, self._imax_list = self._top.tolist(), self._imax.tolist()
+        self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
+        self._stride_list = self._strides[:2].tolist()
 
     # -- building ---------------------------------------------------------------------------------
 
@@ -92,45 +106,143 @@ class GridSDF:
         return cls.from_function(mesh.signed_distance, lo, hi, spacing, source=source)
 
     # -- queries ------------------------------------------------------------------------------------
+    #
+    # The estimator calls these thousands of times per update, mostly on a few hundred points, so
+    # the cost is the number of numpy calls rather than arithmetic: the paths below keep it small
+    # (about 25 calls for a value and gradient), work on (3, N) rows, and answer up to
+    # SMALL_QUERY points in plain Python (an h3 contact point is one).
 
     def query(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Trilinear SDF (N,) and its exact gradient (N, 3) at points (N, 3) in the grid frame."""
-        p = np.asarray(points, np.float64).reshape(-1, 3)
-        u = (p - self.origin) * (1.0 / self.spacing)
-        top = self.shape - 1
-        inside = bool(u.min() >= 0) and bool((u <= top).all())
-        if not inside:  # clamp to the box; the distance to it is added below
-            u = np.clip(u, 0, top)
-            out = p - np.clip(p, self.lo, self.hi)
-        i = np.minimum(u.astype(np.int64), self.shape - 2)  # u >= 0: the cast floors
+        val, grad_T = self.query_T(points)
+        return val, grad_T.T
+
+    def query_T(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`query` with the gradient as (3, N) rows (the layout the factors' Jacobians use)."""
+        p = _as_points(points)
+        if len(p) <= SMALL_QUERY:
+            out = np.array([self.point(*x) for x in p.tolist()]).reshape(-1, 4).T
+            return out[0], out[1:]
+        u, i, far = self._cells(p)
+        c = np.take(self._flat, self._corner_offsets + i @ self._strides)  # (8, N): corner (a, b, c) at 4a+2b+c
         t = u - i
-        c = self._flat[(i @ self._strides)[:, None] + self._corner_offsets]  # (N, 8): corner (a, b, c) at 4a+2b+c
-        tx, ty, tz = t[:, 0], t[:, 1:2], t[:, 2:3]
-        # Along z, then y, then x, keeping the derivatives.
-        c0, c1 = c[:, 0::2], c[:, 1::2]
-        dz = c1 - c0                                  # (N, 4) by (a, b)
-        cz = c0 + dz * tz
-        cy = cz[:, 0::2] + (cz[:, 1::2] - cz[:, 0::2]) * ty   # (N, 2) by a
-        dy = cz[:, 1::2] - cz[:, 0::2]
-        dzy = dz[:, 0::2] + (dz[:, 1::2] - dz[:, 0::2]) * ty
-        gx = cy[:, 1] - cy[:, 0]
-        val = cy[:, 0] + gx * tx
-        grad = np.empty_like(p)
-        grad[:, 0] = gx
-        grad[:, 1] = dy[:, 0] + (dy[:, 1] - dy[:, 0]) * tx
-        grad[:, 2] = dzy[:, 0] + (dzy[:, 1] - dzy[:, 0]) * tx
-        grad *= 1.0 / self.spacing
-        if not inside:
-            clamped = out != 0
-            grad[clamped] = 0.0  # a clamped coordinate does not move the interpolant
-            far = clamped.any(axis=1)
-            d = np.linalg.norm(out[far], axis=1)
-            val[far] += d
-            grad[far] += out[far] / d[:, None]
+        tx, ty, tz = t.T
+        n = len(p)
+        # Along z, then y, then x, keeping the derivatives; rows are contiguous (…, N) blocks.
+        c = c.reshape(2, 2, 2, n)                  # [a, b, k]
+        z = np.empty((2, 2, 2, n))                 # [a, b, (d/dz, value)]
+        np.subtract(c[:, :, 1], c[:, :, 0], out=z[:, :, 0])
+        np.multiply(z[:, :, 0], tz, out=z[:, :, 1])
+        z[:, :, 1] += c[:, :, 0]
+        y = np.empty((2, 3, n))                    # [a, (d/dy, d/dz, value)]
+        np.subtract(z[:, 1, 1], z[:, 0, 1], out=y[:, 0])
+        np.subtract(z[:, 1], z[:, 0], out=y[:, 1:])
+        y[:, 1:] *= ty
+        y[:, 1:] += z[:, 0]
+        r = np.empty((4, n))                       # (d/dx, d/dy, d/dz, value)
+        np.subtract(y[1], y[0], out=r[1:])
+        r[0] = r[3]
+        r[1:] *= tx
+        r[1:] += y[0]
+        r[:3] *= self._inv
+        val, grad = r[3], r[:3]
+        if far is not None:
+            self._outside(p, val, grad, far)
         return val, grad
 
+    def value(self, points) -> np.ndarray:
+        """The trilinear SDF (N,) alone (cheaper than :meth:`query`)."""
+        p = _as_points(points)
+        if len(p) <= SMALL_QUERY:
+            return np.array([self.point(*x)[0] for x in p.tolist()])
+        u, i, far = self._cells(p)
+        c = np.take(self._flat, self._corner_offsets + i @ self._strides).reshape(2, 2, 2, -1)
+        t = u - i
+        tx, ty, tz = t.T
+        z = c[:, :, 1] - c[:, :, 0]
+        z *= tz
+        z += c[:, :, 0]                            # (2, 2, N) [a, b]
+        y = z[:, 1] - z[:, 0]
+        y *= ty
+        y += z[:, 0]                               # (2, N) [a]
+        val = y[1] - y[0]
+        val *= tx
+        val += y[0]
+        if far is not None:
+            val[far] += np.linalg.norm(p[far] - np.clip(p[far], self.lo, self.hi), axis=1)
+        return val
+
     def __call__(self, points) -> np.ndarray:
-        return self.query(points)[0]
+        return self.value(points)
+
+    def _cells(self, p: np.ndarray):
+        """Grid coordinates u (N, 3) clamped to the box, their cells i (N, 3) and the rows outside (or None)."""
+        u = p * self._inv
+        u -= self._origin_u
+        far = None
+        if not (u.min() >= 0.0 and (u - self._top).max() <= 0.0):  # clamp; the distance is added later
+            np.clip(u, 0.0, self._top, out=u)
+            far = ((p < self.lo) | (p > self.hi)).any(axis=1)
+            if not far.any():  # on the box's faces up to rounding
+                far = None
+        i = u.astype(np.intp)                      # u >= 0: the cast floors
+        np.minimum(i, self._imax, out=i)
+        return u, i, far
+
+    def _outside(self, p: np.ndarray, val: np.ndarray, grad: np.ndarray, far: np.ndarray) -> None:
+        """Beyond the box: a clamped coordinate does not move the interpolant; add the distance to the box."""
+        out = p[far] - np.clip(p[far], self.lo, self.hi)
+        g = grad[:, far]
+        g[(out != 0).T] = 0.0
+        d = np.linalg.norm(out, axis=1)
+        val[far] += d
+        g += out.T / d
+        grad[:, far] = g
+
+    def point(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+        """One point in plain Python floats: (value, d/dx, d/dy, d/dz), the arithmetic of :meth:`query`."""
+        inv, ox, oy, oz = self._inv_o
+        ux, uy, uz = x * inv - ox, y * inv - oy, z * inv - oz
+        tx_, ty_, tz_ = self._top_list
+        ex = ey = ez = 0.0
+        if ux < 0.0 or ux > tx_:
+            cx = min(max(x, self._lo_list[0]), self._hi_list[0])
+            ex, ux = x - cx, min(max(ux, 0.0), tx_)
+        if uy < 0.0 or uy > ty_:
+            cy = min(max(y, self._lo_list[1]), self._hi_list[1])
+            ey, uy = y - cy, min(max(uy, 0.0), ty_)
+        if uz < 0.0 or uz > tz_:
+            cz = min(max(z, self._lo_list[2]), self._hi_list[2])
+            ez, uz = z - cz, min(max(uz, 0.0), tz_)
+        mx, my, mz = self._imax_list
+        i, j, k = min(int(ux), mx), min(int(uy), my), min(int(uz), mz)
+        tx, ty, tz = ux - i, uy - j, uz - k
+        s0, s1 = self._stride_list
+        v, b = self._mv, i * s0 + j * s1 + k
+        c000, c001, c010, c011 = v[b], v[b + 1], v[b + s1], v[b + s1 + 1]
+        b += s0
+        c100, c101, c110, c111 = v[b], v[b + 1], v[b + s1], v[b + s1 + 1]
+        d00, d01, d10, d11 = c001 - c000, c011 - c010, c101 - c100, c111 - c110
+        z00, z01, z10, z11 = c000 + d00 * tz, c010 + d01 * tz, c100 + d10 * tz, c110 + d11 * tz
+        dy0, dy1 = z01 - z00, z11 - z10
+        dz0, dz1 = d00 + (d01 - d00) * ty, d10 + (d11 - d10) * ty
+        y0, y1 = z00 + dy0 * ty, z10 + dy1 * ty
+        gx = y1 - y0
+        val = y0 + gx * tx
+        gy = dy0 + (dy1 - dy0) * tx
+        gz = dz0 + (dz1 - dz0) * tx
+        gx, gy, gz = gx * inv, gy * inv, gz * inv
+        if ex or ey or ez:
+            if ex:
+                gx = 0.0
+            if ey:
+                gy = 0.0
+            if ez:
+                gz = 0.0
+            d = math.sqrt(ex * ex + ey * ey + ez * ez)
+            val += d
+            gx, gy, gz = gx + ex / d, gy + ey / d, gz + ez / d
+        return val, gx, gy, gz
 
     # -- the artifact -------------------------------------------------------------------------------
 
@@ -182,6 +294,13 @@ class GridSDF:
             raise ContactkitError(f"{label}: origin, spacing and values must be floating point")
         source = str(arr["source"]) if "source" in arr and arr["source"].dtype.kind == "U" else ""
         return cls(arr["origin"], float(arr["spacing"]), arr["values"], source=source)
+
+
+def _as_points(points) -> np.ndarray:
+    """(N, 3) float64 without a copy where the input already is one."""
+    if type(points) is np.ndarray and points.dtype == np.float64 and points.ndim == 2 and points.shape[1] == 3:
+        return points
+    return np.asarray(points, np.float64).reshape(-1, 3)
 
 
 def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, file_bytes: int, max_bytes: int, label: str) -> np.ndarray:

@@ -84,47 +84,85 @@ class TacGraphConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (N, 3) arrays (np.cross is several times slower on small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+# The factors call these at every linearisation of every particle, on a few hundred points: the
+# cost is numpy's per-call overhead as much as arithmetic, so they work on (3, N) rows (the grid's
+# gradient layout), allocate each Jacobian once and skip it where GTSAM only asks for the error.
+
+
+def _cross_T(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (3, N) arrays into ``out`` (3, N)."""
+    np.multiply(a[1], b[2], out=out[0])
+    out[0] -= a[2] * b[1]
+    np.multiply(a[2], b[0], out=out[1])
+    out[1] -= a[0] * b[2]
+    np.multiply(a[0], b[1], out=out[2])
+    out[2] -= a[1] * b[0]
     return out
 
 
 def h1_error(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h1 (Eq. 6.5): SDF_O(o_r⁻¹ P_i). Returns (N,) and the (N, 6) Jacobian in o_r."""
     q = (P_G - t) @ R
-    s, g = sdf_O.query(q)
-    return s, np.hstack([_cross(g, q), -g])
+    s, g = sdf_O.query_T(q)
+    J = np.empty((6, len(q)))
+    _cross_T(g, q.T, J[:3])
+    np.negative(g, out=J[3:])
+    return s, J.T
+
+
+def h1_value(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> np.ndarray:
+    """h1's residual alone."""
+    return sdf_O.value((P_G - t) @ R)
+
+
+def _h2_points(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R_WO and the object points in W at o_t = M o_r."""
+    R_WO = M[:3, :3] @ R
+    x = P_O @ R_WO.T
+    x += M[:3, :3] @ t + M[:3, 3]
+    return R_WO, x
 
 
 def h2_error(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray,
              sdf_E: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h2 (Eq. 6.7): min(0, SDF_E(M o_r P_i)), M = g_t δ_t. (N,) and (N, 6); rows outside E are zero."""
+    R_WO, x = _h2_points(R, t, M, P_O)
+    s, g = sdf_E.query_T(x)
+    J = np.empty((6, len(x)))
+    np.matmul(R_WO.T, g, out=J[3:])  # n = R_WOᵀ ∇_E, the rows' translation block
+    _cross_T(P_O.T, J[3:], J[:3])
+    J *= s < 0  # the hinge: rows of points outside the environment are zero
+    return np.minimum(s, 0.0), J.T
+
+
+def h2_value(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF) -> np.ndarray:
+    """h2's residual alone."""
+    return np.minimum(sdf_E.value(_h2_points(R, t, M, P_O)[1]), 0.0)
+
+
+def _h3_points(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, list]:
     R_WO = M[:3, :3] @ R
-    x = P_O @ R_WO.T + (M[:3, :3] @ t + M[:3, 3])
-    s, g = sdf_E.query(x)
-    inside = s < 0
-    n = g @ R_WO
-    J = np.hstack([_cross(P_O, n), n])
-    J[~inside] = 0.0
-    return np.where(inside, s, 0.0), J
+    q = (c_W - (M[:3, :3] @ t + M[:3, 3])) @ R_WO
+    return R_WO, q.tolist()
 
 
 def h3_error(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray, sdf_O: GridSDF,
              sdf_E: GridSDF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """h3 (Eq. 6.8): [SDF_E(c), SDF_O((M o_r)⁻¹ c)]. (2,), (2, 6) in o_r, (2, 3) in c."""
-    R_WO = M[:3, :3] @ R
-    t_WO = M[:3, :3] @ t + M[:3, 3]
-    q = (c_W - t_WO) @ R_WO
-    sE, gE = sdf_E.query(c_W[None])
-    sO, gO = sdf_O.query(q[None])
-    J_pose = np.zeros((2, 6))
-    J_pose[1] = np.concatenate([_skew(gO[0]) @ q, -gO[0]])
-    J_c = np.stack([gE[0], R_WO @ gO[0]])
-    return np.array([sE[0], sO[0]]), J_pose, J_c
+    R_WO, (qx, qy, qz) = _h3_points(R, t, c_W, M)
+    sE, *gE = sdf_E.point(*c_W.tolist())
+    sO, ax, ay, az = sdf_O.point(qx, qy, qz)
+    J_pose = np.array([[0.0] * 6, [ay * qz - az * qy, az * qx - ax * qz, ax * qy - ay * qx, -ax, -ay, -az]])
+    J_c = np.empty((2, 3))
+    J_c[0] = gE
+    np.matmul(R_WO, (ax, ay, az), out=J_c[1])
+    return np.array([sE, sO]), J_pose, J_c
+
+
+def h3_value(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray, sdf_O: GridSDF,
+             sdf_E: GridSDF) -> np.ndarray:
+    """h3's residual alone."""
+    return np.array([sdf_E.point(*c_W.tolist())[0], sdf_O.point(*_h3_points(R, t, c_W, M)[1])[0]])
 
 
 def predicted_wrench(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray) -> np.ndarray:
@@ -135,20 +173,27 @@ def predicted_wrench(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray) -> np.ndar
     return np.concatenate([f_G, _skew(p) @ f_G])
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+def _skew(v) -> np.ndarray:
+    x, y, z = (float(a) for a in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def h4_error(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray,
              w_G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """h4 (Eq. 6.10): ŵ − w. (6,), (6, 3) in c, (6, 3) in f."""
-    Rg = g[:3, :3]
-    f_G = Rg.T @ f_W
-    p = Rg.T @ (c_W - g[:3, 3])
+    RgT = g[:3, :3].T
+    f_G = RgT @ f_W
+    p = RgT @ (c_W - g[:3, 3])
     J_c = np.zeros((6, 3))
-    J_c[3:] = -_skew(f_G) @ Rg.T
-    J_f = np.vstack([Rg.T, _skew(p) @ Rg.T])
-    return np.concatenate([f_G, _skew(p) @ f_G]) - w_G, J_c, J_f
+    np.matmul(_skew(-f_G), RgT, out=J_c[3:])
+    J_f = np.empty((6, 3))
+    J_f[:3] = RgT
+    np.matmul(_skew(p), RgT, out=J_f[3:])
+    fx, fy, fz = f_G.tolist()
+    px, py, pz = p.tolist()
+    r = np.array([fx, fy, fz, py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx])
+    r -= w_G
+    return r, J_c, J_f
 
 
 def contact_flag(wrench: np.ndarray, config: TacGraphConfig) -> bool:
@@ -276,6 +321,13 @@ def _closest_to_env(X_WO: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF) -> np.nda
     return x[int(np.argmin(sdf_E(x)))]
 
 
+def _closest_to_env_all(poses: list, P_O: np.ndarray, sdf_E: GridSDF) -> np.ndarray:
+    """:func:`_closest_to_env` for several poses X_WO at once: (K, 3)."""
+    x = np.stack([P_O @ X[:3, :3].T + X[:3, 3] for X in poses])  # (K, N, 3)
+    d = sdf_E(x.reshape(-1, 3)).reshape(len(poses), -1)
+    return x[np.arange(len(poses)), np.argmin(d, axis=1)]
+
+
 @dataclass
 class _Step:
     g: np.ndarray
@@ -326,6 +378,7 @@ class TacGraph:
         self.particles: list[_Particle] = []
         self.P: np.ndarray | None = None
         self.icp_rms: np.ndarray | None = None
+        self._noise_models: dict = {}
 
     # -- keys and factors --------------------------------------------------------------------------
 
@@ -335,65 +388,86 @@ class TacGraph:
         return X(0), C(t), F(t)
 
     def _noise(self, sigma, dim: int | None = None):
-        nm = self.gtsam.noiseModel
-        if dim is not None:
-            return nm.Isotropic.Sigma(dim, float(sigma))
-        return nm.Diagonal.Sigmas(np.asarray(sigma, np.float64))
+        """The noise model (cached: a 500-row isotropic model is not free to build, and every
+        particle's h2 at every step uses the same one)."""
+        k = (float(sigma), dim) if dim is not None else tuple(float(x) for x in sigma)
+        model = self._noise_models.get(k)
+        if model is None:
+            nm = self.gtsam.noiseModel
+            model = nm.Isotropic.Sigma(dim, k[0]) if dim is not None else nm.Diagonal.Sigmas(np.array(k))
+            self._noise_models[k] = model
+        return model
 
     def _h1_factors(self, P: np.ndarray) -> list:
-        gt, key, sdf = self.gtsam, self._keys(0)[0], self.sdf_O
+        key, sdf = self._keys(0)[0], self.sdf_O
 
         def make(Pset):
-            def err(this, values, H):
-                pose = values.atPose3(key)
-                r, J = h1_error(pose.rotation().matrix(), pose.translation(), Pset, sdf)
-                if H is not None:
-                    H[0] = J
-                return r
-            return gt.CustomFactor(self._noise(self.cfg.sigma_h1, len(Pset)), gt.KeyVector([key]), err)
+            def read(values):
+                m = values.atPose3(key).matrix()
+                return (m[:3, :3], m[:3, 3], Pset, sdf), m.tobytes()
+            return self._factor(self._noise(self.cfg.sigma_h1, len(Pset)), [key], read, h1_value,
+                                lambda *a: h1_error(*a))
 
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
 
     def _h2_factors(self, M: np.ndarray) -> list:
-        gt, key, sdf = self.gtsam, self._keys(0)[0], self.sdf_E
+        key, sdf = self._keys(0)[0], self.sdf_E
 
         def make(Pset):
-            def err(this, values, H):
-                pose = values.atPose3(key)
-                r, J = h2_error(pose.rotation().matrix(), pose.translation(), M, Pset, sdf)
-                if H is not None:
-                    H[0] = J
-                return r
-            return gt.CustomFactor(self._noise(self.cfg.sigma_h2, len(Pset)), gt.KeyVector([key]), err)
+            def read(values):
+                m = values.atPose3(key).matrix()
+                return (m[:3, :3], m[:3, 3], M, Pset, sdf), m.tobytes()
+            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, h2_value,
+                                lambda *a: h2_error(*a))
 
         P = self.P_obj
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
 
     def _h3_factor(self, t: int, M: np.ndarray):
-        gt = self.gtsam
         kx, kc, _ = self._keys(t)
         sdf_O, sdf_E = self.sdf_O, self.sdf_E
 
-        def err(this, values, H):
-            pose = values.atPose3(kx)
-            r, Jp, Jc = h3_error(pose.rotation().matrix(), pose.translation(), values.atPoint3(kc), M, sdf_O, sdf_E)
-            if H is not None:
-                H[0], H[1] = Jp, Jc
-            return r
+        def read(values):
+            m, c = values.atPose3(kx).matrix(), values.atPoint3(kc)
+            return (m[:3, :3], m[:3, 3], c, M, sdf_O, sdf_E), m.tobytes() + c.tobytes()
 
-        return gt.CustomFactor(self._noise(self.cfg.sigma_h3, 2), gt.KeyVector([kx, kc]), err)
+        return self._factor(self._noise(self.cfg.sigma_h3, 2), [kx, kc], read, h3_value, lambda *a: h3_error(*a))
 
     def _h4_factor(self, t: int, g: np.ndarray, w: np.ndarray):
-        gt = self.gtsam
         _, kc, kf = self._keys(t)
 
-        def err(this, values, H):
-            r, Jc, Jf = h4_error(g, values.atPoint3(kc), values.atPoint3(kf), w)
-            if H is not None:
-                H[0], H[1] = Jc, Jf
-            return r
+        def read(values):
+            c, f = values.atPoint3(kc), values.atPoint3(kf)
+            return (g, c, f, w), c.tobytes() + f.tobytes()
 
-        return gt.CustomFactor(self._noise(self.cfg.sigma_h4), gt.KeyVector([kc, kf]), err)
+        return self._factor(self._noise(self.cfg.sigma_h4), [kc, kf], read, lambda *a: h4_error(*a)[0],
+                            lambda *a: h4_error(*a))
+
+    def _factor(self, noise, keys: list, read, value, full):
+        """A CustomFactor: ``read(values) -> (args, bytes of the variables)``; the error is
+        ``value(*args)``, with Jacobians ``full(*args) -> (r, J_1, …)``.
+
+        The last evaluation is kept, keyed by the variables' bytes: iSAM2 linearises a new factor
+        twice at the same point in the update that adds it, and H (Eq. 6.3) is evaluated where
+        the next step's first update relinearises.
+        """
+        last = [None, None, None]  # bytes, residual, Jacobians
+
+        def err(this, values, H):
+            args, k = read(values)
+            if k != last[0]:
+                last[:] = k, None, None
+            if H is None:
+                if last[1] is None:
+                    last[1] = value(*args)
+                return last[1]
+            if last[2] is None:
+                last[1], *last[2] = full(*args)
+            for i, J in enumerate(last[2]):
+                H[i] = J
+            return last[1]
+
+        return self.gtsam.CustomFactor(noise, self.gtsam.KeyVector(keys), err)
 
     # -- the API --------------------------------------------------------------------------------------
 
@@ -454,14 +528,17 @@ class TacGraph:
         M = g @ delta
         gt = self.gtsam
         kx, kc, kf = self._keys(t)
-        for part in self.particles:
+        contact_factors = b and self.cfg.contact_factors
+        if contact_factors:  # every particle's contact start in one SDF call
+            starts = _closest_to_env_all([M @ p.values.atPose3(kx).matrix() for p in self.particles], self.P_obj,
+                                         self.sdf_E)
+            f0 = g[:3, :3] @ w[:3]
+        for k, part in enumerate(self.particles):
             graph = gt.NonlinearFactorGraph()
             values = gt.Values()
             new = self._h2_factors(M)
-            if b and self.cfg.contact_factors:
-                X_WO = M @ part.values.atPose3(kx).matrix()
-                c0 = _closest_to_env(X_WO, self.P_obj, self.sdf_E)
-                f0 = g[:3, :3] @ w[:3]
+            if contact_factors:
+                c0 = starts[k]
                 values.insert(kc, c0)
                 values.insert(kf, f0)
                 graph.add(gt.PriorFactorPoint3(kc, c0, self._noise(self.cfg.prior_sigma_contact, 3)))
