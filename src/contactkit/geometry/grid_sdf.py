@@ -63,16 +63,18 @@ class GridSDF:
         # values with their strides and corner offsets, and plain-Python copies for one-point queries.
         self._flat = values.ravel()
         self._inv = 1.0 / spacing
-        self._origin_u = origin * self._inv
-        self._top = (self.shape - 1).astype(np.float64)
-        self._imax = (self.shape - 2).astype(np.intp)
+        self._origin_u = (origin * self._inv)[:, None]          # (3, 1): the rows' layout
+        self._top = (self.shape - 1).astype(np.float64)[:, None]
+        self._imax = (self.shape - 2).astype(np.intp)[:, None]
+        self._lo_col, self._hi_col = self.lo[:, None], self.hi[:, None]
         self._strides = np.array([values.shape[1] * values.shape[2], values.shape[2], 1], np.intp)
         self._corner_offsets = (_CORNERS @ self._strides).astype(np.intp)[:, None]  # (8, 1)
         self._mv = memoryview(self._flat)
-        self._inv_o = (self._inv, *self._origin_u.tolist())
-        self._top_list, self._imax_list = self._top.tolist(), self._imax.tolist()
+        self._inv_o = (self._inv, *self._origin_u[:, 0].tolist())
+        self._top_list, self._imax_list = self._top[:, 0].tolist(), self._imax[:, 0].tolist()
         self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         self._stride_list = self._strides[:2].tolist()
+        self._lipschitz: float | None = None
 
     # -- building ---------------------------------------------------------------------------------
 
@@ -108,27 +110,30 @@ class GridSDF:
     # -- queries ------------------------------------------------------------------------------------
     #
     # The estimator calls these thousands of times per update, mostly on a few hundred points, so
-    # the cost is the number of numpy calls rather than arithmetic: the paths below keep it small
-    # (about 25 calls for a value and gradient), work on (3, N) rows, and answer up to
-    # SMALL_QUERY points in plain Python (an h3 contact point is one).
+    # the cost is the number of numpy calls rather than arithmetic. The array paths work on (3, N)
+    # rows (numpy's inner loops then run over the N points, not over 3 coordinates), use about 25
+    # calls for a value and gradient, and up to SMALL_QUERY points are answered in plain Python
+    # (an h3 contact point is one).
 
     def query(self, points) -> tuple[np.ndarray, np.ndarray]:
         """Trilinear SDF (N,) and its exact gradient (N, 3) at points (N, 3) in the grid frame."""
-        val, grad_T = self.query_T(points)
-        return val, grad_T.T
+        val, grad = self.query_rows(_as_points(points).T)
+        return val, grad.T
 
     def query_T(self, points) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`query` with the gradient as (3, N) rows (the layout the factors' Jacobians use)."""
-        p = _as_points(points)
-        if len(p) <= SMALL_QUERY:
-            out = np.array([self.point(*x) for x in p.tolist()]).reshape(-1, 4).T
+        """:meth:`query` with the gradient as (3, N) rows."""
+        return self.query_rows(_as_points(points).T)
+
+    def query_rows(self, pT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`query` of points given as (3, N) float64 rows; the gradient as (3, N) rows."""
+        n = pT.shape[1]
+        if n <= SMALL_QUERY:
+            out = np.array([self.point(*x) for x in pT.T.tolist()]).reshape(-1, 4).T
             return out[0], out[1:]
-        u, i, far = self._cells(p)
-        c = np.take(self._flat, self._corner_offsets + i @ self._strides)  # (8, N): corner (a, b, c) at 4a+2b+c
-        t = u - i
-        tx, ty, tz = t.T
-        n = len(p)
-        # Along z, then y, then x, keeping the derivatives; rows are contiguous (…, N) blocks.
+        u, i, out = self._cells(pT)
+        c = np.take(self._flat, self._corner_offsets + self._strides @ i)  # (8, N): corner (a, b, c) at 4a+2b+c
+        tx, ty, tz = u - i
+        # Along z, then y, then x, keeping the derivatives, on (…, N) blocks.
         c = c.reshape(2, 2, 2, n)                  # [a, b, k]
         z = np.empty((2, 2, 2, n))                 # [a, b, (d/dz, value)]
         np.subtract(c[:, :, 1], c[:, :, 0], out=z[:, :, 0])
@@ -146,19 +151,21 @@ class GridSDF:
         r[1:] += y[0]
         r[:3] *= self._inv
         val, grad = r[3], r[:3]
-        if far is not None:
-            self._outside(p, val, grad, far)
+        if out is not None:
+            self._outside(out, val, grad)
         return val, grad
 
     def value(self, points) -> np.ndarray:
         """The trilinear SDF (N,) alone (cheaper than :meth:`query`)."""
-        p = _as_points(points)
-        if len(p) <= SMALL_QUERY:
-            return np.array([self.point(*x)[0] for x in p.tolist()])
-        u, i, far = self._cells(p)
-        c = np.take(self._flat, self._corner_offsets + i @ self._strides).reshape(2, 2, 2, -1)
-        t = u - i
-        tx, ty, tz = t.T
+        return self.value_rows(_as_points(points).T)
+
+    def value_rows(self, pT: np.ndarray) -> np.ndarray:
+        """:meth:`value` of points given as (3, N) rows."""
+        if pT.shape[1] <= SMALL_QUERY:
+            return np.array([self.point(*x)[0] for x in pT.T.tolist()])
+        u, i, out = self._cells(pT)
+        c = np.take(self._flat, self._corner_offsets + self._strides @ i).reshape(2, 2, 2, -1)
+        tx, ty, tz = u - i
         z = c[:, :, 1] - c[:, :, 0]
         z *= tz
         z += c[:, :, 0]                            # (2, 2, N) [a, b]
@@ -168,36 +175,53 @@ class GridSDF:
         val = y[1] - y[0]
         val *= tx
         val += y[0]
-        if far is not None:
-            val[far] += np.linalg.norm(p[far] - np.clip(p[far], self.lo, self.hi), axis=1)
+        if out is not None:
+            self._outside(out, val)
         return val
 
     def __call__(self, points) -> np.ndarray:
         return self.value(points)
 
-    def _cells(self, p: np.ndarray):
-        """Grid coordinates u (N, 3) clamped to the box, their cells i (N, 3) and the rows outside (or None)."""
-        u = p * self._inv
-        u -= self._origin_u
-        far = None
-        if not (u.min() >= 0.0 and (u - self._top).max() <= 0.0):  # clamp; the distance is added later
-            np.clip(u, 0.0, self._top, out=u)
-            far = ((p < self.lo) | (p > self.hi)).any(axis=1)
-            if not far.any():  # on the box's faces up to rounding
-                far = None
-        i = u.astype(np.intp)                      # u >= 0: the cast floors
-        np.minimum(i, self._imax, out=i)
-        return u, i, far
+    @property
+    def lipschitz(self) -> float:
+        """A Lipschitz constant of the SDF as queried, everywhere (for exact skipping of far points).
 
-    def _outside(self, p: np.ndarray, val: np.ndarray, grad: np.ndarray, far: np.ndarray) -> None:
-        """Beyond the box: a clamped coordinate does not move the interpolant; add the distance to the box."""
-        out = p[far] - np.clip(p[far], self.lo, self.hi)
-        g = grad[:, far]
-        g[(out != 0).T] = 0.0
-        d = np.linalg.norm(out, axis=1)
-        val[far] += d
-        g += out.T / d
-        grad[:, far] = g
+        In a cell each gradient component is a convex combination of that axis's node differences
+        over the spacing, so ‖∇‖ ≤ ‖(max |Δ_x|, max |Δ_y|, max |Δ_z|)‖ / spacing; beyond the box
+        the distance to it adds at most 1.
+        """
+        if self._lipschitz is None:
+            d = [float(np.abs(np.diff(self.values, axis=a)).max()) for a in range(3)]
+            self._lipschitz = math.sqrt(sum(x * x for x in d)) / self.spacing + 1.0
+        return self._lipschitz
+
+    def _cells(self, pT: np.ndarray):
+        """Grid coordinates u (3, N) of the points clamped to the box, their cells i (3, N), and
+        p minus the clamped point (3, N) where any point lies outside the box (else None)."""
+        u = pT * self._inv
+        u -= self._origin_u
+        out = None
+        if not (u.min() >= 0.0 and (u - self._top).max() <= 0.0):
+            pc = np.maximum(pT, self._lo_col)
+            np.minimum(pc, self._hi_col, out=pc)
+            out = pT - pc
+            u = pc * self._inv
+            u -= self._origin_u
+        i = u.astype(np.intp)                      # u >= 0 (up to rounding): the cast floors
+        np.minimum(i, self._imax, out=i)
+        return u, i, out
+
+    @staticmethod
+    def _outside(out: np.ndarray, val: np.ndarray, grad: np.ndarray | None = None) -> None:
+        """Beyond the box: add the distance to it; a clamped coordinate does not move the
+        interpolant, the distance does (points inside the box have out = 0 and are unchanged)."""
+        d = np.sqrt(np.einsum("ij,ij->j", out, out))
+        val += d
+        if grad is not None:
+            grad *= out == 0.0
+            inv_d = np.divide(1.0, d, out=np.zeros_like(d), where=d > 0.0)
+            out *= inv_d
+            grad += out
 
     def point(self, x: float, y: float, z: float) -> tuple[float, float, float, float]:
         """One point in plain Python floats: (value, d/dx, d/dy, d/dz), the arithmetic of :meth:`query`."""

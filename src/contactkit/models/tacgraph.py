@@ -102,42 +102,112 @@ def _cross_T(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 def h1_error(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h1 (Eq. 6.5): SDF_O(o_r⁻¹ P_i). Returns (N,) and the (N, 6) Jacobian in o_r."""
-    q = (P_G - t) @ R
-    s, g = sdf_O.query_T(q)
-    J = np.empty((6, len(q)))
-    _cross_T(g, q.T, J[:3])
+    qT = _h1_rows(R, t, P_G)
+    s, g = sdf_O.query_rows(qT)
+    J = np.empty((6, qT.shape[1]))
+    _cross_T(g, qT, J[:3])
     np.negative(g, out=J[3:])
     return s, J.T
 
 
 def h1_value(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> np.ndarray:
     """h1's residual alone."""
-    return sdf_O.value((P_G - t) @ R)
+    return sdf_O.value_rows(_h1_rows(R, t, P_G))
 
 
-def _h2_points(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R_WO and the object points in W at o_t = M o_r."""
+def _h1_rows(R: np.ndarray, t: np.ndarray, P_G: np.ndarray) -> np.ndarray:
+    """q = o_r⁻¹ P as (3, N) rows."""
+    qT = R.T @ P_G.T
+    qT -= (R.T @ t)[:, None]
+    return qT
+
+
+def _h2_rows(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF,
+             jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """SDF_E at the object points (N,), unclipped, and h2's Jacobian as (6, N) rows (hinged)."""
     R_WO = M[:3, :3] @ R
-    x = P_O @ R_WO.T
-    x += M[:3, :3] @ t + M[:3, 3]
-    return R_WO, x
+    xT = R_WO @ P_O.T
+    xT += (M[:3, :3] @ t + M[:3, 3])[:, None]
+    if not jacobian:
+        return sdf_E.value_rows(xT), None
+    s, g = sdf_E.query_rows(xT)
+    J = np.empty((6, xT.shape[1]))
+    np.matmul(R_WO.T, g, out=J[3:])  # n = R_WOᵀ ∇_E, the rows' translation block
+    _cross_T(P_O.T, J[3:], J[:3])
+    J *= s < 0  # the hinge: rows of points outside the environment are zero
+    return s, J
 
 
 def h2_error(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray,
              sdf_E: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h2 (Eq. 6.7): min(0, SDF_E(M o_r P_i)), M = g_t δ_t. (N,) and (N, 6); rows outside E are zero."""
-    R_WO, x = _h2_points(R, t, M, P_O)
-    s, g = sdf_E.query_T(x)
-    J = np.empty((6, len(x)))
-    np.matmul(R_WO.T, g, out=J[3:])  # n = R_WOᵀ ∇_E, the rows' translation block
-    _cross_T(P_O.T, J[3:], J[:3])
-    J *= s < 0  # the hinge: rows of points outside the environment are zero
+    s, J = _h2_rows(R, t, M, P_O, sdf_E)
     return np.minimum(s, 0.0), J.T
 
 
 def h2_value(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF) -> np.ndarray:
     """h2's residual alone."""
-    return np.minimum(sdf_E.value(_h2_points(R, t, M, P_O)[1]), 0.0)
+    return np.minimum(_h2_rows(R, t, M, P_O, sdf_E, jacobian=False)[0], 0.0)
+
+
+class _Hinge:
+    """h2 of one step, skipping the points that cannot touch the environment, exactly.
+
+    The grid SDF is Lipschitz with constant L (``GridSDF.lipschitz``), and a point of the object
+    moves by at most ‖ΔR_WO‖_F ‖P_i‖ + ‖Δt_WO‖ between two poses. So a point whose SDF was s_i at
+    a reference pose has SDF ≥ s_i − L·(that move) at the new one: where this is positive its
+    residual and Jacobian row are zero, as the full evaluation would give. Only the other points
+    are evaluated; a pose too far from the reference (more than half the points to evaluate) is
+    evaluated in full and becomes the new reference.
+    """
+
+    MARGIN = 1e-9  # m: points this close to the bound are evaluated (rounding)
+
+    def __init__(self, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF):
+        self.M, self.P, self.sdf = M, P_O, sdf_E
+        self.radius = np.sqrt(np.einsum("ij,ij->i", P_O, P_O)) * sdf_E.lipschitz
+        self.ref = None  # (R_WO, t_WO, s at the reference pose)
+
+    def _active(self, R: np.ndarray, t: np.ndarray):
+        """The indices that need evaluating at (R, t), or None for all."""
+        if self.ref is None:
+            return None
+        R_ref, t_ref, s_ref = self.ref
+        M = self.M
+        dR = float(np.linalg.norm(M[:3, :3] @ R - R_ref))
+        dt = float(np.linalg.norm(M[:3, :3] @ t + M[:3, 3] - t_ref)) * self.sdf.lipschitz
+        bound = self.radius * dR
+        bound += dt + self.MARGIN
+        active = np.flatnonzero(s_ref <= bound)
+        return None if 2 * len(active) > len(s_ref) else active
+
+    def _full(self, R, t, jacobian: bool):
+        s, J = _h2_rows(R, t, self.M, self.P, self.sdf, jacobian)
+        M = self.M
+        self.ref = (M[:3, :3] @ R, M[:3, :3] @ t + M[:3, 3], s)
+        return np.minimum(s, 0.0), J
+
+    def error(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :func:`h2_error`."""
+        active = self._active(R, t)
+        if active is None:
+            r, J = self._full(R, t, True)
+            return r, J.T
+        r, J = np.zeros(len(self.P)), np.zeros((len(self.P), 6))
+        if len(active):
+            s, Ja = _h2_rows(R, t, self.M, self.P[active], self.sdf)
+            r[active], J[active] = np.minimum(s, 0.0), Ja.T
+        return r, J
+
+    def value(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """As :func:`h2_value`."""
+        active = self._active(R, t)
+        if active is None:
+            return self._full(R, t, False)[0]
+        r = np.zeros(len(self.P))
+        if len(active):
+            r[active] = np.minimum(_h2_rows(R, t, self.M, self.P[active], self.sdf, False)[0], 0.0)
+        return r
 
 
 def _h3_points(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, list]:
@@ -414,11 +484,12 @@ class TacGraph:
         key, sdf = self._keys(0)[0], self.sdf_E
 
         def make(Pset):
+            hinge = _Hinge(M, Pset, sdf)
+
             def read(values):
                 m = values.atPose3(key).matrix()
-                return (m[:3, :3], m[:3, 3], M, Pset, sdf), m.tobytes()
-            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, h2_value,
-                                lambda *a: h2_error(*a))
+                return (m[:3, :3], m[:3, 3]), m.tobytes()
+            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, hinge.value, hinge.error)
 
         P = self.P_obj
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
