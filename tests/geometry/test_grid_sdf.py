@@ -33,6 +33,36 @@ def test_gradient_is_the_derivative_of_the_value_inside_and_outside_the_grid():
     assert np.abs(g(q) - box_sdf(q, lo, hi)[0]).max() < 1e-9
 
 
+def test_the_few_point_path_and_the_value_path_agree_with_the_array_path():
+    """Up to SMALL_QUERY points are answered in plain Python, ``value`` skips the gradient: the
+    same numbers as the array path, inside the grid, outside it and on its faces."""
+    from contactkit.geometry.grid_sdf import SMALL_QUERY
+
+    g = GridSDF([0.1, -0.2, 0.3], 0.01, np.random.default_rng(0).normal(size=(20, 15, 30)))
+    p = np.random.default_rng(1).uniform([-0.1, -0.4, 0.1], [0.5, 0.1, 0.8], (400, 3))
+    p[:4] = [[0.1, -0.2, 0.3], [0.29, -0.06, 0.59], [0.29, -0.2, 0.45], [0.6, -0.06, 0.4]]  # corners, faces
+    v, grad = g.query(p)
+    assert np.allclose(g.value(p), v, rtol=0, atol=1e-12) and np.allclose(g(p), v, rtol=0, atol=1e-12)
+    k = SMALL_QUERY
+    few = [g.query(p[i:i + k]) for i in range(0, 80, k)]
+    assert np.allclose(np.concatenate([a for a, _ in few]), v[:80], rtol=0, atol=1e-12)
+    assert np.allclose(np.concatenate([b for _, b in few]), grad[:80], rtol=0, atol=1e-9)
+    assert np.allclose(np.concatenate([g.value(p[i:i + 3]) for i in range(0, 81, 3)]), v[:81], rtol=0, atol=1e-12)
+    one = np.array([g.point(*x) for x in p[:50]])
+    assert np.allclose(one[:, 0], v[:50], rtol=0, atol=1e-12) and np.allclose(one[:, 1:], grad[:50], atol=1e-9)
+    rows_v, rows_g = g.query_rows(np.ascontiguousarray(p.T))
+    assert np.allclose(rows_v, v, rtol=0, atol=1e-12) and np.allclose(rows_g, grad.T, rtol=0, atol=1e-9)
+
+
+def test_lipschitz_bounds_the_change_of_the_value():
+    g, lo, hi = _box_grid()
+    rng = np.random.default_rng(2)
+    a = rng.uniform(lo - 0.02, hi + 0.02, (20000, 3))
+    b = a + rng.normal(0, 0.003, a.shape)
+    ratio = np.abs(g(a) - g(b)) / np.linalg.norm(a - b, axis=1)
+    assert ratio.max() <= g.lipschitz and g.lipschitz < 3.0
+
+
 @pytest.mark.parametrize("name", ["box", "cylinder"])
 def test_against_the_mesh_sdf_away_from_edges(name):
     pytest.importorskip("open3d")

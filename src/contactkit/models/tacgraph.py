@@ -32,6 +32,9 @@ __all__ = ["TacGraphConfig", "TacGraph", "TacGraphEstimate", "IcpBaseline", "icp
            "h3_error", "h4_error", "predicted_wrench", "contact_flag"]
 
 
+RELINEARIZE_THRESHOLD = 1e-6  # iSAM2 relinearises a variable whose step has a component above this
+
+
 def _gtsam():
     return require("gtsam", "tacgraph")
 
@@ -544,7 +547,7 @@ class TacGraph:
 
     def _params(self):
         p = self.gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(1e-6)
+        p.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
         p.relinearizeSkip = 1
         return p
 
@@ -580,8 +583,13 @@ class TacGraph:
         return self.estimate()
 
     def _solve(self, part: _Particle, graph, values) -> None:
+        """One update with the new factors, then up to ``iterations − 1`` relinearising ones. It
+        stops early once every component of iSAM2's step is within the relinearisation threshold:
+        a further update would relinearise nothing and change nothing."""
         part.isam.update(graph, values)
         for _ in range(self.cfg.iterations - 1):
+            if np.abs(part.isam.getDelta().vector()).max() <= RELINEARIZE_THRESHOLD:
+                break
             part.isam.update()
         part.values = part.isam.calculateEstimate()
 
