@@ -18,6 +18,7 @@ Same (seed, index), same episode.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 from pathlib import Path
 from typing import Callable, Sequence
@@ -289,6 +290,7 @@ class _Caster:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         o3d = require("open3d", "sim")
         self.o3d = o3d
+        self.vertices, self.faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
@@ -304,14 +306,15 @@ class _Caster:
         return self.scene.compute_signed_distance(q, nsamples=3).numpy().astype(np.float64)
 
 
-def _grid_points(X_AG: np.ndarray, pix_G: np.ndarray, z: float = 0.0) -> np.ndarray:
-    """(H*W, 3) the gel pixel points ``pix_G`` (+ z along z_G) in A. The grid is affine in (u, v), so this
-    is two outer sums rather than a product per point."""
+def _grid_points(X_AG: np.ndarray, pix_G: np.ndarray, z: float = 0.0, rows=None, cols=None) -> np.ndarray:
+    """(H*W, 3) the gel pixel points ``pix_G`` (+ z along z_G) in A, or those of the window
+    ``rows`` × ``cols`` ((start, stop) each). The grid is affine in (u, v), so this is two outer
+    sums rather than a product per point."""
     H, W = pix_G.shape[:2]
     o = X_AG[:3, :3] @ pix_G[0, 0] + X_AG[:3, 3] + z * X_AG[:3, 2]
     du = X_AG[:3, :3] @ (pix_G[0, 1] - pix_G[0, 0]) if W > 1 else np.zeros(3)
     dv = X_AG[:3, :3] @ (pix_G[1, 0] - pix_G[0, 0]) if H > 1 else np.zeros(3)
-    pts = o + np.arange(W)[None, :, None] * du + np.arange(H)[:, None, None] * dv
+    pts = o + np.arange(*(cols or (0, W)))[None, :, None] * du + np.arange(*(rows or (0, H)))[:, None, None] * dv
     return pts.reshape(-1, 3)
 
 
@@ -319,15 +322,67 @@ def penetration_depth(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G
     """(H, W) float64 m: how far the object (pose X_PO in P) lies behind the gel plane (X_PG), per pixel.
 
     A ray from ``RAY_BACK`` behind each pixel along z_G meets the object's surface at z_G = t - RAY_BACK;
-    the penetration is ``max(0, -z_G)``, 0 where the ray misses.
+    the penetration is ``max(0, -z_G)``, 0 where the ray misses. Rays are cast only in the pixel
+    window of the triangles that reach into that slab behind the gel (:func:`_slab_window`); every
+    other ray's first hit lies in front of the gel plane or nowhere, so its penetration is 0 anyway.
     """
     H, W = pix_G.shape[:2]
+    depth = np.zeros((H, W))
+    window = _slab_window(caster, X_PO, X_PG, pix_G)
+    if window is None:
+        return depth
+    (r0, r1), (c0, c1) = window
     X_OG = pose_inverse(X_PO) @ X_PG
-    origins = _grid_points(X_OG, pix_G, -RAY_BACK)
+    origins = _grid_points(X_OG, pix_G, -RAY_BACK, rows=(r0, r1), cols=(c0, c1))
     dirs = np.broadcast_to(X_OG[:3, 2], origins.shape)
     t, _ = caster.cast(origins, dirs)
-    depth = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0)
-    return depth.reshape(H, W)
+    depth[r0:r1, c0:c1] = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0).reshape(r1 - r0, c1 - c0)
+    return depth
+
+
+SLAB_MARGIN = 1e-6  # m: triangles this close to the slab count as in it (float32 ray hits)
+
+
+def _slab_window(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray):
+    """((row0, row1), (col0, col1)), half-open, of the pixels whose rays can hit the object within
+    ``RAY_BACK`` behind the gel plane (1 px of margin), or None where no triangle reaches there.
+
+    In the gel's pixel coordinates (column, row, distance along z_G past the plane), a ray meets
+    the surface at t - RAY_BACK in [-RAY_BACK, 0] only on the part of a triangle inside that
+    slab, so only within the (column, row) bounding box of the triangles clipped to the slab.
+    """
+    H, W = pix_G.shape[:2]
+    o = pix_G[0, 0]
+    du = pix_G[0, 1] - o if W > 1 else np.zeros(3)
+    dv = pix_G[1, 0] - o if H > 1 else np.zeros(3)
+    A = np.stack([du, dv, [0.0, 0.0, 1.0]], axis=1)  # (column, row, along z_G) -> G, about pixel (0, 0)
+    if abs(np.linalg.det(A)) < 1e-30:
+        return (0, H), (0, W)
+    X_GO = pose_inverse(X_PG) @ X_PO
+    crs = (caster.vertices @ X_GO[:3, :3].T + (X_GO[:3, 3] - o)) @ np.linalg.inv(A).T
+    tri = crs[caster.faces]  # (F, 3 corners, 3)
+    z_lo, z_hi = -RAY_BACK - SLAB_MARGIN, SLAB_MARGIN
+    z = tri[:, :, 2]
+    tri = tri[(z.min(axis=1) <= z_hi) & (z.max(axis=1) >= z_lo)]
+    if not len(tri):
+        return None
+    # The triangles clipped to the slab: their corners inside it and their edges' crossings of its faces.
+    z = tri[:, :, 2]
+    pts = [tri[:, :, :2][(z >= z_lo) & (z <= z_hi)]]
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        a, b = tri[:, i], tri[:, j]
+        for h in (z_lo, z_hi):
+            cross = (a[:, 2] - h) * (b[:, 2] - h) < 0
+            lam = (h - a[cross, 2]) / (b[cross, 2] - a[cross, 2])
+            pts.append(a[cross, :2] + lam[:, None] * (b[cross, :2] - a[cross, :2]))
+    cr = np.concatenate(pts)
+    lo = np.floor(cr.min(axis=0)).astype(int) - 1
+    hi = np.ceil(cr.max(axis=0)).astype(int) + 2
+    c0, r0 = np.maximum(lo, 0)
+    c1, r1 = np.minimum(hi, [W, H])
+    if c0 >= c1 or r0 >= r1:
+        return None
+    return (int(r0), int(r1)), (int(c0), int(c1))
 
 
 def _gap(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray) -> float:
@@ -408,18 +463,46 @@ def _render(texture, depth: np.ndarray, disp_px: np.ndarray, px_m: tuple[float, 
         d = cv2.GaussianBlur(d, (0, 0), sigma_px)
     gu = np.gradient(d, axis=1) / px_m[0]
     gv = np.gradient(d, axis=0) / px_m[1]
-    n = np.stack([gu, gv, np.ones_like(d)], axis=-1)  # the gel surface is pushed in by d
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    shade = np.einsum("hwk,ck->hwc", n, _LIGHTS.astype(np.float32)) - _LIGHTS[:, 2].astype(np.float32)  # n·l - n0·l
+    # n = (gu, gv, 1) / ‖·‖ (the gel surface is pushed in by d); n·l - n0·l per light, on (H, W)
+    # planes in float32 (a per-pixel (3,)-vector layout costs numpy several times more).
+    inv = gu * gu
+    inv += gv * gv
+    inv += 1.0
+    np.sqrt(inv, out=inv)
+    np.divide(1.0, inv, out=inv)
+    light = texture.light
     k = texture.k
-    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    u, v = _pixel_axes(W, H)
     mx = ((u - disp_px[..., 0] + 0.5) * k - 0.5).astype(np.float32)
     my = ((v - disp_px[..., 1] + 0.5) * k - 0.5).astype(np.float32)
     albedo = cv2.remap(texture.albedo, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     gain = 1.0 + 0.01 * rng.standard_normal()
-    img = 255.0 * gain * albedo[..., None] * (texture.light + 1.2 * shade)
-    img += noise_std * rng.standard_normal(img.shape)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+    albedo *= np.float32(255.0 * gain)
+    img = np.empty((H, W, 3), np.float32)
+    for c, (lx, ly, lz) in enumerate(_LIGHTS.astype(np.float32)):
+        ch = gu * lx
+        ch += gv * ly
+        ch += lz
+        ch *= inv
+        ch -= lz
+        ch *= np.float32(1.2)
+        ch += light[..., c]
+        ch *= albedo
+        img[..., c] = ch
+    noise = rng.standard_normal(img.shape)
+    noise *= noise_std
+    img += noise
+    np.round(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_axes(W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (H, W) float32 column and row indices (read-only, shared between frames)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    u.flags.writeable = v.flags.writeable = False
+    return u, v
 
 
 # ----------------------------------------------------------------------------- episode plan
@@ -750,15 +833,29 @@ def _marker_shift(lab: _Lab, side: str, X_PG: np.ndarray, motion: np.ndarray, de
     H, W = depth.shape
     if np.allclose(motion, np.eye(4)) or not (depth > CONTACT_THRESHOLD).any():
         return np.zeros((H, W, 2), np.float32)
-    # m(x) = motion(x) - x is affine in x, and x affine in the pixel: the grid of m is two outer sums.
+    # m(x) = motion(x) - x is affine in x, and x affine in the pixel: so is its in-plane part, in px,
+    # a constant plus a step per column and per row.
     X_move = motion.copy()
     X_move[:3, :3] -= np.eye(3)
-    m_P = _grid_points(X_move @ X_PG, lab.pix_G[side])
+    X_AG = X_move @ X_PG
+    pix = lab.pix_G[side]
+    o = X_AG[:3, :3] @ pix[0, 0] + X_AG[:3, 3]
+    du = X_AG[:3, :3] @ (pix[0, 1] - pix[0, 0]) if W > 1 else np.zeros(3)
+    dv = X_AG[:3, :3] @ (pix[1, 0] - pix[0, 0]) if H > 1 else np.zeros(3)
     axes = np.asarray(lab.cal["gelsight"][side]["image_axes_G"], np.float64) @ X_PG[:3, :3].T  # (2, 3) in P
-    shift = (m_P @ axes.T) / np.asarray(px_m)
+    scale = 1.0 / np.asarray(px_m)
     mask = (depth > CONTACT_THRESHOLD).astype(np.float32)
-    weight = np.clip(2.0 * cv2.GaussianBlur(mask, (0, 0), 0.001 / px_m[0]), 0.0, 1.0)
-    return (shift.reshape(H, W, 2) * weight[..., None]).astype(np.float32)
+    weight = cv2.GaussianBlur(mask, (0, 0), 0.001 / px_m[0])
+    weight *= 2.0
+    np.clip(weight, 0.0, 1.0, out=weight)
+    out = np.empty((H, W, 2), np.float32)
+    cols, rows = np.arange(W), np.arange(H)
+    for a in range(2):
+        s0, su, sv = (axes[a] @ o) * scale[a], (axes[a] @ du) * scale[a], (axes[a] @ dv) * scale[a]
+        plane = (s0 + su * cols)[None, :] + (sv * rows)[:, None]
+        plane *= weight
+        out[..., a] = plane
+    return out
 
 
 def generate_tactile(out: Path | str, episodes: int = 3, task: str = "all", objects: str = "all", seed: int = 0,
