@@ -306,15 +306,14 @@ class _Caster:
         return self.scene.compute_signed_distance(q, nsamples=3).numpy().astype(np.float64)
 
 
-def _grid_points(X_AG: np.ndarray, pix_G: np.ndarray, z: float = 0.0, rows=None, cols=None) -> np.ndarray:
-    """(H*W, 3) the gel pixel points ``pix_G`` (+ z along z_G) in A, or those of the window
-    ``rows`` × ``cols`` ((start, stop) each). The grid is affine in (u, v), so this is two outer
-    sums rather than a product per point."""
+def _grid_points(X_AG: np.ndarray, pix_G: np.ndarray, z: float = 0.0) -> np.ndarray:
+    """(H*W, 3) the gel pixel points ``pix_G`` (+ z along z_G) in A. The grid is affine in (u, v), so this
+    is two outer sums rather than a product per point."""
     H, W = pix_G.shape[:2]
     o = X_AG[:3, :3] @ pix_G[0, 0] + X_AG[:3, 3] + z * X_AG[:3, 2]
     du = X_AG[:3, :3] @ (pix_G[0, 1] - pix_G[0, 0]) if W > 1 else np.zeros(3)
     dv = X_AG[:3, :3] @ (pix_G[1, 0] - pix_G[0, 0]) if H > 1 else np.zeros(3)
-    pts = o + np.arange(*(cols or (0, W)))[None, :, None] * du + np.arange(*(rows or (0, H)))[:, None, None] * dv
+    pts = o + np.arange(W)[None, :, None] * du + np.arange(H)[:, None, None] * dv
     return pts.reshape(-1, 3)
 
 
@@ -322,42 +321,44 @@ def penetration_depth(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G
     """(H, W) float64 m: how far the object (pose X_PO in P) lies behind the gel plane (X_PG), per pixel.
 
     A ray from ``RAY_BACK`` behind each pixel along z_G meets the object's surface at z_G = t - RAY_BACK;
-    the penetration is ``max(0, -z_G)``, 0 where the ray misses. Rays are cast only in the pixel
-    window of the triangles that reach into that slab behind the gel (:func:`_slab_window`); every
-    other ray's first hit lies in front of the gel plane or nowhere, so its penetration is 0 anyway.
+    the penetration is ``max(0, -z_G)``, 0 where the ray misses. Rays are cast only at the pixels
+    where a triangle reaches into that slab behind the gel (:func:`_slab_pixels`); every other
+    ray's first hit lies in front of the gel plane or nowhere, so its penetration is 0 anyway.
     """
     H, W = pix_G.shape[:2]
     depth = np.zeros((H, W))
-    window = _slab_window(caster, X_PO, X_PG, pix_G)
-    if window is None:
+    rows, cols = _slab_pixels(caster, X_PO, X_PG, pix_G)
+    if not len(rows):
         return depth
-    (r0, r1), (c0, c1) = window
     X_OG = pose_inverse(X_PO) @ X_PG
-    origins = _grid_points(X_OG, pix_G, -RAY_BACK, rows=(r0, r1), cols=(c0, c1))
-    dirs = np.broadcast_to(X_OG[:3, 2], origins.shape)
-    t, _ = caster.cast(origins, dirs)
-    depth[r0:r1, c0:c1] = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0).reshape(r1 - r0, c1 - c0)
+    o = X_OG[:3, :3] @ pix_G[0, 0] + X_OG[:3, 3] - RAY_BACK * X_OG[:3, 2]  # as _grid_points, at those pixels
+    du = X_OG[:3, :3] @ (pix_G[0, 1] - pix_G[0, 0]) if W > 1 else np.zeros(3)
+    dv = X_OG[:3, :3] @ (pix_G[1, 0] - pix_G[0, 0]) if H > 1 else np.zeros(3)
+    origins = o + cols[:, None] * du + rows[:, None] * dv
+    t, _ = caster.cast(origins, np.broadcast_to(X_OG[:3, 2], origins.shape))
+    depth[rows, cols] = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0)
     return depth
 
 
 SLAB_MARGIN = 1e-6  # m: triangles this close to the slab count as in it (float32 ray hits)
 
 
-def _slab_window(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray):
-    """((row0, row1), (col0, col1)), half-open, of the pixels whose rays can hit the object within
-    ``RAY_BACK`` behind the gel plane (1 px of margin), or None where no triangle reaches there.
+def _slab_pixels(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray):
+    """(rows, cols) of the pixels whose rays can hit the object within ``RAY_BACK`` behind the gel plane.
 
     In the gel's pixel coordinates (column, row, distance along z_G past the plane), a ray meets
-    the surface at t - RAY_BACK in [-RAY_BACK, 0] only on the part of a triangle inside that
-    slab, so only within the (column, row) bounding box of the triangles clipped to the slab.
+    the surface at t - RAY_BACK in [-RAY_BACK, 0] only on the part of a triangle inside that slab:
+    the pixels are the union of the (column, row) bounding boxes, 1 px wider, of the triangles
+    clipped to the slab.
     """
     H, W = pix_G.shape[:2]
+    none = (np.zeros(0, np.intp), np.zeros(0, np.intp))
     o = pix_G[0, 0]
     du = pix_G[0, 1] - o if W > 1 else np.zeros(3)
     dv = pix_G[1, 0] - o if H > 1 else np.zeros(3)
     A = np.stack([du, dv, [0.0, 0.0, 1.0]], axis=1)  # (column, row, along z_G) -> G, about pixel (0, 0)
     if abs(np.linalg.det(A)) < 1e-30:
-        return (0, H), (0, W)
+        return tuple(np.indices((H, W)).reshape(2, -1))
     X_GO = pose_inverse(X_PG) @ X_PO
     crs = (caster.vertices @ X_GO[:3, :3].T + (X_GO[:3, 3] - o)) @ np.linalg.inv(A).T
     tri = crs[caster.faces]  # (F, 3 corners, 3)
@@ -365,24 +366,27 @@ def _slab_window(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.
     z = tri[:, :, 2]
     tri = tri[(z.min(axis=1) <= z_hi) & (z.max(axis=1) >= z_lo)]
     if not len(tri):
-        return None
-    # The triangles clipped to the slab: their corners inside it and their edges' crossings of its faces.
+        return none
+    # Each triangle clipped to the slab: its corners inside it and its edges' crossings of the slab's
+    # faces (NaN where a candidate does not exist), then the bounding box per triangle.
     z = tri[:, :, 2]
-    pts = [tri[:, :, :2][(z >= z_lo) & (z <= z_hi)]]
+    cand = [np.where(((z >= z_lo) & (z <= z_hi))[:, :, None], tri[:, :, :2], np.nan)]
     for i, j in ((0, 1), (1, 2), (2, 0)):
         a, b = tri[:, i], tri[:, j]
         for h in (z_lo, z_hi):
             cross = (a[:, 2] - h) * (b[:, 2] - h) < 0
-            lam = (h - a[cross, 2]) / (b[cross, 2] - a[cross, 2])
-            pts.append(a[cross, :2] + lam[:, None] * (b[cross, :2] - a[cross, :2]))
-    cr = np.concatenate(pts)
-    lo = np.floor(cr.min(axis=0)).astype(int) - 1
-    hi = np.ceil(cr.max(axis=0)).astype(int) + 2
-    c0, r0 = np.maximum(lo, 0)
-    c1, r1 = np.minimum(hi, [W, H])
-    if c0 >= c1 or r0 >= r1:
-        return None
-    return (int(r0), int(r1)), (int(c0), int(c1))
+            lam = np.where(cross, (h - a[:, 2]) / np.where(cross, b[:, 2] - a[:, 2], 1.0), np.nan)
+            cand.append((a[:, :2] + lam[:, None] * (b[:, :2] - a[:, :2]))[:, None])
+    cand = np.concatenate(cand, axis=1)  # (F', 9, 2)
+    lo = np.floor(np.nanmin(cand, axis=1)).astype(np.intp) - 1
+    hi = np.ceil(np.nanmax(cand, axis=1)).astype(np.intp) + 2
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [W, H])
+    mask = np.zeros((H, W), bool)
+    for (c0, r0), (c1, r1) in zip(lo.tolist(), hi.tolist()):
+        if c0 < c1 and r0 < r1:
+            mask[r0:r1, c0:c1] = True
+    return np.nonzero(mask)
 
 
 def _gap(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray) -> float:
