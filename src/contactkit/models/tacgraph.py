@@ -269,6 +269,44 @@ def h4_error(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray,
     return r, J_c, J_f
 
 
+class _H4:
+    """h4 of one step in plain Python floats (6 rows and two 6x3 Jacobians: numpy's per-call cost
+    would dominate); the same numbers as :func:`h4_error`."""
+
+    def __init__(self, g: np.ndarray, w_G: np.ndarray):
+        self.RgT = g[:3, :3].T.tolist()
+        self.cols = g[:3, :3].tolist()  # the columns of R_WGᵀ are the rows of R_WG
+        self.g_t = g[:3, 3].tolist()
+        self.w = w_G.tolist()
+
+    def _fp(self, c_W: np.ndarray, f_W: np.ndarray):
+        (a0, a1, a2), (b0, b1, b2), (d0, d1, d2) = self.RgT
+        fx, fy, fz = f_W.tolist()
+        cx, cy, cz = (x - o for x, o in zip(c_W.tolist(), self.g_t))
+        f = (a0 * fx + a1 * fy + a2 * fz, b0 * fx + b1 * fy + b2 * fz, d0 * fx + d1 * fy + d2 * fz)
+        p = (a0 * cx + a1 * cy + a2 * cz, b0 * cx + b1 * cy + b2 * cz, d0 * cx + d1 * cy + d2 * cz)
+        return f, p
+
+    def value(self, c_W: np.ndarray, f_W: np.ndarray) -> np.ndarray:
+        (fx, fy, fz), (px, py, pz) = self._fp(c_W, f_W)
+        w = self.w
+        return np.array([fx - w[0], fy - w[1], fz - w[2], py * fz - pz * fy - w[3], pz * fx - px * fz - w[4],
+                         px * fy - py * fx - w[5]])
+
+    def error(self, c_W: np.ndarray, f_W: np.ndarray):
+        (fx, fy, fz), (px, py, pz) = self._fp(c_W, f_W)
+        Jc, Jf = [[0.0] * 3 for _ in range(3)], [list(r) for r in self.RgT]
+        Jf += [[0.0] * 3 for _ in range(3)]
+        for j, (ux, uy, uz) in enumerate(self.cols):  # column j of R_WGᵀ
+            # -[f]x u = u x f (d torque / d c), [p]x u = p x u (d torque / d f)
+            Jc[0][j], Jc[1][j], Jc[2][j] = uy * fz - uz * fy, uz * fx - ux * fz, ux * fy - uy * fx
+            Jf[3][j], Jf[4][j], Jf[5][j] = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+        w = self.w
+        r = np.array([fx - w[0], fy - w[1], fz - w[2], py * fz - pz * fy - w[3], pz * fx - px * fz - w[4],
+                      px * fy - py * fx - w[5]])
+        return r, np.array([[0.0] * 3] * 3 + Jc), np.array(Jf)
+
+
 def contact_flag(wrench: np.ndarray, config: TacGraphConfig) -> bool:
     """b_t = ‖w_t / σ₄‖ > ε (Sec. 6.3.1)."""
     return bool(np.linalg.norm(np.asarray(wrench) / np.asarray(config.sigma_h4)) > config.contact_eps)
@@ -422,6 +460,7 @@ class _Particle:
         self.start = X_GO
         self.h_factors: list = []
         self.values = None
+        self.moving = False  # the last update's step was above the relinearisation threshold
 
 
 class TacGraph:
@@ -452,6 +491,7 @@ class TacGraph:
         self.P: np.ndarray | None = None
         self.icp_rms: np.ndarray | None = None
         self._noise_models: dict = {}
+        self._eager = False  # set by cost(): factors on o_r compute their Jacobians with the error
 
     # -- keys and factors --------------------------------------------------------------------------
 
@@ -479,7 +519,7 @@ class TacGraph:
                 m = values.atPose3(key).matrix()
                 return (m[:3, :3], m[:3, 3], Pset, sdf), m.tobytes()
             return self._factor(self._noise(self.cfg.sigma_h1, len(Pset)), [key], read, h1_value,
-                                lambda *a: h1_error(*a))
+                                lambda *a: h1_error(*a), eager=True)
 
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
 
@@ -492,7 +532,8 @@ class TacGraph:
             def read(values):
                 m = values.atPose3(key).matrix()
                 return (m[:3, :3], m[:3, 3]), m.tobytes()
-            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, hinge.value, hinge.error)
+            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, hinge.value, hinge.error,
+                                eager=True)
 
         P = self.P_obj
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
@@ -505,25 +546,28 @@ class TacGraph:
             m, c = values.atPose3(kx).matrix(), values.atPoint3(kc)
             return (m[:3, :3], m[:3, 3], c, M, sdf_O, sdf_E), m.tobytes() + c.tobytes()
 
-        return self._factor(self._noise(self.cfg.sigma_h3, 2), [kx, kc], read, h3_value, lambda *a: h3_error(*a))
+        return self._factor(self._noise(self.cfg.sigma_h3, 2), [kx, kc], read, h3_value, lambda *a: h3_error(*a),
+                            eager=True)
 
     def _h4_factor(self, t: int, g: np.ndarray, w: np.ndarray):
         _, kc, kf = self._keys(t)
 
+        h4 = _H4(g, w)
+
         def read(values):
             c, f = values.atPoint3(kc), values.atPoint3(kf)
-            return (g, c, f, w), c.tobytes() + f.tobytes()
+            return (c, f), c.tobytes() + f.tobytes()
 
-        return self._factor(self._noise(self.cfg.sigma_h4), [kc, kf], read, lambda *a: h4_error(*a)[0],
-                            lambda *a: h4_error(*a))
+        return self._factor(self._noise(self.cfg.sigma_h4), [kc, kf], read, h4.value, h4.error)
 
-    def _factor(self, noise, keys: list, read, value, full):
+    def _factor(self, noise, keys: list, read, value, full, eager: bool = False):
         """A CustomFactor: ``read(values) -> (args, bytes of the variables)``; the error is
         ``value(*args)``, with Jacobians ``full(*args) -> (r, J_1, …)``.
 
         The last evaluation is kept, keyed by the variables' bytes: iSAM2 linearises a new factor
         twice at the same point in the update that adds it, and H (Eq. 6.3) is evaluated where
-        the next step's first update relinearises.
+        the next step's first update relinearises the rest pose; ``eager`` factors (those on o_r)
+        therefore compute their Jacobians with the error too.
         """
         last = [None, None, None]  # bytes, residual, Jacobians
 
@@ -531,14 +575,17 @@ class TacGraph:
             args, k = read(values)
             if k != last[0]:
                 last[:] = k, None, None
-            if H is None:
+            if H is None and not (eager and self._eager):
                 if last[1] is None:
                     last[1] = value(*args)
                 return last[1]
+            if H is None and last[1] is not None:
+                return last[1]
             if last[2] is None:
                 last[1], *last[2] = full(*args)
-            for i, J in enumerate(last[2]):
-                H[i] = J
+            if H is not None:
+                for i, J in enumerate(last[2]):
+                    H[i] = J
             return last[1]
 
         return self.gtsam.CustomFactor(noise, self.gtsam.KeyVector(keys), err)
@@ -587,11 +634,13 @@ class TacGraph:
         stops early once every component of iSAM2's step is within the relinearisation threshold:
         a further update would relinearise nothing and change nothing."""
         part.isam.update(graph, values)
-        for _ in range(self.cfg.iterations - 1):
-            if np.abs(part.isam.getDelta().vector()).max() <= RELINEARIZE_THRESHOLD:
+        for i in range(self.cfg.iterations):
+            step = float(np.abs(part.isam.getDelta().vector()).max())
+            if step <= RELINEARIZE_THRESHOLD or i == self.cfg.iterations - 1:
                 break
             part.isam.update()
         part.values = part.isam.calculateEstimate()
+        part.moving = step > RELINEARIZE_THRESHOLD  # the next update relinearises at these values
 
     def update(self, g, delta, wrench, contact: bool | None = None) -> TacGraphEstimate:
         """One step: gripper pose g = X_WG, in-hand displacement δ (G), grasp wrench w (G, [f, τ])."""
@@ -630,8 +679,16 @@ class TacGraph:
         return self.estimate()
 
     def cost(self, part: _Particle) -> float:
-        """H (Eq. 6.3) of a particle at its current values: Σ ‖h_i‖²_Σ (twice GTSAM's error)."""
-        return 2.0 * sum(f.error(part.values) for f in part.h_factors)
+        """H (Eq. 6.3) of a particle at its current values: Σ ‖h_i‖²_Σ (twice GTSAM's error).
+
+        Where the particle is still moving, the next update relinearises at these values: the
+        factors on o_r then compute their Jacobians here too, for that update to reuse.
+        """
+        self._eager = part.moving
+        try:
+            return 2.0 * sum(f.error(part.values) for f in part.h_factors)
+        finally:
+            self._eager = False
 
     def estimate(self) -> TacGraphEstimate:
         """The best particle by H (Eq. 6.11) and every particle's H and weight."""
