@@ -29,7 +29,7 @@ from contactkit.geometry.grid_sdf import GridSDF
 from contactkit.geometry.transforms import axis_angle_to_matrix, is_rigid_transform
 
 __all__ = ["TacGraphConfig", "TacGraph", "TacGraphEstimate", "IcpBaseline", "icp", "h1_error", "h2_error",
-           "h3_error", "h4_error", "predicted_wrench", "contact_flag"]
+           "h3_error", "h4_error", "h1_value", "h2_value", "h3_value", "predicted_wrench", "contact_flag"]
 
 
 RELINEARIZE_THRESHOLD = 1e-6  # iSAM2 relinearises a variable whose step has a component above this
