@@ -54,13 +54,16 @@ def test_the_few_point_path_and_the_value_path_agree_with_the_array_path():
     assert np.allclose(rows_v, v, rtol=0, atol=1e-12) and np.allclose(rows_g, grad.T, rtol=0, atol=1e-9)
 
 
-def test_lipschitz_bounds_the_change_of_the_value():
-    g, lo, hi = _box_grid()
+@pytest.mark.parametrize("shape", [(20, 15, 30), (2, 3, 2), (7, 8, 9)])
+def test_lower_bound_is_below_the_value_everywhere(shape):
     rng = np.random.default_rng(2)
-    a = rng.uniform(lo - 0.02, hi + 0.02, (20000, 3))
-    b = a + rng.normal(0, 0.003, a.shape)
-    ratio = np.abs(g(a) - g(b)) / np.linalg.norm(a - b, axis=1)
-    assert ratio.max() <= g.lipschitz and g.lipschitz < 3.0
+    g = GridSDF([0.1, -0.2, 0.3], 0.01, rng.normal(size=shape))
+    p = rng.uniform(g.lo - 0.05, g.hi + 0.05, (20000, 3))
+    lb, v = g.lower_bound_rows(np.ascontiguousarray(p.T)), g(p)
+    assert np.all(lb <= v + 1e-12)
+    box, _, _ = _box_grid()  # and useful: most points a few mm off a box's surface are cleared
+    q = np.random.default_rng(3).uniform(-0.025, 0.025, (5000, 3)) * [1, 1, 0.2] + [0, 0, 0.04]
+    assert np.mean(box.lower_bound_rows(np.ascontiguousarray(q.T)) > 0) > 0.5
 
 
 @pytest.mark.parametrize("name", ["box", "cylinder"])

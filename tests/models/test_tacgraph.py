@@ -78,29 +78,26 @@ def test_every_factor_jacobian_matches_central_differences(scene, seed):
 
 
 def test_h2_skipping_far_points_is_exact(scene):
-    """h2 evaluates only the points its Lipschitz bound cannot clear: the same residual and
-    Jacobian as the full h2, near its reference pose (few points evaluated) and far from it."""
+    """h2 evaluates only the points the environment grid's lower bound cannot clear: the same
+    residual and Jacobian as the full h2, whether few or many points are near the environment."""
     from contactkit.models.tacgraph import _Hinge, h2_error, h2_value
 
     rng = np.random.default_rng(4)
-    skipped = 0
+    few = 0
     for k in range(40):
         p = scene.pokes[k % len(scene.pokes)]
         M = p.g @ p.delta
         M[2, 3] -= 0.002 * (k % 3)  # some steps pressed into the environment
         hinge = _Hinge(M, scene.object_points, scene.env_sdf)
-        X = scene.X_GO @ make_pose(axis_angle_to_matrix(rng.normal(0, 0.02, 3)), rng.normal(0, 0.002, 3))
-        hinge.error(X[:3, :3], X[:3, 3])  # the reference
-        for scale in (0.001, 0.01, 0.2):
-            Y = X @ make_pose(axis_angle_to_matrix(rng.normal(0, scale, 3)), rng.normal(0, scale / 10, 3))
-            R, t = Y[:3, :3], Y[:3, 3]
-            active = hinge._active(R, t)
-            skipped += active is not None
-            r, J = hinge.error(R, t)
-            r0, J0 = h2_error(R, t, M, scene.object_points, scene.env_sdf)
-            assert np.array_equal(r, r0) and np.array_equal(J, J0)
-            assert np.array_equal(hinge.value(R, t), h2_value(R, t, M, scene.object_points, scene.env_sdf))
-    assert skipped >= 40  # the skipping path was exercised
+        Y = scene.X_GO @ make_pose(axis_angle_to_matrix(rng.normal(0, 0.05, 3)), rng.normal(0, 0.003, 3))
+        R, t = Y[:3, :3], Y[:3, 3]
+        few += 2 * len(hinge._active(R, t)) <= len(scene.object_points)
+        r, J = hinge.error(R, t)
+        r0, J0 = h2_error(R, t, M, scene.object_points, scene.env_sdf)
+        assert np.count_nonzero(r0) == 0 or np.count_nonzero(r0) <= len(hinge._active(R, t))
+        assert np.array_equal(r, r0) and np.array_equal(J, J0)
+        assert np.array_equal(hinge.value(R, t), h2_value(R, t, M, scene.object_points, scene.env_sdf))
+    assert few >= 20  # the skipping path was exercised
 
 
 def test_a_wrong_rotation_sign_is_caught(scene):

@@ -32,6 +32,7 @@ MAX_CELLS = 1 << 28
 
 # The 8 corners of a cell, as (di, dj, dk).
 _CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], np.int64)
+BLOCK = 2  # cells per block side of the lower-bound grid
 SMALL_QUERY = 8  # up to this many points a query runs in plain Python (numpy's per-call cost dominates)
 
 
@@ -40,7 +41,8 @@ class GridSDF:
 
     ``query(points)`` returns (sdf (N,), gradient (N, 3)) in the grid's frame; ``query_T`` the
     same with the gradient as (3, N) rows, ``value(points)`` (or calling the grid) the SDF alone,
-    ``point(x, y, z)`` one point as plain floats.
+    ``point(x, y, z)`` one point as plain floats; ``query_rows``/``value_rows`` take (3, N)
+    rows; ``lower_bound_rows`` a cheap lower bound of the SDF.
     """
 
     def __init__(self, origin, spacing: float, values, source: str = ""):
@@ -74,7 +76,7 @@ class GridSDF:
         self._top_list, self._imax_list = self._top[:, 0].tolist(), self._imax[:, 0].tolist()
         self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         self._stride_list = self._strides[:2].tolist()
-        self._lipschitz: float | None = None
+        self._block_min: np.ndarray | None = None
 
     # -- building ---------------------------------------------------------------------------------
 
@@ -182,18 +184,26 @@ class GridSDF:
     def __call__(self, points) -> np.ndarray:
         return self.value(points)
 
-    @property
-    def lipschitz(self) -> float:
-        """A Lipschitz constant of the SDF as queried, everywhere (for exact skipping of far points).
+    def lower_bound_rows(self, pT: np.ndarray) -> np.ndarray:
+        """A lower bound (N,) of the SDF at points given as (3, N) rows, cheaper than the value.
 
-        In a cell each gradient component is a convex combination of that axis's node differences
-        over the spacing, so ‖∇‖ ≤ ‖(max |Δ_x|, max |Δ_y|, max |Δ_z|)‖ / spacing; beyond the box
-        the distance to it adds at most 1.
+        The trilinear value in a cell is a convex combination of its corners, so the least node
+        value over a block of BLOCK³ cells bounds it from below in that block; beyond the box
+        the value only grows (the distance to the box is added). Used to skip, exactly, points
+        that cannot be inside (h2's hinge).
         """
-        if self._lipschitz is None:
-            d = [float(np.abs(np.diff(self.values, axis=a)).max()) for a in range(3)]
-            self._lipschitz = math.sqrt(sum(x * x for x in d)) / self.spacing + 1.0
-        return self._lipschitz
+        if self._block_min is None:
+            self._block_min = _block_min(self.values, BLOCK)
+            nb = np.array(self._block_min.shape, np.intp)
+            self._block_last = (nb - 1)[:, None]
+            self._block_strides = np.array([nb[1] * nb[2], nb[2], 1], np.intp)
+        u = pT * self._inv
+        u -= self._origin_u
+        np.clip(u, 0.0, self._top, out=u)
+        u *= 1.0 / BLOCK
+        b = u.astype(np.intp)
+        np.minimum(b, self._block_last, out=b)
+        return np.take(self._block_min.ravel(), self._block_strides @ b)
 
     def _cells(self, pT: np.ndarray):
         """Grid coordinates u (3, N) of the points clamped to the box, their cells i (3, N), and
@@ -318,6 +328,23 @@ class GridSDF:
             raise ContactkitError(f"{label}: origin, spacing and values must be floating point")
         source = str(arr["source"]) if "source" in arr and arr["source"].dtype.kind == "U" else ""
         return cls(arr["origin"], float(arr["spacing"]), arr["values"], source=source)
+
+
+def _block_min(values: np.ndarray, block: int) -> np.ndarray:
+    """The least node value of every block of ``block``³ cells (its boundary nodes included)."""
+    v = values
+    for axis in range(3):
+        n = v.shape[axis]
+        nb = max(1, -(-(n - 1) // block))
+        need = nb * block + 1
+        if need > n:  # repeat the last node: cells past the grid are never queried
+            v = np.concatenate([v, np.repeat(np.take(v, [n - 1], axis=axis), need - n, axis=axis)], axis=axis)
+        m = None
+        for o in range(block + 1):
+            sl = np.take(v, np.arange(o, o + nb * block, block), axis=axis)
+            m = sl if m is None else np.minimum(m, sl)
+        v = m
+    return np.ascontiguousarray(v)
 
 
 def _as_points(points) -> np.ndarray:

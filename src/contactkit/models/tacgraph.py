@@ -154,48 +154,29 @@ def h2_value(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E
 
 
 class _Hinge:
-    """h2 of one step, skipping the points that cannot touch the environment, exactly.
+    """h2 of one step, evaluating only the points that can be inside the environment, exactly.
 
-    The grid SDF is Lipschitz with constant L (``GridSDF.lipschitz``), and a point of the object
-    moves by at most ‖ΔR_WO‖_F ‖P_i‖ + ‖Δt_WO‖ between two poses. So a point whose SDF was s_i at
-    a reference pose has SDF ≥ s_i − L·(that move) at the new one: where this is positive its
+    The environment grid gives a cheap lower bound of its SDF (``GridSDF.lower_bound_rows``, the
+    least node value of the point's block): where it is positive the point is outside, so its
     residual and Jacobian row are zero, as the full evaluation would give. Only the other points
-    are evaluated; a pose too far from the reference (more than half the points to evaluate) is
-    evaluated in full and becomes the new reference.
+    (in contact, or near the surface) are evaluated.
     """
-
-    MARGIN = 1e-9  # m: points this close to the bound are evaluated (rounding)
 
     def __init__(self, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF):
         self.M, self.P, self.sdf = M, P_O, sdf_E
-        self.radius = np.sqrt(np.einsum("ij,ij->i", P_O, P_O)) * sdf_E.lipschitz
-        self.ref = None  # (R_WO, t_WO, s at the reference pose)
 
-    def _active(self, R: np.ndarray, t: np.ndarray):
-        """The indices that need evaluating at (R, t), or None for all."""
-        if self.ref is None:
-            return None
-        R_ref, t_ref, s_ref = self.ref
+    def _active(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The indices of the points whose SDF may be negative at (R, t)."""
         M = self.M
-        dR = float(np.linalg.norm(M[:3, :3] @ R - R_ref))
-        dt = float(np.linalg.norm(M[:3, :3] @ t + M[:3, 3] - t_ref)) * self.sdf.lipschitz
-        bound = self.radius * dR
-        bound += dt + self.MARGIN
-        active = np.flatnonzero(s_ref <= bound)
-        return None if 2 * len(active) > len(s_ref) else active
-
-    def _full(self, R, t, jacobian: bool):
-        s, J = _h2_rows(R, t, self.M, self.P, self.sdf, jacobian)
-        M = self.M
-        self.ref = (M[:3, :3] @ R, M[:3, :3] @ t + M[:3, 3], s)
-        return np.minimum(s, 0.0), J
+        xT = (M[:3, :3] @ R) @ self.P.T
+        xT += (M[:3, :3] @ t + M[:3, 3])[:, None]
+        return np.flatnonzero(self.sdf.lower_bound_rows(xT) <= 0.0)
 
     def error(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As :func:`h2_error`."""
         active = self._active(R, t)
-        if active is None:
-            r, J = self._full(R, t, True)
-            return r, J.T
+        if 2 * len(active) > len(self.P):
+            return h2_error(R, t, self.M, self.P, self.sdf)
         r, J = np.zeros(len(self.P)), np.zeros((len(self.P), 6))
         if len(active):
             s, Ja = _h2_rows(R, t, self.M, self.P[active], self.sdf)
@@ -205,8 +186,8 @@ class _Hinge:
     def value(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """As :func:`h2_value`."""
         active = self._active(R, t)
-        if active is None:
-            return self._full(R, t, False)[0]
+        if 2 * len(active) > len(self.P):
+            return h2_value(R, t, self.M, self.P, self.sdf)
         r = np.zeros(len(self.P))
         if len(active):
             r[active] = np.minimum(_h2_rows(R, t, self.M, self.P[active], self.sdf, False)[0], 0.0)
