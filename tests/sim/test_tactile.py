@@ -228,3 +228,28 @@ def test_meshes_are_closed_with_the_documented_sizes(name):
             "slanted_rectangle": (30, 20, 80), "wrench": (36, 8, 120), "screwdriver": (26, 26, 120),
             "step_plate": (240, 160, 40)}[name]
     np.testing.assert_allclose((v.max(0) - v.min(0)) * 1000, size, atol=1e-6)
+
+
+def test_rays_at_the_slab_pixels_give_the_depth_of_every_ray(monkeypatch):
+    """Large images cast rays only where a triangle reaches into the slab behind the gel: the same
+    depth, to the bit, as a ray at every pixel (the path the episodes above take at 64x48), on
+    every object, shallow and deep squeezes and a gel that misses the object."""
+    pytest.importorskip("open3d")
+    from contactkit.sim import tactile as T
+
+    fewer = 0
+    for name in T.OBJECTS:
+        lab = T._Lab(T.TactileConfig(image_size=(64, 48)), name, np.random.default_rng(1))
+        grasp = lab.sample_grasp()
+        for squeeze in (0.0, 0.002, 0.006, -0.01):
+            gels = T.gel_poses_P(lab.cal, grasp.width - squeeze)
+            for side, X_PG in gels.items():
+                args = (lab.obj_caster, grasp.o_r, X_PG, lab.pix_G[side])
+                monkeypatch.setattr(T, "SLAB_MIN_PIXELS", 10**9)
+                every = T.penetration_depth(*args)
+                monkeypatch.setattr(T, "SLAB_MIN_PIXELS", 0)
+                assert np.array_equal(T.penetration_depth(*args), every)
+                fewer += len(T._slab_pixels(*args)[0]) < every.size
+                if squeeze == -0.01:
+                    assert not every.any()  # the gels 5 mm off the object on both sides: nothing pressed
+    assert fewer >= len(T.OBJECTS)

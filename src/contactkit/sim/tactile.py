@@ -321,26 +321,32 @@ def penetration_depth(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G
     """(H, W) float64 m: how far the object (pose X_PO in P) lies behind the gel plane (X_PG), per pixel.
 
     A ray from ``RAY_BACK`` behind each pixel along z_G meets the object's surface at z_G = t - RAY_BACK;
-    the penetration is ``max(0, -z_G)``, 0 where the ray misses. Rays are cast only at the pixels
-    where a triangle reaches into that slab behind the gel (:func:`_slab_pixels`); every other
-    ray's first hit lies in front of the gel plane or nowhere, so its penetration is 0 anyway.
+    the penetration is ``max(0, -z_G)``, 0 where the ray misses. In images of ``SLAB_MIN_PIXELS``
+    or more, rays are cast only at the pixels where a triangle reaches into that slab behind the
+    gel (:func:`_slab_pixels`); every other ray's first hit lies in front of the gel plane or
+    nowhere, so its penetration is 0 anyway.
     """
     H, W = pix_G.shape[:2]
+    X_OG = pose_inverse(X_PO) @ X_PG
+    if H * W < SLAB_MIN_PIXELS:  # a small image: casting every ray costs less than finding the pixels
+        origins = _grid_points(X_OG, pix_G, -RAY_BACK)
+        t, _ = caster.cast(origins, np.broadcast_to(X_OG[:3, 2], origins.shape))
+        return np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0).reshape(H, W)
     depth = np.zeros((H, W))
     rows, cols = _slab_pixels(caster, X_PO, X_PG, pix_G)
     if not len(rows):
         return depth
-    X_OG = pose_inverse(X_PO) @ X_PG
     o = X_OG[:3, :3] @ pix_G[0, 0] + X_OG[:3, 3] - RAY_BACK * X_OG[:3, 2]  # as _grid_points, at those pixels
     du = X_OG[:3, :3] @ (pix_G[0, 1] - pix_G[0, 0]) if W > 1 else np.zeros(3)
     dv = X_OG[:3, :3] @ (pix_G[1, 0] - pix_G[0, 0]) if H > 1 else np.zeros(3)
-    origins = o + cols[:, None] * du + rows[:, None] * dv
+    origins = (o[:, None] + du[:, None] * cols + dv[:, None] * rows).T
     t, _ = caster.cast(origins, np.broadcast_to(X_OG[:3, 2], origins.shape))
     depth[rows, cols] = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0)
     return depth
 
 
 SLAB_MARGIN = 1e-6  # m: triangles this close to the slab count as in it (float32 ray hits)
+SLAB_MIN_PIXELS = 40_000  # images at least this large cast rays only at the slab's pixels
 
 
 def _slab_pixels(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray):
@@ -382,11 +388,13 @@ def _slab_pixels(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.
     hi = np.ceil(np.nanmax(cand, axis=1)).astype(np.intp) + 2
     lo = np.maximum(lo, 0)
     hi = np.minimum(hi, [W, H])
-    mask = np.zeros((H, W), bool)
-    for (c0, r0), (c1, r1) in zip(lo.tolist(), hi.tolist()):
-        if c0 < c1 and r0 < r1:
-            mask[r0:r1, c0:c1] = True
-    return np.nonzero(mask)
+    box = (lo < hi).all(axis=1)
+    (c0, r0), (c1, r1) = lo[box].T, hi[box].T
+    # The union of the boxes: +1/-1 at their corners, summed along both axes, is > 0 inside one.
+    cover = np.zeros((H + 1, W + 1), np.int32)
+    for rows, cols, sign in ((r0, c0, 1), (r0, c1, -1), (r1, c0, -1), (r1, c1, 1)):
+        np.add.at(cover, (rows, cols), sign)
+    return np.nonzero(cover.cumsum(axis=0).cumsum(axis=1)[:H, :W] > 0)
 
 
 def _gap(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray) -> float:
