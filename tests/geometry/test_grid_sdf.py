@@ -54,6 +54,15 @@ def test_the_few_point_path_and_the_value_path_agree_with_the_array_path():
     assert np.allclose(rows_v, v, rtol=0, atol=1e-12) and np.allclose(rows_g, grad.T, rtol=0, atol=1e-9)
 
 
+def test_a_grid_pickles():
+    import pickle
+
+    g, lo, hi = _box_grid()
+    h = pickle.loads(pickle.dumps(g))
+    p = np.random.default_rng(0).uniform(lo - 0.01, hi + 0.01, (100, 3))
+    assert np.array_equal(h.query(p)[1], g.query(p)[1]) and h.point(*p[0]) == g.point(*p[0])
+
+
 @pytest.mark.parametrize("shape", [(20, 15, 30), (2, 3, 2), (7, 8, 9)])
 def test_lower_bound_is_below_the_value_everywhere(shape):
     rng = np.random.default_rng(2)

@@ -78,6 +78,10 @@ class GridSDF:
         self._stride_list = self._strides[:2].tolist()
         self._block_min: np.ndarray | None = None
 
+    def __reduce__(self):
+        # Rebuilt from its defining arrays (the derived query state holds a memoryview).
+        return type(self), (self.origin, self.spacing, self.values, self.source)
+
     # -- building ---------------------------------------------------------------------------------
 
     @classmethod
