@@ -29,7 +29,10 @@ from contactkit.geometry.grid_sdf import GridSDF
 from contactkit.geometry.transforms import axis_angle_to_matrix, is_rigid_transform
 
 __all__ = ["TacGraphConfig", "TacGraph", "TacGraphEstimate", "IcpBaseline", "icp", "h1_error", "h2_error",
-           "h3_error", "h4_error", "predicted_wrench", "contact_flag"]
+           "h3_error", "h4_error", "h1_value", "h2_value", "h3_value", "predicted_wrench", "contact_flag"]
+
+
+RELINEARIZE_THRESHOLD = 1e-6  # iSAM2 relinearises a variable whose step has a component above this
 
 
 def _gtsam():
@@ -84,47 +87,136 @@ class TacGraphConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (N, 3) arrays (np.cross is several times slower on small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+# The factors call these at every linearisation of every particle, on a few hundred points: the
+# cost is numpy's per-call overhead as much as arithmetic, so they work on (3, N) rows (the grid's
+# gradient layout), allocate each Jacobian once and skip it where GTSAM only asks for the error.
+
+
+def _cross_T(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of (3, N) arrays into ``out`` (3, N)."""
+    np.multiply(a[1], b[2], out=out[0])
+    out[0] -= a[2] * b[1]
+    np.multiply(a[2], b[0], out=out[1])
+    out[1] -= a[0] * b[2]
+    np.multiply(a[0], b[1], out=out[2])
+    out[2] -= a[1] * b[0]
     return out
 
 
 def h1_error(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h1 (Eq. 6.5): SDF_O(o_r⁻¹ P_i). Returns (N,) and the (N, 6) Jacobian in o_r."""
-    q = (P_G - t) @ R
-    s, g = sdf_O.query(q)
-    return s, np.hstack([_cross(g, q), -g])
+    qT = _h1_rows(R, t, P_G)
+    s, g = sdf_O.query_rows(qT)
+    J = np.empty((6, qT.shape[1]))
+    _cross_T(g, qT, J[:3])
+    np.negative(g, out=J[3:])
+    return s, J.T
+
+
+def h1_value(R: np.ndarray, t: np.ndarray, P_G: np.ndarray, sdf_O: GridSDF) -> np.ndarray:
+    """h1's residual alone."""
+    return sdf_O.value_rows(_h1_rows(R, t, P_G))
+
+
+def _h1_rows(R: np.ndarray, t: np.ndarray, P_G: np.ndarray) -> np.ndarray:
+    """q = o_r⁻¹ P as (3, N) rows."""
+    qT = R.T @ P_G.T
+    qT -= (R.T @ t)[:, None]
+    return qT
+
+
+def _h2_rows(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF,
+             jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """SDF_E at the object points (N,), unclipped, and h2's Jacobian as (6, N) rows (hinged)."""
+    R_WO = M[:3, :3] @ R
+    xT = R_WO @ P_O.T
+    xT += (M[:3, :3] @ t + M[:3, 3])[:, None]
+    if not jacobian:
+        return sdf_E.value_rows(xT), None
+    s, g = sdf_E.query_rows(xT)
+    J = np.empty((6, xT.shape[1]))
+    np.matmul(R_WO.T, g, out=J[3:])  # n = R_WOᵀ ∇_E, the rows' translation block
+    _cross_T(P_O.T, J[3:], J[:3])
+    J *= s < 0  # the hinge: rows of points outside the environment are zero
+    return s, J
 
 
 def h2_error(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray,
              sdf_E: GridSDF) -> tuple[np.ndarray, np.ndarray]:
     """h2 (Eq. 6.7): min(0, SDF_E(M o_r P_i)), M = g_t δ_t. (N,) and (N, 6); rows outside E are zero."""
+    s, J = _h2_rows(R, t, M, P_O, sdf_E)
+    return np.minimum(s, 0.0), J.T
+
+
+def h2_value(R: np.ndarray, t: np.ndarray, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF) -> np.ndarray:
+    """h2's residual alone."""
+    return np.minimum(_h2_rows(R, t, M, P_O, sdf_E, jacobian=False)[0], 0.0)
+
+
+class _Hinge:
+    """h2 of one step, evaluating only the points that can be inside the environment, exactly.
+
+    The environment grid gives a cheap lower bound of its SDF (``GridSDF.lower_bound_rows``, the
+    least node value of the point's block): where it is positive the point is outside, so its
+    residual and Jacobian row are zero, as the full evaluation would give. Only the other points
+    (in contact, or near the surface) are evaluated.
+    """
+
+    def __init__(self, M: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF):
+        self.M, self.P, self.sdf = M, P_O, sdf_E
+
+    def _active(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The indices of the points whose SDF may be negative at (R, t)."""
+        M = self.M
+        xT = (M[:3, :3] @ R) @ self.P.T
+        xT += (M[:3, :3] @ t + M[:3, 3])[:, None]
+        return np.flatnonzero(self.sdf.lower_bound_rows(xT) <= 0.0)
+
+    def error(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :func:`h2_error`."""
+        active = self._active(R, t)
+        if 2 * len(active) > len(self.P):
+            return h2_error(R, t, self.M, self.P, self.sdf)
+        r, J = np.zeros(len(self.P)), np.zeros((len(self.P), 6))
+        if len(active):
+            s, Ja = _h2_rows(R, t, self.M, self.P[active], self.sdf)
+            r[active], J[active] = np.minimum(s, 0.0), Ja.T
+        return r, J
+
+    def value(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """As :func:`h2_value`."""
+        active = self._active(R, t)
+        if 2 * len(active) > len(self.P):
+            return h2_value(R, t, self.M, self.P, self.sdf)
+        r = np.zeros(len(self.P))
+        if len(active):
+            r[active] = np.minimum(_h2_rows(R, t, self.M, self.P[active], self.sdf, False)[0], 0.0)
+        return r
+
+
+def _h3_points(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, list]:
     R_WO = M[:3, :3] @ R
-    x = P_O @ R_WO.T + (M[:3, :3] @ t + M[:3, 3])
-    s, g = sdf_E.query(x)
-    inside = s < 0
-    n = g @ R_WO
-    J = np.hstack([_cross(P_O, n), n])
-    J[~inside] = 0.0
-    return np.where(inside, s, 0.0), J
+    q = (c_W - (M[:3, :3] @ t + M[:3, 3])) @ R_WO
+    return R_WO, q.tolist()
 
 
 def h3_error(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray, sdf_O: GridSDF,
              sdf_E: GridSDF) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """h3 (Eq. 6.8): [SDF_E(c), SDF_O((M o_r)⁻¹ c)]. (2,), (2, 6) in o_r, (2, 3) in c."""
-    R_WO = M[:3, :3] @ R
-    t_WO = M[:3, :3] @ t + M[:3, 3]
-    q = (c_W - t_WO) @ R_WO
-    sE, gE = sdf_E.query(c_W[None])
-    sO, gO = sdf_O.query(q[None])
-    J_pose = np.zeros((2, 6))
-    J_pose[1] = np.concatenate([_skew(gO[0]) @ q, -gO[0]])
-    J_c = np.stack([gE[0], R_WO @ gO[0]])
-    return np.array([sE[0], sO[0]]), J_pose, J_c
+    R_WO, (qx, qy, qz) = _h3_points(R, t, c_W, M)
+    sE, *gE = sdf_E.point(*c_W.tolist())
+    sO, ax, ay, az = sdf_O.point(qx, qy, qz)
+    J_pose = np.array([[0.0] * 6, [ay * qz - az * qy, az * qx - ax * qz, ax * qy - ay * qx, -ax, -ay, -az]])
+    J_c = np.empty((2, 3))
+    J_c[0] = gE
+    np.matmul(R_WO, (ax, ay, az), out=J_c[1])
+    return np.array([sE, sO]), J_pose, J_c
+
+
+def h3_value(R: np.ndarray, t: np.ndarray, c_W: np.ndarray, M: np.ndarray, sdf_O: GridSDF,
+             sdf_E: GridSDF) -> np.ndarray:
+    """h3's residual alone."""
+    return np.array([sdf_E.point(*c_W.tolist())[0], sdf_O.point(*_h3_points(R, t, c_W, M)[1])[0]])
 
 
 def predicted_wrench(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray) -> np.ndarray:
@@ -135,20 +227,65 @@ def predicted_wrench(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray) -> np.ndar
     return np.concatenate([f_G, _skew(p) @ f_G])
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+def _skew(v) -> np.ndarray:
+    x, y, z = (float(a) for a in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def h4_error(g: np.ndarray, c_W: np.ndarray, f_W: np.ndarray,
              w_G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """h4 (Eq. 6.10): ŵ − w. (6,), (6, 3) in c, (6, 3) in f."""
-    Rg = g[:3, :3]
-    f_G = Rg.T @ f_W
-    p = Rg.T @ (c_W - g[:3, 3])
+    RgT = g[:3, :3].T
+    f_G = RgT @ f_W
+    p = RgT @ (c_W - g[:3, 3])
     J_c = np.zeros((6, 3))
-    J_c[3:] = -_skew(f_G) @ Rg.T
-    J_f = np.vstack([Rg.T, _skew(p) @ Rg.T])
-    return np.concatenate([f_G, _skew(p) @ f_G]) - w_G, J_c, J_f
+    np.matmul(_skew(-f_G), RgT, out=J_c[3:])
+    J_f = np.empty((6, 3))
+    J_f[:3] = RgT
+    np.matmul(_skew(p), RgT, out=J_f[3:])
+    fx, fy, fz = f_G.tolist()
+    px, py, pz = p.tolist()
+    r = np.array([fx, fy, fz, py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx])
+    r -= w_G
+    return r, J_c, J_f
+
+
+class _H4:
+    """h4 of one step in plain Python floats (6 rows and two 6x3 Jacobians: numpy's per-call cost
+    would dominate); the same numbers as :func:`h4_error`."""
+
+    def __init__(self, g: np.ndarray, w_G: np.ndarray):
+        self.RgT = g[:3, :3].T.tolist()
+        self.cols = g[:3, :3].tolist()  # the columns of R_WGᵀ are the rows of R_WG
+        self.g_t = g[:3, 3].tolist()
+        self.w = w_G.tolist()
+
+    def _fp(self, c_W: np.ndarray, f_W: np.ndarray):
+        (a0, a1, a2), (b0, b1, b2), (d0, d1, d2) = self.RgT
+        fx, fy, fz = f_W.tolist()
+        cx, cy, cz = (x - o for x, o in zip(c_W.tolist(), self.g_t))
+        f = (a0 * fx + a1 * fy + a2 * fz, b0 * fx + b1 * fy + b2 * fz, d0 * fx + d1 * fy + d2 * fz)
+        p = (a0 * cx + a1 * cy + a2 * cz, b0 * cx + b1 * cy + b2 * cz, d0 * cx + d1 * cy + d2 * cz)
+        return f, p
+
+    def value(self, c_W: np.ndarray, f_W: np.ndarray) -> np.ndarray:
+        (fx, fy, fz), (px, py, pz) = self._fp(c_W, f_W)
+        w = self.w
+        return np.array([fx - w[0], fy - w[1], fz - w[2], py * fz - pz * fy - w[3], pz * fx - px * fz - w[4],
+                         px * fy - py * fx - w[5]])
+
+    def error(self, c_W: np.ndarray, f_W: np.ndarray):
+        (fx, fy, fz), (px, py, pz) = self._fp(c_W, f_W)
+        Jc, Jf = [[0.0] * 3 for _ in range(3)], [list(r) for r in self.RgT]
+        Jf += [[0.0] * 3 for _ in range(3)]
+        for j, (ux, uy, uz) in enumerate(self.cols):  # column j of R_WGᵀ
+            # -[f]x u = u x f (d torque / d c), [p]x u = p x u (d torque / d f)
+            Jc[0][j], Jc[1][j], Jc[2][j] = uy * fz - uz * fy, uz * fx - ux * fz, ux * fy - uy * fx
+            Jf[3][j], Jf[4][j], Jf[5][j] = py * uz - pz * uy, pz * ux - px * uz, px * uy - py * ux
+        w = self.w
+        r = np.array([fx - w[0], fy - w[1], fz - w[2], py * fz - pz * fy - w[3], pz * fx - px * fz - w[4],
+                      px * fy - py * fx - w[5]])
+        return r, np.array([[0.0] * 3] * 3 + Jc), np.array(Jf)
 
 
 def contact_flag(wrench: np.ndarray, config: TacGraphConfig) -> bool:
@@ -276,6 +413,13 @@ def _closest_to_env(X_WO: np.ndarray, P_O: np.ndarray, sdf_E: GridSDF) -> np.nda
     return x[int(np.argmin(sdf_E(x)))]
 
 
+def _closest_to_env_all(poses: list, P_O: np.ndarray, sdf_E: GridSDF) -> np.ndarray:
+    """:func:`_closest_to_env` for several poses X_WO at once: (K, 3)."""
+    x = np.stack([P_O @ X[:3, :3].T + X[:3, 3] for X in poses])  # (K, N, 3)
+    d = sdf_E(x.reshape(-1, 3)).reshape(len(poses), -1)
+    return x[np.arange(len(poses)), np.argmin(d, axis=1)]
+
+
 @dataclass
 class _Step:
     g: np.ndarray
@@ -297,6 +441,7 @@ class _Particle:
         self.start = X_GO
         self.h_factors: list = []
         self.values = None
+        self.moving = False  # the last update's step was above the relinearisation threshold
 
 
 class TacGraph:
@@ -326,6 +471,8 @@ class TacGraph:
         self.particles: list[_Particle] = []
         self.P: np.ndarray | None = None
         self.icp_rms: np.ndarray | None = None
+        self._noise_models: dict = {}
+        self._eager = False  # set by cost(): factors on o_r compute their Jacobians with the error
 
     # -- keys and factors --------------------------------------------------------------------------
 
@@ -335,71 +482,100 @@ class TacGraph:
         return X(0), C(t), F(t)
 
     def _noise(self, sigma, dim: int | None = None):
-        nm = self.gtsam.noiseModel
-        if dim is not None:
-            return nm.Isotropic.Sigma(dim, float(sigma))
-        return nm.Diagonal.Sigmas(np.asarray(sigma, np.float64))
+        """The noise model (cached: a 500-row isotropic model is not free to build, and every
+        particle's h2 at every step uses the same one)."""
+        k = (float(sigma), dim) if dim is not None else tuple(float(x) for x in sigma)
+        model = self._noise_models.get(k)
+        if model is None:
+            nm = self.gtsam.noiseModel
+            model = nm.Isotropic.Sigma(dim, k[0]) if dim is not None else nm.Diagonal.Sigmas(np.array(k))
+            self._noise_models[k] = model
+        return model
 
     def _h1_factors(self, P: np.ndarray) -> list:
-        gt, key, sdf = self.gtsam, self._keys(0)[0], self.sdf_O
+        key, sdf = self._keys(0)[0], self.sdf_O
 
         def make(Pset):
-            def err(this, values, H):
-                pose = values.atPose3(key)
-                r, J = h1_error(pose.rotation().matrix(), pose.translation(), Pset, sdf)
-                if H is not None:
-                    H[0] = J
-                return r
-            return gt.CustomFactor(self._noise(self.cfg.sigma_h1, len(Pset)), gt.KeyVector([key]), err)
+            def read(values):
+                m = values.atPose3(key).matrix()
+                return (m[:3, :3], m[:3, 3], Pset, sdf), m.tobytes()
+            return self._factor(self._noise(self.cfg.sigma_h1, len(Pset)), [key], read, h1_value,
+                                lambda *a: h1_error(*a), eager=True)
 
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
 
     def _h2_factors(self, M: np.ndarray) -> list:
-        gt, key, sdf = self.gtsam, self._keys(0)[0], self.sdf_E
+        key, sdf = self._keys(0)[0], self.sdf_E
 
         def make(Pset):
-            def err(this, values, H):
-                pose = values.atPose3(key)
-                r, J = h2_error(pose.rotation().matrix(), pose.translation(), M, Pset, sdf)
-                if H is not None:
-                    H[0] = J
-                return r
-            return gt.CustomFactor(self._noise(self.cfg.sigma_h2, len(Pset)), gt.KeyVector([key]), err)
+            hinge = _Hinge(M, Pset, sdf)
+
+            def read(values):
+                m = values.atPose3(key).matrix()
+                return (m[:3, :3], m[:3, 3]), m.tobytes()
+            return self._factor(self._noise(self.cfg.sigma_h2, len(Pset)), [key], read, hinge.value, hinge.error,
+                                eager=True)
 
         P = self.P_obj
         return [make(P)] if self.cfg.batched else [make(P[i:i + 1]) for i in range(len(P))]
 
     def _h3_factor(self, t: int, M: np.ndarray):
-        gt = self.gtsam
         kx, kc, _ = self._keys(t)
         sdf_O, sdf_E = self.sdf_O, self.sdf_E
 
-        def err(this, values, H):
-            pose = values.atPose3(kx)
-            r, Jp, Jc = h3_error(pose.rotation().matrix(), pose.translation(), values.atPoint3(kc), M, sdf_O, sdf_E)
-            if H is not None:
-                H[0], H[1] = Jp, Jc
-            return r
+        def read(values):
+            m, c = values.atPose3(kx).matrix(), values.atPoint3(kc)
+            return (m[:3, :3], m[:3, 3], c, M, sdf_O, sdf_E), m.tobytes() + c.tobytes()
 
-        return gt.CustomFactor(self._noise(self.cfg.sigma_h3, 2), gt.KeyVector([kx, kc]), err)
+        return self._factor(self._noise(self.cfg.sigma_h3, 2), [kx, kc], read, h3_value, lambda *a: h3_error(*a),
+                            eager=True)
 
     def _h4_factor(self, t: int, g: np.ndarray, w: np.ndarray):
-        gt = self.gtsam
         _, kc, kf = self._keys(t)
 
-        def err(this, values, H):
-            r, Jc, Jf = h4_error(g, values.atPoint3(kc), values.atPoint3(kf), w)
-            if H is not None:
-                H[0], H[1] = Jc, Jf
-            return r
+        h4 = _H4(g, w)
 
-        return gt.CustomFactor(self._noise(self.cfg.sigma_h4), gt.KeyVector([kc, kf]), err)
+        def read(values):
+            c, f = values.atPoint3(kc), values.atPoint3(kf)
+            return (c, f), c.tobytes() + f.tobytes()
+
+        return self._factor(self._noise(self.cfg.sigma_h4), [kc, kf], read, h4.value, h4.error)
+
+    def _factor(self, noise, keys: list, read, value, full, eager: bool = False):
+        """A CustomFactor: ``read(values) -> (args, bytes of the variables)``; the error is
+        ``value(*args)``, with Jacobians ``full(*args) -> (r, J_1, …)``.
+
+        The last evaluation is kept, keyed by the variables' bytes: iSAM2 linearises a new factor
+        twice at the same point in the update that adds it, and H (Eq. 6.3) is evaluated where
+        the next step's first update relinearises the rest pose; ``eager`` factors (those on o_r)
+        therefore compute their Jacobians with the error too.
+        """
+        last = [None, None, None]  # bytes, residual, Jacobians
+
+        def err(this, values, H):
+            args, k = read(values)
+            if k != last[0]:
+                last[:] = k, None, None
+            if H is None and not (eager and self._eager):
+                if last[1] is None:
+                    last[1] = value(*args)
+                return last[1]
+            if H is None and last[1] is not None:
+                return last[1]
+            if last[2] is None:
+                last[1], *last[2] = full(*args)
+            if H is not None:
+                for i, J in enumerate(last[2]):
+                    H[i] = J
+            return last[1]
+
+        return self.gtsam.CustomFactor(noise, self.gtsam.KeyVector(keys), err)
 
     # -- the API --------------------------------------------------------------------------------------
 
     def _params(self):
         p = self.gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(1e-6)
+        p.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
         p.relinearizeSkip = 1
         return p
 
@@ -435,10 +611,17 @@ class TacGraph:
         return self.estimate()
 
     def _solve(self, part: _Particle, graph, values) -> None:
+        """One update with the new factors, then up to ``iterations − 1`` relinearising ones. It
+        stops early once every component of iSAM2's step is within the relinearisation threshold:
+        a further update would relinearise nothing and change nothing."""
         part.isam.update(graph, values)
-        for _ in range(self.cfg.iterations - 1):
+        for i in range(self.cfg.iterations):
+            step = float(np.abs(part.isam.getDelta().vector()).max())
+            if step <= RELINEARIZE_THRESHOLD or i == self.cfg.iterations - 1:
+                break
             part.isam.update()
         part.values = part.isam.calculateEstimate()
+        part.moving = step > RELINEARIZE_THRESHOLD  # the next update relinearises at these values
 
     def update(self, g, delta, wrench, contact: bool | None = None) -> TacGraphEstimate:
         """One step: gripper pose g = X_WG, in-hand displacement δ (G), grasp wrench w (G, [f, τ])."""
@@ -454,14 +637,17 @@ class TacGraph:
         M = g @ delta
         gt = self.gtsam
         kx, kc, kf = self._keys(t)
-        for part in self.particles:
+        contact_factors = b and self.cfg.contact_factors
+        if contact_factors:  # every particle's contact start in one SDF call
+            starts = _closest_to_env_all([M @ p.values.atPose3(kx).matrix() for p in self.particles], self.P_obj,
+                                         self.sdf_E)
+            f0 = g[:3, :3] @ w[:3]
+        for k, part in enumerate(self.particles):
             graph = gt.NonlinearFactorGraph()
             values = gt.Values()
             new = self._h2_factors(M)
-            if b and self.cfg.contact_factors:
-                X_WO = M @ part.values.atPose3(kx).matrix()
-                c0 = _closest_to_env(X_WO, self.P_obj, self.sdf_E)
-                f0 = g[:3, :3] @ w[:3]
+            if contact_factors:
+                c0 = starts[k]
                 values.insert(kc, c0)
                 values.insert(kf, f0)
                 graph.add(gt.PriorFactorPoint3(kc, c0, self._noise(self.cfg.prior_sigma_contact, 3)))
@@ -474,8 +660,16 @@ class TacGraph:
         return self.estimate()
 
     def cost(self, part: _Particle) -> float:
-        """H (Eq. 6.3) of a particle at its current values: Σ ‖h_i‖²_Σ (twice GTSAM's error)."""
-        return 2.0 * sum(f.error(part.values) for f in part.h_factors)
+        """H (Eq. 6.3) of a particle at its current values: Σ ‖h_i‖²_Σ (twice GTSAM's error).
+
+        Where the particle is still moving, the next update relinearises at these values: the
+        factors on o_r then compute their Jacobians here too, for that update to reuse.
+        """
+        self._eager = part.moving
+        try:
+            return 2.0 * sum(f.error(part.values) for f in part.h_factors)
+        finally:
+            self._eager = False
 
     def estimate(self) -> TacGraphEstimate:
         """The best particle by H (Eq. 6.11) and every particle's H and weight."""

@@ -18,6 +18,7 @@ Same (seed, index), same episode.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 from pathlib import Path
 from typing import Callable, Sequence
@@ -289,6 +290,7 @@ class _Caster:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         o3d = require("open3d", "sim")
         self.o3d = o3d
+        self.vertices, self.faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
@@ -319,15 +321,80 @@ def penetration_depth(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G
     """(H, W) float64 m: how far the object (pose X_PO in P) lies behind the gel plane (X_PG), per pixel.
 
     A ray from ``RAY_BACK`` behind each pixel along z_G meets the object's surface at z_G = t - RAY_BACK;
-    the penetration is ``max(0, -z_G)``, 0 where the ray misses.
+    the penetration is ``max(0, -z_G)``, 0 where the ray misses. In images of ``SLAB_MIN_PIXELS``
+    or more, rays are cast only at the pixels where a triangle reaches into that slab behind the
+    gel (:func:`_slab_pixels`); every other ray's first hit lies in front of the gel plane or
+    nowhere, so its penetration is 0 anyway.
     """
     H, W = pix_G.shape[:2]
     X_OG = pose_inverse(X_PO) @ X_PG
-    origins = _grid_points(X_OG, pix_G, -RAY_BACK)
-    dirs = np.broadcast_to(X_OG[:3, 2], origins.shape)
-    t, _ = caster.cast(origins, dirs)
-    depth = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0)
-    return depth.reshape(H, W)
+    if H * W < SLAB_MIN_PIXELS:  # a small image: casting every ray costs less than finding the pixels
+        origins = _grid_points(X_OG, pix_G, -RAY_BACK)
+        t, _ = caster.cast(origins, np.broadcast_to(X_OG[:3, 2], origins.shape))
+        return np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0).reshape(H, W)
+    depth = np.zeros((H, W))
+    rows, cols = _slab_pixels(caster, X_PO, X_PG, pix_G)
+    if not len(rows):
+        return depth
+    o = X_OG[:3, :3] @ pix_G[0, 0] + X_OG[:3, 3] - RAY_BACK * X_OG[:3, 2]  # as _grid_points, at those pixels
+    du = X_OG[:3, :3] @ (pix_G[0, 1] - pix_G[0, 0]) if W > 1 else np.zeros(3)
+    dv = X_OG[:3, :3] @ (pix_G[1, 0] - pix_G[0, 0]) if H > 1 else np.zeros(3)
+    origins = (o[:, None] + du[:, None] * cols + dv[:, None] * rows).T
+    t, _ = caster.cast(origins, np.broadcast_to(X_OG[:3, 2], origins.shape))
+    depth[rows, cols] = np.where(np.isfinite(t), np.maximum(0.0, RAY_BACK - t), 0.0)
+    return depth
+
+
+SLAB_MARGIN = 1e-6  # m: triangles this close to the slab count as in it (float32 ray hits)
+SLAB_MIN_PIXELS = 40_000  # images at least this large cast rays only at the slab's pixels
+
+
+def _slab_pixels(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray):
+    """(rows, cols) of the pixels whose rays can hit the object within ``RAY_BACK`` behind the gel plane.
+
+    In the gel's pixel coordinates (column, row, distance along z_G past the plane), a ray meets
+    the surface at t - RAY_BACK in [-RAY_BACK, 0] only on the part of a triangle inside that slab:
+    the pixels are the union of the (column, row) bounding boxes, 1 px wider, of the triangles
+    clipped to the slab.
+    """
+    H, W = pix_G.shape[:2]
+    none = (np.zeros(0, np.intp), np.zeros(0, np.intp))
+    o = pix_G[0, 0]
+    du = pix_G[0, 1] - o if W > 1 else np.zeros(3)
+    dv = pix_G[1, 0] - o if H > 1 else np.zeros(3)
+    A = np.stack([du, dv, [0.0, 0.0, 1.0]], axis=1)  # (column, row, along z_G) -> G, about pixel (0, 0)
+    if abs(np.linalg.det(A)) < 1e-30:
+        return tuple(np.indices((H, W)).reshape(2, -1))
+    X_GO = pose_inverse(X_PG) @ X_PO
+    crs = (caster.vertices @ X_GO[:3, :3].T + (X_GO[:3, 3] - o)) @ np.linalg.inv(A).T
+    tri = crs[caster.faces]  # (F, 3 corners, 3)
+    z_lo, z_hi = -RAY_BACK - SLAB_MARGIN, SLAB_MARGIN
+    z = tri[:, :, 2]
+    tri = tri[(z.min(axis=1) <= z_hi) & (z.max(axis=1) >= z_lo)]
+    if not len(tri):
+        return none
+    # Each triangle clipped to the slab: its corners inside it and its edges' crossings of the slab's
+    # faces (NaN where a candidate does not exist), then the bounding box per triangle.
+    z = tri[:, :, 2]
+    cand = [np.where(((z >= z_lo) & (z <= z_hi))[:, :, None], tri[:, :, :2], np.nan)]
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        a, b = tri[:, i], tri[:, j]
+        for h in (z_lo, z_hi):
+            cross = (a[:, 2] - h) * (b[:, 2] - h) < 0
+            lam = np.where(cross, (h - a[:, 2]) / np.where(cross, b[:, 2] - a[:, 2], 1.0), np.nan)
+            cand.append((a[:, :2] + lam[:, None] * (b[:, :2] - a[:, :2]))[:, None])
+    cand = np.concatenate(cand, axis=1)  # (F', 9, 2)
+    lo = np.floor(np.nanmin(cand, axis=1)).astype(np.intp) - 1
+    hi = np.ceil(np.nanmax(cand, axis=1)).astype(np.intp) + 2
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [W, H])
+    box = (lo < hi).all(axis=1)
+    (c0, r0), (c1, r1) = lo[box].T, hi[box].T
+    # The union of the boxes: +1/-1 at their corners, summed along both axes, is > 0 inside one.
+    cover = np.zeros((H + 1, W + 1), np.int32)
+    for rows, cols, sign in ((r0, c0, 1), (r0, c1, -1), (r1, c0, -1), (r1, c1, 1)):
+        np.add.at(cover, (rows, cols), sign)
+    return np.nonzero(cover.cumsum(axis=0).cumsum(axis=1)[:H, :W] > 0)
 
 
 def _gap(caster: _Caster, X_PO: np.ndarray, X_PG: np.ndarray, pix_G: np.ndarray) -> float:
@@ -408,18 +475,46 @@ def _render(texture, depth: np.ndarray, disp_px: np.ndarray, px_m: tuple[float, 
         d = cv2.GaussianBlur(d, (0, 0), sigma_px)
     gu = np.gradient(d, axis=1) / px_m[0]
     gv = np.gradient(d, axis=0) / px_m[1]
-    n = np.stack([gu, gv, np.ones_like(d)], axis=-1)  # the gel surface is pushed in by d
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    shade = np.einsum("hwk,ck->hwc", n, _LIGHTS.astype(np.float32)) - _LIGHTS[:, 2].astype(np.float32)  # n·l - n0·l
+    # n = (gu, gv, 1) / ‖·‖ (the gel surface is pushed in by d); n·l - n0·l per light, on (H, W)
+    # planes in float32 (a per-pixel (3,)-vector layout costs numpy several times more).
+    inv = gu * gu
+    inv += gv * gv
+    inv += 1.0
+    np.sqrt(inv, out=inv)
+    np.divide(1.0, inv, out=inv)
+    light = texture.light
     k = texture.k
-    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    u, v = _pixel_axes(W, H)
     mx = ((u - disp_px[..., 0] + 0.5) * k - 0.5).astype(np.float32)
     my = ((v - disp_px[..., 1] + 0.5) * k - 0.5).astype(np.float32)
     albedo = cv2.remap(texture.albedo, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     gain = 1.0 + 0.01 * rng.standard_normal()
-    img = 255.0 * gain * albedo[..., None] * (texture.light + 1.2 * shade)
-    img += noise_std * rng.standard_normal(img.shape)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+    albedo *= np.float32(255.0 * gain)
+    img = np.empty((H, W, 3), np.float32)
+    for c, (lx, ly, lz) in enumerate(_LIGHTS.astype(np.float32)):
+        ch = gu * lx
+        ch += gv * ly
+        ch += lz
+        ch *= inv
+        ch -= lz
+        ch *= np.float32(1.2)
+        ch += light[..., c]
+        ch *= albedo
+        img[..., c] = ch
+    noise = rng.standard_normal(img.shape)
+    noise *= noise_std
+    img += noise
+    np.round(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_axes(W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (H, W) float32 column and row indices (read-only, shared between frames)."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    u.flags.writeable = v.flags.writeable = False
+    return u, v
 
 
 # ----------------------------------------------------------------------------- episode plan
@@ -750,15 +845,29 @@ def _marker_shift(lab: _Lab, side: str, X_PG: np.ndarray, motion: np.ndarray, de
     H, W = depth.shape
     if np.allclose(motion, np.eye(4)) or not (depth > CONTACT_THRESHOLD).any():
         return np.zeros((H, W, 2), np.float32)
-    # m(x) = motion(x) - x is affine in x, and x affine in the pixel: the grid of m is two outer sums.
+    # m(x) = motion(x) - x is affine in x, and x affine in the pixel: so is its in-plane part, in px,
+    # a constant plus a step per column and per row.
     X_move = motion.copy()
     X_move[:3, :3] -= np.eye(3)
-    m_P = _grid_points(X_move @ X_PG, lab.pix_G[side])
+    X_AG = X_move @ X_PG
+    pix = lab.pix_G[side]
+    o = X_AG[:3, :3] @ pix[0, 0] + X_AG[:3, 3]
+    du = X_AG[:3, :3] @ (pix[0, 1] - pix[0, 0]) if W > 1 else np.zeros(3)
+    dv = X_AG[:3, :3] @ (pix[1, 0] - pix[0, 0]) if H > 1 else np.zeros(3)
     axes = np.asarray(lab.cal["gelsight"][side]["image_axes_G"], np.float64) @ X_PG[:3, :3].T  # (2, 3) in P
-    shift = (m_P @ axes.T) / np.asarray(px_m)
+    scale = 1.0 / np.asarray(px_m)
     mask = (depth > CONTACT_THRESHOLD).astype(np.float32)
-    weight = np.clip(2.0 * cv2.GaussianBlur(mask, (0, 0), 0.001 / px_m[0]), 0.0, 1.0)
-    return (shift.reshape(H, W, 2) * weight[..., None]).astype(np.float32)
+    weight = cv2.GaussianBlur(mask, (0, 0), 0.001 / px_m[0])
+    weight *= 2.0
+    np.clip(weight, 0.0, 1.0, out=weight)
+    out = np.empty((H, W, 2), np.float32)
+    cols, rows = np.arange(W), np.arange(H)
+    for a in range(2):
+        s0, su, sv = (axes[a] @ o) * scale[a], (axes[a] @ du) * scale[a], (axes[a] @ dv) * scale[a]
+        plane = (s0 + su * cols)[None, :] + (sv * rows)[:, None]
+        plane *= weight
+        out[..., a] = plane
+    return out
 
 
 def generate_tactile(out: Path | str, episodes: int = 3, task: str = "all", objects: str = "all", seed: int = 0,
