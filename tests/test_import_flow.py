@@ -39,7 +39,7 @@ ALLOWED: dict[str, set[str]] = {
 
 #: The ground floor: modules every part may import and that import nothing of the parts.
 GROUND = {"contactkit", "contactkit.errors", "contactkit.registry", "contactkit.config", "contactkit.checkpoint",
-          "contactkit.catalog"}
+          "contactkit.catalog", "contactkit.npzfile"}
 #: The command line: may import anything. The package contactkit.cli and its submodules (one per group).
 CLI = {"contactkit.cli", "contactkit.demo", "contactkit.__main__"}
 CLI_PREFIX = "contactkit.cli."

@@ -16,12 +16,12 @@ import math
 import os
 import stat
 import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from contactkit.errors import ContactkitError
+from contactkit.npzfile import read_member
 
 __all__ = ["GridSDF", "FORMAT", "VERSION"]
 
@@ -320,7 +320,8 @@ class GridSDF:
                 missing = [k for k in need if f"{k}.npy" not in infos]
                 if missing:
                     raise ContactkitError(f"{label}: not a grid SDF artifact (missing {', '.join(missing)})")
-                arr = {k[:-4]: _member(zf, i, size, max_bytes, label) for k, i in infos.items()
+                arr = {k[:-4]: read_member(zf, i, size, max_bytes=max_bytes, label=label, kinds="biufU",
+                                                  max_cells=MAX_CELLS) for k, i in infos.items()
                        if k[:-4] in (*need, "source")}
         if arr["format"].dtype.kind != "U" or str(arr["format"]) != FORMAT:
             raise ContactkitError(f"{label}: format is not {FORMAT!r}")
@@ -358,47 +359,3 @@ def _as_points(points) -> np.ndarray:
     return np.asarray(points, np.float64).reshape(-1, 3)
 
 
-def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, file_bytes: int, max_bytes: int, label: str) -> np.ndarray:
-    """One ``.npy`` member: plain dtype only, its declared shape checked against the bytes present."""
-    name = f"{label}:{info.filename}"
-    if info.flag_bits & 0x1:
-        raise ContactkitError(f"{name}: encrypted members are not read")
-    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-        raise ContactkitError(f"{name}: compression method {info.compress_type} is not read")
-    if info.file_size > max_bytes:
-        raise ContactkitError(f"{name}: declares {info.file_size} bytes, over the limit of {max_bytes}")
-    if info.header_offset + 30 + len(info.filename) + info.compress_size > file_bytes:
-        raise ContactkitError(f"{name}: declares {info.compress_size} bytes beyond the {file_bytes} bytes "
-                              "of the file (truncated)")
-    if info.compress_type == zipfile.ZIP_DEFLATED and info.file_size > 1032 * max(info.compress_size, 1):
-        raise ContactkitError(f"{name}: declares a deflate ratio over 1032 (a zip bomb)")
-    try:
-        with zf.open(info) as f:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-            else:
-                raise ContactkitError(f"{name}: .npy format version {version} is not read")
-            header = f.tell()
-            if dtype.hasobject or dtype.fields is not None or dtype.kind not in "biufU":
-                raise ContactkitError(f"{name}: dtype {dtype} is not a plain dtype (object arrays are pickles; "
-                                      "refusing to load it)")
-            count = math.prod(shape)
-            if count > MAX_CELLS:
-                raise ContactkitError(f"{name}: declares {count} elements, over the cap of {MAX_CELLS}")
-            if header + count * dtype.itemsize != info.file_size:
-                raise ContactkitError(f"{name}: header declares shape {tuple(shape)} of {dtype} "
-                                      f"({count * dtype.itemsize} bytes) but the member holds "
-                                      f"{info.file_size - header} bytes")
-            data = f.read(count * dtype.itemsize + 1)
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as exc:
-        raise ContactkitError(f"{name}: unreadable ({type(exc).__name__}: {exc})") from exc
-    if len(data) != count * dtype.itemsize:
-        raise ContactkitError(f"{name}: holds {len(data)} bytes of data, its header declares "
-                              f"{count * dtype.itemsize}")
-    arr = np.frombuffer(data, dtype=dtype)
-    arr = arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
-
-    return np.array(arr, order="C")  # a copy that keeps 0-d members 0-d

@@ -15,12 +15,12 @@ from __future__ import annotations
 import math
 import os
 import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from contactkit.errors import EpisodeError
+from contactkit.npzfile import read_member
 from contactkit.geometry.transforms import is_rigid_transform
 from contactkit.pipeline.ingest import IngestContext, fem_inputs, register_ingester
 from contactkit.pipeline.sources.limits import ReadBudget, open_episode_file
@@ -47,46 +47,6 @@ STEPS: dict[str, tuple[str, tuple]] = {
 _LABEL = "fem/steps.npz"
 
 
-def _member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, file_bytes: int, budget: ReadBudget) -> np.ndarray:
-    """One ``.npy`` member, its declared sizes checked against the bytes present before it is loaded."""
-    name = f"{_LABEL}:{info.filename}"
-    if info.flag_bits & 0x1:
-        raise EpisodeError(f"{name}: encrypted members are not read")
-    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-        raise EpisodeError(f"{name}: compression method {info.compress_type} is not read (stored or deflate only)")
-    if info.file_size > budget.max_file_bytes:
-        raise EpisodeError(f"{name}: declares {info.file_size} bytes, over the read budget (max_file_mb)")
-    if info.header_offset + 30 + len(info.filename) + info.compress_size > file_bytes:
-        raise EpisodeError(f"{name}: declares {info.compress_size} bytes beyond the {file_bytes} bytes of the file "
-                           "(truncated)")
-    if info.compress_type == zipfile.ZIP_DEFLATED and info.file_size > 1032 * max(info.compress_size, 1):
-        raise EpisodeError(f"{name}: declares a deflate ratio over 1032 (a zip bomb)")
-    try:
-        with zf.open(info) as f:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-            else:
-                raise EpisodeError(f"{name}: .npy format version {version} is not read")
-            header = f.tell()
-            if dtype.hasobject or dtype.fields is not None or dtype.kind not in "biuf":
-                raise EpisodeError(f"{name}: dtype {dtype} is not a plain numeric or bool dtype "
-                                   "(object arrays are pickles; refusing to load it)")
-            count = math.prod(shape)
-            if header + count * dtype.itemsize != info.file_size:
-                raise EpisodeError(f"{name}: header declares shape {tuple(shape)} of {dtype} "
-                                   f"({count * dtype.itemsize} bytes) but the member holds "
-                                   f"{info.file_size - header} bytes")
-            data = f.read(count * dtype.itemsize + 1)
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as exc:
-        raise EpisodeError(f"{name}: unreadable ({type(exc).__name__}: {exc})") from exc
-    if len(data) != count * dtype.itemsize:
-        raise EpisodeError(f"{name}: holds {len(data)} bytes of data, its header declares {count * dtype.itemsize}")
-    arr = np.frombuffer(data, dtype=dtype)
-    arr = arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
-    return np.ascontiguousarray(arr)
 
 
 def read_steps(path: Path, root: Path, budget: ReadBudget) -> dict[str, np.ndarray]:
@@ -111,7 +71,8 @@ def read_steps(path: Path, root: Path, budget: ReadBudget) -> dict[str, np.ndarr
             total = sum(infos[f"{k}.npy"].file_size for k in STEPS)
             if total > budget.max_file_bytes:
                 raise EpisodeError(f"{_LABEL}: members declare {total} bytes, over the read budget (max_file_mb)")
-            out = {k: _member(zf, infos[f"{k}.npy"], file_bytes, budget) for k in STEPS}
+            out = {k: read_member(zf, infos[f"{k}.npy"], file_bytes, max_bytes=budget.max_file_bytes,
+                                    label=_LABEL, error=EpisodeError) for k in STEPS}
     sizes: dict[str, int] = {}
     for key, (dtype, shape) in STEPS.items():
         a = out[key]
