@@ -298,6 +298,17 @@ def contact_flag(wrench: np.ndarray, config: TacGraphConfig) -> bool:
 # ---------------------------------------------------------------------------------------------
 
 
+def _icp_model(object_points: np.ndarray, model_points, cap: int):
+    """The ICP model cloud (``model_points``, else the object points; a seeded sample of ``cap`` when
+    larger) and its KD-tree."""
+    from scipy.spatial import cKDTree
+
+    model = object_points if model_points is None else _points("model_points", model_points, allow_empty=False)
+    if len(model) > cap:
+        model = model[np.random.default_rng(0).choice(len(model), cap, replace=False)]
+    return model, cKDTree(model)
+
+
 def _points(name: str, value, allow_empty: bool = True) -> np.ndarray:
     a = np.asarray(value, np.float64)
     if a.size == 0 and allow_empty:
@@ -460,13 +471,7 @@ class TacGraph:
             raise ContactkitError("tacgraph: particles and iterations must be at least 1")
         self.sdf_O, self.sdf_E = object_sdf, env_sdf
         self.P_obj = _points("object_points", object_points, allow_empty=False)
-        model = self.P_obj if model_points is None else _points("model_points", model_points, allow_empty=False)
-        if len(model) > self.cfg.icp_model_points:
-            model = model[np.random.default_rng(0).choice(len(model), self.cfg.icp_model_points, replace=False)]
-        self.model = model
-        from scipy.spatial import cKDTree
-
-        self.tree = cKDTree(model)
+        self.model, self.tree = _icp_model(self.P_obj, model_points, self.cfg.icp_model_points)
         self.steps: list[_Step] = []
         self.particles: list[_Particle] = []
         self.P: np.ndarray | None = None
@@ -704,13 +709,7 @@ class IcpBaseline:
         self.cfg = config or TacGraphConfig()
         self.sdf_E = env_sdf
         self.P_obj = _points("object_points", object_points, allow_empty=False)
-        model = self.P_obj if model_points is None else _points("model_points", model_points, allow_empty=False)
-        if len(model) > self.cfg.icp_model_points:
-            model = model[np.random.default_rng(0).choice(len(model), self.cfg.icp_model_points, replace=False)]
-        self.model = model
-        from scipy.spatial import cKDTree
-
-        self.tree = cKDTree(model)
+        self.model, self.tree = _icp_model(self.P_obj, model_points, self.cfg.icp_model_points)
         self.steps: list[_Step] = []
         self.X_GO: np.ndarray | None = None
         self.rms: np.ndarray | None = None
