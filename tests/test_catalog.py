@@ -71,7 +71,10 @@ def test_each_module_registers_the_names_declared_for_it():
     from contactkit.train.registry import get_family
 
     for f in catalog.FAMILIES:  # the kind is said once, in the catalog
-        assert get_family(f.name).kind == f.kind
+        if f.train:  # an estimator (tacgraph) is served, not trained
+            assert get_family(f.name).kind == f.kind
+        else:
+            assert f.serve and f.name not in catalog.TRAIN_FAMILIES, f
 
 
 def test_a_family_registered_with_another_kind_than_its_declaration_is_refused():
@@ -105,7 +108,7 @@ def test_the_architecture_page_lists_the_catalog():
     assert {r[0]: r[1] for r in _doc_rows("Ingesters")} == rows(catalog.INGESTERS)
     assert {r[0]: (r[1], r[2]) for r in _doc_rows("Dataset kinds")} == {
         n: (catalog.KINDS.module_of(n), catalog.SAMPLE_BUILDERS.module_of(n)) for n in catalog.KINDS.declared()}
-    want = {f.name: [f.kind, f.model, f.train, f.serve or "—", f"model={f.config}"] for f in catalog.FAMILIES}
+    want = {f.name: [f.kind, f.model, f.train or "—", f.serve or "—", f"model={f.config}"] for f in catalog.FAMILIES}
     assert {r[0]: r[1:] for r in _doc_rows("Model families")} == want
 
 

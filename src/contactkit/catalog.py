@@ -100,7 +100,7 @@ class FamilyDecl:
         kind: the dataset kind it trains on (a name in :data:`KINDS`).
         model: the module of its plain ``nn.Module`` and typed config (``models/``).
         train: the module that registers its training side (LightningModule builder, evaluation) in
-            :data:`TRAIN_FAMILIES`.
+            :data:`TRAIN_FAMILIES`; empty for an estimator that is not trained (``tacgraph``).
         serve: the module that registers its serving adapter (export to ONNX, predict) in
             :data:`SERVE_FAMILIES`; empty when the family is not served yet.
         config: its model config group entry, ``configs/model/<config>.yaml``.
@@ -138,10 +138,13 @@ FAMILIES: tuple[FamilyDecl, ...] = (
     FamilyDecl("tactile_wrench", kind="tactile_grasp", model="contactkit.models.tactile",
                train="contactkit.train.tactile_grasp", serve="contactkit.serve.family_tactile",
                config="tactile_wrench", thesis="ch. VI (6.3.1): both tactile images -> grasp wrench, contact flag"),
+    FamilyDecl("tacgraph", kind="tacgraph", model="contactkit.models.tacgraph", train="",
+               serve="contactkit.serve.family_tacgraph", config="tacgraph",
+               thesis="ch. VI (6.3.2-6.3.4): factor-graph in-hand pose and extrinsic contact (an estimator)"),
 )
 
 #: The training side of each family (:class:`contactkit.train.registry.Family`), by family name.
-TRAIN_FAMILIES: Table = Table("model family", "name", {f.name: f.train for f in FAMILIES})
+TRAIN_FAMILIES: Table = Table("model family", "name", {f.name: f.train for f in FAMILIES if f.train})
 
 #: The serving side of each served family (:class:`contactkit.serve.families.ServeFamily`), by name.
 SERVE_FAMILIES: Table = Table("serving adapter", "model family", {f.name: f.serve for f in FAMILIES if f.serve})

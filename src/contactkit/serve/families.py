@@ -73,6 +73,10 @@ class ServeFamily:
     """Registered family name; the same string as the training family's."""
     intended_use: str = ""
     """Markdown paragraph for card.md: what the model is for and where it is not to be trusted."""
+    estimator: bool = False
+    """True for an estimator with no network (``tacgraph``): its export holds its config and artifacts
+    (``config.json``'s ``artifacts``, hashed by the registry like any file), and :func:`contactkit.serve.load`
+    returns ``runner(model_dir, config, name, version)`` whichever backend is asked for (no torch, no ONNX)."""
 
     def build(self, model_config: Mapping[str, Any], state_dict: Mapping[str, Any]):
         """Plain nn.Module in eval mode from config.json's ``model_config`` and the weights.

@@ -64,7 +64,9 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
     needs torch), ``onnx`` (the family's onnxruntime runner: ``run(module,
     inputs)`` only, what the service uses; no torch: the weights' header is
     checked against the config, the graphs carry their own weights) or
-    ``auto`` (torch when installed, else onnx). device: torch backend only.
+    ``auto`` (torch when installed, else onnx). device: torch backend only. An estimator family
+    (``ServeFamily.estimator``, e.g. ``tacgraph``) has no network: its ``runner`` answers whichever
+    backend was asked for.
     """
     from contactkit.serve.registry import check_export, read_manifest, verify_tree
 
@@ -82,6 +84,9 @@ def load_dir(model_dir: str | Path, *, device: str = "cpu", verify: bool = True,
     if not weights.is_file():
         raise ContactkitError(f"{model_dir}: no {S.WEIGHTS_FILE}")
     family = get_serve_family(config["family"])
+    if getattr(family, "estimator", False):  # no network: the same numpy runtime whichever backend
+        check_declared(model_dir, config)
+        return family.runner(model_dir, config, name=name, version=version)
     if backend == "onnx" and not has_onnx(config):
         raise ContactkitError(f"{model_dir}: exported without ONNX graphs (--no-onnx), so only the torch "
                               "backend runs it" + ("" if torch_available() else

@@ -99,8 +99,17 @@ def read_config(model_dir: Path) -> dict[str, Any]:
 
 
 def config_file_refs(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """{field: value} of every config.json field that names a file of the model (``modules.<m>.onnx``)."""
+    """{field: value} of every config.json field that names a file of the model (``modules.<m>.onnx``, and an
+    estimator's ``artifacts.<name>.file``)."""
     refs: dict[str, Any] = {}
+    artifacts = cfg.get("artifacts")
+    if artifacts is not None:
+        if not isinstance(artifacts, Mapping):
+            raise SchemaError(f"{CONFIG_FILE}: artifacts must be an object {{name: {{file, sha256, ...}}}}")
+        for name, art in artifacts.items():
+            if not isinstance(art, Mapping) or "file" not in art:
+                raise SchemaError(f"{CONFIG_FILE}: artifacts.{name} must be an object with a file")
+            refs[f"artifacts.{name}.file"] = art["file"]
     modules = cfg.get("modules")
     if modules is None:
         return refs
