@@ -84,9 +84,9 @@ def estimate_spec(particles: int) -> dict[str, Any]:
     """The spec of the ``estimate`` call (also the default predict) for K = ``particles``."""
     K = int(particles)
     inputs = [
-        tensor_spec("tactile_points", ["N", 3], dtype="float64", units="m", frame="G",
-                    doc="P^T at t = 0: both sensors' tactile clouds (tactile_depth's points, in G); N = 0 "
-                        "without tactile contact"),
+        tensor_spec("tactile_points", ["N", 3], dtype="float64", units="m", frame="G", optional=True,
+                    doc="P^T at t = 0: both sensors' tactile clouds (tactile_depth's points, in G); omit it "
+                        "when neither sensor shows contact (a request's sizes are at least 1)"),
         tensor_spec("visual_points", ["V", 3], dtype="float64", units="m", frame="G", optional=True,
                     doc="P^V at t = 0 in G (g_0^-1 P_W); omit for tactile-only"),
         tensor_spec("g", ["T", 4, 4], dtype="float64", units="m", frame="W",
@@ -253,7 +253,7 @@ class TacGraphRunner:
         contact = inputs.get("contact")
         tg = self.estimator()
         try:
-            est = tg.start(inputs["tactile_points"], inputs.get("visual_points"))
+            est = tg.start(inputs.get("tactile_points", np.zeros((0, 3))), inputs.get("visual_points"))
             for t in range(len(g)):
                 est = tg.update(g[t], delta[t], wrench[t], None if contact is None else bool(contact[t]))
         except SchemaError:
