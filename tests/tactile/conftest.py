@@ -51,3 +51,14 @@ def tactile_runs(tactile_data, tmp_path_factory) -> dict[str, Path]:
                      f"experiment={family}_cpu", f"run_dir={run}", *COMMON, *tiny]) == 0
         runs[family] = run
     return runs
+
+
+@pytest.fixture(scope="session")
+def exported(tactile_runs, tmp_path_factory) -> dict[str, Path]:
+    """{family: its exported model directory} (``contactkit serve export`` of each tiny fit)."""
+    root = tmp_path_factory.mktemp("tactile_export")
+    out = {}
+    for family in TINY:
+        assert main(["serve", "export", str(tactile_runs[family] / "checkpoint.pt"), str(root / family)]) == 0
+        out[family] = root / family
+    return out

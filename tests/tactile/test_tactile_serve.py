@@ -27,16 +27,6 @@ DEPTH_IN = ("image", "reference", "X_PG", "gel_size_m", "image_axes_G")
 GRASP_IN = ("image_left", "image_right", "reference_left", "reference_right")
 
 
-@pytest.fixture(scope="module")
-def exported(tactile_runs, tmp_path_factory):
-    root = tmp_path_factory.mktemp("tactile_export")
-    out = {}
-    for family in FAMILIES:
-        assert cli(["serve", "export", str(tactile_runs[family] / "checkpoint.pt"), str(root / family)]) == 0
-        out[family] = root / family
-    return out
-
-
 def _inputs(tactile_data, family, split="test_unseen"):
     from contactkit.datasets.loader import ShardDataset
 

@@ -2,7 +2,7 @@
 
 :data:`VERBS` is the one table of verbs, built from each group module's ``VERBS`` list
 (``contactkit.cli.pipeline``, ``.sim``, ``.label``, ``.train``, ``.datasets``, ``.serve`` for the ``serve``
-and ``registry`` groups); :func:`build_parser` makes the parser from it and docs/cli.md lists it. Each verb
+and ``registry`` groups, ``.estimate``); :func:`build_parser` makes the parser from it and docs/cli.md lists it. Each verb
 function imports its implementation lazily, so ``contactkit --help`` loads no heavy library and the robot PC
 (``serve`` extra only) can run ``contactkit registry …`` without the training stack installed. Errors a user
 can act on print one line (``contactkit: error: …``) and exit 2.
@@ -14,7 +14,7 @@ import argparse
 import os
 import sys
 
-from contactkit.cli import datasets, label, pipeline, serve, sim, train
+from contactkit.cli import datasets, estimate, label, pipeline, serve, sim, train
 from contactkit.cli.verbs import Group, Verb, add_verb
 from contactkit.cli.verbs import build_parser as _build_parser
 from contactkit.errors import ContactkitError
@@ -30,10 +30,12 @@ GROUPS: tuple[Group, ...] = (
     Group("datasets", "inspect and export shard datasets"),
     Group("serve", "export models and run the inference service"),
     Group("registry", "push, list, show, alias and pull models"),
+    Group("estimate", "run an online estimator on a recorded episode"),
 )
 
 #: Every verb of every group, in the order each group's --help lists them.
-VERBS: list[Verb] = [*pipeline.VERBS, *sim.VERBS, *label.VERBS, *train.VERBS, *datasets.VERBS, *serve.VERBS]
+VERBS: list[Verb] = [*pipeline.VERBS, *sim.VERBS, *label.VERBS, *train.VERBS, *datasets.VERBS, *serve.VERBS,
+                     *estimate.VERBS]
 
 
 def build_parser() -> argparse.ArgumentParser:
