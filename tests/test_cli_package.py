@@ -72,6 +72,7 @@ REQUIRED = {
     ("datasets", "info"): ["D"], ("datasets", "view"): ["D", "--episode", "e"],
     ("serve", "export"): ["C", "O"], ("registry", "push"): ["D", "m"], ("registry", "show"): ["m"],
     ("registry", "alias"): ["m", "1", "production"], ("registry", "pull"): ["m@production"],
+    ("estimate", "tacgraph"): ["S", "--models", "a", "b", "c"],
 }
 
 
