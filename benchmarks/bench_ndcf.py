@@ -8,7 +8,7 @@ Protocol (fixed, as in the issue and 4.5.3):
   padded box (coarse to fine: a 16³ pass, then the fine grid only near the
   surface) and the contact patch from 20k surface samples (Eq. 4.2, ε = 0.2);
   ``torch.set_num_threads(2)``, denormal floats flushed to zero as in
-  training and evaluation (``contactkit.train.fit.flush_denormals``), one
+  training and evaluation (``contactkit.train.fit.denormals_flushed``), one
   press at a time. Field evaluations
   without gradients run in cache-sized calls of 4096 points
   (``contactkit.models.ndcf.EVAL_CHUNK``; 65536-point calls were about 1.8x
@@ -95,13 +95,12 @@ def _load(quick: bool):
 def run(quick: bool, workdir: Path) -> dict:
     import torch
 
-    from contactkit.train.fit import flush_denormals
     from contactkit.train.ndcf import InferenceConfig, predict
     from contactkit.train.ndcf_eval import score_trial
 
-    flush_denormals()
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
+    torch.set_flush_denormal(True)  # as a fit or an evaluation runs (contactkit.train.fit.denormals_flushed)
     try:
         model, trials, source = _load(quick)
         has_truth = "mesh_vertices" in trials[0]
@@ -134,6 +133,7 @@ def run(quick: bool, workdir: Path) -> dict:
                      "geometry_cd_mm2": 0.910, "iou": 0.987, "patch_cd_mm2": 22.84})
     finally:
         torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
     for r in rows:
         for k in ("inference_s", "meshing_s", "total_s"):
             r[k] = round(r[k], 3)

@@ -217,3 +217,19 @@ def test_plane_helpers():
         fit_plane_ransac(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)])
     with pytest.raises(ContactkitError, match="at least 3"):
         fit_plane_ransac(np.full((5, 3), np.nan))
+
+
+def test_a_fit_flushes_denormals_only_while_it_runs():
+    """fit and evaluate run in denormals_flushed: left on after a fit, scipy's cKDTree segfaulted on the chain above
+    in the same process (the flag is per thread; this process kept it after the fit)."""
+    torch = pytest.importorskip("torch")
+    from contactkit.train.fit import denormals_flushed
+
+    tiny = np.float32(1e-40)
+    with denormals_flushed():
+        assert float(torch.tensor(tiny) * 1.0) == 0.0  # flushed inside
+    assert float(torch.tensor(tiny) * 1.0) > 0.0  # and not after
+    with pytest.raises(RuntimeError, match="boom"):
+        with denormals_flushed():
+            raise RuntimeError("boom")
+    assert float(torch.tensor(tiny) * 1.0) > 0.0

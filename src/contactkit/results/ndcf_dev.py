@@ -63,9 +63,9 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(2)
-    from contactkit.train.fit import flush_denormals
-
-    flush_denormals()
+    # denormals flushed for the whole command (a process of its own), as contactkit.train.fit.denormals_flushed
+    # does for a fit or an evaluation
+    torch.set_flush_denormal(True)
     wanted = {"baseline", "ndcf_train", *(f"ndcf_train_{n}" for n in DEV_VARIANTS)}
     runs = [(k, label, d) for k, label, d in _runs(work / "runs")
             if args.all and k.startswith("ndcf_train") or k in wanted]

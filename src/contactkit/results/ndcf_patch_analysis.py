@@ -95,9 +95,9 @@ def main(argv=None) -> int:
     from scipy.spatial import cKDTree
 
     torch.set_num_threads(2)
-    from contactkit.train.fit import flush_denormals
-
-    flush_denormals()
+    # denormals flushed for the whole command (a process of its own), as contactkit.train.fit.denormals_flushed
+    # does for a fit or an evaluation
+    torch.set_flush_denormal(True)
     from contactkit.train import ndcf as ndcf_train
     from contactkit.train import ndcf_baseline
     from contactkit.models.ndcf import _eval_field

@@ -205,17 +205,26 @@ def _cache_samples(cfg: dict) -> bool:
     return cache
 
 
-def flush_denormals() -> None:
-    """Flush denormal floats to zero in this process (CPU).
+@contextlib.contextmanager
+def denormals_flushed() -> Iterator[None]:
+    """Flush denormal floats to zero (CPU) inside the block, and stop when it ends.
 
     Softplus(β=100) layers (NDCF) and sigmoids give gradients and activations of
     1e-40 and less; x86 matrix multiplies on such denormal numbers run about 100x
     slower (an NDCF pretraining step: 1.6 s instead of 0.17 s on one core), while
-    flushing them changes no value above 1.2e-38. Training and evaluation call it.
+    flushing them changes no value above 1.2e-38. Training and evaluation run in it.
+
+    The flag is the thread's floating-point state, which threads started meanwhile inherit; left on
+    after a fit it broke other code of the same process (scipy's cKDTree segfaulted on collinear
+    points), so it is switched off again, even when the block raises.
     """
     import torch
 
     torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 @functools.cache
@@ -264,7 +273,11 @@ def fit(cfg: dict) -> dict[str, Any]:
     Returns ``{"run_dir", "checkpoint", "metrics"}``; writes the run directory
     described in the module docstring (only rank 0 writes in DDP).
     """
-    flush_denormals()
+    with denormals_flushed():
+        return _fit(cfg)
+
+
+def _fit(cfg: dict) -> dict[str, Any]:
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
     from omegaconf import OmegaConf
@@ -423,7 +436,11 @@ def evaluate(ckpt_path: Path, data_dir, split: str = "test", out_dir: Path | Non
     ``eval_overrides``: family evaluation settings over the checkpoint config's ``eval`` section
     (``contactkit train eval … eval.KEY=VALUE``).
     """
-    flush_denormals()
+    with denormals_flushed():
+        return _evaluate(ckpt_path, data_dir, split, out_dir, eval_overrides)
+
+
+def _evaluate(ckpt_path: Path, data_dir, split: str, out_dir: Path | None, eval_overrides: dict | None) -> dict:
     from contactkit.train.checkpoint import load_model
     from contactkit.train.registry import get_family
 
