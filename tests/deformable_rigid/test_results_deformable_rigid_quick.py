@@ -23,6 +23,7 @@ def quick(tmp_path_factory):
     return work, out
 
 
+@pytest.mark.slow  # the page end to end on tiny data (about 50 s of CPU): make test-slow
 def test_the_layout_gives_the_planned_ids_and_splits(quick):
     work, _ = quick
     raw = work / "raw"
@@ -39,6 +40,7 @@ def test_the_layout_gives_the_planned_ids_and_splits(quick):
                                                                                            "test": 2}
 
 
+@pytest.mark.slow  # the page end to end on tiny data (about 50 s of CPU): make test-slow
 def test_the_quick_run_writes_its_page_figures_and_plots(quick):
     work, out = quick
     page = (out / "deformable_rigid.md").read_text()
@@ -68,6 +70,7 @@ def test_the_quick_run_writes_its_page_figures_and_plots(quick):
     assert str(work) not in page  # the work folder is W on the page
 
 
+@pytest.mark.slow  # the page end to end on tiny data (about 50 s of CPU): make test-slow
 def test_a_second_write_keeps_the_edited_reading_and_trains_nothing_again(quick):
     work, out = quick
     page = out / "deformable_rigid.md"

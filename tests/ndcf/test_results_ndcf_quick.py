@@ -12,6 +12,8 @@ import re
 import pytest
 
 pytest.importorskip("pydrake")
+# Each chapter IV page end to end on tiny data (about 90 s of CPU): `make test-slow`.
+pytestmark = pytest.mark.slow
 
 from contactkit.results import ndcf, ndcf_dev, ndcf_heldout, ndcf_mirror, ndcf_patch_analysis, pages, plans  # noqa: E402
 
