@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from contactkit.errors import EpisodeError
-from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget, episode_rel, open_episode_file
-from contactkit.pipeline.sources.ply import check_ply_header
+from contactkit.pipeline.sources.limits import DEFAULT_BUDGET, ReadBudget
+from contactkit.pipeline.sources.ply import read_ply_elements
 
 __all__ = ["Mesh", "read_mesh", "closed_mesh_problem"]
 
@@ -67,24 +67,10 @@ def read_mesh(path: Path, label: str | None = None, budget: ReadBudget | None = 
     unreadable file, a face that is not a triangle, an index out of range, a non-finite vertex, or a mesh
     that is not closed.
     """
-    from plyfile import PlyData
-
     label = label or Path(path).name
     budget = budget or DEFAULT_BUDGET
-    with open_episode_file(root, episode_rel(path, root), label=label, max_bytes=budget.max_file_bytes) as f:
-        check_ply_header(f, label, budget)
-        try:
-            ply = PlyData.read(f)
-            vertex = ply["vertex"].data
-            face = ply["face"].data
-        except KeyError as exc:
-            raise EpisodeError(f"{label}: PLY mesh needs a vertex and a face element") from exc
-        except Exception as exc:  # plyfile raises PlyParseError, ValueError, EOFError... on bad bytes
-            why = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-            raise EpisodeError(f"{label}: unreadable or truncated PLY ({why})") from exc
-    names = vertex.dtype.names or ()
-    if not all(c in names for c in "xyz"):
-        raise EpisodeError(f"{label}: PLY vertex lacks x, y, z (has {list(names)})")
+    vertex, face = read_ply_elements(path, label, budget, root, ("vertex", "face"),
+                                     "PLY mesh needs a vertex and a face element")
     if len(face) > budget.max_cells:
         raise EpisodeError(f"{label}: {len(face)} faces, over the read budget's {budget.max_cells} (max_cells)")
     fnames = face.dtype.names or ()

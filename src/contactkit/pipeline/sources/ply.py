@@ -101,6 +101,29 @@ def check_ply_header(f, label: str, budget: ReadBudget) -> None:
     f.seek(0)
 
 
+def read_ply_elements(path: Path, label: str, budget: ReadBudget, root: Path | None, elements: tuple[str, ...],
+                      missing: str) -> list[np.ndarray]:
+    """The data of PLY ``elements`` (the first one a ``vertex`` element with x, y, z), read under the budget:
+    a regular file inside ``root``, its header checked against the bytes present first. EpisodeError
+    ``label: missing`` when an element is absent, one line for unreadable bytes or a vertex without x, y, z."""
+    from plyfile import PlyData
+
+    with open_episode_file(root, episode_rel(path, root), label=label, max_bytes=budget.max_file_bytes) as f:
+        check_ply_header(f, label, budget)
+        try:
+            ply = PlyData.read(f)
+            data = [ply[name].data for name in elements]
+        except KeyError as exc:
+            raise EpisodeError(f"{label}: {missing}") from exc
+        except Exception as exc:  # plyfile raises PlyParseError, ValueError, EOFError... on bad bytes
+            why = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+            raise EpisodeError(f"{label}: unreadable or truncated PLY ({why})") from exc
+    names = data[0].dtype.names or ()
+    if not all(c in names for c in "xyz"):
+        raise EpisodeError(f"{label}: PLY vertex lacks x, y, z (has {list(names)})")
+    return data
+
+
 def read_scan(path: Path, units: str, label: str | None = None, budget: ReadBudget | None = None,
               root: Path | None = None) -> Scan:
     """Read one PLY scan. ``units`` is ``calibration.scanner.units`` (mm | m).
@@ -115,25 +138,12 @@ def read_scan(path: Path, units: str, label: str | None = None, budget: ReadBudg
     x/y/z, unknown units, an empty scan after dropping NaNs, or a
     bounding-box diagonal outside BBOX_DIAGONAL_RANGE_M.
     """
-    from plyfile import PlyData
-
     label = label or Path(path).name
     budget = budget or DEFAULT_BUDGET
     if units not in UNIT_SCALE:
         raise EpisodeError(f"{label}: scanner units {units!r} are not mm or m")
-    with open_episode_file(root, episode_rel(path, root), label=label, max_bytes=budget.max_file_bytes) as f:
-        check_ply_header(f, label, budget)
-        try:
-            ply = PlyData.read(f)
-            vertex = ply["vertex"].data
-        except KeyError as exc:
-            raise EpisodeError(f"{label}: PLY has no vertex element") from exc
-        except Exception as exc:  # plyfile raises PlyParseError, ValueError, EOFError... on bad bytes
-            why = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-            raise EpisodeError(f"{label}: unreadable or truncated PLY ({why})") from exc
-    names = vertex.dtype.names or ()
-    if not all(c in names for c in "xyz"):
-        raise EpisodeError(f"{label}: PLY vertex lacks x, y, z (has {list(names)})")
+    (vertex,) = read_ply_elements(path, label, budget, root, ("vertex",), "PLY has no vertex element")
+    names = vertex.dtype.names
 
     xyz = np.stack([vertex[c] for c in "xyz"], axis=1).astype(np.float64) * UNIT_SCALE[units]
     keep = np.all(np.isfinite(xyz), axis=1)
