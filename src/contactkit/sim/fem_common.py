@@ -5,13 +5,16 @@
 - :func:`add_welded_sponge`: a deformable sponge registered from a tet VTK and its mount face welded to
   the wrist with ``AddFixedConstraint``;
 - :func:`run_isolated`: a simulation in a forked child process, so that a Drake abort (a C++ assertion),
-  a segfault or a hang becomes an :class:`~contactkit.errors.EpisodeError` for that unit alone.
+  a segfault or a hang becomes an :class:`~contactkit.errors.EpisodeError` for that unit alone, and a
+  driver killed from outside takes its simulation child with it.
 
 Drake is imported inside the functions: importing this module needs numpy only.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -84,6 +87,22 @@ def add_welded_sponge(plant, sponge_vtk: Path, X_WE0: np.ndarray, wrist, *, youn
     return body_id
 
 
+def _die_with_parent(parent: int) -> None:
+    """In a forked simulation child: have the kernel kill it when its parent goes (Linux ``PR_SET_PDEATHSIG``),
+    so that a driver stopped by SIGTERM or SIGKILL, which runs no cleanup, leaves no Drake process running on;
+    a parent already gone before the call ends the child at once."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no prctl in this libc: the child may outlive a killed parent
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 def run_isolated(fn: Callable[[], Any], unit: str, timeout_s: float | None = None) -> Any:
     """``fn()`` in a forked child process; its result comes back pickled.
 
@@ -101,7 +120,10 @@ def run_isolated(fn: Callable[[], Any], unit: str, timeout_s: float | None = Non
     ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
 
+    parent = os.getpid()
+
     def child() -> None:
+        _die_with_parent(parent)
         try:
             payload = ("ok", fn())
         except EpisodeError as exc:
