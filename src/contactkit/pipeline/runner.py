@@ -422,8 +422,9 @@ def limit_memory(memory_mb: int | None) -> None:
     _WORKER_MEMORY_MB = int(memory_mb)
 
 
-def _die_with_parent() -> None:
-    """Linux: the child gets SIGKILL when the driver dies, so no orphan keeps committing (or holds the lock)."""
+def die_with_parent() -> None:
+    """Linux: this (forked) child gets SIGKILL when its parent dies, so no orphan keeps committing (or holds
+    the lock, or simulates on). The caller then checks ``os.getppid()`` for a parent gone before the call."""
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -462,7 +463,7 @@ def _child_main(send, parent: int, stage: Stage, ctx: RunContext, unit: Unit, ke
     # Ctrl-C reaches the whole process group: the driver stops and kills its children at once, so a child
     # ignores SIGINT rather than print a KeyboardInterrupt traceback from wherever it was.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
+    die_with_parent()
     if os.getppid() != parent:  # the driver died before the line above took effect
         os._exit(1)
     try:

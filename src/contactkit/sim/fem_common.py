@@ -14,7 +14,6 @@ Drake is imported inside the functions: importing this module needs numpy only.
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -87,22 +86,6 @@ def add_welded_sponge(plant, sponge_vtk: Path, X_WE0: np.ndarray, wrist, *, youn
     return body_id
 
 
-def _die_with_parent(parent: int) -> None:
-    """In a forked simulation child: have the kernel kill it when its parent goes (Linux ``PR_SET_PDEATHSIG``),
-    so that a driver stopped by SIGTERM or SIGKILL, which runs no cleanup, leaves no Drake process running on;
-    a parent already gone before the call ends the child at once."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1: PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # no prctl in this libc: the child may outlive a killed parent
-            pass
-    if os.getppid() != parent:
-        os._exit(1)
-
-
 def run_isolated(fn: Callable[[], Any], unit: str, timeout_s: float | None = None) -> Any:
     """``fn()`` in a forked child process; its result comes back pickled.
 
@@ -123,7 +106,12 @@ def run_isolated(fn: Callable[[], Any], unit: str, timeout_s: float | None = Non
     parent = os.getpid()
 
     def child() -> None:
-        _die_with_parent(parent)
+        # a driver stopped from outside (SIGTERM, SIGKILL: no cleanup runs) takes this child with it
+        from contactkit.pipeline.runner import die_with_parent
+
+        die_with_parent()
+        if os.getppid() != parent:  # it was gone before the line above took effect
+            os._exit(1)
         try:
             payload = ("ok", fn())
         except EpisodeError as exc:
