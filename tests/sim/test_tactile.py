@@ -253,3 +253,46 @@ def test_rays_at_the_slab_pixels_give_the_depth_of_every_ray(monkeypatch):
                 if squeeze == -0.01:
                     assert not every.any()  # the gels 5 mm off the object on both sides: nothing pressed
     assert fewer >= len(T.OBJECTS)
+
+
+# sha256 (first 16 hex) of two poke episodes of generation seed 630 with --objects all at 32x24, written by the
+# simulator before --objects took a list of names: the sets' episodes must stay byte for byte what they were.
+OBJECTS_ALL_630 = {"tac_00000": ("96e48b4f26b43345", "119173dd249ed88a"),
+                   "tac_00001": ("992a5368f7815b0e", "392f70478fda5645")}
+TINY_POKE = ["generate_tactile.tactile.image_size=[32,24]", "+generate_tactile.tactile.camera_size=[16,12]",
+             "+generate_tactile.tactile.frames_per_poke=1"]
+
+
+def _digests(ep):
+    import hashlib
+
+    return tuple(hashlib.sha256((ep / f).read_bytes()).hexdigest()[:16] for f in ("log.mcap", "episode.yaml"))
+
+
+def test_objects_takes_a_list_of_names_and_the_sets_episodes_are_unchanged(tmp_path, capsys):
+    from contactkit.sim.tactile import OBJECTS, object_names
+
+    assert object_names("all") == list(OBJECTS) and object_names("test") == list(OBJECTS[3:])
+    assert object_names("wrench, cylinder") == ["wrench", "cylinder"]
+    for bad, why in (("cylinder,spoon", "unknown object 'spoon'"), ("wrench,wrench", "named twice"),
+                     ("", "expected train, test, all")):
+        with pytest.raises(ContactkitError, match=why) as err:
+            object_names(bad)
+        assert "\n" not in str(err.value)
+
+    sets = tmp_path / "all"
+    assert main(["sim", "tactile", "--out", str(sets), "--episodes", "2", "--task", "poke", "--objects", "all",
+                 "--seed", "630", "--workers", "0", *TINY_POKE]) == 0
+    assert {ep.name: _digests(ep) for ep in episodes(sets)} == OBJECTS_ALL_630
+    # the object draw takes nothing from the episode's own random stream: naming the object that `all` drew
+    # for episode 0 (a rectangle) gives that episode byte for byte; episode 1 is then a rectangle too
+    assert yaml.safe_load((sets / "tac_00000" / "episode.yaml").read_text())["tool"] == "rectangle"
+    named = tmp_path / "named"
+    assert main(["sim", "tactile", "--out", str(named), "--episodes", "2", "--task", "poke", "--objects",
+                 "rectangle", "--seed", "630", "--workers", "0", *TINY_POKE]) == 0
+    assert _digests(named / "tac_00000") == OBJECTS_ALL_630["tac_00000"]
+    assert [yaml.safe_load((ep / "episode.yaml").read_text())["tool"] for ep in episodes(named)] == ["rectangle"] * 2
+    capsys.readouterr()
+    assert main(["sim", "tactile", "--out", str(tmp_path / "bad"), "--objects", "cylinder,spoon"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "unknown object 'spoon'" in err and not (tmp_path / "bad").exists()

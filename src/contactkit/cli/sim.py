@@ -12,7 +12,8 @@ PRESS_TERRAINS = ("box", "curves", "ridges", "all")
 #: ``sim push --shape`` / ``--primitive``: contactkit.sim.fem_push.SHAPES / PRIMITIVES and ``all`` (the same test).
 PUSH_SHAPES = ("rectangle", "triangle", "pentagon", "all")
 PUSH_PRIMITIVES = ("push", "pivot", "all")
-#: ``sim tactile --task`` / ``--objects``: contactkit.sim.tactile.TASKS and the object sets, and ``all`` (the same test).
+#: ``sim tactile --task`` / ``--objects``: contactkit.sim.tactile.TASKS and the object sets, and ``all`` (the same test);
+#: ``--objects`` also takes a comma list of object names (checked by the simulator, not the parser).
 TACTILE_TASKS = ("depth", "displace", "poke", "all")
 TACTILE_OBJECTS = ("train", "test", "all")
 
@@ -88,7 +89,7 @@ def sim_gelsight(args) -> int:
 
 
 def sim_tactile(args) -> int:
-    """``contactkit sim tactile --out DIR --episodes N --task depth|displace|poke|all --objects train|test|all --seed S``.
+    """``contactkit sim tactile --out DIR --episodes N --task depth|displace|poke|all --objects train|test|all|NAME[,NAME…] --seed S``.
 
     Runs the ``tactile_generate`` pipeline job (one episode per unit: a killed run resumes; ``--executor
     ray`` scales out). An episode that cannot be simulated is quarantined in ``DIR/errors.jsonl``; the
@@ -143,7 +144,8 @@ VERBS = [
         arg("--out", required=True, type=Path, help="folder of raw episode directories to write"),
         arg("--episodes", type=int, default=3, help="number of episodes"),
         arg("--task", default="all", choices=list(TACTILE_TASKS), help="depth, displace, poke or all (cycling)"),
-        arg("--objects", default="all", choices=list(TACTILE_OBJECTS), help="object set (test: the held-out ones)"),
+        arg("--objects", default="all", metavar="|".join(TACTILE_OBJECTS) + "|NAME[,NAME…]",
+            help="object set (test: the held-out ones) or a comma list of object names, e.g. cylinder,wrench"),
         arg("--seed", type=int, default=0, help="base seed; episode i uses (seed, i)"),
         arg("--executor", default="local", choices=["local", "ray"], help="pipeline executor"),
         arg("--workers", type=int, default=None, help="local processes (0: inline)"),

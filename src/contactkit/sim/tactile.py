@@ -51,6 +51,7 @@ __all__ = [
     "build_environment",
     "tactile_episode_id",
     "episode_plan",
+    "object_names",
     "write_tactile_episode",
     "generate_tactile",
     "gel_poses_P",
@@ -86,7 +87,8 @@ class TactileConfig:
     task: str = "all"
     """depth | displace | poke | all (episode i gets TASKS[i % 3])."""
     objects: str = "all"
-    """train | test | all: the set episode i draws its object from (uniformly)."""
+    """train | test | all, or a comma list of object names (``cylinder,wrench``): the set episode i draws
+    its object from (uniformly; a single name gives that object in every episode)."""
     image_size: tuple[int, int] = (320, 240)
     """(W, H) of the tactile frames, px."""
     camera_size: tuple[int, int] = (160, 120)
@@ -118,8 +120,7 @@ class TactileConfig:
         """ContactkitError (one line) for a setting the simulator cannot run."""
         if self.task not in (*TASKS, "all"):
             raise ContactkitError(f"tactile config task {self.task!r}: expected one of {', '.join(TASKS)} or all")
-        if self.objects not in ("train", "test", "all"):
-            raise ContactkitError(f"tactile config objects {self.objects!r}: expected train, test or all")
+        object_names(self.objects)  # one line naming the known sets and objects
         for key in ("image_size", "camera_size"):
             v = getattr(self, key)
             if len(v) != 2 or not all(isinstance(x, int) and not isinstance(x, bool) for x in v) \
@@ -529,10 +530,29 @@ def _rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
 
 
+def object_names(objects: str) -> list[str]:
+    """The objects of an ``objects`` setting, in the order episodes draw from: a set (``train``, ``test``,
+    ``all``: its objects in :data:`OBJECTS` order) or a comma list of names (in the order given, no
+    repeats). ContactkitError (one line) for anything else."""
+    if not isinstance(objects, str) or not objects:
+        raise ContactkitError(f"tactile config objects {objects!r}: expected train, test, all or a comma list of "
+                              f"object names ({', '.join(OBJECTS)})")
+    if objects in ("train", "test", "all"):
+        return [n for n in OBJECTS if objects in ("all", OBJECT_SETS[n])]
+    names = [n.strip() for n in objects.split(",")]
+    unknown = [n for n in names if n not in OBJECT_SETS]
+    if unknown:
+        raise ContactkitError(f"tactile config objects {objects!r}: unknown object {unknown[0]!r} (expected train, "
+                              f"test, all or a comma list of {', '.join(OBJECTS)})")
+    if len(set(names)) != len(names):
+        raise ContactkitError(f"tactile config objects {objects!r}: an object is named twice")
+    return names
+
+
 def episode_plan(cfg: TactileConfig, seed: int, index: int) -> tuple[str, str]:
     """(task, object) of episode ``index``: the task cycles with ``task: all``, the object is drawn from the set."""
     task = TASKS[index % 3] if cfg.task == "all" else cfg.task
-    names = [n for n in OBJECTS if cfg.objects in ("all", OBJECT_SETS[n])]
+    names = object_names(cfg.objects)
     obj = names[int(_rng(seed, index).integers(len(names)))]
     return task, obj
 
@@ -877,10 +897,9 @@ def generate_tactile(out: Path | str, episodes: int = 3, task: str = "all", obje
     Returns the job's report."""
     if task not in (*TASKS, "all"):
         raise ContactkitError(f"task {task!r}: expected one of {', '.join(TASKS)} or all")
-    if objects not in ("train", "test", "all"):
-        raise ContactkitError(f"objects {objects!r}: expected train, test or all")
+    object_names(objects)
     job_overrides = [f"out={out}", f"generate_tactile.episodes={episodes}", f"generate_tactile.seed={seed}",
-                     f"generate_tactile.tactile.task={task}", f"generate_tactile.tactile.objects={objects}",
+                     f"generate_tactile.tactile.task={task}", f"generate_tactile.tactile.objects='{objects}'",
                      f"executor={executor}", *overrides]
     if workers is not None:
         job_overrides.append(f"workers={workers}")

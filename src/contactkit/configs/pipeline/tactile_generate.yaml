@@ -19,7 +19,7 @@ generate_tactile:
   start: 0            # first episode index (extend a generation without redoing it)
   tactile:            # TactileConfig fields (contactkit.sim.tactile); others with +, e.g. +generate_tactile.tactile.grasps=2
     task: all         # depth | displace | poke | all (episode i: depth, displace, poke by i mod 3)
-    objects: all      # train | test | all (Table 6.1: cylinder, rectangle, quarter_cylinder | slanted_rectangle, wrench, screwdriver)
+    objects: all      # train | test | all (Table 6.1: cylinder, rectangle, quarter_cylinder | slanted_rectangle, wrench, screwdriver), or a quoted comma list of names: 'cylinder,wrench'
     image_size: [320, 240]   # tactile frames (W, H); the CPU preset renders 160x120
   per_tactile: {}     # {index: {field: value}}: redo single episodes with other settings
   timeout_s: 600
