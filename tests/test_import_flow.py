@@ -33,7 +33,7 @@ ALLOWED: dict[str, set[str]] = {
     "train": {"models", "datasets", "geometry", "sim"},  # sim: closed-loop evaluation only
     "serve": {"models", "geometry"},
     # results: the code behind docs/results (runs the experiments, reads run folders, writes the pages)
-    "results": {"train", "models", "datasets", "geometry", "sim", "pipeline"},
+    "results": {"train", "models", "datasets", "geometry", "sim", "pipeline", "serve"},  # serve: pages run exported models
     "cli": {"ground", "geometry", "datasets", "pipeline", "sim", "models", "train", "serve", "results"},
 }
 

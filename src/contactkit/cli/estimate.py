@@ -13,35 +13,10 @@ meshes (open3d, offline), or loaded from ``--sdf-dir`` where an earlier run save
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 from contactkit.cli.verbs import FromEnv, Verb, arg
-
-OBJECT_SPACING_M = 1e-3
-ENV_SPACING_M = 2e-3
-OBJECT_POINTS = 500
-BATCH = 64  # the tactile families' largest predict batch
-
-
-def _grid(vertices, faces, spacing: float, sdf_dir: Path | None, what: str):
-    """A grid SDF of a mesh: loaded from ``sdf_dir`` when a run saved the same mesh there, else built."""
-    import numpy as np
-
-    from contactkit.geometry.grid_sdf import GridSDF
-
-    h = hashlib.sha256(np.ascontiguousarray(vertices, "<f8").tobytes())
-    h.update(np.ascontiguousarray(faces, "<i8").tobytes())
-    h.update(repr(spacing).encode())
-    path = None if sdf_dir is None else sdf_dir / f"{what}-{h.hexdigest()[:16]}.npz"
-    if path is not None and path.is_file():
-        return GridSDF.load(path)
-    grid = GridSDF.from_mesh(vertices, faces, spacing=spacing, padding=0.01, source=f"{what} sha256 {h.hexdigest()}")
-    if path is not None:
-        sdf_dir.mkdir(parents=True, exist_ok=True)
-        grid.save(path)
-    return grid
 
 
 def _models(refs, args):
@@ -59,13 +34,6 @@ def _models(refs, args):
     return runners
 
 
-def _batched(runner, inputs: dict, n: int) -> dict:
-    import numpy as np
-
-    outs = [runner.run("rollout", {k: v[i:i + BATCH] for k, v in inputs.items()}) for i in range(0, n, BATCH)]
-    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
-
-
 def estimate_tacgraph(args) -> int:
     """Run TacGraph on one poke episode: contactkit estimate tacgraph DATASET/<episode> --models DEPTH DISP WRENCH"""
     import numpy as np
@@ -73,8 +41,8 @@ def estimate_tacgraph(args) -> int:
     from contactkit.datasets.shards import read_manifest
     from contactkit.datasets.viz import read_sample
     from contactkit.errors import ContactkitError
-    from contactkit.geometry.sdf import sample_surface
     from contactkit.models.tacgraph import TacGraph, TacGraphConfig
+    from contactkit.models.tacgraph_episode import episode_geometry, episode_inputs
     from contactkit.serve.family_tacgraph import estimate_outputs
 
     sample_path = Path(args.sample)
@@ -85,50 +53,19 @@ def estimate_tacgraph(args) -> int:
                               "(OUT/datasets/tacgraph/<episode_id>)")
     s, _ = read_sample(dataset, episode, 0)
     depth, disp, wrench = _models(args.models, args)
-
-    grasped = np.asarray(s["grasped"], bool)
-    if not grasped.any():
-        raise ContactkitError(f"{episode}: the gripper never holds the object")
-    t0 = int(np.flatnonzero(grasped)[0])
-    end = t0 + (int(np.flatnonzero(~grasped[t0:])[0]) if (~grasped[t0:]).any() else len(grasped) - t0)
-    frames = np.arange(t0 + 1, end)
-    g = np.asarray(s["g"], np.float64)
-
-    clouds = []
-    for k, side in enumerate(("left", "right")):
-        out = depth.run("rollout", {"image": s[f"images_{side}"][t0:t0 + 1], "reference": s[f"reference_{side}"][None],
-                                    "X_PG": s["X_PG"][t0:t0 + 1, k], "gel_size_m": s["gel_size_m"][None, k],
-                                    "image_axes_G": s["image_axes_G"][None, k]})
-        clouds.append(np.asarray(out["points"], np.float64).reshape(-1, 3))
-    tactile = np.vstack(clouds)
-    visual = None
-    if not args.tactile_only and len(s["visual_points"]):
-        P_W = np.asarray(s["visual_points"], np.float64)
-        G0 = np.linalg.inv(g[t0])
-        visual = P_W @ G0[:3, :3].T + G0[:3, 3]
-
-    n = len(frames)
-    images = {"image_left": s["images_left"][frames], "image_right": s["images_right"][frames],
-              "reference_left": np.repeat(s["reference_left"][None], n, 0),
-              "reference_right": np.repeat(s["reference_right"][None], n, 0)}
-    deltas = _batched(disp, images, n)["delta_T"] if n else np.zeros((0, 4, 4))
-    w_out = _batched(wrench, images, n) if n else {"wrench": np.zeros((0, 6)), "contact": np.zeros(0, bool)}
-
-    sdf_dir = Path(args.sdf_dir) if args.sdf_dir else None
-    obj_v, obj_f = np.asarray(s["object_vertices"], np.float64), np.asarray(s["object_faces"], np.int64)
-    X_WN = np.asarray(s["X_WN"], np.float64)
-    env_v = np.asarray(s["environment_vertices"], np.float64) @ X_WN[:3, :3].T + X_WN[:3, 3]
-    object_sdf = _grid(obj_v, obj_f, OBJECT_SPACING_M, sdf_dir, "object")
-    env_sdf = _grid(env_v, np.asarray(s["environment_faces"], np.int64), ENV_SPACING_M, sdf_dir, "environment")
-    points, _ = sample_surface(obj_v, obj_f, OBJECT_POINTS, 0)
+    inp = episode_inputs(s, episode, depth, disp, wrench)
+    tactile, frames, n = inp.tactile, inp.frames, len(inp.frames)
+    visual = None if args.tactile_only or not len(inp.visual) else inp.visual
+    object_sdf, env_sdf, points = episode_geometry(s, Path(args.sdf_dir) if args.sdf_dir else None)
 
     tg = TacGraph(object_sdf, env_sdf, points, TacGraphConfig(particles=args.particles))
     est = tg.start(tactile, visual)  # one line when neither sensor shows contact and there is no vision
+    t0 = inp.t0
     print(f"{episode}: t0 = frame {t0}, {len(tactile)} tactile + {0 if visual is None else len(visual)} visual "
           f"points, {n} steps, K = {args.particles}")
     rows = []
     for i, t in enumerate(frames):
-        est = tg.update(g[t], deltas[i], w_out["wrench"][i], bool(w_out["contact"][i]))
+        est = tg.update(inp.g[i], inp.deltas[i], inp.wrenches[i], bool(inp.contact[i]))
         X = est.poses[-1]
         c, f = est.contacts[-1], est.forces[-1]
         cs = "-" if c is None else "[" + ", ".join(f"{1e3 * x:.1f}" for x in c) + "] mm"
