@@ -61,8 +61,8 @@ CONDITIONS = ("vision_tactile", "tactile")
 CONDITION_LABELS = {"vision_tactile": "vision + tactile", "tactile": "tactile only"}
 #: Seconds the cpu preset's steps cost on this 2-core machine (--plan's estimate): per poke episode for
 #: generation and the pipeline (2 workers), per episode and seed for the 4 TacGraph runs (K = 16, about 0.12 s
-#: an update, 10 updates a run) and the model inference, and once for the grid SDFs and exports.
-COST_S = {"generate": 1.5, "pipeline": 2.0, "inputs": 0.5, "estimate": 5.5, "fixed": 120.0}
+#: an update, 10 updates a run, measured 4-7 s on the quick preset's 7-step episodes) and the model inference, and once for the grid SDFs and exports.
+COST_S = {"generate": 1.5, "pipeline": 2.0, "inputs": 0.5, "estimate": 7.0, "fixed": 120.0}
 
 # the thesis's figures (thesis.txt lines 1087–1150): method -> condition -> per object (OBJECTS order)
 THESIS_ADD = {  # Table 6.1 (line 1102); overall = the mean over the six objects (the issue's 3.77 / 17.97)
@@ -599,6 +599,8 @@ def _minutes(s) -> str:
 
 def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, sizes: dict, done: dict,
               errors: dict, figs: Path) -> None:
+    from contactkit.models.tacgraph import TacGraphConfig
+
     rows, objects = res["rows"], list(p["objects"])
     rel = figs.name
     seeds = ", ".join(map(str, p["seeds"]))
@@ -614,8 +616,9 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
              "Every figure is a mean ± spread (half the range) over the training seeds "
              f"({seeds}) of the tactile models: seed k of TacGraph runs the three tactile models of seed k. A bar "
              "is met by the seed mean, the worst seed's margin beside it (docs/results/PROTOCOL.md). The estimator "
-             "runs with its defaults as they are (`TacGraphConfig`: K = 16 particles, its sigmas, contact threshold "
-             "and iterations); nothing was chosen on these data." + dev, "",
+             "runs with its defaults as they are (`TacGraphConfig`: K = "
+             f"{TacGraphConfig().particles if p['particles'] is None else p['particles']} particles, its sigmas, contact threshold and "
+             "iterations); nothing was chosen on these data." + dev, "",
              "## Bars of the issue", "", *bars(res, objects, total / 60 if total else None), ""]
     # data
     lines += ["## Data", "",
