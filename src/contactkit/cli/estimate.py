@@ -8,7 +8,8 @@ directories or registry references, run through the serve runtime's onnxruntime 
 the first grasp's first frame is t = 0 (the tactile cloud from ``tactile_depth`` on both sensors, the visual
 cloud unless ``--tactile-only``); every later frame of that grasp is one step (δ_t from
 ``tactile_displacement``, w_t and b_t from ``tactile_wrench``). The grid SDFs are built from the sample's
-meshes (open3d, offline), or loaded from ``--sdf-dir`` where an earlier run saved them.
+meshes (open3d, offline), or loaded from ``--sdf-dir`` where an earlier run saved them. The inputs are built
+by :mod:`contactkit.models.tacgraph_episode`, which the results page (docs/results/tacgraph.md) runs too.
 """
 
 from __future__ import annotations

@@ -5,5 +5,6 @@ evaluations left in run folders, the experiment plans, and writing the pages fro
 One module per results page writer (``python -m contactkit.results.<name>``; ``scripts/`` keeps a thin
 entry of each): :mod:`.ndcf`, :mod:`.ndcf_heldout`, :mod:`.ndcf_mirror`, :mod:`.ndcf_dev`,
 :mod:`.ndcf_patch_analysis`, :mod:`.contact_dynamics` and the contact-dynamics checks
-:mod:`.contact_dynamics_offsets`, :mod:`.contact_dynamics_vs_truth`, :mod:`.contact_dynamics_closed_loop`.
+:mod:`.contact_dynamics_offsets`, :mod:`.contact_dynamics_vs_truth`, :mod:`.contact_dynamics_closed_loop`,
+:mod:`.deformable_rigid` and :mod:`.tacgraph` (chapter VI part 2: TacGraph against ICP, Tables 6.1–6.4).
 """
