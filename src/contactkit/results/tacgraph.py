@@ -66,12 +66,16 @@ COST_S = {"generate": 1.5, "pipeline": 2.0, "inputs": 0.5, "estimate": 7.0, "fix
 
 # the thesis's figures (thesis.txt lines 1087–1150): method -> condition -> per object (OBJECTS order)
 THESIS_ADD = {  # Table 6.1 (line 1102); overall = the mean over the six objects (the issue's 3.77 / 17.97)
-    "icp": {"vision_tactile": (3.08, 3.68, 3.09, 4.86, 2.19, 3.33), "tactile": (17.80, 17.15, 23.70, 20.10, 16.77, 12.32)},
-    "tacgraph": {"vision_tactile": (0.68, 1.48, 1.34, 1.05, 0.92, 1.62), "tactile": (2.96, 1.29, 8.45, 7.58, 0.78, 1.54)},
+    "icp": {"vision_tactile": (3.08, 3.68, 3.09, 4.86, 2.19, 3.33),
+            "tactile": (17.80, 17.15, 23.70, 20.10, 16.77, 12.32)},
+    "tacgraph": {"vision_tactile": (0.68, 1.48, 1.34, 1.05, 0.92, 1.62),
+                 "tactile": (2.96, 1.29, 8.45, 7.58, 0.78, 1.54)},
 }
 THESIS_CONTACT = {  # Table 6.2 (line 1131), then its Overall column
-    "icp": {"vision_tactile": (3.43, 4.77, 4.33, 5.30, 2.61, 4.38, 4.14), "tactile": (18.20, 17.38, 18.65, 20.71, 17.06, 13.20, 17.53)},
-    "tacgraph": {"vision_tactile": (2.78, 4.79, 1.93, 7.03, 2.29, 3.29, 3.68), "tactile": (3.29, 2.60, 3.82, 7.63, 2.34, 2.64, 3.72)},
+    "icp": {"vision_tactile": (3.43, 4.77, 4.33, 5.30, 2.61, 4.38, 4.14),
+            "tactile": (18.20, 17.38, 18.65, 20.71, 17.06, 13.20, 17.53)},
+    "tacgraph": {"vision_tactile": (2.78, 4.79, 1.93, 7.03, 2.29, 3.29, 3.68),
+                 "tactile": (3.29, 2.60, 3.82, 7.63, 2.34, 2.64, 3.72)},
 }
 THESIS_FORCE = {"icp": {"vision_tactile": 0.68, "tactile": 0.68}, "tacgraph": {"vision_tactile": 0.61, "tactile": 0.61}}
 THESIS_INSERTION = {"icp": (4, 2, 0, 5), "tacgraph": (7, 6, 1, 9)}  # Table 6.4 (line 1150), of 10 each
@@ -139,7 +143,7 @@ def plan(p: dict, work: Path, tactile: Path) -> list[str]:
     lines.append("contactkit pipeline run tacgraph " + " ".join(pipeline_overrides(p, raw, out)))
     k = "" if p["particles"] is None else f" --particles {p['particles']}"
     lines.append(f"# per seed k and episode E: contactkit estimate tacgraph {out}/datasets/tacgraph/E --models "
-                 f"{work}/models/seedk/{{{','.join(FAMILIES)}}}{k} [--tactile-only], and ICP and the ablation "
+                 f"{work}/models/seed<k>/{{{','.join(FAMILIES)}}}{k} [--tactile-only], and ICP and the ablation "
                  "(in process: contactkit.results.tacgraph)")
     est = estimated_seconds(p)
     lines.append("# estimated time on 2 cores: " + ", ".join(f"{key} {v / 60:.1f} min" for key, v in est.items()))
@@ -319,15 +323,17 @@ def run_episode(job: tuple) -> str:
             t = time.perf_counter()
             try:
                 e = est.start(inp["tactile"], visual)
-            except ContactkitError as exc:  # e.g. neither sensor in contact and no vision: reported, not hidden
-                doc["runs"][key] = {"error": str(exc)}
+                add = [_add_mm(e.rest_pose, ep["o_r"], add_pts)]
+                weights = [e.weights.tolist()]
+                for i in range(len(frames)):
+                    e = est.update(inp["g"][i], inp["deltas"][i], inp["wrenches"][i], bool(flags[i]))
+                    add.append(_add_mm(e.rest_pose, ep["o_r"], add_pts))
+                    weights.append(e.weights.tolist())
+            except (ContactkitError, RuntimeError) as exc:
+                # refused input (e.g. neither sensor in contact and no vision) or a failed solve (GTSAM raises
+                # RuntimeError): reported on the page and in results.json, counted as a failed insertion
+                doc["runs"][key] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
                 continue
-            add = [_add_mm(e.rest_pose, ep["o_r"], add_pts)]
-            weights = [e.weights.tolist()]
-            for i in range(len(frames)):
-                e = est.update(inp["g"][i], inp["deltas"][i], inp["wrenches"][i], bool(flags[i]))
-                add.append(_add_mm(e.rest_pose, ep["o_r"], add_pts))
-                weights.append(e.weights.tolist())
             cerr, ferr = [], []
             for i in range(len(frames)):
                 if true_contact[i] and flags[i] and e.contacts[i] is not None:
@@ -629,7 +635,9 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
               "was picked on it); every object counts, the dataset's splits do not matter (nothing trains on it). "
               "The tactile models were trained on the tactile page's data (its own seeds). Steps: every grasped "
               "frame after the grasp's first one; contact and force errors are taken on the steps where the label "
-              "is in contact and the wrench model flags contact (the same steps for every method).", "",
+              "is in contact and the wrench model flags contact (the same steps for every method). The flag columns "
+              f"below are those of seed {p['seeds'][0]}'s wrench model (every seed's are in `results.json`); a "
+              "run the estimator refused counts as a failed insertion.", "",
               "| object | set | planned | in the dataset | steps | label-contact steps | flagged and in contact | "
               "missed / false flags | mean tactile points | mean visual points |", "|---|---|---|---|---|---|---|---|---|---|"]
     for obj in objects:
@@ -759,6 +767,15 @@ def data_sizes(p: dict, docs: dict, samples_ids: set) -> dict:
     return out
 
 
+def _episode_summary(d: dict) -> dict:
+    """One (seed, episode) for results.json: its flags, each run's ADD (final and per step) or error, insertion."""
+    keys = ("episode", "object", "contact_steps", "flagged_steps", "missed_contacts", "false_contacts")
+    return {**{k: d[k] for k in keys},
+            **{m: {"add_mm": r.get("add_mm"), "add_mm_per_step": r.get("add_mm_per_step"), "error": r.get("error")}
+               for m, r in d["runs"].items()},
+            "insertion": d.get("insertion")}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -859,8 +876,9 @@ def main(argv=None) -> int:
                 d["insertion"] = {}
                 for m in ("tacgraph", "icp"):
                     r = d["runs"].get(f"{m}/tactile", {})
-                    d["insertion"][m] = None if "error" in r else fixtures[d["object"]].insert(
-                        np.asarray(r["rest_pose"]), np.asarray(d["rest_pose_true"])).as_json()
+                    d["insertion"][m] = ({"success": False, "refused": r["error"]} if "error" in r else
+                                         fixtures[d["object"]].insert(np.asarray(r["rest_pose"]),
+                                                                      np.asarray(d["rest_pose_true"])).as_json())
             docs[k].append(d)
     record("insertion", time.perf_counter() - t0)
 
@@ -882,10 +900,7 @@ def main(argv=None) -> int:
     result = {"preset": args.preset, "git": _git_rev(), "seeds": list(p["seeds"]), "generation_seed": GEN_SEED,
               "rows": res["rows"], "insertion": res["insertion"], "failures": res["failures"],
               "model_errors": res["model_errors"], "sizes": sizes, "stage_seconds": done,
-              "per_episode": {str(k): [{kk: d[kk] for kk in ("episode", "object", "contact_steps", "flagged_steps")}
-                                       | {m: {"add_mm": r.get("add_mm"), "add_mm_per_step": r.get("add_mm_per_step"),
-                                              "error": r.get("error")} for m, r in d["runs"].items()}
-                                       | {"insertion": d.get("insertion")} for d in ds] for k, ds in docs.items()}}
+              "per_episode": {str(k): [_episode_summary(d) for d in ds] for k, ds in docs.items()}}
     (figs / "results.json").write_text(json.dumps(result, indent=1, ensure_ascii=False) + "\n")
     write_doc(doc, args, p, work, tactile, res, sizes, done, res["failures"], figs)
     print(f"wrote {doc}")
