@@ -156,15 +156,16 @@ def plan(p: dict, work: Path, tactile: Path) -> list[str]:
 def train_quick_models(tactile: Path, seeds) -> None:
     """--quick: a small lab (32×24 images, train and held-out objects) and tiny fits of the three families per
     seed, laid out as the tactile page's work folder (``T/runs/<family>_seed<k>``)."""
-    from contactkit.cli import main as cli
     from contactkit.pipeline import jobs
+    from contactkit.sim.tactile import generate_tactile
+    from contactkit.train.fit import compose, evaluate, fit
 
     raw, out = tactile / "raw", tactile / "out"
     if not (out / "datasets" / "tacgraph" / "manifest.json").is_file():
-        for args in (["--episodes", "6", "--objects", "train"],
-                     ["--episodes", "3", "--objects", "test", "generate_tactile.start=6"]):
-            if cli(["sim", "tactile", "--out", str(raw), "--task", "all", "--seed", "1", "--workers", "0", *args,
-                    *_SMALL_LAB]) != 0:
+        for n, objects, start in ((6, "train", 0), (3, "test", 6)):
+            rep = generate_tactile(raw, episodes=n, task="all", objects=objects, seed=1, workers=0,
+                                   overrides=[f"generate_tactile.start={start}", *_SMALL_LAB])
+            if rep.exit_code(False):
                 raise RuntimeError("the quick lab's generation failed")
         jobs.run("tacgraph", [f"raw={raw}", f"out={out}", "workers=0", "samples.split.fractions.train=0.6",
                               "samples.split.fractions.val=0.4", "samples.split.fractions.test=0.0"])
@@ -174,12 +175,9 @@ def train_quick_models(tactile: Path, seeds) -> None:
             run = tactile / "runs" / f"{fam}_seed{k}"
             if (run / "checkpoint.pt").is_file():
                 continue
-            if cli(["train", "fit", f"model={fam}", f"data={out / 'datasets' / kinds[fam]}", f"experiment={fam}_cpu",
-                    f"run_dir={run}", f"seed={k}", "logger=csv", "trainer.enable_progress_bar=false",
-                    "eval_after_fit=false", "model.image_size=[32,24]", *tiny]) != 0:
-                raise RuntimeError(f"the quick fit {run.name} failed")
-            from contactkit.train.fit import evaluate
-
+            fit(compose("train", [f"model={fam}", f"data={out / 'datasets' / kinds[fam]}", f"experiment={fam}_cpu",
+                                  f"run_dir={run}", f"seed={k}", "logger=csv", "trainer.enable_progress_bar=false",
+                                  "eval_after_fit=false", "model.image_size=[32,24]", *tiny]))
             evaluate(run / "checkpoint.pt", out / "datasets" / kinds[fam], split="test_unseen",
                      out_dir=run / "eval_test_unseen")
 
