@@ -45,6 +45,9 @@ def test_the_quick_run_writes_its_page_figures_and_plots(quick):
         for d in ds:
             assert {f"{m}/{c}" for m in tg.METHODS for c in tg.CONDITIONS} <= set(d)
             assert set(d["insertion"]) == {"tacgraph", "icp"}
+    # P^T is the preset's seeded subsample of the depth model's cloud (150 points a sensor)
+    cyl = res["sizes"]["objects"]["cylinder"]
+    assert cyl["tactile_points"] <= 300 < cyl["tactile_points_raw"]
     for png in ("weights.png", "add.png"):
         assert (out / "tacgraph" / png).stat().st_size > 1000, png
     assert "peg insertion: TacGraph succeeds more often than ICP over the 2 insertions" in figures["bars_of_the_issue"]

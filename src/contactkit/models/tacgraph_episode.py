@@ -66,6 +66,8 @@ class EpisodeInputs:
     """(n, 6) w_t of the wrench model."""
     contact: np.ndarray
     """(n,) b_t of the wrench model."""
+    tactile_raw: int = 0
+    """How many points the depth model gave on both sensors (before ``max_tactile_points``)."""
 
 
 def _batched(runner, inputs: dict, n: int) -> dict:
@@ -73,8 +75,13 @@ def _batched(runner, inputs: dict, n: int) -> dict:
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
-def episode_inputs(sample: dict, episode: str, depth, disp, wrench) -> EpisodeInputs:
-    """Run the three tactile models on a ``tacgraph`` sample (a dict of its fields)."""
+def episode_inputs(sample: dict, episode: str, depth, disp, wrench,
+                   max_tactile_points: int | None = None) -> EpisodeInputs:
+    """Run the three tactile models on a ``tacgraph`` sample (a dict of its fields).
+
+    ``max_tactile_points``: keep at most this many points of P^T, half from each sensor (a seeded uniform
+    subsample of each sensor's cloud; a sensor with fewer keeps all of its own); None keeps every point. At
+    160×120 a grasp's patch de-projects to about 10 000 points a sensor, and ICP and h1 cost grow with them."""
     s = sample
     grasped = np.asarray(s["grasped"], bool)
     if not grasped.any():
@@ -83,12 +90,17 @@ def episode_inputs(sample: dict, episode: str, depth, disp, wrench) -> EpisodeIn
     end = t0 + (int(np.flatnonzero(~grasped[t0:])[0]) if (~grasped[t0:]).any() else len(grasped) - t0)
     frames = np.arange(t0 + 1, end)
     g = np.asarray(s["g"], np.float64)
-    clouds = []
+    clouds, n_raw = [], 0
     for k, side in enumerate(("left", "right")):
         out = depth.run("rollout", {"image": s[f"images_{side}"][t0:t0 + 1], "reference": s[f"reference_{side}"][None],
                                     "X_PG": s["X_PG"][t0:t0 + 1, k], "gel_size_m": s["gel_size_m"][None, k],
                                     "image_axes_G": s["image_axes_G"][None, k]})
-        clouds.append(np.asarray(out["points"], np.float64).reshape(-1, 3))
+        cloud = np.asarray(out["points"], np.float64).reshape(-1, 3)
+        n_raw += len(cloud)
+        if max_tactile_points is not None and len(cloud) > max_tactile_points // 2:
+            keep = np.random.default_rng(k).choice(len(cloud), max_tactile_points // 2, replace=False)
+            cloud = cloud[np.sort(keep)]
+        clouds.append(cloud)
     visual = np.zeros((0, 3))
     if len(s["visual_points"]):
         G0 = np.linalg.inv(g[t0])
@@ -101,7 +113,7 @@ def episode_inputs(sample: dict, episode: str, depth, disp, wrench) -> EpisodeIn
     w_out = _batched(wrench, images, n) if n else {"wrench": np.zeros((0, 6)), "contact": np.zeros(0, bool)}
     return EpisodeInputs(episode, t0, frames, np.vstack(clouds), visual, g[frames],
                          np.asarray(deltas, np.float64), np.asarray(w_out["wrench"], np.float64),
-                         np.asarray(w_out["contact"], bool))
+                         np.asarray(w_out["contact"], bool), n_raw)
 
 
 def episode_geometry(sample: dict, sdf_dir: Path | None = None):

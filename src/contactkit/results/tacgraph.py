@@ -93,10 +93,14 @@ _TINY_FIT = {
 PRESETS = {
     # issue 31: 10 poke episodes of each of the six objects (Table 6.4 takes the 10 of each insertion object),
     # 160x120 images (the tactile preset's size), 3 seeds, the estimator's defaults.
+    # P^T is subsampled to 300 points (150 a sensor): the issue's cost figure (300 tactile + 500 object points);
+    # at 160x120 a patch is about 10 000 points a sensor, which would make ICP alone about 7 s a start.
     "cpu": {"episodes": 10, "objects": OBJECTS, "seeds": (0, 1, 2), "workers": 2, "particles": None,
+            "tactile_points": 300,
             "sim": ["generate_tactile.tactile.image_size=[160,120]"], "pipeline": []},
     # --quick: end to end in a minute or two (a test runs it); tiny models trained here; the figures mean nothing.
     "quick": {"episodes": 1, "objects": ("cylinder", "wrench"), "seeds": (0, 1), "workers": 0, "particles": 4,
+              "tactile_points": 300,
               "sim": ["generate_tactile.tactile.image_size=[32,24]", "+generate_tactile.tactile.camera_size=[40,30]",
                       "+generate_tactile.tactile.frames_per_poke=1"], "pipeline": [], "train_lab": True},
 }
@@ -246,7 +250,7 @@ def _episodes(data: Path) -> dict[str, dict]:
     return out
 
 
-def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds) -> int:
+def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds, max_tactile_points: int | None) -> int:
     """``W/inputs/seed<k>/<episode>.npz``: the models' outputs; ``W/episodes/<episode>.npz``: meshes and labels.
     Returns how many input files were (re)written."""
     from contactkit.models.tacgraph_episode import episode_inputs
@@ -268,10 +272,10 @@ def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds) -> int:
                 continue
             if runners is None:
                 runners = [load(str(model_dirs[(k, fam)]), backend="onnx") for fam in FAMILIES]
-            inp = episode_inputs(s, eid, *runners)
+            inp = episode_inputs(s, eid, *runners, max_tactile_points=max_tactile_points)
             f.parent.mkdir(parents=True, exist_ok=True)
             np.savez(f, t0=inp.t0, frames=inp.frames, tactile=inp.tactile, visual=inp.visual, g=inp.g,
-                     deltas=inp.deltas, wrenches=inp.wrenches, contact=inp.contact)
+                     deltas=inp.deltas, wrenches=inp.wrenches, contact=inp.contact, tactile_raw=inp.tactile_raw)
             written += 1
     return written
 
@@ -303,7 +307,8 @@ def run_episode(job: tuple) -> str:
     flags = inp["contact"].astype(bool)
     wrench_force = [(inp["g"][i][:3, :3] @ inp["wrenches"][i][:3]) for i in range(len(frames))]
     doc = {"episode": eid, "seed": seed, "object": OBJECTS[int(ep["object"])], "steps": len(frames),
-           "tactile_points": len(inp["tactile"]), "visual_points": len(inp["visual"]),
+           "tactile_points": len(inp["tactile"]), "tactile_points_raw": int(inp["tactile_raw"]),
+           "visual_points": len(inp["visual"]),
            "contact_steps": int(true_contact.sum()), "flagged_steps": int(flags.sum()),
            "missed_contacts": int((true_contact & ~flags).sum()), "false_contacts": int((~true_contact & flags).sum()),
            "wrench_force_error_N": [float(np.linalg.norm(wrench_force[i] - f_true[i]))
@@ -622,7 +627,10 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
              "is met by the seed mean, the worst seed's margin beside it (docs/results/PROTOCOL.md). The estimator "
              "runs with its defaults as they are (`TacGraphConfig`: K = "
              f"{TacGraphConfig().particles if p['particles'] is None else p['particles']} particles, its sigmas, contact threshold and "
-             "iterations); nothing was chosen on these data." + dev, "",
+             "iterations); nothing was chosen on these data. **Scaled down for cost**: the tactile cloud P^T is a "
+             f"seeded uniform subsample of {p['tactile_points']} points ({p['tactile_points'] // 2} a sensor) of "
+             "the depth model's (the issue's cost figure is for 300 tactile points; at 160×120 a grasp gives about "
+             "10 000 a sensor); the vision cloud is kept whole; CHSEL and SCOPE are not run." + dev, "",
              "## Bars of the issue", "", *bars(res, objects, total / 60 if total else None), ""]
     # data
     lines += ["## Data", "",
@@ -637,12 +645,13 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
               f"below are those of seed {p['seeds'][0]}'s wrench model (every seed's are in `results.json`); a "
               "run the estimator refused counts as a failed insertion.", "",
               "| object | set | planned | in the dataset | steps | label-contact steps | flagged and in contact | "
-              "missed / false flags | mean tactile points | mean visual points |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "missed / false flags | mean tactile points (of the depth model's) | mean visual points |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for obj in objects:
         z = sizes["objects"][obj]
         lines.append(f"| {obj} | {'train' if obj in TRAIN_OBJECTS else 'held out'} | {z['planned']} | {z['episodes']} | "
                      f"{z['steps']} | {z['contact_steps']} | {z['evaluated_steps']} | {z['missed']} / {z['false']} | "
-                     f"{z['tactile_points']:.0f} | {z['visual_points']:.0f} |")
+                     f"{z['tactile_points']:.0f} ({z['tactile_points_raw']:.0f}) | {z['visual_points']:.0f} |")
     if errors:
         lines += ["", "Runs refused by the estimator (counted as missing in the tables; one line each in "
                   "`results.json`): " + "; ".join(f"{k}: {len(v)}" for k, v in errors.items()) + "."]
@@ -758,6 +767,7 @@ def data_sizes(p: dict, docs: dict, samples_ids: set) -> dict:
             "evaluated_steps": sum(len(d["wrench_force_error_N"]) for d in ds),
             "missed": sum(d["missed_contacts"] for d in ds), "false": sum(d["false_contacts"] for d in ds),
             "tactile_points": float(np.mean([d["tactile_points"] for d in ds])) if ds else 0.0,
+            "tactile_points_raw": float(np.mean([d.get("tactile_points_raw", 0) for d in ds])) if ds else 0.0,
             "visual_points": float(np.mean([d["visual_points"] for d in ds])) if ds else 0.0}
     for ds in docs.values():
         for d in ds:
@@ -846,7 +856,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     samples = _episodes(data)
     ids = [i for c in generation_calls(p, raw) for i in c["ids"] if i in samples]
-    if write_inputs({i: samples[i] for i in ids}, model_dirs, work, p["seeds"]):
+    if write_inputs({i: samples[i] for i in ids}, model_dirs, work, p["seeds"], p["tactile_points"]):
         record("tactile models on the episodes", time.perf_counter() - t0)
     from contactkit.models.tacgraph_episode import episode_geometry
 
