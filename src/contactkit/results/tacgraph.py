@@ -148,7 +148,7 @@ def plan(p: dict, work: Path, tactile: Path) -> list[str]:
     k = "" if p["particles"] is None else f" --particles {p['particles']}"
     lines.append(f"# per seed k and episode E: contactkit estimate tacgraph {out}/datasets/tacgraph/E --models "
                  f"{work}/models/seed<k>/{{{','.join(FAMILIES)}}}{k} [--tactile-only], and ICP and the ablation "
-                 "(in process: contactkit.results.tacgraph)")
+                 "(in process, P^T subsampled as the page says: contactkit.results.tacgraph)")
     est = estimated_seconds(p)
     lines.append("# estimated time on 2 cores: " + ", ".join(f"{key} {v / 60:.1f} min" for key, v in est.items()))
     return lines
@@ -268,14 +268,17 @@ def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds, max_tactile
         runners = None
         for eid, s in samples.items():
             f = work / "inputs" / f"seed{k}" / f"{eid}.npz"
-            if f.is_file() and f.stat().st_mtime >= (model_dirs[(k, FAMILIES[0])] / "config.json").stat().st_mtime:
+            cap = -1 if max_tactile_points is None else int(max_tactile_points)
+            if (f.is_file() and f.stat().st_mtime >= (model_dirs[(k, FAMILIES[0])] / "config.json").stat().st_mtime
+                    and int(np.load(f).get("max_tactile_points", -2)) == cap):
                 continue
             if runners is None:
                 runners = [load(str(model_dirs[(k, fam)]), backend="onnx") for fam in FAMILIES]
             inp = episode_inputs(s, eid, *runners, max_tactile_points=max_tactile_points)
             f.parent.mkdir(parents=True, exist_ok=True)
             np.savez(f, t0=inp.t0, frames=inp.frames, tactile=inp.tactile, visual=inp.visual, g=inp.g,
-                     deltas=inp.deltas, wrenches=inp.wrenches, contact=inp.contact, tactile_raw=inp.tactile_raw)
+                     deltas=inp.deltas, wrenches=inp.wrenches, contact=inp.contact, tactile_raw=inp.tactile_raw,
+                     max_tactile_points=cap)
             written += 1
     return written
 
