@@ -24,7 +24,7 @@ from contactkit.cli import main as cli
 
 FAMILIES = ("tactile_depth", "tactile_displacement", "tactile_wrench")
 DEPTH_IN = ("image", "reference", "X_PG", "gel_size_m", "image_axes_G")
-GRASP_IN = ("image_left", "image_right", "reference_left", "reference_right")
+GRASP_IN = ("image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
 
 
 def _inputs(tactile_data, family, split="test_unseen"):

@@ -35,7 +35,7 @@ def test_the_fit_lowers_the_loss_and_the_checkpoint_reloads_to_the_same_predicti
     data = tactile_data / "datasets" / DATA[family]
     b = next(batches(data, "test_unseen", 64))
     names = ("image", "reference") if family == "tactile_depth" else (
-        "image_left", "image_right", "reference_left", "reference_right")
+        "image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
     with torch.no_grad():
         a, c = model(*(b[k] for k in names)), again(*(b[k] for k in names))
     assert torch.equal(a, c) and torch.isfinite(a).all()
@@ -126,3 +126,24 @@ def test_a_model_for_other_images_says_which_setting_to_change(tactile_data, tmp
               "trainer.enable_progress_bar=false", "model.channels=[4]", "trainer.max_epochs=1"]) != 0
     err = capsys.readouterr().err
     assert "24, 32, 3]" in err and "model.image_size=[160,120]; set it to the data's" in err
+
+
+def test_grasp_samples_carry_their_grasps_first_frame_as_the_start_frames(tactile_data):
+    """tactile_grasp v2: start_<side> is the image of the same episode and grasp with the earliest stamp."""
+    from collections import defaultdict
+
+    from contactkit.datasets.loader import ShardDataset
+
+    samples = [s for split in ("train", "val", "test_unseen")
+               for s in ShardDataset(tactile_data / "datasets" / "tactile_grasp", split, shuffle=False)]
+    by_grasp = defaultdict(list)
+    for s in samples:
+        by_grasp[(s["__key__"].split("__")[0], int(s["grasp"]))].append(s)
+    moved = 0
+    for group in by_grasp.values():
+        first = min(group, key=lambda s: int(s["t_ns"]))
+        for s in group:
+            for side in ("left", "right"):
+                np.testing.assert_array_equal(s[f"start_{side}"], first[f"image_{side}"])
+            moved += int(not np.array_equal(s["image_left"], s["start_left"]))
+    assert len(by_grasp) > 3 and moved > 0  # grasps with several frames: their later frames differ from the start

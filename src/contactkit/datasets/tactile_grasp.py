@@ -1,7 +1,9 @@
 """Dataset kind ``tactile_grasp``: both GelSight frames of a grasped step with the in-hand displacement and
 the grasp wrench (thesis 6.3.1, 6.4.2.2-6.4.2.3).
 
-The input of the displacement and wrench models: both sensors' images and reference images (frame 0).
+The input of the displacement and wrench models: both sensors' images, reference images (frame 0) and
+grasp-start images (the first grasped frame of the sample's grasp: δ_t = g_t⁻¹ g_0 is the object's motion in
+hand since that frame, and only beside it does a frame show where the imprint moved; version 2).
 One sample per grasped frame of the builder's ``tasks`` (default all three). Labels (the ``tactile_label``
 stage's): ``delta`` = δ_t as ``[ω, v]`` (axis-angle rad, translation m) in the grasp frame P, known where the
 object is held by a fixture on the environment (δ_t = g_t⁻¹ g_0) and NaN elsewhere (``has_delta`` false: a
@@ -25,6 +27,10 @@ def make_kind() -> DatasetKind:
         Field("image_right", "uint8", (H, W, 3), "", "", "right tactile frame", encoding="png"),
         Field("reference_left", "uint8", (H, W, 3), "", "", "left reference frame (frame 0)", encoding="png"),
         Field("reference_right", "uint8", (H, W, 3), "", "", "right reference frame (frame 0)", encoding="png"),
+        Field("start_left", "uint8", (H, W, 3), "", "", "left frame at the grasp's first grasped frame (g_0)",
+              encoding="png"),
+        Field("start_right", "uint8", (H, W, 3), "", "", "right frame at the grasp's first grasped frame (g_0)",
+              encoding="png"),
         Field("delta", "float32", (6,), "rad, m", "P", "in-hand displacement [axis-angle, translation]; NaN: unknown",
               nan_missing=True),
         Field("has_delta", "bool", (), "", "", "delta is labelled (the object is fixture-held)"),
@@ -35,8 +41,9 @@ def make_kind() -> DatasetKind:
         Field("grasp", "int64", (), "", "", "which grasp of the episode"),
         Field("t_ns", "int64", (), "ns", "", "the frame's stamp"),
     )
-    return DatasetKind(KIND_NAME, 1, fields, group_key="episode_id",
-                       doc="Both GelSight frames + references -> in-hand displacement and grasp wrench (thesis 6.3.1).")
+    return DatasetKind(KIND_NAME, 2, fields, group_key="episode_id",
+                       doc="Both GelSight frames + references + grasp-start frames -> in-hand displacement and grasp "
+                           "wrench (thesis 6.3.1).")
 
 
 KIND = register_kind(make_kind())

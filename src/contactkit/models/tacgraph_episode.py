@@ -108,7 +108,10 @@ def episode_inputs(sample: dict, episode: str, depth, disp, wrench,
     n = len(frames)
     images = {"image_left": s["images_left"][frames], "image_right": s["images_right"][frames],
               "reference_left": np.repeat(s["reference_left"][None], n, 0),
-              "reference_right": np.repeat(s["reference_right"][None], n, 0)}
+              "reference_right": np.repeat(s["reference_right"][None], n, 0),
+              # the grasp-start frames (t0: g_0 of δ_t); a model that does not read them ignores them
+              "start_left": np.repeat(s["images_left"][t0][None], n, 0),
+              "start_right": np.repeat(s["images_right"][t0][None], n, 0)}
     deltas = _batched(disp, images, n)["delta_T"] if n else np.zeros((0, 4, 4))
     w_out = _batched(wrench, images, n) if n else {"wrench": np.zeros((0, 6)), "contact": np.zeros(0, bool)}
     return EpisodeInputs(episode, t0, frames, np.vstack(clouds), visual, g[frames],

@@ -32,7 +32,8 @@ from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import SchemaError
 
 __all__ = ["TactileDepthConfig", "TactileDepthUNet", "TactileGraspConfig", "TactileGraspCNN", "TARGETS",
-           "sensor_channels", "depth_loss", "grasp_loss", "deproject", "pixel_points_G"]
+           "sensor_channels", "depth_loss", "grasp_loss", "deproject", "pixel_points_G", "GRASP_INPUTS",
+           "grasp_inputs"]
 
 TARGETS = {"delta": "tactile_displacement", "wrench": "tactile_wrench"}
 """TactileGraspCNN.target -> the family it serves."""
@@ -121,9 +122,16 @@ class TactileGraspConfig:
     """Channels of the stride-2 3x3 convolutions (each followed by a stride-1 one), then a global mean."""
     hidden: tuple[int, ...] = (64,)
     """Hidden widths of the head after the pooled features."""
+    start: bool = True
+    """Also read each sensor's grasp-start frame (``start_left``/``start_right``: the first grasped frame, g_0 of
+    δ_t = g_t⁻¹ g_0), as the channels image − start: where the imprint and the markers moved since the grasp
+    began. False: image and reference only (the first version's inputs, which cannot tell a displaced object
+    from one grasped off-centre)."""
 
     def __post_init__(self) -> None:
         owner = "TactileGraspConfig"
+        if not isinstance(self.start, bool):
+            raise SchemaError(f"{owner}.start: {self.start!r} is not true or false")
         if self.target not in TARGETS:
             raise SchemaError(f"{owner}.target: {self.target!r} is not one of {', '.join(TARGETS)}")
         self.image_size = _size(owner, "image_size", self.image_size)
@@ -141,11 +149,24 @@ class TactileGraspConfig:
 # --------------------------------------------------------------------------- inputs
 
 
-def sensor_channels(image: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    """(B, H, W, 3) uint8 image and reference -> (B, 6, H, W) float32: image/255 and (image − reference)/255."""
+def sensor_channels(image: torch.Tensor, reference: torch.Tensor, start: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, H, W, 3) uint8 image and reference -> (B, 6, H, W) float32: image/255 and (image − reference)/255;
+    with a grasp-start frame, (B, 9, H, W): also (image − start)/255."""
     x = image.float().permute(0, 3, 1, 2) / 255.0
     r = reference.float().permute(0, 3, 1, 2) / 255.0
-    return torch.cat([x, x - r], 1)
+    if start is None:
+        return torch.cat([x, x - r], 1)
+    return torch.cat([x, x - r, x - start.float().permute(0, 3, 1, 2) / 255.0], 1)
+
+
+GRASP_INPUTS = ("image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
+"""The grasp CNN's inputs, in order (the first four without ``start``)."""
+
+
+def grasp_inputs(cfg: "TactileGraspConfig | Mapping[str, Any]") -> tuple[str, ...]:
+    """The inputs a grasp CNN of config ``cfg`` reads, in its forward's order."""
+    start = cfg.get("start", True) if isinstance(cfg, Mapping) else cfg.start
+    return GRASP_INPUTS if start else GRASP_INPUTS[:4]
 
 
 def _check_images(size: tuple[int, int], **images: torch.Tensor) -> None:
@@ -253,7 +274,7 @@ class TactileGraspCNN(nn.Module):
     def __init__(self, cfg: TactileGraspConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or TactileGraspConfig()
-        layers, c_in = [], 12
+        layers, c_in = [], 18 if cfg.start else 12
         for c in cfg.channels:
             layers.append(_block(c_in, c, stride=2))
             c_in = c
@@ -292,15 +313,24 @@ class TactileGraspCNN(nn.Module):
         self.target_std.copy_(std.float())
         self.flag_scale.copy_(std.float())
 
-    def normalized(self, image_left, image_right, reference_left, reference_right) -> torch.Tensor:
+    def normalized(self, image_left, image_right, reference_left, reference_right, start_left=None,
+                   start_right=None) -> torch.Tensor:
         """The head's output (B, 6), in units of the label std about its mean (what the loss reads)."""
-        x = torch.cat([sensor_channels(image_left, reference_left), sensor_channels(image_right, reference_right)], 1)
+        if self.cfg.start and (start_left is None or start_right is None):
+            raise SchemaError("TactileGraspCNN: this model reads the grasp-start frames start_left and start_right "
+                              "(model.start=true)")
+        if not self.cfg.start:
+            start_left = start_right = None
+        x = torch.cat([sensor_channels(image_left, reference_left, start_left),
+                       sensor_channels(image_right, reference_right, start_right)], 1)
         return self.head(self.features(x).mean(dim=(2, 3)))
 
-    def forward(self, image_left, image_right, reference_left, reference_right) -> torch.Tensor:
-        """(B, H, W, 3) uint8 x4 -> (B, 6) float32: ``[ω, v]`` (rad, m) or ``[f, τ]`` (N, N·m), in P."""
-        return self.normalized(image_left, image_right, reference_left, reference_right) * self.target_std + \
-            self.target_mean
+    def forward(self, image_left, image_right, reference_left, reference_right, start_left=None,
+                start_right=None) -> torch.Tensor:
+        """(B, H, W, 3) uint8 x4 (x6 with ``cfg.start``) -> (B, 6) float32: ``[ω, v]`` (rad, m) or ``[f, τ]``
+        (N, N·m), in P."""
+        return self.normalized(image_left, image_right, reference_left, reference_right, start_left,
+                               start_right) * self.target_std + self.target_mean
 
     def wrench_norm(self, w: torch.Tensor) -> torch.Tensor:
         """‖w‖_Σ = ‖w / flag_scale‖ (B,) for Σ = diag(flag_scale²)."""
@@ -320,7 +350,12 @@ class TactileGraspCNN(nn.Module):
 def grasp_loss(model: TactileGraspCNN, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Mean squared error of the normalised target; for δ only over the samples that have it (``has_delta``)."""
     size = model.cfg.image_size
-    images = {k: batch[k] for k in ("image_left", "image_right", "reference_left", "reference_right")}
+    names = grasp_inputs(model.cfg)
+    missing = [k for k in names if k not in batch]
+    if missing:
+        raise SchemaError(f"the batch lacks {', '.join(missing)}: a model with start={model.cfg.start} reads "
+                          f"{', '.join(names)} (tactile_grasp data of version 2 holds the grasp-start frames)")
+    images = {k: batch[k] for k in names}
     _check_images(size, **images)
     pred = model.normalized(**images)
     target = batch[model.cfg.target].float()

@@ -314,7 +314,13 @@ def main(argv=None) -> int:
     ap.add_argument("--plan", action="store_true", help="print the commands the preset runs and stop")
     ap.add_argument("--until", choices=("generate", "pipeline", "train", "all"), default="all",
                     help="stop after this step")
+    ap.add_argument("--families", default=",".join(FAMILIES),
+                    help="train only these families (comma list) in this call; the page needs all three")
     args = ap.parse_args(argv)
+    train_only = [f for f in args.families.split(",") if f]
+    unknown = sorted(set(train_only) - set(FAMILIES))
+    if unknown:
+        ap.error(f"--families: unknown {', '.join(unknown)}; choose from {', '.join(FAMILIES)}")
     if args.quick:
         args.preset = "quick"
         if args.work == ap.get_default("work"):
@@ -371,7 +377,7 @@ def main(argv=None) -> int:
 
     # 3. training, two at a time (one thread each); a run holding checkpoint.pt is kept
     runs = [(family, seed, work / "runs" / run_name(family, seed)) for seed in p["seeds"] for family in FAMILIES]
-    todo = [r for r in runs if not (r[2] / "checkpoint.pt").is_file()]
+    todo = [r for r in runs if not (r[2] / "checkpoint.pt").is_file() and r[0] in train_only]
     t0 = time.perf_counter()
     if p.get("in_process"):
         import torch
@@ -399,6 +405,11 @@ def main(argv=None) -> int:
         record("train", done.get("train", 0.0) + time.perf_counter() - t0)
     if args.until == "train":
         return 0
+    missing = [run.name for _, _, run in runs if not (run / "checkpoint.pt").is_file()]
+    if missing:
+        print(f"not trained yet: {', '.join(missing)} (the page needs every family and seed; run without "
+              "--families)", file=sys.stderr)
+        return 1
 
     # 4. one evaluation per run and split (kept when newer than its checkpoint)
     from contactkit.train.checkpoint import load_checkpoint

@@ -42,7 +42,20 @@ PREDICT_LIMITS = {"B": 64}
 """Most frames (or frame pairs) in one predict call."""
 MAX_IMAGE_SIDE = 2048
 """Largest image width or height a model config may declare."""
-GRASP_IMAGES = ("image_left", "image_right", "reference_left", "reference_right")
+GRASP_IMAGES = ("image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
+"""The grasp families' input frames, in order (models.tactile.GRASP_INPUTS; the first four without ``start``)."""
+_GRASP_DOCS = {"image": "the tactile frame", "reference": "the sensor's reference frame (frame 0, no contact)",
+               "start": "the sensor's frame at the grasp's first grasped frame (g_0 of δ_t)"}
+
+
+def grasp_images(model_config: Mapping[str, Any]) -> tuple[str, ...]:
+    """The input frames of a grasp family's model of ``model_config`` (``start``, default true)."""
+    return GRASP_IMAGES if model_config.get("start", True) else GRASP_IMAGES[:4]
+
+
+def grasp_image_specs(model_config: Mapping[str, Any], W: int, H: int) -> list[dict]:
+    return [image_spec(n, W, H, f"{n.split('_')[1]}: {_GRASP_DOCS[n.split('_')[0]]}")
+            for n in grasp_images(model_config)]
 
 
 def _torch_half():
@@ -230,7 +243,7 @@ class TactileServe(ServeFamily):
                                        "contact)"),
                        tensor_spec("points_sample", ["N"], dtype="int64", doc="the request sample of each point")]
         else:
-            inputs = [image_spec(n, W, H, n.replace("_", " ")) for n in GRASP_IMAGES]
+            inputs = grasp_image_specs(model.cfg.to_dict(), W, H)
             if self.name == "tactile_displacement":
                 outputs = [tensor_spec("delta", ["B", 6], units="rad, m", frame="P",
                                        doc="in-hand displacement δ_t [axis-angle, translation]"),

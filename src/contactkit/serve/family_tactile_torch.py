@@ -17,7 +17,7 @@ from contactkit.errors import SchemaError
 from contactkit.models.tactile import TactileDepthConfig, TactileDepthUNet, TactileGraspCNN, TactileGraspConfig
 from contactkit.serve import torch_models
 from contactkit.serve.families import ExportModule
-from contactkit.serve.family_tactile import FAMILIES, GRASP_IMAGES, check_predict_inputs, finish_predict, image_spec
+from contactkit.serve.family_tactile import FAMILIES, check_predict_inputs, finish_predict, grasp_image_specs, image_spec
 from contactkit.serve.spec import tensor_spec
 
 
@@ -44,8 +44,8 @@ class _Wrench(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, image_left, image_right, reference_left, reference_right):
-        w = self.model(image_left, image_right, reference_left, reference_right)
+    def forward(self, image_left, image_right, reference_left, reference_right, start_left=None, start_right=None):
+        w = self.model(image_left, image_right, reference_left, reference_right, start_left, start_right)
         n = self.model.wrench_norm(w)
         return w, n, n - self.model.flag_eps
 
@@ -63,7 +63,7 @@ def export_modules(family: str, model) -> list[ExportModule]:
                   image_spec("reference", W, H, "the sensor's reference frame (no contact)")]
         outputs = [tensor_spec("depth", ["B", H, W], units="m", frame="G", doc="indentation along -z_G (>= 0)")]
     else:
-        inputs = [image_spec(n, W, H, n.replace("_", " ")) for n in GRASP_IMAGES]
+        inputs = grasp_image_specs(model.cfg.to_dict(), W, H)
         if family == "tactile_displacement":
             outputs = [tensor_spec("delta", ["B", 6], units="rad, m", frame="P", doc="δ_t [axis-angle, translation]")]
         else:

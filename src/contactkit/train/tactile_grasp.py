@@ -1,7 +1,7 @@
 """Training and evaluation of the ``tactile_displacement`` and ``tactile_wrench`` families (thesis 6.3.1).
 
 Both are :class:`contactkit.models.tactile.TactileGraspCNN` on the ``tactile_grasp`` kind (both sensors'
-images and references), with ``model.target`` ``delta`` (δ_t, trained on the samples that have it) or
+images, references and grasp-start frames), with ``model.target`` ``delta`` (δ_t, trained on the samples that have it) or
 ``wrench`` (w_t, every sample); loss :func:`~contactkit.models.tactile.grasp_loss`.
 
 **The contact flag** (wrench only): ``b_t = ‖w_t‖_Σ > ε`` on the predicted wrench, with Σ = diag(s²) and ε
@@ -29,7 +29,8 @@ import torch
 
 from contactkit.datasets.tactile_common import OBJECT_CODES
 from contactkit.errors import ContactkitError
-from contactkit.models.tactile import TARGETS, TactileGraspCNN, TactileGraspConfig, grasp_loss
+from contactkit.models.tactile import (GRASP_INPUTS, TARGETS, TactileGraspCNN, TactileGraspConfig, grasp_inputs,
+                                      grasp_loss)
 from contactkit.train.lit import LossTermsModule
 from contactkit.train.registry import Family, register_family
 from contactkit.train.tactile_depth import _settings, batches, optim_args
@@ -38,7 +39,7 @@ VERSION = "1"
 EVAL_DEFAULTS = {"batch_size": 64}
 GROUPS = {"delta": (("rot", slice(0, 3), "rad"), ("trans", slice(3, 6), "m")),
           "wrench": (("force", slice(0, 3), "N"), ("torque", slice(3, 6), "N*m"))}
-IMAGES = ("image_left", "image_right", "reference_left", "reference_right")
+IMAGES = GRASP_INPUTS  # what a model with start=true reads (grasp_inputs(cfg) in general)
 
 
 def model_config_from(cfg: Mapping[str, Any], family: str) -> TactileGraspConfig:
@@ -91,7 +92,7 @@ class TactileGraspModule(LossTermsModule):
         super().validation_step(batch, batch_idx)
         if self.model.cfg.target == "wrench":
             with torch.no_grad():
-                w = self.model(*(batch[k] for k in IMAGES))
+                w = self.model(*(batch[k] for k in grasp_inputs(self.model.cfg)))
             self._val.append((w.cpu().numpy(), batch["contact"].bool().cpu().numpy()))
 
     def on_validation_epoch_end(self) -> None:
@@ -145,7 +146,7 @@ def evaluate(model: TactileGraspCNN, data, out_dir: Path, opts: Mapping[str, Any
     model = model.eval()
     preds, labels, has, contact, flags, objects = [], [], [], [], [], []
     for b in batches(data, split, int(settings["batch_size"])):
-        w = model(*(b[k] for k in IMAGES))
+        w = model(*(b[k] for k in grasp_inputs(model.cfg)))
         preds.append(w.numpy())
         labels.append(b[target].numpy())
         has.append(b["has_delta"].numpy() if target == "delta" else np.ones(len(w), bool))

@@ -22,10 +22,16 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     t, grasped, grasp = ep.label("t"), ep.label("grasped"), ep.label("grasp")
     delta, w, contact = ep.label("delta"), ep.label("w"), ep.label("contact")
     refs = {s: ep.frame(s, 0) for s in SIDES}
-    for k in np.flatnonzero(grasped):
+    held = np.flatnonzero(grasped)
+    # each grasp's first grasped frame (g_0 of δ_t = g_t⁻¹ g_0): the grasp-start images
+    first = {int(g): int(k) for k, g in zip(held[::-1], grasp[held][::-1])}
+    starts = {k0: {s: ep.frame(s, k0) for s in SIDES} for k0 in set(first.values())}
+    for k in held:
+        st = starts[first[int(grasp[k])]]
         yield {
             "image_left": ep.frame("left", int(k)), "image_right": ep.frame("right", int(k)),
             "reference_left": refs["left"], "reference_right": refs["right"],
+            "start_left": st["left"], "start_right": st["right"],
             "delta": delta[k].astype(np.float32), "has_delta": np.bool_(np.isfinite(delta[k]).all()),
             "wrench": w[k].astype(np.float32), "contact": np.bool_(contact[k]),
             "object": np.int64(ep.object_code), "task": np.int64(ep.task_code), "grasp": np.int64(grasp[k]),
