@@ -58,3 +58,30 @@ def test_estimate_tacgraph_prints_a_line_per_step_and_writes_the_json(tactile_da
     assert cli(["estimate", "tacgraph", str(sample), "--models", models[1], models[0], models[2]]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "tactile_displacement model" in err
+
+
+def test_the_visual_cloud_lands_on_the_object_at_its_rest_pose(tactile_data, exported):
+    """P^V goes into P with the gripper pose of its own frame (after the lift), not the grasp's first frame:
+    there it lies on the object's surface at the label's rest pose."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from contactkit.datasets.loader import ShardDataset
+    from contactkit.geometry.sdf import sample_surface
+    from contactkit.models.tacgraph_episode import episode_inputs
+    from contactkit.serve import load
+
+    runners = [load(exported[f]) for f in ("tactile_depth", "tactile_displacement", "tactile_wrench")]
+    checked = 0
+    for split in ("train", "val", "test_unseen"):
+        for s in ShardDataset(tactile_data / "datasets" / "tacgraph", split, shuffle=False):
+            if not len(s["visual_points"]):
+                continue
+            inp = episode_inputs(s, s["__key__"], *runners)
+            surface, _ = sample_surface(np.asarray(s["object_vertices"], float), np.asarray(s["object_faces"], int),
+                                        4000, 0)
+            R_inv = np.linalg.inv(s["o_r"])
+            in_O = inp.visual @ R_inv[:3, :3].T + R_inv[:3, 3]
+            assert np.median(cKDTree(surface).query(in_O)[0]) < 0.003, s["__key__"]
+            checked += 1
+    assert checked

@@ -3,7 +3,8 @@ tactile models: what ``contactkit estimate tacgraph`` and the results page (docs
 
 The models are runners with a ``run(output_set, inputs) -> dict`` method (the serve runtime's onnxruntime
 runners: no torch). Frames: the first grasp's first frame is t = 0 (the tactile cloud from ``tactile_depth``
-on both sensors; the visual cloud in G, ``g_0⁻¹ P^V``); every later frame of that grasp is one step (δ_t from
+on both sensors; the visual cloud in G, ``g_v⁻¹ P^V`` with g_v the gripper pose at the cloud's own frame, where
+the object still sits at its rest pose); every later frame of that grasp is one step (δ_t from
 ``tactile_displacement``, w_t and b_t from ``tactile_wrench``). The grid SDFs come from the sample's meshes
 (open3d, offline) at the spacings below, or from a folder where an earlier run saved them.
 """
@@ -103,8 +104,17 @@ def episode_inputs(sample: dict, episode: str, depth, disp, wrench,
         clouds.append(cloud)
     visual = np.zeros((0, 3))
     if len(s["visual_points"]):
-        G0 = np.linalg.inv(g[t0])
-        visual = np.asarray(s["visual_points"], np.float64) @ G0[:3, :3].T + G0[:3, 3]
+        # P^V is recorded in W at its own frame (the poke episodes': just before the first poke, after the
+        # lift): into P with the gripper pose of that frame, where the object still sits at its rest pose
+        t_v = int(s["visual_t_ns"])
+        hit = np.flatnonzero(np.asarray(s["t_ns"], np.int64) == t_v)
+        if not len(hit):
+            raise ContactkitError(f"{episode}: the visual cloud's stamp {t_v} ns is none of the episode's frames")
+        k_v = int(hit[0])
+        if not grasped[k_v]:
+            raise ContactkitError(f"{episode}: the visual cloud was taken while the gripper did not hold the object")
+        Gv = np.linalg.inv(g[k_v])
+        visual = np.asarray(s["visual_points"], np.float64) @ Gv[:3, :3].T + Gv[:3, 3]
     n = len(frames)
     images = {"image_left": s["images_left"][frames], "image_right": s["images_right"][frames],
               "reference_left": np.repeat(s["reference_left"][None], n, 0),
