@@ -186,12 +186,13 @@ def train_quick_models(tactile: Path, seeds) -> None:
                      out_dir=run / "eval_test_unseen")
 
 
-def export_models(tactile: Path, work: Path, seeds) -> dict:
-    """``W/models/seed<k>/<family>`` of each checkpoint (exported again when the checkpoint is newer)."""
+def export_models(tactile: Path, work: Path, seeds) -> tuple[dict, int]:
+    """``W/models/seed<k>/<family>`` of each checkpoint (exported again when the checkpoint is newer), and how
+    many were exported in this call."""
     from contactkit.errors import ContactkitError
     from contactkit.serve import export_model
 
-    dirs = {}
+    dirs, exported = {}, 0
     for k in seeds:
         for fam in FAMILIES:
             ckpt = tactile / "runs" / f"{fam}_seed{k}" / "checkpoint.pt"
@@ -201,8 +202,9 @@ def export_models(tactile: Path, work: Path, seeds) -> dict:
             d = work / "models" / f"seed{k}" / fam
             if not (d / "config.json").is_file() or (d / "config.json").stat().st_mtime < ckpt.stat().st_mtime:
                 export_model(ckpt, d, overwrite=True)
+                exported += 1
             dirs[(k, fam)] = d
-    return dirs
+    return dirs, exported
 
 
 def model_errors(tactile: Path, seeds) -> dict:
@@ -831,8 +833,9 @@ def main(argv=None) -> int:
         train_quick_models(tactile, p["seeds"])
         record("quick tactile models (--quick only)", time.perf_counter() - t0)
     t0 = time.perf_counter()
-    model_dirs = export_models(tactile, work, p["seeds"])
-    record("export the tactile models", time.perf_counter() - t0)
+    model_dirs, exported = export_models(tactile, work, p["seeds"])
+    if exported:  # a resumed run that exported nothing keeps the seconds of the run that did
+        record("export the tactile models", time.perf_counter() - t0)
 
     # 2. evaluation data
     from contactkit.sim.tactile import generate_tactile
