@@ -49,7 +49,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import ROOT, fit_in_subprocess, in_parallel
+from .runs import ROOT, StageSeconds, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "deformable_rigid"
@@ -458,13 +458,8 @@ def main(argv=None) -> int:
         return 0
     raw, out = work / "raw", work / "out"
     data = out / "datasets" / "deformable_rigid"
-    stage_file = work / "stage_seconds.json"
-    done = json.loads(stage_file.read_text()) if stage_file.is_file() else {}
-
-    def record(name: str, seconds: float) -> None:
-        done[name] = seconds
-        work.mkdir(parents=True, exist_ok=True)
-        stage_file.write_text(json.dumps(done, indent=1))
+    done = StageSeconds(work)
+    record = done.record
 
     # 1. generation: one job per split and shape; committed episodes are skipped (the job resumes)
     from contactkit.sim.fem_push import generate_pushes
@@ -499,28 +494,7 @@ def main(argv=None) -> int:
     # 3. training, two at a time (one thread each); a run holding checkpoint.pt is kept
     runs = [(env, seed, work / "runs" / run_name(env, seed)) for env in ENVS for seed in p["seeds"]]
     todo = [r for r in runs if not (r[2] / "checkpoint.pt").is_file()]
-    if p.get("in_process"):
-        import torch
-
-        from contactkit.train.fit import compose, fit
-
-        torch.set_num_threads(1)
-        for env, seed, run in todo:
-            fit(compose("train", [*fit_overrides(p, data, env, seed), f"run_dir={run}"]))
-    else:
-        queue = list(todo)
-
-        def slot():
-            while True:
-                try:
-                    env, seed, run = queue.pop(0)  # atomic: the two slots never take the same run
-                except IndexError:
-                    return
-                print(f"[results] training {run.name} (log {run / 'fit.log'})", flush=True)
-                if fit_in_subprocess(run, fit_overrides(p, data, env, seed)) != 0:
-                    raise RuntimeError(f"training {run.name} failed; see {run / 'fit.log'}")
-
-        in_parallel([slot, slot])
+    train_runs([(run, fit_overrides(p, data, env, seed)) for env, seed, run in todo], bool(p.get("in_process")))
     if args.until == "train":
         return 0
 

@@ -88,3 +88,45 @@ def relative(obj, root: Path = ROOT):
     if isinstance(obj, str) and obj.startswith(f"{root}/"):
         return obj[len(str(root)) + 1:]
     return obj
+
+
+class StageSeconds(dict):
+    """``W/stage_seconds.json`` of a results run: each step's wall-clock seconds (a dict), kept across resumed
+    runs; :meth:`record` sets one and writes the file at once (a killed run keeps what it measured)."""
+
+    def __init__(self, work: Path):
+        self.file = Path(work) / "stage_seconds.json"
+        super().__init__(json.loads(self.file.read_text()) if self.file.is_file() else {})
+
+    def record(self, name: str, seconds) -> None:
+        self[name] = seconds
+        self.file.parent.mkdir(parents=True, exist_ok=True)
+        self.file.write_text(json.dumps(self, indent=1))
+
+
+def train_runs(todo: list[tuple[Path, list[str]]], in_process: bool = False) -> None:
+    """Fit each ``(run_dir, overrides)`` of ``todo``: in this process one after the other on one thread (the
+    quick presets), else in child processes two at a time (:func:`fit_in_subprocess`); a failed fit raises
+    RuntimeError naming its log."""
+    if in_process:
+        import torch
+
+        from contactkit.train.fit import compose, fit
+
+        torch.set_num_threads(1)
+        for run, overrides in todo:
+            fit(compose("train", [*overrides, f"run_dir={run}"]))
+        return
+    queue = list(todo)
+
+    def slot():
+        while True:
+            try:
+                run, overrides = queue.pop(0)  # atomic: the two slots never take the same run
+            except IndexError:
+                return
+            print(f"[results] training {run.name} (log {run / 'fit.log'})", flush=True)
+            if fit_in_subprocess(run, overrides) != 0:
+                raise RuntimeError(f"training {run.name} failed; see {run / 'fit.log'}")
+
+    in_parallel([slot, slot])

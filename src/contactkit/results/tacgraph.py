@@ -42,8 +42,9 @@ import numpy as np
 
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import ROOT
+from .runs import ROOT, StageSeconds
 from .runs import git_rev as _git_rev
+from .tactile import QUICK_LAB
 
 PAGE = "tacgraph"
 OBJECTS = ("cylinder", "rectangle", "quarter_cylinder", "slanted_rectangle", "wrench", "screwdriver")
@@ -80,9 +81,7 @@ THESIS_CONTACT = {  # Table 6.2 (line 1131), then its Overall column
 THESIS_FORCE = {"icp": {"vision_tactile": 0.68, "tactile": 0.68}, "tacgraph": {"vision_tactile": 0.61, "tactile": 0.61}}
 THESIS_INSERTION = {"icp": (4, 2, 0, 5), "tacgraph": (7, 6, 1, 9)}  # Table 6.4 (line 1150), of 10 each
 
-_SMALL_LAB = ["generate_tactile.tactile.image_size=[32,24]", "+generate_tactile.tactile.camera_size=[40,30]",
-              "+generate_tactile.tactile.grasps=2", "+generate_tactile.tactile.deltas=3",
-              "+generate_tactile.tactile.frames_per_poke=2"]
+_SMALL_LAB = QUICK_LAB  # the tactile page's quick lab (32x24 images)
 _TINY_FIT = {
     "tactile_depth": ["model.net_size=[16,16]", "model.channels=[4,8]", "batch_size=4", "trainer.max_epochs=20",
                       "optim.lr=1e-2"],
@@ -819,13 +818,8 @@ def main(argv=None) -> int:
         return 0
     raw, out = work / "raw", work / "out"
     data = out / "datasets" / "tacgraph"
-    stage_file = work / "stage_seconds.json"
-    done = json.loads(stage_file.read_text()) if stage_file.is_file() else {}
-
-    def record(name: str, seconds: float) -> None:
-        done[name] = seconds
-        work.mkdir(parents=True, exist_ok=True)
-        stage_file.write_text(json.dumps(done, indent=1))
+    done = StageSeconds(work)
+    record = done.record
 
     # 1. the tactile models
     if p.get("train_lab"):

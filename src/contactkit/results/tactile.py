@@ -45,7 +45,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status
-from .runs import ROOT, fit_in_subprocess, in_parallel
+from .runs import ROOT, StageSeconds, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "tactile"
@@ -58,7 +58,8 @@ EVAL_SPLITS = ("test_unseen", "test")
 TRAIN_OBJECTS = ("cylinder", "rectangle", "quarter_cylinder")
 HELDOUT_OBJECTS = ("slanted_rectangle", "wrench", "screwdriver")
 
-_QUICK_SIM = ["generate_tactile.tactile.image_size=[32,24]", "+generate_tactile.tactile.camera_size=[40,30]",
+#: the quick presets' lab (32x24 tactile images, fewer grasps, deltas and poke frames; the tacgraph page's too).
+QUICK_LAB = ["generate_tactile.tactile.image_size=[32,24]", "+generate_tactile.tactile.camera_size=[40,30]",
               "+generate_tactile.tactile.grasps=2", "+generate_tactile.tactile.deltas=3",
               "+generate_tactile.tactile.frames_per_poke=2"]
 _QUICK_FIT = {
@@ -76,7 +77,7 @@ PRESETS = {
             "fit": {f: [] for f in FAMILIES}},
     # --quick: end to end in seconds (a test runs it); the figures mean nothing.
     "quick": {"episodes": {"train_objects": 9, "heldout_objects": 3}, "seeds": (0, 1), "train_minutes": None,
-              "workers": 0, "in_process": True, "sim": _QUICK_SIM,
+              "workers": 0, "in_process": True, "sim": QUICK_LAB,
               "pipeline": ["samples.split.fractions.train=0.5", "samples.split.fractions.val=0.25",
                            "samples.split.fractions.test=0.25"],
               "fit": {f: ["model.image_size=[32,24]", "trainer.max_time=null", *o] for f, o in _QUICK_FIT.items()}},
@@ -337,13 +338,8 @@ def main(argv=None) -> int:
         print("\n".join(plan(p, work)))
         return 0
     raw, out = work / "raw", work / "out"
-    stage_file = work / "stage_seconds.json"
-    done = json.loads(stage_file.read_text()) if stage_file.is_file() else {}
-
-    def record(name: str, seconds: float) -> None:
-        done[name] = seconds
-        work.mkdir(parents=True, exist_ok=True)
-        stage_file.write_text(json.dumps(done, indent=1))
+    done = StageSeconds(work)
+    record = done.record
 
     # 1. generation: committed episodes are skipped (the job resumes)
     from contactkit.sim.tactile import generate_tactile
@@ -379,28 +375,7 @@ def main(argv=None) -> int:
     runs = [(family, seed, work / "runs" / run_name(family, seed)) for seed in p["seeds"] for family in FAMILIES]
     todo = [r for r in runs if not (r[2] / "checkpoint.pt").is_file() and r[0] in train_only]
     t0 = time.perf_counter()
-    if p.get("in_process"):
-        import torch
-
-        from contactkit.train.fit import compose, fit
-
-        torch.set_num_threads(1)
-        for family, seed, run in todo:
-            fit(compose("train", [*fit_overrides(p, out, family, seed), f"run_dir={run}"]))
-    else:
-        queue = list(todo)
-
-        def slot():
-            while True:
-                try:
-                    family, seed, run = queue.pop(0)  # atomic: the two slots never take the same run
-                except IndexError:
-                    return
-                print(f"[results] training {run.name} (log {run / 'fit.log'})", flush=True)
-                if fit_in_subprocess(run, fit_overrides(p, out, family, seed)) != 0:
-                    raise RuntimeError(f"training {run.name} failed; see {run / 'fit.log'}")
-
-        in_parallel([slot, slot])
+    train_runs([(run, fit_overrides(p, out, family, seed)) for family, seed, run in todo], bool(p.get("in_process")))
     if todo:
         record("train", done.get("train", 0.0) + time.perf_counter() - t0)
     if args.until == "train":
