@@ -12,6 +12,7 @@ import pytest
 
 from contactkit.results import deformable_rigid as dr
 from contactkit.results import pages
+from contactkit.results.runs import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +124,7 @@ def test_bars_on_made_up_rows_name_the_worst_seed():
 
 
 def test_the_plan_lists_the_layout_and_every_run():
-    lines = dr.plan(dr.PRESETS["small"], dr.ROOT / "W")
+    lines = dr.plan(dr.PRESETS["small"], ROOT / "W")
     gen = [x for x in lines if x.startswith("contactkit sim push")]
     assert len(gen) == 9
     assert any("--episodes 16 --shape triangle --primitive all --seed 510" in x and "generate_push.start=10000" in x

@@ -130,3 +130,36 @@ def train_runs(todo: list[tuple[Path, list[str]]], in_process: bool = False) -> 
                 raise RuntimeError(f"training {run.name} failed; see {run / 'fit.log'}")
 
     in_parallel([slot, slot])
+
+
+def page_parser(doc: str, page: str, presets, work_help: str = "work folder W (raw, out, runs)",
+                plan_help: str = "print the commands the preset runs and stop"):
+    """The arguments every generated page's command shares: ``--preset`` (default cpu), ``--work`` (default
+    ``results-work/<page>``), ``--doc``, ``--out``, ``--quick``, ``--plan``; the module docstring's first line
+    as the description. Pass the parsed arguments through :func:`settle_quick`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--preset", choices=sorted(presets), default="cpu")
+    ap.add_argument("--work", default=f"results-work/{page}", help=work_help)
+    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / f"{page}.md"))
+    ap.add_argument("--out", default=None, help="write the page, its figures and plots into this folder")
+    ap.add_argument("--quick", action="store_true", help="the quick preset in a temporary work folder (seconds)")
+    ap.add_argument("--plan", action="store_true", help=plan_help)
+    return ap
+
+
+def settle_quick(args, ap, page: str) -> None:
+    """``--quick``: the quick preset, in a temporary work folder unless ``--work`` is given, and the page in the
+    work folder unless ``--out`` or ``--doc`` is (never docs/ unless asked); ``--out DIR``: the page at
+    ``DIR/<page>.md``."""
+    if args.quick:
+        args.preset = "quick"
+        if args.work == ap.get_default("work"):
+            import tempfile
+
+            args.work = tempfile.mkdtemp(prefix=f"{page}_quick_")
+        if args.out is None and args.doc == ap.get_default("doc"):
+            args.out = args.work
+    if args.out is not None:
+        args.doc = str(Path(args.out) / f"{page}.md")

@@ -30,7 +30,6 @@ K = 4); its figures mean nothing. ``--out DIR`` writes ``DIR/tacgraph.md`` and i
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -42,7 +41,7 @@ import numpy as np
 
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import ROOT, StageSeconds
+from .runs import StageSeconds, page_parser, settle_quick
 from .runs import git_rev as _git_rev
 from .tactile import QUICK_LAB
 
@@ -789,28 +788,14 @@ def _episode_summary(d: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    ap.add_argument("--work", default="results-work/tacgraph", help="work folder W")
+    ap = page_parser(__doc__, PAGE, PRESETS, work_help="work folder W",
+                     plan_help="print the commands and the estimated time, run nothing")
     ap.add_argument("--tactile-work", default="results-work/tactile",
                     help="the tactile page's work folder T (T/runs/<family>_seed<k>/checkpoint.pt)")
-    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / f"{PAGE}.md"))
-    ap.add_argument("--out", default=None, help="write the page, its figures and plots into this folder")
-    ap.add_argument("--quick", action="store_true", help="the quick preset in a temporary work folder")
-    ap.add_argument("--plan", action="store_true", help="print the commands and the estimated time, run nothing")
     args = ap.parse_args(argv)
-    if args.quick:
-        args.preset = "quick"
-        if args.work == ap.get_default("work"):
-            import tempfile
-
-            args.work = tempfile.mkdtemp(prefix="tacgraph_quick_")
-        if args.tactile_work == ap.get_default("tactile_work"):
-            args.tactile_work = str(Path(args.work) / "tactile")
-        if args.out is None and args.doc == ap.get_default("doc"):
-            args.out = args.work  # never docs/ unless asked
-    if args.out is not None:
-        args.doc = str(Path(args.out) / f"{PAGE}.md")
+    settle_quick(args, ap, PAGE)
+    if args.quick and args.tactile_work == ap.get_default("tactile_work"):
+        args.tactile_work = str(Path(args.work) / "tactile")
     p = PRESETS[args.preset]
     work, tactile = Path(args.work).resolve(), Path(args.tactile_work).resolve()
     if args.plan:

@@ -32,7 +32,6 @@ temporary work folder; its figures mean nothing. ``--out DIR`` writes the page (
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -45,7 +44,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status
-from .runs import ROOT, StageSeconds, train_runs
+from .runs import ROOT, StageSeconds, page_parser, settle_quick, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "tactile"
@@ -306,13 +305,7 @@ def plot_ratios(rows: list[dict], path: Path) -> Path:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
-    ap.add_argument("--work", default="results-work/tactile", help="work folder W (raw, out, runs)")
-    ap.add_argument("--doc", default=str(ROOT / "docs" / "results" / f"{PAGE}.md"))
-    ap.add_argument("--out", default=None, help="write the page, its figures and plots into this folder")
-    ap.add_argument("--quick", action="store_true", help="the quick preset in a temporary work folder (seconds)")
-    ap.add_argument("--plan", action="store_true", help="print the commands the preset runs and stop")
+    ap = page_parser(__doc__, PAGE, PRESETS)
     ap.add_argument("--until", choices=("generate", "pipeline", "train", "all"), default="all",
                     help="stop after this step")
     ap.add_argument("--families", default=",".join(FAMILIES),
@@ -322,16 +315,7 @@ def main(argv=None) -> int:
     unknown = sorted(set(train_only) - set(FAMILIES))
     if unknown:
         ap.error(f"--families: unknown {', '.join(unknown)}; choose from {', '.join(FAMILIES)}")
-    if args.quick:
-        args.preset = "quick"
-        if args.work == ap.get_default("work"):
-            import tempfile
-
-            args.work = tempfile.mkdtemp(prefix="tactile_quick_")
-        if args.out is None and args.doc == ap.get_default("doc"):
-            args.out = args.work  # never docs/ unless asked
-    if args.out is not None:
-        args.doc = str(Path(args.out) / f"{PAGE}.md")
+    settle_quick(args, ap, PAGE)
     p = PRESETS[args.preset]
     work = Path(args.work).resolve()
     if args.plan:
