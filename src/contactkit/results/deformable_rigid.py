@@ -460,18 +460,9 @@ def main(argv=None) -> int:
         return 0
 
     # 2. the pipeline, the split given by episode id
-    from contactkit.pipeline import jobs
-
-    t0 = time.perf_counter()
-    rep = jobs.run("deformable_rigid", pipeline_overrides(p, raw, out))
-    if rep.exit_code(False):
+    if not done.run_job("deformable_rigid", pipeline_overrides(p, raw, out)):
         print("pipeline failed", file=sys.stderr)
         return 1
-    ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
-    if ran:
-        per = {**done.get("pipeline_stages", {}), **ran}
-        done["pipeline_stages"] = per
-        record("pipeline", sum(per.values()))
     if args.until == "pipeline":
         return 0
 

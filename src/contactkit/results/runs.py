@@ -103,6 +103,21 @@ class StageSeconds(dict):
         self.file.parent.mkdir(parents=True, exist_ok=True)
         self.file.write_text(json.dumps(self, indent=1))
 
+    def run_job(self, job: str, overrides: list[str]) -> bool:
+        """``contactkit pipeline run JOB`` in this process; the seconds of each stage that did work go to
+        ``pipeline_stages`` (a resumed run keeps those of the stages it skipped) and their sum to
+        ``pipeline``. False when the job failed (its report printed)."""
+        from contactkit.pipeline import jobs
+
+        rep = jobs.run(job, overrides)
+        if rep.exit_code(False):
+            return False
+        ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
+        if ran:
+            self["pipeline_stages"] = {**self.get("pipeline_stages", {}), **ran}
+            self.record("pipeline", sum(self["pipeline_stages"].values()))
+        return True
+
 
 def train_runs(todo: list[tuple[Path, list[str]]], in_process: bool = False) -> None:
     """Fit each ``(run_dir, overrides)`` of ``todo``: in this process one after the other on one thread (the

@@ -827,15 +827,9 @@ def main(argv=None) -> int:
         simulated += sum(s.succeeded for s in rep.stages)
     if simulated:
         record("generate", done.get("generate", 0.0) + time.perf_counter() - t0)
-    from contactkit.pipeline import jobs
-
-    rep = jobs.run("tacgraph", pipeline_overrides(p, raw, out))
-    if rep.exit_code(False):
+    if not done.run_job("tacgraph", pipeline_overrides(p, raw, out)):
         print("pipeline failed", file=sys.stderr)
         return 1
-    ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
-    if ran:
-        record("pipeline", done.get("pipeline", 0.0) + sum(ran.values()))
 
     # 3-4. inputs and estimates
     t0 = time.perf_counter()

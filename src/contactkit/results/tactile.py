@@ -340,18 +340,9 @@ def main(argv=None) -> int:
         return 0
 
     # 2. the pipeline (default split: train objects hashed 80/10/10, held-out objects to test_unseen)
-    from contactkit.pipeline import jobs
-
-    t0 = time.perf_counter()
-    rep = jobs.run("tacgraph", pipeline_overrides(p, raw, out))
-    if rep.exit_code(False):
+    if not done.run_job("tacgraph", pipeline_overrides(p, raw, out)):
         print("pipeline failed", file=sys.stderr)
         return 1
-    ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
-    if ran:
-        per = {**done.get("pipeline_stages", {}), **ran}
-        done["pipeline_stages"] = per
-        record("pipeline", sum(per.values()))
     if args.until == "pipeline":
         return 0
 
