@@ -48,7 +48,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import StageSeconds, page_parser, settle_quick, train_runs
+from .runs import StageSeconds, page_parser, save_figure, settle_quick, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "deformable_rigid"
@@ -384,11 +384,7 @@ def plot_horizon(rows: list[dict], path: Path) -> Path:
         ax.grid(alpha=0.3)
         if ax.lines:
             ax.legend(fontsize=6)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_groups(rows: list[dict], path: Path) -> Path:
@@ -419,20 +415,14 @@ def plot_groups(rows: list[dict], path: Path) -> Path:
         ax.set_title(METRICS[metric][0] + ", steps 1–3", fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- the run
 
 
 def main(argv=None) -> int:
-    ap = page_parser(__doc__, PAGE, PRESETS)
-    ap.add_argument("--until", choices=("generate", "pipeline", "train", "all"), default="all",
-                    help="stop after this step")
+    ap = page_parser(__doc__, PAGE, PRESETS, until=True)
     args = ap.parse_args(argv)
     settle_quick(args, ap, PAGE)
     p = PRESETS[args.preset]

@@ -148,10 +148,10 @@ def train_runs(todo: list[tuple[Path, list[str]]], in_process: bool = False) -> 
 
 
 def page_parser(doc: str, page: str, presets, work_help: str = "work folder W (raw, out, runs)",
-                plan_help: str = "print the commands the preset runs and stop"):
+                plan_help: str = "print the commands the preset runs and stop", until: bool = False):
     """The arguments every generated page's command shares: ``--preset`` (default cpu), ``--work`` (default
-    ``results-work/<page>``), ``--doc``, ``--out``, ``--quick``, ``--plan``; the module docstring's first line
-    as the description. Pass the parsed arguments through :func:`settle_quick`."""
+    ``results-work/<page>``), ``--doc``, ``--out``, ``--quick``, ``--plan`` and with ``until`` ``--until
+    generate|pipeline|train|all``; the module docstring's first line as the description. Pass the parsed arguments through :func:`settle_quick`."""
     import argparse
 
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
@@ -161,6 +161,9 @@ def page_parser(doc: str, page: str, presets, work_help: str = "work folder W (r
     ap.add_argument("--out", default=None, help="write the page, its figures and plots into this folder")
     ap.add_argument("--quick", action="store_true", help="the quick preset in a temporary work folder (seconds)")
     ap.add_argument("--plan", action="store_true", help=plan_help)
+    if until:
+        ap.add_argument("--until", choices=("generate", "pipeline", "train", "all"), default="all",
+                        help="stop after this step")
     return ap
 
 
@@ -178,3 +181,15 @@ def settle_quick(args, ap, page: str) -> None:
             args.out = args.work
     if args.out is not None:
         args.doc = str(Path(args.out) / f"{page}.md")
+
+
+def save_figure(fig, path: Path) -> Path:
+    """A page's PNG: tight layout, 110 dpi, its folder made, the figure closed; returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -41,7 +41,7 @@ import numpy as np
 
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import StageSeconds, page_parser, settle_quick
+from .runs import StageSeconds, page_parser, save_figure, settle_quick
 from .runs import git_rev as _git_rev
 from .tactile import QUICK_LAB
 
@@ -553,11 +553,7 @@ def plot_weights(doc: dict, path: Path) -> Path:
     ax.set_ylabel("particle weight e^{-H} (normalised)")
     ax.set_title(f"{doc['episode']} ({doc['object']}), seed {doc['seed']}, tactile only, K = {w.shape[1]}", fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_add(rows, objects, path: Path) -> Path:
@@ -584,11 +580,7 @@ def plot_add(rows, objects, path: Path) -> Path:
         ax.set_title(CONDITION_LABELS[cond], fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- the page

@@ -44,7 +44,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status
-from .runs import ROOT, StageSeconds, page_parser, settle_quick, train_runs
+from .runs import ROOT, StageSeconds, page_parser, save_figure, settle_quick, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "tactile"
@@ -294,20 +294,14 @@ def plot_ratios(rows: list[dict], path: Path) -> Path:
     ax.set_ylabel("error / label std\n(depth: / train-mean MAE)")
     ax.set_title("held-out objects (test_unseen): mean over seeds, dots per seed")
     ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------- the run
 
 
 def main(argv=None) -> int:
-    ap = page_parser(__doc__, PAGE, PRESETS)
-    ap.add_argument("--until", choices=("generate", "pipeline", "train", "all"), default="all",
-                    help="stop after this step")
+    ap = page_parser(__doc__, PAGE, PRESETS, until=True)
     ap.add_argument("--families", default=",".join(FAMILIES),
                     help="train only these families (comma list) in this call; the page needs all three")
     args = ap.parse_args(argv)
