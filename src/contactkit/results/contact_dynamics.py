@@ -88,7 +88,6 @@ def main(argv=None) -> int:
     made = Path(args.data).resolve() if args.data else work  # raw/ and out/
     times: dict[str, float] = {}
 
-    import numpy as np
     import torch
 
     torch.set_num_threads(2)
