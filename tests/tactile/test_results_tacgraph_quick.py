@@ -141,3 +141,22 @@ def test_the_page_writer_on_made_up_runs_follows_its_template(tmp_path):
     assert "| tactile_wrench | w force RMSE (N) | 0: 0.500, 1: — | 0.500 |" in figures["table_6_3"]
     assert "K = 16 particles" in figures["intro"] and "Not the issue's CPU preset" not in figures["intro"]
     assert str(tmp_path) not in page and "W/raw" in figures["commands"]
+
+
+def test_the_oracle_takes_delta_w_and_contact_from_the_truth_at_the_steps_frames(tmp_path):
+    import numpy as np
+
+    from contactkit.models.tacgraph_episode import EpisodeInputs
+
+    n = 6
+    rng = np.random.default_rng(0)
+    truth = {"delta_T": np.tile(np.eye(4), (n, 1, 1)) + rng.normal(0, 1e-3, (n, 4, 4)), "w": rng.normal(size=(n, 6)),
+             "contact": np.array([0, 0, 1, 1, 0, 1], bool)}
+    np.savez(tmp_path / "frames.npz", **truth)
+    frames = np.array([2, 3, 5])
+    inp = EpisodeInputs("e", 1, frames, np.zeros((4, 3)), np.zeros((0, 3)), np.tile(np.eye(4), (3, 1, 1)),
+                        np.tile(np.eye(4), (3, 1, 1)), np.zeros((3, 6)), np.zeros(3, bool), 4)
+    out = tg.oracle_inputs(inp, tmp_path / "frames.npz")
+    np.testing.assert_array_equal(out.deltas, truth["delta_T"][frames])
+    np.testing.assert_array_equal(out.wrenches, truth["w"][frames])
+    assert out.contact.tolist() == [True, True, True] and out.tactile is inp.tactile and inp.contact.sum() == 0

@@ -250,8 +250,23 @@ def _episodes(data: Path) -> dict[str, dict]:
     return out
 
 
-def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds, max_tactile_points: int | None) -> int:
-    """``W/inputs/seed<k>/<episode>.npz``: the models' outputs; ``W/episodes/<episode>.npz``: meshes and labels.
+def oracle_inputs(inp, truth_file: Path):
+    """``inp`` with the simulator's truth (``RAW/<episode>/truth/frames.npz``: δ_t as ``delta_T``, the grasp
+    wrench ``w`` and ``contact``) in place of the displacement and wrench models' outputs at its steps; the
+    depth model's P^T and the vision cloud stay. The ``--oracle`` diagnostic: the graph's error with perfect
+    δ, w and b."""
+    import dataclasses
+
+    z = np.load(truth_file)
+    f = np.asarray(inp.frames, np.int64)
+    return dataclasses.replace(inp, deltas=np.asarray(z["delta_T"][f], np.float64),
+                               wrenches=np.asarray(z["w"][f], np.float64), contact=np.asarray(z["contact"][f], bool))
+
+
+def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds, max_tactile_points: int | None,
+                 oracle_raw: Path | None = None) -> int:
+    """``W/inputs/seed<k>/<episode>.npz``: the models' outputs (with ``oracle_raw``, δ, w and b from that raw
+    folder's truth: :func:`oracle_inputs`); ``W/episodes/<episode>.npz``: meshes and labels.
     Returns how many input files were (re)written."""
     from contactkit.models.tacgraph_episode import episode_inputs
     from contactkit.serve import load
@@ -275,6 +290,8 @@ def write_inputs(samples: dict, model_dirs: dict, work: Path, seeds, max_tactile
             if runners is None:
                 runners = [load(str(model_dirs[(k, fam)]), backend="onnx") for fam in FAMILIES]
             inp = episode_inputs(s, eid, *runners, max_tactile_points=max_tactile_points)
+            if oracle_raw is not None:
+                inp = oracle_inputs(inp, oracle_raw / eid / "truth" / "frames.npz")
             f.parent.mkdir(parents=True, exist_ok=True)
             np.savez(f, t0=inp.t0, frames=inp.frames, tactile=inp.tactile, visual=inp.visual, g=inp.g,
                      deltas=inp.deltas, wrenches=inp.wrenches, contact=inp.contact, tactile_raw=inp.tactile_raw,
@@ -608,7 +625,7 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
     rows, objects = res["rows"], list(p["objects"])
     rel = figs.name
     seeds = ", ".join(map(str, p["seeds"]))
-    cmd = "--quick" if args.quick else f"--preset {args.preset}"
+    cmd = ("--quick" if args.quick else f"--preset {args.preset}") + (" --oracle" if getattr(args, "oracle", False) else "")
     dev = "" if args.preset == "cpu" else (f" **Not the issue's CPU preset**: {args.preset} preset, "
                                           f"{p['episodes']} episode(s) per object on {', '.join(objects)}, "
                                           f"{len(p['seeds'])} seeds, K = {p['particles']}, tiny models.")
@@ -625,7 +642,12 @@ def write_doc(doc: Path, args, p: dict, work: Path, tactile: Path, res: dict, si
              "iterations); nothing was chosen on these data. **Scaled down for cost**: the tactile cloud P^T is a "
              f"seeded uniform subsample of {p['tactile_points']} points ({p['tactile_points'] // 2} a sensor) of "
              "the depth model's (the issue's cost figure is for 300 tactile points; at 160×120 a grasp gives about "
-             "10 000 a sensor); the vision cloud is kept whole; CHSEL and SCOPE are not run." + dev, "",
+             "10 000 a sensor); the vision cloud is kept whole; CHSEL and SCOPE are not run." + dev
+             + (" **An oracle diagnostic, not a result**: δ_t, w_t and the contact flag are the simulator's truth "
+                "(`truth/frames.npz`) in place of the displacement and wrench models' outputs; the depth model's "
+                "P^T and the vision cloud are as on [tacgraph.md](tacgraph.md). The bars below are read as if it "
+                "were the method, to show how far perfect δ, w and b would take the graph."
+                if getattr(args, "oracle", False) else ""), "",
              "## Bars of the issue", "", *bars(res, objects, total / 60 if total else None), ""]
     # data
     lines += ["## Data", "",
@@ -784,7 +806,15 @@ def main(argv=None) -> int:
                      plan_help="print the commands and the estimated time, run nothing")
     ap.add_argument("--tactile-work", default="results-work/tactile",
                     help="the tactile page's work folder T (T/runs/<family>_seed<k>/checkpoint.pt)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="a diagnostic: the simulator's δ, w and contact in place of the displacement and wrench "
+                         "models' (work folder results-work/tacgraph_oracle, page docs/results/tacgraph_oracle.md)")
     args = ap.parse_args(argv)
+    if args.oracle:
+        if args.work == ap.get_default("work"):
+            args.work = "results-work/tacgraph_oracle"
+        if args.doc == ap.get_default("doc"):
+            args.doc = str(Path(args.doc).with_name("tacgraph_oracle.md"))
     settle_quick(args, ap, PAGE)
     if args.quick and args.tactile_work == ap.get_default("tactile_work"):
         args.tactile_work = str(Path(args.work) / "tactile")
@@ -827,7 +857,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     samples = _episodes(data)
     ids = [i for c in generation_calls(p, raw) for i in c["ids"] if i in samples]
-    if write_inputs({i: samples[i] for i in ids}, model_dirs, work, p["seeds"], p["tactile_points"]):
+    if write_inputs({i: samples[i] for i in ids}, model_dirs, work, p["seeds"], p["tactile_points"],
+                    raw if args.oracle else None):
         record("tactile models on the episodes", time.perf_counter() - t0)
     from contactkit.models.tacgraph_episode import episode_geometry
 
