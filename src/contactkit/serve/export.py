@@ -17,8 +17,6 @@ into the graph by tracing fails the export rather than the robot.
 from __future__ import annotations
 
 import json
-import shutil
-import uuid
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -63,10 +61,7 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
     if metrics and eval_metrics is None:
         raise ContactkitError(f"{metrics}: no such metrics file")
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
-    stage.mkdir()
-    try:
+    with S.staged_model_dir(out_dir) as stage:  # complete or absent
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(stage / S.WEIGHTS_FILE), metadata={"format": S.FORMAT, "family": family.name})
         sort_safetensors_metadata(stage / S.WEIGHTS_FILE)
@@ -98,13 +93,6 @@ def export_model(checkpoint: Path, out_dir: Path, *, metrics: Path | None = None
         }
         (stage / S.CONFIG_FILE).write_text(json.dumps(config, indent=1, sort_keys=True, default=_jsonable))
         (stage / S.CARD_FILE).write_text(model_card(config, family.intended_use))
-        S.read_config(stage)  # a closed tree: every path config.json names is inside it
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        stage.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return out_dir
 
 

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -139,10 +137,8 @@ def export_tacgraph(out_dir: str | Path, object_sdf, env_sdf, object_points, con
     P = np.ascontiguousarray(_points("object_points", object_points, allow_empty=False))
     if len(P) > MAX_OBJECT_POINTS:
         raise ContactkitError(f"object_points: {len(P)} points, over the limit of {MAX_OBJECT_POINTS}")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
-    (stage / ARTIFACT_DIR).mkdir(parents=True)
-    try:
+    with S.staged_model_dir(out_dir) as stage:  # complete or absent
+        (stage / ARTIFACT_DIR).mkdir()
         save_file({"object_points": P}, str(stage / S.WEIGHTS_FILE), metadata={"format": S.FORMAT, "family": FAMILY})
         sort_safetensors_metadata(stage / S.WEIGHTS_FILE)
         artifacts = {}
@@ -167,13 +163,6 @@ def export_tacgraph(out_dir: str | Path, object_sdf, env_sdf, object_points, con
         (stage / S.CONFIG_FILE).write_text(json.dumps(config_json, indent=1, sort_keys=True))
         (stage / S.STATS_FILE).write_text("{}")
         (stage / S.CARD_FILE).write_text(_card(config_json))
-        S.read_config(stage)  # a closed tree: every path config.json names is inside it
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        stage.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return out_dir
 
 

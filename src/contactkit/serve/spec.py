@@ -29,8 +29,11 @@ from __future__ import annotations
 
 import base64
 import binascii
+import contextlib
 import json
+import shutil
 import sys
+import uuid
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -437,3 +440,24 @@ _DTYPE_NAMES = {np.dtype(d).newbyteorder("<"): d for d in DTYPES + ("float16", "
 def tensor_to_b64(arr: np.ndarray) -> dict[str, Any]:
     """One array as a base64 tensor object (what clients send for compact requests)."""
     return encode_outputs({"x": arr}, "b64")["x"]
+
+
+@contextlib.contextmanager
+def staged_model_dir(out_dir: Path):
+    """An exported model directory written whole or not at all: yields a hidden sibling of ``out_dir`` to write
+    into; when the block ends, checks it (:func:`read_config`: a closed tree) and renames it to ``out_dir``
+    (replacing one there: the caller has refused an existing one unless told to overwrite); on any error the
+    sibling is removed and ``out_dir`` is left as it was."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
+    stage.mkdir()
+    try:
+        yield stage
+        read_config(stage)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        stage.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
