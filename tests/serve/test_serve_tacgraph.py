@@ -22,6 +22,7 @@ from contactkit.serve.family_tacgraph import estimate_outputs, export_tacgraph  
 from contactkit.serve.registry import IntegrityError, Registry  # noqa: E402
 from contactkit.serve.service import BackgroundServer, create_app  # noqa: E402
 from contactkit.serve.spec import tensor_to_b64  # noqa: E402
+from test_serve_robot_imports import BLOCKER  # noqa: E402  (the robot-side scripts' import blocker)
 
 CFG = TacGraphConfig(particles=4)
 N_POKES = 3
@@ -141,17 +142,7 @@ def test_a_config_over_the_limits_is_refused_before_loading(exported, tmp_path):
 
 # --------------------------------------------------------------------------- the robot side
 
-ROBOT = r"""
-import importlib.abc, json, sys
-BLOCKED = set(json.loads(sys.argv[1]))
-
-class Blocker(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name in BLOCKED or name.split(".")[0] in BLOCKED:
-            raise ImportError(f"not installed on the robot PC: {name}")
-        return None
-
-sys.meta_path.insert(0, Blocker())
+ROBOT = BLOCKER + r"""
 import numpy as np
 from contactkit.serve import load
 from contactkit.serve.registry import Registry
