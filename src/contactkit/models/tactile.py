@@ -30,6 +30,7 @@ from torch.nn import functional as F
 
 from contactkit.config import from_mapping as _from_mapping
 from contactkit.errors import SchemaError
+from contactkit.models.tactile_inputs import GRASP_INPUTS, grasp_inputs
 
 __all__ = ["TactileDepthConfig", "TactileDepthUNet", "TactileGraspConfig", "TactileGraspCNN", "TARGETS",
            "sensor_channels", "depth_loss", "grasp_loss", "deproject", "pixel_points_G", "GRASP_INPUTS",
@@ -157,16 +158,6 @@ def sensor_channels(image: torch.Tensor, reference: torch.Tensor, start: torch.T
     if start is None:
         return torch.cat([x, x - r], 1)
     return torch.cat([x, x - r, x - start.float().permute(0, 3, 1, 2) / 255.0], 1)
-
-
-GRASP_INPUTS = ("image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
-"""The grasp CNN's inputs, in order (the first four without ``start``)."""
-
-
-def grasp_inputs(cfg: "TactileGraspConfig | Mapping[str, Any]") -> tuple[str, ...]:
-    """The inputs a grasp CNN of config ``cfg`` reads, in its forward's order."""
-    start = cfg.get("start", True) if isinstance(cfg, Mapping) else cfg.start
-    return GRASP_INPUTS if start else GRASP_INPUTS[:4]
 
 
 def _check_images(size: tuple[int, int], **images: torch.Tensor) -> None:

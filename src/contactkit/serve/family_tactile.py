@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from contactkit.errors import SchemaError, require
+from contactkit.models.tactile_inputs import grasp_inputs
 from contactkit.serve.families import (ExportModule, ServeFamily, check_config_limits, check_declared_weights,
                                        check_weight_total, open_onnx_sessions, register_serve_family,
                                        torch_available)
@@ -42,20 +43,13 @@ PREDICT_LIMITS = {"B": 64}
 """Most frames (or frame pairs) in one predict call."""
 MAX_IMAGE_SIDE = 2048
 """Largest image width or height a model config may declare."""
-GRASP_IMAGES = ("image_left", "image_right", "reference_left", "reference_right", "start_left", "start_right")
-"""The grasp families' input frames, in order (models.tactile.GRASP_INPUTS; the first four without ``start``)."""
 _GRASP_DOCS = {"image": "the tactile frame", "reference": "the sensor's reference frame (frame 0, no contact)",
                "start": "the sensor's frame at the grasp's first grasped frame (g_0 of δ_t)"}
 
 
-def grasp_images(model_config: Mapping[str, Any]) -> tuple[str, ...]:
-    """The input frames of a grasp family's model of ``model_config`` (``start``, default true)."""
-    return GRASP_IMAGES if model_config.get("start", True) else GRASP_IMAGES[:4]
-
-
 def grasp_image_specs(model_config: Mapping[str, Any], W: int, H: int) -> list[dict]:
     return [image_spec(n, W, H, f"{n.split('_')[1]}: {_GRASP_DOCS[n.split('_')[0]]}")
-            for n in grasp_images(model_config)]
+            for n in grasp_inputs(model_config)]
 
 
 def _torch_half():
