@@ -58,7 +58,7 @@ class EpisodeInputs:
     tactile: np.ndarray
     """P^T (N_T, 3) in G at t = 0, both sensors."""
     visual: np.ndarray
-    """P^V (N_V, 3) in G at t = 0 (N_V may be 0)."""
+    """P^V (N_V, 3) in G, from its own frame (before any contact: the object at its rest pose; N_V may be 0)."""
     g: np.ndarray
     """(n, 4, 4) X_WG of the steps."""
     deltas: np.ndarray
