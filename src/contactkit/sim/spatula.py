@@ -44,13 +44,17 @@ from contactkit.geometry.transforms import (
 )
 from contactkit.sim.progress import EpisodeProgress
 from contactkit.sim.spatula_physics import (
+    ALL_TOOLS,
     HOLDOUT_TOOLS,
+    OUTSIDE_TOOLS,
+    THESIS_TOOLS,
     TOOLS,
     TRAINING_TOOLS,
     ContactState,
     SceneParams,
     ToolSpec,
     action_transform,
+    outside_range,
     solve_equilibrium,
 )
 from contactkit.sim.spatula_sensors import (
@@ -63,6 +67,10 @@ from contactkit.sim.spatula_sensors import (
 
 __all__ = [
     "TOOLS",
+    "ALL_TOOLS",
+    "OUTSIDE_TOOLS",
+    "THESIS_TOOLS",
+    "outside_range",
     "TRAINING_TOOLS",
     "HOLDOUT_TOOLS",
     "ToolSpec",
@@ -159,9 +167,9 @@ class SpatulaScene:
         workspace: tuple[tuple[float, float], ...] = ((0.40, 0.62), (-0.12, 0.12)),
     ) -> None:
         if isinstance(tool, str):
-            if tool not in TOOLS:
-                raise ContactkitError(f"unknown tool {tool!r}; known: {', '.join(TOOLS)}")
-            tool = TOOLS[tool]
+            if tool not in ALL_TOOLS:
+                raise ContactkitError(f"unknown tool {tool!r}; known: {', '.join(ALL_TOOLS)}")
+            tool = ALL_TOOLS[tool]
         self.tool = tool
         self.seed = int(seed)
         self.params = params or SceneParams()
@@ -516,7 +524,7 @@ def write_spatula_episode(
             action_t=np.asarray(tau[:-1], dtype=np.int64),
             **arrays,
         )
-        writer.truth_json("tool", {**scene.tool.to_dict(), "holdout": scene.tool.name in HOLDOUT_TOOLS})
+        writer.truth_json("tool", {**scene.tool.to_dict(), "holdout": scene.tool.name not in TRAINING_TOOLS})
         writer.truth_json("scene", {
             "seed": seed,
             "params": scene.params.to_dict(),
@@ -566,9 +574,9 @@ def generate_spatula_episodes(
     """
     out = Path(out)
     names = list(tools) if tools else list(TOOLS)
-    unknown = [n for n in names if n not in TOOLS]
+    unknown = [n for n in names if n not in ALL_TOOLS]
     if unknown:
-        raise ContactkitError(f"unknown tools {unknown}; known: {', '.join(TOOLS)}")
+        raise ContactkitError(f"unknown tools {unknown}; known: {', '.join(ALL_TOOLS)}")
     if episodes < 1:
         raise ContactkitError(f"episodes must be >= 1, got {episodes}")
     timing = EpisodeTiming()

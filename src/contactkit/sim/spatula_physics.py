@@ -197,6 +197,48 @@ TOOLS: dict[str, ToolSpec] = {
 }
 HOLDOUT_TOOLS: list[str] = ["spatula_d"]
 TRAINING_TOOLS: list[str] = [n for n in TOOLS if n not in HOLDOUT_TOOLS]
+#: The thesis's own three training tools (Fig. 3.5): its setting trains on these and tests on another.
+THESIS_TOOLS: list[str] = ["spatula_a", "spatula_b", "spatula_c"]
+
+#: Tools outside every training tool's range in some parameter (an unseen tool that tests extrapolation).
+#: They are not in TOOLS, so the default generation cycle (and every data set made with it) is unchanged;
+#: SpatulaScene and ``generate_spatula_episodes(tools=...)`` take them by name.
+OUTSIDE_TOOLS: dict[str, ToolSpec] = {
+    t.name: t
+    for t in (
+        # a long steel blade: 135 mm against the training tools' 70-120 mm; every other parameter, the
+        # stiffnesses included (k_b 335 N/m, k_t 3.13 N·m/rad), inside their range
+        ToolSpec("spatula_i", 0.135, 0.060, 0.00065, 200e9, 0.30, 0.200, 35 * _DEG,
+                 material="long stainless steel"),
+    )
+}
+#: Every tool a scene can be built with, by name.
+ALL_TOOLS: dict[str, ToolSpec] = {**TOOLS, **OUTSIDE_TOOLS}
+
+#: The ToolSpec parameters :func:`outside_range` compares (mount offsets per axis).
+RANGE_PARAMETERS = ("length", "width", "thickness", "youngs_modulus", "bending_stiffness", "torsional_stiffness",
+                    "handle_length", "mount_pitch", "mount_yaw", "mount_offset_x", "mount_offset_y")
+
+
+def _parameter(tool: ToolSpec, name: str) -> float:
+    if name.startswith("mount_offset_"):
+        return float(tool.mount_offset["xy".index(name[-1])])
+    return float(getattr(tool, name))
+
+
+def outside_range(tool: str | ToolSpec, training: list[str]) -> dict[str, tuple[float, float, float]]:
+    """The parameters of ``tool`` outside the range [min, max] the ``training`` tools span:
+    name -> (value, min, max). Empty: the tool lies inside their range on every parameter (a result on it is
+    interpolation between the training tools); otherwise it is extrapolation in those parameters."""
+    spec = ALL_TOOLS[tool] if isinstance(tool, str) else tool
+    out = {}
+    for name in RANGE_PARAMETERS:
+        vals = [_parameter(ALL_TOOLS[t], name) for t in training]
+        v, lo, hi = _parameter(spec, name), min(vals), max(vals)
+        tol = 1e-12 * max(1.0, abs(lo), abs(hi))
+        if v < lo - tol or v > hi + tol:
+            out[name] = (v, lo, hi)
+    return out
 
 
 def _default_X_EF() -> np.ndarray:
