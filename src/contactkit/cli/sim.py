@@ -32,8 +32,9 @@ def sim_spatula(args) -> int:
     """Compliant-spatula contact scene (thesis ch. III) → raw episodes."""
     from contactkit.sim.spatula import generate_spatula_episodes
 
+    tools = [t for t in (args.tools or "").split(",") if t] or None
     paths = generate_spatula_episodes(Path(args.out), episodes=args.episodes, seed=args.seed,
-                                      steps=args.steps, progress=True)
+                                      steps=args.steps, tools=tools, progress=True, skip_existing=args.resume)
     print(f"wrote {len(paths)} raw spatula episodes to {args.out}")
     return 0
 
@@ -119,6 +120,10 @@ VERBS = [
         arg("--episodes", type=int, default=8, help="how many episodes"),
         arg("--seed", type=int, default=0, help="random seed (same seed, same episodes)"),
         arg("--steps", type=int, default=40, help="actions per episode"),
+        arg("--tools", default="", help="comma list of tools to cycle through (default: the eight of the default "
+                                        "cycle; spatula_i by name, docs/sim-spatula.md)"),
+        arg("--resume", action="store_true", help="keep the episodes already written (a killed run's half-written "
+                                                  "one is made again)"),
     )),
     Verb("sim", "press", sim_press, help="FEM presses of a sponge into terrain (Drake, thesis 4.4.3.1)", args=(
         arg("--out", required=True, type=Path, help="folder of raw episode directories to write"),

@@ -563,8 +563,13 @@ def generate_spatula_episodes(
     steps: int = 40,
     scans: bool = True,
     progress: bool = False,
+    skip_existing: bool = False,
 ) -> list[Path]:
     """Write ``episodes`` raw spatula episodes under ``out``; returns their directories.
+
+    ``skip_existing``: keep an episode whose ``episode.yaml`` is written (the writer writes it last) and
+    write a half-written one (no ``episode.yaml``: a killed run's) again, so that a killed generation
+    resumes to the same episodes.
 
     Tools cycle through ``tools`` (default: every tool in TOOLS, the
     hold-out ``spatula_d`` included, so the unseen split has data); episode
@@ -583,12 +588,19 @@ def generate_spatula_episodes(
     paths = []
     shown = EpisodeProgress("sim spatula", episodes) if progress else None
     for i in range(episodes):
-        ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        path = write_spatula_episode(
-            out, f"spatula_s{seed}_{i:05d}", names[i % len(names)], ep_seed, steps=steps, timing=timing,
-            start_ns=timing.start_ns + i * 100_000_000_000, scans=scans,
-        )
-        paths.append(path)
+        eid = f"spatula_s{seed}_{i:05d}"
+        if skip_existing and (out / eid / "episode.yaml").is_file():
+            paths.append(out / eid)
+        else:
+            if skip_existing and (out / eid).is_dir():
+                import shutil
+
+                shutil.rmtree(out / eid)
+            ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
+            paths.append(write_spatula_episode(
+                out, eid, names[i % len(names)], ep_seed, steps=steps, timing=timing,
+                start_ns=timing.start_ns + i * 100_000_000_000, scans=scans,
+            ))
         if shown is not None:
             shown.update()
     return paths
