@@ -32,6 +32,39 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool
     return nn.Sequential(*layers)
 
 
+class _LinearMaxPool(torch.autograd.Function):
+    """``(x W^T + b).max(dim=1).values`` for x (B, P, D): the gradient flows only through each (cloud,
+    channel)'s argmax point, so the backward gathers B x C rows instead of multiplying B x P x C ones."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        vals, idx = torch.nn.functional.linear(x, weight, bias).max(dim=1)  # (B, C)
+        ctx.save_for_backward(x, weight, idx)
+        return vals
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight, idx = ctx.saved_tensors
+        B, _, D = x.shape
+        at = idx.unsqueeze(-1).expand(B, idx.shape[1], D)  # (B, C, D): the argmax point of each channel
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = torch.zeros_like(x).scatter_add_(1, at, g.unsqueeze(-1) * weight.unsqueeze(0))
+        if ctx.needs_input_grad[1]:
+            gw = torch.einsum("bc,bcd->cd", g, torch.gather(x, 1, at))
+        if ctx.needs_input_grad[2]:
+            gb = g.sum(0)
+        return gx, gw, gb
+
+
+def linear_max_pool(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:
+    """Max over dim 1 of ``linear(x)`` for x (B, P, D) -> (B, C); when training, with the cheap backward of
+    :class:`_LinearMaxPool` (equal values; the same gradient but where two points tie exactly)."""
+    if torch.is_grad_enabled() and not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+        return _LinearMaxPool.apply(x, linear.weight, linear.bias)
+    return linear(x).max(dim=1).values
+
+
 class PointNetEncoder(nn.Module):
     """points (B, P, 3) -> global feature (B, out_dim).
 
@@ -67,7 +100,11 @@ class PointNetEncoder(nn.Module):
             raise SchemaError(
                 f"PointNetEncoder: points must be (B, P>=1, {self.in_dim}), got {tuple(points.shape)}"
             )
-        pooled = self.point_mlp(points).amax(dim=1)  # (B, widths[-1])
+        # The max over points of ReLU(h) is the ReLU of the max of h: pool the last layer's pre-activation
+        # (linear_max_pool: the backward touches only the argmax points; amax's built an equality mask over
+        # every point and channel and took most of a training step), then ReLU the pooled (B, C).
+        last = self.point_mlp[-2]  # mlp(...) ends Linear, ReLU
+        pooled = torch.relu(linear_max_pool(self.point_mlp[:-2](points), last))  # (B, widths[-1])
         if self.global_dim:
             if global_feature is None or global_feature.shape != (points.shape[0], self.global_dim):
                 got = None if global_feature is None else tuple(global_feature.shape)
