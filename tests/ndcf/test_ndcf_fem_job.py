@@ -106,6 +106,43 @@ def test_contact_patch_on_deformed_surface_and_drake_contact(press_job):
         assert terrain.signed_distance(patch).max() <= 5e-4 + 1e-6
 
 
+def test_the_drake_label_is_drake_contact_and_both_labels_are_kept(press_job, tmp_path):
+    from contactkit.geometry.sdf import MeshSDF
+    from contactkit.geometry.transforms import pose_inverse
+    from contactkit.pipeline.ndcf_stages import drake_contact_triangles
+
+    raw, out, _, _ = press_job
+    for ep in ("press_00000", "press_00001", "press_00002"):
+        lab = zarr.open_group(out / "labels.zarr" / ep / "ndcf", mode="r")
+        band, drake = lab["surface_contact_band"][:], lab["surface_contact_drake"][:]
+        # the default label is the band, stored beside Drake's; Drake's patch is the smaller, inside the band's
+        assert np.array_equal(lab["surface_contact"][:], band) and drake.any(), ep
+        assert drake.sum() < band.sum() and (drake & ~band).sum() <= 0.02 * drake.sum(), ep
+        area = lab.attrs["contact_area_m2"]
+        assert abs(lab.attrs["contact_area_drake_label_m2"] - area) < abs(lab.attrs["contact_area_band_m2"] - area), ep
+    # label.contact=drake: surface_contact is Drake's, with positives on the contact polygons moved onto the
+    # deformed surface
+    res = jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'out'}", "workers=0", "samples.rotations=1",
+                            "ndcf_label.params.n_query=2000", "ndcf_label.params.n_surface=2000",
+                            "ndcf_label.params.n_nominal=1000", "ndcf_label.params.contact=drake",
+                            "ndcf_label.params.drake_positives=300"])
+    assert not res.errors
+    for ep in ("press_00000", "press_00001", "press_00002"):
+        lab = zarr.open_group(tmp_path / "out" / "labels.zarr" / ep / "ndcf", mode="r")
+        g = zarr.open_group(tmp_path / "out" / "episodes.zarr" / ep, mode="r")
+        pts, c = lab["surface_points"][:], lab["surface_contact"][:]
+        assert len(pts) == 2000 + 300 and c[2000:].all() and np.array_equal(c, lab["surface_contact_drake"][:])
+        surf = MeshSDF(lab["mesh_vertices"][:], lab["mesh_triangles"][:])
+        assert np.abs(surf.signed_distance(pts[2000:])).max() < 1e-5  # on the deformed surface
+        v, f = drake_contact_triangles(g, pose_inverse(g["ee_pose/data"][0]))
+        d = MeshSDF(v, f).distance(pts[c])
+        assert np.median(d) < 2e-4 and np.array_equal(lab["data"][:], pts[c])
+    from contactkit.errors import ContactkitError
+
+    with pytest.raises(ContactkitError, match="contact must be band or drake, got 'sdf'"):
+        jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'bad'}", "workers=0", "ndcf_label.params.contact=sdf"])
+
+
 def test_sdf_signs_agree_with_tet_inside_test(press_job):
     from contactkit.geometry.sdf import points_in_tets
     from contactkit.geometry.transforms import pose_inverse, transform_points

@@ -119,3 +119,25 @@ def test_vtk_roundtrip_and_rejections(tmp_path):
     (tmp_path / "nan.vtk").write_text(text.replace(repr(float(v[0, 0])), "nan", 1))
     with pytest.raises(EpisodeError, match="non-finite"):
         read_vtk(tmp_path / "nan.vtk")
+
+
+def test_a_patch_is_scored_against_each_stored_label():
+    from contactkit.train.ndcf_eval import score_trial, summarise
+
+    rng = np.random.default_rng(2)
+    v, t = cube_tet_mesh(0.046, 3, center=(0, 0, 0.023))
+    f = boundary_triangles(v, t)
+    surf, _ = sample_surface(v, f, 3000, rng)
+    band = surf[:, 2] < 0.003                       # a thick bottom layer
+    drake = band & (np.abs(surf[:, 0]) < 0.01)      # a strip inside it
+    trial = {"mesh_vertices": v, "mesh_triangles": f, "surface_points": surf, "surface_contact": band,
+             "surface_contact_band": band, "surface_contact_drake": drake, "terrain": 0}
+    pred = {"mesh": (v, f), "patch": surf[drake]}   # predicts exactly the Drake patch
+    row = score_trial(pred, trial)
+    assert row["patch_cd_drake_mm2"] == pytest.approx(0.0, abs=1e-9)
+    assert row["patch_cd_band_mm2"] == pytest.approx(row["patch_cd_mm2"]) and row["patch_cd_band_mm2"] > 1.0
+    s = summarise([row, row])["all"]
+    assert s["patch_cd_drake_mm2"]["n"] == 2 and s["patch_cd_band_mm2"]["mean"] == pytest.approx(row["patch_cd_band_mm2"])
+    # a trial of an older kind (one label) is scored against that one only
+    old = {k: v for k, v in trial.items() if not k.startswith("surface_contact_")}
+    assert "patch_cd_drake_mm2" not in score_trial(pred, old) and "patch_cd_drake_mm2" not in summarise([score_trial(pred, old)])["all"]

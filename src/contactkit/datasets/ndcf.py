@@ -64,7 +64,11 @@ def make_kind() -> DatasetKind:
         Field("query_sdf", "float32", (N,), "m", "", "SDF s* of the deformed sponge at q, negative inside"),
         Field("surface_points", "float32", (S, 3), "m", "E", "points on the deformed surface (SDF 0)"),
         Field("surface_normals", "float32", (S, 3), "", "E", "outward unit normals n* at the surface points"),
-        Field("surface_contact", "bool", (S,), "", "", "contact label c*: within the threshold of the terrain"),
+        Field("surface_contact", "bool", (S,), "", "", "contact label c* the models train on (ndcf_label's contact: "
+              "band or drake)"),
+        Field("surface_contact_band", "bool", (S,), "", "", "band label: within contact_threshold of the terrain"),
+        Field("surface_contact_drake", "bool", (S,), "", "", "Drake label: within drake_tolerance of Drake's "
+              "contact surfaces"),
         Field("nominal_points", "float32", (K, 3), "m", "E", "samples around the nominal (undeformed) sponge"),
         Field("nominal_sdf", "float32", (K,), "m", "", "nominal SDF at nominal_points, negative inside"),
         Field("nominal_normals", "float32", (K, 3), "", "E", "nominal SDF gradient (outward normal on the surface)"),
@@ -83,7 +87,7 @@ def make_kind() -> DatasetKind:
         Field("terrain", "int64", (), "", "", "terrain: 0 box, 1 curves, 2 ridges"),
         Field("contact_area", "float32", (), "m^2", "", "total contact area Drake reports"),
     )
-    return DatasetKind(KIND_NAME, 2, fields, doc="NDCF trials: SDF/contact supervision, partial clouds and wrench per press (thesis 4.4.3.1).")
+    return DatasetKind(KIND_NAME, 3, fields, doc="NDCF trials: SDF/contact supervision, partial clouds and wrench per press (thesis 4.4.3.1).")
 
 
 KIND = register_kind(make_kind())

@@ -102,6 +102,13 @@ class MeshSDF:
             return np.zeros(0)
         return self.scene.compute_distance(self._q(points)).numpy().astype(np.float64)
 
+    def closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The closest point on the mesh (N, 3) float64 and its triangle index (N,) int64 of each point."""
+        if len(points) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int64)
+        ans = self.scene.compute_closest_points(self._q(points))
+        return ans["points"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(np.int64)
+
     def inside(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool, by ray parity."""
         if len(points) == 0:

@@ -56,7 +56,16 @@ class NdcfLabelConfig:
     n_surface: int = 20_000
     """Surface points with normals and contact labels (4.4.3.1: 20k)."""
     contact_threshold: float = 5e-4
-    """A surface point within this signed distance (m) of the terrain is in contact."""
+    """Band label: a surface point within this signed distance (m) of the terrain is in contact."""
+    contact: str = "band"
+    """Which label ``surface_contact`` carries: ``band`` (within ``contact_threshold`` of the terrain) or
+    ``drake`` (within ``drake_tolerance`` of Drake's contact surfaces, plus ``drake_positives`` samples on
+    them); both are always stored, as ``surface_contact_band`` and ``surface_contact_drake``."""
+    drake_tolerance: float = 2e-4
+    """Drake label: a surface point within this distance (m) of Drake's contact polygons is in contact."""
+    drake_positives: int = 500
+    """With ``contact: drake``: extra surface points, drawn area-uniformly on Drake's contact polygons and
+    moved to the closest point of the deformed surface, appended to the surface samples as contact."""
     n_nominal: int = 20_000
     """Nominal-geometry SDF samples for pretraining O (half of them on the surface)."""
     cameras: int = 8
@@ -77,12 +86,34 @@ class NdcfLabelConfig:
         out = _from_mapping(cls, cfg, what="ndcf_label params", tuples=True)
         if min(out.n_query, out.n_surface, out.n_nominal, out.cameras) < 1:
             raise ContactkitError("ndcf_label params: n_query, n_surface, n_nominal and cameras must be >= 1")
+        if out.contact not in ("band", "drake"):
+            raise ContactkitError(f"ndcf_label params: contact must be band or drake, got {out.contact!r}")
+        if not (out.drake_tolerance > 0 and math.isfinite(out.drake_tolerance)) or out.drake_positives < 0:
+            raise ContactkitError("ndcf_label params: drake_tolerance must be > 0 and drake_positives >= 0")
         return out
 
 
 def _rng(seed: int, episode: str) -> np.random.Generator:
     digest = hashlib.sha256(f"ndcf_label:{seed}:{episode}".encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:8], "little"))
+
+
+def drake_contact_triangles(group, X_EW: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drake's contact polygons of a press (its ``contact`` group), fan-triangulated: vertices (M, 3) in E,
+    triangles (T, 3); none when the press has no contact."""
+    from contactkit.geometry.transforms import transform_points
+
+    v = np.asarray(group["contact/vertices"][:], np.float64).reshape(-1, 3)
+    flat = np.asarray(group["contact/polygon_vertices"][:], np.int64)
+    offsets = np.asarray(group["contact/polygon_offsets"][:], np.int64)
+    tris = [(flat[a], flat[a + i], flat[a + i + 1]) for a, b in zip(offsets[:-1], offsets[1:])
+            for i in range(1, b - a - 1)]
+    if not tris or not len(v):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    f = np.asarray(tris, np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise EpisodeError("contact: a polygon names a vertex the contact mesh does not have")
+    return transform_points(X_EW, v), f
 
 
 def camera_poses(cfg: NdcfLabelConfig, size: float) -> np.ndarray:
@@ -171,9 +202,24 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     sponge = MeshSDF(v_def_E, tri)
     terrain = MeshSDF(terrain_E, terrain_f)
 
-    # Surface points with normals and contact labels.
+    # Surface points with normals and both contact labels (the band and Drake's contact surfaces).
     s_pts, s_nrm = sample_surface(v_def_E, tri, cfg.n_surface, rng)
-    s_contact = terrain.signed_distance(s_pts) <= cfg.contact_threshold
+    s_band = terrain.signed_distance(s_pts) <= cfg.contact_threshold
+    c_v, c_f = drake_contact_triangles(group, X_EW)
+    drake = MeshSDF(c_v, c_f) if len(c_f) else None
+    s_drake = drake.distance(s_pts) <= cfg.drake_tolerance if drake is not None else np.zeros(len(s_pts), bool)
+    _, tri_area = triangle_normals(v_def_E, tri)
+    surface_area = float(tri_area.sum())
+    area_band, area_drake_label = surface_area * float(s_band.mean()), surface_area * float(s_drake.mean())
+    if cfg.contact == "drake" and cfg.drake_positives and drake is not None:
+        # positives on Drake's contact polygons, moved onto the deformed surface (its closest point)
+        on_c, _ = sample_surface(c_v, c_f, cfg.drake_positives, rng)
+        extra, face = sponge.closest_points(on_c)
+        normals, _ = triangle_normals(v_def_E, tri)
+        s_pts, s_nrm = np.concatenate([s_pts, extra]), np.concatenate([s_nrm, normals[face]])
+        s_band = np.concatenate([s_band, terrain.signed_distance(extra) <= cfg.contact_threshold])
+        s_drake = np.concatenate([s_drake, np.ones(len(extra), bool)])
+    s_contact = s_drake if cfg.contact == "drake" else s_band
 
     # Off-surface query points: uniform in the padded box + Gaussian around the surface.
     n_uni = int(round(cfg.n_query * cfg.uniform_fraction))
@@ -202,9 +248,8 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
 
     area_drake = float(np.sum(group["contact/area"][:]))
     patch = s_pts[s_contact].astype(np.float32)
-    # Contact area of the labels: the surface share of the sampled points in contact.
-    _, tri_area = triangle_normals(v_def_E, tri)
-    area_label = float(tri_area.sum() * s_contact.mean())
+    # Contact area of a label: the surface share of the area-uniform samples in contact (not the positives).
+    area_label = area_drake_label if cfg.contact == "drake" else area_band
 
     out = zarr.open_group(dest, mode="w-", zarr_format=3)
     t_ns = int(group["ee_pose/t"][0])
@@ -221,6 +266,8 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     arr("surface_points", s_pts.astype(np.float32))
     arr("surface_normals", s_nrm.astype(np.float32))
     arr("surface_contact", s_contact)
+    arr("surface_contact_band", s_band)
+    arr("surface_contact_drake", s_drake)
     arr("nominal_points", nom_pts.astype(np.float32))
     arr("nominal_sdf", nom_sdf.astype(np.float32))
     arr("nominal_normals", nom_nrm.astype(np.float32))
@@ -232,8 +279,9 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     arr("mesh_triangles", tri.astype(np.int32))
     out.attrs.update({
         "units": "m", "frame": "E",
-        "labeler": {"name": "ndcf_label", "version": 1, "config": to_plain(dataclasses.asdict(cfg))},
+        "labeler": {"name": "ndcf_label", "version": 2, "config": to_plain(dataclasses.asdict(cfg))},
         "contact_area_m2": area_drake, "contact_area_label_m2": area_label,
+        "contact_area_band_m2": area_band, "contact_area_drake_label_m2": area_drake_label,
         "terrain": str(meta.get("terrain", {}).get("kind", "")),
         "camera_size": list(cfg.camera_size), "camera_fov_deg": cfg.camera_fov_deg,
     })

@@ -78,15 +78,25 @@ def score_trial(pred: Mapping[str, Any], trial: Mapping[str, Any], rng: int = 0,
     patch = np.asarray(pred.get("patch", np.zeros((0, 3))), np.float64)
     row["patch_points"] = int(len(patch))
     row["patch_cd_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel)
+    # the same patch against each stored label (kind version 3): the band and Drake's contact surfaces
+    for label in CONTACT_LABELS:
+        if f"surface_contact_{label}" in trial:
+            row[f"patch_cd_{label}_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel,
+                                                         label=f"surface_contact_{label}")
     return row
 
 
+#: the contact labels a trial may carry besides the one it trains on (docs/ndcf.md, "Labels")
+CONTACT_LABELS = ("band", "drake")
+
+
 def patch_chamfer(patch: np.ndarray, trial: Mapping[str, Any], rng: int = 0,
-                  voxel: float = PATCH_VOXEL) -> float | None:
-    """Contact-patch Chamfer (mm²) of predicted points against the trial's true patch; None if either is empty."""
+                  voxel: float = PATCH_VOXEL, label: str = "surface_contact") -> float | None:
+    """Contact-patch Chamfer (mm²) of predicted points against the trial's true patch (the surface points its
+    ``label`` field marks); None if either is empty."""
     from contactkit.geometry.metrics import chamfer_mm2
 
-    true = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial["surface_contact"], bool)]
+    true = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial[label], bool)]
     if len(patch) == 0 or len(true) == 0:
         return None
     return chamfer_mm2(patch, true, n=N_PATCH, voxel=voxel, rng=rng)
@@ -105,7 +115,9 @@ def summarise(rows: list[dict]) -> dict[str, Any]:
         return {"trials": len(rs), "geometry_cd_mm2": _ms([r["geometry_cd_mm2"] for r in rs]),
                 "iou": _ms([r["iou"] for r in rs]), "patch_cd_mm2": _ms([r["patch_cd_mm2"] for r in rs]),
                 "no_patch": sum(r["patch_cd_mm2"] is None for r in rs),
-                "infer_s": _ms([r["infer_s"] for r in rs]), "mesh_s": _ms([r["mesh_s"] for r in rs])}
+                "infer_s": _ms([r["infer_s"] for r in rs]), "mesh_s": _ms([r["mesh_s"] for r in rs]),
+                **{f"patch_cd_{lb}_mm2": _ms([r.get(f"patch_cd_{lb}_mm2") for r in rs]) for lb in CONTACT_LABELS
+                   if any(f"patch_cd_{lb}_mm2" in r for r in rs)}}
 
     out = {"all": block(rows)}
     for name in TERRAINS.values():
@@ -223,5 +235,6 @@ def evaluate_family(predict: Callable[[Any, dict], dict], model, data_dir: Path,
             "geometry_cd_mm2": a["geometry_cd_mm2"]["mean"] if a["geometry_cd_mm2"] else None,
             "iou": a["iou"]["mean"] if a["iou"] else None,
             "patch_cd_mm2": a["patch_cd_mm2"]["mean"] if a["patch_cd_mm2"] else None,
+            **{k: a[k]["mean"] if a[k] else None for k in (f"patch_cd_{lb}_mm2" for lb in CONTACT_LABELS) if k in a},
             "no_patch": a["no_patch"], "infer_s": a["infer_s"]["mean"], "mesh_s": a["mesh_s"]["mean"],
             "eval_s": time.perf_counter() - t0, **{k: v for k, v in cfg.items() if k == "inference"}}

@@ -23,7 +23,10 @@ ndcf_label:
     near_sigmas: [0.001, 0.004]
     pad: 0.01
     n_surface: 20000          # 20k surface points with normals and contact labels
-    contact_threshold: 0.0005 # in contact within 0.5 mm of the terrain
+    contact_threshold: 0.0005 # band label: in contact within 0.5 mm of the terrain
+    contact: band             # the label the models train on: band | drake (both are stored)
+    drake_tolerance: 0.0002   # drake label: within 0.2 mm of Drake's contact polygons
+    drake_positives: 500      # contact: drake adds this many surface points on Drake's contact polygons
     n_nominal: 20000          # nominal SDF samples for pretraining O
     cameras: 8                # 8 virtual depth cameras around the wrist
     camera_radius: 0.12

@@ -35,7 +35,8 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     X_WE = np.asarray(group["ee_pose/data"][0], np.float64)
     w = np.asarray(group["wrench/data"][0], np.float64)
     base = {k: lab[k][:] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
-                                   "surface_contact", "nominal_points", "nominal_sdf", "nominal_normals",
+                                   "surface_contact", "surface_contact_band", "surface_contact_drake",
+                                   "nominal_points", "nominal_sdf", "nominal_normals",
                                    "nominal_surface", "partial_points", "partial_camera",
                                    "mesh_vertices", "mesh_triangles")}
     terrain = TERRAIN_CODES.get(str(lab.attrs.get("terrain", "")), -1)
