@@ -119,9 +119,9 @@ _TINY_MODEL = ["model.pointnet_widths=[8,16]", "model.latent=16", "model.wrench_
 PRESETS = {
     # issue 32's documented run: the main data of the earlier pages (480 episodes) and 117 fresh ones (13 per
     # tool); 18 fits (4 main rows x 3 seeds in ours' setting, 3 seeds of ours in the thesis's, 3 ladder rows x 1
-    # seed), two at a time: 9 rounds of at most 14 min, so that the whole run stays under 3 hours here (30
-    # epochs of the span data take about 12 min a fit two at a time since the PointNet's pool is fused; the
-    # time limit stops a slower fit, keeping its best val epoch).
+    # seed), two at a time: 9 rounds of at most 14 min, so that the whole run stays under 3 hours here. 30
+    # epochs is an estimate from one profiled training step (about 0.1 s a batch of 32 since the PointNet's
+    # pool is fused), not a measured fit; the time limit stops a slower fit, keeping its best val epoch.
     "cpu": {"episodes": {"main": 480, "fresh": 117}, "steps": 40, "window_stride": 2, "epochs": 30,
             "train_minutes": 14.0, "n_points": 256, "store_points": 512, "seeds": (0, 1, 2),
             "fractions": {"train": 0.8, "val": 0.1, "dev": 0.1}, "model": [],
