@@ -48,7 +48,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status, ordering
-from .runs import StageSeconds, page_parser, save_figure, settle_quick, train_runs
+from .runs import StageSeconds, page_parser, save_figure, settle_page, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "deformable_rigid"
@@ -424,12 +424,10 @@ def plot_groups(rows: list[dict], path: Path) -> Path:
 def main(argv=None) -> int:
     ap = page_parser(__doc__, PAGE, PRESETS, until=True)
     args = ap.parse_args(argv)
-    settle_quick(args, ap, PAGE)
-    p = PRESETS[args.preset]
-    work = Path(args.work).resolve()
-    if args.plan:
-        print("\n".join(plan(p, work)))
+    settled = settle_page(args, ap, PAGE, PRESETS, plan)
+    if settled is None:
         return 0
+    p, work = settled
     raw, out = work / "raw", work / "out"
     data = out / "datasets" / "deformable_rigid"
     done = StageSeconds(work)

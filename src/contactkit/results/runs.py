@@ -183,6 +183,18 @@ def settle_quick(args, ap, page: str) -> None:
         args.doc = str(Path(args.out) / f"{page}.md")
 
 
+def settle_page(args, ap, page: str, presets, plan) -> tuple[dict, Path] | None:
+    """:func:`settle_quick`, then the preset and the resolved work folder; with ``--plan``, print what
+    ``plan(preset, work)`` lists and return None (the command runs nothing)."""
+    settle_quick(args, ap, page)
+    p = presets[args.preset]
+    work = Path(args.work).resolve()
+    if args.plan:
+        print("\n".join(plan(p, work)))
+        return None
+    return p, work
+
+
 def save_figure(fig, path: Path) -> Path:
     """A page's PNG: tight layout, 110 dpi, its folder made, the figure closed; returns ``path``."""
     import matplotlib.pyplot as plt

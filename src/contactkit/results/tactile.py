@@ -44,7 +44,7 @@ from pathlib import Path
 from .pages import HAND_END, HAND_START, template_for, write_page
 from .plans import hms
 from .protocol import SeedFigure, bar_status
-from .runs import ROOT, StageSeconds, page_parser, save_figure, settle_quick, train_runs
+from .runs import ROOT, StageSeconds, page_parser, save_figure, settle_page, train_runs
 from .runs import git_rev as _git_rev
 
 PAGE = "tactile"
@@ -309,12 +309,10 @@ def main(argv=None) -> int:
     unknown = sorted(set(train_only) - set(FAMILIES))
     if unknown:
         ap.error(f"--families: unknown {', '.join(unknown)}; choose from {', '.join(FAMILIES)}")
-    settle_quick(args, ap, PAGE)
-    p = PRESETS[args.preset]
-    work = Path(args.work).resolve()
-    if args.plan:
-        print("\n".join(plan(p, work)))
+    settled = settle_page(args, ap, PAGE, PRESETS, plan)
+    if settled is None:
         return 0
+    p, work = settled
     raw, out = work / "raw", work / "out"
     done = StageSeconds(work)
     record = done.record
