@@ -253,3 +253,12 @@ def test_evaluate_through_evaluate_family(tmp_path, monkeypatch):
     assert nb.evaluate(model, tmp_path / "data", tmp_path / "e1", {"split": "test"})["trials"] == 1
     assert nb.evaluate(model, tmp_path / "data", tmp_path / "e2",
                        {"split": "test", "eval_overrides": {"all_rotations": True}})["trials"] == 2
+    # eval.cameras (the partial cloud's camera subset, issue 33 H6) and eval.patch_voxel_truth (H7) reach it too
+    from contactkit.errors import ContactkitError
+
+    with pytest.raises(ContactkitError, match=r"no partial points from cameras \[99\]"):
+        nb.evaluate(model, tmp_path / "data", tmp_path / "e3", {"split": "test", "eval_overrides": {"cameras": [99]}})
+    both = nb.evaluate(model, tmp_path / "data", tmp_path / "e4", {"split": "test"})["patch_cd_mm2"]
+    pred_only = nb.evaluate(model, tmp_path / "data", tmp_path / "e5",
+                            {"split": "test", "eval_overrides": {"patch_voxel_truth": False}})["patch_cd_mm2"]
+    assert both is not None and pred_only is not None and pred_only != both

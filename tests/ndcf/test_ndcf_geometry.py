@@ -141,3 +141,20 @@ def test_a_patch_is_scored_against_each_stored_label():
     # a trial of an older kind (one label) is scored against that one only
     old = {k: v for k, v in trial.items() if not k.startswith("surface_contact_")}
     assert "patch_cd_drake_mm2" not in score_trial(pred, old) and "patch_cd_drake_mm2" not in summarise([score_trial(pred, old)])["all"]
+
+
+def test_the_authors_patch_protocol_voxelises_the_prediction_only():
+    from contactkit.geometry.metrics import chamfer_mm2, downsample
+    from contactkit.train.ndcf_eval import patch_chamfer
+
+    rng = np.random.default_rng(5)
+    true = rng.random((2000, 3)) * [0.02, 0.02, 0.0]
+    pred = true[:1500] + rng.normal(0, 2e-4, (1500, 3))
+    trial = {"surface_points": true, "surface_contact": np.ones(len(true), bool)}
+    ours = patch_chamfer(pred, trial, rng=1)
+    assert ours == pytest.approx(chamfer_mm2(pred, true, n=300, voxel=0.001, rng=1))  # both voxelised, as before
+    theirs = patch_chamfer(pred, trial, rng=1, voxel_truth=False)
+    r = np.random.default_rng(1)
+    a, b = downsample(pred, 300, 0.001, r), downsample(true, 300, None, r)
+    ref = (cKDTree(b).query(a)[0] ** 2).mean() * 1e6 + (cKDTree(a).query(b)[0] ** 2).mean() * 1e6
+    assert theirs == pytest.approx(ref, rel=1e-9) and theirs != pytest.approx(ours)

@@ -382,3 +382,41 @@ def test_contact_cloud_t_reads_the_partial_clouds_code():
         m.contact_logit(q, phi, w)
     with pytest.raises(Exception, match="contact_cloud=true"):
         NdcfModel(NdcfConfig(**SMALL), n_trials=1).encode_cloud(cloud)
+
+
+def test_inference_restarts_keep_the_lowest_objective_and_one_start_is_unchanged(pretrained):
+    from contactkit.errors import ContactkitError
+    from contactkit.train.ndcf import InferenceConfig, infer_code
+
+    m, _, _ = pretrained
+    torch.manual_seed(4)
+    partial, w = torch.rand(1, 200, 3) * 0.04 + torch.tensor([-0.02, -0.02, 0.0]), torch.randn(1, 6)
+    one = InferenceConfig(steps=5, lr=2e-2)
+    got = infer_code(m, partial, w, one, generator=torch.Generator().manual_seed(7))
+    ref = infer_latent(m, partial, w, steps=5, lr=2e-2, generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(got, ref, atol=0, rtol=0)  # one start: exactly Eq. 4.6 as before
+    # R starts: the kept code is the one of the lowest objective among the R optimised starts
+    three = InferenceConfig(steps=5, lr=2e-2, restarts=3)
+    best = infer_code(m, partial, w, three, generator=torch.Generator().manual_seed(7))
+    starts = infer_latent(m, partial.expand(3, -1, -1), w.expand(3, -1), steps=5, lr=2e-2,
+                          generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        obj = m.sdf(partial.expand(3, -1, -1), starts, w.expand(3, -1)).abs().mean(1) + m.cfg.eta * starts.pow(2).sum(-1)
+    torch.testing.assert_close(best[0], starts[int(torch.argmin(obj))])
+    # the eval section's keys reach the config; bad values are one-line errors
+    cfg = InferenceConfig.from_mapping({"lr": 0.03, "restarts": 4, "cameras": [0, 3, 5], "limit": 9})
+    assert (cfg.lr, cfg.restarts, cfg.cameras) == (0.03, 4, (0, 3, 5))
+    for bad, msg in (({"restarts": 0}, "restarts must be >= 1"), ({"lr": -1.0}, "lr must be > 0")):
+        with pytest.raises(ContactkitError, match=msg):
+            InferenceConfig.from_mapping(bad)
+
+
+def test_the_camera_subset_reaches_ndcfs_partial_cloud(pretrained):
+    from contactkit.errors import ContactkitError
+    from contactkit.train.ndcf import InferenceConfig, predict
+
+    m, _, _ = pretrained
+    trial = {"__key__": "t0", "partial_points": np.random.default_rng(0).random((300, 3)).astype(np.float32) * 0.04,
+             "partial_camera": (np.arange(300) % 8).astype(np.int8), "wrench": np.zeros(6, np.float32)}
+    with pytest.raises(ContactkitError, match=r"no partial points from cameras \(9,\)"):
+        predict(m, trial, InferenceConfig(steps=1, cameras=(9,)))

@@ -61,21 +61,26 @@ def downsample(points: np.ndarray, n: int, voxel: float | None = None,
     return pts
 
 
+_SAME = object()
+
+
 def chamfer_terms_mm2(pred: np.ndarray, true: np.ndarray, n: int = 10_000, voxel: float | None = None,
-                      rng: np.random.Generator | int = 0) -> tuple[float, float]:
+                      rng: np.random.Generator | int = 0, true_voxel=_SAME) -> tuple[float, float]:
     """The two directions of :func:`chamfer_mm2`, (pred -> true, true -> pred) in mm²: how far predicted
-    points lie from the truth (spurious), and how far true points lie from the prediction (missed)."""
+    points lie from the truth (spurious), and how far true points lie from the prediction (missed).
+    ``true_voxel``: the truth's voxel size when it differs from the prediction's (None: not voxelised)."""
     rng = np.random.default_rng(rng)
-    a, b = downsample(pred, n, voxel, rng), downsample(true, n, voxel, rng)
+    a, b = downsample(pred, n, voxel, rng), downsample(true, n, voxel if true_voxel is _SAME else true_voxel, rng)
     if len(a) == 0 or len(b) == 0:
         raise ContactkitError("chamfer_terms_mm2: both clouds need at least one point")
     return float(nearest_sq_dist(a, b).mean() * 1e6), float(nearest_sq_dist(b, a).mean() * 1e6)
 
 
 def chamfer_mm2(pred: np.ndarray, true: np.ndarray, n: int = 10_000, voxel: float | None = None,
-                rng: np.random.Generator | int = 0) -> float:
-    """Table 4.1's Chamfer distance: both clouds (m) downsampled to ``n`` points, in mm²."""
-    return sum(chamfer_terms_mm2(pred, true, n, voxel, rng))
+                rng: np.random.Generator | int = 0, true_voxel=_SAME) -> float:
+    """Table 4.1's Chamfer distance: both clouds (m) downsampled to ``n`` points, in mm² (``true_voxel``: see
+    :func:`chamfer_terms_mm2`)."""
+    return sum(chamfer_terms_mm2(pred, true, n, voxel, rng, true_voxel))
 
 
 def volumetric_iou(inside_a: Callable[[np.ndarray], np.ndarray], inside_b: Callable[[np.ndarray], np.ndarray],

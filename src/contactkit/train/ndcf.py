@@ -395,6 +395,14 @@ class InferenceConfig:
     """Latent optimisation steps (default: the model's infer_steps, 100)."""
     eta: float | None = None
     """η of Eq. 4.6, the latent regulariser (default: the model's eta, 1e-3)."""
+    lr: float | None = None
+    """Adam learning rate of Eq. 4.6 (default: the model's infer_lr, 2e-3 as the thesis text; the authors'
+    code defaults to 3e-2: issue 33, H4)."""
+    restarts: int = 1
+    """Codes inferred from this many random starts at once; the one with the lowest Eq. 4.6 objective is
+    kept (1: a single start, as the thesis)."""
+    cameras: tuple[int, ...] = ()
+    """The virtual cameras the partial cloud is drawn from (empty: all 8; the authors test on 3: H6)."""
     resolution: int = 64
     """Marching-cubes grid (64³-equivalent, coarse to fine)."""
     coarse: int = 4
@@ -419,9 +427,14 @@ class InferenceConfig:
 
     @classmethod
     def from_mapping(cls, cfg: Mapping[str, Any] | None) -> "InferenceConfig":
-        return _from_mapping(cls, cfg, what="inference", ignore_unknown=True,
-                             convert={"select_eps": _tuple_of(float), "select_eta": _tuple_of(float),
-                                      "select_steps": _tuple_of(int)})
+        out = _from_mapping(cls, cfg, what="inference", ignore_unknown=True,
+                            convert={"select_eps": _tuple_of(float), "select_eta": _tuple_of(float),
+                                     "select_steps": _tuple_of(int), "cameras": _tuple_of(int)})
+        if out.restarts < 1:
+            raise ContactkitError(f"inference: restarts must be >= 1, got {out.restarts}")
+        if out.lr is not None and not out.lr > 0:
+            raise ContactkitError(f"inference: lr must be > 0, got {out.lr}")
+        return out
 
 
 def _tuple_of(kind: type) -> Any:
@@ -435,6 +448,23 @@ def mesh_box(model: NdcfModel, pad: float) -> tuple[np.ndarray, np.ndarray]:
     return c - half, c + half
 
 
+def infer_code(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, icfg: InferenceConfig,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+    """Eq. 4.6 for one trial (partial (1, P, 3), wrench (1, 6)) with ``icfg``'s steps, η and lr: the code (1, L).
+    With ``restarts`` R > 1 the R starts are optimised as one batch and the code of the lowest objective
+    (mean |SDF| over the points + η‖φ‖²) is kept; R = 1 is exactly one start."""
+    R = icfg.restarts
+    phi = infer_latent(model, partial.expand(R, -1, -1), wrench.expand(R, -1), steps=icfg.steps, eta=icfg.eta,
+                       lr=icfg.lr, generator=generator)
+    if R == 1:
+        return phi
+    eta = model.cfg.eta if icfg.eta is None else icfg.eta
+    with torch.no_grad():
+        objective = model.sdf(partial.expand(R, -1, -1), phi, wrench.expand(R, -1)).abs().mean(1) \
+            + eta * phi.pow(2).sum(-1)
+    return phi[int(torch.argmin(objective))][None]
+
+
 def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | None = None,
             rng: int = 0) -> dict[str, Any]:
     """One held-out trial: code by Eq. 4.6 from the partial cloud and wrench, mesh, contact patch.
@@ -444,11 +474,10 @@ def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | 
     sampling), all in E.
     """
     icfg = icfg or InferenceConfig()
-    partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, rng=rng))[None]
+    partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, cameras=icfg.cameras or None, rng=rng))[None]
     wrench = torch.as_tensor(np.asarray(trial["wrench"], np.float32))[None]
     t0 = time.perf_counter()
-    phi = infer_latent(model, partial, wrench, steps=icfg.steps, eta=icfg.eta,
-                       generator=torch.Generator().manual_seed(rng))
+    phi = infer_code(model, partial, wrench, icfg, generator=torch.Generator().manual_seed(rng))
     t1 = time.perf_counter()
     lo, hi = mesh_box(model, icfg.pad)
     verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
@@ -470,7 +499,7 @@ def evaluate(model, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> d
     ecfg = {**dict((ckpt.get("config") or {}).get("eval") or {}), **dict(opts.get("eval_overrides") or {})}
     icfg = InferenceConfig.from_mapping(ecfg)
     torch.set_grad_enabled(True)  # inference optimises the code
-    picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
+    picks = {k: ecfg[k] for k in ("limit", "all_rotations", "patch_voxel_truth") if k in ecfg}
     selection = None
     # Evaluating the split ε is selected on: the selection's predictions are the evaluation's
     # (same trials, same seeds; only the patch threshold differs), so they are not computed twice.

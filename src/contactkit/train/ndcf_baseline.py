@@ -259,18 +259,19 @@ def predict(model: NdcfBaselineModel, trial: Mapping[str, Any], n_partial: int |
 def evaluate(model: NdcfBaselineModel, data_dir: Path, out_dir: Path, opts: Mapping[str, Any]) -> dict:
     """Table 4.1 / 4.2 metrics on ``opts['split']`` via :func:`contactkit.train.ndcf_eval.evaluate_family`.
 
-    The checkpoint config's ``eval`` section may set ``limit``, ``all_rotations``
-    and ``mesh_depth``, and ``opts['eval_overrides']`` (``contactkit train eval … eval.KEY=VALUE``)
+    The checkpoint config's ``eval`` section may set ``limit``, ``all_rotations``, ``mesh_depth``,
+    ``cameras`` (the camera subset of the partial cloud) and ``patch_voxel_truth``, and ``opts['eval_overrides']`` (``contactkit train eval … eval.KEY=VALUE``)
     overrides it, as for NDCF; each trial's partial cloud is drawn with its trial index as seed.
     """
     from contactkit.train.ndcf_eval import evaluate_family
 
     ckpt = opts.get("checkpoint") or {}
     ecfg = {**dict((ckpt.get("config") or {}).get("eval") or {}), **dict(opts.get("eval_overrides") or {})}
-    picks = {k: ecfg[k] for k in ("limit", "all_rotations") if k in ecfg}
+    picks = {k: ecfg[k] for k in ("limit", "all_rotations", "patch_voxel_truth") if k in ecfg}
     depth = int(ecfg.get("mesh_depth", 6))
-    return evaluate_family(lambda m, t: predict(m, t, rng=int(t.get("trial", 0)), mesh_depth=depth), model,
-                           data_dir, out_dir, {**dict(opts), **picks}, label="baseline")
+    cameras = [int(c) for c in ecfg.get("cameras") or ()] or None  # the camera subset at test (issue 33, H6)
+    return evaluate_family(lambda m, t: predict(m, t, cameras=cameras, rng=int(t.get("trial", 0)), mesh_depth=depth),
+                           model, data_dir, out_dir, {**dict(opts), **picks}, label="baseline")
 
 
 TRAIN_FAMILY = register_family(Family(name=FAMILY, version=VERSION, build=build, evaluate=evaluate,

@@ -49,7 +49,7 @@ PATCH_VOXEL = 0.001
 
 
 def score_trial(pred: Mapping[str, Any], trial: Mapping[str, Any], rng: int = 0,
-                patch_voxel: float = PATCH_VOXEL) -> dict[str, Any]:
+                patch_voxel: float = PATCH_VOXEL, voxel_truth: bool = True) -> dict[str, Any]:
     """Table 4.1 numbers of one trial (see the module doc)."""
     from contactkit.geometry.metrics import chamfer_mm2, mesh_inside_fn, volumetric_iou
     from contactkit.geometry.sdf import sample_surface
@@ -77,12 +77,12 @@ def score_trial(pred: Mapping[str, Any], trial: Mapping[str, Any], rng: int = 0,
         row["iou"] = 0.0
     patch = np.asarray(pred.get("patch", np.zeros((0, 3))), np.float64)
     row["patch_points"] = int(len(patch))
-    row["patch_cd_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel)
+    row["patch_cd_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel, voxel_truth=voxel_truth)
     # the same patch against each stored label (kind version 3): the band and Drake's contact surfaces
     for label in CONTACT_LABELS:
         if f"surface_contact_{label}" in trial:
             row[f"patch_cd_{label}_mm2"] = patch_chamfer(patch, trial, rng=rng, voxel=patch_voxel,
-                                                         label=f"surface_contact_{label}")
+                                                         label=f"surface_contact_{label}", voxel_truth=voxel_truth)
     return row
 
 
@@ -91,15 +91,16 @@ CONTACT_LABELS = ("band", "drake")
 
 
 def patch_chamfer(patch: np.ndarray, trial: Mapping[str, Any], rng: int = 0,
-                  voxel: float = PATCH_VOXEL, label: str = "surface_contact") -> float | None:
+                  voxel: float = PATCH_VOXEL, label: str = "surface_contact", voxel_truth: bool = True) -> float | None:
     """Contact-patch Chamfer (mm²) of predicted points against the trial's true patch (the surface points its
-    ``label`` field marks); None if either is empty."""
+    ``label`` field marks); None if either is empty. ``voxel_truth``: voxel-downsample the true patch as well
+    as the prediction (ours); False: the prediction only (the thesis authors' protocol, issue 33 H7)."""
     from contactkit.geometry.metrics import chamfer_mm2
 
     true = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial[label], bool)]
     if len(patch) == 0 or len(true) == 0:
         return None
-    return chamfer_mm2(patch, true, n=N_PATCH, voxel=voxel, rng=rng)
+    return chamfer_mm2(patch, true, n=N_PATCH, voxel=voxel, rng=rng, **({} if voxel_truth else {"true_voxel": None}))
 
 
 def _ms(values: list[float]) -> dict[str, float] | None:
@@ -200,7 +201,8 @@ def evaluate_family(predict: Callable[[Any, dict], dict], model, data_dir: Path,
 
     cfg keys: ``split`` (test), ``limit`` (at most this many trials),
     ``all_rotations`` (False: only rotation copy 0 of each press, the copies
-    being the same press turned by a symmetry of the cube).
+    being the same press turned by a symmetry of the cube), ``patch_voxel_truth``
+    (True: both patches voxelised before the Chamfer; False: the prediction only, H7).
     """
     from contactkit.train.ndcf_data import load_split
 
@@ -218,7 +220,7 @@ def evaluate_family(predict: Callable[[Any, dict], dict], model, data_dir: Path,
     plots = []
     for i, trial in enumerate(trials):
         pred = predict(model, trial)
-        row = score_trial(pred, trial, rng=i)
+        row = score_trial(pred, trial, rng=i, voxel_truth=bool(cfg.get("patch_voxel_truth", True)))
         rows.append(row)
         if row["terrain"] not in plotted:
             plotted.add(row["terrain"])
