@@ -420,3 +420,73 @@ def test_the_camera_subset_reaches_ndcfs_partial_cloud(pretrained):
              "partial_camera": (np.arange(300) % 8).astype(np.int8), "wrench": np.zeros(6, np.float32)}
     with pytest.raises(ContactkitError, match=r"no partial points from cameras \(9,\)"):
         predict(m, trial, InferenceConfig(steps=1, cameras=(9,)))
+
+
+def _probe_trial(m):
+    """A trial whose truth is the pretrained model's own mesh at train code 0 (contact: its bottom layer)."""
+    from contactkit.geometry.sdf import sample_surface
+
+    phi, w = m.codes.weight[0].detach(), torch.zeros(6)
+    v, f = extract_mesh(m, phi, w, [-0.04, -0.04, -0.02], [0.04, 0.04, 0.07], resolution=24)
+    surf, _ = sample_surface(v, f, 3000, np.random.default_rng(0))
+    contact = surf[:, 2] < surf[:, 2].min() + 0.003
+    return {"__key__": "probe", "trial": 0, "terrain": 0, "mesh_vertices": v, "mesh_triangles": f,
+            "surface_points": surf, "surface_contact": contact, "surface_contact_band": contact,
+            "surface_contact_drake": contact & (surf[:, 0] > 0), "partial_points": v.astype(np.float32),
+            "partial_camera": (np.arange(len(v)) % 8).astype(np.int8), "wrench": np.zeros(6, np.float32)}
+
+
+def test_the_h1_probes_score_the_patch_at_the_inferred_zero_and_another_code(pretrained):
+    from contactkit.train.ndcf import InferenceConfig, predict
+    from contactkit.train.ndcf_eval import score_trial
+    from contactkit.results.ndcf_probe import code_probe, eq46_gradients, train_code_recovery
+
+    m, _, _ = pretrained
+    trial = _probe_trial(m)
+    icfg = InferenceConfig(n_partial=200, steps=3, resolution=16, patch_samples=500, eps=-1.0)
+    probe = code_probe(m, trial, icfg, other_code=m.codes.weight[1].detach().numpy())
+    assert set(probe["at"]) == {"inferred", "zero", "other_train_code"} and probe["phi_norm"] > 0
+    # the patch at the inferred code is the evaluation's own (same inputs, seed and code)
+    evaluated = score_trial(predict(m, trial, icfg, rng=0), trial, rng=0)
+    assert probe["at"]["inferred"]["patch_cd_mm2"] == pytest.approx(evaluated["patch_cd_mm2"], rel=1e-9)
+    assert {"patch_cd_band_mm2", "patch_cd_drake_mm2"} <= set(probe["at"]["zero"])
+    # the gradients of Eq. 4.6 in φ: the prior's is 2ηφ, the data term's matches central differences
+    partial = torch.as_tensor(trial["partial_points"][:200])[None]
+    w = torch.zeros(1, 6)
+    phi = torch.randn(1, m.cfg.latent_dim, generator=torch.Generator().manual_seed(1)) * 0.3
+    g_data, g_prior = eq46_gradients(m, partial, w, phi, eta=1e-3)
+    assert g_prior == pytest.approx(float((2e-3 * phi).norm()), rel=1e-6)
+    with torch.enable_grad():
+        p = phi.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(m.sdf(partial, p, w).abs().mean(), p)
+    d = g / g.norm()
+    h = 1e-3
+    with torch.no_grad():
+        fd = (m.sdf(partial, phi + h * d, w).abs().mean() - m.sdf(partial, phi - h * d, w).abs().mean()) / (2 * h)
+    assert float(fd) == pytest.approx(g_data, rel=1e-2) and all(q.requires_grad for q in m.parameters())
+    # a train trial: the learned code is the model's row, scored like any code
+    rec = train_code_recovery(m, trial, icfg)
+    assert -1.0 <= rec["cosine"] <= 1.0 and rec["learned_norm"] == pytest.approx(float(m.codes.weight[0].detach().norm()))
+    at_learned = score_trial(predict(m, trial, icfg, rng=0, code=m.codes.weight[0].detach()), trial, rng=0)
+    assert rec["at"]["learned"]["patch_cd_mm2"] == pytest.approx(at_learned["patch_cd_mm2"], rel=1e-9)
+
+
+def test_the_h1_summary_gives_paired_intervals_per_label():
+    from contactkit.results.ndcf_probe import summarise_probes
+
+    held = [{"phi_norm": n, "grad_data": 1.0, "grad_prior": g,
+             "at": {"inferred": {"patch_cd_mm2": 10.0 + k, "patch_cd_drake_mm2": 5.0},
+                    "zero": {"patch_cd_mm2": 12.0 + k, "patch_cd_drake_mm2": 5.0},
+                    "other_train_code": {"patch_cd_mm2": None, "patch_cd_drake_mm2": 6.0}}}
+            for k, (n, g) in enumerate(((0.1, 2.0), (0.2, 4.0), (0.3, 8.0)))]
+    train = [{"cosine": c, "phi_norm": 0.1, "learned_norm": 0.6,
+              "at": {"inferred": {"patch_cd_mm2": 9.0}, "learned": {"patch_cd_mm2": 7.0}}} for c in (0.1, 0.5, 0.9)]
+    s = summarise_probes(held, train)
+    assert s["phi_norm_median"] == pytest.approx(0.2) and s["grad_ratio_median"] == pytest.approx(0.25)
+    d = s["inferred_minus_zero"]["patch_cd_mm2"]
+    assert (d["mean"], d["low"], d["high"], d["n"]) == (pytest.approx(-2.0), pytest.approx(-2.0), pytest.approx(-2.0), 3)
+    assert s["inferred_minus_zero"]["patch_cd_drake_mm2"]["mean"] == pytest.approx(0.0)
+    assert s["inferred_minus_other_code"]["patch_cd_mm2"] is None  # no pair has both
+    assert s["inferred_minus_other_code"]["patch_cd_drake_mm2"]["mean"] == pytest.approx(-1.0)
+    assert s["train_cosine_median"] == pytest.approx(0.5)
+    assert s["train_inferred_minus_learned"]["patch_cd_mm2"]["mean"] == pytest.approx(2.0)

@@ -301,3 +301,29 @@ def test_stage_train_with_t_reading_the_partial_cloud(trained, tmp_path):
     np.testing.assert_allclose(p["surface_prob"], ref[0].numpy(), rtol=1e-5, atol=1e-6)
     _refused(data, tmp_path / "contact", "does not train a T that reads the partial cloud", "stage=contact",
              f"model.trained={res['checkpoint']}")
+
+
+def test_the_h1_probe_command_runs_on_a_trained_run(trained, tmp_path, capsys):
+    import runpy
+    import sys
+
+    data, _, train = trained
+    out = tmp_path / "h1.json"
+    argv = ["ndcf_h1_probe.py", "--checkpoint", str(train["checkpoint"]), "--data", str(data), "--split", "train",
+            "--limit", "1", "--train", "1", "--out", str(out), "eval.steps=2", "eval.resolution=16",
+            "eval.patch_samples=500", "eval.restarts=2", "eval.cameras=[0,1,2]"]
+    old = sys.argv
+    try:
+        sys.argv = argv
+        with pytest.raises(SystemExit) as done:
+            runpy.run_path(str(Path(__file__).resolve().parents[2] / "scripts" / "ndcf_h1_probe.py"), run_name="__main__")
+    finally:
+        sys.argv = old
+    assert done.value.code == 0
+    res = json.loads(out.read_text())
+    assert res["inference"]["restarts"] == 2 and res["inference"]["cameras"] == [0, 1, 2]
+    assert len(res["held_out"]) == 1 and len(res["train"]) == 1
+    assert set(res["held_out"][0]["at"]) == {"inferred", "zero", "other_train_code"}
+    printed = capsys.readouterr().out
+    summary = json.loads(printed[printed.index("\n{") + 1:])  # the summary follows the progress lines
+    assert summary == res["summary"] and summary["held_out"] == 1 and -1.0 <= summary["train_cosine_median"] <= 1.0

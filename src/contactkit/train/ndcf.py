@@ -465,19 +465,29 @@ def infer_code(model: NdcfModel, partial: torch.Tensor, wrench: torch.Tensor, ic
     return phi[int(torch.argmin(objective))][None]
 
 
+def trial_inputs(trial: Mapping[str, Any], icfg: InferenceConfig, rng: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The partial cloud (1, n_partial, 3) of ``icfg``'s cameras (drawn with seed ``rng``) and the wrench (1, 6)
+    a trial's code is inferred from."""
+    partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, cameras=icfg.cameras or None, rng=rng))[None]
+    return partial, torch.as_tensor(np.asarray(trial["wrench"], np.float32))[None]
+
+
 def predict(model: NdcfModel, trial: Mapping[str, Any], icfg: InferenceConfig | None = None,
-            rng: int = 0) -> dict[str, Any]:
+            rng: int = 0, code: torch.Tensor | None = None) -> dict[str, Any]:
     """One held-out trial: code by Eq. 4.6 from the partial cloud and wrench, mesh, contact patch.
 
+    ``code`` (L,): mesh and patch at this code instead of the inferred one (the diagnosis of issue 33, H1).
     Returns ``mesh`` (vertices (V,3) m, faces (F,3)), ``patch`` (M,3) m, ``phi``,
     ``infer_s`` (latent optimisation) and ``mesh_s`` (marching cubes + patch
     sampling), all in E.
     """
     icfg = icfg or InferenceConfig()
-    partial = torch.as_tensor(partial_cloud(trial, icfg.n_partial, cameras=icfg.cameras or None, rng=rng))[None]
-    wrench = torch.as_tensor(np.asarray(trial["wrench"], np.float32))[None]
+    partial, wrench = trial_inputs(trial, icfg, rng)
     t0 = time.perf_counter()
-    phi = infer_code(model, partial, wrench, icfg, generator=torch.Generator().manual_seed(rng))
+    if code is None:
+        phi = infer_code(model, partial, wrench, icfg, generator=torch.Generator().manual_seed(rng))
+    else:
+        phi = torch.as_tensor(code, dtype=torch.float32).reshape(1, -1)
     t1 = time.perf_counter()
     lo, hi = mesh_box(model, icfg.pad)
     verts, faces = extract_mesh(model, phi[0], wrench[0], lo, hi, resolution=icfg.resolution, coarse=icfg.coarse)
