@@ -490,3 +490,21 @@ def test_the_h1_summary_gives_paired_intervals_per_label():
     assert s["inferred_minus_other_code"]["patch_cd_drake_mm2"]["mean"] == pytest.approx(-1.0)
     assert s["train_cosine_median"] == pytest.approx(0.5)
     assert s["train_inferred_minus_learned"]["patch_cd_mm2"]["mean"] == pytest.approx(2.0)
+
+
+def test_positive_sampling_draws_the_asked_share_and_zero_is_the_uniform_draw():
+    from contactkit.errors import ContactkitError
+    from contactkit.train.ndcf import NdcfRunConfig, pick_surface
+    from contactkit.train.ndcf_data import pick_indices
+
+    contact = np.zeros(1000, bool)
+    contact[:26] = True  # 2.6 % contact, as the band label's
+    js = pick_surface(np.random.default_rng(0), contact, 500, 0.3)
+    assert len(js) == 500 and contact[js].sum() == 150
+    # 0: the same indices as the uniform draw, from the same generator state
+    assert np.array_equal(pick_surface(np.random.default_rng(1), contact, 500, 0.0),
+                          pick_indices(np.random.default_rng(1), 1000, 500))
+    # a trial without contact is drawn uniformly whatever the share
+    assert pick_surface(np.random.default_rng(2), np.zeros(100, bool), 50, 0.5).size == 50
+    with pytest.raises(ContactkitError, match="contact_positive_share must be in"):
+        NdcfRunConfig.from_model_section({"contact_positive_share": 1.0})

@@ -327,3 +327,18 @@ def test_the_h1_probe_command_runs_on_a_trained_run(trained, tmp_path, capsys):
     printed = capsys.readouterr().out
     summary = json.loads(printed[printed.index("\n{") + 1:])  # the summary follows the progress lines
     assert summary == res["summary"] and summary["held_out"] == 1 and -1.0 <= summary["train_cosine_median"] <= 1.0
+
+
+def test_model_contact_positive_share_reaches_the_training_batches(trained):
+    from contactkit.datasets.handle import open_dataset
+    from contactkit.train.ndcf import build
+    from contactkit.train.ndcf_data import load_split
+
+    data, pre, _ = trained
+    trials = [t for t in load_split(data, "train") if t["surface_contact"].any()][:2]
+    cfg = compose("train", [*TINY, f"data={data}", "stage=train", f"model.pretrained={pre['checkpoint']}",
+                            "model.contact_positive_share=0.4"])
+    module = build(cfg, open_dataset(data))
+    batch = module.make_batch(trials, np.random.default_rng(0))
+    assert batch["surface_contact"].shape == (2, 128)
+    assert batch["surface_contact"].float().mean(1).tolist() == pytest.approx([51 / 128, 51 / 128])

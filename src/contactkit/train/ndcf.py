@@ -50,7 +50,20 @@ STAGES = ("pretrain", "train", "contact")
 
 # Keys of the ``model`` config section that are not NdcfConfig fields.
 _RUN_KEYS = ("family", "stage", "pretrained", "n_query", "n_surface", "n_nominal", "code_lr", "normalize_wrench",
-             "trained", "contact_codes", "contact_partial", "contact_band", "contact_lr", "n_cloud")
+             "trained", "contact_codes", "contact_partial", "contact_band", "contact_lr", "n_cloud",
+             "contact_positive_share")
+
+
+def pick_surface(rng: np.random.Generator, contact: np.ndarray, n: int, positive_share: float = 0.0) -> np.ndarray:
+    """``n`` indices of a trial's surface points: uniform (``positive_share`` 0, exactly :func:`pick_indices`),
+    else ``round(share * n)`` of its contact points and the rest of the others (a trial without both kinds:
+    uniform)."""
+    contact = np.asarray(contact, bool)
+    pos, neg = np.flatnonzero(contact), np.flatnonzero(~contact)
+    if positive_share <= 0 or not len(pos) or not len(neg):
+        return pick_indices(rng, len(contact), n)
+    k = min(n, max(1, int(round(positive_share * n))))
+    return np.concatenate([pos[pick_indices(rng, len(pos), k)], neg[pick_indices(rng, len(neg), n - k)]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +78,10 @@ class NdcfRunConfig:
     """Off-surface query points per trial per step."""
     n_surface: int = 2000
     """Surface points (SDF 0, normals, contact labels) per trial per step."""
+    contact_positive_share: float = 0.0
+    """Ours (issue 33, H2): the share of a trial's ``n_surface`` points drawn from its contact points (with
+    replacement when it has fewer), the rest from the others, for a trial with both; 0: uniform over the
+    surface (the thesis; about 2-3 % contact)."""
     n_nominal: int = 2000
     """Nominal samples per trial per step (pretraining), or nominal surface points (Chamfer target P*)."""
     code_lr: float | None = None
@@ -91,6 +108,8 @@ class NdcfRunConfig:
             raise ContactkitError(f"model.stage must be one of {', '.join(STAGES)}, got {out.stage!r}")
         if min(out.n_query, out.n_surface, out.n_nominal, out.n_cloud) < 1:
             raise ContactkitError("model.n_query, n_surface, n_nominal and n_cloud must be >= 1")
+        if not 0.0 <= out.contact_positive_share < 1.0:
+            raise ContactkitError(f"model.contact_positive_share must be in [0, 1), got {out.contact_positive_share}")
         if out.contact_codes < 1 or out.contact_partial < 1 or not out.contact_band >= 0:
             raise ContactkitError("model.contact_codes and contact_partial must be >= 1 and contact_band >= 0 (m)")
         return out
@@ -151,7 +170,7 @@ class NdcfModule(L.LightningModule):
                                                 "surface_contact", "nominal_points", "nominal_surface", "wrench")}
         for t in trials:
             iq = pick_indices(rng, len(t["query_points"]), r.n_query)
-            js = pick_indices(rng, len(t["surface_points"]), r.n_surface)
+            js = pick_surface(rng, t["surface_contact"], r.n_surface, r.contact_positive_share)
             on = np.flatnonzero(t["nominal_surface"])
             kn = on[pick_indices(rng, len(on), r.n_nominal)]
             out["query_points"].append(t["query_points"][iq])
@@ -171,7 +190,7 @@ class NdcfModule(L.LightningModule):
         r = self.run
         pts, lab = [], []
         for t in trials:
-            js = pick_indices(rng, len(t["surface_points"]), r.n_surface)
+            js = pick_surface(rng, t["surface_contact"], r.n_surface, r.contact_positive_share)
             p, c = [t["surface_points"][js]], [t["surface_contact"][js]]
             if r.contact_band > 0:
                 bp, bc = band_labels(t, r.contact_band)

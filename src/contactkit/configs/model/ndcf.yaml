@@ -9,6 +9,7 @@ stage: ${stage}          # pretrain | train | contact (the top-level `stage=`)
 pretrained: null         # stage=train: checkpoint of the pretrain run (default runs/ndcf/<exp>_pretrain/checkpoint.pt)
 n_query: 4000            # off-surface query points per trial per step
 n_surface: 2000          # surface points per trial per step
+contact_positive_share: 0.0  # ours: share of the surface points drawn from the contact ones (0: uniform)
 n_nominal: 2000          # nominal samples (pretrain) / nominal surface points (Chamfer target) per trial per step
 code_lr: null            # learning rate of the trial codes (default optim.lr)
 normalize_wrench: false  # standardise E's wrench input with stats.json (torques are ~100x smaller than forces)
