@@ -25,12 +25,16 @@ def test_thesis_defaults():
         NdcfConfig.from_mapping({"latent": 3})
 
 
-def test_hypernetwork_batched_matches_per_trial_loop():
+@pytest.mark.parametrize("per_tensor", [False, True])
+def test_hypernetwork_batched_matches_per_trial_loop(per_tensor):
     torch.manual_seed(0)
-    h = HyperMLP(8, [3, 5, 4, 2], hyper_hidden=(7,))
+    h = HyperMLP(8, [3, 5, 4, 2], hyper_hidden=(7,), per_tensor=per_tensor)
     x, code = torch.randn(3, 11, 3), torch.randn(3, 8)
     y, params = h(x, code)
     assert params.shape == (3, h.n_params) and h.n_params == 5 * 3 + 5 + 4 * 5 + 4 + 2 * 4 + 2
+    if per_tensor:  # one hypernetwork per weight and bias tensor, each predicting its own slice
+        assert h.hyper is None and [m[-1].out_features for m in h.hypers] == [15, 5, 20, 4, 8, 2]
+        torch.testing.assert_close(params[:, 15:20], h.hypers[1](code))
     for b in range(3):
         p, k, z = params[b], 0, x[b]
         for j, (o, i) in enumerate(h.shapes):
@@ -508,3 +512,13 @@ def test_positive_sampling_draws_the_asked_share_and_zero_is_the_uniform_draw():
     assert pick_surface(np.random.default_rng(2), np.zeros(100, bool), 50, 0.5).size == 50
     with pytest.raises(ContactkitError, match="contact_positive_share must be in"):
         NdcfRunConfig.from_model_section({"contact_positive_share": 1.0})
+
+
+def test_per_tensor_hypernetworks_from_the_config_train():
+    cfg = NdcfConfig.from_mapping({**SMALL, "hyper_per_tensor": True, "hyper_hidden": [8]})
+    m = NdcfModel(cfg, n_trials=2)
+    assert len(m.deform.hypers) == 2 * 2 and len(m.contact.hypers) == 2 * 3 and m.deform.hyper is None
+    out = train_loss(m, _random_batch(), m.codes.weight)
+    out["loss"].backward()
+    assert all(h[0].weight.grad.abs().sum() > 0 for h in m.contact.hypers)
+    assert NdcfModel(NdcfConfig(**SMALL)).deform.hypers is None  # the thesis's one hypernetwork by default

@@ -72,6 +72,9 @@ class NdcfConfig:
     """Hidden layers of the predicted contact MLP T."""
     hyper_hidden: tuple[int, ...] = (64,)
     """Hidden layers of the hypernetworks H_D, H_T (not given in the thesis)."""
+    hyper_per_tensor: bool = False
+    """Ours (issue 33, H5): one hypernetwork (``hyper_hidden`` wide) per weight and bias tensor of D and T, as the
+    authors' code; False: one hypernetwork predicts all of a network's parameters (the thesis text)."""
     center: tuple[float, float, float] = (0.0, 0.0, 0.023)
     """Centre (m, E) subtracted from query points before the networks: the sponge's centre."""
     scale: float = 0.03
@@ -183,26 +186,30 @@ class HyperMLP(nn.Module):
     and the flat predicted parameters (B, P) (for the ζ regulariser, 4.4.1).
     """
 
-    def __init__(self, code_dim: int, sizes: Sequence[int], hyper_hidden: Sequence[int] = (64,)):
+    def __init__(self, code_dim: int, sizes: Sequence[int], hyper_hidden: Sequence[int] = (64,),
+                 per_tensor: bool = False):
         super().__init__()
         self.sizes = list(sizes)
         self.shapes = [(self.sizes[i + 1], self.sizes[i]) for i in range(len(self.sizes) - 1)]
         self.n_params = sum(o * i + o for o, i in self.shapes)
-        self.hyper = MLP([code_dim, *hyper_hidden, self.n_params])
+        # per_tensor: one hypernetwork per weight and per bias tensor, in the flat order of the parameters
+        sizes_out = [n for o, i in self.shapes for n in (o * i, o)]
+        self.hyper = None if per_tensor else MLP([code_dim, *hyper_hidden, self.n_params])
+        self.hypers = nn.ModuleList([MLP([code_dim, *hyper_hidden, n]) for n in sizes_out]) if per_tensor else None
         # Start near a small random MLP (as nn.Linear's init would give) so the
         # first steps see a usable field: the hypernetwork's output bias holds
         # such an MLP and its weights start small.
+        chunks = []
+        for o, i in self.shapes:
+            bound = 1 / math.sqrt(i)
+            chunks += [torch.empty(o * i).uniform_(-bound, bound), torch.zeros(o)]
         with torch.no_grad():
-            last = self.hyper[-1]
-            last.weight.mul_(0.01)
-            chunks = []
-            for o, i in self.shapes:
-                bound = 1 / math.sqrt(i)
-                chunks += [torch.empty(o * i).uniform_(-bound, bound), torch.zeros(o)]
-            last.bias.copy_(torch.cat(chunks))
+            for net, init in (zip(self.hypers, chunks) if per_tensor else ((self.hyper, torch.cat(chunks)),)):
+                net[-1].weight.mul_(0.01)
+                net[-1].bias.copy_(init)
 
     def forward(self, x: torch.Tensor, code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        params = self.hyper(code)
+        params = self.hyper(code) if self.hypers is None else torch.cat([h(code) for h in self.hypers], dim=1)
         h, k = x, 0
         for j, (o, i) in enumerate(self.shapes):
             W = params[:, k:k + o * i].view(-1, o, i)
@@ -228,9 +235,10 @@ class NdcfModel(nn.Module):
         L = cfg.latent_dim
         self.object = ObjectSDF(cfg.object_hidden)
         self.wrench_encoder = WrenchEncoder(L, cfg.wrench_hidden)
-        self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden)
+        self.deform = HyperMLP(2 * L, [3, *cfg.deform_hidden, 3], cfg.hyper_hidden, cfg.hyper_per_tensor)
         self.contact = HyperMLP((3 if cfg.contact_cloud else 2) * L,
-                                [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden)
+                                [CONTACT_INPUTS[cfg.contact_inputs], *cfg.contact_hidden, 1], cfg.hyper_hidden,
+                                cfg.hyper_per_tensor)
         # contact_cloud: C, the partial cloud's encoder for T (the 4.5.1 baseline's per-point widths).
         self.cloud_encoder = PointNetEncoder(L, widths=(64, 128, 256), head=(128,)) if cfg.contact_cloud else None
         self.codes = nn.Embedding(max(n_trials, 1), L)

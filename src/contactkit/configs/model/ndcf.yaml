@@ -24,6 +24,7 @@ object_hidden: [256, 256]
 deform_hidden: [256]
 contact_hidden: [256, 256]
 hyper_hidden: [64]
+hyper_per_tensor: false  # ours: one hypernetwork per weight / bias tensor of D and T (the authors' code)
 center: [0.0, 0.0, 0.023]
 scale: 0.03
 xi: 0.01                 # normal loss
