@@ -47,3 +47,24 @@ def test_one_width_eval_and_the_onnx_trace_give_the_same_values(tmp_path):
     torch.onnx.export(enc, (points,), str(path), input_names=["points"], output_names=["z"], dynamo=False)
     (z,) = ort.InferenceSession(str(path)).run(None, {"points": points.numpy()})
     assert torch.allclose(torch.from_numpy(z), _reference(enc, points).detach(), atol=1e-5)
+
+
+def test_mixed_precision_and_mixed_dtypes_train(tmp_path):
+    torch.manual_seed(2)
+    enc = PointNetEncoder(out_dim=4, widths=(8, 16), head=())
+    points = torch.randn(3, 20, 3, requires_grad=True)
+    # under autocast (bf16 on the CPU) the plain path runs and backpropagates
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = enc(points)
+    out.float().sum().backward()
+    assert points.grad is not None and all(p.grad is not None for p in enc.parameters())
+    # the fused op itself with a lower-precision input than its weights: gradients in each tensor's own dtype
+    from contactkit.models.pointnet import _LinearMaxPool
+
+    lin = torch.nn.Linear(3, 5)
+    x = torch.randn(2, 7, 3).bfloat16().requires_grad_(True)  # as an earlier autocast layer hands it on
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = _LinearMaxPool.apply(x, lin.weight, lin.bias)
+    y.float().sum().backward()
+    assert x.grad.dtype == torch.bfloat16 and lin.weight.grad.dtype == torch.float32
+    assert lin.bias.grad.dtype == torch.float32

@@ -49,18 +49,28 @@ class _LinearMaxPool(torch.autograd.Function):
         at = idx.unsqueeze(-1).expand(B, idx.shape[1], D)  # (B, C, D): the argmax point of each channel
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
-            gx = torch.zeros_like(x).scatter_add_(1, at, g.unsqueeze(-1) * weight.unsqueeze(0))
+            gx = torch.zeros_like(x).scatter_add_(1, at, (g.unsqueeze(-1) * weight.unsqueeze(0)).to(x.dtype))
         if ctx.needs_input_grad[1]:
-            gw = torch.einsum("bc,bcd->cd", g, torch.gather(x, 1, at))
+            gw = torch.einsum("bc,bcd->cd", g, torch.gather(x, 1, at).to(g.dtype)).to(weight.dtype)
         if ctx.needs_input_grad[2]:
-            gb = g.sum(0)
+            gb = g.sum(0).to(weight.dtype)
         return gx, gw, gb
+
+
+def _autocast_on() -> bool:
+    """Any autocast region (mixed precision, CUDA or CPU) is active: the fused pool then steps aside, so autocast
+    casts the plain ops as it casts every other layer."""
+    try:
+        return any(torch.is_autocast_enabled(d) for d in ("cuda", "cpu"))
+    except TypeError:  # an older torch: no device argument
+        return torch.is_autocast_enabled()
 
 
 def linear_max_pool(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:
     """Max over dim 1 of ``linear(x)`` for x (B, P, D) -> (B, C); when training, with the cheap backward of
     :class:`_LinearMaxPool` (equal values; the same gradient but where two points tie exactly)."""
-    if torch.is_grad_enabled() and not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export():
+    if torch.is_grad_enabled() and not torch.jit.is_tracing() and not torch.onnx.is_in_onnx_export() \
+            and not _autocast_on():
         return _LinearMaxPool.apply(x, linear.weight, linear.bias)
     return linear(x).max(dim=1).values
 
