@@ -90,6 +90,7 @@ def _cube_press(rng: np.random.Generator, copy: int, n: int = 12) -> dict[str, n
         "query_points": q.astype(np.float32), "query_sdf": rng.normal(0, 0.01, 200).astype(np.float32),
         "surface_points": surface.astype(np.float32), "surface_normals": normals.astype(np.float32),
         "surface_contact": contact, "surface_contact_band": contact, "surface_contact_drake": contact,
+        "surface_uniform": np.ones(len(contact), bool),
         "nominal_points": q.astype(np.float32),
         "nominal_sdf": rng.normal(0, 0.01, 200).astype(np.float32), "nominal_normals": normals[:200].astype(np.float32),
         "nominal_surface": np.zeros(200, bool), "partial_points": partial.astype(np.float32),

@@ -122,9 +122,10 @@ def test_the_drake_label_is_drake_contact_and_both_labels_are_kept(press_job, tm
         assert abs(lab.attrs["contact_area_drake_label_m2"] - area) < abs(lab.attrs["contact_area_band_m2"] - area), ep
     # label.contact=drake: surface_contact is Drake's, with positives on the contact polygons moved onto the
     # deformed surface
-    res = jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'out'}", "workers=0", "samples.rotations=1",
-                            "ndcf_label.params.n_query=2000", "ndcf_label.params.n_surface=2000",
-                            "ndcf_label.params.n_nominal=1000", "ndcf_label.params.contact=drake",
+    small = ["workers=0", "samples.rotations=1", "ndcf_label.params.n_query=2000", "ndcf_label.params.n_surface=2000",
+             "ndcf_label.params.n_nominal=1000"]
+    assert not jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'band'}", *small]).errors
+    res = jobs.run("ndcf", [f"raw={raw}", f"out={tmp_path / 'out'}", *small, "ndcf_label.params.contact=drake",
                             "ndcf_label.params.drake_positives=300"])
     assert not res.errors
     for ep in ("press_00000", "press_00001", "press_00002"):
@@ -132,11 +133,16 @@ def test_the_drake_label_is_drake_contact_and_both_labels_are_kept(press_job, tm
         g = zarr.open_group(tmp_path / "out" / "episodes.zarr" / ep, mode="r")
         pts, c = lab["surface_points"][:], lab["surface_contact"][:]
         assert len(pts) == 2000 + 300 and c[2000:].all() and np.array_equal(c, lab["surface_contact_drake"][:])
+        assert lab["surface_uniform"][:2000].all() and not lab["surface_uniform"][2000:].any()
         surf = MeshSDF(lab["mesh_vertices"][:], lab["mesh_triangles"][:])
         assert np.abs(surf.signed_distance(pts[2000:])).max() < 1e-5  # on the deformed surface
         v, f = drake_contact_triangles(g, pose_inverse(g["ee_pose/data"][0]))
         d = MeshSDF(v, f).distance(pts[c])
         assert np.median(d) < 2e-4 and np.array_equal(lab["data"][:], pts[c])
+        # only the label and the added positives differ from the band run: every other sample is the same
+        band = zarr.open_group(tmp_path / "band" / "labels.zarr" / ep / "ndcf", mode="r")
+        assert np.array_equal(band["query_points"][:], lab["query_points"][:])
+        assert np.array_equal(band["surface_points"][:], pts[:2000])
     from contactkit.errors import ContactkitError
 
     with pytest.raises(ContactkitError, match="contact must be band or drake, got 'sdf'"):

@@ -158,3 +158,17 @@ def test_the_authors_patch_protocol_voxelises_the_prediction_only():
     a, b = downsample(pred, 300, 0.001, r), downsample(true, 300, None, r)
     ref = (cKDTree(b).query(a)[0] ** 2).mean() * 1e6 + (cKDTree(a).query(b)[0] ** 2).mean() * 1e6
     assert theirs == pytest.approx(ref, rel=1e-9) and theirs != pytest.approx(ours)
+
+
+def test_the_true_patch_leaves_out_the_added_positives():
+    from contactkit.train.ndcf_eval import patch_chamfer
+
+    rng = np.random.default_rng(6)
+    uniform = rng.random((800, 3)) * [0.02, 0.02, 0.0]
+    positives = np.tile([[0.001, 0.001, 0.0]], (400, 1))  # a dense cluster where the added positives lie
+    trial = {"surface_points": np.concatenate([uniform, positives]),
+             "surface_contact": np.ones(1200, bool), "surface_uniform": np.r_[np.ones(800, bool), np.zeros(400, bool)]}
+    only_uniform = {"surface_points": uniform, "surface_contact": np.ones(800, bool)}
+    pred = uniform[:500]
+    assert patch_chamfer(pred, trial, rng=3, voxel_truth=False) == pytest.approx(
+        patch_chamfer(pred, only_uniform, rng=3, voxel_truth=False))

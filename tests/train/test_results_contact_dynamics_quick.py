@@ -227,3 +227,17 @@ def test_the_pages_checks_run_on_the_quick_runs(quick, capsys):
                                               "--runs", "1", "--max-steps", "1", ours, "rigid"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
     assert {r["model"] for r in rows} == {ours, "rigid"} and all(0.0 <= r["mean_iou"] <= 1.0 for r in rows)
+
+
+@pytest.mark.slow  # reuses the quick run above
+def test_an_episode_the_layout_does_not_name_stops_the_run(quick, capsys):
+    import shutil
+
+    work, out = quick
+    stray = work / "raw" / "spatula_s9_00000"
+    shutil.copytree(work / "raw" / "spatula_s0_00000", stray)
+    try:
+        assert cd.main(["--quick", "--work", str(work), "--out", str(out)]) == 1
+        assert "1 episode(s) the layout does not name (spatula_s9_00000)" in capsys.readouterr().err
+    finally:
+        shutil.rmtree(stray)

@@ -69,6 +69,8 @@ def make_kind() -> DatasetKind:
         Field("surface_contact_band", "bool", (S,), "", "", "band label: within contact_threshold of the terrain"),
         Field("surface_contact_drake", "bool", (S,), "", "", "Drake label: within drake_tolerance of Drake's "
               "contact surfaces"),
+        Field("surface_uniform", "bool", (S,), "", "", "the area-uniform surface samples (false: the positives "
+              "contact=drake adds); the true patch of evaluation is drawn from these"),
         Field("nominal_points", "float32", (K, 3), "m", "E", "samples around the nominal (undeformed) sponge"),
         Field("nominal_sdf", "float32", (K,), "m", "", "nominal SDF at nominal_points, negative inside"),
         Field("nominal_normals", "float32", (K, 3), "", "E", "nominal SDF gradient (outward normal on the surface)"),

@@ -211,14 +211,17 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     _, tri_area = triangle_normals(v_def_E, tri)
     surface_area = float(tri_area.sum())
     area_band, area_drake_label = surface_area * float(s_band.mean()), surface_area * float(s_drake.mean())
+    s_uniform = np.ones(len(s_pts), bool)
     if cfg.contact == "drake" and cfg.drake_positives and drake is not None:
-        # positives on Drake's contact polygons, moved onto the deformed surface (its closest point)
-        on_c, _ = sample_surface(c_v, c_f, cfg.drake_positives, rng)
+        # positives on Drake's contact polygons, moved onto the deformed surface (its closest point); from a
+        # generator of their own, so every other sample of the press is the band label's
+        on_c, _ = sample_surface(c_v, c_f, cfg.drake_positives, _rng(cfg.seed, f"{eid}:drake_positives"))
         extra, face = sponge.closest_points(on_c)
         normals, _ = triangle_normals(v_def_E, tri)
         s_pts, s_nrm = np.concatenate([s_pts, extra]), np.concatenate([s_nrm, normals[face]])
         s_band = np.concatenate([s_band, terrain.signed_distance(extra) <= cfg.contact_threshold])
         s_drake = np.concatenate([s_drake, np.ones(len(extra), bool)])
+        s_uniform = np.concatenate([s_uniform, np.zeros(len(extra), bool)])
     s_contact = s_drake if cfg.contact == "drake" else s_band
 
     # Off-surface query points: uniform in the padded box + Gaussian around the surface.
@@ -268,6 +271,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     arr("surface_contact", s_contact)
     arr("surface_contact_band", s_band)
     arr("surface_contact_drake", s_drake)
+    arr("surface_uniform", s_uniform)
     arr("nominal_points", nom_pts.astype(np.float32))
     arr("nominal_sdf", nom_sdf.astype(np.float32))
     arr("nominal_normals", nom_nrm.astype(np.float32))

@@ -492,17 +492,25 @@ def main(argv=None) -> int:
     from contactkit.sim.spatula import generate_spatula_episodes
 
     t0, made = time.perf_counter(), 0
-    for name in GENERATIONS:
-        todo = [eid for eid, _ in episodes_of(p, name) if not (work / "raw" / eid / "episode.yaml").is_file()]
-        if todo:
-            print(f"[results] {generation_command(p, name, work / 'raw')}", flush=True)
-            generate_spatula_episodes(work / "raw", episodes=p["episodes"][name], seed=GENERATIONS[name][0],
-                                      steps=p["steps"], tools=generation_tools(name), progress=not p.get("in_process"),
-                                      skip_existing=True)
-            made += len(todo)
-    made += link_thesis_raw(p, work)
-    if made:
-        record("generate", done.get("generate", 0.0) + time.perf_counter() - t0)
+    try:
+        for name in GENERATIONS:
+            todo = [eid for eid, _ in episodes_of(p, name) if not (work / "raw" / eid / "episode.yaml").is_file()]
+            if todo:
+                print(f"[results] {generation_command(p, name, work / 'raw')}", flush=True)
+                made += len(todo)  # counted first: an interrupted call still records the seconds it spent
+                generate_spatula_episodes(work / "raw", episodes=p["episodes"][name], seed=GENERATIONS[name][0],
+                                          steps=p["steps"], tools=generation_tools(name),
+                                          progress=not p.get("in_process"), skip_existing=True)
+        made += link_thesis_raw(p, work)
+    finally:
+        if made:
+            record("generate", done.get("generate", 0.0) + time.perf_counter() - t0)
+    stray = sorted({d.name for d in (work / "raw").iterdir() if (d / "episode.yaml").is_file()}
+                   - set(layout(p, "span")["episodes"]))
+    if stray:  # they would be hashed into train/val/dev unnoticed
+        print(f"{work / 'raw'}: {len(stray)} episode(s) the layout does not name ({', '.join(stray[:3])}"
+              f"{', ...' if len(stray) > 3 else ''}); use a fresh --work", file=sys.stderr)
+        return 1
     if args.until == "generate":
         return 0
 
@@ -521,9 +529,11 @@ def main(argv=None) -> int:
     runs = runs_of(p, work)
     todo = [(run, fit_overrides(p, work, row, seed)) for row, seed, run in runs if not (run / "checkpoint.pt").is_file()]
     t0 = time.perf_counter()
-    train_runs(todo, bool(p.get("in_process")))
-    if todo:
-        record("train", done.get("train", 0.0) + time.perf_counter() - t0)
+    try:
+        train_runs(todo, bool(p.get("in_process")))
+    finally:  # a failed or interrupted call still records its wall clock (fits done are kept)
+        if todo:
+            record("train", done.get("train", 0.0) + time.perf_counter() - t0)
     if args.until == "train":
         return 0
 
@@ -576,7 +586,7 @@ def main(argv=None) -> int:
             if f.is_file():
                 evals.setdefault(name, {})[split] = {0: json.loads(f.read_text())}
     if scored:
-        record("score", time.perf_counter() - t0)
+        record("score", done.get("score", 0.0) + time.perf_counter() - t0)
     LABELS.setdefault("rigid_thesis_tools", "rigid baseline (thesis-setting data)")
     rows = collect_rows(evals)
 
@@ -596,7 +606,7 @@ def main(argv=None) -> int:
                                    seed=CLOSED_LOOP_SEED, cfg=ServoConfig(max_steps=cl["max_steps"], **cl["servo"]),
                                    data_cfg=data_cfg)
         f.write_text(json.dumps(res, indent=1))
-        record("closed_loop", time.perf_counter() - t0)
+        record("closed_loop", done.get("closed_loop", 0.0) + time.perf_counter() - t0)
     closed = closed_loop_rows(json.loads(f.read_text())["table"])
 
     # 6. figures, JSON and the page

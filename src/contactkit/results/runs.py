@@ -104,17 +104,19 @@ class StageSeconds(dict):
         self.file.write_text(json.dumps(self, indent=1))
 
     def run_job(self, job: str, overrides: list[str]) -> bool:
-        """``contactkit pipeline run JOB`` in this process; the seconds of each stage that did work go to
-        ``pipeline_stages`` (a resumed run keeps those of the stages it skipped) and their sum to
-        ``pipeline``. False when the job failed (its report printed)."""
+        """``contactkit pipeline run JOB`` in this process; the seconds of each stage that did work are added to
+        its entry of ``pipeline_stages`` (a resumed run keeps those of the stages it skipped, and a stage resumed
+        midway adds the rest) and their sum goes to ``pipeline``. False when the job failed (its report
+        printed)."""
         from contactkit.pipeline import jobs
 
         rep = jobs.run(job, overrides)
         if rep.exit_code(False):
             return False
         ran = {st.stage: st.seconds for st in rep.stages if st.succeeded}
-        if ran:
-            self["pipeline_stages"] = {**self.get("pipeline_stages", {}), **ran}
+        if ran:  # a resumed stage adds the seconds of the units it did to those an earlier call recorded
+            prev = dict(self.get("pipeline_stages", {}))
+            self["pipeline_stages"] = {**prev, **{k: prev.get(k, 0.0) + v for k, v in ran.items()}}
             self.record("pipeline", sum(self["pipeline_stages"].values()))
         return True
 

@@ -97,7 +97,10 @@ def patch_chamfer(patch: np.ndarray, trial: Mapping[str, Any], rng: int = 0,
     as the prediction (ours); False: the prediction only (the thesis authors' protocol, issue 33 H7)."""
     from contactkit.geometry.metrics import chamfer_mm2
 
-    true = np.asarray(trial["surface_points"], np.float64)[np.asarray(trial[label], bool)]
+    keep = np.asarray(trial[label], bool)
+    if "surface_uniform" in trial:  # the true patch of the area-uniform samples only (not the added positives)
+        keep = keep & np.asarray(trial["surface_uniform"], bool)
+    true = np.asarray(trial["surface_points"], np.float64)[keep]
     if len(patch) == 0 or len(true) == 0:
         return None
     return chamfer_mm2(patch, true, n=N_PATCH, voxel=voxel, rng=rng, **({} if voxel_truth else {"true_voxel": None}))

@@ -36,6 +36,7 @@ def build_samples(group, labels, config: Mapping[str, Any]) -> Iterator[dict]:
     w = np.asarray(group["wrench/data"][0], np.float64)
     base = {k: lab[k][:] for k in ("query_points", "query_sdf", "surface_points", "surface_normals",
                                    "surface_contact", "surface_contact_band", "surface_contact_drake",
+                                   "surface_uniform",
                                    "nominal_points", "nominal_sdf", "nominal_normals",
                                    "nominal_surface", "partial_points", "partial_camera",
                                    "mesh_vertices", "mesh_triangles")}
