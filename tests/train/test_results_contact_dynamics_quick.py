@@ -241,3 +241,26 @@ def test_an_episode_the_layout_does_not_name_stops_the_run(quick, capsys):
         assert "1 episode(s) the layout does not name (spatula_s9_00000)" in capsys.readouterr().err
     finally:
         shutil.rmtree(stray)
+
+
+def test_a_half_trained_run_resumes_from_its_last_epoch(dataset, tmp_path, capsys):
+    """train_runs on a run an interrupted call left without checkpoint.pt: it resumes (resume=last) and trains
+    only the epochs left, not all of them again."""
+    from contactkit.results.runs import train_runs
+    from contactkit.train.checkpoint import load_checkpoint
+
+    run = tmp_path / "run"
+    over = [f"data={dataset}", "experiment=cd_cpu", "model.n_points=64", "logger=csv", "eval_after_fit=false",
+            "trainer.enable_progress_bar=false", *cd.PRESETS["quick"]["model"]]
+    train_runs([(run, [*over, "trainer.max_epochs=1"])], in_process=True)
+    assert load_checkpoint(run / "checkpoint.pt")["train"]["epochs"] == 1
+    first = (run / "lightning" / "last.ckpt").stat().st_mtime_ns
+    (run / "checkpoint.pt").unlink()  # as if the call had been killed before the fit wrote it
+    train_runs([(run, [*over, "trainer.max_epochs=2"])], in_process=True)
+    train = load_checkpoint(run / "checkpoint.pt")["train"]
+    assert train["epochs"] == 2 and (run / "lightning" / "last.ckpt").stat().st_mtime_ns > first
+    assert "resuming run from its last epoch" in capsys.readouterr().out
+    # epoch 0 was trained once: the second call went on from it (a fresh start would log epoch 0 again)
+    rows = [line.split(",") for f in (run / "csv").rglob("metrics.csv") for line in f.read_text().splitlines()[1:]]
+    train_rows = [r for r in rows if r[2]]  # the rows with a train/loss
+    assert sorted(r[0] for r in train_rows) == ["0", "1"]

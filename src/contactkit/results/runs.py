@@ -121,10 +121,20 @@ class StageSeconds(dict):
         return True
 
 
+def _resuming(run: Path, overrides: list[str]) -> list[str]:
+    """A run an earlier call left without ``checkpoint.pt`` but with Lightning's ``last.ckpt`` resumes from it
+    (``resume=last``: its epochs, optimiser and time budget go on) instead of starting again."""
+    if (run / "lightning" / "last.ckpt").is_file() and not (run / "checkpoint.pt").is_file():
+        print(f"[results] resuming {run.name} from its last epoch", flush=True)
+        return [*overrides, "resume=last"]
+    return overrides
+
+
 def train_runs(todo: list[tuple[Path, list[str]]], in_process: bool = False) -> None:
     """Fit each ``(run_dir, overrides)`` of ``todo``: in this process one after the other on one thread (the
-    quick presets), else in child processes two at a time (:func:`fit_in_subprocess`); a failed fit raises
-    RuntimeError naming its log."""
+    quick presets), else in child processes two at a time (:func:`fit_in_subprocess`); a run an interrupted
+    call left half-trained resumes from its last epoch; a failed fit raises RuntimeError naming its log."""
+    todo = [(run, _resuming(run, overrides)) for run, overrides in todo]
     if in_process:
         import torch
 
