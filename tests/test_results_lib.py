@@ -94,4 +94,3 @@ def test_the_plans():
     # every mirrored run trains from overrides; every unmirrored one is a run of the ndcf page
     assert all((over is None) == (not key.endswith("_mirror")) for key, (_, _, over) in plans.MIRROR_RUNS.items())
     assert plans.PRESETS["quick"]["presses"] < plans.PRESETS["cpu"]["presses"]
-
