@@ -208,7 +208,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
     c_v, c_f = drake_contact_triangles(group, X_EW)
     drake = MeshSDF(c_v, c_f) if len(c_f) else None
     s_drake = drake.distance(s_pts) <= cfg.drake_tolerance if drake is not None else np.zeros(len(s_pts), bool)
-    _, tri_area = triangle_normals(v_def_E, tri)
+    tri_normals, tri_area = triangle_normals(v_def_E, tri)
     surface_area = float(tri_area.sum())
     area_band, area_drake_label = surface_area * float(s_band.mean()), surface_area * float(s_drake.mean())
     s_uniform = np.ones(len(s_pts), bool)
@@ -217,8 +217,7 @@ def label_press(group, dest: Path, config: Mapping[str, Any] | None = None) -> d
         # generator of their own, so every other sample of the press is the band label's
         on_c, _ = sample_surface(c_v, c_f, cfg.drake_positives, _rng(cfg.seed, f"{eid}:drake_positives"))
         extra, face = sponge.closest_points(on_c)
-        normals, _ = triangle_normals(v_def_E, tri)
-        s_pts, s_nrm = np.concatenate([s_pts, extra]), np.concatenate([s_nrm, normals[face]])
+        s_pts, s_nrm = np.concatenate([s_pts, extra]), np.concatenate([s_nrm, tri_normals[face]])
         s_band = np.concatenate([s_band, terrain.signed_distance(extra) <= cfg.contact_threshold])
         s_drake = np.concatenate([s_drake, np.ones(len(extra), bool)])
         s_uniform = np.concatenate([s_uniform, np.zeros(len(extra), bool)])

@@ -106,6 +106,7 @@ LABELS = {
     "a1_norm_table": "… + table plane (height channel, plane in the state)",
     "a1_norm_table_keypoints": "… + learned keypoints (own PointNet) with the clearance hinge",
     "rigid": "rigid baseline",
+    "rigid_thesis_tools": "rigid baseline (thesis-setting data)",
 }
 LADDER = ("a1", "a1_norm", "a1_norm_table", "a1_norm_table_keypoints", "ours")
 CLOSED_LOOP_ROWS = ("ours", "a1", "ours_thesis_tools")
@@ -587,7 +588,6 @@ def main(argv=None) -> int:
                 evals.setdefault(name, {})[split] = {0: json.loads(f.read_text())}
     if scored:
         record("score", done.get("score", 0.0) + time.perf_counter() - t0)
-    LABELS.setdefault("rigid_thesis_tools", "rigid baseline (thesis-setting data)")
     rows = collect_rows(evals)
 
     # 5. closed loop on fresh goals: every seed of the closed-loop rows and the rigid baseline
